@@ -34,6 +34,7 @@ _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
 _TWO_PI = 2.0 * math.pi
 _NORMAL_STREAM = 1 << 40  # counter offset of the normal draws
+_CHUNKS = 64  # particle chunks of a parallel loop: enough to balance two cores, few scratch allocations
 
 
 # ---------------------------------------------------------------------------------------------
@@ -84,17 +85,16 @@ def _arc_chord(kappa: float, heading: float, ds: float) -> tuple[float, float]:
     return length * math.cos(heading + half), length * math.sin(heading + half)
 
 
-@njit(cache=True, nogil=True)
-def nearest_on_polyline(xs: np.ndarray, ys: np.ndarray, qx: float, qy: float) -> tuple[float, int, float]:
-    """Squared distance from (qx, qy) to the polyline, its segment index and fraction in [0, 1].
+@njit(cache=True, nogil=True, inline="always")
+def nearest_on_polyline_buf(xs, ys, qx, qy, d2buf, tbuf) -> tuple[float, int, float]:
+    """:func:`nearest_on_polyline` with caller-provided scratch (``d2buf``, ``tbuf``: at least
+    len(xs) - 1 floats each), so a loop over particles allocates nothing.
 
-    Exact brute force over all segments; a zero-length segment is treated as its point. Ties go
-    to the lowest index.
+    Two passes: every segment's squared distance and fraction (branch-free, vectorised), then the
+    first minimum. Same arithmetic and tie rule as the one-pass form.
     """
-    best = np.inf
-    best_j = 0
-    best_t = 0.0
-    for j in range(xs.shape[0] - 1):
+    m1 = xs.shape[0] - 1
+    for j in range(m1):
         ax = xs[j]
         ay = ys[j]
         ex = xs[j + 1] - ax
@@ -102,21 +102,29 @@ def nearest_on_polyline(xs: np.ndarray, ys: np.ndarray, qx: float, qy: float) ->
         wx = qx - ax
         wy = qy - ay
         ee = ex * ex + ey * ey
-        t = 0.0
-        if ee > 0.0:
-            t = (wx * ex + wy * ey) / ee
-            if t < 0.0:
-                t = 0.0
-            elif t > 1.0:
-                t = 1.0
+        t = min(max((wx * ex + wy * ey) / ee, 0.0), 1.0) if ee > 0.0 else 0.0
         dx = wx - t * ex
         dy = wy - t * ey
-        d2 = dx * dx + dy * dy
-        if d2 < best:
-            best = d2
+        d2buf[j] = dx * dx + dy * dy
+        tbuf[j] = t
+    best = np.inf
+    best_j = 0
+    for j in range(m1):
+        if d2buf[j] < best:
+            best = d2buf[j]
             best_j = j
-            best_t = t
-    return best, best_j, best_t
+    return best, best_j, tbuf[best_j]
+
+
+@njit(cache=True, nogil=True)
+def nearest_on_polyline(xs: np.ndarray, ys: np.ndarray, qx: float, qy: float) -> tuple[float, int, float]:
+    """Squared distance from (qx, qy) to the polyline, its segment index and fraction in [0, 1].
+
+    Exact brute force over all segments; a zero-length segment is treated as its point. Ties go
+    to the lowest index. A NaN query gives an infinite distance.
+    """
+    m1 = max(xs.shape[0] - 1, 1)
+    return nearest_on_polyline_buf(xs, ys, qx, qy, np.empty(m1), np.zeros(m1))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -220,43 +228,47 @@ def update_hypotheses(
     kappa_step = kappa_sd * math.sqrt(d_step)
     hx = math.cos(theta)
     hy = math.sin(theta)
-    for i in prange(n):
-        d2, j, t = nearest_on_polyline(px[i], py[i], sx, sy)
-        ctr = 0
-        out_shifted[i] = 1 if (j > h or j < h - 1) else 0
-        if j > h:
-            k = j - h
-            for q in range(m - k):
-                px[i, q] = px[i, q + k]
-                py[i, q] = py[i, q + k]
-                ph[i, q] = ph[i, q + k]
-                pk[i, q] = pk[i, q + k]
-            ctr = _walk_forward(px, py, ph, pk, i, m - k - 1, key, ctr, kappa_step, kappa_max, d_step)
-            j -= k
-        elif j < h - 1:
-            k = h - 1 - j
-            for q in range(m - 1, k - 1, -1):
-                px[i, q] = px[i, q - k]
-                py[i, q] = py[i, q - k]
-                ph[i, q] = ph[i, q - k]
-                pk[i, q] = pk[i, q - k]
-            ctr = _walk_backward(px, py, ph, pk, i, k, key, ctr, kappa_step, kappa_max, d_step)
-            j += k
-        qx = px[i, j] + t * (px[i, j + 1] - px[i, j])
-        qy = py[i, j] + t * (py[i, j + 1] - py[i, j])
-        rx = qx - sx
-        ry = qy - sy
-        d = math.sqrt(d2)
-        cross = hx * ry - hy * rx
-        est_side = -1 if cross > 0.0 else 1
-        out_d[i] = d
-        out_alpha[i] = wrap(math.atan2(ry, rx) - theta)
-        out_kappa[i] = pk[i, j]
-        out_qx[i] = qx
-        out_qy[i] = qy
-        out_seg[i] = j
-        out_frac[i] = t
-        out_valid[i] = 1 if (abs(d - d_meas) <= delta and est_side == side) else 0
+    chunks = min(_CHUNKS, n)
+    for ch in prange(chunks):
+        d2buf = np.empty(m - 1)
+        tbuf = np.empty(m - 1)
+        for i in range(ch * n // chunks, (ch + 1) * n // chunks):
+            d2, j, t = nearest_on_polyline_buf(px[i], py[i], sx, sy, d2buf, tbuf)
+            ctr = 0
+            out_shifted[i] = 1 if (j > h or j < h - 1) else 0
+            if j > h:
+                k = j - h
+                for q in range(m - k):
+                    px[i, q] = px[i, q + k]
+                    py[i, q] = py[i, q + k]
+                    ph[i, q] = ph[i, q + k]
+                    pk[i, q] = pk[i, q + k]
+                ctr = _walk_forward(px, py, ph, pk, i, m - k - 1, key, ctr, kappa_step, kappa_max, d_step)
+                j -= k
+            elif j < h - 1:
+                k = h - 1 - j
+                for q in range(m - 1, k - 1, -1):
+                    px[i, q] = px[i, q - k]
+                    py[i, q] = py[i, q - k]
+                    ph[i, q] = ph[i, q - k]
+                    pk[i, q] = pk[i, q - k]
+                ctr = _walk_backward(px, py, ph, pk, i, k, key, ctr, kappa_step, kappa_max, d_step)
+                j += k
+            qx = px[i, j] + t * (px[i, j + 1] - px[i, j])
+            qy = py[i, j] + t * (py[i, j + 1] - py[i, j])
+            rx = qx - sx
+            ry = qy - sy
+            d = math.sqrt(d2)
+            cross = hx * ry - hy * rx
+            est_side = -1 if cross > 0.0 else 1
+            out_d[i] = d
+            out_alpha[i] = wrap(math.atan2(ry, rx) - theta)
+            out_kappa[i] = pk[i, j]
+            out_qx[i] = qx
+            out_qy[i] = qy
+            out_seg[i] = j
+            out_frac[i] = t
+            out_valid[i] = 1 if (abs(d - d_meas) <= delta and est_side == side) else 0
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -369,7 +381,6 @@ def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d
         out_maxd[ci] = maxd
 
 
-_QUERY_CHUNKS = 64  # particle chunks per call: enough to balance two cores, few scratch allocations
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -387,7 +398,7 @@ def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, out_c, out_e):
     """
     n, m = px.shape
     k_count = qx.shape[0]
-    chunks = min(_QUERY_CHUNKS, n)
+    chunks = min(_CHUNKS, n)
     for ch in prange(chunks):
         best = np.empty(k_count)
         best_r = np.empty(k_count)
@@ -438,11 +449,10 @@ def select_kth_row(row: np.ndarray, kth: int, scratch: np.ndarray) -> float:
     rank = min(m - 1, int(1.5 * (kth + 1) / stride) + 8)
     threshold = select_kth(sample, rank)
     count = 0
-    for q in range(n):
+    for q in range(n):  # branch-free: every value is written, only those below advance the count
         v = row[q]
-        if v <= threshold:
-            scratch[count] = v
-            count += 1
+        scratch[count] = v
+        count += 1 if v <= threshold else 0
     if count > kth:
         return select_kth(scratch[:count], kth)
     scratch[:n] = row
