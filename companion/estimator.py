@@ -115,10 +115,12 @@ class BoundaryEstimator:
                 self.px, self.py, self.ph, self.pk, self.seg, self.frac, src, bool(p.fresh_ahead),
                 float(p.kappa_max), float(p.kappa_sd), float(p.d_step), self._key(),
             )
+            moved = np.flatnonzero(src != np.arange(self.n))
+            from_ = src[moved]
             for arr in (self.d, self.alpha, self.kappa, self.qx, self.qy, self.ident):
-                arr[:] = arr[src]
+                arr[moved] = arr[from_]
             if p.fresh_ahead:
-                self._fresh_idents(src != np.arange(self.n))
+                self._fresh_idents(moved)
         self.updates += 1
         return self.summary(valid_before, depleted)
 
@@ -162,10 +164,11 @@ class BoundaryEstimator:
         self._fresh_idents(self.shifted != 0)
         return int(np.count_nonzero(self.valid))
 
-    def _fresh_idents(self, mask: np.ndarray) -> None:
-        k = int(np.count_nonzero(mask))
+    def _fresh_idents(self, which: np.ndarray) -> None:
+        """New identities for the particles ``which`` (a boolean mask or increasing indices)."""
+        k = int(np.count_nonzero(which)) if which.dtype == np.bool_ else which.size
         if k:
-            self.ident[mask] = np.arange(self._next_ident, self._next_ident + k)
+            self.ident[which] = np.arange(self._next_ident, self._next_ident + k)
             self._next_ident += k
 
     def distinct(self) -> tuple[np.ndarray, np.ndarray]:

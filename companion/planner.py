@@ -46,6 +46,11 @@ class Planner:
         self.h = pl.control_period
         self.n_sub = int(round(pl.dt_plan / pl.control_period))
         self.S = pl.j_max * self.n_sub
+        # eq. (8): u_theta(j) = u_theta,max * sgn(Lambda) * sat_0^1(|Lambda| - j), held per planning step
+        self._lams = np.asarray(pl.lambdas, dtype=np.float64)
+        steps = np.arange(pl.j_max)
+        turn = params.vehicle.yaw_rate_max * np.sign(self._lams)[:, None] * np.clip(np.abs(self._lams)[:, None] - steps[None, :], 0.0, 1.0)
+        self._yaw_moving = np.repeat(turn, self.n_sub, axis=1)  # (L, S), the same every period
         # the probational trajectory being executed: planned speeds (S+1,), yaw rates (S,), path (S+1, 2)
         self._prev_v: np.ndarray | None = None
         self._prev_yaw: np.ndarray | None = None
@@ -80,41 +85,36 @@ class Planner:
         pl, veh = self.params.planner, self.params.vehicle
         n, S = self.n_sub, self.S
         dvs = self.first_step_changes(v)
-        lams = np.asarray(pl.lambdas, dtype=np.float64)
-        steps = np.arange(pl.j_max)
-        # eq. (8): u_theta(j) = u_theta,max * sgn(Lambda) * sat_0^1(|Lambda| - j), held per planning step
-        turn = veh.yaw_rate_max * np.sign(lams)[:, None] * np.clip(np.abs(lams)[:, None] - steps[None, :], 0.0, 1.0)
-        yaw_moving = np.repeat(turn, n, axis=1)  # (L, S)
+        lams, yaw_moving = self._lams, self._yaw_moving
+        # every (first-step change, Lambda) pair, first-step change major: acc (D, S) x yaw (L, S)
+        acc = np.full((dvs.size, S), -pl.u_sp)
+        acc[:, :n] = (dvs / pl.dt_plan)[:, None]
+        moving = CandidateSet(np.repeat(acc, lams.size, axis=0), np.tile(yaw_moving, (dvs.size, 1)),
+                              np.repeat(dvs, lams.size), np.tile(lams, dvs.size))
+        if v >= _REST_SPEED:
+            return moving
         acc_list, yaw_list, dv_list, lam_list = [], [], [], []
-        for dv in dvs:
-            acc = np.full(S, -pl.u_sp)
-            acc[:n] = dv / pl.dt_plan
-            for li in range(lams.size):
-                acc_list.append(acc)
-                yaw_list.append(yaw_moving[li])
-                dv_list.append(dv)
-                lam_list.append(lams[li])
-        if v < _REST_SPEED:
-            # Assumption 3.1: rotate in place, then equal and opposite accelerations (a forward perturbation)
-            for base in (tangent_heading, away_heading):
-                for off in _REST_OFFSETS:
-                    dpsi = kernels.wrap(base + off - theta)
-                    n_rot = int(math.ceil(abs(dpsi) / (veh.yaw_rate_max * self.h) - 1e-9))
-                    # the paper's perturbation (u_sp), half of it, and one sized to fit the safe disk
-                    # (it travels u dt^2, so near a wall it can still move; see README "Departures")
-                    fit = min(max(0.8 * safe_radius / pl.dt_plan**2, 0.01 * pl.u_sp), pl.u_sp)
-                    for u in (pl.u_sp, 0.5 * pl.u_sp, fit) if pl.fit_perturbation else (pl.u_sp,):
-                        acc = np.full(S, -u)
-                        yaw = np.zeros(S)
-                        if n_rot:
-                            acc[:n_rot] = 0.0
-                            yaw[:n_rot] = dpsi / (n_rot * self.h)
-                        acc[n_rot : n_rot + n] = u
-                        acc_list.append(acc)
-                        yaw_list.append(yaw)
-                        dv_list.append(0.0)
-                        lam_list.append(np.nan)
-        return CandidateSet(np.ascontiguousarray(acc_list), np.ascontiguousarray(yaw_list), np.array(dv_list), np.array(lam_list))
+        # Assumption 3.1: rotate in place, then equal and opposite accelerations (a forward perturbation)
+        for base in (tangent_heading, away_heading):
+            for off in _REST_OFFSETS:
+                dpsi = kernels.wrap(base + off - theta)
+                n_rot = int(math.ceil(abs(dpsi) / (veh.yaw_rate_max * self.h) - 1e-9))
+                # the paper's perturbation (u_sp), half of it, and one sized to fit the safe disk
+                # (it travels u dt^2, so near a wall it can still move; see README "Departures")
+                fit = min(max(0.8 * safe_radius / pl.dt_plan**2, 0.01 * pl.u_sp), pl.u_sp)
+                for u in (pl.u_sp, 0.5 * pl.u_sp, fit) if pl.fit_perturbation else (pl.u_sp,):
+                    acc = np.full(S, -u)
+                    yaw = np.zeros(S)
+                    if n_rot:
+                        acc[:n_rot] = 0.0
+                        yaw[:n_rot] = dpsi / (n_rot * self.h)
+                    acc[n_rot : n_rot + n] = u
+                    acc_list.append(acc)
+                    yaw_list.append(yaw)
+                    dv_list.append(0.0)
+                    lam_list.append(np.nan)
+        return CandidateSet(np.concatenate([moving.acc, acc_list]), np.concatenate([moving.yaw, yaw_list]),
+                            np.concatenate([moving.first_dv, dv_list]), np.concatenate([moving.lam, lam_list]))
 
     # -----------------------------------------------------------------------------------------
 
@@ -200,8 +200,11 @@ class Planner:
         """Eq. (4) for candidate paths xy (C, S+1, 2) with first-step speed changes (C,)."""
         pl = self.params.planner
         pts = xy[:, self.n_sub :: self.n_sub][:, : pl.j_max]  # (C, j_max, 2): ends of planning steps
-        flat = pts.reshape(-1, 2)
-        uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
+        # distinct positions (a trajectory at rest repeats its last one); as complex numbers the
+        # sort is the same lexicographic (x, y) order as np.unique(axis=0), several times faster
+        flat = np.ascontiguousarray(pts).reshape(-1, 2).view(np.complex128).reshape(-1)
+        uniq_c, inverse = np.unique(flat, return_inverse=True)
+        uniq = uniq_c.view(np.float64).reshape(-1, 2)
         inverse = inverse.reshape(-1)
         n = hyp.px.shape[0]
         k = uniq.shape[0]
