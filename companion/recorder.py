@@ -322,6 +322,7 @@ class NullRecorder:
 
     failed = None
     path = None
+    enabled = False  # TelemetryHub skips its work when no sink is enabled
 
     def __init__(self, *_: Any, **__: Any) -> None:
         self.written = self.lost = self.bytes_written = 0

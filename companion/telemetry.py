@@ -36,8 +36,11 @@ run ``companion watch --connect tcp/<router>:7447`` anywhere.
 Measured on this 2-core machine (tests/test_telemetry.py::test_publish_cost_report prints it):
 ``publish()`` costs about 0.6 us per call with no subscriber and 0.8 us with a subscriber that
 takes 20 ms per sample, since it only touches the in-memory queue. ``TelemetryHub.step()`` costs
-about 5 us; the hub's thread then spends ~3.5 ms of CPU per step building and encoding
-(mostly the scene), which competes for the GIL: use ``scene_every`` to thin it.
+about 5 us; the hub's thread then spends about 0.5 ms of CPU per step building and encoding
+(steps of the complex scenario at 5000 particles, the scene on every second step: ~0.95 ms for a
+step with the scene, ~0.1 ms without; before: ~1.9 and ~1.7 ms), which competes for the GIL: use ``scene_every`` to thin
+it. The builders round and convert each stack of points (hypotheses, candidate paths) with one
+numpy pass and one ``tolist``, and the visual topics of the steps in between are not built.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ import threading
 import time
 from collections import deque
 from contextlib import contextmanager
+from functools import lru_cache
 from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
@@ -82,12 +86,31 @@ def _f(x: Any) -> float | None:
 def _xy_list(a: Any) -> list[list[float]]:
     """(S, 2) array -> [[x, y], ...] rounded to 0.1 mm, non-finite rows dropped."""
     a = np.asarray(a, dtype=float).reshape(-1, 2)
-    a = a[np.isfinite(a).all(axis=1)]
-    return np.round(a, _ROUND).tolist()
+    ok = np.isfinite(a).all(axis=1)
+    if not ok.all():
+        a = a[ok]
+    return a.round(_ROUND).tolist()
+
+
+def _xy_lists(a: np.ndarray, keep: np.ndarray | None = None) -> list[list[list[float]]]:
+    """(K, S, 2) float array -> K lists of [[x, y], ...] as :func:`_xy_list` makes them (rounding
+    is elementwise, so one call over the stack gives the same numbers), dropping non-finite rows
+    and, with ``keep`` (K, S) bool, the rows where it is False. One numpy pass for all K."""
+    ok = np.isfinite(a).all(axis=2)
+    if keep is not None:
+        ok &= keep
+    rows = a.round(_ROUND).tolist()
+    if ok.all():
+        return rows
+    return [[xy for xy, k in zip(r, m) if k] for r, m in zip(rows, ok.tolist())]
+
+
+def _points3_rows(rows: list[list[float]], z: float = 0.0) -> list[dict[str, float]]:
+    return [{"x": x, "y": y, "z": z} for x, y in rows]
 
 
 def _points3(a: Any, z: float = 0.0) -> list[dict[str, float]]:
-    return [{"x": x, "y": y, "z": z} for x, y in _xy_list(a)]
+    return _points3_rows(_xy_list(a), z)
 
 
 def _quat_yaw(theta: float) -> dict[str, float]:
@@ -102,12 +125,17 @@ def _rgba(r: float, g: float, b: float, a: float = 1.0) -> dict[str, float]:
 
 
 def _line(points: Any, color: dict, thickness: float, loop: bool = False) -> dict:
+    return _line_rows(_xy_list(points), color, thickness, loop)
+
+
+def _line_rows(rows: list[list[float]], color: dict, thickness: float, loop: bool = False) -> dict:
+    """A LinePrimitive through ``rows`` ([[x, y], ...], already rounded and filtered)."""
     return {
         "type": 1 if loop else 0,
         "pose": _IDENTITY,
         "thickness": thickness,
         "scale_invariant": False,
-        "points": _points3(points),
+        "points": _points3_rows(rows),
         "color": color,
         "colors": [],
         "indices": [],
@@ -128,11 +156,16 @@ def _entity(stamp: dict, entity_id: str, **primitives: list) -> dict:
     return e
 
 
+@lru_cache(maxsize=64)
+def _evenly_cached(n: int, k: int) -> np.ndarray:
+    idx = np.arange(n) if n <= k else np.unique(np.linspace(0, n - 1, k).round().astype(int))
+    idx.flags.writeable = False  # shared between calls
+    return idx
+
+
 def _evenly(n: int, k: int) -> np.ndarray:
     """Deterministic, evenly spaced sample of k of n indices (no RNG: same log every run)."""
-    if n <= k:
-        return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, k).round().astype(int))
+    return _evenly_cached(int(n), int(k))
 
 
 def _circle(cx: float, cy: float, r: float, n: int = 48) -> np.ndarray:
@@ -173,6 +206,61 @@ def _compact_path(path: np.ndarray, stride: int) -> np.ndarray:
     return pts[keep]
 
 
+def _compact_paths(paths: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_compact_path` of every path of a (C, S, 2) stack at once: the sampled points
+    (C, S', 2) and which of them :func:`_compact_path` keeps (C, S') bool."""
+    n = paths.shape[1]
+    if n < 2:
+        return paths, np.ones(paths.shape[:2], dtype=bool)
+    pts = paths[:, ::stride]
+    if (n - 1) % stride:
+        pts = np.concatenate([pts, paths[:, -1:]], axis=1)
+    keep = np.ones(pts.shape[:2], dtype=bool)
+    keep[:, 1:] = (np.abs(np.diff(pts, axis=1)) > 1e-9).any(axis=2)
+    return pts, keep
+
+
+def _chosen_rows(chosen_path: Any) -> tuple[list[list[float]], list[list[float]]]:
+    """(``plan.chosen_path`` as the plan topic carries it, the same compacted for the scene):
+    ``_xy_list(path)`` and ``_xy_list(_compact_path(path, 1))`` from one rounding."""
+    path = np.asarray(chosen_path, dtype=float)
+    if path.ndim != 2 or path.shape[1] != 2 or len(path) < 2:
+        return _xy_list(path), _xy_list(_compact_path(path, 1))
+    finite = np.isfinite(path).all(axis=1)
+    keep = np.ones(len(path), dtype=bool)
+    keep[1:] = (np.abs(np.diff(path, axis=0)) > 1e-9).any(axis=1)
+    keep &= finite
+    rows = path.round(_ROUND).tolist()
+    full = rows if finite.all() else [xy for xy, k in zip(rows, finite.tolist()) if k]
+    compact = rows if keep.all() else [xy for xy, k in zip(rows, keep.tolist()) if k]
+    return full, compact
+
+
+def _hypothesis_rows(hypotheses: Any) -> list[list[list[float]]]:
+    """``[_xy_list(h) for h in hypotheses]`` in one numpy pass."""
+    h = np.asarray(hypotheses, dtype=float)
+    if h.ndim == 3 and h.shape[-1] == 2:
+        return _xy_lists(h)
+    return [_xy_list(x) for x in h]
+
+
+def _candidate_lines(plan: Any, max_candidates: int) -> list[dict]:
+    """The thin candidate lines of the ``plan`` entity (green feasible, red infeasible)."""
+    paths = np.asarray(plan.candidate_paths, dtype=float)
+    if paths.ndim != 3:
+        return []
+    feas = np.asarray(plan.candidate_feasible, dtype=bool)
+    idx = _evenly(len(paths), max_candidates)
+    green, red = _rgba(0.2, 0.8, 0.2, 0.5), _rgba(0.9, 0.2, 0.2, 0.25)
+    if paths.shape[-1] != 2:  # not (C, S, 2): the general, per-candidate way
+        return [_line(_compact_path(paths[i], CANDIDATE_PATH_STRIDE), green if feas[i] else red, 0.008) for i in idx]
+    sel = paths if len(idx) == len(paths) else paths[idx]
+    pts, keep = _compact_paths(sel, CANDIDATE_PATH_STRIDE)
+    rows = _xy_lists(pts, keep)
+    ok = feas[idx].tolist()
+    return [_line_rows(r, green if f else red, 0.008) for r, f in zip(rows, ok)]
+
+
 def scene_message(
     t_ns: int,
     pose: Any,
@@ -182,11 +270,16 @@ def scene_message(
     extra: Mapping[str, Any] | None = None,
     truth: Any | None = None,
     max_candidates: int = MAX_CANDIDATES,
+    *,
+    _hypothesis_rows_: list | None = None,
+    _chosen_rows_: list | None = None,
 ) -> dict:
     """foxglove.SceneUpdate with entities ``safe_disk``, ``convergence_halfdisk``, ``hypotheses``,
     ``plan`` (chosen thick orange, candidates thin: green feasible, red infeasible),
     ``nearest_mean`` and, with truth, ``truth_nearest``. Entities missing this step are deleted
-    (so a depleted filter does not leave stale drawings)."""
+    (so a depleted filter does not leave stale drawings). (``_hypothesis_rows_`` /
+    ``_chosen_rows_``: the rounded points already made for ``particles`` / ``plan``, so
+    :func:`messages_from_step` rounds them once.)"""
     extra = extra or {}
     stamp = T.foxglove_time(t_ns)
     entities: list[dict] = []
@@ -218,15 +311,13 @@ def scene_message(
             if len(outline):
                 add(_entity(stamp, "convergence_halfdisk", lines=[_line(outline, _rgba(0.3, 0.5, 1.0, 0.9), 0.015, loop=True)]))
     if hypotheses is not None and len(hypotheses):
-        add(_entity(stamp, "hypotheses", lines=[_line(h, _rgba(0.1, 0.4, 1.0, 0.35), 0.01) for h in hypotheses]))
+        rows = _hypothesis_rows_ if _hypothesis_rows_ is not None else _hypothesis_rows(hypotheses)
+        color = _rgba(0.1, 0.4, 1.0, 0.35)
+        add(_entity(stamp, "hypotheses", lines=[_line_rows(h, color, 0.01) for h in rows]))
     if plan is not None:
-        lines = []
-        paths = np.asarray(plan.candidate_paths, dtype=float)
-        feas = np.asarray(plan.candidate_feasible, dtype=bool)
-        for i in _evenly(len(paths), max_candidates) if paths.ndim == 3 else []:
-            color = _rgba(0.2, 0.8, 0.2, 0.5) if feas[i] else _rgba(0.9, 0.2, 0.2, 0.25)
-            lines.append(_line(_compact_path(paths[i], CANDIDATE_PATH_STRIDE), color, 0.008))
-        lines.append(_line(_compact_path(np.asarray(plan.chosen_path, dtype=float), 1), _rgba(1.0, 0.55, 0.0, 1.0), 0.04))
+        lines = _candidate_lines(plan, max_candidates)
+        chosen = _chosen_rows_ if _chosen_rows_ is not None else _chosen_rows(plan.chosen_path)[1]
+        lines.append(_line_rows(chosen, _rgba(1.0, 0.55, 0.0, 1.0), 0.04))
         add(_entity(stamp, "plan", lines=lines))
     if estimate is not None and _f(estimate.nearest_mean_x) is not None and _f(estimate.nearest_mean_y) is not None:
         sph = {
@@ -343,6 +434,7 @@ def messages_from_step(
     obstacle: Any | None = None,
     max_hypotheses: int = MAX_HYPOTHESES,
     max_candidates: int = MAX_CANDIDATES,
+    visual: bool = True,
 ) -> list[tuple[str, dict]]:
     """The telemetry of one control step, as ``[(topic, message), ...]``.
 
@@ -353,6 +445,8 @@ def messages_from_step(
     ``commanding``, ``link``, ``sensor``, ``failsafe``, ``extra``; missing ones read "unknown");
     obstacle : (M, 2) boundary polyline to include as ``scene/obstacle`` (pass it on the first
     step and now and then; it is not remembered here).
+    visual : False leaves out ``particles`` and ``scene`` (the hub's steps between visual ones;
+    the other messages are the same either way).
     """
     t_ns = int(t_ns)
     state = dict(state or {})
@@ -373,13 +467,17 @@ def messages_from_step(
             "depleted": bool(est.depleted),
             "nearest_mean_x": _f(est.nearest_mean_x), "nearest_mean_y": _f(est.nearest_mean_y),
         }))
-    hyp = result.extra.get("hypotheses") if result.extra else None
+    hyp = result.extra.get("hypotheses") if (visual and result.extra) else None
     sample = None
+    sample_rows = None
     if hyp is not None:
         hyp = np.asarray(hyp, dtype=float)
         if hyp.ndim == 3 and hyp.shape[-1] == 2 and len(hyp):
-            sample = hyp[_evenly(len(hyp), max_hypotheses)]
-            out.append(("particles", {"t_ns": t_ns, "n_total": int(len(hyp)), "hypotheses": [_xy_list(h) for h in sample]}))
+            idx = _evenly(len(hyp), max_hypotheses)
+            sample = hyp if len(idx) == len(hyp) else hyp[idx]
+            sample_rows = _xy_lists(sample)
+            out.append(("particles", {"t_ns": t_ns, "n_total": int(len(hyp)), "hypotheses": sample_rows}))
+    chosen_rows = None
     if plan is not None:
         cand = [
             {"first_dv": _f(dv), "lambda": _f(lam), "cost": _f(c), "feasible": bool(ok)}
@@ -391,8 +489,9 @@ def messages_from_step(
         out.append(("plan", {
             "t_ns": t_ns, "safe_radius": _f(plan.safe_radius), "line_angle": _f(plan.line_angle),
             "chosen": int(plan.chosen), "fallback": bool(plan.fallback), "recovery": bool(plan.recovery),
-            "chosen_path": _xy_list(plan.chosen_path), "candidates": cand,
+            "chosen_path": None, "candidates": cand,
         }))
+        out[-1][1]["chosen_path"], chosen_rows = _chosen_rows(plan.chosen_path)
     sp = result.setpoint
     setpoint = {"t_ns": t_ns, "v": float(sp.v), "yaw_rate": float(sp.yaw_rate), "status": str(result.status)}
     if result.extra and "step" in result.extra:
@@ -406,7 +505,9 @@ def messages_from_step(
             "progress_m": float(truth.progress_m), "laps": float(truth.laps),
             "min_clearance": float(truth.min_clearance), "collisions": int(truth.collisions),
         }))
-    out.append(("scene", scene_message(t_ns, pose, plan, est, sample, result.extra, truth, max_candidates)))
+    if visual:
+        out.append(("scene", scene_message(t_ns, pose, plan, est, sample, result.extra, truth, max_candidates,
+                                           _hypothesis_rows_=sample_rows, _chosen_rows_=chosen_rows)))
     if obstacle is not None:
         out.append(("scene/obstacle", obstacle_message(t_ns, obstacle)))
     if est is not None and est.depleted:
@@ -722,8 +823,8 @@ def make_publisher(vehicle: str, enabled: bool = True, zenoh_config: str | None 
 class TelemetryHub:
     """Fan-out off the control loop: build, encode once, publish on Zenoh and record in MCAP.
 
-    Building and encoding one step's messages costs a few milliseconds of Python (the scene is
-    ~1000 points), too much for a 5 ms control update, so the loop only queues the step's objects
+    Building and encoding one step's messages costs up to ~1 ms of Python (the scene is ~1000
+    points), too much to add to a 5 ms control update, so the loop only queues the step's objects
     (:meth:`step`, :meth:`emit`, :meth:`frame`: constant time) and one background thread does the
     rest. The same bytes go to ``publisher.publish`` and ``recorder.write``.
 
@@ -731,6 +832,8 @@ class TelemetryHub:
     None. queue_size : queued items. when_full : "drop" (live runs: drop the oldest item, counted
     in ``.drops``) or "wait" (lockstep simulation: the loop waits, so the log stays complete).
     scene_every : publish ``scene``/``particles`` on every n-th step only (1 = every step).
+    With neither sink enabled (``NullPublisher`` and ``NullRecorder``, i.e. ``--no-zenoh
+    --no-log``) ``.live`` is False and every call returns at once: nothing is built.
     The objects given to :meth:`step` must not be mutated afterwards (the core returns new ones).
     """
 
@@ -760,6 +863,9 @@ class TelemetryHub:
         self._busy = False
         self._closing = False
         self._steps = 0
+        # with neither a transport nor a recording (--no-zenoh --no-log) nothing would receive the
+        # messages: the loop's calls return at once instead of building and encoding for nobody
+        self.live = any(s is not None and getattr(s, "enabled", True) for s in (publisher, recorder))
         self._thread = threading.Thread(target=self._run, name=f"telemetry-hub-{vehicle}", daemon=True)
         self._thread.start()
 
@@ -770,6 +876,8 @@ class TelemetryHub:
         self.close()
 
     def _put(self, item: tuple) -> None:
+        if not self.live:
+            return
         with self._cv:
             if len(self._queue) >= self._queue_size:
                 if self.when_full == "wait":
@@ -817,9 +925,9 @@ class TelemetryHub:
             _, _, measurement, pose, result, truth, state, obstacle = item
             self._steps += 1
             visual = (self._steps - 1) % self.scene_every == 0
-            for topic, msg in messages_from_step(self.vehicle, t_ns, measurement, pose, result, truth, state=state, obstacle=obstacle):
-                if not visual and topic in ("scene", "particles"):
-                    continue
+            # the visual topics of the steps in between are not even built
+            for topic, msg in messages_from_step(self.vehicle, t_ns, measurement, pose, result, truth, state=state,
+                                                 obstacle=obstacle, visual=visual):
                 self._send(topic, t_ns, T.encode(topic, msg))
         elif kind == "msg":
             _, _, topic, message = item
