@@ -145,8 +145,8 @@ class BoundaryEstimator:
         total = w.sum()
         if not total > 0.0:
             return None
-        positions = (self.rng.random() + np.arange(self.n)) / self.n
-        counts = np.bincount(np.searchsorted(np.cumsum(w / total), positions, side="right").clip(0, self.n - 1), minlength=self.n)
+        counts = np.empty(self.n, dtype=np.int64)
+        self.kern.systematic_counts(np.cumsum(w / total), self.rng.random(), counts)
         empty = np.flatnonzero(counts == 0)
         if empty.size == 0:
             return None

@@ -300,6 +300,23 @@ def resample_hypotheses(px, py, ph, pk, seg, frac, src, fresh_ahead, kappa_max, 
                 _walk_forward(px, py, ph, pk, i, start, key, 1, kappa_step, kappa_max, d_step)
 
 
+@njit(cache=True, nogil=True)
+def systematic_counts(cdf, u, out_counts):
+    """How many of the N systematic positions (u + k) / N, k = 0..N-1, fall in each slot of the
+    cumulative weights ``cdf`` (N,): slot i takes the positions p with cdf[i-1] <= p < cdf[i]
+    (the last slot also those beyond the end). One merge of two sorted sequences, the same
+    counts as ``bincount(searchsorted(cdf, positions, "right").clip(0, N - 1))``.
+    """
+    n = cdf.shape[0]
+    out_counts[:] = 0
+    j = 0
+    for k in range(n):
+        pos = (u + k) / n
+        while j < n and cdf[j] <= pos:
+            j += 1
+        out_counts[min(j, n - 1)] += 1
+
+
 # ---------------------------------------------------------------------------------------------
 # planner
 

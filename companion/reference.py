@@ -169,6 +169,12 @@ def resample_hypotheses(px, py, ph, pk, seg, frac, src, fresh_ahead, kappa_max, 
                 _walk_forward(px, py, ph, pk, int(i), start, key, 1, kappa_step, kappa_max, d_step)
 
 
+def systematic_counts(cdf, u, out_counts):
+    n = cdf.shape[0]
+    positions = (u + np.arange(n)) / n
+    out_counts[:] = np.bincount(np.searchsorted(cdf, positions, side="right").clip(0, n - 1), minlength=n)
+
+
 def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
     """Exact rollout with the scalar closed form of companion.kinematics, candidate by candidate."""
     c, s = acc.shape

@@ -176,3 +176,23 @@ def test_select_kth_row_matches_sort_and_keeps_the_row():
                 row = data.copy()
                 assert kernels.select_kth_row(row, k, np.empty(n)) == np.sort(data)[k]
                 assert np.array_equal(row, data)
+
+
+def test_systematic_counts_matches_searchsorted():
+    from companion import reference
+
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        n = int(rng.integers(1, 300))
+        w = rng.random(n) * (rng.random(n) < 0.6)  # many zero weights: repeated cdf values
+        if not w.sum() > 0:
+            w[0] = 1.0
+        cdf = np.cumsum(w / w.sum())
+        if trial % 7 == 0:
+            cdf[-1] = 1.0 - 1e-12  # rounding short of 1: the last positions fall beyond the end
+        u = float(rng.random())
+        fast = np.empty(n, dtype=np.int64)
+        slow = np.empty(n, dtype=np.int64)
+        kernels.systematic_counts(cdf, u, fast)
+        reference.systematic_counts(cdf, u, slow)
+        assert np.array_equal(fast, slow) and fast.sum() == n
