@@ -322,10 +322,11 @@ def _check(args) -> None:
 
 
 def run(args) -> int:
-    from companion.service import _check as check_service
+    from companion.service import _check as check_service, freeze_start_up_objects, prefer_passive_omp
 
     _check(args)
     check_service(args)
+    prefer_passive_omp()  # before the first kernel runs (warm_up in build_vehicle)
     params = load_params(args)
     base = load_spec(args)
     tty = sys.stderr.isatty() and not args.json
@@ -344,6 +345,7 @@ def run(args) -> int:
         for vr in runs:
             say(f"{vr.name}: SITL {vr.sitl.describe().split(': ', 1)[-1]}; service connects {vr.sitl.url}"
                 + (f"; log {vr.log.path}" if vr.log is not None and vr.log.path else ""))
+    freeze_start_up_objects()  # set-up done: full collections during the run stay short
     wall0 = time.perf_counter()
     interrupted = False
     try:

@@ -82,6 +82,29 @@ class ServiceStats:
     first_setpoint_process_age_s: float | None = None  # process start -> first computed setpoint
 
 
+def prefer_passive_omp() -> None:
+    """Ask numba's OpenMP threading layer to sleep, not spin, between parallel regions
+    (``OMP_WAIT_POLICY=PASSIVE`` unless the environment already says otherwise).
+
+    A spinning worker keeps one of the cores busy for a while after every kernel of the update,
+    exactly when the service's own Python, the telemetry thread and (in the demo) the SITL need
+    it; measured on the 2-core machine the DISTANCE_SENSOR -> setpoint p99 of the demo fell from
+    ~23 to ~12 ms with it, with the same median update. Only takes effect before the OpenMP
+    runtime starts (the first parallel kernel in this process); results do not depend on it."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def freeze_start_up_objects() -> None:
+    """Move everything allocated so far (imported modules, numba's compiled kernels, Zenoh,
+    matplotlib ...: ~130k objects) out of the cyclic garbage collector's sight (``gc.freeze``).
+    Without it each full collection during the run scans them all, ~25-85 ms with the GIL held,
+    a dozen times per demo lap; after it they take under 1 ms. Call once, when set up."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 def process_age_s() -> float:
     """Seconds since this process started (Linux /proc; NaN elsewhere). For the start-up figure."""
     try:
@@ -610,6 +633,7 @@ def run(args) -> int:
     from companion.simulate import controller_kwargs, load_params
 
     _check(args)
+    prefer_passive_omp()
     params = load_params(args)
     if args.direction:
         params = replace(params, direction=args.direction)
@@ -626,6 +650,7 @@ def run(args) -> int:
     svc = CompanionService(cfg, controller, transport, log=log, console=console)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, svc.request_stop)
+    freeze_start_up_objects()
     if console:
         console(f"companion run: {args.connect} as {cfg.link.sysid}/{cfg.link.compid}, vehicle "
                 f"{cfg.link.target_system}/{cfg.link.target_component}, "
