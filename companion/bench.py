@@ -107,6 +107,9 @@ def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: i
 
 
 def run(args) -> int:
+    from companion.service import freeze_start_up_objects, bound_omp_spinning
+
+    bound_omp_spinning()  # the process settings of `companion run` and `demo`, so the figures are theirs
     base = with_overrides(Params(), _overrides(args.set)) if args.set else Params()
     results = []
     for n in args.particles:
@@ -115,6 +118,7 @@ def run(args) -> int:
         from dataclasses import replace
 
         params = replace(params, direction=direction)
+        freeze_start_up_objects()  # as the service does once set up: full GC passes stay short
         r = bench_one(params, inputs, args.warmup, args.reference_steps, args.seed)
         results.append(r)
         if not args.json:

@@ -322,11 +322,11 @@ def _check(args) -> None:
 
 
 def run(args) -> int:
-    from companion.service import _check as check_service, freeze_start_up_objects, prefer_passive_omp
+    from companion.service import _check as check_service, freeze_start_up_objects, bound_omp_spinning
 
     _check(args)
     check_service(args)
-    prefer_passive_omp()  # before the first kernel runs (warm_up in build_vehicle)
+    bound_omp_spinning()  # before the first kernel runs (warm_up in build_vehicle)
     params = load_params(args)
     base = load_spec(args)
     tty = sys.stderr.isatty() and not args.json

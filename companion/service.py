@@ -82,16 +82,21 @@ class ServiceStats:
     first_setpoint_process_age_s: float | None = None  # process start -> first computed setpoint
 
 
-def prefer_passive_omp() -> None:
-    """Ask numba's OpenMP threading layer to sleep, not spin, between parallel regions
-    (``OMP_WAIT_POLICY=PASSIVE`` unless the environment already says otherwise).
+def bound_omp_spinning() -> None:
+    """Let numba's OpenMP workers spin only briefly after a parallel region, then sleep
+    (``GOMP_SPINCOUNT=10000`` unless the environment sets ``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT``).
 
-    A spinning worker keeps one of the cores busy for a while after every kernel of the update,
-    exactly when the service's own Python, the telemetry thread and (in the demo) the SITL need
-    it; measured on the 2-core machine the DISTANCE_SENSOR -> setpoint p99 of the demo fell from
-    ~23 to ~12 ms with it, with the same median update. Only takes effect before the OpenMP
-    runtime starts (the first parallel kernel in this process); results do not depend on it."""
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    libgomp's default spins for ~300k iterations after every kernel, keeping a core busy for
+    milliseconds after the update, exactly when the service's own Python, the telemetry thread and
+    (in the demo) the SITL need it; sleeping at once (``OMP_WAIT_POLICY=PASSIVE``) frees the core
+    but each of the update's six parallel kernels then waits for a sleeping vCPU to wake. A short
+    spin covers the gaps between the kernels of one update and sleeps between updates. Measured on
+    the 2-core machine (``companion bench``, 5000 particles): update p50 3.85 ms with it, 3.6 ms
+    spinning, 3.9-5.1 ms (p99 up to 45 ms) passive; in the lockstep demo it is as fast as passive
+    with the same or a shorter latency p99. Only takes effect before the OpenMP runtime starts (the
+    first parallel kernel in this process); results do not depend on it."""
+    if "OMP_WAIT_POLICY" not in os.environ:
+        os.environ.setdefault("GOMP_SPINCOUNT", "10000")
 
 
 def freeze_start_up_objects() -> None:
@@ -633,7 +638,7 @@ def run(args) -> int:
     from companion.simulate import controller_kwargs, load_params
 
     _check(args)
-    prefer_passive_omp()
+    bound_omp_spinning()
     params = load_params(args)
     if args.direction:
         params = replace(params, direction=args.direction)
