@@ -32,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference-steps", type=int, default=15, help="updates of the numpy reference per count (default 15; 0 skips it)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="parameter override, e.g. planner.j_max=10 (repeatable)")
+    p.add_argument("--no-jitter", dest="jitter", action="store_false",
+                   help="skip timing a fixed compute loop as long as the median update (the machine's own p99)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -55,6 +57,40 @@ def record_inputs(params: Params, scenario: str, seed: int, count: int):
     run_episode(spec, params, seed=seed, laps=100.0, max_time=count * params.planner.control_period,
                 on_step=lambda m, pose, res, truth: inputs.append((m, pose)))
     return inputs, spec.direction
+
+
+def _spin(n: int) -> float:
+    from numba import njit
+
+    global _spin_kernel
+    if _spin_kernel is None:
+        @njit(nogil=True, cache=True)
+        def kernel(n):
+            s = 0.0
+            for i in range(n):
+                s += (i % 7) * 1e-9
+            return s
+        _spin_kernel = kernel
+    return _spin_kernel(n)
+
+
+_spin_kernel = None
+
+
+def machine_jitter(work_ms: float, reps: int) -> dict:
+    """p50 / p99 / max of a fixed single-threaded compute loop sized to ``work_ms``, timed like an
+    update: what this machine's scheduling adds to a constant workload (the floor under any p99)."""
+    _spin(10)
+    n = 1_000_000
+    t0 = time.perf_counter()
+    _spin(n)
+    n = max(int(n * work_ms * 1e-3 / max(time.perf_counter() - t0, 1e-9)), 1)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        _spin(n)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return {"fixed_work_ms_p50": float(np.median(ts)), "fixed_work_ms_p99": float(np.percentile(ts, 99)), "fixed_work_ms_max": float(np.max(ts))}
 
 
 def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: int) -> dict:
@@ -120,11 +156,15 @@ def run(args) -> int:
         params = replace(params, direction=direction)
         freeze_start_up_objects()  # as the service does once set up: full GC passes stay short
         r = bench_one(params, inputs, args.warmup, args.reference_steps, args.seed)
+        if args.jitter:
+            r.update(machine_jitter(r["update_ms_p50"], min(r["updates"], max(int(2000 / r["update_ms_p50"]), 20))))
         results.append(r)
         if not args.json:
             line = (f"{n:>7} particles: update {r['update_ms_p50']:.2f} ms p50, {r['update_ms_p99']:.2f} ms p99 "
                     f"(estimator {r['estimator_ms_p50']:.2f}, planner {r['planner_ms_p50']:.2f}); "
                     f"{r['queries_per_s'] / 1e6:.1f} M queries/s")
+            if "fixed_work_ms_p99" in r:
+                line += f"; fixed work of the same length: {r['fixed_work_ms_p50']:.2f} ms p50, {r['fixed_work_ms_p99']:.2f} ms p99"
             if "reference_ms_p50" in r:
                 line += f"; numpy reference {r['reference_ms_p50']:.1f} ms ({r['speedup_vs_reference']:.0f}x), setpoints equal {r['setpoints_match_reference']}"
             print(line, flush=True)
