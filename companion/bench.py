@@ -116,6 +116,8 @@ def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: i
         "update_ms_p50": float(np.median(upd)),
         "update_ms_p99": float(np.percentile(upd, 99)),
         "update_ms_max": float(np.max(upd)),
+        "update_ms_worst": [round(float(x), 2) for x in sorted(upd)[-5:]],
+        "worst_at_step": [int(k) + warmup for k in np.argsort(upd)[-5:]],
         "estimator_ms_p50": float(np.nanmedian(est)),
         "planner_ms_p50": float(np.nanmedian(pla)),
         "estimator_share": float(np.nansum(est) / max(np.nansum(est) + np.nansum(pla), 1e-12)),
