@@ -64,7 +64,8 @@ class BoundaryEstimator:
         self.valid = np.zeros(n, dtype=np.uint8)
         self.shifted = np.zeros(n, dtype=np.uint8)
         # identity of each hypothesis: copies share it until they are extended, so the planner can
-        # evaluate every distinct hypothesis once, weighted by its count (exactly the same cost)
+        # evaluate every distinct hypothesis once, weighted by its count (exactly the same cost).
+        # Kept only without fresh_ahead: with it every copy is extended at once, all are distinct.
         self.ident = np.arange(n, dtype=np.int64)
         self._next_ident = n
         self._tried = np.zeros(n, dtype=np.int64)
@@ -117,10 +118,10 @@ class BoundaryEstimator:
             )
             moved = np.flatnonzero(src != np.arange(self.n))
             from_ = src[moved]
-            for arr in (self.d, self.alpha, self.kappa, self.qx, self.qy, self.ident):
+            for arr in (self.d, self.alpha, self.kappa, self.qx, self.qy):
                 arr[moved] = arr[from_]
-            if p.fresh_ahead:
-                self._fresh_idents(moved)
+            if not p.fresh_ahead:
+                self.ident[moved] = self.ident[from_]
         self.updates += 1
         return self.summary(valid_before, depleted)
 
@@ -161,7 +162,8 @@ class BoundaryEstimator:
             float(p.delta_d_meas), float(p.kappa_max), float(p.kappa_sd), float(p.d_step), self._key(),
             self.d, self.alpha, self.kappa, self.qx, self.qy, self.seg, self.frac, self.valid, self.shifted,
         )
-        self._fresh_idents(self.shifted != 0)
+        if not p.fresh_ahead:
+            self._fresh_idents(self.shifted != 0)
         return int(np.count_nonzero(self.valid))
 
     def _fresh_idents(self, which: np.ndarray) -> None:
