@@ -14,6 +14,7 @@ Timing is a benchmark, never a test: quote medians and ratios from one run.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -59,36 +60,34 @@ def record_inputs(params: Params, scenario: str, seed: int, count: int):
     return inputs, spec.direction
 
 
-def _spin(n: int) -> float:
+@functools.cache
+def _spin_kernel():
+    """A fixed compute loop, compiled on first use (numba is not imported with the CLI)."""
     from numba import njit
 
-    global _spin_kernel
-    if _spin_kernel is None:
-        @njit(nogil=True, cache=True)
-        def kernel(n):
-            s = 0.0
-            for i in range(n):
-                s += (i % 7) * 1e-9
-            return s
-        _spin_kernel = kernel
-    return _spin_kernel(n)
+    @njit(nogil=True, cache=True)
+    def spin(n):
+        s = 0.0
+        for i in range(n):
+            s += (i % 7) * 1e-9
+        return s
 
-
-_spin_kernel = None
+    return spin
 
 
 def machine_jitter(work_ms: float, reps: int) -> dict:
     """p50 / p99 / max of a fixed single-threaded compute loop sized to ``work_ms``, timed like an
     update: what this machine's scheduling adds to a constant workload (the floor under any p99)."""
-    _spin(10)
+    spin = _spin_kernel()
+    spin(10)
     n = 1_000_000
     t0 = time.perf_counter()
-    _spin(n)
+    spin(n)
     n = max(int(n * work_ms * 1e-3 / max(time.perf_counter() - t0, 1e-9)), 1)
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        _spin(n)
+        spin(n)
         ts.append((time.perf_counter() - t0) * 1e3)
     return {"fixed_work_ms_p50": float(np.median(ts)), "fixed_work_ms_p99": float(np.percentile(ts, 99)), "fixed_work_ms_max": float(np.max(ts))}
 
@@ -107,6 +106,7 @@ def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: i
             upd.append(dt)
             est.append(r.timings_ms.get("estimator", np.nan))
             pla.append(r.timings_ms.get("planner", np.nan))
+    worst = np.argsort(upd)[-5:]
     n = params.estimator.n_particles
     m_points = 2 * int(round(params.estimator.d_hor / params.estimator.d_step)) + 1
     q_rate = fast.planner.queries / fast.planner.query_seconds if fast.planner.query_seconds else float("nan")
@@ -116,8 +116,8 @@ def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: i
         "update_ms_p50": float(np.median(upd)),
         "update_ms_p99": float(np.percentile(upd, 99)),
         "update_ms_max": float(np.max(upd)),
-        "update_ms_worst": [round(float(x), 2) for x in sorted(upd)[-5:]],
-        "worst_at_step": [int(k) + warmup for k in np.argsort(upd)[-5:]],
+        "update_ms_worst": [round(upd[k], 2) for k in worst],
+        "worst_at_step": [int(k) + warmup for k in worst],
         "estimator_ms_p50": float(np.nanmedian(est)),
         "planner_ms_p50": float(np.nanmedian(pla)),
         "estimator_share": float(np.nansum(est) / max(np.nansum(est) + np.nansum(pla), 1e-12)),
@@ -139,7 +139,6 @@ def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: i
         res["reference_ms_p50"] = float(np.median(first))
         res["reference_updates"] = len(times)
         res["setpoints_match_reference"] = f"{same}/{len(times)}"
-        res["speedup_vs_reference"] = res["reference_ms_p50"] / float(np.median(upd[: max(len(first), 1)] or upd))
         res["speedup_vs_reference"] = res["reference_ms_p50"] / res["update_ms_p50"]
     return res
 

@@ -166,11 +166,10 @@ class BoundaryEstimator:
             self._fresh_idents(self.shifted != 0)
         return int(np.count_nonzero(self.valid))
 
-    def _fresh_idents(self, which: np.ndarray) -> None:
-        """New identities for the particles ``which`` (a boolean mask or increasing indices)."""
-        k = int(np.count_nonzero(which)) if which.dtype == np.bool_ else which.size
+    def _fresh_idents(self, mask: np.ndarray) -> None:
+        k = int(np.count_nonzero(mask))
         if k:
-            self.ident[which] = np.arange(self._next_ident, self._next_ident + k)
+            self.ident[mask] = np.arange(self._next_ident, self._next_ident + k)
             self._next_ident += k
 
     def distinct(self) -> tuple[np.ndarray, np.ndarray]:

@@ -398,8 +398,6 @@ def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d
         out_maxd[ci] = maxd
 
 
-
-
 @njit(cache=True, parallel=True, nogil=True)
 def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, out_c, out_e):
     """Distance c_i(p) and progress e_i(p) of eq. (4) for every query point and particle.

@@ -200,10 +200,8 @@ def _compact_path(path: np.ndarray, stride: int) -> np.ndarray:
     """Every ``stride``-th point plus the last, without the repeats of a trajectory at rest."""
     if path.ndim != 2 or len(path) < 2:
         return path
-    pts = np.vstack([path[::stride], path[-1:]]) if (len(path) - 1) % stride else path[::stride]
-    keep = np.ones(len(pts), dtype=bool)
-    keep[1:] = np.any(np.abs(np.diff(pts, axis=0)) > 1e-9, axis=1)
-    return pts[keep]
+    pts, keep = _compact_paths(path[None], stride)
+    return pts[0][keep[0]]
 
 
 def _compact_paths(paths: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
@@ -227,9 +225,7 @@ def _chosen_rows(chosen_path: Any) -> tuple[list[list[float]], list[list[float]]
     if path.ndim != 2 or path.shape[1] != 2 or len(path) < 2:
         return _xy_list(path), _xy_list(_compact_path(path, 1))
     finite = np.isfinite(path).all(axis=1)
-    keep = np.ones(len(path), dtype=bool)
-    keep[1:] = (np.abs(np.diff(path, axis=0)) > 1e-9).any(axis=1)
-    keep &= finite
+    keep = _compact_paths(path[None], 1)[1][0] & finite
     rows = path.round(_ROUND).tolist()
     full = rows if finite.all() else [xy for xy, k in zip(rows, finite.tolist()) if k]
     compact = rows if keep.all() else [xy for xy, k in zip(rows, keep.tolist()) if k]
@@ -486,12 +482,12 @@ def messages_from_step(
                 np.asarray(plan.candidate_cost).tolist(), np.asarray(plan.candidate_feasible).tolist(),
             )
         ]
+        chosen_full, chosen_rows = _chosen_rows(plan.chosen_path)
         out.append(("plan", {
             "t_ns": t_ns, "safe_radius": _f(plan.safe_radius), "line_angle": _f(plan.line_angle),
             "chosen": int(plan.chosen), "fallback": bool(plan.fallback), "recovery": bool(plan.recovery),
-            "chosen_path": None, "candidates": cand,
+            "chosen_path": chosen_full, "candidates": cand,
         }))
-        out[-1][1]["chosen_path"], chosen_rows = _chosen_rows(plan.chosen_path)
     sp = result.setpoint
     setpoint = {"t_ns": t_ns, "v": float(sp.v), "yaw_rate": float(sp.yaw_rate), "status": str(result.status)}
     if result.extra and "step" in result.extra:

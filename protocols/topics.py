@@ -42,13 +42,13 @@ through the core reproduces every setpoint bit for bit.
 from __future__ import annotations
 
 import json
-
-import orjson
 import re
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Mapping
+
+import orjson
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas" / "telemetry"
 
