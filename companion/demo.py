@@ -278,6 +278,7 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
         "log_path": str(vr.log.path) if vr.log is not None and vr.log.path else None,
         "zenoh_endpoint": getattr(_publisher(vr), "endpoint", None),
         "zenoh_published": int(getattr(_publisher(vr), "published", 0)),
+        "zenoh_drops": int(getattr(_publisher(vr), "drops", 0)),
     })
     return s
 

@@ -29,7 +29,7 @@ def t_ns_of(t_s: float) -> int:
 @dataclass
 class SessionLog:
     vehicle: str
-    hub: TelemetryHub
+    hub: Any  # TelemetryHub or companion.telemetry_process.TelemetryProcess
     recorder: Any
     publisher: Any
     path: Path | None
@@ -53,8 +53,14 @@ class SessionLog:
         lockstep: bool = True,
         extra_meta: dict | None = None,
         obstacle_polyline=None,
+        separate_process: bool = True,
     ) -> "SessionLog":
-        """Open the recorder (``log_dir`` None: no recording) and the publisher (``zenoh``)."""
+        """Open the recorder (``log_dir`` None: no recording) and the publisher (``zenoh``).
+
+        separate_process : build, publish and record in a child process at nice 19
+            (:mod:`companion.telemetry_process`; the default), or on a thread of this one
+            (:class:`companion.telemetry.TelemetryHub`, with the recorder and publisher opened here).
+        """
         meta = {
             "format": LOG_FORMAT_VERSION,
             "kind": kind,
@@ -69,9 +75,16 @@ class SessionLog:
             if obstacle_polyline is None:
                 obstacle_polyline = spec.obstacle.polyline(0.1)
         meta.update(extra_meta or {})
-        path = None
-        if log_dir is not None:
-            path = log_path(log_dir, vehicle, prefix=kind)
+        path = None if log_dir is None else log_path(log_dir, vehicle, prefix=kind)
+        when_full = "wait" if lockstep else "drop"
+        if separate_process:
+            from companion.telemetry_process import TelemetryProcess
+
+            hub = TelemetryProcess(vehicle, path=path, metadata=meta, zenoh=zenoh, zenoh_config=zenoh_config,
+                                   when_full=when_full, scene_every=SCENE_EVERY)
+            hub.emit("config", 0, config_message(vehicle, 0, meta["config"], int(seed)))
+            return cls(vehicle, hub, hub.recorder, hub.publisher, path, obstacle_polyline)
+        if path is not None:
             recorder = Recorder(path, vehicle, meta)
             recorder.open()
             if recorder.failed:
@@ -84,7 +97,7 @@ class SessionLog:
             publisher.set_config(meta["config"], seed)
         # the visual topics (scene, particles) go out on every SCENE_EVERY-th step: at 10 Hz that is
         # 5 Hz, plenty for a viewer, and it halves the telemetry thread's work
-        hub = TelemetryHub(vehicle, publisher, recorder, when_full="wait" if lockstep else "drop", scene_every=SCENE_EVERY)
+        hub = TelemetryHub(vehicle, publisher, recorder, when_full=when_full, scene_every=SCENE_EVERY)
         hub.emit("config", 0, config_message(vehicle, 0, meta["config"], int(seed)))
         return cls(vehicle, hub, recorder, publisher, path, obstacle_polyline)
 
@@ -100,7 +113,7 @@ class SessionLog:
 
     @property
     def failed(self) -> str | None:
-        return getattr(self.recorder, "failed", None)
+        return getattr(self.hub, "failed", None) or getattr(self.recorder, "failed", None)
 
     def close(self) -> None:
         self.hub.close()

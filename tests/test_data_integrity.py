@@ -30,8 +30,11 @@ def _only_log(d: Path) -> Path:
 
 
 def test_simulate_killed_mid_run_reads_back_to_the_last_chunk(tmp_path):
+    # SIGKILL to the whole process group, as a power loss: the telemetry child that writes the
+    # MCAP file dies too (killing only the parent lets the child finish the file: see
+    # tests/test_telemetry_process.py)
     proc = subprocess.Popen([*SIMULATE, "--laps", "20", "--log-dir", str(tmp_path), "--json"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
@@ -41,7 +44,7 @@ def test_simulate_killed_mid_run_reads_back_to_the_last_chunk(tmp_path):
             time.sleep(0.2)
         else:
             pytest.fail("no log grew")
-        proc.send_signal(signal.SIGKILL)
+        os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:
         if proc.poll() is None:
@@ -109,6 +112,8 @@ def test_service_status_reports_logging_stopped_and_keeps_the_vehicle_safe(tmp_p
     try:
         with rig:
             rig.engaged_and_moving()
+            # the telemetry process reports its recorder's failure asynchronously
+            rig.wait(lambda: rig.service.logging_status() != "ok", 30.0, "logging status")
             status = rig.service.logging_status()
             assert status.startswith("stopped:") and "not-a-dir" in status
             assert rig.service._state()["extra"]["logging"] == status

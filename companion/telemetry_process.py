@@ -1,0 +1,448 @@
+"""Telemetry in a child process: the control loop hands each step over, and a child process at idle
+CPU priority builds, encodes, publishes (Zenoh) and records (MCAP) it.
+
+Why a process. Building and recording one step's telemetry costs about 1 ms of Python: the
+messages, their JSON, the MCAP writer and the Zenoh puts. In the control loop's own process this
+work runs on a thread that needs the GIL, and it needs one of the two cores exactly when the
+update's parallel kernels want both. The lockstep demo ran at 18.5-19.2x real time with that
+thread, against 23.6-23.8x with its work skipped (complex scenario, 5000 particles). Here the
+loop's side only pickles each batch of queued items, about 0.04 ms per step. The child runs at
+nice 19, so it gets the CPU the loop leaves idle.
+
+:class:`TelemetryProcess` has the interface of :class:`companion.telemetry.TelemetryHub` (``step``,
+``emit``, ``frame``, ``flush``, ``close``, ``live``, ``drops``) and gives the same bytes, because the
+child runs one. ``when_full`` keeps its meaning:
+
+* ``"wait"`` (lockstep): the loop waits when the child falls behind, so the log stays complete.
+* ``"drop"`` (live): the oldest queued item is dropped and counted.
+
+:attr:`TelemetryProcess.recorder` and :attr:`TelemetryProcess.publisher` stand in for the child's
+recorder and publisher. They carry ``failed``, ``counts``, ``lost``, ``written``, ``path``,
+``published``, ``endpoint`` and ``enabled``, as the child last reported them (it reports on every
+flush and at close).
+
+The child ignores SIGINT, SIGTERM and SIGHUP: Ctrl-C, a closed terminal or a service manager's
+stop reach the whole process group, and the parent decides when to stop. When the parent goes away
+without closing (even by SIGKILL), the child sees the end of its pipe, finishes the MCAP file and
+exits.
+
+Protocol: the parent sends pickled lists of ``(method, args)`` items on one pipe, plus the control
+tuples ``("flush", n)`` and ``("close",)``. The child answers on a second pipe with ``("opened",
+info)``, ``("failed", reason)``, ``("flushed", n, stats)`` and ``("closed", stats)``.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any, Mapping
+
+from protocols import topics as T
+
+CLOSE_STALL_S = 60.0  # s close() waits for the child's final report before giving up on it
+# The child's Zenoh queue: its hub catches up in bursts after the loop has kept the CPU busy, and
+# a burst must not overflow the publisher's queue (1024 by default, measured: ~1.4% of a demo's
+# messages dropped); the loop's side is bounded by the parent's queue anyway.
+CHILD_PUBLISH_QUEUE = 16384
+# The feeder thread wakes for each queued step (and for a full batch of frames), not for every
+# frame: one pickle and one write per control period. Frames with no step after them (no sensor)
+# go out within FEED_PERIOD_S.
+FEED_PERIOD_S = 0.05
+FEED_BATCH = 256
+
+
+class _Stats:
+    """Attribute bag standing in for the child's recorder or publisher (``close`` is a no-op:
+    the child closes the real one)."""
+
+    def __init__(self, owner: "TelemetryProcess", **values: Any) -> None:
+        self._owner = owner
+        self.__dict__.update(values)
+
+    def close(self) -> None:
+        pass
+
+
+class _RecorderStats(_Stats):
+    @property
+    def failed(self) -> str | None:
+        self._owner._read_replies()
+        return self._owner._failed
+
+
+class TelemetryProcess:
+    """The telemetry hub of one vehicle, run in a child process (see the module docstring).
+
+    vehicle : key chunk. path : MCAP file to record (None: no recording). metadata : the file's
+    ``run`` metadata. zenoh : publish on Zenoh (``zenoh_config`` as in
+    :class:`companion.telemetry.TelemetryPublisher`). when_full, scene_every, queue_size : as in
+    :class:`companion.telemetry.TelemetryHub`. publisher_kwargs : extra keyword arguments of the
+    publisher (``listen``, ``connect``, ``multicast``).
+    """
+
+    def __init__(
+        self,
+        vehicle: str,
+        *,
+        path: str | os.PathLike | None,
+        metadata: Mapping[str, Any] | None = None,
+        zenoh: bool = False,
+        zenoh_config: str | None = None,
+        when_full: str = "drop",
+        scene_every: int = 1,
+        queue_size: int = 4096,
+        publisher_kwargs: Mapping[str, Any] | None = None,
+    ) -> None:
+        if when_full not in ("drop", "wait"):
+            raise ValueError("when_full must be 'drop' or 'wait'")
+        self.vehicle = T.check_vehicle(vehicle)
+        self.when_full = when_full
+        self.live = path is not None or bool(zenoh)
+        self.drops = 0
+        self.sent = 0
+        self._lost_in_transit = 0  # items that could not be handed to the child
+        self._child_errors = 0
+        self._failed: str | None = None
+        self._queue: deque = deque()
+        self._queue_size = max(1, int(queue_size))
+        self._cv = threading.Condition()
+        self._busy = False
+        self._wake = False
+        self._closing = False
+        self._dead: str | None = None
+        self._replies_lock = threading.Lock()
+        self._send_lock = threading.Lock()  # the feeder's batches and flush/close's control tuples
+        self._flushes = 0
+        self._acked = 0
+        self._closed_stats: dict | None = None
+        self.recorder = _RecorderStats(self, path=None if path is None else os.fspath(path), counts={}, lost=0,
+                                       written=0, bytes_written=0, enabled=path is not None)
+        self.publisher = _Stats(self, enabled=bool(zenoh), endpoint=None, published=0, drops=0, errors=0)
+        cfg = {
+            "vehicle": self.vehicle, "path": self.recorder.path, "metadata": dict(metadata or {}),
+            "zenoh": bool(zenoh), "zenoh_config": zenoh_config, "scene_every": int(scene_every),
+            "publisher_kwargs": dict(publisher_kwargs or {}),
+        }
+        self._proc = None
+        if not self.live:  # --no-zenoh --no-log: every call returns at once, as the hub's
+            return
+        # A fresh interpreter (``python -m``), not multiprocessing: no forked numba/OpenMP/Zenoh
+        # state, and the parent's ``__main__`` is not imported again (a user's script without a
+        # main guard would otherwise run a second time in the child).
+        data_r, data_w = os.pipe()
+        reply_r, reply_w = os.pipe()
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])  # where companion/ and protocols/ are
+        env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+        try:
+            self._proc = subprocess.Popen([sys.executable, "-m", "companion.telemetry_process", str(data_r), str(reply_w)],
+                                          pass_fds=(data_r, reply_w), stdin=subprocess.DEVNULL, env=env)
+        finally:
+            os.close(data_r)
+            os.close(reply_w)
+        self._data = Connection(data_w, readable=False)
+        self._replies = Connection(reply_r, writable=False)
+        self._send(cfg)
+        self._thread = threading.Thread(target=self._run, name=f"telemetry-feed-{self.vehicle}", daemon=True)
+        self._thread.start()
+
+    def __enter__(self) -> "TelemetryProcess":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # -- the loop's side (constant time, as TelemetryHub) ------------------------------------
+
+    def _put(self, item: tuple) -> None:
+        if not self.live:
+            return
+        with self._cv:
+            if len(self._queue) >= self._queue_size:
+                if self.when_full == "wait" and self._dead is None:
+                    self._wake = True
+                    self._cv.notify_all()
+                    self._cv.wait_for(lambda: len(self._queue) < self._queue_size or self._dead is not None)
+                else:
+                    self._queue.popleft()
+                    self.drops += 1
+            self._queue.append(item)
+            if item[0] == "step" or len(self._queue) >= FEED_BATCH:
+                self._wake = True
+                self._cv.notify_all()
+
+    def step(self, t_ns: int, measurement: Any, pose: Any, result: Any, truth: Any | None = None,
+             state: Mapping[str, Any] | None = None, obstacle: Any | None = None) -> None:
+        """Queue one control step (the objects must not be mutated afterwards, as for the hub)."""
+        self._put(("step", (int(t_ns), measurement, pose, result, truth, dict(state) if state else None, obstacle)))
+
+    def emit(self, topic: str, t_ns: int, message: Mapping[str, Any] | bytes) -> None:
+        """Queue one ready message (dict or encoded bytes)."""
+        if not isinstance(message, (bytes, bytearray)):
+            message = dict(message)
+        self._put(("emit", (topic, int(t_ns), message)))
+
+    def frame(self, direction: str, t_ns: int, data: bytes) -> None:
+        """Queue one raw MAVLink frame, ``direction`` "in" or "out"."""
+        self._put(("frame", (direction, int(t_ns), bytes(data))))
+
+    # -- feeding the child ----------------------------------------------------------------
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                self._cv.wait_for(lambda: self._wake or self._closing, FEED_PERIOD_S)
+                self._wake = False
+                if not self._queue:
+                    if self._closing:
+                        return
+                    continue
+                batch = list(self._queue)
+                self._queue.clear()
+                self._busy = True
+                self._cv.notify_all()  # a waiting producer may go on
+            self._send(batch)
+            with self._cv:
+                self._busy = False
+                self._cv.notify_all()
+
+    def _send(self, msg: Any) -> bool:
+        if self._dead is None:
+            try:
+                data = pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
+                with self._send_lock:
+                    self._data.send_bytes(data)
+                if isinstance(msg, list):
+                    self.sent += len(msg)
+                return True
+            except (OSError, ValueError) as exc:  # the child is gone (BrokenPipeError) or the pipe closed
+                self._died(f"{type(exc).__name__}: {exc}")
+        if isinstance(msg, list):
+            self._lost_in_transit += len(msg)
+        return False
+
+    def _died(self, why: str) -> None:
+        with self._cv:
+            if self._dead is not None:
+                return
+            code = self._proc.poll()
+            self._dead = f"telemetry process exited ({why}{'' if code is None else f', exit code {code}'})"
+            self._failed = self._failed or self._dead
+            self._cv.notify_all()
+        print(f"companion: {self._dead}: telemetry and recording stopped", file=sys.stderr)
+
+    # -- the child's answers ----------------------------------------------------------------
+
+    def _read_replies(self, timeout: float = 0.0) -> bool:
+        """Handle the replies that arrive within ``timeout`` s; False when the child is gone."""
+        if self._proc is None:
+            return False
+        with self._replies_lock:
+            wait = timeout
+            while True:
+                try:
+                    if not self._replies.poll(wait):
+                        return True
+                    reply = self._replies.recv()
+                except (EOFError, OSError):
+                    return False
+                self._on_reply(reply)
+                wait = 0.0
+
+    def _on_reply(self, reply: tuple) -> None:
+        kind = reply[0]
+        if kind == "opened":
+            info = reply[1]
+            self.publisher.endpoint = info.get("endpoint")
+            self.publisher.enabled = bool(info.get("publishing"))
+            self._failed = self._failed or info.get("failed")
+        elif kind == "failed":
+            self._failed = self._failed or reply[1]
+        elif kind == "flushed":
+            self._acked = max(self._acked, reply[1])
+            self._update(reply[2])
+        elif kind == "closed":
+            self._closed_stats = reply[1]
+            self._update(reply[1])
+
+    def _update(self, stats: Mapping[str, Any]) -> None:
+        for k, v in stats.get("recorder", {}).items():
+            if k == "failed":
+                self._failed = self._failed or v
+            else:
+                setattr(self.recorder, k, v)
+        for k, v in stats.get("publisher", {}).items():
+            setattr(self.publisher, k, v)
+        self._child_errors = int(stats.get("hub_errors", 0))
+
+    @property
+    def errors(self) -> int:
+        """Items not handed to the child (it was gone) plus the child hub's errors."""
+        return self._lost_in_transit + self._child_errors
+
+    @property
+    def failed(self) -> str | None:
+        """Why recording stopped (the child's recorder failed, or the child is gone), else None."""
+        self._read_replies()
+        return self._failed
+
+    # -- flushing and closing -----------------------------------------------------------------
+
+    def _drain_queue(self, timeout: float) -> bool:
+        with self._cv:
+            self._wake = True
+            self._cv.notify_all()
+            return self._cv.wait_for(lambda: (not self._queue and not self._busy) or self._dead is not None, timeout)
+
+    def flush(self, timeout: float = 5.0) -> bool:
+        """Wait until the child has handled everything queued so far (and reported its counts)."""
+        if self._proc is None:
+            return True
+        deadline = time.monotonic() + timeout
+        if not self._drain_queue(timeout) or self._dead is not None:
+            return False
+        with self._cv:
+            self._flushes += 1
+            n = self._flushes
+        if not self._send(("flush", n)):
+            return False
+        while self._acked < n:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or not self._read_replies(min(remaining, 0.5)):
+                return False
+        return True
+
+    def close(self) -> None:
+        """Send what is queued, let the child finish the MCAP file and close Zenoh, and collect its
+        final counts (a lockstep backlog is bounded by the queue; after ``CLOSE_STALL_S`` without
+        the final report the child is given up on)."""
+        with self._cv:
+            if self._closing:
+                return
+            self._closing = True
+            self._cv.notify_all()
+        if self._proc is None:
+            return
+        self._thread.join(CLOSE_STALL_S)
+        if self._thread.is_alive():  # stuck writing to a child that no longer reads
+            self._proc.kill()
+            self._thread.join(5.0)
+        if self._send(("close",)):
+            deadline = time.monotonic() + CLOSE_STALL_S
+            while self._closed_stats is None and time.monotonic() < deadline:
+                if not self._read_replies(0.5):
+                    break  # the child's end closed without a final report
+        try:
+            self._proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(1.0)
+        if self._closed_stats is None:
+            self._died("no final report")
+        self._data.close()
+        self._replies.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# the child
+
+
+def _idle_priority() -> None:
+    """Nice 19: this process's threads (and those it starts later) get the CPU the control loop
+    leaves idle. (SCHED_IDLE gave the same demo speed and starves the child more on a busy machine.)"""
+    try:
+        os.nice(19)
+    except (AttributeError, OSError):
+        pass
+
+
+def _normal_priority() -> None:
+    """Back to nice 0 for the final drain, where allowed (root); others keep nice 19, which only
+    slows the drain on a busy machine."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, 0)
+        except (AttributeError, OSError):
+            pass
+
+
+def _child_main(data: Connection, replies: Connection) -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # the parent decides when to stop
+        signal.signal(sig, signal.SIG_IGN)
+    _idle_priority()
+    cfg = pickle.loads(data.recv_bytes())
+    from companion.recorder import NullRecorder, Recorder
+    from companion.telemetry import NullPublisher, TelemetryHub, make_publisher
+
+    vehicle = cfg["vehicle"]
+    recorder: Any = NullRecorder()
+    if cfg["path"] is not None:
+        recorder = Recorder(cfg["path"], vehicle, cfg["metadata"])
+        recorder.open()
+        if recorder.failed:
+            print(f"companion: recording stopped: {recorder.failed}", file=sys.stderr)
+    publisher: Any = NullPublisher(vehicle)
+    if cfg["zenoh"]:
+        try:
+            publisher = make_publisher(vehicle, enabled=True, zenoh_config=cfg["zenoh_config"],
+                                       **{"queue_size": CHILD_PUBLISH_QUEUE, **cfg["publisher_kwargs"]})
+            publisher.open()
+            publisher.set_config(cfg["metadata"].get("config", {}), cfg["metadata"].get("seed"))
+        except Exception as exc:  # e.g. Zenoh unavailable: record anyway
+            print(f"companion: Zenoh unavailable ({type(exc).__name__}: {exc}); recording only", file=sys.stderr)
+            publisher = NullPublisher(vehicle)
+    replies.send(("opened", {"failed": recorder.failed, "endpoint": publisher.endpoint,
+                             "publishing": bool(getattr(publisher, "enabled", False))}))
+    hub = TelemetryHub(vehicle, publisher, recorder, when_full="wait", scene_every=cfg["scene_every"])
+    reported = recorder.failed
+
+    def stats() -> dict:
+        return {
+            "recorder": {"failed": recorder.failed, "counts": dict(recorder.counts), "lost": recorder.lost,
+                         "written": recorder.written, "bytes_written": getattr(recorder, "bytes_written", 0)},
+            "publisher": {"published": publisher.published, "drops": publisher.drops, "errors": publisher.errors},
+            "hub_errors": hub.errors,
+        }
+
+    try:
+        while True:
+            try:
+                msg = pickle.loads(data.recv_bytes())
+            except (EOFError, OSError):  # the parent is gone: finish the file
+                break
+            if isinstance(msg, list):
+                for method, args in msg:
+                    getattr(hub, method)(*args)
+                if recorder.failed != reported:
+                    reported = recorder.failed
+                    replies.send(("failed", reported))
+            elif msg[0] == "flush":
+                hub.flush(60.0)
+                replies.send(("flushed", msg[1], stats()))
+            elif msg[0] == "close":
+                break
+    finally:
+        _normal_priority()
+        hub.close()
+        recorder.close()
+        publisher.close()
+        try:
+            replies.send(("closed", stats()))
+        except OSError:
+            pass
+
+
+if __name__ == "__main__":
+    _child_main(Connection(int(sys.argv[1]), writable=False), Connection(int(sys.argv[2]), readable=False))
