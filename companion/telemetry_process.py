@@ -6,8 +6,9 @@ messages, their JSON, the MCAP writer and the Zenoh puts. In the control loop's 
 work runs on a thread that needs the GIL, and it needs one of the two cores exactly when the
 update's parallel kernels want both. The lockstep demo ran at 18.5-19.2x real time with that
 thread, against 23.6-23.8x with its work skipped (complex scenario, 5000 particles). Here the
-loop's side only pickles each batch of queued items, about 0.04 ms per step. The child runs at
-nice 19, so it gets the CPU the loop leaves idle.
+loop's side only pickles each batch of queued items, about 0.04 ms per step. The child runs under
+``SCHED_IDLE``, so it gets only the CPU the loop leaves idle, and the demo runs as fast as with the
+telemetry work skipped (see :func:`_idle_priority`).
 
 :class:`TelemetryProcess` has the interface of :class:`companion.telemetry.TelemetryHub` (``step``,
 ``emit``, ``frame``, ``flush``, ``close``, ``live``, ``drops``) and gives the same bytes, because the
@@ -47,7 +48,7 @@ from typing import Any, Mapping
 
 from protocols import topics as T
 
-CLOSE_STALL_S = 60.0  # s close() waits for the child's final report before giving up on it
+CLOSE_WAIT_S = 60.0  # s close() waits for the child's final report (then leaves it to finish alone)
 # The child's Zenoh queue: its hub catches up in bursts after the loop has kept the CPU busy, and
 # a burst must not overflow the publisher's queue (1024 by default, measured: ~1.4% of a demo's
 # messages dropped); the loop's side is bounded by the parent's queue anyway.
@@ -57,6 +58,9 @@ CHILD_PUBLISH_QUEUE = 16384
 # go out within FEED_PERIOD_S.
 FEED_PERIOD_S = 0.05
 FEED_BATCH = 256
+# ``failed`` is read on every control step (the status message): it looks at the child's replies
+# at most this often instead of one poll syscall per step.
+REPLY_CHECK_S = 0.2
 
 
 class _Stats:
@@ -74,8 +78,7 @@ class _Stats:
 class _RecorderStats(_Stats):
     @property
     def failed(self) -> str | None:
-        self._owner._read_replies()
-        return self._owner._failed
+        return self._owner.failed
 
 
 class TelemetryProcess:
@@ -119,6 +122,7 @@ class TelemetryProcess:
         self._closing = False
         self._dead: str | None = None
         self._replies_lock = threading.Lock()
+        self._next_reply_check = 0.0
         self._send_lock = threading.Lock()  # the feeder's batches and flush/close's control tuples
         self._flushes = 0
         self._acked = 0
@@ -291,7 +295,10 @@ class TelemetryProcess:
     @property
     def failed(self) -> str | None:
         """Why recording stopped (the child's recorder failed, or the child is gone), else None."""
-        self._read_replies()
+        now = time.monotonic()
+        if now >= self._next_reply_check:
+            self._next_reply_check = now + REPLY_CHECK_S
+            self._read_replies()
         return self._failed
 
     # -- flushing and closing -----------------------------------------------------------------
@@ -322,8 +329,8 @@ class TelemetryProcess:
 
     def close(self) -> None:
         """Send what is queued, let the child finish the MCAP file and close Zenoh, and collect its
-        final counts (a lockstep backlog is bounded by the queue; after ``CLOSE_STALL_S`` without
-        the final report the child is given up on)."""
+        final counts. A child still at work after ``CLOSE_WAIT_S`` (a starved drain on a saturated
+        machine) is left to finish the file on its own, never killed; a silent one is reported."""
         with self._cv:
             if self._closing:
                 return
@@ -331,21 +338,21 @@ class TelemetryProcess:
             self._cv.notify_all()
         if self._proc is None:
             return
-        self._thread.join(CLOSE_STALL_S)
-        if self._thread.is_alive():  # stuck writing to a child that no longer reads
-            self._proc.kill()
-            self._thread.join(5.0)
-        if self._send(("close",)):
-            deadline = time.monotonic() + CLOSE_STALL_S
+        deadline = time.monotonic() + CLOSE_WAIT_S
+        self._thread.join(CLOSE_WAIT_S)
+        if not self._thread.is_alive() and self._send(("close",)):
             while self._closed_stats is None and time.monotonic() < deadline:
                 if not self._read_replies(0.5):
-                    break  # the child's end closed without a final report
-        try:
-            self._proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait(1.0)
-        if self._closed_stats is None:
+                    break  # the child's end closed
+        if self._closed_stats is not None:
+            self._proc.wait()
+        elif self._proc.poll() is None:
+            left = len(self._queue)
+            print(f"companion: the telemetry process (pid {self._proc.pid}) is still writing the log after"
+                  f" {CLOSE_WAIT_S:g} s; it finishes in the background"
+                  + (f" ({left} queued items not yet handed over are lost)" if left else ""), file=sys.stderr)
+            return  # our pipe ends close with this process, and the child then finishes the file
+        else:
             self._died("no final report")
         self._data.close()
         self._replies.close()
@@ -356,24 +363,29 @@ class TelemetryProcess:
 
 
 def _idle_priority() -> None:
-    """Nice 19: this process's threads (and those it starts later) get the CPU the control loop
-    leaves idle. (SCHED_IDLE gave the same demo speed and starves the child more on a busy machine.)"""
+    """``SCHED_IDLE`` (nice 19 where that is refused): this process's threads, and those it starts
+    later, run only on CPU the control loop leaves idle, and a waking loop thread preempts them at
+    once. Measured on the lockstep demo (4 interleaved pairs): 22.8-23.7x with SCHED_IDLE against
+    21.4-21.7x at nice 19; 23.6-23.8x with the telemetry work skipped altogether."""
     try:
-        os.nice(19)
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     except (AttributeError, OSError):
-        pass
+        try:
+            os.nice(19)
+        except OSError:
+            pass
 
 
 def _normal_priority() -> None:
-    """Back to nice 0 for the final drain, where allowed (root); others keep nice 19, which only
-    slows the drain on a busy machine."""
+    """Back to the normal policy for the final drain, where allowed (root). Without CAP_SYS_NICE
+    Linux keeps a process in SCHED_IDLE, which only slows the drain on a busy machine."""
     try:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
         tids = [0]
     for tid in tids:
         try:
-            os.setpriority(os.PRIO_PROCESS, tid, 0)
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
         except (AttributeError, OSError):
             pass
 
