@@ -54,7 +54,12 @@ def test_sigterm_sends_a_last_zero_setpoint_and_exits_0(tmp_path):
         assert sitl.link.command(sitl.t_ms) == (0.0, 0.0)  # the vehicle is commanded to stop
         assert "stopped: last zero setpoint sent" in out
         assert "commanding" in out
-        assert list(tmp_path.glob("*.mcap")), "a log was written"
+        logs = list(tmp_path.glob("*.mcap"))
+        assert logs, "a log was written"
+        from companion import logreader
+
+        rec = logreader.read_messages(logs[0])  # closed properly after SIGTERM
+        assert rec.complete and any(m.topic == "mavlink/out" for m in rec.messages)
 
 
 def test_without_engage_it_waits_for_the_pilot():
