@@ -1,4 +1,5 @@
-"""One run's telemetry and recording: Zenoh publisher + MCAP recorder behind one hub.
+"""One run's telemetry and recording: Zenoh publisher + MCAP recorder behind one hub, by default
+in a child process (:mod:`companion.telemetry_process`).
 
 ``simulate``, ``run`` and ``demo`` open a :class:`SessionLog` the same way, so every log holds the
 same topics and ``replay --verify`` can re-run any of them. The MCAP metadata record ``run``
@@ -18,6 +19,8 @@ from companion.recorder import NullRecorder, Recorder, log_path
 from companion.telemetry import NullPublisher, TelemetryHub, config_message, make_publisher
 
 LOG_FORMAT_VERSION = 1
+# the visual topics (scene, particles) go out on every SCENE_EVERY-th step: at 10 Hz that is 5 Hz,
+# plenty for a viewer, and it halves the telemetry's work
 SCENE_EVERY = 2
 
 
@@ -95,8 +98,6 @@ class SessionLog:
         if zenoh:
             publisher.open()
             publisher.set_config(meta["config"], seed)
-        # the visual topics (scene, particles) go out on every SCENE_EVERY-th step: at 10 Hz that is
-        # 5 Hz, plenty for a viewer, and it halves the telemetry thread's work
         hub = TelemetryHub(vehicle, publisher, recorder, when_full=when_full, scene_every=SCENE_EVERY)
         hub.emit("config", 0, config_message(vehicle, 0, meta["config"], int(seed)))
         return cls(vehicle, hub, recorder, publisher, path, obstacle_polyline)

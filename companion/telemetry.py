@@ -38,9 +38,12 @@ Measured on this 2-core machine (tests/test_telemetry.py::test_publish_cost_repo
 takes 20 ms per sample, since it only touches the in-memory queue. ``TelemetryHub.step()`` costs
 about 5 us; the hub's thread then spends about 0.5 ms of CPU per step building and encoding
 (steps of the complex scenario at 5000 particles, the scene on every second step: ~0.95 ms for a
-step with the scene, ~0.1 ms without; before: ~1.9 and ~1.7 ms), which competes for the GIL: use ``scene_every`` to thin
-it. The builders round and convert each stack of points (hypotheses, candidate paths) with one
-numpy pass and one ``tolist``, and the visual topics of the steps in between are not built.
+step with the scene, ~0.1 ms without; before: ~1.9 and ~1.7 ms), and with the MCAP writer about
+0.7 ms in all. In the control loop's process that competes for the GIL and the cores, so ``run``,
+``demo`` and ``simulate`` run the hub in a child process (:mod:`companion.telemetry_process`);
+``scene_every`` thins the visual topics. The builders round and convert each stack of points
+(hypotheses, candidate paths) with one numpy pass and one ``tolist``, and the visual topics of the
+steps in between are not built.
 """
 
 from __future__ import annotations
