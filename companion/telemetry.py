@@ -819,7 +819,90 @@ def make_publisher(vehicle: str, enabled: bool = True, zenoh_config: str | None 
     return TelemetryPublisher(vehicle, zenoh_config, True, **kwargs)
 
 
-class TelemetryHub:
+class LoopQueue:
+    """The control loop's side of a telemetry worker: :meth:`step`, :meth:`emit` and :meth:`frame`
+    append to a bounded queue in constant time and wake the worker (a thread for
+    :class:`TelemetryHub`, a feeder to a child process for
+    :class:`companion.telemetry_process.TelemetryProcess`).
+
+    when_full : "drop" (live runs: drop the oldest item, counted in ``.drops``) or "wait" (lockstep
+    simulation: the loop waits, so the log stays complete). Subclasses set ``.live`` (False: every
+    call returns at once) and may override :meth:`_wake_for` and :meth:`_gone`.
+    The objects given to :meth:`step` must not be mutated afterwards (the core returns new ones).
+    """
+
+    live = False
+
+    def _init_queue(self, queue_size: int, when_full: str) -> None:
+        if when_full not in ("drop", "wait"):
+            raise ValueError("when_full must be 'drop' or 'wait'")
+        self.when_full = when_full
+        self.drops = 0
+        self._queue: deque = deque()
+        self._queue_size = max(1, int(queue_size))
+        self._cv = threading.Condition()
+        self._busy = False  # the worker holds a batch taken from the queue
+        self._wake = False
+        self._closing = False
+
+    def _wake_for(self, item: tuple) -> bool:
+        """Whether queuing ``item`` wakes the worker at once (default: every item)."""
+        return True
+
+    def _gone(self) -> bool:
+        """True when the worker will take nothing more (a "wait" must not wait for it)."""
+        return self._closing
+
+    def _put(self, item: tuple) -> None:
+        if not self.live:
+            return
+        with self._cv:
+            if len(self._queue) >= self._queue_size:
+                if self.when_full == "wait" and not self._gone():
+                    self._wake = True
+                    self._cv.notify_all()
+                    self._cv.wait_for(lambda: len(self._queue) < self._queue_size or self._gone())
+                else:
+                    self._queue.popleft()
+                    self.drops += 1
+            self._queue.append(item)
+            if self._wake_for(item):
+                self._wake = True
+                self._cv.notify_all()
+
+    def _drain(self, timeout: float) -> bool:
+        """Wait until the worker has taken and finished everything queued so far."""
+        with self._cv:
+            self._wake = True
+            self._cv.notify_all()
+            return self._cv.wait_for(lambda: (not self._queue and not self._busy) or self._gone(), timeout)
+
+    def step(self, t_ns: int, measurement: Any, pose: Any, result: Any, truth: Any | None = None,
+             state: Mapping[str, Any] | None = None, obstacle: Any | None = None) -> None:
+        """Queue one control step (see :func:`messages_from_step` for the arguments)."""
+        self._put(("step", int(t_ns), measurement, pose, result, truth, dict(state) if state else None, obstacle))
+
+    def emit(self, topic: str, t_ns: int, message: Mapping[str, Any] | bytes) -> None:
+        """Queue one ready message (dict or encoded bytes)."""
+        if not isinstance(message, (bytes, bytearray)):
+            message = dict(message)
+        self._put(("msg", int(t_ns), topic, message))
+
+    def frame(self, direction: str, t_ns: int, data: bytes) -> None:
+        """Queue one raw MAVLink frame, ``direction`` "in" or "out"."""
+        self._put(("frame", int(t_ns), direction, bytes(data)))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+class TelemetryHub(LoopQueue):
     """Fan-out off the control loop: build, encode once, publish on Zenoh and record in MCAP.
 
     Building and encoding one step's messages costs up to ~1 ms of Python (the scene is ~1000
@@ -828,12 +911,10 @@ class TelemetryHub:
     rest. The same bytes go to ``publisher.publish`` and ``recorder.write``.
 
     publisher : TelemetryPublisher, NullPublisher or None. recorder : Recorder, NullRecorder or
-    None. queue_size : queued items. when_full : "drop" (live runs: drop the oldest item, counted
-    in ``.drops``) or "wait" (lockstep simulation: the loop waits, so the log stays complete).
+    None. queue_size : queued items. when_full : see :class:`LoopQueue`.
     scene_every : publish ``scene``/``particles`` on every n-th step only (1 = every step).
     With neither sink enabled (``NullPublisher`` and ``NullRecorder``, i.e. ``--no-zenoh
     --no-log``) ``.live`` is False and every call returns at once: nothing is built.
-    The objects given to :meth:`step` must not be mutated afterwards (the core returns new ones).
     """
 
     def __init__(
@@ -846,21 +927,13 @@ class TelemetryHub:
         when_full: str = "drop",
         scene_every: int = 1,
     ) -> None:
-        if when_full not in ("drop", "wait"):
-            raise ValueError("when_full must be 'drop' or 'wait'")
+        self._init_queue(queue_size, when_full)
         self.vehicle = T.check_vehicle(vehicle)
         self.publisher = publisher
         self.recorder = recorder
-        self.when_full = when_full
         self.scene_every = max(1, int(scene_every))
-        self.drops = 0
         self.processed = 0
         self.errors = 0
-        self._queue: deque = deque()
-        self._queue_size = max(1, int(queue_size))
-        self._cv = threading.Condition()
-        self._busy = False
-        self._closing = False
         self._steps = 0
         # with neither a transport nor a recording (--no-zenoh --no-log) nothing would receive the
         # messages: the loop's calls return at once instead of building and encoding for nobody
@@ -868,41 +941,8 @@ class TelemetryHub:
         self._thread = threading.Thread(target=self._run, name=f"telemetry-hub-{vehicle}", daemon=True)
         self._thread.start()
 
-    def __enter__(self) -> "TelemetryHub":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
-
-    def _put(self, item: tuple) -> None:
-        if not self.live:
-            return
-        with self._cv:
-            if len(self._queue) >= self._queue_size:
-                if self.when_full == "wait":
-                    self._cv.wait_for(lambda: len(self._queue) < self._queue_size or self._closing)
-                else:
-                    self._queue.popleft()
-                    self.drops += 1
-            self._queue.append(item)
-            self._cv.notify_all()
-
-    def step(self, t_ns: int, measurement: Any, pose: Any, result: Any, truth: Any | None = None,
-             state: Mapping[str, Any] | None = None, obstacle: Any | None = None) -> None:
-        """Queue one control step (see :func:`messages_from_step` for the arguments)."""
-        self._put(("step", int(t_ns), measurement, pose, result, truth, dict(state) if state else None, obstacle))
-
-    def emit(self, topic: str, t_ns: int, message: Mapping[str, Any] | bytes) -> None:
-        """Queue one ready message (dict or encoded bytes)."""
-        self._put(("msg", int(t_ns), topic, message))
-
-    def frame(self, direction: str, t_ns: int, data: bytes) -> None:
-        """Queue one raw MAVLink frame, ``direction`` "in" or "out"."""
-        self._put(("frame", int(t_ns), direction, bytes(data)))
-
     def flush(self, timeout: float = 5.0) -> bool:
-        with self._cv:
-            return self._cv.wait_for(lambda: not self._queue and not self._busy, timeout)
+        return self._drain(timeout)
 
     def close(self) -> None:
         """Drain the queue (up to 10 s), stop the thread. Does not close publisher/recorder."""

@@ -27,8 +27,8 @@ stop reach the whole process group, and the parent decides when to stop. When th
 without closing (even by SIGKILL), the child sees the end of its pipe, finishes the MCAP file and
 exits.
 
-Protocol: the parent sends pickled lists of ``(method, args)`` items on one pipe, plus the control
-tuples ``("flush", n)`` and ``("close",)``. The child answers on a second pipe with ``("opened",
+Protocol: the parent sends the configuration, then pickled lists of the hub's queue items on one
+pipe, plus the control tuples ``("flush", n)`` and ``("close",)``. The child answers on a second pipe with ``("opened",
 info)``, ``("failed", reason)``, ``("flushed", n, stats)`` and ``("closed", stats)``.
 """
 
@@ -41,11 +41,11 @@ import subprocess
 import sys
 import threading
 import time
-from collections import deque
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, Mapping
 
+from companion.telemetry import LoopQueue
 from protocols import topics as T
 
 CLOSE_WAIT_S = 60.0  # s close() waits for the child's final report (then leaves it to finish alone)
@@ -81,7 +81,7 @@ class _RecorderStats(_Stats):
         return self._owner.failed
 
 
-class TelemetryProcess:
+class TelemetryProcess(LoopQueue):
     """The telemetry hub of one vehicle, run in a child process (see the module docstring).
 
     vehicle : key chunk. path : MCAP file to record (None: no recording). metadata : the file's
@@ -104,22 +104,13 @@ class TelemetryProcess:
         queue_size: int = 4096,
         publisher_kwargs: Mapping[str, Any] | None = None,
     ) -> None:
-        if when_full not in ("drop", "wait"):
-            raise ValueError("when_full must be 'drop' or 'wait'")
+        self._init_queue(queue_size, when_full)
         self.vehicle = T.check_vehicle(vehicle)
-        self.when_full = when_full
         self.live = path is not None or bool(zenoh)
-        self.drops = 0
         self.sent = 0
         self._lost_in_transit = 0  # items that could not be handed to the child
         self._child_errors = 0
         self._failed: str | None = None
-        self._queue: deque = deque()
-        self._queue_size = max(1, int(queue_size))
-        self._cv = threading.Condition()
-        self._busy = False
-        self._wake = False
-        self._closing = False
         self._dead: str | None = None
         self._replies_lock = threading.Lock()
         self._next_reply_check = 0.0
@@ -158,45 +149,13 @@ class TelemetryProcess:
         self._thread = threading.Thread(target=self._run, name=f"telemetry-feed-{self.vehicle}", daemon=True)
         self._thread.start()
 
-    def __enter__(self) -> "TelemetryProcess":
-        return self
+    # -- the loop's side: LoopQueue's step/emit/frame, waking the feeder once per step -----------
 
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
+    def _wake_for(self, item: tuple) -> bool:
+        return item[0] == "step" or len(self._queue) >= FEED_BATCH
 
-    # -- the loop's side (constant time, as TelemetryHub) ------------------------------------
-
-    def _put(self, item: tuple) -> None:
-        if not self.live:
-            return
-        with self._cv:
-            if len(self._queue) >= self._queue_size:
-                if self.when_full == "wait" and self._dead is None:
-                    self._wake = True
-                    self._cv.notify_all()
-                    self._cv.wait_for(lambda: len(self._queue) < self._queue_size or self._dead is not None)
-                else:
-                    self._queue.popleft()
-                    self.drops += 1
-            self._queue.append(item)
-            if item[0] == "step" or len(self._queue) >= FEED_BATCH:
-                self._wake = True
-                self._cv.notify_all()
-
-    def step(self, t_ns: int, measurement: Any, pose: Any, result: Any, truth: Any | None = None,
-             state: Mapping[str, Any] | None = None, obstacle: Any | None = None) -> None:
-        """Queue one control step (the objects must not be mutated afterwards, as for the hub)."""
-        self._put(("step", (int(t_ns), measurement, pose, result, truth, dict(state) if state else None, obstacle)))
-
-    def emit(self, topic: str, t_ns: int, message: Mapping[str, Any] | bytes) -> None:
-        """Queue one ready message (dict or encoded bytes)."""
-        if not isinstance(message, (bytes, bytearray)):
-            message = dict(message)
-        self._put(("emit", (topic, int(t_ns), message)))
-
-    def frame(self, direction: str, t_ns: int, data: bytes) -> None:
-        """Queue one raw MAVLink frame, ``direction`` "in" or "out"."""
-        self._put(("frame", (direction, int(t_ns), bytes(data))))
+    def _gone(self) -> bool:
+        return self._dead is not None or self._closing
 
     # -- feeding the child ----------------------------------------------------------------
 
@@ -303,18 +262,12 @@ class TelemetryProcess:
 
     # -- flushing and closing -----------------------------------------------------------------
 
-    def _drain_queue(self, timeout: float) -> bool:
-        with self._cv:
-            self._wake = True
-            self._cv.notify_all()
-            return self._cv.wait_for(lambda: (not self._queue and not self._busy) or self._dead is not None, timeout)
-
     def flush(self, timeout: float = 5.0) -> bool:
         """Wait until the child has handled everything queued so far (and reported its counts)."""
         if self._proc is None:
             return True
         deadline = time.monotonic() + timeout
-        if not self._drain_queue(timeout) or self._dead is not None:
+        if not self._drain(timeout) or self._dead is not None:
             return False
         with self._cv:
             self._flushes += 1
@@ -435,8 +388,8 @@ def _child_main(data: Connection, replies: Connection) -> None:
             except (EOFError, OSError):  # the parent is gone: finish the file
                 break
             if isinstance(msg, list):
-                for method, args in msg:
-                    getattr(hub, method)(*args)
+                for item in msg:  # the hub's own items, as LoopQueue made them
+                    hub._put(item)
                 if recorder.failed != reported:
                     reported = recorder.failed
                     replies.send(("failed", reported))
