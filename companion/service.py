@@ -87,7 +87,7 @@ def bound_omp_spinning() -> None:
     (``GOMP_SPINCOUNT=10000`` unless the environment sets ``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT``).
 
     libgomp's default spins for ~300k iterations after every kernel, keeping a core busy for
-    milliseconds after the update, exactly when the service's own Python, the telemetry thread and
+    milliseconds after the update, exactly when the service's own Python, the telemetry feeder and
     (in the demo) the SITL need it; sleeping at once (``OMP_WAIT_POLICY=PASSIVE``) frees the core
     but each of the update's six parallel kernels then waits for a sleeping vCPU to wake. A short
     spin covers the gaps between the kernels of one update and sleeps between updates. Measured on
