@@ -428,7 +428,8 @@ def verify(
                     if first_sp is None:
                         first_sp = n
                 if got["estimate"] is not None or got["plan"] is not None:
-                    built = dict(messages_from_step(vehicle, t_ns, meas, pose, res))
+                    # only estimate and plan are compared: the visual topics are not built
+                    built = dict(messages_from_step(vehicle, t_ns, meas, pose, res, visual=False))
                     for topic in ("estimate", "plan"):
                         recorded = got[topic]
                         if recorded is None:
