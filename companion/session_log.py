@@ -83,10 +83,15 @@ class SessionLog:
         if separate_process:
             from companion.telemetry_process import TelemetryProcess
 
-            hub = TelemetryProcess(vehicle, path=path, metadata=meta, zenoh=zenoh, zenoh_config=zenoh_config,
-                                   when_full=when_full, scene_every=SCENE_EVERY)
-            hub.emit("config", 0, config_message(vehicle, 0, meta["config"], int(seed)))
-            return cls(vehicle, hub, hub.recorder, hub.publisher, path, obstacle_polyline)
+            try:
+                hub = TelemetryProcess(vehicle, path=path, metadata=meta, zenoh=zenoh, zenoh_config=zenoh_config,
+                                       when_full=when_full, scene_every=SCENE_EVERY)
+            except (OSError, ValueError) as exc:  # no child process here (e.g. no fd passing): a thread
+                print(f"companion: telemetry process unavailable ({type(exc).__name__}: {exc}); using a thread",
+                      file=sys.stderr)
+            else:
+                hub.emit("config", 0, config_message(vehicle, 0, meta["config"], int(seed)))
+                return cls(vehicle, hub, hub.recorder, hub.publisher, path, obstacle_polyline)
         if path is not None:
             recorder = Recorder(path, vehicle, meta)
             recorder.open()

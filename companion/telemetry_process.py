@@ -140,6 +140,10 @@ class TelemetryProcess(LoopQueue):
         try:
             self._proc = subprocess.Popen([sys.executable, "-m", "companion.telemetry_process", str(data_r), str(reply_w)],
                                           pass_fds=(data_r, reply_w), stdin=subprocess.DEVNULL, env=env)
+        except BaseException:
+            os.close(data_w)
+            os.close(reply_r)
+            raise
         finally:
             os.close(data_r)
             os.close(reply_w)

@@ -169,3 +169,20 @@ def test_zenoh_from_the_child_reaches_a_subscriber():
             hub.close()
     assert len(got) >= n + 20
     assert hub.publisher.published == i + 20 and hub.publisher.endpoint == ep
+
+
+def test_session_log_falls_back_to_a_thread_when_no_child_can_start(tmp_path, monkeypatch, capfd):
+    import subprocess as sp
+
+    def refuse(*_a, **_k):
+        raise OSError("no processes here")
+
+    monkeypatch.setattr(sp, "Popen", refuse)
+    log = SessionLog.open(tmp_path, kind="simulate", params=Params(), seed=1, zenoh=False)
+    try:
+        assert isinstance(log.hub, tel.TelemetryHub)
+        log.hub.emit("log", 0, tel.log_message(0, tel.LOG_INFO, "on a thread"))
+    finally:
+        log.close()
+    assert "telemetry process unavailable" in capfd.readouterr().err
+    assert logreader.read_messages(log.path).complete
