@@ -32,6 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, default=20, help="updates before timing starts (default 20)")
     p.add_argument("--reference-steps", type=int, default=15, help="updates of the numpy reference per count (default 15; 0 skips it)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--period", type=float, default=0.0, metavar="S",
+                   help="start one update every S seconds, sleeping in between, as a live 10 Hz loop does with 0.1 "
+                        "(default 0: back to back)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="parameter override, e.g. planner.j_max=10 (repeatable)")
     p.add_argument("--no-jitter", dest="jitter", action="store_false",
                    help="skip timing a fixed compute loop as long as the median update (the machine's own p99)")
@@ -92,12 +95,18 @@ def machine_jitter(work_ms: float, reps: int) -> dict:
     return {"fixed_work_ms_p50": float(np.median(ts)), "fixed_work_ms_p99": float(np.percentile(ts, 99)), "fixed_work_ms_max": float(np.max(ts))}
 
 
-def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: int) -> dict:
+def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: int, period: float = 0.0) -> dict:
+    """Time the compiled update on ``inputs`` (back to back, or one every ``period`` s with the
+    process asleep in between, as in a live loop) and, for ``reference_steps``, the numpy one."""
     from companion.controller import BoundaryFollower
 
     fast = BoundaryFollower(params, seed=seed)
     upd, est, pla, setpoints = [], [], [], []
+    next_start = time.perf_counter()
     for k, (m, pose) in enumerate(inputs):
+        if period > 0.0:
+            time.sleep(max(0.0, next_start - time.perf_counter()))
+            next_start = max(next_start + period, time.perf_counter())
         t0 = time.perf_counter()
         r = fast.step(m, pose)
         dt = (time.perf_counter() - t0) * 1e3
@@ -112,6 +121,7 @@ def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: i
     q_rate = fast.planner.queries / fast.planner.query_seconds if fast.planner.query_seconds else float("nan")
     res = {
         "particles": n,
+        "period_s": period,
         "updates": len(upd),
         "update_ms_p50": float(np.median(upd)),
         "update_ms_p99": float(np.percentile(upd, 99)),
@@ -156,7 +166,7 @@ def run(args) -> int:
 
         params = replace(params, direction=direction)
         freeze_start_up_objects()  # as the service does once set up: full GC passes stay short
-        r = bench_one(params, inputs, args.warmup, args.reference_steps, args.seed)
+        r = bench_one(params, inputs, args.warmup, args.reference_steps, args.seed, period=args.period)
         if args.jitter:
             r.update(machine_jitter(r["update_ms_p50"], min(r["updates"], max(int(2000 / r["update_ms_p50"]), 20))))
         results.append(r)
