@@ -109,6 +109,7 @@ class TelemetryProcess(LoopQueue):
         self.live = path is not None or bool(zenoh)
         self.sent = 0
         self._lost_in_transit = 0  # items that could not be handed to the child
+        self._unpicklable = 0  # items that could not be pickled (dropped, counted in errors)
         self._child_errors = 0
         self._failed: str | None = None
         self._dead: str | None = None
@@ -181,10 +182,27 @@ class TelemetryProcess(LoopQueue):
                 self._busy = False
                 self._cv.notify_all()
 
+    def _pickle(self, msg: Any) -> bytes:
+        try:
+            return pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:  # an item that cannot cross: drop it, keep the rest of the batch
+            if not isinstance(msg, list):
+                raise
+            good = []
+            for item in msg:
+                try:
+                    pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+                    good.append(item)
+                except Exception:
+                    self._unpicklable += 1
+            if self._unpicklable == len(msg) - len(good):  # the first time: say what
+                print(f"companion: telemetry item dropped ({type(exc).__name__}: {exc})", file=sys.stderr)
+            return pickle.dumps(good, protocol=pickle.HIGHEST_PROTOCOL)
+
     def _send(self, msg: Any) -> bool:
         if self._dead is None:
             try:
-                data = pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
+                data = self._pickle(msg)
                 with self._send_lock:
                     self._data.send_bytes(data)
                 if isinstance(msg, list):
@@ -252,8 +270,9 @@ class TelemetryProcess(LoopQueue):
 
     @property
     def errors(self) -> int:
-        """Items not handed to the child (it was gone) plus the child hub's errors."""
-        return self._lost_in_transit + self._child_errors
+        """Items not handed to the child (it was gone, or they could not be pickled) plus the child
+        hub's errors."""
+        return self._lost_in_transit + self._unpicklable + self._child_errors
 
     @property
     def failed(self) -> str | None:
@@ -388,9 +407,14 @@ def _child_main(data: Connection, replies: Connection) -> None:
     try:
         while True:
             try:
-                msg = pickle.loads(data.recv_bytes())
+                raw = data.recv_bytes()
             except (EOFError, OSError):  # the parent is gone: finish the file
                 break
+            try:
+                msg = pickle.loads(raw)
+            except Exception:  # never stop recording over one bad batch
+                hub.errors += 1
+                continue
             if isinstance(msg, list):
                 for item in msg:  # the hub's own items, as LoopQueue made them
                     hub._put(item)

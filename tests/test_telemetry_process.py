@@ -186,3 +186,17 @@ def test_session_log_falls_back_to_a_thread_when_no_child_can_start(tmp_path, mo
         log.close()
     assert "telemetry process unavailable" in capfd.readouterr().err
     assert logreader.read_messages(log.path).complete
+
+
+def test_an_item_that_cannot_be_pickled_is_dropped_and_counted(tmp_path, capfd):
+    import threading
+
+    with TelemetryProcess("v1", path=tmp_path / "x.mcap", when_full="wait") as hub:
+        hub.emit("log", 0, tel.log_message(0, tel.LOG_INFO, "before"))
+        hub.emit("log", 1, {"t_ns": 1, "lock": threading.Lock()})  # not picklable
+        hub.emit("log", 2, tel.log_message(2, tel.LOG_INFO, "after"))
+        assert hub.flush(30.0)
+        assert hub.errors == 1 and hub.failed is None
+    rec = logreader.read_messages(tmp_path / "x.mcap")
+    assert [json.loads(m.data)["message"] for m in rec.messages] == ["before", "after"]
+    assert "telemetry item dropped" in capfd.readouterr().err
