@@ -24,6 +24,27 @@ LOG_FORMAT_VERSION = 1
 SCENE_EVERY = 2
 
 
+def open_recorder(path: Path | str | None, vehicle: str, meta: dict):
+    """The MCAP recorder of a run (``NullRecorder`` for no path); a failure to open is said on
+    stderr and leaves ``.failed`` set (the run goes on)."""
+    if path is None:
+        return NullRecorder()
+    recorder = Recorder(path, vehicle, meta)
+    recorder.open()
+    if recorder.failed:
+        print(f"companion: recording stopped: {recorder.failed}", file=sys.stderr)
+    return recorder
+
+
+def open_publisher(vehicle: str, meta: dict, zenoh_config: str | None = None, **kwargs):
+    """An open Zenoh publisher answering config queries with the run's configuration and seed
+    (raises when Zenoh cannot open)."""
+    publisher = make_publisher(vehicle, enabled=True, zenoh_config=zenoh_config, **kwargs)
+    publisher.open()
+    publisher.set_config(meta.get("config", {}), meta.get("seed"))
+    return publisher
+
+
 def t_ns_of(t_s: float) -> int:
     """Integer nanoseconds of a time in seconds (the recorded clock)."""
     return int(round(float(t_s) * 1e9))
@@ -60,7 +81,7 @@ class SessionLog:
     ) -> "SessionLog":
         """Open the recorder (``log_dir`` None: no recording) and the publisher (``zenoh``).
 
-        separate_process : build, publish and record in a child process at nice 19
+        separate_process : build, publish and record in a child process at idle CPU priority
             (:mod:`companion.telemetry_process`; the default), or on a thread of this one
             (:class:`companion.telemetry.TelemetryHub`, with the recorder and publisher opened here).
         """
@@ -92,17 +113,8 @@ class SessionLog:
             else:
                 hub.emit("config", 0, config_message(vehicle, 0, meta["config"], int(seed)))
                 return cls(vehicle, hub, hub.recorder, hub.publisher, path, obstacle_polyline)
-        if path is not None:
-            recorder = Recorder(path, vehicle, meta)
-            recorder.open()
-            if recorder.failed:
-                print(f"companion: recording stopped: {recorder.failed}", file=sys.stderr)
-        else:
-            recorder = NullRecorder()
-        publisher = make_publisher(vehicle, enabled=zenoh, zenoh_config=zenoh_config) if zenoh else NullPublisher(vehicle)
-        if zenoh:
-            publisher.open()
-            publisher.set_config(meta["config"], seed)
+        recorder = open_recorder(path, vehicle, meta)
+        publisher = open_publisher(vehicle, meta, zenoh_config) if zenoh else NullPublisher(vehicle)
         hub = TelemetryHub(vehicle, publisher, recorder, when_full=when_full, scene_every=SCENE_EVERY)
         hub.emit("config", 0, config_message(vehicle, 0, meta["config"], int(seed)))
         return cls(vehicle, hub, recorder, publisher, path, obstacle_polyline)

@@ -107,7 +107,6 @@ class TelemetryProcess(LoopQueue):
         self._init_queue(queue_size, when_full)
         self.vehicle = T.check_vehicle(vehicle)
         self.live = path is not None or bool(zenoh)
-        self.sent = 0
         self._lost_in_transit = 0  # items that could not be handed to the child
         self._unpicklable = 0  # items that could not be pickled (dropped, counted in errors)
         self._child_errors = 0
@@ -205,8 +204,6 @@ class TelemetryProcess(LoopQueue):
                 data = self._pickle(msg)
                 with self._send_lock:
                     self._data.send_bytes(data)
-                if isinstance(msg, list):
-                    self.sent += len(msg)
                 return True
             except (OSError, ValueError) as exc:  # the child is gone (BrokenPipeError) or the pipe closed
                 self._died(f"{type(exc).__name__}: {exc}")
@@ -371,23 +368,16 @@ def _child_main(data: Connection, replies: Connection) -> None:
         signal.signal(sig, signal.SIG_IGN)
     _idle_priority()
     cfg = pickle.loads(data.recv_bytes())
-    from companion.recorder import NullRecorder, Recorder
-    from companion.telemetry import NullPublisher, TelemetryHub, make_publisher
+    from companion.session_log import open_publisher, open_recorder
+    from companion.telemetry import NullPublisher, TelemetryHub
 
     vehicle = cfg["vehicle"]
-    recorder: Any = NullRecorder()
-    if cfg["path"] is not None:
-        recorder = Recorder(cfg["path"], vehicle, cfg["metadata"])
-        recorder.open()
-        if recorder.failed:
-            print(f"companion: recording stopped: {recorder.failed}", file=sys.stderr)
+    recorder = open_recorder(cfg["path"], vehicle, cfg["metadata"])
     publisher: Any = NullPublisher(vehicle)
     if cfg["zenoh"]:
         try:
-            publisher = make_publisher(vehicle, enabled=True, zenoh_config=cfg["zenoh_config"],
+            publisher = open_publisher(vehicle, cfg["metadata"], cfg["zenoh_config"],
                                        **{"queue_size": CHILD_PUBLISH_QUEUE, **cfg["publisher_kwargs"]})
-            publisher.open()
-            publisher.set_config(cfg["metadata"].get("config", {}), cfg["metadata"].get("seed"))
         except Exception as exc:  # e.g. Zenoh unavailable: record anyway
             print(f"companion: Zenoh unavailable ({type(exc).__name__}: {exc}); recording only", file=sys.stderr)
             publisher = NullPublisher(vehicle)
