@@ -72,6 +72,7 @@ class BoundaryEstimator:
         self.initialized = False
         self.depletions = 0
         self.updates = 0
+        self.pose = (0.0, 0.0, 0.0)  # vehicle pose of the last update: the bearings are seen from it
 
     @property
     def n(self) -> int:
@@ -123,6 +124,7 @@ class BoundaryEstimator:
             if not p.fresh_ahead:
                 self.ident[moved] = self.ident[from_]
         self.updates += 1
+        self.pose = (float(x), float(y), float(theta))
         return self.summary(valid_before, depleted)
 
     def _resample_map(self, d_meas: float, n_valid: int) -> np.ndarray | None:
@@ -142,18 +144,12 @@ class BoundaryEstimator:
             rejected = np.flatnonzero(self.valid == 0)
             src[rejected] = survivors[self.rng.integers(0, n_valid, size=rejected.size)]
             return src
-        w = np.where(self.valid != 0, np.exp(-0.5 * ((self.d - d_meas) / sigma) ** 2), 0.0)
-        total = w.sum()
+        cdf = np.empty(self.n)
+        total = self.kern.likelihood_cdf(self.valid, self.d, float(d_meas), float(sigma), cdf)
         if not total > 0.0:
             return None
-        counts = np.empty(self.n, dtype=np.int64)
-        self.kern.systematic_counts(np.cumsum(w / total), self.rng.random(), counts)
-        empty = np.flatnonzero(counts == 0)
-        if empty.size == 0:
-            return None
-        donors = np.repeat(np.arange(self.n), np.maximum(counts - 1, 0))
-        src[empty] = donors
-        return src
+        moved = self.kern.systematic_sources(cdf, self.rng.random(), src)
+        return src if moved else None
 
     def _measure(self, x, y, theta, d_meas, side) -> int:
         p = self.params
@@ -182,25 +178,24 @@ class BoundaryEstimator:
     # -----------------------------------------------------------------------------------------
 
     def summary(self, valid_particles: int, depleted: bool) -> Estimate:
-        c = np.cos(self.alpha).mean()
-        s = np.sin(self.alpha).mean()
-        mean = math.atan2(s, c)
-        dev = (self.alpha - mean + math.pi) % (2 * math.pi) - math.pi
-        r = min(math.hypot(c, s), 1.0)
+        """Moments at the pose of the last update (``self.pose``)."""
+        m = np.empty(10)
+        self.kern.particle_summary(self.alpha, self.d, self.kappa, self.qx, self.qy, *self.pose, m)
+        mean, r = float(m[0]), min(float(m[1]), 1.0)
         return Estimate(
             alpha_mean=mean,
             alpha_std=math.sqrt(max(-2.0 * math.log(max(r, 1e-300)), 0.0)),
-            alpha_min=mean + float(dev.min()),
-            alpha_max=mean + float(dev.max()),
-            d_mean=float(self.d.mean()),
-            d_std=float(self.d.std()),
-            kappa_mean=float(self.kappa.mean()),
-            kappa_std=float(self.kappa.std()),
+            alpha_min=mean + float(m[2]),
+            alpha_max=mean + float(m[3]),
+            d_mean=float(m[4]),
+            d_std=float(m[5]),
+            kappa_mean=float(m[6]),
+            kappa_std=float(m[7]),
             valid_particles=int(valid_particles),
             depletions=self.depletions,
             depleted=depleted,
-            nearest_mean_x=float(self.qx.mean()),
-            nearest_mean_y=float(self.qy.mean()),
+            nearest_mean_x=float(m[8]),
+            nearest_mean_y=float(m[9]),
         )
 
     def view(self) -> ParticleView:

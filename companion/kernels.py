@@ -317,6 +317,115 @@ def systematic_counts(cdf, u, out_counts):
         out_counts[min(j, n - 1)] += 1
 
 
+@njit(cache=True, nogil=True)
+def likelihood_cdf(valid, d, d_meas, sigma, out_cdf) -> float:
+    """Cumulative normalised weights of the soft measurement weighting: particle i weighs
+    exp(-((d_i - d_meas) / sigma)^2 / 2) if valid, else 0. Returns the total weight; ``out_cdf``
+    is meaningful only when it is > 0. Sums run in index order."""
+    n = d.shape[0]
+    total = 0.0
+    for i in range(n):
+        r = (d[i] - d_meas) / sigma
+        w = math.exp(-0.5 * (r * r)) if valid[i] != 0 else 0.0
+        out_cdf[i] = w
+        total += w
+    acc = 0.0
+    for i in range(n):
+        acc += out_cdf[i] / total
+        out_cdf[i] = acc
+    return total
+
+
+@njit(cache=True, nogil=True)
+def systematic_sources(cdf, u, out_src) -> int:
+    """Source slot of every particle after systematic resampling at offset ``u`` in [0, 1): a
+    slot drawn at least once keeps its particle (maps to itself); the slots drawn zero times
+    take, in index order, the extra copies of the slots drawn more than once, in index order.
+    Returns the number of slots overwritten."""
+    n = cdf.shape[0]
+    counts = np.empty(n, dtype=np.int64)
+    systematic_counts(cdf, u, counts)
+    donor = 0
+    spare = counts[0] - 1 if n else 0  # extra copies the current donor still has to give
+    moved = 0
+    for i in range(n):
+        out_src[i] = i
+        if counts[i] == 0:
+            while spare <= 0:
+                donor += 1
+                spare = counts[donor] - 1
+            out_src[i] = donor
+            spare -= 1
+            moved += 1
+    return moved
+
+
+@njit(cache=True, nogil=True)
+def particle_summary(alpha, d, kappa, qx, qy, sx, sy, theta, out):
+    """Moments of the particle set for the estimate, sums in index order. ``out`` (10,):
+    circular mean bearing, mean resultant length, smallest and largest bearing deviation from
+    the mean (in [-pi, pi)), mean and standard deviation of d, of kappa, mean nearest point x, y.
+
+    The bearing's unit vectors come from the nearest points (qx, qy) seen from the vehicle at
+    (sx, sy, theta), the vector whose angle ``alpha`` is, so no trigonometric call per particle;
+    a nearest point at the vehicle itself falls back to cos/sin of its alpha.
+    """
+    n = alpha.shape[0]
+    hx = math.cos(theta)
+    hy = math.sin(theta)
+    c = 0.0
+    s = 0.0
+    for i in range(n):
+        rx = qx[i] - sx
+        ry = qy[i] - sy
+        r = math.sqrt(rx * rx + ry * ry)
+        if r > 0.0:
+            c += (rx * hx + ry * hy) / r
+            s += (ry * hx - rx * hy) / r
+        else:
+            c += math.cos(alpha[i])
+            s += math.sin(alpha[i])
+    c /= n
+    s /= n
+    mean = math.atan2(s, c)
+    lo = np.inf
+    hi = -np.inf
+    for i in range(n):
+        dev = alpha[i] - mean  # both in [-pi, pi]: one turn at most to add or remove
+        if dev >= math.pi:
+            dev -= _TWO_PI
+        elif dev < -math.pi:
+            dev += _TWO_PI
+        lo = min(lo, dev)
+        hi = max(hi, dev)
+    out[0] = mean
+    out[1] = math.hypot(c, s)
+    out[2] = lo
+    out[3] = hi
+    out[4], out[5] = _mean_std(d)
+    out[6], out[7] = _mean_std(kappa)
+    out[8] = _mean(qx)
+    out[9] = _mean(qy)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mean(x) -> float:
+    acc = 0.0
+    for i in range(x.shape[0]):
+        acc += x[i]
+    return acc / x.shape[0]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mean_std(x) -> tuple[float, float]:
+    m = _mean(x)
+    acc = 0.0
+    for i in range(x.shape[0]):
+        r = x[i] - m
+        acc += r * r
+    return m, math.sqrt(acc / x.shape[0])
+
+
 # ---------------------------------------------------------------------------------------------
 # planner
 
@@ -398,78 +507,122 @@ def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d
         out_maxd[ci] = maxd
 
 
+_QUERY_BLOCK = 256  # particles per block of boundary_queries: its scratch stays in L1/L2
+
+
 @njit(cache=True, parallel=True, nogil=True)
-def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, out_c, out_e):
+def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, ox, oy, out_c, out_e):
     """Distance c_i(p) and progress e_i(p) of eq. (4) for every query point and particle.
 
-    qx, qy : (K,) query points (distinct planned positions).
-    out_c  : (K, N) distance from each query point to each particle's polyline, m.
-    out_e  : (K, N) arc advance of the nearest point along each particle's polyline relative to
-             its current nearest point (seg0 + frac0), m.
+    qx, qy : (K,) query points (distinct planned positions), map frame, m.
+    ox, oy : local origin, m (the vehicle position): the arithmetic is float32 relative to it.
+    out_c  : (K, N) float32 distance from each query point to each particle's polyline, m.
+    out_e  : (K, N) float64 arc advance of the nearest point along each particle's polyline
+             relative to its current nearest point (seg0 + frac0), m.
 
-    Exact brute force over every segment (same result as ``nearest_on_polyline`` per pair), laid
-    out so the innermost loop runs over the query points of one segment: branch-free, contiguous,
-    and vectorised by LLVM. Particles are split into chunks over the threads.
+    Exact brute force over every segment with the arithmetic of ``nearest_on_polyline`` (first
+    minimum wins), in float32 on coordinates relative to (ox, oy): within the 10 m planning disk
+    a distance is within about 1e-6 m of the float64 one. The reference backend repeats the same
+    float32 operations, so both give identical results. Particles are taken in blocks, their
+    segments laid out with the particles along the last axis, so the innermost loop runs over
+    the particles of one segment for one query point: branch-free, contiguous, eight float32
+    lanes per vector instruction. Blocks are split over the threads.
     """
     n, m = px.shape
     k_count = qx.shape[0]
-    chunks = min(_CHUNKS, n)
-    for ch in prange(chunks):
-        best = np.empty(k_count)
-        best_r = np.empty(k_count)
-        for i in range(ch * n // chunks, (ch + 1) * n // chunks):
-            best[:] = np.inf
-            best_r[:] = 0.0
-            for j in range(m - 1):
-                ax = px[i, j]
-                ay = py[i, j]
-                ex = px[i, j + 1] - ax
-                ey = py[i, j + 1] - ay
+    s_count = m - 1
+    blocks = (n + _QUERY_BLOCK - 1) // _QUERY_BLOCK
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    lqx = np.empty(k_count, np.float32)
+    lqy = np.empty(k_count, np.float32)
+    for k in range(k_count):
+        lqx[k] = qx[k] - ox
+        lqy[k] = qy[k] - oy
+    for blk in prange(blocks):
+        i0 = blk * _QUERY_BLOCK
+        w = min(n, i0 + _QUERY_BLOCK) - i0
+        # per segment j: start point, edge vector and 1 / |edge|^2 of the block's particles
+        seg = np.empty((5, s_count, w), np.float32)
+        best = np.full((k_count, w), np.inf, np.float32)
+        best_r = np.zeros((k_count, w), np.float32)
+        bx = px[i0 : i0 + w]
+        by = py[i0 : i0 + w]
+        for j in range(s_count):
+            sax, say, sex, sey, sinv = seg[0, j], seg[1, j], seg[2, j], seg[3, j], seg[4, j]
+            for b in range(w):
+                ax = np.float32(bx[b, j] - ox)
+                ay = np.float32(by[b, j] - oy)
+                ex = np.float32(bx[b, j + 1] - ox) - ax
+                ey = np.float32(by[b, j + 1] - oy) - ay
                 ee = ex * ex + ey * ey
-                inv = 1.0 / ee if ee > 0.0 else 0.0
-                for k in range(k_count):
-                    wx = qx[k] - ax
-                    wy = qy[k] - ay
-                    t = min(max((wx * ex + wy * ey) * inv, 0.0), 1.0)
+                sax[b] = ax
+                say[b] = ay
+                sex[b] = ex
+                sey[b] = ey
+                sinv[b] = one / ee if ee > zero else zero
+        for j in range(s_count):
+            sax, say, sex, sey, sinv = seg[0, j], seg[1, j], seg[2, j], seg[3, j], seg[4, j]
+            jf = np.float32(j)
+            for k in range(k_count):
+                x = lqx[k]
+                y = lqy[k]
+                bk = best[k]
+                brk = best_r[k]
+                for b in range(w):
+                    wx = x - sax[b]
+                    wy = y - say[b]
+                    ex = sex[b]
+                    ey = sey[b]
+                    t = min(max((wx * ex + wy * ey) * sinv[b], zero), one)
                     dx = wx - t * ex
                     dy = wy - t * ey
                     d2 = dx * dx + dy * dy
-                    if d2 < best[k]:
-                        best[k] = d2
-                        best_r[k] = j + t
-            r0 = seg0[i] + frac0[i]
-            for k in range(k_count):
-                out_c[k, i] = math.sqrt(best[k])
-                out_e[k, i] = (best_r[k] - r0) * d_step
+                    if d2 < bk[b]:
+                        bk[b] = d2
+                        brk[b] = jf + t
+        for k in range(k_count):
+            for b in range(w):
+                i = i0 + b
+                out_c[k, i] = np.sqrt(best[k, b])
+                out_e[k, i] = (best_r[k, b] - (seg0[i] + frac0[i])) * d_step
 
 
 @njit(cache=True, nogil=True)
 def select_kth_row(row: np.ndarray, kth: int, scratch: np.ndarray) -> float:
-    """The kth smallest of ``row`` (unchanged), exactly, in about one pass for small kth.
+    """The kth smallest of ``row`` (unchanged), exactly, in about one pass.
 
-    A stride sample of the row gives a threshold that is very likely above the kth smallest;
-    the values below it (a few times kth of them) go to ``scratch`` and are selected there. If
-    the threshold was too low, fall back to selecting over a full copy.
+    A stride sample of the row brackets the kth smallest between two of its order statistics
+    (lo, hi), 2.5 standard deviations of the sample rank either side; a vectorised pass counts
+    the values below lo, a branch-free one copies those in [lo, hi] to ``scratch`` (same dtype
+    as ``row``, at least as long), where the answer is selected. If the bracket missed (under
+    1% of rows on the planner's distances), fall back to selecting over a full copy.
     """
     n = row.shape[0]
-    stride = 8
+    stride = 16
     m = (n + stride - 1) // stride
-    if n < 256 or kth * 4 > n:
+    if n < 1024:
         scratch[:n] = row
         return select_kth(scratch[:n], kth)
-    sample = np.empty(m)
+    sample = scratch[n - m : n]  # the pass below writes at most the in-band count, read first
     for q in range(m):
         sample[q] = row[q * stride]
-    # a sample rank of about 1.5x the expected one plus a margin keeps the fallback rare
-    rank = min(m - 1, int(1.5 * (kth + 1) / stride) + 8)
-    threshold = select_kth(sample, rank)
+    expect = (kth + 0.5) * m / n
+    margin = 2.5 * math.sqrt(max(expect * (1.0 - expect / m), 1.0)) + 1.0
+    r_lo = max(int(expect - margin), 0)
+    r_hi = min(int(expect + margin) + 1, m - 1)
+    lo = select_kth(sample, r_lo)
+    hi = select_kth(sample[r_lo:], r_hi - r_lo)  # the sample is partitioned around r_lo now
+    below = 0
+    for q in range(n):
+        below += 1 if row[q] < lo else 0
     count = 0
-    for q in range(n):  # branch-free: every value is written, only those below advance the count
+    for q in range(n):  # every value is written, only those in [lo, hi] advance the count
         v = row[q]
         scratch[count] = v
-        count += 1 if v <= threshold else 0
-    if count > kth:
-        return select_kth(scratch[:count], kth)
+        count += 1 if (v >= lo and v <= hi) else 0
+    if below <= kth < below + count:
+        return select_kth(scratch[:count], kth - below)
     scratch[:n] = row
     return select_kth(scratch[:n], kth)
 
@@ -531,14 +684,23 @@ def query_statistics(c, e, weight, mode, kq, d_des, out_e_mean, out_dist):
     n = 0
     for q in range(u):
         n += weight[q]
+    wf = weight.astype(np.float64)
+    lanes = 8  # independent partial sums: the additions pipeline instead of waiting on each other
+    body = u - u % lanes
     for k in prange(k_count):
+        part = np.zeros(lanes)
+        for q0 in range(0, body, lanes):
+            for lane in range(lanes):
+                part[lane] += wf[q0 + lane] * e[k, q0 + lane]
         es = 0.0
-        for q in range(u):
-            es += weight[q] * e[k, q]
+        for lane in range(lanes):
+            es += part[lane]
+        for q in range(body, u):
+            es += wf[q] * e[k, q]
         out_e_mean[k] = es / n
         if mode == DIST_QUANTILE:
             if n == u:  # every hypothesis distinct: plain selection
-                out_dist[k] = select_kth_row(c[k], kq, np.empty(u))
+                out_dist[k] = select_kth_row(c[k], kq, np.empty_like(c[k]))
             else:
                 order = np.argsort(c[k])
                 acc = 0

@@ -213,11 +213,13 @@ class Planner:
             px, py, seg, frac = hyp.px, hyp.py, hyp.seg, hyp.frac
         else:
             px, py, seg, frac = hyp.px[rep], hyp.py[rep], hyp.seg[rep], hyp.frac[rep]
-        c = np.empty((k, rep.size))
+        c = np.empty((k, rep.size), dtype=np.float32)
         e = np.empty((k, rep.size))
+        ox, oy = xy[0, 0]  # every candidate starts at the vehicle: the queries' local origin
         t0 = time.perf_counter()
         self.kern.boundary_queries(px, py, seg, frac, self.params.estimator.d_step,
-                                   np.ascontiguousarray(uniq[:, 0]), np.ascontiguousarray(uniq[:, 1]), c, e)
+                                   np.ascontiguousarray(uniq[:, 0]), np.ascontiguousarray(uniq[:, 1]),
+                                   float(ox), float(oy), c, e)
         self.query_seconds += time.perf_counter() - t0
         self.queries += k * rep.size
         if pl.distance_quantile is not None:

@@ -175,6 +175,50 @@ def systematic_counts(cdf, u, out_counts):
     out_counts[:] = np.bincount(np.searchsorted(cdf, positions, side="right").clip(0, n - 1), minlength=n)
 
 
+def _in_order_sum(x) -> float:
+    """Sum in index order, as the kernels' loops add (``np.sum`` adds pairwise)."""
+    x = np.asarray(x, dtype=np.float64)
+    return float(np.cumsum(x)[-1])
+
+
+def likelihood_cdf(valid, d, d_meas, sigma, out_cdf) -> float:
+    r = (d - d_meas) / sigma
+    # math.exp, the C library's, as the kernel calls (numpy's vectorised exp may differ in the last bit)
+    w = np.array([math.exp(-0.5 * (x * x)) if ok else 0.0 for x, ok in zip(r.tolist(), valid.tolist())])
+    total = _in_order_sum(w)
+    out_cdf[:] = np.cumsum(w / total) if total > 0.0 else w
+    return total
+
+
+def systematic_sources(cdf, u, out_src) -> int:
+    n = cdf.shape[0]
+    counts = np.empty(n, dtype=np.int64)
+    systematic_counts(cdf, u, counts)
+    out_src[:] = np.arange(n)
+    empty = np.flatnonzero(counts == 0)
+    out_src[empty] = np.repeat(np.arange(n), np.maximum(counts - 1, 0))
+    return int(empty.size)
+
+
+def particle_summary(alpha, d, kappa, qx, qy, sx, sy, theta, out):
+    n = alpha.shape[0]
+    hx, hy = math.cos(theta), math.sin(theta)
+    rx, ry = qx - sx, qy - sy
+    r = np.sqrt(rx * rx + ry * ry)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cs = np.where(r > 0.0, (rx * hx + ry * hy) / r, [math.cos(a) for a in alpha.tolist()])
+        sn = np.where(r > 0.0, (ry * hx - rx * hy) / r, [math.sin(a) for a in alpha.tolist()])
+    c, s = _in_order_sum(cs) / n, _in_order_sum(sn) / n
+    mean = math.atan2(s, c)
+    dev = alpha - mean
+    dev = np.where(dev >= math.pi, dev - 2.0 * math.pi, np.where(dev < -math.pi, dev + 2.0 * math.pi, dev))
+    out[0], out[1], out[2], out[3] = mean, math.hypot(c, s), dev.min(), dev.max()
+    for k, x in ((4, d), (6, kappa)):
+        m = _in_order_sum(x) / n
+        out[k], out[k + 1] = m, math.sqrt(_in_order_sum((x - m) * (x - m)) / n)
+    out[8], out[9] = _in_order_sum(qx) / n, _in_order_sum(qy) / n
+
+
 def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
     """Exact rollout with the scalar closed form of companion.kinematics, candidate by candidate."""
     c, s = acc.shape
@@ -206,15 +250,28 @@ def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d
     out_conv[:] = inside[:, -1] & ~np.any(entered & ~inside, axis=1)
 
 
-def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, out_c, out_e):
+def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, ox, oy, out_c, out_e):
+    """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time."""
+    f4 = np.float32
+    ax, ay = (px[:, :-1] - ox).astype(f4), (py[:, :-1] - oy).astype(f4)
+    ex, ey = (px[:, 1:] - ox).astype(f4) - ax, (py[:, 1:] - oy).astype(f4) - ay
+    ee = ex * ex + ey * ey
+    with np.errstate(divide="ignore"):
+        inv = np.where(ee > 0, f4(1.0) / ee, f4(0.0))
     r0 = seg0 + frac0
+    rows = np.arange(px.shape[0])
     for k in range(qx.shape[0]):
-        d2, j, t = nearest_many(px, py, qx[k], qy[k])
-        out_c[k] = np.sqrt(d2)
-        out_e[k] = ((j + t) - r0) * d_step
+        wx, wy = f4(qx[k] - ox) - ax, f4(qy[k] - oy) - ay
+        t = np.minimum(np.maximum((wx * ex + wy * ey) * inv, f4(0.0)), f4(1.0))
+        dx, dy = wx - t * ex, wy - t * ey
+        d2 = dx * dx + dy * dy
+        j = np.argmin(d2, axis=1)  # first minimum, like the kernel's strict "<" (NaN-free input)
+        out_c[k] = np.sqrt(d2[rows, j])
+        out_e[k] = (j.astype(f4) + t[rows, j] - r0) * d_step
 
 
 def query_statistics(c, e, weight, mode, kq, d_des, out_e_mean, out_dist):
+    c = c.astype(np.float64)  # as the kernel: float32 distances, float64 statistics
     n = int(weight.sum())
     out_e_mean[:] = (e * weight).sum(axis=1) / n
     if mode == DIST_QUANTILE:

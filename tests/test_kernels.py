@@ -122,19 +122,48 @@ def test_convergence_constraint_semantics():
     assert not out[2].any()
 
 
-def test_boundary_queries_matches_naive():
-    rng = np.random.default_rng(3)
-    n, m = 30, 11
-    px = np.cumsum(rng.uniform(0.1, 0.3, size=(n, m)), axis=1)
-    py = rng.normal(scale=0.2, size=(n, m)) + rng.normal(size=(n, 1))
+def _query_case(rng, n=30, m=11, k=7, offset=(0.0, 0.0)):
+    px = np.cumsum(rng.uniform(0.1, 0.3, size=(n, m)), axis=1) + offset[0]
+    py = rng.normal(scale=0.2, size=(n, m)) + rng.normal(size=(n, 1)) + offset[1]
     seg0 = rng.integers(0, m - 1, size=n).astype(np.int64)
     frac0 = rng.uniform(size=n)
-    q = rng.normal(size=(7, 2)) + [1.0, 0.0]
-    c = np.empty((7, n)); e = np.empty((7, n))
-    kernels.boundary_queries(px, py, seg0, frac0, 0.2, q[:, 0].copy(), q[:, 1].copy(), c, e)
+    q = rng.normal(size=(k, 2)) + [1.0 + offset[0], offset[1]]
+    return px, py, seg0, frac0, q
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (1.0e4, -2.0e4)])
+def test_boundary_queries_match_naive_to_float32_accuracy(offset):
+    """The kernel works in float32 relative to a local origin (the vehicle), so its distances and
+    progress agree with the float64 brute force to a few float32 ulps of the local coordinates
+    (~5e-7 m at 4 m), even 20 km from the map origin."""
+    px, py, seg0, frac0, q = _query_case(np.random.default_rng(3), offset=offset)
+    c = np.empty((7, 30), dtype=np.float32); e = np.empty((7, 30))
+    kernels.boundary_queries(px, py, seg0, frac0, 0.2, q[:, 0].copy(), q[:, 1].copy(), offset[0], offset[1], c, e)
     cn, en = naive.boundary_queries(px, py, seg0, frac0, 0.2, q)
-    np.testing.assert_allclose(c, cn, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(e.sum(axis=1), en, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(c, cn, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(e.sum(axis=1), en, rtol=0, atol=30 * 2e-6)
+
+
+def test_boundary_queries_equal_the_reference_bit_for_bit():
+    """Same float32 operations in the same order: identical c and e, also on curled polylines
+    where two far-apart parts of one hypothesis are nearly equally near."""
+    from companion import reference
+
+    rng = np.random.default_rng(5)
+    n, m, k = 300, 21, 40
+    heading = np.cumsum(rng.uniform(-1.0, 1.0, size=(n, m)), axis=1)  # up to 1 rad per 0.2 m step
+    px = np.cumsum(0.2 * np.cos(heading), axis=1) + 3.0
+    py = np.cumsum(0.2 * np.sin(heading), axis=1) - 1.0
+    seg0 = rng.integers(0, m - 1, size=n).astype(np.int64)
+    frac0 = rng.uniform(size=n)
+    q = rng.normal(scale=1.5, size=(k, 2)) + [3.0, -1.0]
+    out = []
+    for kern in (kernels, reference):
+        c = np.empty((k, n), dtype=np.float32); e = np.empty((k, n))
+        kern.boundary_queries(px, py, seg0, frac0, 0.2, q[:, 0].copy(), q[:, 1].copy(), 3.1, -0.9, c, e)
+        out.append((c, e))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
 
 
 def test_query_statistics_matches_numpy_with_multiplicities():
@@ -169,13 +198,16 @@ def test_select_kth_matches_sort():
 
 def test_select_kth_row_matches_sort_and_keeps_the_row():
     rng = np.random.default_rng(6)
-    for n in (10, 255, 256, 1000, 5000):
-        for data in (rng.uniform(size=n), np.full(n, 0.3), np.round(rng.uniform(size=n), 2),
-                     np.sort(rng.uniform(size=n))[::-1].copy(), np.sort(rng.uniform(size=n))):
-            for k in {0, n // 10, n // 4, n - 1}:
-                row = data.copy()
-                assert kernels.select_kth_row(row, k, np.empty(n)) == np.sort(data)[k]
-                assert np.array_equal(row, data)
+    for dtype in (np.float64, np.float32):  # the planner's distances are float32
+        for n in (10, 255, 256, 1000, 1023, 1024, 4999, 5000):
+            for data in (rng.uniform(size=n), np.full(n, 0.3), np.round(rng.uniform(size=n), 2),
+                         np.sort(rng.uniform(size=n))[::-1].copy(), np.sort(rng.uniform(size=n)),
+                         np.tile(rng.uniform(size=16), n // 16 + 1)[:n]):  # periodic: fools a stride sample
+                data = data.astype(dtype)
+                for k in {0, n // 10, n // 4, n // 2, n - 1}:
+                    row = data.copy()
+                    assert kernels.select_kth_row(row, k, np.empty(n, dtype)) == np.sort(data)[k]
+                    assert np.array_equal(row, data)
 
 
 def test_systematic_counts_matches_searchsorted():
@@ -196,3 +228,40 @@ def test_systematic_counts_matches_searchsorted():
         kernels.systematic_counts(cdf, u, fast)
         reference.systematic_counts(cdf, u, slow)
         assert np.array_equal(fast, slow) and fast.sum() == n
+
+
+def test_estimator_moments_and_resampling_kernels_equal_the_reference():
+    """The summary, the likelihood weights and the systematic sources: bit for bit the
+    reference's (both add in index order and call the C library's exp, cos and sin), and the
+    moments agree with numpy's own to rounding."""
+    from companion import reference
+
+    rng = np.random.default_rng(8)
+    for n in (1, 7, 300, 5000):
+        alpha = rng.uniform(-np.pi, np.pi, size=n) * rng.uniform(0.05, 1.0)
+        d, kappa = rng.uniform(0.5, 2.5, size=n), rng.normal(scale=2.0, size=n)
+        sx, sy, theta = 40.0, -7.0, 2.5
+        qx, qy = sx + d * np.cos(alpha + theta), sy + d * np.sin(alpha + theta)  # the points alpha is the bearing of
+        qx[-1], qy[-1] = sx, sy  # one at the vehicle: its own alpha counts
+        valid = (rng.uniform(size=n) < 0.7).astype(np.uint8)
+        valid[0] = 1
+        got = []
+        for kern in (kernels, reference):
+            m = np.empty(10)
+            kern.particle_summary(alpha, d, kappa, qx, qy, sx, sy, theta, m)
+            cdf = np.empty(n)
+            total = kern.likelihood_cdf(valid, d, 1.4, 0.2, cdf)
+            src = np.empty(n, dtype=np.int64)
+            moved = kern.systematic_sources(cdf, 0.37, src)
+            got.append((m, total, cdf, src, moved))
+        (m, total, cdf, src, moved), (m2, total2, cdf2, src2, moved2) = got
+        np.testing.assert_array_equal(m, m2)
+        assert total == total2 and moved == moved2
+        np.testing.assert_array_equal(cdf, cdf2)
+        np.testing.assert_array_equal(src, src2)
+        mean = np.arctan2(np.sin(alpha).mean(), np.cos(alpha).mean())
+        np.testing.assert_allclose(m[[0, 4, 5, 6, 7, 8, 9]],
+                                   [mean, d.mean(), d.std(), kappa.mean(), kappa.std(), qx.mean(), qy.mean()], rtol=1e-12, atol=1e-12)
+        # every overwritten slot copies a slot that keeps its particle
+        kept = src == np.arange(n)
+        assert moved == np.count_nonzero(~kept) and kept[src].all()
