@@ -208,6 +208,34 @@ def init_hypotheses(
                 break
 
 
+@njit(cache=True, nogil=True)
+def _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step) -> int:
+    """Shift particle i's polyline so that its nearest segment j becomes one of the two around
+    the centre point, extending it with fresh random curvature on the side it moved toward.
+    Returns the nearest segment's new index."""
+    m = px.shape[1]
+    h = m // 2
+    if j > h:
+        k = j - h
+        for q in range(m - k):
+            px[i, q] = px[i, q + k]
+            py[i, q] = py[i, q + k]
+            ph[i, q] = ph[i, q + k]
+            pk[i, q] = pk[i, q + k]
+        _walk_forward(px, py, ph, pk, i, m - k - 1, key, 0, kappa_step, kappa_max, d_step)
+        return j - k
+    if j < h - 1:
+        k = h - 1 - j
+        for q in range(m - 1, k - 1, -1):
+            px[i, q] = px[i, q - k]
+            py[i, q] = py[i, q - k]
+            ph[i, q] = ph[i, q - k]
+            pk[i, q] = pk[i, q - k]
+        _walk_backward(px, py, ph, pk, i, k, key, 0, kappa_step, kappa_max, d_step)
+        return j + k
+    return j
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def update_hypotheses(
     px, py, ph, pk, sx, sy, theta, d_meas, side, delta, kappa_max, kappa_sd, d_step, key,
@@ -234,26 +262,10 @@ def update_hypotheses(
         tbuf = np.empty(m - 1)
         for i in range(ch * n // chunks, (ch + 1) * n // chunks):
             d2, j, t = nearest_on_polyline_buf(px[i], py[i], sx, sy, d2buf, tbuf)
-            ctr = 0
-            out_shifted[i] = 1 if (j > h or j < h - 1) else 0
-            if j > h:
-                k = j - h
-                for q in range(m - k):
-                    px[i, q] = px[i, q + k]
-                    py[i, q] = py[i, q + k]
-                    ph[i, q] = ph[i, q + k]
-                    pk[i, q] = pk[i, q + k]
-                ctr = _walk_forward(px, py, ph, pk, i, m - k - 1, key, ctr, kappa_step, kappa_max, d_step)
-                j -= k
-            elif j < h - 1:
-                k = h - 1 - j
-                for q in range(m - 1, k - 1, -1):
-                    px[i, q] = px[i, q - k]
-                    py[i, q] = py[i, q - k]
-                    ph[i, q] = ph[i, q - k]
-                    pk[i, q] = pk[i, q - k]
-                ctr = _walk_backward(px, py, ph, pk, i, k, key, ctr, kappa_step, kappa_max, d_step)
-                j += k
+            shifted = j > h or j < h - 1
+            out_shifted[i] = 1 if shifted else 0
+            if shifted:  # about one particle in ten per update: kept out of line
+                j = _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step)
             qx = px[i, j] + t * (px[i, j + 1] - px[i, j])
             qy = py[i, j] + t * (py[i, j + 1] - py[i, j])
             rx = qx - sx
@@ -508,17 +520,39 @@ def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d
 
 
 _QUERY_BLOCK = 256  # particles per block of boundary_queries: its scratch stays in L1/L2
+_LANES = 8  # independent partial sums of _lane_sum
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _lane_sum(x) -> float:
+    """Sum of ``x`` as eight interleaved partial sums, added in order at the end: the additions
+    pipeline (and vectorise) instead of each waiting for the last, in a fixed order."""
+    part = np.zeros(_LANES)
+    body = x.shape[0] - x.shape[0] % _LANES
+    for q0 in range(0, body, _LANES):
+        for lane in range(_LANES):
+            part[lane] += x[q0 + lane]
+    acc = 0.0
+    for lane in range(_LANES):
+        acc += part[lane]
+    for q in range(body, x.shape[0]):
+        acc += x[q]
+    return acc
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, ox, oy, out_c, out_e):
-    """Distance c_i(p) and progress e_i(p) of eq. (4) for every query point and particle.
+def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c, out_e_mean):
+    """Distance c_i(p) of eq. (4) for every query point and particle, and the progress e_i(p)
+    averaged over the particles.
 
+    weight : (N,) int64 multiplicity of each (distinct) hypothesis; they sum to the particle count.
     qx, qy : (K,) query points (distinct planned positions), map frame, m.
     ox, oy : local origin, m (the vehicle position): the arithmetic is float32 relative to it.
     out_c  : (K, N) float32 distance from each query point to each particle's polyline, m.
-    out_e  : (K, N) float64 arc advance of the nearest point along each particle's polyline
-             relative to its current nearest point (seg0 + frac0), m.
+    out_e_mean : (K,) weighted mean over the particles of the arc advance of the nearest point
+             along each polyline relative to its current nearest point (seg0 + frac0), m. Summed
+             per block of particles, eight partial sums each, then over the blocks in order: the
+             same result whatever the thread count.
 
     Exact brute force over every segment with the arithmetic of ``nearest_on_polyline`` (first
     minimum wins), in float32 on coordinates relative to (ox, oy): within the 10 m planning disk
@@ -539,30 +573,33 @@ def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, ox, oy, out_c, out_e):
     for k in range(k_count):
         lqx[k] = qx[k] - ox
         lqy[k] = qy[k] - oy
+    e_part = np.empty((blocks, k_count))
     for blk in prange(blocks):
         i0 = blk * _QUERY_BLOCK
         w = min(n, i0 + _QUERY_BLOCK) - i0
-        # per segment j: start point, edge vector and 1 / |edge|^2 of the block's particles
-        seg = np.empty((5, s_count, w), np.float32)
+        # the block's points relative to the origin, transposed (particles along the last axis),
+        # then per segment j its edge vector and 1 / |edge|^2, in contiguous vectorised passes
+        vx = np.empty((m, w), np.float32)
+        vy = np.empty((m, w), np.float32)
+        seg = np.empty((3, s_count, w), np.float32)
         best = np.full((k_count, w), np.inf, np.float32)
         best_r = np.zeros((k_count, w), np.float32)
-        bx = px[i0 : i0 + w]
-        by = py[i0 : i0 + w]
+        for b in range(w):
+            for j in range(m):
+                vx[j, b] = px[i0 + b, j] - ox
+                vy[j, b] = py[i0 + b, j] - oy
         for j in range(s_count):
-            sax, say, sex, sey, sinv = seg[0, j], seg[1, j], seg[2, j], seg[3, j], seg[4, j]
+            ax_, ay_, bx_, by_ = vx[j], vy[j], vx[j + 1], vy[j + 1]
+            sex, sey, sinv = seg[0, j], seg[1, j], seg[2, j]
             for b in range(w):
-                ax = np.float32(bx[b, j] - ox)
-                ay = np.float32(by[b, j] - oy)
-                ex = np.float32(bx[b, j + 1] - ox) - ax
-                ey = np.float32(by[b, j + 1] - oy) - ay
+                ex = bx_[b] - ax_[b]
+                ey = by_[b] - ay_[b]
                 ee = ex * ex + ey * ey
-                sax[b] = ax
-                say[b] = ay
                 sex[b] = ex
                 sey[b] = ey
                 sinv[b] = one / ee if ee > zero else zero
         for j in range(s_count):
-            sax, say, sex, sey, sinv = seg[0, j], seg[1, j], seg[2, j], seg[3, j], seg[4, j]
+            sax, say, sex, sey, sinv = vx[j], vy[j], seg[0, j], seg[1, j], seg[2, j]
             jf = np.float32(j)
             for k in range(k_count):
                 x = lqx[k]
@@ -581,22 +618,37 @@ def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, ox, oy, out_c, out_e):
                     if d2 < bk[b]:
                         bk[b] = d2
                         brk[b] = jf + t
+        r0 = np.empty(w)
+        wf = np.empty(w)
+        for b in range(w):
+            r0[b] = seg0[i0 + b] + frac0[i0 + b]
+            wf[b] = weight[i0 + b]
+        e = np.empty(w)
         for k in range(k_count):
             for b in range(w):
-                i = i0 + b
-                out_c[k, i] = np.sqrt(best[k, b])
-                out_e[k, i] = (best_r[k, b] - (seg0[i] + frac0[i])) * d_step
+                out_c[k, i0 + b] = np.sqrt(best[k, b])
+                e[b] = wf[b] * ((best_r[k, b] - r0[b]) * d_step)
+            e_part[blk, k] = _lane_sum(e)
+    total = 0
+    for i in range(n):
+        total += weight[i]
+    for k in range(k_count):
+        acc = 0.0
+        for blk in range(blocks):
+            acc += e_part[blk, k]
+        out_e_mean[k] = acc / total
 
 
 @njit(cache=True, nogil=True)
 def select_kth_row(row: np.ndarray, kth: int, scratch: np.ndarray) -> float:
-    """The kth smallest of ``row`` (unchanged), exactly, in about one pass.
+    """The kth smallest of ``row`` (unchanged), exactly, in about three passes over it.
 
-    A stride sample of the row brackets the kth smallest between two of its order statistics
-    (lo, hi), 2.5 standard deviations of the sample rank either side; a vectorised pass counts
-    the values below lo, a branch-free one copies those in [lo, hi] to ``scratch`` (same dtype
-    as ``row``, at least as long), where the answer is selected. If the bracket missed (under
-    1% of rows on the planner's distances), fall back to selecting over a full copy.
+    A stride sample brackets the kth smallest between two of its order statistics (lo, hi),
+    2.5 standard deviations of the sample rank either side. A vectorised pass counts the values
+    below lo and inside [lo, hi]; interpolating the rank inside the bracket gives a narrow one
+    (a few dozen values) that a second counting pass checks; one pass copies the values inside
+    it to ``scratch`` (same dtype as ``row``, at least as long), where the answer is selected.
+    A bracket that missed (rare) widens to the previous one, then to the whole row.
     """
     n = row.shape[0]
     stride = 16
@@ -604,7 +656,7 @@ def select_kth_row(row: np.ndarray, kth: int, scratch: np.ndarray) -> float:
     if n < 1024:
         scratch[:n] = row
         return select_kth(scratch[:n], kth)
-    sample = scratch[n - m : n]  # the pass below writes at most the in-band count, read first
+    sample = scratch[n - m : n]  # overwritten only after lo and hi are read from it
     for q in range(m):
         sample[q] = row[q * stride]
     expect = (kth + 0.5) * m / n
@@ -613,18 +665,43 @@ def select_kth_row(row: np.ndarray, kth: int, scratch: np.ndarray) -> float:
     r_hi = min(int(expect + margin) + 1, m - 1)
     lo = select_kth(sample, r_lo)
     hi = select_kth(sample[r_lo:], r_hi - r_lo)  # the sample is partitioned around r_lo now
-    below = 0
-    for q in range(n):
-        below += 1 if row[q] < lo else 0
+    below, inside = _count_brackets(row, lo, hi)
+    if not below <= kth < below + inside:
+        scratch[:n] = row
+        return select_kth(scratch[:n], kth)
+    if inside > 64 and hi > lo:
+        # the rank inside the bracket, interpolated, +- 4 standard deviations of a uniform spread
+        f = (kth - below + 0.5) / inside
+        half = 4.0 * math.sqrt(inside * f * (1.0 - f) + 1.0) / inside
+        nlo = max(lo, lo + (f - half) * (hi - lo))
+        nhi = min(hi, lo + (f + half) * (hi - lo))
+        nbelow, ninside = _count_brackets(row, nlo, nhi)
+        if nbelow <= kth < nbelow + ninside:
+            count = 0
+            for q in range(n):  # few values inside: the branch is predictable
+                v = row[q]
+                if v >= nlo and v <= nhi:
+                    scratch[count] = v
+                    count += 1
+            return select_kth(scratch[:count], kth - nbelow)
     count = 0
     for q in range(n):  # every value is written, only those in [lo, hi] advance the count
         v = row[q]
         scratch[count] = v
         count += 1 if (v >= lo and v <= hi) else 0
-    if below <= kth < below + count:
-        return select_kth(scratch[:count], kth - below)
-    scratch[:n] = row
-    return select_kth(scratch[:n], kth)
+    return select_kth(scratch[:count], kth - below)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _count_brackets(row, lo, hi) -> tuple[int, int]:
+    """How many values of ``row`` lie below ``lo``, and how many in [lo, hi] (one vectorised pass)."""
+    below = 0
+    inside = 0
+    for q in range(row.shape[0]):
+        v = row[q]
+        below += 1 if v < lo else 0
+        inside += 1 if (v >= lo and v <= hi) else 0
+    return below, inside
 
 
 @njit(cache=True, nogil=True)
@@ -669,35 +746,22 @@ DIST_ABS_MEAN = 2
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def query_statistics(c, e, weight, mode, kq, d_des, out_e_mean, out_dist):
-    """Per query point, over particles given as distinct hypotheses with multiplicities: the mean
-    progress, and one distance statistic for eq. (4) or its variants:
+def query_statistics(c, weight, mode, kq, d_des, out_dist):
+    """Per query point, over particles given as distinct hypotheses with multiplicities, one
+    distance statistic for eq. (4) or its variants:
 
     mode DIST_QUANTILE : the kq-th smallest distance, counting multiplicity (0-based);
     mode DIST_MIN_MEAN : mean of min(c, d_des) (the paper's term);
     mode DIST_ABS_MEAN : mean of |c - d_des|.
 
-    c, e   : (K, U) distance and progress per query point and distinct hypothesis.
+    c      : (K, U) distance per query point and distinct hypothesis.
     weight : (U,) int64 multiplicities; their sum is the particle count N.
     """
     k_count, u = c.shape
     n = 0
     for q in range(u):
         n += weight[q]
-    wf = weight.astype(np.float64)
-    lanes = 8  # independent partial sums: the additions pipeline instead of waiting on each other
-    body = u - u % lanes
     for k in prange(k_count):
-        part = np.zeros(lanes)
-        for q0 in range(0, body, lanes):
-            for lane in range(lanes):
-                part[lane] += wf[q0 + lane] * e[k, q0 + lane]
-        es = 0.0
-        for lane in range(lanes):
-            es += part[lane]
-        for q in range(body, u):
-            es += wf[q] * e[k, q]
-        out_e_mean[k] = es / n
         if mode == DIST_QUANTILE:
             if n == u:  # every hypothesis distinct: plain selection
                 out_dist[k] = select_kth_row(c[k], kq, np.empty_like(c[k]))

@@ -214,20 +214,20 @@ class Planner:
         else:
             px, py, seg, frac = hyp.px[rep], hyp.py[rep], hyp.seg[rep], hyp.frac[rep]
         c = np.empty((k, rep.size), dtype=np.float32)
-        e = np.empty((k, rep.size))
+        progress = np.empty(k)
         ox, oy = xy[0, 0]  # every candidate starts at the vehicle: the queries' local origin
         t0 = time.perf_counter()
-        self.kern.boundary_queries(px, py, seg, frac, self.params.estimator.d_step,
+        self.kern.boundary_queries(px, py, seg, frac, weight, self.params.estimator.d_step,
                                    np.ascontiguousarray(uniq[:, 0]), np.ascontiguousarray(uniq[:, 1]),
-                                   float(ox), float(oy), c, e)
+                                   float(ox), float(oy), c, progress)
         self.query_seconds += time.perf_counter() - t0
         self.queries += k * rep.size
         if pl.distance_quantile is not None:
             mode, kq = kernels.DIST_QUANTILE, min(int(pl.distance_quantile * (n - 1)), n - 1)
         else:
             mode, kq = (kernels.DIST_MIN_MEAN if pl.distance_cost == "paper" else kernels.DIST_ABS_MEAN), -1
-        progress, dist = np.empty(k), np.empty(k)
-        self.kern.query_statistics(c, e, weight, mode, kq, pl.d_des, progress, dist)
+        dist = np.empty(k)
+        self.kern.query_statistics(c, weight, mode, kq, pl.d_des, dist)
         if mode == kernels.DIST_QUANTILE:
             dist_term = -pl.gamma1 * np.minimum(dist, pl.d_des) if pl.distance_cost == "paper" else pl.gamma1 * np.abs(dist - pl.d_des)
         else:

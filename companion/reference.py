@@ -250,8 +250,9 @@ def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d
     out_conv[:] = inside[:, -1] & ~np.any(entered & ~inside, axis=1)
 
 
-def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, ox, oy, out_c, out_e):
-    """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time."""
+def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c, out_e_mean):
+    """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time (the
+    mean progress is added in another order: equal to rounding, not bit for bit)."""
     f4 = np.float32
     ax, ay = (px[:, :-1] - ox).astype(f4), (py[:, :-1] - oy).astype(f4)
     ex, ey = (px[:, 1:] - ox).astype(f4) - ax, (py[:, 1:] - oy).astype(f4) - ay
@@ -267,13 +268,13 @@ def boundary_queries(px, py, seg0, frac0, d_step, qx, qy, ox, oy, out_c, out_e):
         d2 = dx * dx + dy * dy
         j = np.argmin(d2, axis=1)  # first minimum, like the kernel's strict "<" (NaN-free input)
         out_c[k] = np.sqrt(d2[rows, j])
-        out_e[k] = (j.astype(f4) + t[rows, j] - r0) * d_step
+        e = (j.astype(f4) + t[rows, j] - r0) * d_step
+        out_e_mean[k] = (e * weight).sum() / weight.sum()
 
 
-def query_statistics(c, e, weight, mode, kq, d_des, out_e_mean, out_dist):
+def query_statistics(c, weight, mode, kq, d_des, out_dist):
     c = c.astype(np.float64)  # as the kernel: float32 distances, float64 statistics
     n = int(weight.sum())
-    out_e_mean[:] = (e * weight).sum(axis=1) / n
     if mode == DIST_QUANTILE:
         full = np.repeat(c, weight, axis=1)
         out_dist[:] = np.partition(full, kq, axis=1)[:, kq]

@@ -137,15 +137,31 @@ def test_boundary_queries_match_naive_to_float32_accuracy(offset):
     progress agree with the float64 brute force to a few float32 ulps of the local coordinates
     (~5e-7 m at 4 m), even 20 km from the map origin."""
     px, py, seg0, frac0, q = _query_case(np.random.default_rng(3), offset=offset)
-    c = np.empty((7, 30), dtype=np.float32); e = np.empty((7, 30))
-    kernels.boundary_queries(px, py, seg0, frac0, 0.2, q[:, 0].copy(), q[:, 1].copy(), offset[0], offset[1], c, e)
+    c = np.empty((7, 30), dtype=np.float32); e_mean = np.empty(7)
+    kernels.boundary_queries(px, py, seg0, frac0, np.ones(30, dtype=np.int64), 0.2, q[:, 0].copy(), q[:, 1].copy(),
+                             offset[0], offset[1], c, e_mean)
     cn, en = naive.boundary_queries(px, py, seg0, frac0, 0.2, q)
     np.testing.assert_allclose(c, cn, rtol=0, atol=2e-6)
-    np.testing.assert_allclose(e.sum(axis=1), en, rtol=0, atol=30 * 2e-6)
+    np.testing.assert_allclose(e_mean, en / 30, rtol=0, atol=2e-6)
+
+
+def test_boundary_queries_weight_the_mean_progress_by_multiplicity():
+    """A hypothesis standing for w particles counts w times, over several blocks of particles."""
+    rng = np.random.default_rng(4)
+    px, py, seg0, frac0, q = _query_case(rng, n=700, k=5)
+    w = rng.integers(1, 4, size=700).astype(np.int64)
+    c = np.empty((5, 700), dtype=np.float32); e_mean = np.empty(5)
+    kernels.boundary_queries(px, py, seg0, frac0, w, 0.2, q[:, 0].copy(), q[:, 1].copy(), 1.0, 0.0, c, e_mean)
+    rep = np.repeat(np.arange(700), w)
+    c_full = np.empty((5, rep.size), dtype=np.float32); e_full = np.empty(5)
+    kernels.boundary_queries(px[rep], py[rep], seg0[rep], frac0[rep], np.ones(rep.size, dtype=np.int64), 0.2,
+                             q[:, 0].copy(), q[:, 1].copy(), 1.0, 0.0, c_full, e_full)
+    np.testing.assert_array_equal(c_full, c[:, rep])
+    np.testing.assert_allclose(e_mean, e_full, rtol=1e-12, atol=1e-12)
 
 
 def test_boundary_queries_equal_the_reference_bit_for_bit():
-    """Same float32 operations in the same order: identical c and e, also on curled polylines
+    """Same float32 operations in the same order: identical distances, also on curled polylines
     where two far-apart parts of one hypothesis are nearly equally near."""
     from companion import reference
 
@@ -159,33 +175,32 @@ def test_boundary_queries_equal_the_reference_bit_for_bit():
     q = rng.normal(scale=1.5, size=(k, 2)) + [3.0, -1.0]
     out = []
     for kern in (kernels, reference):
-        c = np.empty((k, n), dtype=np.float32); e = np.empty((k, n))
-        kern.boundary_queries(px, py, seg0, frac0, 0.2, q[:, 0].copy(), q[:, 1].copy(), 3.1, -0.9, c, e)
-        out.append((c, e))
+        c = np.empty((k, n), dtype=np.float32); e_mean = np.empty(k)
+        kern.boundary_queries(px, py, seg0, frac0, np.ones(n, dtype=np.int64), 0.2, q[:, 0].copy(), q[:, 1].copy(),
+                              3.1, -0.9, c, e_mean)
+        out.append((c, e_mean))
     np.testing.assert_array_equal(out[0][0], out[1][0])
-    np.testing.assert_array_equal(out[0][1], out[1][1])
+    # the same per-particle progress, added in another order
+    np.testing.assert_allclose(out[0][1], out[1][1], rtol=1e-12, atol=1e-12)
 
 
 def test_query_statistics_matches_numpy_with_multiplicities():
     rng = np.random.default_rng(4)
     c = rng.uniform(0, 3, size=(5, 40))
-    e = rng.normal(size=(5, 40))
     for w in (rng.integers(1, 6, size=40).astype(np.int64), np.ones(40, dtype=np.int64)):
         full_c = np.repeat(c, w, axis=1)  # the particle set the distinct hypotheses stand for
-        full_e = np.repeat(e, w, axis=1)
-        em, dist = np.empty(5), np.empty(5)
+        dist = np.empty(5)
         for kq in (0, 10, int(w.sum()) - 1):
-            kernels.query_statistics(c, e, w, kernels.DIST_QUANTILE, kq, 1.4, em, dist)
-            np.testing.assert_allclose(em, full_e.mean(axis=1))
+            kernels.query_statistics(c, w, kernels.DIST_QUANTILE, kq, 1.4, dist)
             np.testing.assert_array_equal(dist, np.sort(full_c, axis=1)[:, kq])
-        kernels.query_statistics(c, e, w, kernels.DIST_MIN_MEAN, -1, 1.4, em, dist)
+        kernels.query_statistics(c, w, kernels.DIST_MIN_MEAN, -1, 1.4, dist)
         np.testing.assert_allclose(dist, np.minimum(full_c, 1.4).mean(axis=1))
-        kernels.query_statistics(c, e, w, kernels.DIST_ABS_MEAN, -1, 1.4, em, dist)
+        kernels.query_statistics(c, w, kernels.DIST_ABS_MEAN, -1, 1.4, dist)
         np.testing.assert_allclose(dist, np.abs(full_c - 1.4).mean(axis=1))
     # degenerate: one particle
-    em, dist = np.empty(1), np.empty(1)
-    kernels.query_statistics(np.full((1, 1), 2.0), np.zeros((1, 1)), np.ones(1, dtype=np.int64), kernels.DIST_QUANTILE, 0, 1.4, em, dist)
-    assert (em[0], dist[0]) == (0.0, 2.0)
+    dist = np.empty(1)
+    kernels.query_statistics(np.full((1, 1), 2.0), np.ones(1, dtype=np.int64), kernels.DIST_QUANTILE, 0, 1.4, dist)
+    assert dist[0] == 2.0
 
 
 def test_select_kth_matches_sort():
@@ -202,7 +217,8 @@ def test_select_kth_row_matches_sort_and_keeps_the_row():
         for n in (10, 255, 256, 1000, 1023, 1024, 4999, 5000):
             for data in (rng.uniform(size=n), np.full(n, 0.3), np.round(rng.uniform(size=n), 2),
                          np.sort(rng.uniform(size=n))[::-1].copy(), np.sort(rng.uniform(size=n)),
-                         np.tile(rng.uniform(size=16), n // 16 + 1)[:n]):  # periodic: fools a stride sample
+                         np.tile(rng.uniform(size=16), n // 16 + 1)[:n],  # periodic: fools a stride sample
+                         rng.permutation(np.concatenate([np.full(n // 2, 0.05), rng.uniform(size=n - n // 2) ** 8]))):  # skewed: fools the interpolation
                 data = data.astype(dtype)
                 for k in {0, n // 10, n // 4, n // 2, n - 1}:
                     row = data.copy()
