@@ -55,7 +55,6 @@ class BoundaryEstimator:
         self.ph = np.zeros((n, m))
         self.pk = np.zeros((n, m))
         self.d = np.zeros(n)
-        self.alpha = np.zeros(n)
         self.kappa = np.zeros(n)
         self.qx = np.zeros(n)
         self.qy = np.zeros(n)
@@ -119,7 +118,7 @@ class BoundaryEstimator:
             )
             moved = np.flatnonzero(src != np.arange(self.n))
             from_ = src[moved]
-            for arr in (self.d, self.alpha, self.kappa, self.qx, self.qy):
+            for arr in (self.d, self.kappa, self.qx, self.qy):
                 arr[moved] = arr[from_]
             if not p.fresh_ahead:
                 self.ident[moved] = self.ident[from_]
@@ -156,7 +155,7 @@ class BoundaryEstimator:
         self.kern.update_hypotheses(
             self.px, self.py, self.ph, self.pk, float(x), float(y), float(theta), float(d_meas), int(side),
             float(p.delta_d_meas), float(p.kappa_max), float(p.kappa_sd), float(p.d_step), self._key(),
-            self.d, self.alpha, self.kappa, self.qx, self.qy, self.seg, self.frac, self.valid, self.shifted,
+            self.d, self.kappa, self.qx, self.qy, self.seg, self.frac, self.valid, self.shifted,
         )
         if not p.fresh_ahead:
             self._fresh_idents(self.shifted != 0)
@@ -180,7 +179,7 @@ class BoundaryEstimator:
     def summary(self, valid_particles: int, depleted: bool) -> Estimate:
         """Moments at the pose of the last update (``self.pose``)."""
         m = np.empty(10)
-        self.kern.particle_summary(self.alpha, self.d, self.kappa, self.qx, self.qy, *self.pose, m)
+        self.kern.particle_summary(self.d, self.kappa, self.qx, self.qy, *self.pose, m)
         mean, r = float(m[0]), min(float(m[1]), 1.0)
         return Estimate(
             alpha_mean=mean,
@@ -197,6 +196,14 @@ class BoundaryEstimator:
             nearest_mean_x=float(m[8]),
             nearest_mean_y=float(m[9]),
         )
+
+    @property
+    def alpha(self) -> np.ndarray:
+        """(N,) bearing of each particle's nearest point seen from the vehicle at the last update,
+        relative to its heading, rad in [-pi, pi) (computed on demand: the update needs only its
+        side, and the estimate's moments come from the unit vectors)."""
+        x, y, theta = self.pose
+        return (np.arctan2(self.qy - y, self.qx - x) - theta + math.pi) % (2.0 * math.pi) - math.pi
 
     def view(self) -> ParticleView:
         return ParticleView(self.qx, self.qy, self.d, self.alpha, self.kappa, self.seg, self.frac)

@@ -34,7 +34,7 @@ _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
 _TWO_PI = 2.0 * math.pi
 _NORMAL_STREAM = 1 << 40  # counter offset of the normal draws
-_CHUNKS = 64  # particle chunks of a parallel loop: enough to balance two cores, few scratch allocations
+_BLOCK = 256  # particles per block of the transposed loops: their scratch stays in L1/L2
 
 
 # ---------------------------------------------------------------------------------------------
@@ -209,6 +209,42 @@ def init_hypotheses(
 
 
 @njit(cache=True, nogil=True)
+def _nearest_block(px, py, i0, w, qx, qy, out_d2, out_j, out_t):
+    """:func:`nearest_on_polyline` of particles i0 .. i0+w-1 to one point, the particles along the
+    vector lanes: the block's points are transposed once, then each segment is one branch-free
+    pass over the block. The same arithmetic and tie rule (first minimum) per particle."""
+    m = px.shape[1]
+    vx = np.empty((m, w))
+    vy = np.empty((m, w))
+    for b in range(w):
+        for j in range(m):
+            vx[j, b] = px[i0 + b, j]
+            vy[j, b] = py[i0 + b, j]
+    out_d2[:] = np.inf
+    out_j[:] = 0
+    for j in range(m - 1):
+        ax_, ay_, bx_, by_ = vx[j], vy[j], vx[j + 1], vy[j + 1]
+        for b in range(w):
+            ax = ax_[b]
+            ay = ay_[b]
+            ex = bx_[b] - ax
+            ey = by_[b] - ay
+            wx = qx - ax
+            wy = qy - ay
+            ee = ex * ex + ey * ey
+            t = min(max((wx * ex + wy * ey) / ee, 0.0), 1.0) if ee > 0.0 else 0.0
+            dx = wx - t * ex
+            dy = wy - t * ey
+            d2 = dx * dx + dy * dy
+            if j == 0:
+                out_t[b] = t  # a NaN query keeps segment 0, as nearest_on_polyline does
+            if d2 < out_d2[b]:
+                out_d2[b] = d2
+                out_j[b] = j
+                out_t[b] = t
+
+
+@njit(cache=True, nogil=True)
 def _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step) -> int:
     """Shift particle i's polyline so that its nearest segment j becomes one of the two around
     the centre point, extending it with fresh random curvature on the side it moved toward.
@@ -239,7 +275,7 @@ def _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step) -> int:
 @njit(cache=True, parallel=True, nogil=True)
 def update_hypotheses(
     px, py, ph, pk, sx, sy, theta, d_meas, side, delta, kappa_max, kappa_sd, d_step, key,
-    out_d, out_alpha, out_kappa, out_qx, out_qy, out_seg, out_frac, out_valid, out_shifted,
+    out_d, out_kappa, out_qx, out_qy, out_seg, out_frac, out_valid, out_shifted,
 ):
     """Measurement update of every hypothesis at the new vehicle position (section III-A).
 
@@ -247,21 +283,27 @@ def update_hypotheses(
     nearest segment is one of the two around the centre point, extending with fresh random
     curvature on the side it moved toward (it always covers +-d_hor); then derive
     x_s = [alpha, d, kappa] and check it against (d_meas, side). Writes the per-particle outputs:
-    distance, bearing relative to the heading, curvature, nearest point, segment index, fraction,
-    validity (1 valid, 0 rejected) and whether the polyline was shifted and extended (1), which
-    makes it differ from any copy it had.
+    distance, curvature, nearest point, segment index, fraction, validity (1 valid, 0 rejected)
+    and whether the polyline was shifted and extended (1), which makes it differ from any copy it
+    had. The bearing alpha is the angle of the nearest point seen from the vehicle; only its side
+    is needed here, so no angle is computed (``particle_summary`` and the estimator derive it).
     """
     n, m = px.shape
     h = m // 2
     kappa_step = kappa_sd * math.sqrt(d_step)
     hx = math.cos(theta)
     hy = math.sin(theta)
-    chunks = min(_CHUNKS, n)
-    for ch in prange(chunks):
-        d2buf = np.empty(m - 1)
-        tbuf = np.empty(m - 1)
-        for i in range(ch * n // chunks, (ch + 1) * n // chunks):
-            d2, j, t = nearest_on_polyline_buf(px[i], py[i], sx, sy, d2buf, tbuf)
+    blocks = (n + _BLOCK - 1) // _BLOCK
+    for blk in prange(blocks):
+        i0 = blk * _BLOCK
+        w = min(n, i0 + _BLOCK) - i0
+        b_d2 = np.empty(w)
+        b_j = np.empty(w, dtype=np.int64)
+        b_t = np.empty(w)
+        _nearest_block(px, py, i0, w, sx, sy, b_d2, b_j, b_t)
+        for b in range(w):
+            i = i0 + b
+            d2, j, t = b_d2[b], b_j[b], b_t[b]
             shifted = j > h or j < h - 1
             out_shifted[i] = 1 if shifted else 0
             if shifted:  # about one particle in ten per update: kept out of line
@@ -274,7 +316,6 @@ def update_hypotheses(
             cross = hx * ry - hy * rx
             est_side = -1 if cross > 0.0 else 1
             out_d[i] = d
-            out_alpha[i] = wrap(math.atan2(ry, rx) - theta)
             out_kappa[i] = pk[i, j]
             out_qx[i] = qx
             out_qy[i] = qy
@@ -373,51 +414,74 @@ def systematic_sources(cdf, u, out_src) -> int:
 
 
 @njit(cache=True, nogil=True)
-def particle_summary(alpha, d, kappa, qx, qy, sx, sy, theta, out):
+def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
     """Moments of the particle set for the estimate, sums in index order. ``out`` (10,):
     circular mean bearing, mean resultant length, smallest and largest bearing deviation from
-    the mean (in [-pi, pi)), mean and standard deviation of d, of kappa, mean nearest point x, y.
+    the mean (in (-pi, pi]), mean and standard deviation of d, of kappa, mean nearest point x, y.
 
-    The bearing's unit vectors come from the nearest points (qx, qy) seen from the vehicle at
-    (sx, sy, theta), the vector whose angle ``alpha`` is, so no trigonometric call per particle;
-    a nearest point at the vehicle itself falls back to cos/sin of its alpha.
+    A particle's bearing is the direction of its nearest point (qx, qy) seen from the vehicle at
+    (sx, sy), relative to the heading theta, taken as a unit vector (a nearest point at the
+    vehicle itself counts as bearing -theta, as atan2(0, 0) - theta). The extreme deviations are
+    found by comparing a pseudo-angle (monotone in the angle, no trigonometric call), then one
+    atan2 each.
     """
-    n = alpha.shape[0]
+    n = d.shape[0]
     hx = math.cos(theta)
     hy = math.sin(theta)
     c = 0.0
     s = 0.0
     for i in range(n):
-        rx = qx[i] - sx
-        ry = qy[i] - sy
-        r = math.sqrt(rx * rx + ry * ry)
-        if r > 0.0:
-            c += (rx * hx + ry * hy) / r
-            s += (ry * hx - rx * hy) / r
-        else:
-            c += math.cos(alpha[i])
-            s += math.sin(alpha[i])
+        bc, bs = _bearing_vector(qx[i] - sx, qy[i] - sy, hx, hy)
+        c += bc
+        s += bs
     c /= n
     s /= n
     mean = math.atan2(s, c)
-    lo = np.inf
-    hi = -np.inf
+    mc = math.cos(mean)
+    ms = math.sin(mean)
+    p_lo = np.inf
+    p_hi = -np.inf
+    i_lo = 0
+    i_hi = 0
     for i in range(n):
-        dev = alpha[i] - mean  # both in [-pi, pi]: one turn at most to add or remove
-        if dev >= math.pi:
-            dev -= _TWO_PI
-        elif dev < -math.pi:
-            dev += _TWO_PI
-        lo = min(lo, dev)
-        hi = max(hi, dev)
+        bc, bs = _bearing_vector(qx[i] - sx, qy[i] - sy, hx, hy)
+        p = _pseudo_angle(bc * mc + bs * ms, bs * mc - bc * ms)
+        if p < p_lo:
+            p_lo = p
+            i_lo = i
+        if p > p_hi:
+            p_hi = p
+            i_hi = i
     out[0] = mean
     out[1] = math.hypot(c, s)
-    out[2] = lo
-    out[3] = hi
+    for k, i in ((2, i_lo), (3, i_hi)):
+        bc, bs = _bearing_vector(qx[i] - sx, qy[i] - sy, hx, hy)
+        out[k] = math.atan2(bs * mc - bc * ms, bc * mc + bs * ms)
     out[4], out[5] = _mean_std(d)
     out[6], out[7] = _mean_std(kappa)
     out[8] = _mean(qx)
     out[9] = _mean(qy)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _bearing_vector(rx, ry, hx, hy) -> tuple[float, float]:
+    """Unit vector of the map-frame offset (rx, ry) in the vehicle frame of heading (hx, hy)."""
+    r = math.sqrt(rx * rx + ry * ry)
+    if r > 0.0:
+        return (rx * hx + ry * hy) / r, (ry * hx - rx * hy) / r
+    return hx, -hy
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pseudo_angle(x, y) -> float:
+    """A number in (-2, 2] increasing with atan2(y, x) (the angle's quadrant and the slope)."""
+    a = abs(x) + abs(y)
+    if a == 0.0:
+        return 0.0
+    q = y / a  # in [-1, 1], increasing with the angle on x >= 0
+    if x >= 0.0:
+        return q
+    return (1.0 - q) + 1.0 if y >= 0.0 else -(1.0 + q) - 1.0
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -519,7 +583,6 @@ def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d
         out_maxd[ci] = maxd
 
 
-_QUERY_BLOCK = 256  # particles per block of boundary_queries: its scratch stays in L1/L2
 _LANES = 8  # independent partial sums of _lane_sum
 
 
@@ -565,7 +628,7 @@ def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c,
     n, m = px.shape
     k_count = qx.shape[0]
     s_count = m - 1
-    blocks = (n + _QUERY_BLOCK - 1) // _QUERY_BLOCK
+    blocks = (n + _BLOCK - 1) // _BLOCK
     zero = np.float32(0.0)
     one = np.float32(1.0)
     lqx = np.empty(k_count, np.float32)
@@ -575,8 +638,8 @@ def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c,
         lqy[k] = qy[k] - oy
     e_part = np.empty((blocks, k_count))
     for blk in prange(blocks):
-        i0 = blk * _QUERY_BLOCK
-        w = min(n, i0 + _QUERY_BLOCK) - i0
+        i0 = blk * _BLOCK
+        w = min(n, i0 + _BLOCK) - i0
         # the block's points relative to the origin, transposed (particles along the last axis),
         # then per segment j its edge vector and 1 / |edge|^2, in contiguous vectorised passes
         vx = np.empty((m, w), np.float32)

@@ -119,7 +119,7 @@ def init_hypotheses(px, py, ph, pk, sx, sy, theta, d_meas, side, delta, gamma_tr
 
 
 def update_hypotheses(px, py, ph, pk, sx, sy, theta, d_meas, side, delta, kappa_max, kappa_sd, d_step, key,
-                      out_d, out_alpha, out_kappa, out_qx, out_qy, out_seg, out_frac, out_valid, out_shifted):
+                      out_d, out_kappa, out_qx, out_qy, out_seg, out_frac, out_valid, out_shifted):
     n, m = px.shape
     h = m // 2
     kappa_step = kappa_sd * math.sqrt(d_step)
@@ -146,7 +146,6 @@ def update_hypotheses(px, py, ph, pk, sx, sy, theta, d_meas, side, delta, kappa_
     cross = math.cos(theta) * ry - math.sin(theta) * rx
     est_side = np.where(cross > 0.0, -1, 1)
     out_d[:] = d
-    out_alpha[:] = [wrap(math.atan2(b, a) - theta) for a, b in zip(rx, ry)]
     out_kappa[:] = pk[rows, j]
     out_qx[:], out_qy[:] = qx, qy
     out_seg[:], out_frac[:] = j, t
@@ -200,22 +199,35 @@ def systematic_sources(cdf, u, out_src) -> int:
     return int(empty.size)
 
 
-def particle_summary(alpha, d, kappa, qx, qy, sx, sy, theta, out):
-    n = alpha.shape[0]
+def _bearing_vectors(qx, qy, sx, sy, theta):
     hx, hy = math.cos(theta), math.sin(theta)
     rx, ry = qx - sx, qy - sy
     r = np.sqrt(rx * rx + ry * ry)
     with np.errstate(invalid="ignore", divide="ignore"):
-        cs = np.where(r > 0.0, (rx * hx + ry * hy) / r, [math.cos(a) for a in alpha.tolist()])
-        sn = np.where(r > 0.0, (ry * hx - rx * hy) / r, [math.sin(a) for a in alpha.tolist()])
-    c, s = _in_order_sum(cs) / n, _in_order_sum(sn) / n
+        return np.where(r > 0.0, (rx * hx + ry * hy) / r, hx), np.where(r > 0.0, (ry * hx - rx * hy) / r, -hy)
+
+
+def _pseudo_angle(x, y):
+    a = np.abs(x) + np.abs(y)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = np.where(a > 0.0, y / a, 0.0)
+    return np.where(x >= 0.0, q, np.where(y >= 0.0, (1.0 - q) + 1.0, -(1.0 + q) - 1.0))
+
+
+def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
+    n = d.shape[0]
+    bc, bs = _bearing_vectors(qx, qy, sx, sy, theta)
+    c, s = _in_order_sum(bc) / n, _in_order_sum(bs) / n
     mean = math.atan2(s, c)
-    dev = alpha - mean
-    dev = np.where(dev >= math.pi, dev - 2.0 * math.pi, np.where(dev < -math.pi, dev + 2.0 * math.pi, dev))
-    out[0], out[1], out[2], out[3] = mean, math.hypot(c, s), dev.min(), dev.max()
-    for k, x in ((4, d), (6, kappa)):
-        m = _in_order_sum(x) / n
-        out[k], out[k + 1] = m, math.sqrt(_in_order_sum((x - m) * (x - m)) / n)
+    mc, ms = math.cos(mean), math.sin(mean)
+    x, y = bc * mc + bs * ms, bs * mc - bc * ms
+    p = _pseudo_angle(x, y)
+    out[0], out[1] = mean, math.hypot(c, s)
+    out[2] = math.atan2(y[np.argmin(p)], x[np.argmin(p)])  # argmin/argmax: the first extreme
+    out[3] = math.atan2(y[np.argmax(p)], x[np.argmax(p)])
+    for k, v in ((4, d), (6, kappa)):
+        m = _in_order_sum(v) / n
+        out[k], out[k + 1] = m, math.sqrt(_in_order_sum((v - m) * (v - m)) / n)
     out[8], out[9] = _in_order_sum(qx) / n, _in_order_sum(qy) / n
 
 

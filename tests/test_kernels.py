@@ -258,13 +258,14 @@ def test_estimator_moments_and_resampling_kernels_equal_the_reference():
         d, kappa = rng.uniform(0.5, 2.5, size=n), rng.normal(scale=2.0, size=n)
         sx, sy, theta = 40.0, -7.0, 2.5
         qx, qy = sx + d * np.cos(alpha + theta), sy + d * np.sin(alpha + theta)  # the points alpha is the bearing of
-        qx[-1], qy[-1] = sx, sy  # one at the vehicle: its own alpha counts
+        qx[-1], qy[-1] = sx, sy  # one at the vehicle: its bearing counts as atan2(0, 0) - theta
+        alpha[-1] = (-theta + np.pi) % (2 * np.pi) - np.pi
         valid = (rng.uniform(size=n) < 0.7).astype(np.uint8)
         valid[0] = 1
         got = []
         for kern in (kernels, reference):
             m = np.empty(10)
-            kern.particle_summary(alpha, d, kappa, qx, qy, sx, sy, theta, m)
+            kern.particle_summary(d, kappa, qx, qy, sx, sy, theta, m)
             cdf = np.empty(n)
             total = kern.likelihood_cdf(valid, d, 1.4, 0.2, cdf)
             src = np.empty(n, dtype=np.int64)
@@ -276,8 +277,10 @@ def test_estimator_moments_and_resampling_kernels_equal_the_reference():
         np.testing.assert_array_equal(cdf, cdf2)
         np.testing.assert_array_equal(src, src2)
         mean = np.arctan2(np.sin(alpha).mean(), np.cos(alpha).mean())
-        np.testing.assert_allclose(m[[0, 4, 5, 6, 7, 8, 9]],
-                                   [mean, d.mean(), d.std(), kappa.mean(), kappa.std(), qx.mean(), qy.mean()], rtol=1e-12, atol=1e-12)
+        dev = (alpha - mean + np.pi) % (2 * np.pi) - np.pi
+        np.testing.assert_allclose(m[[0, 2, 3, 4, 5, 6, 7, 8, 9]],
+                                   [mean, dev.min(), dev.max(), d.mean(), d.std(), kappa.mean(), kappa.std(), qx.mean(), qy.mean()],
+                                   rtol=1e-12, atol=1e-12)
         # every overwritten slot copies a slot that keeps its particle
         kept = src == np.arange(n)
         assert moved == np.count_nonzero(~kept) and kept[src].all()
