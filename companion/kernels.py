@@ -86,6 +86,21 @@ def _arc_chord(kappa: float, heading: float, ds: float) -> tuple[float, float]:
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _segment_d2(ax, ay, bx, by, qx, qy) -> tuple[float, float]:
+    """Squared distance from (qx, qy) to the segment from (ax, ay) to (bx, by), and the fraction
+    in [0, 1] of its nearest point (a zero-length segment is its point)."""
+    ex = bx - ax
+    ey = by - ay
+    wx = qx - ax
+    wy = qy - ay
+    ee = ex * ex + ey * ey
+    t = min(max((wx * ex + wy * ey) / ee, 0.0), 1.0) if ee > 0.0 else 0.0
+    dx = wx - t * ex
+    dy = wy - t * ey
+    return dx * dx + dy * dy, t
+
+
+@njit(cache=True, nogil=True, inline="always")
 def nearest_on_polyline_buf(xs, ys, qx, qy, d2buf, tbuf) -> tuple[float, int, float]:
     """:func:`nearest_on_polyline` with caller-provided scratch (``d2buf``, ``tbuf``: at least
     len(xs) - 1 floats each), so a loop over particles allocates nothing.
@@ -95,18 +110,7 @@ def nearest_on_polyline_buf(xs, ys, qx, qy, d2buf, tbuf) -> tuple[float, int, fl
     """
     m1 = xs.shape[0] - 1
     for j in range(m1):
-        ax = xs[j]
-        ay = ys[j]
-        ex = xs[j + 1] - ax
-        ey = ys[j + 1] - ay
-        wx = qx - ax
-        wy = qy - ay
-        ee = ex * ex + ey * ey
-        t = min(max((wx * ex + wy * ey) / ee, 0.0), 1.0) if ee > 0.0 else 0.0
-        dx = wx - t * ex
-        dy = wy - t * ey
-        d2buf[j] = dx * dx + dy * dy
-        tbuf[j] = t
+        d2buf[j], tbuf[j] = _segment_d2(xs[j], ys[j], xs[j + 1], ys[j + 1], qx, qy)
     best = np.inf
     best_j = 0
     for j in range(m1):
@@ -225,17 +229,7 @@ def _nearest_block(px, py, i0, w, qx, qy, out_d2, out_j, out_t):
     for j in range(m - 1):
         ax_, ay_, bx_, by_ = vx[j], vy[j], vx[j + 1], vy[j + 1]
         for b in range(w):
-            ax = ax_[b]
-            ay = ay_[b]
-            ex = bx_[b] - ax
-            ey = by_[b] - ay
-            wx = qx - ax
-            wy = qy - ay
-            ee = ex * ex + ey * ey
-            t = min(max((wx * ex + wy * ey) / ee, 0.0), 1.0) if ee > 0.0 else 0.0
-            dx = wx - t * ex
-            dy = wy - t * ey
-            d2 = dx * dx + dy * dy
+            d2, t = _segment_d2(ax_[b], ay_[b], bx_[b], by_[b], qx, qy)
             if j == 0:
                 out_t[b] = t  # a NaN query keeps segment 0, as nearest_on_polyline does
             if d2 < out_d2[b]:
