@@ -100,15 +100,17 @@ def _segment_d2(ax, ay, bx, by, qx, qy) -> tuple[float, float]:
     return dx * dx + dy * dy, t
 
 
-@njit(cache=True, nogil=True, inline="always")
-def nearest_on_polyline_buf(xs, ys, qx, qy, d2buf, tbuf) -> tuple[float, int, float]:
-    """:func:`nearest_on_polyline` with caller-provided scratch (``d2buf``, ``tbuf``: at least
-    len(xs) - 1 floats each), so a loop over particles allocates nothing.
+@njit(cache=True, nogil=True)
+def nearest_on_polyline(xs: np.ndarray, ys: np.ndarray, qx: float, qy: float) -> tuple[float, int, float]:
+    """Squared distance from (qx, qy) to the polyline, its segment index and fraction in [0, 1].
 
-    Two passes: every segment's squared distance and fraction (branch-free, vectorised), then the
-    first minimum. Same arithmetic and tie rule as the one-pass form.
+    Exact brute force over all segments; a zero-length segment is treated as its point. Ties go
+    to the lowest index. A NaN query gives an infinite distance. Two passes: every segment's
+    squared distance and fraction (branch-free, vectorised), then the first minimum.
     """
     m1 = xs.shape[0] - 1
+    d2buf = np.empty(max(m1, 1))
+    tbuf = np.zeros(max(m1, 1))
     for j in range(m1):
         d2buf[j], tbuf[j] = _segment_d2(xs[j], ys[j], xs[j + 1], ys[j + 1], qx, qy)
     best = np.inf
@@ -120,15 +122,15 @@ def nearest_on_polyline_buf(xs, ys, qx, qy, d2buf, tbuf) -> tuple[float, int, fl
     return best, best_j, tbuf[best_j]
 
 
-@njit(cache=True, nogil=True)
-def nearest_on_polyline(xs: np.ndarray, ys: np.ndarray, qx: float, qy: float) -> tuple[float, int, float]:
-    """Squared distance from (qx, qy) to the polyline, its segment index and fraction in [0, 1].
-
-    Exact brute force over all segments; a zero-length segment is treated as its point. Ties go
-    to the lowest index. A NaN query gives an infinite distance.
-    """
-    m1 = max(xs.shape[0] - 1, 1)
-    return nearest_on_polyline_buf(xs, ys, qx, qy, np.empty(m1), np.zeros(m1))
+@njit(cache=True, nogil=True, inline="always")
+def _transpose_block(px, py, i0, ox, oy, out_x, out_y):
+    """Points of particles i0 .. i0 + w - 1 relative to (ox, oy), transposed into ``out_x``,
+    ``out_y`` (M, w) of the caller's dtype: the particles along the last axis, the vector lanes."""
+    m, w = out_x.shape
+    for b in range(w):
+        for j in range(m):
+            out_x[j, b] = px[i0 + b, j] - ox
+            out_y[j, b] = py[i0 + b, j] - oy
 
 
 # ---------------------------------------------------------------------------------------------
@@ -220,10 +222,7 @@ def _nearest_block(px, py, i0, w, qx, qy, out_d2, out_j, out_t):
     m = px.shape[1]
     vx = np.empty((m, w))
     vy = np.empty((m, w))
-    for b in range(w):
-        for j in range(m):
-            vx[j, b] = px[i0 + b, j]
-            vy[j, b] = py[i0 + b, j]
+    _transpose_block(px, py, i0, 0.0, 0.0, vx, vy)
     out_d2[:] = np.inf
     out_j[:] = 0
     for j in range(m - 1):
@@ -422,12 +421,14 @@ def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
     n = d.shape[0]
     hx = math.cos(theta)
     hy = math.sin(theta)
+    vc = np.empty(n)
+    vs = np.empty(n)
     c = 0.0
     s = 0.0
     for i in range(n):
-        bc, bs = _bearing_vector(qx[i] - sx, qy[i] - sy, hx, hy)
-        c += bc
-        s += bs
+        vc[i], vs[i] = _bearing_vector(qx[i] - sx, qy[i] - sy, hx, hy)
+        c += vc[i]
+        s += vs[i]
     c /= n
     s /= n
     mean = math.atan2(s, c)
@@ -438,8 +439,7 @@ def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
     i_lo = 0
     i_hi = 0
     for i in range(n):
-        bc, bs = _bearing_vector(qx[i] - sx, qy[i] - sy, hx, hy)
-        p = _pseudo_angle(bc * mc + bs * ms, bs * mc - bc * ms)
+        p = _pseudo_angle(vc[i] * mc + vs[i] * ms, vs[i] * mc - vc[i] * ms)
         if p < p_lo:
             p_lo = p
             i_lo = i
@@ -449,8 +449,7 @@ def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
     out[0] = mean
     out[1] = math.hypot(c, s)
     for k, i in ((2, i_lo), (3, i_hi)):
-        bc, bs = _bearing_vector(qx[i] - sx, qy[i] - sy, hx, hy)
-        out[k] = math.atan2(bs * mc - bc * ms, bc * mc + bs * ms)
+        out[k] = math.atan2(vs[i] * mc - vc[i] * ms, vc[i] * mc + vs[i] * ms)
     out[4], out[5] = _mean_std(d)
     out[6], out[7] = _mean_std(kappa)
     out[8] = _mean(qx)
@@ -641,10 +640,7 @@ def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c,
         seg = np.empty((3, s_count, w), np.float32)
         best = np.full((k_count, w), np.inf, np.float32)
         best_r = np.zeros((k_count, w), np.float32)
-        for b in range(w):
-            for j in range(m):
-                vx[j, b] = px[i0 + b, j] - ox
-                vy[j, b] = py[i0 + b, j] - oy
+        _transpose_block(px, py, i0, ox, oy, vx, vy)
         for j in range(s_count):
             ax_, ay_, bx_, by_ = vx[j], vy[j], vx[j + 1], vy[j + 1]
             sex, sey, sinv = seg[0, j], seg[1, j], seg[2, j]

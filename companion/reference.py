@@ -223,8 +223,8 @@ def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
     x, y = bc * mc + bs * ms, bs * mc - bc * ms
     p = _pseudo_angle(x, y)
     out[0], out[1] = mean, math.hypot(c, s)
-    out[2] = math.atan2(y[np.argmin(p)], x[np.argmin(p)])  # argmin/argmax: the first extreme
-    out[3] = math.atan2(y[np.argmax(p)], x[np.argmax(p)])
+    lo, hi = np.argmin(p), np.argmax(p)  # the first extreme, as the kernel's strict comparisons
+    out[2], out[3] = math.atan2(y[lo], x[lo]), math.atan2(y[hi], x[hi])
     for k, v in ((4, d), (6, kappa)):
         m = _in_order_sum(v) / n
         out[k], out[k + 1] = m, math.sqrt(_in_order_sum((v - m) * (v - m)) / n)
