@@ -694,103 +694,100 @@ def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c,
 
 @njit(cache=True, nogil=True)
 def select_kth_row(row: np.ndarray, kth: int, scratch: np.ndarray) -> float:
-    """The kth smallest of ``row`` (unchanged), exactly, in about three passes over it.
+    """The kth smallest of ``row`` (unchanged), exactly, in about two passes over it.
 
-    A stride sample brackets the kth smallest between two of its order statistics (lo, hi),
-    2.5 standard deviations of the sample rank either side. A vectorised pass counts the values
-    below lo and inside [lo, hi]; interpolating the rank inside the bracket gives a narrow one
-    (a few dozen values) that a second counting pass checks; one pass copies the values inside
-    it to ``scratch`` (same dtype as ``row``, at least as long), where the answer is selected.
-    A bracket that missed (rare) widens to the previous one, then to the whole row.
+    ``scratch`` is (2, n) of the row's dtype. A stride sample brackets the kth smallest between
+    two of its order statistics (lo, hi), 2 standard deviations of the sample rank either side.
+    A vectorised pass counts the values below lo and up to hi; if the kth lies in the bracket,
+    one branch-free pass copies the values inside it (a few hundred) to scratch, where the
+    answer is selected. A bracket that missed (rare: a sample fooled by periodic data) falls
+    back to selecting in a copy of the whole row.
     """
     n = row.shape[0]
+    lt, gt = scratch[0], scratch[1]
     stride = 16
     m = (n + stride - 1) // stride
     if n < 1024:
-        scratch[:n] = row
-        return select_kth(scratch[:n], kth)
-    sample = scratch[n - m : n]  # overwritten only after lo and hi are read from it
-    for q in range(m):
-        sample[q] = row[q * stride]
+        lt[:n] = row
+        return select_kth(lt[:n], kth, gt)
     expect = (kth + 0.5) * m / n
-    margin = 2.5 * math.sqrt(max(expect * (1.0 - expect / m), 1.0)) + 1.0
+    margin = 2.0 * math.sqrt(max(expect * (1.0 - expect / m), 1.0)) + 1.0
     r_lo = max(int(expect - margin), 0)
     r_hi = min(int(expect + margin) + 1, m - 1)
-    lo = select_kth(sample, r_lo)
-    hi = select_kth(sample[r_lo:], r_hi - r_lo)  # the sample is partitioned around r_lo now
-    below, inside = _count_brackets(row, lo, hi)
-    if not below <= kth < below + inside:
-        scratch[:n] = row
-        return select_kth(scratch[:n], kth)
-    if inside > 64 and hi > lo:
-        # the rank inside the bracket, interpolated, +- 4 standard deviations of a uniform spread
-        f = (kth - below + 0.5) / inside
-        half = 4.0 * math.sqrt(inside * f * (1.0 - f) + 1.0) / inside
-        nlo = max(lo, lo + (f - half) * (hi - lo))
-        nhi = min(hi, lo + (f + half) * (hi - lo))
-        nbelow, ninside = _count_brackets(row, nlo, nhi)
-        if nbelow <= kth < nbelow + ninside:
-            count = 0
-            for q in range(n):  # few values inside: the branch is predictable
-                v = row[q]
-                if v >= nlo and v <= nhi:
-                    scratch[count] = v
-                    count += 1
-            return select_kth(scratch[:count], kth - nbelow)
+    for q in range(m):
+        lt[q] = row[q * stride]
+    lo = select_kth(lt[:m], r_lo, gt)
+    for q in range(m):  # the selection reordered the sample: take it again (it is in cache)
+        lt[q] = row[q * stride]
+    hi = select_kth(lt[:m], r_hi, gt)
+    below, upto = _count_brackets(row, lo, hi)
+    if not below <= kth < upto:
+        lt[:n] = row
+        return select_kth(lt[:n], kth, gt)
     count = 0
     for q in range(n):  # every value is written, only those in [lo, hi] advance the count
         v = row[q]
-        scratch[count] = v
+        lt[count] = v
         count += 1 if (v >= lo and v <= hi) else 0
-    return select_kth(scratch[:count], kth - below)
+    return select_kth(lt[:count], kth - below, gt)
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _count_brackets(row, lo, hi) -> tuple[int, int]:
-    """How many values of ``row`` lie below ``lo``, and how many in [lo, hi] (one vectorised pass)."""
-    below = 0
-    inside = 0
+    """How many values of ``row`` lie below ``lo``, and how many at or below ``hi`` (one
+    vectorised pass: two compares and two 32-bit counts per value)."""
+    below = np.int32(0)
+    upto = np.int32(0)
     for q in range(row.shape[0]):
         v = row[q]
-        below += 1 if v < lo else 0
-        inside += 1 if (v >= lo and v <= hi) else 0
-    return below, inside
+        below += np.int32(v < lo)
+        upto += np.int32(v <= hi)
+    return int(below), int(upto)
 
 
 @njit(cache=True, nogil=True)
-def select_kth(a: np.ndarray, kth: int) -> float:
-    """The kth smallest (0-based) of ``a``, reordering ``a`` in place (Hoare quickselect with a
-    median-of-three pivot; numba's np.partition is several times slower). NaN-free input."""
-    lo = 0
-    hi = a.shape[0] - 1
-    while hi > lo:
-        mid = (lo + hi) >> 1
-        # median of three to a[mid]
-        if a[mid] < a[lo]:
-            a[mid], a[lo] = a[lo], a[mid]
-        if a[hi] < a[lo]:
-            a[hi], a[lo] = a[lo], a[hi]
-        if a[hi] < a[mid]:
-            a[hi], a[mid] = a[mid], a[hi]
-        pivot = a[mid]
-        i = lo
-        j = hi
-        while i <= j:
-            while a[i] < pivot:
-                i += 1
-            while pivot < a[j]:
-                j -= 1
-            if i <= j:
-                a[i], a[j] = a[j], a[i]
-                i += 1
-                j -= 1
-        if kth <= j:
-            hi = j
-        elif kth >= i:
-            lo = i
+def select_kth(a: np.ndarray, kth: int, spare: np.ndarray) -> float:
+    """The kth smallest (0-based) of ``a``; reorders ``a`` and overwrites ``spare`` (at least as
+    long). NaN-free input.
+
+    Quickselect without data-dependent branches: each pass splits the values around a
+    median-of-three pivot, writing every value both to the next slot of the lesser ones
+    (compacted in place at the front of ``a``) and to the next slot of the greater ones (at the
+    front of ``spare``), and advancing the one it belongs to; values equal to the pivot are
+    dropped, so every pass shrinks the range and ties cost nothing. Slots written are never
+    ahead of the value being read, so both compactions are safe in place. After an unlucky run
+    of passes (an adversarial order) the rest is sorted instead.
+    """
+    length = a.shape[0]
+    in_spare = False
+    passes = 0
+    while True:
+        src = spare if in_spare else a
+        x = src[0]
+        y = src[length >> 1]
+        z = src[length - 1]
+        pivot = max(min(x, y), min(max(x, y), z))
+        n_lt = 0
+        n_gt = 0
+        for i in range(length):
+            v = src[i]
+            a[n_lt] = v
+            spare[n_gt] = v
+            n_lt += 1 if v < pivot else 0
+            n_gt += 1 if v > pivot else 0
+        if kth < n_lt:
+            length = n_lt
+            in_spare = False
+        elif kth >= length - n_gt:
+            kth -= length - n_gt
+            length = n_gt
+            in_spare = True
         else:
-            return a[kth]
-    return a[kth]
+            return pivot
+        passes += 1
+        if passes > 64:
+            rest = np.sort((spare if in_spare else a)[:length])
+            return rest[kth]
 
 
 DIST_QUANTILE = 0  # modes of query_statistics' distance statistic
@@ -817,7 +814,7 @@ def query_statistics(c, weight, mode, kq, d_des, out_dist):
     for k in prange(k_count):
         if mode == DIST_QUANTILE:
             if n == u:  # every hypothesis distinct: plain selection
-                out_dist[k] = select_kth_row(c[k], kq, np.empty_like(c[k]))
+                out_dist[k] = select_kth_row(c[k], kq, np.empty((2, u), c.dtype))
             else:
                 order = np.argsort(c[k])
                 acc = 0

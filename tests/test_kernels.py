@@ -208,7 +208,7 @@ def test_select_kth_matches_sort():
     for n in (1, 2, 3, 10, 101, 5000):
         for data in (rng.uniform(size=n), np.full(n, 0.7), np.round(rng.uniform(size=n), 1), np.arange(n, 0, -1.0)):
             for k in {0, n // 10, n // 2, n - 1}:
-                assert kernels.select_kth(data.copy(), k) == np.sort(data)[k]
+                assert kernels.select_kth(data.copy(), k, np.empty(n)) == np.sort(data)[k]
 
 
 def test_select_kth_row_matches_sort_and_keeps_the_row():
@@ -218,11 +218,11 @@ def test_select_kth_row_matches_sort_and_keeps_the_row():
             for data in (rng.uniform(size=n), np.full(n, 0.3), np.round(rng.uniform(size=n), 2),
                          np.sort(rng.uniform(size=n))[::-1].copy(), np.sort(rng.uniform(size=n)),
                          np.tile(rng.uniform(size=16), n // 16 + 1)[:n],  # periodic: fools a stride sample
-                         rng.permutation(np.concatenate([np.full(n // 2, 0.05), rng.uniform(size=n - n // 2) ** 8]))):  # skewed: fools the interpolation
+                         rng.permutation(np.concatenate([np.full(n // 2, 0.05), rng.uniform(size=n - n // 2) ** 8]))):  # skewed, half of it tied
                 data = data.astype(dtype)
                 for k in {0, n // 10, n // 4, n // 2, n - 1}:
                     row = data.copy()
-                    assert kernels.select_kth_row(row, k, np.empty(n, dtype)) == np.sort(data)[k]
+                    assert kernels.select_kth_row(row, k, np.empty((2, n), dtype)) == np.sort(data)[k]
                     assert np.array_equal(row, data)
 
 
