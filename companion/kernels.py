@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from companion.kinematics import advance
+from companion.kinematics import advance_series, series
 
 _U64 = np.uint64
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -501,7 +501,8 @@ def _mean_std(x) -> tuple[float, float]:
 
 @njit(cache=True, parallel=True, nogil=True)
 def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
-    """Roll out every candidate's control sequence exactly (eq. 1).
+    """Roll out every candidate's control sequence exactly (eq. 1), with the arithmetic of
+    ``kinematics.advance`` sub-step by sub-step (its series computed once per held yaw rate).
 
     acc, yaw : (C, S) controls held over sub-steps of ``h`` seconds.
     out_xy   : (C, S+1, 2) positions, out_xy[:, 0] = start.
@@ -515,8 +516,13 @@ def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
         out_xy[ci, 0, 1] = py_
         out_v[ci, 0] = pv
         out_th[ci, 0] = pt
+        w_held = yaw[ci, 0]
+        e1, e2 = series(w_held, h)
         for k in range(s):
-            nx, ny, nt, nv = advance(px_, py_, pt, pv, acc[ci, k], yaw[ci, k], h, v_max)
+            if yaw[ci, k] != w_held:  # the yaw rate is held over whole planning steps: few changes
+                w_held = yaw[ci, k]
+                e1, e2 = series(w_held, h)
+            nx, ny, nt, nv = advance_series(px_, py_, pt, pv, acc[ci, k], yaw[ci, k], h, v_max, e1, e2)
             # speed is linear (then constant) within a sub-step, so the length is its trapezoid,
             # split where it saturates; (v0 + v1) / 2 * h bounds it from above in every case
             out_len[ci, k] = 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0

@@ -38,13 +38,18 @@ def _e1e2(z: complex) -> tuple[complex, complex]:
     return (ez - 1.0) / z, (ez * (z - 1.0) + 1.0) / (z * z)
 
 
+@njit(cache=True, inline="always")
+def _phase_e(x: float, y: float, th: float, v: float, a: float, w: float, t: float, e1: complex, e2: complex):
+    dz = (math.cos(th) + 1j * math.sin(th)) * (v * t * e1 + a * t * t * e2)
+    return x + dz.real, y + dz.imag, th + w * t, v + a * t
+
+
 @njit(cache=True)
 def _phase(x: float, y: float, th: float, v: float, a: float, w: float, t: float):
     if t <= 0.0:
         return x, y, th, v
     e1, e2 = _e1e2(1j * w * t)
-    dz = (math.cos(th) + 1j * math.sin(th)) * (v * t * e1 + a * t * t * e2)
-    return x + dz.real, y + dz.imag, th + w * t, v + a * t
+    return _phase_e(x, y, th, v, a, w, t, e1, e2)
 
 
 @njit(cache=True)
@@ -54,6 +59,21 @@ def advance(x: float, y: float, th: float, v: float, a: float, w: float, t: floa
     The speed saturates at 0 and ``v_max``; ``v`` is assumed to start inside [0, v_max].
     Returns ``(x, y, theta, v)``; theta is not wrapped.
     """
+    e1, e2 = series(w, t)
+    return advance_series(x, y, th, v, a, w, t, v_max, e1, e2)
+
+
+@njit(cache=True, inline="always")
+def series(w: float, t: float) -> tuple[complex, complex]:
+    """E1 and E2 of a whole period of ``t`` seconds at yaw rate ``w``: what :func:`advance_series`
+    takes, so a caller holding ``w`` and ``t`` over many periods computes them once."""
+    return _e1e2(1j * w * t)
+
+
+@njit(cache=True)
+def advance_series(x: float, y: float, th: float, v: float, a: float, w: float, t: float, v_max: float, e1: complex, e2: complex):
+    """:func:`advance` given ``e1, e2 = series(w, t)`` (used when the speed does not saturate:
+    the same arithmetic, so the same result bit for bit)."""
     if a > 0.0 and v + a * t > v_max:
         t1 = max((v_max - v) / a, 0.0)
         x, y, th, v = _phase(x, y, th, v, a, w, t1)
@@ -63,7 +83,9 @@ def advance(x: float, y: float, th: float, v: float, a: float, w: float, t: floa
         t1 = max(v / -a, 0.0)
         x, y, th, _ = _phase(x, y, th, v, a, w, t1)
         return x, y, th + w * (t - t1), 0.0
-    return _phase(x, y, th, v, a, w, t)
+    if t <= 0.0:
+        return x, y, th, v
+    return _phase_e(x, y, th, v, a, w, t, e1, e2)
 
 
 def advance_py(x: float, y: float, th: float, v: float, a: float, w: float, t: float, v_max: float):
