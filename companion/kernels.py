@@ -50,18 +50,100 @@ def _splitmix(z: np.uint64) -> np.uint64:
 
 
 @njit(cache=True, inline="always")
-def rand_uniform(key: np.uint64, i: int, k: int) -> float:
-    """Uniform in (0, 1], a pure function of (key, i, k)."""
-    z = _splitmix(_splitmix(key ^ _splitmix(_U64(i))) + _U64(k))
+def rand_bits(key: np.uint64, i: int, k: int) -> np.uint64:
+    """64 random bits, a pure function of (key, i, k)."""
+    return _splitmix(_splitmix(key ^ _splitmix(_U64(i))) + _U64(k))
+
+
+@njit(cache=True, inline="always")
+def _unit(z: np.uint64) -> float:
+    """The top 53 bits of ``z`` as a uniform in (0, 1]."""
     return ((z >> _U64(11)) + _U64(1)) * (1.0 / 9007199254740992.0)
 
 
 @njit(cache=True, inline="always")
+def rand_uniform(key: np.uint64, i: int, k: int) -> float:
+    """Uniform in (0, 1], a pure function of (key, i, k)."""
+    return _unit(rand_bits(key, i, k))
+
+
+def ziggurat_tables(layers: int = 256, r: float = 3.6541528853610088):
+    """Marsaglia & Tsang's ziggurat for the standard normal (J. Stat. Softw. 5(8), 2000), in the
+    256-layer, 52-bit form that numpy's legacy generator uses (its tables agree with these to
+    within 1e-14): layer i > 0 is the box under the density f(x) = exp(-x^2 / 2) reaching out to
+    x[i] between the heights f(x[i]) and f(x[i-1]) (x[0] = 0, x[255] = r), layer 0 the base strip
+    with the tail; all of area v. Returns (k, w, f): acceptance thresholds on the 52-bit
+    magnitude, the scale from it to x, and the density at each x[i]."""
+    m = float(1 << 52)
+    v = r * math.exp(-0.5 * r * r) + math.sqrt(0.5 * math.pi) * math.erfc(r / math.sqrt(2.0))
+    k = np.zeros(layers, dtype=np.uint64)
+    w = np.zeros(layers)
+    f = np.zeros(layers)
+    x = r
+    q = v / math.exp(-0.5 * x * x)
+    k[0] = np.uint64((x / q) * m)
+    w[0] = q / m
+    w[layers - 1] = x / m
+    f[0] = 1.0
+    f[layers - 1] = math.exp(-0.5 * x * x)
+    for i in range(layers - 2, 0, -1):
+        inner = math.sqrt(-2.0 * math.log(v / x + math.exp(-0.5 * x * x)))
+        k[i + 1] = np.uint64((inner / x) * m)
+        x = inner
+        f[i] = math.exp(-0.5 * x * x)
+        w[i] = x / m
+    return k, w, f
+
+
+_ZIG_R = 3.6541528853610088
+_ZIG_K, _ZIG_W, _ZIG_F = ziggurat_tables(r=_ZIG_R)
+_MANTISSA = np.uint64((1 << 52) - 1)
+
+
+@njit(cache=True, inline="always")
 def rand_normal(key: np.uint64, i: int, k: int) -> float:
-    """Standard normal (Box-Muller) from a stream of uniforms separate from ``rand_uniform``'s."""
-    u1 = rand_uniform(key, i, _NORMAL_STREAM + 2 * k)
-    u2 = rand_uniform(key, i, _NORMAL_STREAM + 2 * k + 1)
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(_TWO_PI * u2)
+    """Standard normal, a pure function of (key, i, k), from a stream of bits separate from
+    ``rand_uniform``'s: the ziggurat method, so 99% of the draws cost one 64-bit number, a table
+    look-up and a compare (8 bits pick the layer, one the sign, 52 the magnitude)."""
+    z = rand_bits(key, i, _NORMAL_STREAM + k)
+    layer = z & _U64(0xFF)
+    mag = (z >> _U64(9)) & _MANTISSA
+    x = mag * _ZIG_W[layer]
+    if (z >> _U64(8)) & _U64(1):
+        x = -x
+    if mag < _ZIG_K[layer]:
+        return x
+    return _normal_rejected(z)
+
+
+@njit(cache=True, nogil=True)
+def _normal_rejected(z: np.uint64) -> float:
+    """The rest of the ziggurat when the first draw ``z`` fell outside its layer's inner box:
+    the wedge test, the tail beyond r (Marsaglia 1964), or a fresh draw. Further bits come from
+    a SplitMix64 sequence started at ``z``."""
+    state = z
+    while True:
+        layer = z & _U64(0xFF)
+        mag = (z >> _U64(9)) & _MANTISSA
+        negative = (z >> _U64(8)) & _U64(1)
+        x = mag * _ZIG_W[layer]
+        if negative:
+            x = -x
+        if mag < _ZIG_K[layer]:
+            return x
+        if layer == 0:
+            while True:
+                state += _GOLDEN
+                xx = -math.log(_unit(_splitmix(state))) / _ZIG_R
+                state += _GOLDEN
+                yy = -math.log(_unit(_splitmix(state)))
+                if yy + yy > xx * xx:
+                    return -(_ZIG_R + xx) if negative else _ZIG_R + xx
+        state += _GOLDEN
+        if _ZIG_F[layer] + (_ZIG_F[layer - 1] - _ZIG_F[layer]) * _unit(_splitmix(state)) < math.exp(-0.5 * x * x):
+            return x
+        state += _GOLDEN
+        z = _splitmix(state)
 
 
 # ---------------------------------------------------------------------------------------------

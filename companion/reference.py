@@ -29,15 +29,47 @@ def _splitmix(z: int) -> int:
     return z ^ (z >> 31)
 
 
-def rand_uniform(key, i: int, k: int) -> float:
-    z = _splitmix((_splitmix(int(key) ^ _splitmix(i)) + k) & _MASK)
+def rand_bits(key, i: int, k: int) -> int:
+    return _splitmix((_splitmix(int(key) ^ _splitmix(i)) + k) & _MASK)
+
+
+def _unit(z: int) -> float:
     return float((z >> 11) + 1) * (1.0 / 9007199254740992.0)
 
 
+def rand_uniform(key, i: int, k: int) -> float:
+    return _unit(rand_bits(key, i, k))
+
+
+_ZIG_K = [int(v) for v in _k._ZIG_K]
+_ZIG_W = [float(v) for v in _k._ZIG_W]
+_ZIG_F = [float(v) for v in _k._ZIG_F]
+_MANTISSA = (1 << 52) - 1
+
+
 def rand_normal(key, i: int, k: int) -> float:
-    u1 = rand_uniform(key, i, _NORMAL_STREAM + 2 * k)
-    u2 = rand_uniform(key, i, _NORMAL_STREAM + 2 * k + 1)
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+    """The ziggurat of ``kernels.rand_normal``, draw for draw."""
+    z = rand_bits(key, i, _NORMAL_STREAM + k)
+    state = z
+    while True:
+        layer, negative, mag = z & 0xFF, (z >> 8) & 1, (z >> 9) & _MANTISSA
+        x = mag * _ZIG_W[layer]
+        x = -x if negative else x
+        if mag < _ZIG_K[layer]:
+            return x
+        if layer == 0:  # the tail beyond r
+            while True:
+                state = (state + _GOLDEN) & _MASK
+                xx = -math.log(_unit(_splitmix(state))) / _k._ZIG_R
+                state = (state + _GOLDEN) & _MASK
+                yy = -math.log(_unit(_splitmix(state)))
+                if yy + yy > xx * xx:
+                    return -(_k._ZIG_R + xx) if negative else _k._ZIG_R + xx
+        state = (state + _GOLDEN) & _MASK
+        if _ZIG_F[layer] + (_ZIG_F[layer - 1] - _ZIG_F[layer]) * _unit(_splitmix(state)) < math.exp(-0.5 * x * x):
+            return x
+        state = (state + _GOLDEN) & _MASK
+        z = _splitmix(state)
 
 
 def wrap(a):

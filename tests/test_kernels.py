@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import naive
-from companion import kernels
+from companion import kernels, reference
 from companion.kinematics import advance
 
 
@@ -61,10 +61,37 @@ def test_random_streams_deterministic_and_uniform():
     assert abs(u.mean() - 0.5) < 0.01
     z = np.array([kernels.rand_normal(key, 3, k) for k in range(20000)])
     assert abs(z.mean()) < 0.03 and abs(z.std() - 1) < 0.03
+    assert [reference.rand_normal(key, 3, k) for k in range(2000)] == list(z[:2000])  # the twin, draw for draw
     # uniform and normal draws are separate streams, and (key, i, k) fixes the value
     assert kernels.rand_uniform(key, 3, 7) == u[7]
     assert kernels.rand_uniform(key, 4, 7) != u[7]
     assert abs(np.corrcoef(u[:10000], z[:10000])[0, 1]) < 0.05
+
+
+def test_ziggurat_normal_is_standard_normal():
+    """The ziggurat's draws against the normal CDF (Kolmogorov-Smirnov at the 0.1% level), its
+    tail beyond r (0.026% of draws) and its rejection paths, also against the reference twin."""
+    n = 400_000
+    z = np.sort(np.array([kernels.rand_normal(np.uint64(2024), 11, k) for k in range(n)]))
+    cdf = 0.5 * np.array([math.erfc(-v / math.sqrt(2.0)) for v in z])
+    ks = max(np.max(np.arange(1, n + 1) / n - cdf), np.max(cdf - np.arange(n) / n))
+    assert ks < 1.95 / math.sqrt(n)
+    tail = int(np.sum(np.abs(z) > kernels._ZIG_R))
+    expected = n * math.erfc(kernels._ZIG_R / math.sqrt(2.0))
+    assert abs(tail - expected) < 4 * math.sqrt(expected) and tail > 0
+    # the tables: x rises from the top layer to r, every layer has the same area
+    k, w, f = kernels._ZIG_K, kernels._ZIG_W, kernels._ZIG_F
+    x = w * 2.0**52
+    assert np.all(np.diff(x[1:]) > 0) and x[-1] == pytest.approx(kernels._ZIG_R, rel=1e-15)
+    areas = x[1:] * (f[:-1] - f[1:])
+    assert np.allclose(areas, areas[0], rtol=1e-9)
+    # draws that take the wedge test and the tail go the same way in the twin
+    key = np.uint64(77)
+    slow = [k_ for k_ in range(20000)
+            if (kernels.rand_bits(key, 5, kernels._NORMAL_STREAM + k_) >> np.uint64(9)) & kernels._MANTISSA
+            >= k[int(kernels.rand_bits(key, 5, kernels._NORMAL_STREAM + k_) & np.uint64(0xFF))]]
+    assert len(slow) > 50
+    assert [kernels.rand_normal(key, 5, k_) for k_ in slow] == [reference.rand_normal(key, 5, k_) for k_ in slow]
 
 
 def test_rollout_matches_naive():
