@@ -238,6 +238,37 @@ def test_select_kth_matches_sort():
                 assert kernels.select_kth(data.copy(), k, np.empty(n)) == np.sort(data)[k]
 
 
+def _quickselect_adversary(n: int) -> np.ndarray:
+    """A permutation of 0..n-1 on which a median-of-three quickselect for the minimum removes
+    only two values per pass (McIlroy's lazy adversary: the pivot candidates of each pass get the
+    largest values not yet given, every other value is fixed at the end below them)."""
+    val = [None] * n
+    top = n
+    cur = list(range(n))  # positions in the range still searched, in order (the split is stable)
+    while len(cur) > 3:
+        cand = [cur[0], cur[len(cur) >> 1], cur[-1]]
+        for p in cand:
+            if val[p] is None:
+                top -= 1
+                val[p] = top
+        pivot = sorted(val[p] for p in cand)[1]
+        cur = [p for p in cur if val[p] is None or val[p] < pivot]
+    rest = [p for p in range(n) if val[p] is None]
+    for v, p in enumerate(rest):
+        val[p] = v
+    return np.array(val, dtype=np.float64)
+
+
+def test_select_kth_survives_an_adversarial_order():
+    """About n / 2 passes without the guard; after 64 the rest is sorted, still exact."""
+    data = _quickselect_adversary(3000)
+    assert sorted(data) == list(range(3000))
+    for k in (0, 1, 5):
+        assert kernels.select_kth(data.copy(), k, np.empty(3000)) == k
+    row = data.astype(np.float32)
+    assert kernels.select_kth_row(row, 0, np.empty((2, 3000), np.float32)) == 0.0
+
+
 def test_select_kth_row_matches_sort_and_keeps_the_row():
     rng = np.random.default_rng(6)
     for dtype in (np.float64, np.float32):  # the planner's distances are float32
