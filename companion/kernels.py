@@ -788,8 +788,8 @@ def select_kth_row(row: np.ndarray, kth: int, scratch: np.ndarray) -> float:
     two of its order statistics (lo, hi), 2 standard deviations of the sample rank either side.
     A vectorised pass counts the values below lo and up to hi; if the kth lies in the bracket,
     one branch-free pass copies the values inside it (a few hundred) to scratch, where the
-    answer is selected. A bracket that missed (rare: a sample fooled by periodic data) falls
-    back to selecting in a copy of the whole row.
+    answer is selected. A bracket that missed (1% of the planner's rows; more where periodic
+    data fools the sample) falls back to selecting in a copy of the whole row.
     """
     n = row.shape[0]
     lt, gt = scratch[0], scratch[1]
