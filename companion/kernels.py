@@ -101,36 +101,35 @@ _MANTISSA = np.uint64((1 << 52) - 1)
 
 
 @njit(cache=True, inline="always")
+def _zig_decode(z: np.uint64):
+    """One ziggurat draw from 64 bits: (layer, magnitude, negative, x); 8 bits pick the layer,
+    one the sign, 52 the magnitude."""
+    layer = z & _U64(0xFF)
+    mag = (z >> _U64(9)) & _MANTISSA
+    negative = (z >> _U64(8)) & _U64(1)
+    x = mag * _ZIG_W[layer]
+    return layer, mag, negative, -x if negative else x
+
+
+@njit(cache=True, inline="always")
 def rand_normal(key: np.uint64, i: int, k: int) -> float:
     """Standard normal, a pure function of (key, i, k), from a stream of bits separate from
     ``rand_uniform``'s: the ziggurat method, so 99% of the draws cost one 64-bit number, a table
-    look-up and a compare (8 bits pick the layer, one the sign, 52 the magnitude)."""
+    look-up and a compare."""
     z = rand_bits(key, i, _NORMAL_STREAM + k)
-    layer = z & _U64(0xFF)
-    mag = (z >> _U64(9)) & _MANTISSA
-    x = mag * _ZIG_W[layer]
-    if (z >> _U64(8)) & _U64(1):
-        x = -x
+    layer, mag, negative, x = _zig_decode(z)
     if mag < _ZIG_K[layer]:
         return x
-    return _normal_rejected(z)
+    return _normal_rejected(z, layer, negative, x)
 
 
 @njit(cache=True, nogil=True)
-def _normal_rejected(z: np.uint64) -> float:
-    """The rest of the ziggurat when the first draw ``z`` fell outside its layer's inner box:
-    the wedge test, the tail beyond r (Marsaglia 1964), or a fresh draw. Further bits come from
-    a SplitMix64 sequence started at ``z``."""
+def _normal_rejected(z: np.uint64, layer, negative, x) -> float:
+    """The rest of the ziggurat when the draw ``z`` (decoded: ``layer``, ``negative``, ``x``) fell
+    outside its layer's inner box: the tail beyond r (Marsaglia 1964), the wedge test, or a fresh
+    draw. Further bits come from a SplitMix64 sequence started at ``z``."""
     state = z
     while True:
-        layer = z & _U64(0xFF)
-        mag = (z >> _U64(9)) & _MANTISSA
-        negative = (z >> _U64(8)) & _U64(1)
-        x = mag * _ZIG_W[layer]
-        if negative:
-            x = -x
-        if mag < _ZIG_K[layer]:
-            return x
         if layer == 0:
             while True:
                 state += _GOLDEN
@@ -143,7 +142,9 @@ def _normal_rejected(z: np.uint64) -> float:
         if _ZIG_F[layer] + (_ZIG_F[layer - 1] - _ZIG_F[layer]) * _unit(_splitmix(state)) < math.exp(-0.5 * x * x):
             return x
         state += _GOLDEN
-        z = _splitmix(state)
+        layer, mag, negative, x = _zig_decode(_splitmix(state))
+        if mag < _ZIG_K[layer]:
+            return x
 
 
 # ---------------------------------------------------------------------------------------------
