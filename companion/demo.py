@@ -280,6 +280,10 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
         "zenoh_published": int(getattr(_publisher(vr), "published", 0)),
         "zenoh_drops": int(getattr(_publisher(vr), "drops", 0)),
     })
+    fox = getattr(getattr(vr.log, "hub", None), "foxglove", None)  # the telemetry child's forwarder counts
+    if getattr(fox, "enabled", False):
+        s.update({"foxglove_forwarded": int(fox.forwarded), "foxglove_drops": int(fox.drops),
+                  "foxglove_errors": int(fox.errors)})
     return s
 
 
@@ -341,7 +345,15 @@ def run(args) -> int:
         def say(line: str) -> None:
             (bar.write if bar is not None else (lambda s: print(s, file=sys.stderr, flush=True)))(line)
 
-    runs = [build_vehicle(args, params, base, i, console=say) for i in range(args.vehicles)]
+    from companion.foxglove_server import start_relay
+
+    relay = start_relay(args, say)  # one server for every vehicle (before their telemetry opens)
+    try:
+        runs = [build_vehicle(args, params, base, i, console=say) for i in range(args.vehicles)]
+    except BaseException:
+        if relay is not None:
+            relay.close()
+        raise
     if say:
         for vr in runs:
             say(f"{vr.name}: SITL {vr.sitl.describe().split(': ', 1)[-1]}; service connects {vr.sitl.url}"
@@ -382,6 +394,8 @@ def run(args) -> int:
             vr.transport.close()
             if vr.log is not None:
                 vr.log.close()
+        if relay is not None:
+            relay.close()
     wall = time.perf_counter() - wall0
     for vr in runs:
         if vr.error is not None:

@@ -565,6 +565,9 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish telemetry on Zenoh")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration (replaces the defaults)")
+    from companion.foxglove_server import add_argument as add_foxglove_argument
+
+    add_foxglove_argument(p)
     p.add_argument("--signing-key", metavar="FILE", default=None,
                    help="MAVLink 2 signing: file with the secret (64 hex chars) or a passphrase (SHA-256); "
                         "sign everything sent, refuse unsigned input (companion.signing)")
@@ -622,10 +625,12 @@ def open_session_log(args, *, kind: str, params, spec=None, seed: int, vehicle: 
     never stops the service (it says so and goes on without)."""
     from companion.session_log import SessionLog
 
+    relay = getattr(args, "foxglove_relay", None)  # companion.foxglove_server.start_relay
     try:
         return SessionLog.open(None if args.no_log else args.log_dir, kind=kind, params=params, spec=spec, seed=seed,
                                vehicle=vehicle, controller=controller, zenoh=not args.no_zenoh,
-                               zenoh_config=args.zenoh_config, lockstep=lockstep, extra_meta=extra_meta or {})
+                               zenoh_config=args.zenoh_config, lockstep=lockstep, extra_meta=extra_meta or {},
+                               foxglove=relay.sink_config() if relay is not None else None)
     except Exception as exc:  # e.g. Zenoh unavailable
         print(f"companion {kind}: telemetry/log unavailable ({type(exc).__name__}: {exc}); continuing without", file=sys.stderr)
         return None
@@ -648,7 +653,10 @@ def run(args) -> int:
         from companion.controller import warm_up
 
         warm_up(params)  # kernels loaded before the first reading arrives
+    from companion.foxglove_server import start_relay
+
     transport = Transport(args.connect, source_system=cfg.link.sysid, source_component=cfg.link.compid)
+    relay = start_relay(args, None if args.quiet else (lambda line: print(line, flush=True)))
     log = open_session_log(args, kind="run", params=params, seed=args.seed, vehicle=args.vehicle,
                            controller=args.controller, lockstep=False, extra_meta={"connect": args.connect})
     console = None if args.quiet else (lambda line: print(line, flush=True))
@@ -666,6 +674,8 @@ def run(args) -> int:
     finally:
         if log is not None:
             log.close()
+        if relay is not None:
+            relay.close()
         transport.close()
     if console:
         s = svc.summary()

@@ -78,12 +78,15 @@ class SessionLog:
         extra_meta: dict | None = None,
         obstacle_polyline=None,
         separate_process: bool = True,
+        foxglove: dict | None = None,
     ) -> "SessionLog":
         """Open the recorder (``log_dir`` None: no recording) and the publisher (``zenoh``).
 
         separate_process : build, publish and record in a child process at idle CPU priority
             (:mod:`companion.telemetry_process`; the default), or on a thread of this one
             (:class:`companion.telemetry.TelemetryHub`, with the recorder and publisher opened here).
+        foxglove : also serve the messages on a Foxglove server process
+            (``companion.foxglove_server.FoxgloveRelay.sink_config()``), or None.
         """
         meta = {
             "format": LOG_FORMAT_VERSION,
@@ -106,7 +109,7 @@ class SessionLog:
 
             try:
                 hub = TelemetryProcess(vehicle, path=path, metadata=meta, zenoh=zenoh, zenoh_config=zenoh_config,
-                                       when_full=when_full, scene_every=SCENE_EVERY)
+                                       when_full=when_full, scene_every=SCENE_EVERY, foxglove=foxglove)
             except (OSError, ValueError) as exc:  # no child process here (e.g. no fd passing): a thread
                 print(f"companion: telemetry process unavailable ({type(exc).__name__}: {exc}); using a thread",
                       file=sys.stderr)
@@ -115,7 +118,11 @@ class SessionLog:
                 return cls(vehicle, hub, hub.recorder, hub.publisher, path, obstacle_polyline)
         recorder = open_recorder(path, vehicle, meta)
         publisher = open_publisher(vehicle, meta, zenoh_config) if zenoh else NullPublisher(vehicle)
-        hub = TelemetryHub(vehicle, publisher, recorder, when_full=when_full, scene_every=SCENE_EVERY)
+        from companion.foxglove_server import open_forwarder
+
+        forwarder = open_forwarder(vehicle, foxglove)
+        hub = TelemetryHub(vehicle, publisher, recorder, when_full=when_full, scene_every=SCENE_EVERY,
+                           sinks=[forwarder] if forwarder is not None else [])
         hub.emit("config", 0, config_message(vehicle, 0, meta["config"], int(seed)))
         return cls(vehicle, hub, recorder, publisher, path, obstacle_polyline)
 
@@ -137,3 +144,5 @@ class SessionLog:
         self.hub.close()
         self.recorder.close()
         self.publisher.close()
+        for sink in getattr(self.hub, "sinks", ()):  # the thread hub's own sinks (the child closes its)
+            sink.close()

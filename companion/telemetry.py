@@ -913,6 +913,8 @@ class TelemetryHub(LoopQueue):
     publisher : TelemetryPublisher, NullPublisher or None. recorder : Recorder, NullRecorder or
     None. queue_size : queued items. when_full : see :class:`LoopQueue`.
     scene_every : publish ``scene``/``particles`` on every n-th step only (1 = every step).
+    sinks : more receivers of the same bytes, each with the recorder's ``write(topic, t_ns, data)``
+    (e.g. :class:`companion.foxglove_server.FoxgloveForwarder`); ``write`` must not block.
     With neither sink enabled (``NullPublisher`` and ``NullRecorder``, i.e. ``--no-zenoh
     --no-log``) ``.live`` is False and every call returns at once: nothing is built.
     """
@@ -926,18 +928,20 @@ class TelemetryHub(LoopQueue):
         queue_size: int = 4096,
         when_full: str = "drop",
         scene_every: int = 1,
+        sinks: Sequence[Any] = (),
     ) -> None:
         self._init_queue(queue_size, when_full)
         self.vehicle = T.check_vehicle(vehicle)
         self.publisher = publisher
         self.recorder = recorder
+        self.sinks = tuple(sinks)
         self.scene_every = max(1, int(scene_every))
         self.processed = 0
         self.errors = 0
         self._steps = 0
         # with neither a transport nor a recording (--no-zenoh --no-log) nothing would receive the
         # messages: the loop's calls return at once instead of building and encoding for nobody
-        self.live = any(s is not None and getattr(s, "enabled", True) for s in (publisher, recorder))
+        self.live = any(s is not None and getattr(s, "enabled", True) for s in (publisher, recorder, *self.sinks))
         self._thread = threading.Thread(target=self._run, name=f"telemetry-hub-{vehicle}", daemon=True)
         self._thread.start()
 
@@ -957,6 +961,8 @@ class TelemetryHub(LoopQueue):
             self.publisher.publish(topic, data)
         if self.recorder is not None:
             self.recorder.write(topic, t_ns, data)
+        for sink in self.sinks:
+            sink.write(topic, t_ns, data)
 
     def _handle(self, item: tuple) -> None:
         kind, t_ns = item[0], item[1]

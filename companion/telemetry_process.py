@@ -88,7 +88,8 @@ class TelemetryProcess(LoopQueue):
     ``run`` metadata. zenoh : publish on Zenoh (``zenoh_config`` as in
     :class:`companion.telemetry.TelemetryPublisher`). when_full, scene_every, queue_size : as in
     :class:`companion.telemetry.TelemetryHub`. publisher_kwargs : extra keyword arguments of the
-    publisher (``listen``, ``connect``, ``multicast``).
+    publisher (``listen``, ``connect``, ``multicast``). foxglove : forward the same bytes to a
+    Foxglove server process (``companion.foxglove_server.FoxgloveRelay.sink_config()``), or None.
     """
 
     def __init__(
@@ -103,10 +104,11 @@ class TelemetryProcess(LoopQueue):
         scene_every: int = 1,
         queue_size: int = 4096,
         publisher_kwargs: Mapping[str, Any] | None = None,
+        foxglove: Mapping[str, Any] | None = None,
     ) -> None:
         self._init_queue(queue_size, when_full)
         self.vehicle = T.check_vehicle(vehicle)
-        self.live = path is not None or bool(zenoh)
+        self.live = path is not None or bool(zenoh) or bool(foxglove)
         self._lost_in_transit = 0  # items that could not be handed to the child
         self._unpicklable = 0  # items that could not be pickled (dropped, counted in errors)
         self._child_errors = 0
@@ -121,10 +123,11 @@ class TelemetryProcess(LoopQueue):
         self.recorder = _RecorderStats(self, path=None if path is None else os.fspath(path), counts={}, lost=0,
                                        written=0, bytes_written=0, enabled=path is not None)
         self.publisher = _Stats(self, enabled=bool(zenoh), endpoint=None, published=0, drops=0, errors=0)
+        self.foxglove = _Stats(self, enabled=bool(foxglove), forwarded=0, drops=0, errors=0, failed=None)
         cfg = {
             "vehicle": self.vehicle, "path": self.recorder.path, "metadata": dict(metadata or {}),
             "zenoh": bool(zenoh), "zenoh_config": zenoh_config, "scene_every": int(scene_every),
-            "publisher_kwargs": dict(publisher_kwargs or {}),
+            "publisher_kwargs": dict(publisher_kwargs or {}), "foxglove": dict(foxglove) if foxglove else None,
         }
         self._proc = None
         if not self.live:  # --no-zenoh --no-log: every call returns at once, as the hub's
@@ -263,6 +266,8 @@ class TelemetryProcess(LoopQueue):
                 setattr(self.recorder, k, v)
         for k, v in stats.get("publisher", {}).items():
             setattr(self.publisher, k, v)
+        for k, v in stats.get("foxglove", {}).items():
+            setattr(self.foxglove, k, v)
         self._child_errors = int(stats.get("hub_errors", 0))
 
     @property
@@ -383,7 +388,11 @@ def _child_main(data: Connection, replies: Connection) -> None:
             publisher = NullPublisher(vehicle)
     replies.send(("opened", {"failed": recorder.failed, "endpoint": publisher.endpoint,
                              "publishing": bool(getattr(publisher, "enabled", False))}))
-    hub = TelemetryHub(vehicle, publisher, recorder, when_full="wait", scene_every=cfg["scene_every"])
+    from companion.foxglove_server import open_forwarder
+
+    foxglove = open_forwarder(vehicle, cfg.get("foxglove"))
+    hub = TelemetryHub(vehicle, publisher, recorder, when_full="wait", scene_every=cfg["scene_every"],
+                       sinks=[foxglove] if foxglove is not None else [])
     reported = recorder.failed
 
     def stats() -> dict:
@@ -392,6 +401,7 @@ def _child_main(data: Connection, replies: Connection) -> None:
                          "written": recorder.written, "bytes_written": getattr(recorder, "bytes_written", 0)},
             "publisher": {"published": publisher.published, "drops": publisher.drops, "errors": publisher.errors},
             "hub_errors": hub.errors,
+            "foxglove": foxglove.stats() if foxglove is not None else {},
         }
 
     try:
@@ -421,6 +431,8 @@ def _child_main(data: Connection, replies: Connection) -> None:
         hub.close()
         recorder.close()
         publisher.close()
+        if foxglove is not None:
+            foxglove.close()
         try:
             replies.send(("closed", stats()))
         except OSError:
