@@ -62,6 +62,7 @@ VIEWER_BACKLOG = 16384
 FORWARD_QUEUE_BYTES = 64 << 20
 FORWARD_BATCH = 512
 LATCHED_TOPICS = ("config", "scene/obstacle")  # re-sent to a viewer that subscribes late
+CLOSE_LINGER_S = 0.5  # s the server stays up after the last message while a viewer is subscribed
 RELAY_START_S = 30.0  # s to wait for the relay process to open its server (a busy machine)
 
 
@@ -229,9 +230,15 @@ class FoxgloveServer:
                 "subscriptions": self.subscriptions}
 
     def close(self) -> None:
+        """Stop serving. With a viewer subscribed, first give the messages still in its backlog
+        :data:`CLOSE_LINGER_S` to leave: the SDK has no flush, and ``stop`` drops them
+        (measured: the last ~13 messages of a replay were lost without it)."""
         with self._cv:
             self._closing = True
             self._cv.notify_all()
+            linger = self.subscriptions > 0 and self._server is not None
+        if linger:
+            time.sleep(CLOSE_LINGER_S)
         if self._server is not None:
             try:
                 self._server.stop()

@@ -15,10 +15,15 @@ Modes (any combination; with none, ``--info``):
   start and to ``--topics``. Like the live service it also holds the liveliness token
   ``companion/<vehicle>/alive`` and answers the ``status`` and ``config`` queries, so
   ``companion watch`` shows a replay as it showed the run. See :func:`republish`.
+* ``--foxglove [HOST:]PORT``: serves the recording to Foxglove (or Lichtblick) on a WebSocket
+  (``companion.foxglove_server``; default 127.0.0.1:8765): every recorded message on its MCAP
+  channel ``/<vehicle>/<topic>`` with its schema, its exact bytes and its recorded log time, paced
+  and cut as for ``--zenoh`` (``--rate``, ``--loop``/``--loops``, ``--start``/``--end``,
+  ``--topics``, ``--wait``; all vehicles of the log unless ``--vehicle``). See :func:`serve_foxglove`.
 * ``--plot FILE.png``: the figure ``simulate --plot`` draws (companion.plot.plot_run).
 
 ``--json`` prints one JSON object: the mode's object when one mode is chosen, otherwise
-``{"info": ..., "verify": ..., "zenoh": ..., "plot": ...}``. A missing, unreadable or
+``{"info": ..., "verify": ..., "zenoh": ..., "foxglove": ..., "plot": ...}``. A missing, unreadable or
 foreign file is one error line and exit code 2.
 
 Measured on this shared 2-core machine (simple scenario, one lap, 659-689 steps): ``--verify``
@@ -61,13 +66,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--info", action="store_true", help="topics, counts, duration, metadata, finished or not")
     m.add_argument("--verify", action="store_true", help="re-run the controller on the recorded inputs; exit 1 unless every setpoint is bit-identical")
     m.add_argument("--zenoh", action="store_true", help="republish the recorded messages on Zenoh with their original spacing")
+    from companion.foxglove_server import add_argument as add_foxglove_argument
+
+    add_foxglove_argument(m, what="the log, paced as --zenoh,")
     m.add_argument("--plot", metavar="FILE.png", help="draw obstacle and path, speed and turn rate (as simulate --plot)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--vehicle", help="vehicle to use when the log holds several (default: the recorded one)")
     v = p.add_argument_group("--verify options")
     v.add_argument("--keep-going", action="store_true", help="after the first divergence, go on and count every mismatch")
     v.add_argument("--limit", type=int, metavar="N", help="verify only the first N setpoints")
-    z = p.add_argument_group("--zenoh options")
+    z = p.add_argument_group("--zenoh and --foxglove options")
     z.add_argument("--rate", type=float, default=1.0, metavar="R", help="speed factor: 2 plays twice as fast (default 1)")
     z.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
     z.add_argument("--loops", type=int, metavar="N", help="play N times (implies --loop)")
@@ -77,7 +85,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     z.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config; replaces every default below")
     z.add_argument("--connect", metavar="ENDPOINT", action="append", help="connect to this endpoint (e.g. tcp/127.0.0.1:7447); repeatable; turns multicast scouting off")
     z.add_argument("--listen", metavar="ENDPOINT", action="append", help="listen on this endpoint (default without --connect: tcp/127.0.0.1:7447 or a free port)")
-    z.add_argument("--wait", type=float, default=2.0, metavar="S", help="wait up to S s for a subscriber before starting (default 2)")
+    z.add_argument("--wait", type=float, default=2.0, metavar="S", help="wait up to S s for a subscriber (Zenoh) or viewer (Foxglove) before starting (default 2)")
 
 
 def run(args) -> int:
@@ -94,7 +102,8 @@ def _run(args) -> int:
     from companion.cli import UsageError
 
     path = resolve_log(args.log)
-    modes = [name for name in ("info", "verify", "zenoh", "plot") if getattr(args, name)]
+    modes = [name for name in ("info", "verify", "zenoh", "foxglove", "plot") if getattr(args, name) is not None
+             and getattr(args, name) is not False]
     if not modes:
         modes = ["info"]
     if args.rate is not None and not (args.rate > 0 and math.isfinite(args.rate)):
@@ -140,6 +149,28 @@ def _run(args) -> int:
             if not args.json:
                 z = out["zenoh"]
                 print(f"zenoh: published {z['published']} messages on {len(z['topics'])} topics in {z['wall_s']:.1f} s "
+                      f"({z['loops']} pass{'es' if z['loops'] != 1 else ''}, rate {z['rate']}x)")
+        elif mode == "foxglove":
+            from companion.foxglove_server import parse_address
+
+            loops = args.loops if args.loops is not None else (0 if args.loop else 1)
+            if loops < 0:
+                raise UsageError("--loops must be >= 0")
+            host, port = parse_address(args.foxglove)
+
+            def announce_url(url: str) -> None:  # also with --json: where to connect
+                print(f"replay: Foxglove: serving on {url}", file=sys.stderr, flush=True)
+
+            try:
+                out["foxglove"] = serve_foxglove(
+                    path, host=host, port=port, rate=args.rate, loops=loops, start_s=args.start, end_s=args.end,
+                    topics=topics, vehicle=args.vehicle, wait_s=args.wait, progress=tty, on_open=announce_url,
+                )
+            except KeyboardInterrupt:
+                return 130
+            if not args.json:
+                z = out["foxglove"]
+                print(f"foxglove: sent {z['published']} messages on {len(z['channels'])} channels in {z['wall_s']:.1f} s "
                       f"({z['loops']} pass{'es' if z['loops'] != 1 else ''}, rate {z['rate']}x)")
     if args.json:
         obj = out[modes[0]] if len(modes) == 1 else out
@@ -719,6 +750,129 @@ def _wait_for_subscriber(publishers: Iterable[Any], wait_s: float) -> bool:
         if time.monotonic() >= deadline:
             return False
         time.sleep(0.02)
+
+
+# --------------------------------------------------------------------------------------------
+# --foxglove
+# --------------------------------------------------------------------------------------------
+
+# after the first viewer subscribed: its remaining subscriptions arrive within this quiet time
+SUBSCRIBE_SETTLE_S = 0.3
+
+
+def serve_foxglove(
+    path: str | Path,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    rate: float = 1.0,
+    loops: int = 1,
+    start_s: float = 0.0,
+    end_s: float | None = None,
+    topics: list[str] | None = None,
+    vehicle: str | None = None,
+    wait_s: float = 2.0,
+    progress: bool = False,
+    on_open: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Serve the recording on a Foxglove WebSocket server (:class:`companion.foxglove_server.
+    FoxgloveServer`): every selected message on its MCAP channel with its schema, its exact
+    recorded bytes and its recorded log time, at the recorded spacing divided by ``rate``;
+    ``loops`` 0 repeats until interrupted. ``vehicle`` None serves every vehicle of the log.
+
+    Every channel is advertised before the first message; then it waits up to ``wait_s`` for a
+    viewer to subscribe (and :data:`SUBSCRIBE_SETTLE_S` for the rest of its subscriptions), so a
+    viewer that is already connected misses nothing. A viewer that does not keep up loses its
+    oldest messages (the SDK's per-viewer backlog); the replay's pace never waits for it.
+    """
+    from companion.cli import UsageError
+    from companion.foxglove_server import FoxgloveServer
+
+    path = Path(path)
+    if not rate > 0:
+        raise UsageError("--rate must be > 0")
+    if end_s is not None and end_s < start_s:
+        raise UsageError(f"--end {end_s} is before --start {start_s}")
+    log_start = None
+    msgs = []
+    lo = hi = None
+    full = logreader.Recovered(str(path))
+    for m in logreader.iter_messages(path, None, full):
+        if log_start is None:
+            log_start = m.log_time
+            lo = log_start + int(round(start_s * 1e9))
+            hi = None if end_s is None else log_start + int(round(end_s * 1e9))
+        if vehicle is not None and m.vehicle != vehicle:
+            continue
+        if topics is not None and m.topic not in topics:
+            continue
+        if m.log_time < lo or (hi is not None and m.log_time > hi):
+            continue
+        msgs.append(m)
+    if log_start is None:
+        raise FieldError(str(path), "no messages to replay" + (f" ({full.error})" if full.error else ""))
+    server = FoxgloveServer(host, port)
+    server.open()
+    if on_open is not None:
+        on_open(server.url)
+    counts: dict[str, int] = {}
+    published = 0
+    passes = 0
+    bar = None
+    viewer = False
+    wall0 = time.perf_counter()
+    try:
+        for m in msgs:  # advertise every channel before the first message
+            server.channel(m.channel, m.schema or None)
+        viewer = server.wait_for_subscriber(wait_s)
+        if viewer:  # let the viewer's other subscriptions arrive
+            seen = -1
+            while seen != server.subscriptions:
+                seen = server.subscriptions
+                time.sleep(SUBSCRIBE_SETTLE_S)
+        bar = _bar(len(msgs) * loops if loops else None, progress, "foxglove", "msg")
+        wall0 = time.perf_counter()
+        while loops == 0 or passes < loops:
+            if msgs:
+                t0_log = msgs[0].log_time
+                t0_wall = time.perf_counter()
+                for m in msgs:
+                    due = t0_wall + (m.log_time - t0_log) / 1e9 / rate
+                    delay = due - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+                    server.write(m.channel, m.log_time, m.data, m.schema or None)
+                    counts[m.topic] = counts.get(m.topic, 0) + 1
+                    published += 1
+                    if bar is not None:
+                        bar.update(1)
+            passes += 1
+            if not msgs:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+        wall = time.perf_counter() - wall0
+        port_used = server.port
+        errors = server.errors
+        server.close()
+    span = (msgs[-1].log_time - msgs[0].log_time) / 1e9 if msgs else 0.0
+    return {
+        "published": published,
+        "topics": dict(sorted(counts.items())),
+        "channels": sorted({m.channel for m in msgs}),
+        "loops": passes,
+        "rate": rate,
+        "url": server.url,
+        "port": port_used,
+        "viewer": viewer,
+        "errors": errors,
+        "window_s": [start_s, end_s],
+        "log_span_s": span,
+        "wall_s": wall,
+        "complete": full.complete,
+        "error": full.error,
+    }
 
 
 # --------------------------------------------------------------------------------------------
