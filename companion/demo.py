@@ -412,6 +412,8 @@ def run(args) -> int:
             print(f"companion demo: plot failed: {exc}", file=sys.stderr)
         summaries.append(s)
     out = summaries[0] if len(summaries) == 1 else _fleet_summary(summaries, wall)
+    if relay is not None:  # the server process's counts: messages sent, its CPU time
+        out["foxglove_server"] = relay.stats | {"url": relay.url}
     if args.json:
         print(json.dumps(_jsonable_deep(out)))
     else:

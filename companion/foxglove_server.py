@@ -45,7 +45,7 @@ import time
 from collections import deque
 from multiprocessing.connection import Client, Connection, Listener
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Mapping
 
 from protocols import topics as T
 from protocols.errors import FieldError
@@ -139,6 +139,7 @@ class FoxgloveServer:
         self._latest: dict[str, tuple[int, bytes]] = {}  # latched topics: last (t_ns, data)
         self._lock = threading.Lock()
         self._cv = threading.Condition(self._lock)
+        self._channels_lock = threading.Lock()
         self._resend: deque[str] = deque()
         self._resender: threading.Thread | None = None
         self._closing = False
@@ -172,8 +173,14 @@ class FoxgloveServer:
             schema = None
             if schema_name and (T.SCHEMA_DIR / f"{schema_name}.json").exists():
                 schema = foxglove.Schema(name=schema_name, encoding=T.SCHEMA_ENCODING, data=T.schema_bytes(schema_name))
-            ch = foxglove.Channel(mcap_topic, schema=schema, message_encoding=T.MESSAGE_ENCODING, context=self._context)
-            self._channels[mcap_topic] = ch
+            # the relay writes from one thread per vehicle; a lock of its own, never held by the
+            # SDK's callbacks (which take _lock)
+            with self._channels_lock:
+                ch = self._channels.get(mcap_topic)
+                if ch is None:
+                    ch = foxglove.Channel(mcap_topic, schema=schema, message_encoding=T.MESSAGE_ENCODING,
+                                          context=self._context)
+                    self._channels[mcap_topic] = ch
         return ch
 
     def write(self, mcap_topic: str, t_ns: int, data: bytes, schema_name: str | None = None) -> None:
@@ -556,8 +563,11 @@ def _relay_main(ctl: Connection, replies: Connection) -> None:
         except Exception:
             pass
         server.close()
+        import resource
+
+        ru = resource.getrusage(resource.RUSAGE_SELF)  # the SDK's threads included
         try:
-            replies.send(("closed", server.stats()))
+            replies.send(("closed", server.stats() | {"cpu_s": round(ru.ru_utime + ru.ru_stime, 3)}))
         except OSError:
             pass
 

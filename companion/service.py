@@ -655,8 +655,8 @@ def run(args) -> int:
         warm_up(params)  # kernels loaded before the first reading arrives
     from companion.foxglove_server import start_relay
 
+    relay = start_relay(args, None if args.quiet else (lambda line: print(line, flush=True)))  # a taken port: exit 2
     transport = Transport(args.connect, source_system=cfg.link.sysid, source_component=cfg.link.compid)
-    relay = start_relay(args, None if args.quiet else (lambda line: print(line, flush=True)))
     log = open_session_log(args, kind="run", params=params, seed=args.seed, vehicle=args.vehicle,
                            controller=args.controller, lockstep=False, extra_meta={"connect": args.connect})
     console = None if args.quiet else (lambda line: print(line, flush=True))

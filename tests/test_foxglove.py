@@ -15,7 +15,6 @@ import shutil
 import subprocess
 import sys
 import threading
-import time
 from multiprocessing.connection import Listener
 from pathlib import Path
 
