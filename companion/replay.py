@@ -757,7 +757,7 @@ def _wait_for_subscriber(publishers: Iterable[Any], wait_s: float) -> bool:
 # --------------------------------------------------------------------------------------------
 
 # after the first viewer subscribed: its remaining subscriptions arrive within this quiet time
-SUBSCRIBE_SETTLE_S = 0.3
+SUBSCRIBE_SETTLE_S = 0.5
 
 
 def serve_foxglove(

@@ -150,10 +150,14 @@ def test_the_forwarder_never_blocks_when_the_server_process_stops_reading():
             fw.write("scene", i, data)
         assert fw._queued_bytes <= 1 << 20
         assert fw.drops > 0
-        accepted[0].close()  # the relay goes away: the sender thread ends, the rest is counted
+        accepted[0].close()  # the relay goes away: the next send fails, and what is left is counted
+        for i in range(10):
+            fw.write("setpoint", n + i, b"{}")
         fw.close(timeout=10)
         assert fw.failed is not None
-        assert fw.forwarded + fw.drops == n
+        assert fw.forwarded + fw.drops == n + 10
+        fw.write("setpoint", 0, b"{}")  # after the failure: dropped and counted, no error
+        assert fw.drops == n + 11 - fw.forwarded
 
 
 def test_layout_names_only_topics_the_service_publishes():
