@@ -50,6 +50,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.profiles import VehicleProfile, select_profile
 from companion.types import Pose
 from protocols import frames
 from protocols import mavlink_contract as mc
@@ -60,6 +61,8 @@ MSG_ATTITUDE = C.MAVLINK_MSG_ID_ATTITUDE  # 30
 MSG_LOCAL_POSITION_NED = C.MAVLINK_MSG_ID_LOCAL_POSITION_NED  # 32
 MSG_DISTANCE_SENSOR = C.MAVLINK_MSG_ID_DISTANCE_SENSOR  # 132
 MSG_ODOMETRY = C.MAVLINK_MSG_ID_ODOMETRY  # 331
+MSG_GLOBAL_POSITION_INT = C.MAVLINK_MSG_ID_GLOBAL_POSITION_INT  # 33
+MSG_EXTENDED_SYS_STATE = C.MAVLINK_MSG_ID_EXTENDED_SYS_STATE  # 245
 
 HISTORY = 64  # pose samples kept per stream (6.4 s at 10 Hz)
 REBOOT_JUMP_MS = 5000  # time_boot_ms going back by more than this: the vehicle rebooted
@@ -78,6 +81,10 @@ class LinkConfig:
     # printed (repr=False); with a key every frame out is signed and unsigned input is refused.
     signing_key: bytes | None = field(default=None, repr=False, compare=False)
     signing_link_id: int = 0
+    # vehicle profile overrides (``--autopilot ardupilot|px4``, ``--vehicle rover|copter``); None:
+    # chosen from the vehicle's first HEARTBEAT (companion.profiles.select_profile)
+    autopilot: str | None = None
+    vehicle_type: str | None = None
 
 
 # --- events -----------------------------------------------------------------------------------
@@ -91,10 +98,12 @@ class VehicleHeartbeat:
     system_status: int
     vehicle_type: int
     autopilot: int
+    in_control: bool | None = None  # in the profile's companion-control mode (GUIDED / OFFBOARD)
 
     @property
     def guided(self) -> bool:
-        return self.mode == mc.MODE_GUIDED
+        """In the mode the companion commands in (the profile's; Rover GUIDED without one)."""
+        return self.mode == mc.MODE_GUIDED if self.in_control is None else self.in_control
 
 
 @dataclass(frozen=True)
@@ -216,6 +225,17 @@ class CompanionLink:
         self.last_reading: DistanceReading | None = None
         self.last_valid_reading: DistanceReading | None = None
         self.last_ack: CommandAck | None = None
+        # vehicle profile: fixed by the overrides when both are given, else from the first HEARTBEAT
+        self.profile: VehicleProfile | None = None
+        if config.autopilot is not None and config.vehicle_type is not None:
+            self.profile = select_profile(None, None, autopilot_override=config.autopilot,
+                                          vehicle_override=config.vehicle_type)
+        # altitude above home (m, up) and climb rate (m/s, up): LOCAL_POSITION_NED -z / -vz, or
+        # GLOBAL_POSITION_INT relative_alt when no LOCAL_POSITION_NED has come; None until known
+        self.altitude_m: float | None = None
+        self.climb_mps: float | None = None
+        self._altitude_from_lpn = False
+        self.landed_state: int | None = None  # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE)
 
     # --- state ----------------------------------------------------------------------------------
 
@@ -316,8 +336,13 @@ class CompanionLink:
                 return
             c.heartbeats += 1
             armed = bool(msg.base_mode & C.MAV_MODE_FLAG_SAFETY_ARMED)
-            hb = VehicleHeartbeat(int(msg.custom_mode), mc.ROVER_MODE_NAMES.get(int(msg.custom_mode), str(msg.custom_mode)),
-                                  armed, int(msg.system_status), int(msg.type), int(msg.autopilot))
+            if self.profile is None:
+                self.profile = select_profile(int(msg.autopilot), int(msg.type), autopilot_override=cfg.autopilot,
+                                              vehicle_override=cfg.vehicle_type)
+            prof = self.profile
+            hb = VehicleHeartbeat(int(msg.custom_mode), prof.mode_name(int(msg.custom_mode)), armed,
+                                  int(msg.system_status), int(msg.type), int(msg.autopilot),
+                                  prof.in_control_mode(int(msg.custom_mode)))
             self.heartbeat = hb
             self.last_heartbeat_s = now
             self.last_heartbeat_vehicle_ms = self.vehicle_time_ms
@@ -328,6 +353,14 @@ class CompanionLink:
                 x, y = frames.ned_to_map_xy(float(msg.x), float(msg.y))
                 vx, vy = frames.ned_to_map_xy(float(msg.vx), float(msg.vy))
                 self._history.lpn.append((tbm, x, y, vx, vy))
+                if math.isfinite(msg.z) and math.isfinite(msg.vz):
+                    self.altitude_m, self.climb_mps = -float(msg.z), -float(msg.vz)
+                    self._altitude_from_lpn = True
+        elif mtype == "GLOBAL_POSITION_INT":
+            if not self._altitude_from_lpn:
+                self.altitude_m, self.climb_mps = msg.relative_alt / 1000.0, -msg.vz / 100.0
+        elif mtype == "EXTENDED_SYS_STATE":
+            self.landed_state = int(msg.landed_state)
         elif mtype == "ATTITUDE":
             tbm = int(msg.time_boot_ms)
             if self._clock(tbm, events):
@@ -438,13 +471,15 @@ class CompanionLink:
         self._mav.heartbeat_send(C.MAV_TYPE_ONBOARD_CONTROLLER, C.MAV_AUTOPILOT_INVALID, 0, 0, C.MAV_STATE_ACTIVE)
         return self._take()
 
-    def setpoint(self, time_boot_ms: int, v: float, yaw_rate_map: float) -> bytes:
+    def setpoint(self, time_boot_ms: int, v: float, yaw_rate_map: float, vz: float = 0.0) -> bytes:
         """SET_POSITION_TARGET_LOCAL_NED: body-frame forward speed ``v`` m/s and yaw rate (map
-        frame, CCW positive, sent as NED). Stamped with the reading it answers (contract)."""
+        frame, CCW positive, sent as NED). Stamped with the reading it answers (contract).
+        ``vz``: m/s, NED (down positive), a copter's altitude hold; 0 for rovers."""
         cfg = self.config
+        vz = float(vz) if math.isfinite(vz) else 0.0
         self._mav.set_position_target_local_ned_send(
             int(time_boot_ms) & 0xFFFFFFFF, cfg.target_system, cfg.target_component, mc.SETPOINT_FRAME,
-            mc.TYPE_MASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0, float(v), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            mc.TYPE_MASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0, float(v), 0.0, vz, 0.0, 0.0, 0.0, 0.0,
             frames.yaw_rate_map_to_ned(float(yaw_rate_map)))
         return self._take()
 
@@ -466,6 +501,37 @@ class CompanionLink:
 
     def arm(self, arm: bool = True, retry: bool = False) -> bytes:
         return self.command_long(C.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0, retry=retry)
+
+    def set_control_mode(self, retry: bool = False) -> bytes:
+        """DO_SET_MODE to the profile's companion-control mode (GUIDED 15 / GUIDED 4 / OFFBOARD)."""
+        prof = self.profile
+        if prof is None:
+            return self.set_mode(mc.MODE_GUIDED, retry=retry)
+        return self.command_long(C.MAV_CMD_DO_SET_MODE, *prof.set_mode_params(), retry=retry)
+
+    def takeoff(self, altitude_m: float, retry: bool = False) -> bytes:
+        """MAV_CMD_NAV_TAKEOFF. ArduPilot: param7 = altitude above home in m. PX4: param7 is an
+        AMSL altitude there, so it is sent as NaN after ``PARAM_SET MIS_TAKEOFF_ALT`` (what
+        MAVSDK's ``action.takeoff`` does): PX4 then climbs to MIS_TAKEOFF_ALT above home."""
+        prof = self.profile
+        if prof is not None and prof.px4:
+            out = self.param_set("MIS_TAKEOFF_ALT", altitude_m)
+            nan = math.nan
+            return out + self.command_long(C.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, nan, retry=retry)
+        return self.command_long(C.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float(altitude_m), retry=retry)
+
+    def land(self) -> bytes:
+        """Land where it is: ArduPilot LAND mode (9); PX4 MAV_CMD_NAV_LAND (AUTO.LAND)."""
+        prof = self.profile
+        if prof is not None and prof.px4:
+            nan = math.nan
+            return self.command_long(C.MAV_CMD_NAV_LAND, nan, nan, nan, nan, nan, nan, nan)
+        return self.set_mode(mc.COPTER_MODE_LAND)
+
+    def param_set(self, name: str, value: float) -> bytes:
+        self._mav.param_set_send(self.config.target_system, self.config.target_component, name.encode(),
+                                 float(value), C.MAV_PARAM_TYPE_REAL32)
+        return self._take()
 
 
 # --- transports -------------------------------------------------------------------------------

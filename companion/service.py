@@ -43,10 +43,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from companion import profiles
 from companion.engagement import ENGAGED_STATES, Engagement, Event, State
 from companion.link import (
-    MSG_ATTITUDE, MSG_DISTANCE_SENSOR, MSG_HEARTBEAT, MSG_LOCAL_POSITION_NED, CommandAck, CompanionLink,
-    DistanceReading, LinkConfig, StatusText, Transport, VehicleHeartbeat, VehicleRebooted,
+    MSG_ATTITUDE, MSG_DISTANCE_SENSOR, MSG_EXTENDED_SYS_STATE, MSG_HEARTBEAT, MSG_LOCAL_POSITION_NED, CommandAck,
+    CompanionLink, DistanceReading, LinkConfig, StatusText, Transport, VehicleHeartbeat, VehicleRebooted,
 )
 from companion.types import Measurement
 from protocols import mavlink_contract as mc
@@ -68,6 +69,12 @@ class ServiceConfig:
     interval_retry_s: float = 2.0  # between SET_MESSAGE_INTERVAL retries until acknowledged
     status_s: float = 1.0  # between console status lines (inf: only state changes, as in the demo)
     vehicle: str = "v1"  # name in telemetry and logs
+    # copters (companion.profiles): take-off / hold altitude above home in m, the altitude-hold
+    # gain of the setpoints' vz in 1/s (0: vz 0), land when the service stops
+    altitude_m: float = 3.0
+    altitude_hold_gain: float = profiles.ALTITUDE_HOLD_GAIN
+    land_on_exit: bool = False
+    proof_of_life_s: float = 1.5  # PX4: hold setpoints stream this long (vehicle clock) before OFFBOARD (> 1 s)
 
 
 @dataclass
@@ -167,6 +174,10 @@ class CompanionService:
         self._last_statustext = ""
         self._last_setpoint = (0.0, 0.0)
         self._last_pose = None
+        self._takeoff_acked = False  # copters: MAV_CMD_NAV_TAKEOFF accepted since the last arming
+        self._stream_start_tbm: int | None = None  # PX4: vehicle time the proof-of-life stream began
+        self._last_stream_tbm: int | None = None
+        self._last_stream_wall = -math.inf
         self._t0 = clock()
         self.exit_reason = ""
 
@@ -263,8 +274,13 @@ class CompanionService:
             if self.link.counters.heartbeats == 1:
                 self._say(f"vehicle {self.config.link.target_system}/{self.config.link.target_component}: "
                           f"mode {ev.mode_name}, {'armed' if ev.armed else 'disarmed'}")
+                prof = self.link.profile
+                if prof is not None:
+                    self._say(f"vehicle profile {prof.key} (companion control in {prof.control_mode_name})")
                 self._request_streams(now)
-            self._transition(Event.VEHICLE_READY if (ev.armed and ev.guided) else Event.VEHICLE_NOT_READY, now)
+            if not ev.armed:
+                self._takeoff_acked = False
+            self._transition(Event.VEHICLE_READY if self._vehicle_ready(ev) else Event.VEHICLE_NOT_READY, now)
         elif isinstance(ev, DistanceReading):
             if self._pending is not None:
                 self._use_reading(self._pending, now)
@@ -284,6 +300,35 @@ class CompanionService:
             self.stats.controller_resets += 1
             self._request_streams(now)
 
+    def _vehicle_ready(self, hb: VehicleHeartbeat) -> bool:
+        """Armed in the profile's control mode; a copter not yet engaged must also have reached its
+        altitude (taken off). Once engaged, only the mode and arming matter (an altitude dip is
+        not an override)."""
+        if not (hb.armed and hb.guided):
+            return False
+        prof = self.link.profile
+        if prof is None or not prof.multicopter or self.engagement.state in ENGAGED_STATES:
+            return True
+        if self.engagement.state in (State.OVERRIDE, State.LINK_LOST):  # handed back in the air
+            alt = self.link.altitude_m
+            return (self.link.landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR
+                    or (alt is not None and alt >= 0.5 * self.config.altitude_m))
+        return prof.takeoff_done(hb.mode, self.link.altitude_m, self.link.climb_mps, self.config.altitude_m)
+
+    def _vz(self) -> float:
+        """vz of every setpoint: a copter's altitude hold (NED, down positive); 0 for rovers."""
+        prof = self.link.profile
+        if prof is None or not prof.multicopter:
+            return 0.0
+        return profiles.altitude_hold_vz(self.link.altitude_m, self.config.altitude_m, self.config.altitude_hold_gain)
+
+    def _airborne(self) -> bool:
+        """A copter at its take-off altitude (rovers: True); for the engagement sequence."""
+        hb, prof = self.link.heartbeat, self.link.profile
+        if prof is None or hb is None or not prof.multicopter:
+            return True
+        return prof.takeoff_done(hb.mode, self.link.altitude_m, self.link.climb_mps, self.config.altitude_m)
+
     def _on_ack(self, ack: CommandAck, now: float) -> None:
         name = mavlink2.enums["MAV_RESULT"].get(ack.result)
         result = name.name.replace("MAV_RESULT_", "") if name is not None else str(ack.result)
@@ -294,15 +339,29 @@ class CompanionService:
             if not self._intervals_inflight and not self._intervals_todo:
                 self._say("stream rates set")
         elif ack.command == mavlink2.MAV_CMD_DO_SET_MODE and self.engagement.requesting:
+            prof = self.link.profile
             if ack.accepted:
-                if not self.link.armed:
+                if not self.link.armed and not (prof is not None and prof.px4):
                     self._write(self.link.arm(True))
             else:
-                self._say(f"GUIDED refused: {result}")
+                name = prof.control_mode_name if prof is not None else "GUIDED"
+                why = f" ({self._last_statustext})" if self._last_statustext else ""
+                self._say(f"{name} refused: {result}{why}")
         elif ack.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM and self.engagement.requesting:
             if not ack.accepted:
                 why = f" ({self._last_statustext})" if self._last_statustext else ""
                 self._say(f"arming refused: {result}{why}; retrying")
+            elif self.link.profile is not None and self.link.profile.multicopter and not self._takeoff_acked:
+                # take off right away: a copter left on the ground disarms after DISARM_DELAY
+                self._write(self.link.takeoff(self.config.altitude_m))
+        elif ack.command == mavlink2.MAV_CMD_NAV_TAKEOFF and self.engagement.requesting:
+            if ack.accepted:
+                if not self._takeoff_acked:
+                    self._say(f"take-off to {self.config.altitude_m:g} m accepted")
+                self._takeoff_acked = True
+            else:
+                why = f" ({self._last_statustext})" if self._last_statustext else ""
+                self._say(f"take-off refused: {result}{why}; retrying")
 
     # --- streams and engagement ------------------------------------------------------------------
 
@@ -310,6 +369,8 @@ class CompanionService:
         us = 1e6 / self.config.rate_hz
         self._intervals_todo = [(MSG_DISTANCE_SENSOR, us), (MSG_LOCAL_POSITION_NED, us), (MSG_ATTITUDE, us),
                                 (MSG_HEARTBEAT, 1e6)]
+        if self.link.profile is not None and self.link.profile.multicopter:
+            self._intervals_todo.append((MSG_EXTENDED_SYS_STATE, 1e6))  # landed state
         self._intervals_inflight = []
         self._interval_tries = 0
         self._next_interval = now
@@ -340,11 +401,57 @@ class CompanionService:
             return
         retry = self._engage_tries > 0
         self._engage_tries += 1
-        if not hb.guided:
-            self._write(self.link.set_mode(mc.MODE_GUIDED, retry=retry))
+        prof = self.link.profile
+        if prof is not None and prof.px4:
+            # PX4: arm (in its hold mode), take off (copters), stream setpoints, then OFFBOARD
+            if not hb.armed:
+                self._write(self.link.arm(True, retry=retry))
+            elif prof.multicopter and not self._airborne():
+                if hb.mode != mc.PX4_MODE_TAKEOFF and not self._takeoff_acked:
+                    self._write(self.link.takeoff(self.config.altitude_m, retry=retry))
+            elif not hb.guided and self._proof_of_life_s() >= self.config.proof_of_life_s:
+                self._write(self.link.set_control_mode(retry=retry))
+        elif not hb.guided:
+            self._write(self.link.set_control_mode(retry=retry))
         elif not hb.armed:
             self._write(self.link.arm(True, retry=retry))
+        elif prof is not None and prof.multicopter and not self._takeoff_acked and not self._airborne():
+            self._write(self.link.takeoff(self.config.altitude_m, retry=retry))
         self._next_engage = now + self.config.engage_retry_s
+
+    # --- PX4 proof of life --------------------------------------------------------------------------
+
+    def _proof_of_life_s(self) -> float:
+        """How long (vehicle clock, s) the hold-setpoint stream has been running; 0 if not."""
+        if self._stream_start_tbm is None or self.link.vehicle_time_ms is None:
+            return 0.0
+        return (self.link.vehicle_time_ms - self._stream_start_tbm) / 1000.0
+
+    def _tick_stream(self, now: float) -> None:
+        """PX4 takes OFFBOARD only with setpoints already streaming (> 2 Hz for > 1 s): while armed,
+        airborne (copters) and not commanding, stream hold setpoints (zero speed and yaw rate,
+        altitude hold), one per new vehicle time or control period. PX4 ignores them outside
+        OFFBOARD; they let ``--engage`` (or the pilot) switch to it."""
+        prof, hb = self.link.profile, self.link.heartbeat
+        streaming = (prof is not None and prof.needs_proof_of_life and hb is not None and hb.armed
+                     and self.engagement.state in (State.WAITING_FOR_PILOT, State.ENGAGING, State.OVERRIDE)
+                     and self._airborne())
+        if not streaming:
+            self._stream_start_tbm = None
+            return
+        tbm = self.link.vehicle_time_ms
+        if tbm is None:
+            return
+        if self._stream_start_tbm is None:
+            self._stream_start_tbm = tbm
+        if self.engagement.requesting and self._proof_of_life_s() >= self.config.proof_of_life_s > (
+                ((self._last_stream_tbm or tbm) - self._stream_start_tbm) / 1000.0):
+            self._next_engage = now  # the stream just became long enough: ask for OFFBOARD now
+        new_time = self._last_stream_tbm is None or tbm > self._last_stream_tbm
+        if new_time or now - self._last_stream_wall >= 1.0 / self.config.rate_hz:
+            self._write(self.link.setpoint(tbm, 0.0, 0.0, vz=self._vz()))
+            self._last_stream_tbm = tbm
+            self._last_stream_wall = now
 
     # --- readings ---------------------------------------------------------------------------------
 
@@ -364,6 +471,11 @@ class CompanionService:
             self.sensor = "no_pose"
         else:
             self.sensor = "ok"
+        hb, prof = self.link.heartbeat, self.link.profile
+        if (hb is not None and prof is not None and prof.multicopter
+                and self.engagement.state in (State.WAITING_FOR_PILOT, State.ENGAGING) and self._vehicle_ready(hb)):
+            # a copter reaches its altitude between heartbeats: engage on the pose that shows it
+            self._transition(Event.VEHICLE_READY, now)
         if self.sensor == "ok":
             self._last_fresh_tbm = r.time_boot_ms
             self._last_fresh_wall = now
@@ -407,7 +519,7 @@ class CompanionService:
         v, w = float(sp.v), float(sp.yaw_rate)
         if not (math.isfinite(v) and math.isfinite(w)):
             v, w = 0.0, 0.0
-        self._write(self.link.setpoint(r.time_boot_ms, v, w))
+        self._write(self.link.setpoint(r.time_boot_ms, v, w, vz=self._vz()))
         done = self.clock()
         self._last_fresh_wall = max(self._last_fresh_wall, done)  # our own compute time is not staleness
         self._last_setpoint = (v, w)
@@ -429,7 +541,7 @@ class CompanionService:
     def _send_zero(self, tbm: int | None, now: float) -> None:
         if tbm is None or not self.link.vehicle_seen:
             return
-        self._write(self.link.setpoint(tbm, 0.0, 0.0))
+        self._write(self.link.setpoint(tbm, 0.0, 0.0, vz=self._vz()))
         self._last_zero_tbm = tbm
         self._last_zero_wall = now
         self._last_setpoint = (0.0, 0.0)
@@ -464,6 +576,7 @@ class CompanionService:
                 self._send_zero(tbm, now)
         if self.engagement.requesting:
             self._tick_engage(now)
+        self._tick_stream(now)
         if self.link.vehicle_seen:
             self._tick_intervals(now)
         if now >= self._next_status and math.isfinite(cfg.status_s):
@@ -520,9 +633,13 @@ class CompanionService:
         self.engagement.handle(Event.SHUTDOWN)
         if self.link.vehicle_seen:
             tbm = self.link.vehicle_time_ms
-            self._write(self.link.setpoint(tbm or 0, 0.0, 0.0))
+            self._write(self.link.setpoint(tbm or 0, 0.0, 0.0, vz=self._vz()))
             self.stats.zero_setpoints += 1
         self._say(f"{was} -> stopped: last zero setpoint sent" if self.link.vehicle_seen else f"{was} -> stopped")
+        prof = self.link.profile
+        if self.config.land_on_exit and prof is not None and prof.multicopter and self.link.armed:
+            self._write(self.link.land())
+            self._say("--land-on-exit: landing requested")
 
     def summary(self) -> dict[str, Any]:
         lat = np.asarray(self.stats.service_latency_ms, dtype=float)
@@ -533,6 +650,7 @@ class CompanionService:
 
         return {
             "state": self.engagement.state.value,
+            "profile": self.link.profile.key if self.link.profile is not None else None,
             "updates": self.stats.updates,
             "setpoints": self.stats.setpoints,
             "zero_setpoints": self.stats.zero_setpoints,
@@ -551,8 +669,20 @@ class CompanionService:
 # --- command line ---------------------------------------------------------------------------------
 
 
+def add_profile_arguments(p: argparse.ArgumentParser) -> None:
+    """Vehicle profile options (``companion.profiles``), shared by ``run``, ``demo`` and ``sim``."""
+    p.add_argument("--vehicle", choices=profiles.VEHICLES, default=None,
+                   help="vehicle type: rover or copter (default: from the vehicle's HEARTBEAT; sim/demo: rover)")
+    p.add_argument("--autopilot", choices=profiles.AUTOPILOTS, default=None,
+                   help="autopilot: ardupilot or px4 (default: from the vehicle's HEARTBEAT; sim/demo: ardupilot)")
+    p.add_argument("--altitude", type=float, default=3.0, metavar="M",
+                   help="copters: take-off and hold altitude above home in m (default 3)")
+
+
 def add_service_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by ``run`` and ``demo`` (identity, timeouts, logging)."""
+    add_profile_arguments(p)
+    p.add_argument("--land-on-exit", action="store_true", help="copters: land when the service stops")
     p.add_argument("--sysid", type=int, default=None, help="our MAVLink system id (default: the target system's)")
     p.add_argument("--compid", type=int, default=mc.COMPANION_COMPONENT_ID, help="our component id (default 191)")
     p.add_argument("--target-component", type=int, default=mc.AUTOPILOT_COMPONENT_ID, help="autopilot component (default 1)")
@@ -583,7 +713,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)")
     p.add_argument("--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)")
     p.add_argument("--direction", choices=["ccw", "cw"], default=None, help="travel direction around the obstacle (default: config)")
-    p.add_argument("--vehicle", default="v1", help="vehicle name in telemetry and logs (default v1)")
+    p.add_argument("--name", default="v1", help="vehicle name in telemetry and logs (default v1)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s wall time")
     p.add_argument("--quiet", action="store_true", help="no status lines")
     add_service_arguments(p)
@@ -592,6 +722,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _check(args) -> None:
     from protocols.errors import FieldError
 
+    alt = getattr(args, "altitude", 3.0)
+    if not (isinstance(alt, (int, float)) and math.isfinite(alt) and 0.5 <= alt <= 100.0):
+        raise FieldError("altitude", f"must be a number of metres in [0.5, 100], got {alt}")
     for name in ("rate_hz", "sensor_timeout", "link_timeout"):
         v = getattr(args, name)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -611,9 +744,11 @@ def service_config(args, *, target_system: int, vehicle: str, engage: bool) -> S
         key = load_key(args.signing_key)  # FieldError -> exit 2
     link = LinkConfig(sysid=args.sysid if args.sysid is not None else target_system, compid=args.compid,
                       target_system=target_system, target_component=args.target_component, sensor_components=sensors,
-                      signing_key=key)
+                      signing_key=key, autopilot=getattr(args, "autopilot", None),
+                      vehicle_type=getattr(args, "vehicle", None))
     return ServiceConfig(link=link, engage=engage, rate_hz=args.rate_hz, sensor_timeout_s=args.sensor_timeout,
-                         link_timeout_s=args.link_timeout, vehicle=vehicle)
+                         link_timeout_s=args.link_timeout, vehicle=vehicle, altitude_m=getattr(args, "altitude", 3.0),
+                         land_on_exit=bool(getattr(args, "land_on_exit", False)))
 
 
 def open_session_log(args, *, kind: str, params, spec=None, seed: int, vehicle: str, controller: str, lockstep: bool,
@@ -642,14 +777,14 @@ def run(args) -> int:
     params = load_params(args)
     if args.direction:
         params = replace(params, direction=args.direction)
-    cfg = service_config(args, target_system=args.target_system, vehicle=args.vehicle, engage=args.engage)
+    cfg = service_config(args, target_system=args.target_system, vehicle=args.name, engage=args.engage)
     controller = make_controller(args.controller, params, args.seed, **controller_kwargs(args))
     if args.controller == "pf":
         from companion.controller import warm_up
 
         warm_up(params)  # kernels loaded before the first reading arrives
     transport = Transport(args.connect, source_system=cfg.link.sysid, source_component=cfg.link.compid)
-    log = open_session_log(args, kind="run", params=params, seed=args.seed, vehicle=args.vehicle,
+    log = open_session_log(args, kind="run", params=params, seed=args.seed, vehicle=args.name,
                            controller=args.controller, lockstep=False, extra_meta={"connect": args.connect})
     console = None if args.quiet else (lambda line: print(line, flush=True))
     svc = CompanionService(cfg, controller, transport, log=log, console=console)
@@ -659,7 +794,7 @@ def run(args) -> int:
     if console:
         console(f"companion run: {args.connect} as {cfg.link.sysid}/{cfg.link.compid}, vehicle "
                 f"{cfg.link.target_system}/{cfg.link.target_component}, "
-                f"{'--engage: will request GUIDED and arming' if args.engage else 'waiting for the pilot (GUIDED + armed)'}"
+                f"{'--engage: will request the control mode (GUIDED / OFFBOARD), arming and take-off (copters)' if args.engage else 'waiting for the pilot (armed in GUIDED / OFFBOARD)'}"
                 + (f", log {log.path}" if log is not None and log.path else ""))
     try:
         svc.run(max_wall_s=args.duration)

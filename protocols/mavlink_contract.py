@@ -21,6 +21,59 @@ MODE_MANUAL = ROVER_MODES["MANUAL"]
 MODE_HOLD = ROVER_MODES["HOLD"]
 MODE_GUIDED = ROVER_MODES["GUIDED"]
 
+# --- ArduPilot Copter custom modes (DESIGN section 3; 15 is AUTOTUNE, not GUIDED) -----------
+COPTER_MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6,
+                "CIRCLE": 7, "LAND": 9, "AUTOTUNE": 15, "BRAKE": 17}
+COPTER_MODE_NAMES = {v: k for k, v in COPTER_MODES.items()}
+COPTER_MODE_GUIDED = COPTER_MODES["GUIDED"]
+COPTER_MODE_LAND = COPTER_MODES["LAND"]
+COPTER_MODE_BRAKE = COPTER_MODES["BRAKE"]
+
+# --- PX4 custom modes: custom_mode = (main_mode << 16) | (sub_mode << 24) (px4_custom_mode.h) ---
+PX4_MAIN_MODES = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
+PX4_AUTO_SUB_MODES = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
+PX4_MAIN_MODE_NAMES = {v: k for k, v in PX4_MAIN_MODES.items()}
+PX4_AUTO_SUB_MODE_NAMES = {v: k for k, v in PX4_AUTO_SUB_MODES.items()}
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """HEARTBEAT.custom_mode of a PX4 (main, sub) mode."""
+    return ((int(main_mode) & 0xFF) << 16) | ((int(sub_mode) & 0xFF) << 24)
+
+
+def px4_mode_parts(custom_mode: int) -> tuple[int, int]:
+    """(main_mode, sub_mode) of a PX4 HEARTBEAT.custom_mode."""
+    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """``OFFBOARD``, ``POSCTL``, ``AUTO.LOITER`` ... (QGroundControl's names); the number otherwise."""
+    main, sub = px4_mode_parts(custom_mode)
+    name = PX4_MAIN_MODE_NAMES.get(main)
+    if name is None:
+        return str(custom_mode)
+    if main == PX4_MAIN_MODES["AUTO"]:
+        return f"AUTO.{PX4_AUTO_SUB_MODE_NAMES.get(sub, sub)}"
+    return name
+
+
+PX4_MODE_OFFBOARD = px4_custom_mode(PX4_MAIN_MODES["OFFBOARD"])
+PX4_MODE_POSCTL = px4_custom_mode(PX4_MAIN_MODES["POSCTL"])
+PX4_MODE_LOITER = px4_custom_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["LOITER"])
+PX4_MODE_TAKEOFF = px4_custom_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["TAKEOFF"])
+PX4_MODE_LAND = px4_custom_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["LAND"])
+PX4_OFFBOARD_PROOF_S = 1.0  # setpoints must stream for more than this before OFFBOARD (PX4 v1.16 docs)
+PX4_OFFBOARD_MIN_RATE_HZ = 2.0  # ... above this rate
+PX4_COM_OF_LOSS_T_S = 1.0  # COM_OF_LOSS_T default: offboard signal lost after this long
+
+# vehicle types (HEARTBEAT.type) that fly as multicopters (ArduCopter's frames, PX4's multirotors)
+MULTICOPTER_TYPES = frozenset({
+    mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_TYPE_HEXAROTOR, mavlink2.MAV_TYPE_OCTOROTOR,
+    mavlink2.MAV_TYPE_TRICOPTER, mavlink2.MAV_TYPE_COAXIAL, mavlink2.MAV_TYPE_HELICOPTER,
+    mavlink2.MAV_TYPE_DODECAROTOR, mavlink2.MAV_TYPE_DECAROTOR})
+GROUND_TYPES = frozenset({mavlink2.MAV_TYPE_GROUND_ROVER, mavlink2.MAV_TYPE_SURFACE_BOAT})
+DISARM_DELAY_S = 10.0  # ArduCopter DISARM_DELAY / PX4 COM_DISARM_PRFLT default: armed on the ground -> disarm
+
 # --- setpoints -----------------------------------------------------------------------------
 # use vx, vy, vz and yaw_rate; ignore position, acceleration and yaw (DESIGN section 3)
 TYPE_MASK_VELOCITY_YAW_RATE = 0x05C7  # 1479

@@ -9,6 +9,8 @@ Connection strings are pymavlink's (see ``sim.sitl`` for which side listens)::
     companion sim --attach tcp:127.0.0.1:5762 --obstacle obstacle.json   # for ArduPilot SITL
     companion sim --lockstep --faults loss=5,dropout=0.02,reboot_at=60   # fault injection (sim.faults)
     companion sim --signing-key key.txt             # MAVLink 2 signing (companion.signing)
+    companion sim --vehicle copter                  # an ArduCopter look-alike (GUIDED 4, take-off, LAND)
+    companion sim --autopilot px4 --vehicle copter  # a PX4 multicopter (OFFBOARD, proof of life)
 
 Prints one line with where it listens and its sysid, then runs until Ctrl-C or ``--duration``
 simulated seconds. A bad obstacle file raises ObstacleError (a FieldError): the top-level CLI
@@ -50,6 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--signing-key", metavar="FILE", default=None,
                    help="MAVLink 2 signing: file with the secret (64 hex chars) or a passphrase (SHA-256); "
                         "sign everything, refuse unsigned or replayed input")
+    p.add_argument("--vehicle", choices=("rover", "copter"), default="rover",
+                   help="identity: an ArduPilot Rover (default) or Copter, or with --autopilot px4 a PX4 one")
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="identity's autopilot: ardupilot (default) or px4 (sim.vehicle_protocol)")
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -104,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         spec=spec, seed=args.seed, sysid=args.sysid, instance=args.instance, listen=args.listen,
         connect=args.connect, speedup=args.speedup, lockstep=args.lockstep, vehicle=VehicleParams(),
         sensor=sensor, setpoint_timeout=args.setpoint_timeout, duration=args.duration,
+        autopilot=args.autopilot, vehicle_type=args.vehicle,
     )
     if args.json:
         t = sitl.truth()

@@ -209,6 +209,8 @@ class SitlVehicle:
         peer_timeout_s: float = 10.0,
         faults: Any = None,
         signing_key: bytes | None = None,
+        autopilot: str = "ardupilot",
+        vehicle_type: str = "rover",
     ):
         if not (isinstance(speedup, (int, float)) and math.isfinite(speedup) and speedup > 0):
             from protocols.errors import FieldError
@@ -233,6 +235,8 @@ class SitlVehicle:
                 route=route,
                 intervals_ms=tuple(intervals.items()),
                 signing_key=signing_key,
+                autopilot=autopilot,
+                vehicle_type=vehicle_type,
             ),
             vehicle,
         )
@@ -329,12 +333,12 @@ class SitlVehicle:
                     self.reboot()
                 else:
                     with self._lock:
-                        self.link.set_mode(mc.MODE_HOLD)  # another client takes over
+                        self.link.set_mode(self.link.hold_mode)  # another client takes over
                     fc.mode_switches += 1
             if w.kind == "mode_away" and w.end_s <= t and (w, "end") not in self._events_done:
                 self._events_done.add((w, "end"))
                 with self._lock:
-                    self.link.set_mode(mc.MODE_GUIDED)  # ... and hands back
+                    self.link.set_mode(self.link.profile.control_mode)  # ... and hands back
                 fc.mode_switches += 1
 
     # --- public state ---------------------------------------------------------------------
@@ -362,6 +366,11 @@ class SitlVehicle:
         return self.link.armed
 
     @property
+    def altitude_m(self) -> float:
+        """Altitude above home (m): 0 for a ground vehicle."""
+        return float(getattr(self.world, "altitude", 0.0))
+
+    @property
     def time_s(self) -> float:
         return self.t_ms / 1000.0
 
@@ -386,7 +395,10 @@ class SitlVehicle:
         pushes = ", ".join(f"udpout:{h}:{p}" for h, p in self.transport.fixed)
         extra = f", pushing to {pushes}" if pushes else ""
         clock = "lockstep" if self.lockstep else f"paced x{self.speedup:g}"
-        return f"companion sim: listening on udpin:{host}:{port} (clients: udpout:{host}:{port}){extra}, sysid {self.sysid}, {clock}"
+        prof = self.link.profile
+        ident = "" if prof.key == "ardupilot-rover" else f", {prof.key}"
+        return (f"companion sim: listening on udpin:{host}:{port} (clients: udpout:{host}:{port}){extra}, "
+                f"sysid {self.sysid}, {clock}{ident}")
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -432,7 +444,8 @@ class SitlVehicle:
 
     def _snapshot(self) -> VehicleSnapshot:
         s = self.world.state
-        return VehicleSnapshot(s.x, s.y, s.theta, s.v, s.yaw_rate)
+        w = self.world
+        return VehicleSnapshot(s.x, s.y, s.theta, s.v, s.yaw_rate, getattr(w, "altitude", 0.0), getattr(w, "climb", 0.0))
 
     def _flush(self, now: float) -> None:
         peers = self.transport.peers(now)
@@ -484,7 +497,7 @@ class SitlVehicle:
                 sent_range = self.link.queue_periodic(self._snapshot(), self._reading_msg(), tbm)
             self._flush(time.monotonic())
             if self.lockstep:
-                engaged = self.link.engaged
+                engaged = self.link.expects_setpoints  # (a copter's take-off is not waited on)
                 deadline = time.monotonic() + (self.lockstep_timeout_s if engaged else self.lockstep_idle_s)
                 matched = False
                 while not self._stop.is_set():
@@ -514,7 +527,11 @@ class SitlVehicle:
                     self._pump(remaining)
                 self._pump(0.0)
             with self._lock:
+                if self.link.profile.multicopter or self.link.profile.px4:
+                    self.link.update(tbm, getattr(self.world, "altitude", 0.0), getattr(self.world, "climb", 0.0))
                 v_cmd, w_cmd = self.link.command(tbm)
+                if self.link.profile.multicopter:
+                    self.world.step_vertical(self.link.climb_command(tbm, self.period_s), self.period_s)
                 self.world.step(v_cmd, w_cmd, self.period_s)
                 self.steps += 1
                 self.t_ms = t_ms + self.period_ms

@@ -55,6 +55,29 @@ counted. With ``route`` on, every frame a peer sends that is not addressed to th
 forwarded verbatim to the other peers, as ArduPilot and MAVProxy route between links; that is how a
 virtual rangefinder's DISTANCE_SENSOR reaches the service.
 
+Identities (``VehicleLinkConfig.autopilot`` / ``vehicle_type``, ``companion sim --autopilot
+--vehicle``; the mode tables are ``companion.profiles``' and ``protocols.mavlink_contract``'):
+
+- ardupilot rover (default): all of the above.
+- ardupilot copter: HEARTBEAT type MAV_TYPE_QUADROTOR, ArduCopter's modes (boots in STABILIZE 0;
+  flies STABILIZE, ALT_HOLD, GUIDED 4, LOITER, LAND 9, BRAKE; every mode but GUIDED and LAND
+  hovers, there being no RC). MAV_CMD_NAV_TAKEOFF (param7 = altitude above home, m) is accepted
+  when armed in GUIDED on the ground and climbs to it (``climb_max``); a setpoint during the climb
+  ends it, as in ArduCopter. LAND (mode, or MAV_CMD_NAV_LAND) descends at ``land_speed`` and
+  disarms at touchdown. Armed on the ground without a take-off for DISARM_DELAY (10 s) -> disarmed.
+  Setpoints' vz (NED, down positive) is the climb command, clipped to +-``climb_max``.
+- px4 (rover or copter): HEARTBEAT autopilot MAV_AUTOPILOT_PX4, custom_mode = (main << 16) |
+  (sub << 24); boots in AUTO.LOITER; DO_SET_MODE takes the main mode in param2 and the sub mode
+  in param3. OFFBOARD is refused (MAV_RESULT_TEMPORARILY_REJECTED and a STATUSTEXT) unless
+  setpoints have been streaming at more than 2 Hz for more than 1 s (PX4's "proof of life"); in
+  OFFBOARD, no setpoint for COM_OF_LOSS_T (1 s) -> failsafe to AUTO.LOITER (hold). Copters:
+  MAV_CMD_NAV_TAKEOFF when armed on the ground -> AUTO.TAKEOFF to param7 - home altitude (AMSL) or,
+  with param7 NaN, MIS_TAKEOFF_ALT; at the altitude AUTO.LOITER. MAV_CMD_NAV_LAND -> AUTO.LAND.
+- copters of either autopilot stream EXTENDED_SYS_STATE (landed state: ON_GROUND, TAKEOFF, IN_AIR,
+  LANDING) at 1 Hz and report the altitude in LOCAL_POSITION_NED (z = -altitude, vz) and
+  GLOBAL_POSITION_INT (relative_alt, alt = home + altitude). Horizontal motion (the unicycle) only
+  in the air.
+
 Times: ``now_ms`` is the simulated time in ms, which is also every message's time_boot_ms.
 """
 
@@ -67,6 +90,7 @@ from typing import Any, Hashable, Iterable
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.config import VehicleParams
+from companion.profiles import VehicleProfile
 from protocols import frames
 from protocols import mavlink_contract as mc
 
@@ -86,6 +110,7 @@ MSG_GLOBAL_POSITION_INT = mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 MSG_DISTANCE_SENSOR = mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR
 MSG_AUTOPILOT_VERSION = mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 MSG_HOME_POSITION = mavlink2.MAVLINK_MSG_ID_HOME_POSITION
+MSG_EXTENDED_SYS_STATE = mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 
 # Default stream intervals in ms of simulated time. HEARTBEAT and SYS_STATUS at 1 Hz; the pose and
 # the rangefinder at the 10 Hz sensor rate (one per simulation period, DESIGN section 3);
@@ -103,6 +128,20 @@ DEFAULT_INTERVALS_MS: dict[int, int] = {
 FLYABLE_MODES = frozenset(
     mc.ROVER_MODES[n] for n in ("MANUAL", "ACRO", "STEERING", "HOLD", "LOITER", "GUIDED")
 )
+COPTER_FLYABLE_MODES = frozenset(
+    mc.COPTER_MODES[n] for n in ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "LAND", "BRAKE")
+)
+PX4_FLYABLE_MODES = frozenset(
+    [mc.px4_custom_mode(mc.PX4_MAIN_MODES[n]) for n in ("MANUAL", "ALTCTL", "POSCTL", "STABILIZED", "OFFBOARD")]
+    + [mc.PX4_MODE_LOITER])
+PX4_COPTER_ONLY_MODES = frozenset({mc.PX4_MODE_TAKEOFF, mc.PX4_MODE_LAND})
+PX4_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 release, as a PX4 v1.16 build reports
+
+# copters' vertical flight phases -> EXTENDED_SYS_STATE.landed_state
+LANDED, TAKING_OFF, FLYING, LANDING = "landed", "taking_off", "flying", "landing"
+LANDED_STATE = {LANDED: mavlink2.MAV_LANDED_STATE_ON_GROUND, TAKING_OFF: mavlink2.MAV_LANDED_STATE_TAKEOFF,
+                FLYING: mavlink2.MAV_LANDED_STATE_IN_AIR, LANDING: mavlink2.MAV_LANDED_STATE_LANDING}
+GROUND_M = 0.05  # below this altitude a copter is on the ground
 
 # A short parameter set, named like ArduPilot Rover's, so parameter-hungry clients finish loading.
 def default_params(sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict[str, float]:
@@ -116,6 +155,36 @@ def default_params(sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict
         "AVOID_ENABLE": 0.0,
         "FENCE_ENABLE": 0.0,
         "RNGFND1_TYPE": 10.0,  # MAVLink rangefinder
+    }
+
+
+def copter_params(sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict[str, float]:
+    """ArduCopter's names for the same set, plus the take-off and disarm ones."""
+    return {
+        "SYSID_THISMAV": float(sysid),
+        "FRAME_CLASS": 1.0,  # quad
+        "WPNAV_SPEED": float(vehicle.v_max) * 100.0,  # cm/s
+        "PILOT_SPEED_UP": 100.0,  # cm/s: climb_max
+        "LAND_SPEED": 50.0,  # cm/s
+        "DISARM_DELAY": float(mc.DISARM_DELAY_S),
+        "GUID_TIMEOUT": float(timeout_s),
+        "AVOID_ENABLE": 0.0,
+        "FENCE_ENABLE": 0.0,
+        "RNGFND1_TYPE": 10.0,
+    }
+
+
+def px4_params(sysid: int, vehicle: VehicleParams) -> dict[str, float]:
+    """PX4's names (a few): MAV_SYS_ID, MIS_TAKEOFF_ALT, COM_OF_LOSS_T, COM_OBL_RC_ACT, ..."""
+    return {
+        "MAV_SYS_ID": float(sysid),
+        "MIS_TAKEOFF_ALT": 2.5,  # m, PX4's default
+        "COM_OF_LOSS_T": float(mc.PX4_COM_OF_LOSS_T_S),
+        "COM_OBL_RC_ACT": 0.0,
+        "COM_DISARM_PRFLT": float(mc.DISARM_DELAY_S),
+        "MPC_XY_VEL_MAX": float(vehicle.v_max),
+        "MPC_TKO_SPEED": 1.0,
+        "MPC_LAND_SPEED": 0.7,
     }
 
 
@@ -133,6 +202,10 @@ class VehicleLinkConfig:
     # MAVLink 2 signing (companion.signing): 32-byte secret or None; never printed
     signing_key: bytes | None = field(default=None, repr=False, compare=False)
     signing_link_id: int = 0
+    autopilot: str = "ardupilot"  # "ardupilot" | "px4" (identity, module docstring)
+    vehicle_type: str = "rover"  # "rover" | "copter"
+    climb_max: float = 1.0  # m/s, copters' largest climb / descent rate
+    land_speed: float = 0.5  # m/s, copters' descent in LAND
 
 
 @dataclass
@@ -158,6 +231,10 @@ class LinkCounters:
     signature_refused: int = 0  # unsigned / wrongly signed / replayed frames (with a signing key)
     setpoints_refused_signature: int = 0  # of which SET_POSITION_TARGET_LOCAL_NED
     commands_refused_signature: int = 0  # of which COMMAND_LONG / COMMAND_INT / SET_MODE
+    offboard_refused: int = 0  # PX4: OFFBOARD requested without a setpoint stream
+    offboard_lost: int = 0  # PX4: OFFBOARD left after COM_OF_LOSS_T without setpoints
+    takeoffs: int = 0  # copters: take-offs accepted
+    auto_disarms: int = 0  # copters: disarmed on the ground (DISARM_DELAY, touchdown in LAND)
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -210,6 +287,8 @@ class VehicleSnapshot:
     theta: float  # rad, counter-clockwise from east
     v: float  # m/s forward
     yaw_rate: float  # rad/s, counter-clockwise positive
+    altitude: float = 0.0  # m above home (copters)
+    climb: float = 0.0  # m/s, up positive (copters)
 
 
 @dataclass(frozen=True)
@@ -235,10 +314,21 @@ class VehicleLink:
             from companion.signing import LinkSigning
 
             self.signing = LinkSigning(config.signing_key, link_id=config.signing_link_id, now_unix=now_unix)
-        self.mode = mc.MODE_HOLD  # ArduPilot Rover boots in its INITIAL_MODE (MANUAL); HOLD is safer here
+        self.profile = VehicleProfile(config.autopilot, config.vehicle_type)
+        if self.profile.px4:
+            self.mode = mc.PX4_MODE_LOITER  # "Hold"
+        elif self.profile.multicopter:
+            self.mode = mc.COPTER_MODES["STABILIZE"]  # ArduCopter's boot mode
+        else:
+            self.mode = mc.MODE_HOLD  # ArduPilot Rover boots in its INITIAL_MODE (MANUAL); HOLD is safer here
         self.armed = False
         self.has_reading = False  # arming needs one rangefinder reading (pre-arm check)
-        self.params = default_params(config.sysid, vehicle, config.setpoint_timeout_s)
+        if self.profile.px4:
+            self.params = px4_params(config.sysid, vehicle)
+        elif self.profile.multicopter:
+            self.params = copter_params(config.sysid, vehicle, config.setpoint_timeout_s)
+        else:
+            self.params = default_params(config.sysid, vehicle, config.setpoint_timeout_s)
         self._param_names = list(self.params)
         self._mav = mavlink2.MAVLink(None, srcSystem=config.sysid, srcComponent=config.compid)
         if self.signing is not None:
@@ -254,17 +344,116 @@ class VehicleLink:
         self._timed_out = False
         self._now_ms = 0
         self._pending_requests: list[tuple[Any, int]] = []  # REQUEST_MESSAGE answers owed
+        # copters: vertical flight phase, take-off target, climb command (m/s up), the altitude
+        # last reported by the world (update())
+        self.phase = LANDED
+        self.takeoff_target_m: float | None = None
+        self._climb_cmd = 0.0
+        self.altitude = 0.0
+        self._ground_since_ms: int | None = None  # armed on the ground since (DISARM_DELAY)
+        # PX4 proof of life: the current unbroken (> 2 Hz) setpoint stream, in sim ms
+        self._stream_start_ms: int | None = None
+        self._stream_last_ms: int | None = None
+        if self.profile.multicopter and MSG_EXTENDED_SYS_STATE not in self._defaults:
+            self._defaults[MSG_EXTENDED_SYS_STATE] = 1000
+            self._intervals[MSG_EXTENDED_SYS_STATE] = 1000
+            self._next_due[MSG_EXTENDED_SYS_STATE] = 0
 
     # --- state ----------------------------------------------------------------------------
 
     @property
     def engaged(self) -> bool:
-        """Armed and in GUIDED: setpoints are acted on."""
-        return self.armed and self.mode == mc.MODE_GUIDED
+        """Armed and in the identity's control mode (GUIDED, OFFBOARD): setpoints are acted on."""
+        return self.armed and self.profile.in_control_mode(self.mode)
+
+    @property
+    def expects_setpoints(self) -> bool:
+        """Engaged and not in a take-off or landing (lockstep waits for setpoints only then)."""
+        return self.engaged and (not self.profile.multicopter or self.phase == FLYING)
 
     @property
     def mode_name(self) -> str:
-        return mc.ROVER_MODE_NAMES.get(self.mode, str(self.mode))
+        return self.profile.mode_name(self.mode)
+
+    @property
+    def landed_state(self) -> int:
+        return LANDED_STATE[self.phase] if self.profile.multicopter else mavlink2.MAV_LANDED_STATE_UNDEFINED
+
+    def proof_of_life(self, now_ms: int) -> bool:
+        """PX4: setpoints have been streaming above 2 Hz for more than 1 s up to ``now_ms``."""
+        if self._stream_start_ms is None or self._stream_last_ms is None:
+            return False
+        gap_ms = 1000.0 / mc.PX4_OFFBOARD_MIN_RATE_HZ
+        return (now_ms - self._stream_last_ms <= gap_ms
+                and self._stream_last_ms - self._stream_start_ms > mc.PX4_OFFBOARD_PROOF_S * 1000.0)
+
+    def update(self, now_ms: int, altitude: float, climb: float) -> list[Any]:
+        """Once per simulation period, before :meth:`command`: the world's altitude (m, up) and
+        climb (m/s) drive the copters' flight phase (take-off done, touchdown, DISARM_DELAY) and
+        PX4's offboard-loss failsafe. Returns the events it caused (mode / arming changes)."""
+        events: list[Any] = []
+        self._now_ms = now_ms
+        prof = self.profile
+        if prof.px4 and self.engaged and prof.in_control_mode(self.mode):
+            loss_ms = self.params.get("COM_OF_LOSS_T", mc.PX4_COM_OF_LOSS_T_S) * 1000.0
+            last = self._stream_last_ms
+            if last is None or now_ms - last > loss_ms:
+                self.counters.offboard_lost += 1
+                self._set_mode_internal(mc.PX4_MODE_LOITER, events)
+                self._statustext(mavlink2.MAV_SEVERITY_WARNING, "Failsafe: no offboard, activating Hold")
+        if not prof.multicopter:
+            return events
+        self.altitude = float(altitude)
+        on_ground = altitude <= GROUND_M
+        if self.phase == TAKING_OFF:
+            if self.takeoff_target_m is not None and altitude >= self.takeoff_target_m - 1e-6:
+                self.phase = FLYING
+                self.takeoff_target_m = None
+                if prof.px4 and self.mode == mc.PX4_MODE_TAKEOFF:
+                    self._set_mode_internal(mc.PX4_MODE_LOITER, events)
+        elif self.phase in (FLYING, LANDING) and on_ground and climb <= 0.0:
+            self.phase = LANDED
+            if self.armed and self._landing_mode():
+                self.armed = False
+                self.counters.auto_disarms += 1
+                self._clear_setpoint()
+                events.append(ArmedChanged(False))
+                self._statustext(mavlink2.MAV_SEVERITY_INFO, "Landed: disarmed")
+        elif self.phase == FLYING and self._landing_mode():
+            self.phase = LANDING
+        if self.phase == LANDED and self.armed:
+            if self._ground_since_ms is None:
+                self._ground_since_ms = now_ms
+            delay = self.params.get("DISARM_DELAY", self.params.get("COM_DISARM_PRFLT", mc.DISARM_DELAY_S))
+            if delay > 0 and now_ms - self._ground_since_ms >= delay * 1000.0:
+                self.armed = False
+                self.counters.auto_disarms += 1
+                self._clear_setpoint()
+                events.append(ArmedChanged(False))
+                self._statustext(mavlink2.MAV_SEVERITY_INFO, "Disarming: on the ground (DISARM_DELAY)")
+        else:
+            self._ground_since_ms = None
+        return events
+
+    def _landing_mode(self) -> bool:
+        return self.mode == (mc.PX4_MODE_LAND if self.profile.px4 else mc.COPTER_MODE_LAND)
+
+    def climb_command(self, now_ms: int, dt_s: float) -> float:
+        """Copters: climb rate (m/s, up positive) to hold over the next ``dt_s``; 0 for rovers.
+        A take-off climbs at ``climb_max`` and stops exactly at its target altitude."""
+        if not self.profile.multicopter or not self.armed:
+            return 0.0
+        cmax = self.config.climb_max
+        if self.phase == TAKING_OFF and self.takeoff_target_m is not None:
+            return min(cmax, max(0.0, (self.takeoff_target_m - self.altitude) / dt_s))
+        if self._landing_mode():
+            return -self.config.land_speed
+        if self.phase != FLYING:
+            return 0.0
+        v, _ = self.command(now_ms)  # applies the setpoint timeout and the engagement
+        if not self.engaged or self._last_setpoint_ms is None or self._timed_out:
+            return 0.0
+        return min(max(self._climb_cmd, -cmax), cmax)
 
     def interval_ms(self, msgid: int) -> int:
         return self._intervals.get(msgid, -1)
@@ -273,6 +462,8 @@ class VehicleLink:
         """(forward speed m/s, map yaw rate rad/s) to hold over the next period."""
         if not self.engaged or self._last_setpoint_ms is None:
             return 0.0, 0.0
+        if self.profile.multicopter and self.phase != FLYING:
+            return 0.0, 0.0  # on the ground, climbing out or landing: no horizontal motion
         if now_ms - self._last_setpoint_ms > self.config.setpoint_timeout_s * 1000.0:
             if not self._timed_out:
                 self._timed_out = True
@@ -280,13 +471,34 @@ class VehicleLink:
             return 0.0, 0.0
         return self._v_cmd, self._w_cmd
 
+    def flyable(self, mode: int) -> bool:
+        prof = self.profile
+        if prof.px4:
+            return mode in PX4_FLYABLE_MODES or (prof.multicopter and mode in PX4_COPTER_ONLY_MODES)
+        return mode in (COPTER_FLYABLE_MODES if prof.multicopter else FLYABLE_MODES)
+
     def set_mode(self, mode: int) -> bool:
-        if mode not in FLYABLE_MODES:
+        if not self.flyable(mode):
             return False
         if mode != self.mode:
             self.mode = mode
             self._clear_setpoint()
+            if self.profile.multicopter and self.phase == TAKING_OFF and not (
+                    mode == mc.COPTER_MODE_GUIDED or mode == mc.PX4_MODE_TAKEOFF):
+                self.phase = FLYING if self.altitude > GROUND_M else LANDED  # take-off abandoned
+                self.takeoff_target_m = None
         return True
+
+    def _set_mode_internal(self, mode: int, events: list[Any]) -> None:
+        if mode != self.mode and self.set_mode(mode):
+            events.append(ModeChanged(self.mode, self.mode_name))
+
+    @property
+    def hold_mode(self) -> int:
+        """The mode another client (or a failsafe) takes over in: HOLD, LOITER, AUTO.LOITER."""
+        if self.profile.px4:
+            return mc.PX4_MODE_LOITER
+        return mc.COPTER_MODES["LOITER"] if self.profile.multicopter else mc.MODE_HOLD
 
     def set_armed(self, armed: bool) -> bool:
         if armed and not self.has_reading:
@@ -298,6 +510,7 @@ class VehicleLink:
 
     def _clear_setpoint(self) -> None:
         self._v_cmd = self._w_cmd = 0.0
+        self._climb_cmd = 0.0
         self._last_setpoint_ms = None
         self._timed_out = False
 
@@ -426,9 +639,20 @@ class VehicleLink:
         if not (math.isfinite(msg.vx) and math.isfinite(msg.yaw_rate)):
             c.setpoints_nonfinite += 1
             return
+        if self.profile.px4:  # PX4's proof of life: an unbroken stream, engaged or not
+            gap_ms = 1000.0 / mc.PX4_OFFBOARD_MIN_RATE_HZ
+            if self._stream_last_ms is None or now_ms - self._stream_last_ms > gap_ms:
+                self._stream_start_ms = now_ms
+            self._stream_last_ms = now_ms
         if not self.engaged:
             c.setpoints_not_engaged += 1
             return
+        if self.profile.multicopter:
+            self._climb_cmd = -float(msg.vz) if math.isfinite(msg.vz) else 0.0  # NED down -> up
+            if self.phase == TAKING_OFF and not self.profile.px4:
+                # ArduCopter: a velocity target during the take-off ends it (velocity control)
+                self.phase = FLYING
+                self.takeoff_target_m = None
         v = min(max(float(msg.vx), 0.0), self.vehicle.v_max)
         w_max = self.vehicle.yaw_rate_max
         w = min(max(frames.yawspeed_ned_to_map(float(msg.yaw_rate)), -w_max), w_max)
@@ -466,7 +690,19 @@ class VehicleLink:
         elif cmd == C.MAV_CMD_DO_SET_MODE:
             base = int(p1) if math.isfinite(p1) else 0
             custom = int(p2) if math.isfinite(p2) and 0 <= p2 < 2**32 else 2**32 - 1
+            if self.profile.px4:  # PX4: param2 main mode, param3 sub mode
+                p3 = msg.param3
+                sub = int(p3) if math.isfinite(p3) and 0 <= p3 < 256 else 0
+                custom = mc.px4_custom_mode(custom, sub) if 0 <= custom < 256 else 2**32 - 1
             result = self._set_mode_common(base, custom, events)
+        elif cmd == C.MAV_CMD_NAV_TAKEOFF:
+            result = self._takeoff(msg.param7, events)
+        elif cmd == C.MAV_CMD_NAV_LAND and self.profile.multicopter:
+            old = self.mode
+            ok = self.set_mode(mc.PX4_MODE_LAND if self.profile.px4 else mc.COPTER_MODE_LAND)
+            if ok and self.mode != old:
+                events.append(ModeChanged(self.mode, self.mode_name))
+            result = C.MAV_RESULT_ACCEPTED if ok else C.MAV_RESULT_FAILED
         elif cmd == C.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(p1, p2)
         elif cmd == C.MAV_CMD_GET_MESSAGE_INTERVAL:
@@ -488,6 +724,37 @@ class VehicleLink:
             result = C.MAV_RESULT_UNSUPPORTED
         self._ack(peer, msg, cmd, result, events)
 
+    def _takeoff(self, param7: float, events: list[Any]) -> int:
+        """MAV_CMD_NAV_TAKEOFF (module docstring): ArduCopter param7 = altitude above home; PX4
+        param7 = AMSL altitude, NaN = MIS_TAKEOFF_ALT."""
+        C, prof = mavlink2, self.profile
+        if not prof.multicopter:
+            self.counters.commands_unsupported += 1
+            return C.MAV_RESULT_UNSUPPORTED
+        if not self.armed:
+            self._statustext(C.MAV_SEVERITY_WARNING, "Takeoff: not armed")
+            return C.MAV_RESULT_DENIED if prof.px4 else C.MAV_RESULT_FAILED
+        if self.phase != LANDED:
+            return C.MAV_RESULT_FAILED  # already flying
+        if prof.px4:
+            target = (float(param7) - HOME_ALT_M) if math.isfinite(param7) else self.params["MIS_TAKEOFF_ALT"]
+        else:
+            if self.mode != mc.COPTER_MODE_GUIDED:
+                return C.MAV_RESULT_FAILED
+            target = float(param7)
+        if not (math.isfinite(target) and 0.5 <= target <= 100.0):
+            return C.MAV_RESULT_FAILED
+        self.phase = TAKING_OFF
+        self.takeoff_target_m = target
+        self.counters.takeoffs += 1
+        if prof.px4:
+            old = self.mode
+            self.mode = mc.PX4_MODE_TAKEOFF
+            self._clear_setpoint()
+            if old != self.mode:
+                events.append(ModeChanged(self.mode, self.mode_name))
+        return C.MAV_RESULT_ACCEPTED
+
     def _requestable(self) -> set[int]:
         return {MSG_AUTOPILOT_VERSION, MSG_HOME_POSITION, *self._defaults}
 
@@ -496,6 +763,11 @@ class VehicleLink:
         if not base_mode & C.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return C.MAV_RESULT_UNSUPPORTED
         old = self.mode
+        if (self.profile.px4 and self.profile.in_control_mode(custom_mode) and not self.profile.in_control_mode(old)
+                and not self.proof_of_life(self._now_ms)):
+            self.counters.offboard_refused += 1
+            self._statustext(C.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
+            return C.MAV_RESULT_TEMPORARILY_REJECTED
         if not self.set_mode(custom_mode):
             return C.MAV_RESULT_FAILED
         if self.mode != old:
@@ -548,7 +820,7 @@ class VehicleLink:
             self.has_reading = True
         sent_range = False
         for mid in (MSG_HEARTBEAT, MSG_SYS_STATUS, MSG_DISTANCE_SENSOR, MSG_LOCAL_POSITION_NED,
-                    MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT):
+                    MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT, MSG_EXTENDED_SYS_STATE):
             iv = self._intervals.get(mid, -1)
             if iv <= 0 or now_ms < self._next_due.get(mid, 0):
                 continue
@@ -576,7 +848,11 @@ class VehicleLink:
         if mid == MSG_HEARTBEAT:
             base = C.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (C.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
             status = C.MAV_STATE_ACTIVE if self.armed else C.MAV_STATE_STANDBY
-            return mav.heartbeat_encode(C.MAV_TYPE_GROUND_ROVER, C.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, status, 3)
+            vtype = C.MAV_TYPE_QUADROTOR if self.profile.multicopter else C.MAV_TYPE_GROUND_ROVER
+            ap = C.MAV_AUTOPILOT_PX4 if self.profile.px4 else C.MAV_AUTOPILOT_ARDUPILOTMEGA
+            return mav.heartbeat_encode(vtype, ap, base, self.mode, status, 3)
+        if mid == MSG_EXTENDED_SYS_STATE:
+            return mav.extended_sys_state_encode(C.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
         if mid == MSG_SYS_STATUS:
             bits = (C.MAV_SYS_STATUS_SENSOR_3D_GYRO | C.MAV_SYS_STATUS_SENSOR_LASER_POSITION
                     | C.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
@@ -589,14 +865,18 @@ class VehicleLink:
         vn, ve = frames.map_to_ned_xy(vx_map, vy_map)
         n, e = frames.map_to_ned_xy(s.x, s.y)
         if mid == MSG_LOCAL_POSITION_NED:
-            return mav.local_position_ned_encode(t, n, e, 0.0, vn, ve, 0.0)
+            # (0.0, not -0.0, on the ground: a rover's frames stay byte-identical)
+            z = -float(s.altitude) if s.altitude else 0.0
+            vz = -float(s.climb) if s.climb else 0.0
+            return mav.local_position_ned_encode(t, n, e, z, vn, ve, vz)
         if mid == MSG_GLOBAL_POSITION_INT:
             lat = HOME_LAT_DEG + math.degrees(n / _EARTH_RADIUS_M)
             lon = HOME_LON_DEG + math.degrees(e / (_EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
             hdg = int(round(frames.heading_to_compass_deg(s.theta) * 100)) % 36000
+            alt_mm = int(round(float(s.altitude) * 1000))
             return mav.global_position_int_encode(t, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                                  int(HOME_ALT_M * 1000), 0, int(round(vn * 100)),
-                                                  int(round(ve * 100)), 0, hdg)
+                                                  int(HOME_ALT_M * 1000) + alt_mm, alt_mm, int(round(vn * 100)),
+                                                  int(round(ve * 100)), int(round(-float(s.climb) * 100)), hdg)
         if mid == MSG_DISTANCE_SENSOR:
             assert r is not None
             return encode_distance_sensor(mav, r, t, self.config.min_distance_cm, self.config.max_distance_cm)
@@ -607,6 +887,8 @@ class VehicleLink:
             caps = (C.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | C.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                     | C.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | C.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
             version = (4 << 24) | (5 << 16) | (0 << 8) | 255  # 4.5.0 official, like a Rover-4.5 build
+            if self.profile.px4:
+                version = PX4_VERSION
             return mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
                                                 self.config.sysid)
         raise ValueError(f"cannot encode message id {mid}")

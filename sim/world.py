@@ -54,6 +54,7 @@ class Truth:
     laps: float  # progress_m / perimeter
     min_clearance: float  # m, smallest true distance so far (sub-step resolution)
     collisions: int  # steps during which the true distance fell below d0
+    altitude: float = 0.0  # m above home (copters; 0 for a ground vehicle)
 
 
 def _finite_or_zero(u: float) -> float:
@@ -79,6 +80,20 @@ class World:
         self._progress = 0.0
         self._min_clearance = d
         self._collisions = 0  # counts steps; the start pose itself is not a step
+        # copters' simple vertical model (step_vertical): altitude above home, climb rate (up)
+        self.altitude = 0.0
+        self.climb = 0.0
+
+    def step_vertical(self, climb_cmd: float, dt: float) -> None:
+        """Copters: hold the climb command (m/s, up positive) for ``dt`` s. No vertical inertia:
+        the climb rate is the command (NaN counts as 0) and the altitude never goes below the
+        ground (0). The horizontal unicycle is :meth:`step`'s; the obstacle is a vertical wall, so
+        the altitude changes neither the distance nor the truth bookkeeping."""
+        c = _finite_or_zero(climb_cmd)
+        alt = self.altitude + c * float(dt)
+        if alt <= 0.0:
+            alt, c = 0.0, 0.0
+        self.altitude, self.climb = alt, c
 
     def step(self, v_cmd: float, yaw_rate_cmd: float, dt: float) -> None:
         """Hold the commands for ``dt`` s. The speed command is clipped to [0, v_max] and reached by
@@ -121,5 +136,5 @@ class World:
             distance=d, nearest_x=qx, nearest_y=qy, arc=arc,
             side=side_of(s.x, s.y, s.theta, qx, qy),
             progress_m=self._progress, laps=self._progress / self.obstacle.perimeter,
-            min_clearance=self._min_clearance, collisions=self._collisions,
+            min_clearance=self._min_clearance, collisions=self._collisions, altitude=self.altitude,
         )

@@ -23,16 +23,18 @@ from sim.sitl import SitlVehicle
 
 class Rig:
     def __init__(self, scenario: str = "simple", particles: int = 300, seed: int = 1, lockstep_timeout_s: float = 0.25,
-                 engage: bool = True, **service_kw):
+                 engage: bool = True, sitl_kw: dict | None = None, link_kw: dict | None = None, **service_kw):
         self.sitl = SitlVehicle(scenario=scenario, seed=seed, listen="udpin:127.0.0.1:0", lockstep=True,
-                                lockstep_timeout_s=lockstep_timeout_s, sensor=SensorParams(noise_bound=0.1))
+                                lockstep_timeout_s=lockstep_timeout_s, sensor=SensorParams(noise_bound=0.1),
+                                **(sitl_kw or {}))
         self.tap = WireTap(self.sitl.transport)
         self.sitl.transport = self.tap
         self.url = self.sitl.url
         params = with_overrides(Params(), {"estimator.n_particles": particles})
         params = replace(params, direction=self.sitl.world.spec.direction)
         self.controller = make_controller("pf", params, seed)
-        cfg = ServiceConfig(link=LinkConfig(sysid=self.sitl.sysid, target_system=self.sitl.sysid), engage=engage,
+        cfg = ServiceConfig(link=LinkConfig(sysid=self.sitl.sysid, target_system=self.sitl.sysid, **(link_kw or {})),
+                            engage=engage,
                             status_s=math.inf, **service_kw)
         self.transport = Transport(self.url, source_system=cfg.link.sysid, source_component=cfg.link.compid)
         self.lines: list[str] = []
