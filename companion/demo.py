@@ -165,6 +165,7 @@ class VehicleRun:
     wall_s: float = 0.0
     done_reason: str = ""
     sitl_url: str = ""
+    altitudes: list = field(default_factory=list)  # copters: true altitude (m) at every control step
 
 
 def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | None = None):
@@ -175,7 +176,9 @@ def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | N
     # machine) delays the run instead of letting the vehicle step on an old command
     kw = dict(spec=spec, seed=args.seed + instance, instance=instance, lockstep=lockstep, speedup=1.0, lockstep_timeout_s=1.0,
               sensor=SensorParams(noise_bound=args.noise), signing_key=signing_key,
-              faults=getattr(args, "faults", None) or None)
+              faults=getattr(args, "faults", None) or None,
+              autopilot=getattr(args, "autopilot", None) or "ardupilot",
+              vehicle_type=getattr(args, "vehicle", None) or "rover")
     try:
         return SitlVehicle(listen=f"udpin:127.0.0.1:{BASE_PORT + PORT_STRIDE * instance}", **kw)
     except OSError:  # the usual port is taken (another SITL): any free one will do
@@ -201,6 +204,8 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
     if sitl.sysid != cfg.link.target_system:
         cfg = replace(service_config(args, target_system=sitl.sysid, vehicle=name, engage=True), status_s=math.inf,
                       pair_wait_s=pair_wait)
+    # --vehicle / --autopilot choose the SITL's identity; the service finds it from the HEARTBEAT
+    cfg = replace(cfg, link=replace(cfg.link, autopilot=None, vehicle_type=None))
     tap = WireTap(sitl.transport)
     sitl.transport = tap
     controller = make_controller(args.controller, params, args.seed + i, **controller_kwargs(args))
@@ -229,6 +234,7 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
             progress_m=truth.progress_m, curvature=obstacle.curvature_at(truth.arc), near_concave=concave_at(truth.arc),
             v_cmd=res.setpoint.v, yaw_rate_cmd=res.setpoint.yaw_rate, status=res.status,
             update_ms=res.timings_ms.get("update", math.nan), alpha_err=err, in_spread=spread))
+        vr.altitudes.append(float(getattr(truth, "altitude", 0.0)))
         if truth.progress_m >= vr.target_m:
             vr.done_reason = "laps"
             vr.service.request_stop()
@@ -274,12 +280,24 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
         "lockstep_timeouts": vr.sitl.counters.get("lockstep_timeouts"),
         "controller_resets": svc["controller_resets"], "final_state": svc["state"], "stop_reason": vr.done_reason,
         "startup_s": svc.get("startup_s"),  # process start -> first setpoint computed
+        "profile": svc.get("profile"),
         "sim_speedup": truth.t / vr.wall_s if vr.wall_s > 0 else math.nan,
         "log_path": str(vr.log.path) if vr.log is not None and vr.log.path else None,
         "zenoh_endpoint": getattr(_publisher(vr), "endpoint", None),
         "zenoh_published": int(getattr(_publisher(vr), "published", 0)),
         "zenoh_drops": int(getattr(_publisher(vr), "drops", 0)),
     })
+    if vr.sitl.link.profile.multicopter:
+        # the copter's altitude over the lap: every control step (commanding), from the SITL's truth
+        alt = np.asarray(vr.altitudes, dtype=float)
+        target = float(vr.service.config.altitude_m)
+        s.update({
+            "altitude_target_m": target,
+            "altitude_min_m": float(alt.min()) if alt.size else math.nan,
+            "altitude_max_m": float(alt.max()) if alt.size else math.nan,
+            "altitude_max_error_m": float(np.abs(alt - target).max()) if alt.size else math.nan,
+            "altitude_samples": int(alt.size),
+        })
     return s
 
 

@@ -461,12 +461,18 @@ class SitlVehicle:
             with self._lock:
                 for data, addr in got:
                     events.extend(self.link.receive_datagram(data, addr, self.time_boot_ms))
-                if not self._commanded and any(isinstance(ev, SetpointAccepted) for ev in events):
+                if not self._commanded and any(isinstance(ev, SetpointAccepted) and self._moves(ev) for ev in events):
                     self._commanded = True
                 if self.link._pending_requests:
                     self.link.flush_requests(self._snapshot(), self._reading_msg(), self.time_boot_ms)
             self._flush(time.monotonic())
         return events
+
+    def _moves(self, ev: SetpointAccepted) -> bool:
+        """Does this setpoint end the lockstep's pre-engagement (repeated readings)? Any setpoint
+        does; on PX4 only one that moves: the hold setpoints PX4 needs streaming around the switch
+        to OFFBOARD come for a wall-clock-dependent number of periods, and must not draw noise."""
+        return not self.link.profile.px4 or ev.v != 0.0 or ev.yaw_rate != 0.0
 
     def _reading_msg(self) -> RangeReading | None:
         r = self.last_reading
