@@ -178,7 +178,8 @@ def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | N
               sensor=SensorParams(noise_bound=args.noise), signing_key=signing_key,
               faults=getattr(args, "faults", None) or None,
               autopilot=getattr(args, "autopilot", None) or "ardupilot",
-              vehicle_type=getattr(args, "vehicle", None) or "rover")
+              vehicle_type=getattr(args, "vehicle", None) or "rover",
+              sensor_form=getattr(args, "sensor", "distance"))
     try:
         return SitlVehicle(listen=f"udpin:127.0.0.1:{BASE_PORT + PORT_STRIDE * instance}", **kw)
     except OSError:  # the usual port is taken (another SITL): any free one will do
@@ -281,6 +282,9 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
         "controller_resets": svc["controller_resets"], "final_state": svc["state"], "stop_reason": vr.done_reason,
         "startup_s": svc.get("startup_s"),  # process start -> first setpoint computed
         "profile": svc.get("profile"),
+        "sensor": vr.service.config.link.sensor_form,
+        "sector_sides_guessed": vr.service.link.counters.side_guessed,
+        "incomplete_sector_sets": vr.service.link.counters.incomplete_sector_sets,
         "sim_speedup": truth.t / vr.wall_s if vr.wall_s > 0 else math.nan,
         "log_path": str(vr.log.path) if vr.log is not None and vr.log.path else None,
         "zenoh_endpoint": getattr(_publisher(vr), "endpoint", None),
@@ -347,6 +351,14 @@ def run(args) -> int:
     check_service(args)
     bound_omp_spinning()  # before the first kernel runs (warm_up in build_vehicle)
     params = load_params(args)
+    if getattr(args, "sensor", "distance") != "distance":
+        from companion.config import ConfigError
+        from companion.sectors import effective_delta_d_meas
+
+        need = effective_delta_d_meas(args.noise)
+        if params.estimator.delta_d_meas < need:
+            raise ConfigError("estimator.delta_d_meas", f"must be >= {need:g} m for --sensor {args.sensor} "
+                              f"(noise bound {args.noise:g} m + 0.005 m cm rounding: companion.sectors)")
     base = load_spec(args)
     tty = sys.stderr.isatty() and not args.json
     bar = None

@@ -23,7 +23,9 @@ What is accepted (DESIGN section 3; everything else is ignored and counted in ``
   ignored. Our own frames routed back to us are ignored.
 - DISTANCE_SENSOR: orientation MAV_SENSOR_ROTATION_YAW_90 (2) is a nearest point on the right
   (side +1), YAW_270 (6) on the left (side -1); other orientations are not side readings and are
-  skipped. Invalid outside [min_distance, max_distance] or with signal_quality 1. A reading is
+  skipped, and so are ArduPilot's proximity sectors (sensor ids 10..17; ``sensor_form``
+  "proximity" reads those, "obstacle-distance" reads OBSTACLE_DISTANCE: companion.sectors).
+  Invalid outside [min_distance, max_distance] or with signal_quality 1. A reading is
   *fresh* when its time_boot_ms is newer than the last one used; the same reading arriving twice
   by two routes (same time_boot_ms, distance and orientation) is used once.
 - Pose: LOCAL_POSITION_NED (position, velocity) with ATTITUDE (yaw), or ODOMETRY, kept in a short
@@ -45,6 +47,8 @@ import math
 import select
 import time
 from collections import deque
+
+import numpy as np
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -85,6 +89,13 @@ class LinkConfig:
     # chosen from the vehicle's first HEARTBEAT (companion.profiles.select_profile)
     autopilot: str | None = None
     vehicle_type: str | None = None
+    # sensor form (``--sensor``): "distance" (one DISTANCE_SENSOR, side in its orientation),
+    # "proximity" (8 DISTANCE_SENSOR sectors, orientation = sector), "obstacle-distance"
+    # (OBSTACLE_DISTANCE); the sector forms go through companion.sectors
+    sensor_form: str = "distance"
+
+
+SENSOR_FORMS = ("distance", "proximity", "obstacle-distance")
 
 
 # --- events -----------------------------------------------------------------------------------
@@ -117,6 +128,8 @@ class DistanceReading:
     orientation: int
     component: int  # source component id
     received_s: float  # caller's clock when it arrived
+    side_known: bool = True  # sector forms: False when the nearest sector straddles the heading/tail
+    bearing_error: float = 0.0  # rad: the nearest point is within this of the sector's centre
 
 
 @dataclass(frozen=True)
@@ -158,6 +171,9 @@ class LinkCounters:
     duplicate_readings: int = 0
     old_readings: int = 0  # not newer than the last one used
     not_side_readings: int = 0  # orientation other than YAW_90 / YAW_270
+    sector_sets: int = 0  # sector forms: complete sector sets turned into readings
+    incomplete_sector_sets: int = 0  # proximity sets that ended with sectors missing (invalid readings)
+    side_guessed: int = 0  # sector readings whose nearest sector had no side (neighbour rule)
     heartbeats: int = 0
     reboots: int = 0
     signature_refused: int = 0  # unsigned, wrongly signed or replayed frames (with a signing key)
@@ -236,6 +252,9 @@ class CompanionLink:
         self.climb_mps: float | None = None
         self._altitude_from_lpn = False
         self.landed_state: int | None = None  # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE)
+        if config.sensor_form not in SENSOR_FORMS:
+            raise ValueError(f"sensor_form must be one of {SENSOR_FORMS}, got {config.sensor_form!r}")
+        self._sectors: dict[int, tuple[int, int, int, int, int]] = {}  # orientation -> (tbm, cm, min, max, quality)
 
     # --- state ----------------------------------------------------------------------------------
 
@@ -321,11 +340,18 @@ class CompanionLink:
             c.other_target += 1
             return
         mtype = msg.get_type()
-        if mtype == "DISTANCE_SENSOR":
+        if mtype in ("DISTANCE_SENSOR", "OBSTACLE_DISTANCE"):
             if src_comp != cfg.target_component and src_comp not in cfg.sensor_components:
                 c.other_component += 1
                 return
-            self._on_distance(msg, src_comp, now, events)
+            if mtype == "OBSTACLE_DISTANCE":
+                if cfg.sensor_form == "obstacle-distance":
+                    self._on_obstacle_distance(msg, src_comp, now, events)
+                return
+            if cfg.sensor_form == "proximity":
+                self._on_proximity_sector(msg, src_comp, now, events)
+            elif cfg.sensor_form == "distance":
+                self._on_distance(msg, src_comp, now, events)
             return
         if src_comp != cfg.target_component:
             c.other_component += 1
@@ -395,7 +421,7 @@ class CompanionLink:
     def _on_distance(self, msg: Any, src_comp: int, now: float, events: list[Any]) -> None:
         c = self.counters
         side = mc.orientation_to_side(int(msg.orientation))
-        if side is None:
+        if side is None or int(msg.id) in mc.PROXIMITY_SECTOR_IDS:  # a proximity sector: --sensor proximity
             c.not_side_readings += 1
             return
         tbm = int(msg.time_boot_ms)
@@ -418,6 +444,85 @@ class CompanionLink:
         if valid:
             self.last_valid_reading = r
         events.append(r)
+
+    # --- sector forms (companion.sectors) --------------------------------------------------------
+
+    def _emit_sector_reading(self, tbm: int, m: Any, src_comp: int, now: float, events: list[Any],
+                             orientation: int) -> None:
+        c = self.counters
+        if self.last_reading is not None and tbm <= self.last_reading.time_boot_ms:
+            c.old_readings += 1
+            return
+        c.sector_sets += 1
+        if m.valid and not m.side_known:
+            c.side_guessed += 1
+        r = DistanceReading(tbm, m.d if math.isfinite(m.d) else math.nan, m.side, m.valid, orientation, src_comp, now,
+                            m.side_known, m.bearing_error)
+        c.readings += 1
+        if not m.valid:
+            c.invalid_readings += 1
+        self.last_reading = r
+        if m.valid:
+            self.last_valid_reading = r
+        events.append(r)
+
+    def _on_proximity_sector(self, msg: Any, src_comp: int, now: float, events: list[Any]) -> None:
+        """ArduPilot's proximity sectors: orientation 0..7 = sector. A set is complete when all 8
+        have come; a sector arriving twice before that starts a new set and the old one, missing
+        sectors, becomes an invalid reading (a missing sector could hold the nearest point)."""
+        from companion import sectors as S
+
+        c = self.counters
+        o = int(msg.orientation)
+        if not 0 <= o < S.PROXIMITY_SECTORS:
+            c.not_side_readings += 1
+            return
+        tbm = int(msg.time_boot_ms)
+        entry = (tbm, int(msg.current_distance), int(msg.min_distance), int(msg.max_distance), int(msg.signal_quality))
+        old = self._sectors.get(o)
+        if old is not None and old[:2] == entry[:2]:
+            c.duplicate_readings += 1  # the same sector by a second route
+            return
+        self._clock(tbm, events)
+        if old is not None:  # a new set began before the last one completed
+            c.incomplete_sector_sets += 1
+            t_old = max(v[0] for v in self._sectors.values())
+            self._sectors.clear()
+            m = S.SectorMinimum(math.nan, +1, False, 0.0, S.PROXIMITY_WIDTH / 2, -1, False)
+            self._emit_sector_reading(t_old, m, src_comp, now, events, -1)
+        self._sectors[o] = entry
+        if len(self._sectors) < S.PROXIMITY_SECTORS:
+            return
+        sec = [self._sectors[k] for k in range(S.PROXIMITY_SECTORS)]
+        self._sectors.clear()
+        lo, hi = max(v[2] for v in sec) / 100.0, min(v[3] for v in sec) / 100.0
+        d = np.array([v[1] / 100.0 if v[1] <= v[3] else math.inf for v in sec])
+        known = np.array([v[4] != 1 for v in sec])
+        m = S.derive_minimum(d, S.proximity_bearings(), S.PROXIMITY_WIDTH, min_distance=lo, max_distance=hi, known=known)
+        self._emit_sector_reading(max(v[0] for v in sec), m, src_comp, now, events, m.sector)
+
+    def _on_obstacle_distance(self, msg: Any, src_comp: int, now: float, events: list[Any]) -> None:
+        """OBSTACLE_DISTANCE: one message is one sector set (companion.sectors)."""
+        from companion import sectors as S
+
+        tbm = int(msg.time_usec // 1000)
+        self._clock(tbm, events)
+        d, known, inc, n = S.obstacle_distance_elements(msg.distances, int(msg.max_distance), int(msg.increment),
+                                                        float(msg.increment_f))
+        bearings, width = S.obstacle_distance_geometry(n, inc, float(msg.angle_offset))
+        frame = int(msg.frame)
+        if frame in (C.MAV_FRAME_GLOBAL, C.MAV_FRAME_LOCAL_NED, C.MAV_FRAME_GLOBAL_RELATIVE_ALT):
+            # earth-fixed (0 = north): to the body frame with the vehicle's yaw at that time
+            pose = self.pose_at(tbm)
+            if pose is None:
+                known = np.zeros_like(known)
+            else:
+                bearings = bearings - frames.heading_to_yaw_ned(pose.theta)
+        elif frame not in (C.MAV_FRAME_BODY_FRD, C.MAV_FRAME_BODY_NED):
+            known = np.zeros_like(known)  # a frame we cannot place: nothing certified
+        m = S.derive_minimum(d, bearings, width, min_distance=msg.min_distance / 100.0,
+                             max_distance=msg.max_distance / 100.0, known=known)
+        self._emit_sector_reading(tbm, m, src_comp, now, events, m.sector)
 
     def _on_odometry(self, msg: Any, events: list[Any]) -> None:
         if msg.frame_id not in (C.MAV_FRAME_LOCAL_NED, C.MAV_FRAME_LOCAL_FRD):

@@ -367,7 +367,9 @@ class CompanionService:
 
     def _request_streams(self, now: float) -> None:
         us = 1e6 / self.config.rate_hz
-        self._intervals_todo = [(MSG_DISTANCE_SENSOR, us), (MSG_LOCAL_POSITION_NED, us), (MSG_ATTITUDE, us),
+        rng_msg = (mavlink2.MAVLINK_MSG_ID_OBSTACLE_DISTANCE if self.config.link.sensor_form == "obstacle-distance"
+                   else MSG_DISTANCE_SENSOR)
+        self._intervals_todo = [(rng_msg, us), (MSG_LOCAL_POSITION_NED, us), (MSG_ATTITUDE, us),
                                 (MSG_HEARTBEAT, 1e6)]
         if self.link.profile is not None and self.link.profile.multicopter:
             self._intervals_todo.append((MSG_EXTENDED_SYS_STATE, 1e6))  # landed state
@@ -677,6 +679,9 @@ def add_profile_arguments(p: argparse.ArgumentParser) -> None:
                    help="autopilot: ardupilot or px4 (default: from the vehicle's HEARTBEAT; sim/demo: ardupilot)")
     p.add_argument("--altitude", type=float, default=3.0, metavar="M",
                    help="copters: take-off and hold altitude above home in m (default 3)")
+    p.add_argument("--sensor", choices=("distance", "proximity", "obstacle-distance"), default="distance",
+                   help="sensor form: distance (one DISTANCE_SENSOR, side in its orientation; default), proximity "
+                        "(ArduPilot's 8 DISTANCE_SENSOR sectors) or obstacle-distance (OBSTACLE_DISTANCE, 72 sectors)")
 
 
 def add_service_arguments(p: argparse.ArgumentParser) -> None:
@@ -745,7 +750,7 @@ def service_config(args, *, target_system: int, vehicle: str, engage: bool) -> S
     link = LinkConfig(sysid=args.sysid if args.sysid is not None else target_system, compid=args.compid,
                       target_system=target_system, target_component=args.target_component, sensor_components=sensors,
                       signing_key=key, autopilot=getattr(args, "autopilot", None),
-                      vehicle_type=getattr(args, "vehicle", None))
+                      vehicle_type=getattr(args, "vehicle", None), sensor_form=getattr(args, "sensor", "distance"))
     return ServiceConfig(link=link, engage=engage, rate_hz=args.rate_hz, sensor_timeout_s=args.sensor_timeout,
                          link_timeout_s=args.link_timeout, vehicle=vehicle, altitude_m=getattr(args, "altitude", 3.0),
                          land_on_exit=bool(getattr(args, "land_on_exit", False)))

@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="identity: an ArduPilot Rover (default) or Copter, or with --autopilot px4 a PX4 one")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
                    help="identity's autopilot: ardupilot (default) or px4 (sim.vehicle_protocol)")
+    p.add_argument("--sensor", choices=("distance", "proximity", "obstacle-distance"), default="distance",
+                   help="rangefinder messages: distance (one DISTANCE_SENSOR, default), proximity (8 sector "
+                        "DISTANCE_SENSOR) or obstacle-distance (OBSTACLE_DISTANCE, 72 x 5 deg)")
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -110,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         spec=spec, seed=args.seed, sysid=args.sysid, instance=args.instance, listen=args.listen,
         connect=args.connect, speedup=args.speedup, lockstep=args.lockstep, vehicle=VehicleParams(),
         sensor=sensor, setpoint_timeout=args.setpoint_timeout, duration=args.duration,
-        autopilot=args.autopilot, vehicle_type=args.vehicle,
+        autopilot=args.autopilot, vehicle_type=args.vehicle, sensor_form=args.sensor,
     )
     if args.json:
         t = sitl.truth()

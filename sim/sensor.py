@@ -68,3 +68,79 @@ class RangeSensor:
         d_meas = max(0.0, d + noise)
         valid = self.params.min_distance <= d_meas <= self.params.max_distance
         return SensorReading(d_meas=d_meas, side=side_of(x, y, theta, qx, qy), valid=valid, true_distance=d)
+
+
+# --- sector sensors (``--sensor proximity`` / ``obstacle-distance``; companion.sectors) ----------
+
+SECTOR_LAYOUTS = {
+    # form: (number of sectors, width deg, centre of sector 0 deg clockwise from the heading)
+    "proximity": (8, 45.0, 0.0),  # ArduPilot's proximity sectors, orientation = sector
+    "obstacle-distance": (72, 5.0, 0.0),  # OBSTACLE_DISTANCE, 72 x 5 deg, MAV_FRAME_BODY_FRD
+}
+BOUNDARY_SPACING_M = 0.01  # boundary sampled every 1 cm for the per-sector minimum
+
+
+@dataclass(frozen=True)
+class SectorSensorReading:
+    """One sector set, body frame (bearings clockwise from the heading), and what it implies.
+
+    ``d_meas``, ``side``, ``valid`` are the minimum derived by ``companion.sectors.derive_minimum``
+    (what the service will derive), so the SITL can use it like a :class:`SensorReading`."""
+
+    distances: tuple  # (n,) m measured per sector; inf = nothing within max_distance
+    true_min: tuple  # (n,) m true minimum inside each sector; inf = no boundary in the sector
+    width_deg: float
+    offset_deg: float
+    d_meas: float
+    side: int
+    valid: bool
+    true_distance: float  # m, the true minimum over all directions
+
+
+class SectorSensor:
+    """A 360-degree minimum-per-sector sensor: each sector reports the true minimum distance of
+    the boundary inside it plus its own uniform noise in [-noise_bound, noise_bound] (one draw per
+    sector per reading, valid or not, from the injected generator), clipped at 0. The minimum
+    inside a sector comes from boundary points every ``BOUNDARY_SPACING_M`` and the exact nearest
+    point (so the overall minimum is exact; a sector's own minimum is within ~1e-4 m at the
+    distances flown)."""
+
+    def __init__(self, params: SensorParams, rng: np.random.Generator, form: str, obstacle: Obstacle):
+        if form not in SECTOR_LAYOUTS:
+            raise FieldError("sensor", f"must be one of {sorted(SECTOR_LAYOUTS)}, got {form!r}")
+        self.params = params
+        self.rng = rng
+        self.form = form
+        self.n, self.width_deg, self.offset_deg = SECTOR_LAYOUTS[form]
+        self._pts = obstacle.polyline(BOUNDARY_SPACING_M)
+
+    def sector_of(self, bearing_cw: np.ndarray) -> np.ndarray:
+        """Sector index of body bearings (rad, clockwise from the heading)."""
+        k = np.floor((np.degrees(bearing_cw) - self.offset_deg) / self.width_deg + 0.5)
+        return np.mod(k, self.n).astype(np.int64)
+
+    def true_minima(self, x: float, y: float, theta: float, obstacle: Obstacle) -> tuple[np.ndarray, float]:
+        dx, dy = self._pts[:, 0] - x, self._pts[:, 1] - y
+        dist = np.hypot(dx, dy)
+        bearing = theta - np.arctan2(dy, dx)  # clockwise from the heading
+        mins = np.full(self.n, np.inf)
+        np.minimum.at(mins, self.sector_of(bearing), dist)
+        qx, qy, d, _ = obstacle.nearest(x, y)
+        k = int(self.sector_of(np.array([theta - math.atan2(qy - y, qx - x)]))[0])
+        mins[k] = min(mins[k], d)
+        return mins, float(d)
+
+    def read(self, x: float, y: float, theta: float, obstacle: Obstacle) -> SectorSensorReading:
+        from companion.sectors import derive_minimum
+
+        mins, d = self.true_minima(x, y, theta, obstacle)
+        b = self.params.noise_bound
+        noise = self.rng.uniform(-b, b, self.n) if b > 0 else np.zeros(self.n)
+        meas = np.maximum(0.0, mins + noise)
+        meas = np.where(meas > self.params.max_distance, np.inf, meas)
+        meas = np.round(meas * 100.0) / 100.0  # whole centimetres, as both messages carry them
+        bearings = np.radians(self.offset_deg + np.arange(self.n) * self.width_deg)
+        m = derive_minimum(meas, bearings, math.radians(self.width_deg), min_distance=self.params.min_distance,
+                           max_distance=self.params.max_distance)
+        return SectorSensorReading(tuple(float(v) for v in meas), tuple(float(v) for v in mins), self.width_deg,
+                                   self.offset_deg, m.d, m.side, m.valid, d)

@@ -211,6 +211,7 @@ class SitlVehicle:
         signing_key: bytes | None = None,
         autopilot: str = "ardupilot",
         vehicle_type: str = "rover",
+        sensor_form: str = "distance",
     ):
         if not (isinstance(speedup, (int, float)) and math.isfinite(speedup) and speedup > 0):
             from protocols.errors import FieldError
@@ -237,6 +238,7 @@ class SitlVehicle:
                 signing_key=signing_key,
                 autopilot=autopilot,
                 vehicle_type=vehicle_type,
+                sensor_form=sensor_form,
             ),
             vehicle,
         )
@@ -478,7 +480,7 @@ class SitlVehicle:
         r = self.last_reading
         if r is None:
             return None
-        return RangeReading(float(r.d_meas), int(r.side), bool(r.valid))
+        return RangeReading(float(r.d_meas), int(r.side), bool(r.valid), getattr(r, "distances", None))
 
     def run(self) -> None:
         """Run the simulation in the calling thread until ``stop()`` or ``duration``."""
@@ -495,9 +497,11 @@ class SitlVehicle:
                     # still and the same reading is repeated, so how long the (wall-clock)
                     # engagement handshake took changes neither the noise draws nor the run
                     reading = self.last_reading
+                elif self.link.config.sensor_form != "distance":
+                    reading = self.world.read_sectors(self.link.config.sensor_form)
                 else:
                     reading = self.world.read_sensor()
-                if self._sensor_faults is not None:
+                if self._sensor_faults is not None and self.link.config.sensor_form == "distance":
                     reading = self._sensor_faults.apply(reading, t_ms / 1000.0)
                 self.last_reading = reading
                 sent_range = self.link.queue_periodic(self._snapshot(), self._reading_msg(), tbm)

@@ -111,6 +111,8 @@ MSG_DISTANCE_SENSOR = mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR
 MSG_AUTOPILOT_VERSION = mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 MSG_HOME_POSITION = mavlink2.MAVLINK_MSG_ID_HOME_POSITION
 MSG_EXTENDED_SYS_STATE = mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+MSG_OBSTACLE_DISTANCE = mavlink2.MAVLINK_MSG_ID_OBSTACLE_DISTANCE
+PROXIMITY_SENSOR_ID = 10  # ArduPilot streams proximity sector k as DISTANCE_SENSOR id 10 + k
 
 # Default stream intervals in ms of simulated time. HEARTBEAT and SYS_STATUS at 1 Hz; the pose and
 # the rangefinder at the 10 Hz sensor rate (one per simulation period, DESIGN section 3);
@@ -206,6 +208,11 @@ class VehicleLinkConfig:
     vehicle_type: str = "rover"  # "rover" | "copter"
     climb_max: float = 1.0  # m/s, copters' largest climb / descent rate
     land_speed: float = 0.5  # m/s, copters' descent in LAND
+    # rangefinder stream (``--sensor``): "distance" (one DISTANCE_SENSOR), "proximity" (8
+    # DISTANCE_SENSOR sectors, orientation = sector, ids 10..17, ArduPilot's form) or
+    # "obstacle-distance" (one OBSTACLE_DISTANCE, 72 x 5 deg, MAV_FRAME_BODY_FRD); the sector forms
+    # go out in the DISTANCE_SENSOR stream's slot (SET_MESSAGE_INTERVAL of 330 sets that slot)
+    sensor_form: str = "distance"
 
 
 @dataclass
@@ -296,6 +303,7 @@ class RangeReading:
     d: float  # m, d_meas (may be NaN when there is no return)
     side: int  # +1 right, -1 left
     valid: bool
+    sectors_m: tuple | None = None  # sector forms: (n,) m per sector, inf = nothing within range
 
 
 class VehicleLink:
@@ -774,10 +782,26 @@ class VehicleLink:
             events.append(ModeChanged(self.mode, self.mode_name))
         return C.MAV_RESULT_ACCEPTED
 
+    def encode_sectors(self, r: RangeReading, now_ms: int) -> list[Any]:
+        """The sector form of one reading: 8 DISTANCE_SENSOR (proximity) or one OBSTACLE_DISTANCE."""
+        mav, C, cfg = self._mav, mavlink2, self.config
+        t = int(now_ms) & 0xFFFFFFFF
+        sec = r.sectors_m if r.sectors_m is not None else ()
+        cms = [cfg.max_distance_cm + 1 if not math.isfinite(d) else min(max(int(round(d * 100.0)), 0), 65534)
+               for d in sec]
+        if cfg.sensor_form == "proximity":
+            return [mav.distance_sensor_encode(t, cfg.min_distance_cm, cfg.max_distance_cm, cm, C.MAV_DISTANCE_SENSOR_LASER,
+                                               PROXIMITY_SENSOR_ID + k, k, 255, 0.0, 0.0, [0.0] * 4, 0)
+                    for k, cm in enumerate(cms)]
+        dist = (cms + [65535] * 72)[:72]
+        return [mav.obstacle_distance_encode(t * 1000, C.MAV_DISTANCE_SENSOR_LASER, dist, 5, cfg.min_distance_cm,
+                                             cfg.max_distance_cm, 5.0, 0.0, C.MAV_FRAME_BODY_FRD)]
+
     def _set_interval(self, p1: float, p2: float) -> int:
         if not (math.isfinite(p1) and math.isfinite(p2)):
             return mavlink2.MAV_RESULT_FAILED
-        mid = int(p1)
+        if int(p1) == MSG_OBSTACLE_DISTANCE and self.config.sensor_form == "obstacle-distance":
+            p1 = float(MSG_DISTANCE_SENSOR)  # the rangefinder stream's slot
         if mid not in self._defaults:
             return mavlink2.MAV_RESULT_FAILED
         if p2 < 0:
@@ -828,6 +852,11 @@ class VehicleLink:
                 continue
             nxt = self._next_due.get(mid, 0) + iv
             self._next_due[mid] = nxt if nxt > now_ms else now_ms + iv  # no burst after falling behind
+            if mid == MSG_DISTANCE_SENSOR and self.config.sensor_form != "distance":
+                for m in self.encode_sectors(reading, now_ms):
+                    self._queue(None, m)
+                sent_range = True
+                continue
             self._queue(None, self.encode(mid, snap, reading, now_ms))
             sent_range |= mid == MSG_DISTANCE_SENSOR
         self.flush_requests(snap, reading, now_ms)

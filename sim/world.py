@@ -75,6 +75,7 @@ class World:
         self.start = pose
         self.state = VehicleState(t=0.0, x=float(pose.x), y=float(pose.y), theta=wrap_pi(float(pose.theta)), v=0.0, yaw_rate=0.0)
         self._sensor = RangeSensor(sensor, np.random.default_rng(seed))
+        self._seed = seed
         qx, qy, d, arc = self.obstacle.nearest(self.state.x, self.state.y)
         self._near = (qx, qy, d, arc)
         self._progress = 0.0
@@ -127,6 +128,18 @@ class World:
     def read_sensor(self) -> SensorReading:
         s = self.state
         return self._sensor.read(s.x, s.y, s.theta, self.obstacle)
+
+    def read_sectors(self, form: str):
+        """A sector-sensor reading (``sim.sensor.SectorSensor``: proximity or obstacle-distance) at
+        the current state. Its noise comes from a generator of its own, seeded like the range
+        sensor's, so the distance form's draws are unchanged."""
+        from sim.sensor import SectorSensor
+
+        sensors = self.__dict__.setdefault("_sector_sensors", {})
+        if form not in sensors:
+            sensors[form] = SectorSensor(self.sensor_params, np.random.default_rng(self._seed), form, self.obstacle)
+        s = self.state
+        return sensors[form].read(s.x, s.y, s.theta, self.obstacle)
 
     def truth(self) -> Truth:
         s = self.state
