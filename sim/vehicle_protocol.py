@@ -802,6 +802,7 @@ class VehicleLink:
             return mavlink2.MAV_RESULT_FAILED
         if int(p1) == MSG_OBSTACLE_DISTANCE and self.config.sensor_form == "obstacle-distance":
             p1 = float(MSG_DISTANCE_SENSOR)  # the rangefinder stream's slot
+        mid = int(p1)
         if mid not in self._defaults:
             return mavlink2.MAV_RESULT_FAILED
         if p2 < 0:

@@ -332,3 +332,17 @@ def test_demo_laps_simple_with_each_identity(tmp_path, capsys, identity):
         assert s["altitude_max_error_m"] <= 0.3 and s["altitude_target_m"] == 3.0
     else:
         assert "altitude_max_error_m" not in s
+
+
+def test_stream_intervals_of_each_identity_and_sensor_form():
+    c = Copter("ardupilot")
+    assert c.cmd(m2.MAV_CMD_SET_MESSAGE_INTERVAL, 245, 500_000) == m2.MAV_RESULT_ACCEPTED  # EXTENDED_SYS_STATE
+    assert c.link.interval_ms(245) == 500
+    assert c.cmd(m2.MAV_CMD_SET_MESSAGE_INTERVAL, 132, 50_000) == m2.MAV_RESULT_ACCEPTED
+    assert c.link.interval_ms(132) == 50
+    r = Copter("ardupilot", "rover")
+    assert r.cmd(m2.MAV_CMD_SET_MESSAGE_INTERVAL, 245, 500_000) == m2.MAV_RESULT_FAILED  # a rover has none
+    o = Copter("ardupilot", "rover")
+    o.link = VehicleLink(VehicleLinkConfig(sensor_form="obstacle-distance"), VehicleParams())
+    assert o.cmd(m2.MAV_CMD_SET_MESSAGE_INTERVAL, 330, 200_000) == m2.MAV_RESULT_ACCEPTED  # the rangefinder slot
+    assert o.link.interval_ms(132) == 200
