@@ -314,19 +314,23 @@ def test_px4_offboard_engagement_and_its_failsafes(vehicle_type):
         assert tr.collisions == 0 and tr.min_clearance >= 0.3
 
 
-@pytest.mark.parametrize("identity", [["--vehicle", "copter"], ["--autopilot", "px4", "--vehicle", "copter"],
-                                      ["--autopilot", "px4", "--vehicle", "rover"]])
-def test_demo_laps_simple_with_each_identity(tmp_path, capsys, identity):
+@pytest.mark.parametrize("identity,form", [(["--vehicle", "copter"], "proximity"),
+                                           (["--autopilot", "px4", "--vehicle", "copter"], "obstacle-distance"),
+                                           (["--autopilot", "px4", "--vehicle", "rover"], "distance")])
+def test_demo_laps_simple_with_each_identity_and_form(tmp_path, capsys, identity, form):
+    """Every identity and every sensor form laps ``simple`` safely (the other library scenarios:
+    README, "Copter, PX4 and the sensor forms")."""
     import json
 
     from companion.cli import main
 
     rc = main(["demo", "--json", "--scenario", "simple", "--particles", "300", "--no-zenoh", "--no-log",
-               "--plot", str(tmp_path / "p.png"), *identity])
+               "--plot", str(tmp_path / "p.png"), "--sensor", form, *identity])
     assert rc == 0
     s = json.loads(capsys.readouterr().out)
     assert s["laps"] >= 1.0 and s["collisions"] == 0 and s["min_clearance_m"] >= 0.3
     assert s["profile"] == ("px4-" if "px4" in identity else "ardupilot-") + identity[-1]
+    assert s["sensor"] == form and s["incomplete_sector_sets"] == 0
     if identity[-1] == "copter":
         assert s["altitude_samples"] == s["updates"]
         assert s["altitude_max_error_m"] <= 0.3 and s["altitude_target_m"] == 3.0
@@ -346,3 +350,32 @@ def test_stream_intervals_of_each_identity_and_sensor_form():
     o.link = VehicleLink(VehicleLinkConfig(sensor_form="obstacle-distance"), VehicleParams())
     assert o.cmd(m2.MAV_CMD_SET_MESSAGE_INTERVAL, 330, 200_000) == m2.MAV_RESULT_ACCEPTED  # the rangefinder slot
     assert o.link.interval_ms(132) == 200
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_copter_link_lost_hovers_then_recovers_or_is_an_override(autopilot):
+    """No vehicle heartbeat for 3 s: the service stops commanding (one zero setpoint); the copter
+    hovers (ArduCopter: its GUIDED timeout; PX4: out of OFFBOARD after COM_OF_LOSS_T, into Hold).
+    Heartbeats back: ArduCopter still in GUIDED -> commanding with a fresh estimator; PX4 in Hold
+    -> an override (the service never takes OFFBOARD back by itself)."""
+    with _rig(autopilot, "copter") as rig:
+        rig.engaged_and_moving()
+        rig.tap.drop_out.add(0)  # HEARTBEAT
+        rig.wait(lambda: rig.state == "link_lost", 30, "link_lost")
+        rig.wait_sim(rig.sitl.time_s + 0.5)  # what was in flight has arrived
+        accepted = rig.sitl.counters["setpoints_accepted"]
+        rig.wait_sim(rig.sitl.time_s + 4.0)
+        assert rig.sitl.counters["setpoints_accepted"] == accepted  # nothing commanded while lost
+        tr = rig.sitl.truth()
+        assert tr.v < 0.05 and tr.altitude == pytest.approx(3.0, abs=0.3) and rig.sitl.armed  # hovering
+        if autopilot == "px4":
+            assert rig.sitl.mode == "AUTO.LOITER" and rig.sitl.counters["offboard_lost"] == 1
+        rig.tap.drop_out.discard(0)
+        if autopilot == "px4":
+            rig.wait(lambda: rig.state == "override", 10, "override")
+        else:
+            rig.wait(lambda: rig.state == "commanding", 10, "commanding after the link returns")
+            assert rig.service.stats.controller_resets == 1
+            rig.wait(lambda: rig.sitl.truth().v > 0.1, 60, "moving again")
+        tr = rig.sitl.truth()
+        assert tr.collisions == 0 and tr.min_clearance >= 0.3

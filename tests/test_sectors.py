@@ -186,15 +186,4 @@ def test_obstacle_distance_unknown_elements_and_earth_frame():
     assert (r.d, r.side, r.valid, r.side_known) == (1.5, +1, True, True)
 
 
-@pytest.mark.parametrize("form", ["proximity", "obstacle-distance"])
-def test_demo_laps_simple_with_each_sector_form(tmp_path, capsys, form):
-    import json
-
-    from companion.cli import main
-
-    rc = main(["demo", "--json", "--scenario", "simple", "--particles", "300", "--no-zenoh", "--no-log",
-               "--plot", str(tmp_path / "p.png"), "--sensor", form])
-    assert rc == 0
-    s = json.loads(capsys.readouterr().out)
-    assert s["laps"] >= 1.0 and s["collisions"] == 0 and s["min_clearance_m"] >= 0.3
-    assert s["sensor"] == form and s["incomplete_sector_sets"] == 0
+# Laps with each sector form: tests/test_profiles.py::test_demo_laps_simple_with_each_identity_and_form
