@@ -207,6 +207,9 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
                       pair_wait_s=pair_wait)
     # --vehicle / --autopilot choose the SITL's identity; the service finds it from the HEARTBEAT
     cfg = replace(cfg, link=replace(cfg.link, autopilot=None, vehicle_type=None))
+    if cfg.link.sensor_form != "distance" and getattr(args, "sector_side_margin", None) is None:
+        # the demo knows its sensor's noise bound: side hysteresis of 2 b + 1 cm (companion.sectors)
+        cfg = replace(cfg, link=replace(cfg.link, sector_side_margin_m=2.0 * args.noise + 0.01))
     tap = WireTap(sitl.transport)
     sitl.transport = tap
     controller = make_controller(args.controller, params, args.seed + i, **controller_kwargs(args))

@@ -93,6 +93,8 @@ class LinkConfig:
     # "proximity" (8 DISTANCE_SENSOR sectors, orientation = sector), "obstacle-distance"
     # (OBSTACLE_DISTANCE); the sector forms go through companion.sectors
     sensor_form: str = "distance"
+    # sector forms: side hysteresis margin in m (companion.sectors.derive_minimum); 0 = off
+    sector_side_margin_m: float = 0.0
 
 
 SENSOR_FORMS = ("distance", "proximity", "obstacle-distance")
@@ -255,6 +257,7 @@ class CompanionLink:
         if config.sensor_form not in SENSOR_FORMS:
             raise ValueError(f"sensor_form must be one of {SENSOR_FORMS}, got {config.sensor_form!r}")
         self._sectors: dict[int, tuple[int, int, int, int, int]] = {}  # orientation -> (tbm, cm, min, max, quality)
+        self._last_known_side: int | None = None  # sector forms: side of the last reading that had one
 
     # --- state ----------------------------------------------------------------------------------
 
@@ -410,6 +413,7 @@ class CompanionLink:
             self._history.clear()
             self._recent_keys.clear()
             self.last_reading = self.last_valid_reading = None
+            self._last_known_side = None
             self.vehicle_time_ms = tbm
             self.last_heartbeat_vehicle_ms = tbm
             events.append(VehicleRebooted(tbm))
@@ -454,9 +458,17 @@ class CompanionLink:
             c.old_readings += 1
             return
         c.sector_sets += 1
+        side = m.side
         if m.valid and not m.side_known:
             c.side_guessed += 1
-        r = DistanceReading(tbm, m.d if math.isfinite(m.d) else math.nan, m.side, m.valid, orientation, src_comp, now,
+            if self._last_known_side is not None:
+                # the nearest sector straddles the heading or the tail: keep the last side that was
+                # known (the neighbours' order is at the mercy of their noise; a boundary being
+                # followed does not change sides between two readings)
+                side = self._last_known_side
+        elif m.valid:
+            self._last_known_side = m.side
+        r = DistanceReading(tbm, m.d if math.isfinite(m.d) else math.nan, side, m.valid, orientation, src_comp, now,
                             m.side_known, m.bearing_error)
         c.readings += 1
         if not m.valid:
@@ -498,7 +510,8 @@ class CompanionLink:
         lo, hi = max(v[2] for v in sec) / 100.0, min(v[3] for v in sec) / 100.0
         d = np.array([v[1] / 100.0 if v[1] <= v[3] else math.inf for v in sec])
         known = np.array([v[4] != 1 for v in sec])
-        m = S.derive_minimum(d, S.proximity_bearings(), S.PROXIMITY_WIDTH, min_distance=lo, max_distance=hi, known=known)
+        m = S.derive_minimum(d, S.proximity_bearings(), S.PROXIMITY_WIDTH, min_distance=lo, max_distance=hi, known=known,
+                             prefer_side=self._last_known_side, side_margin=self.config.sector_side_margin_m)
         self._emit_sector_reading(max(v[0] for v in sec), m, src_comp, now, events, m.sector)
 
     def _on_obstacle_distance(self, msg: Any, src_comp: int, now: float, events: list[Any]) -> None:
@@ -521,7 +534,8 @@ class CompanionLink:
         elif frame not in (C.MAV_FRAME_BODY_FRD, C.MAV_FRAME_BODY_NED):
             known = np.zeros_like(known)  # a frame we cannot place: nothing certified
         m = S.derive_minimum(d, bearings, width, min_distance=msg.min_distance / 100.0,
-                             max_distance=msg.max_distance / 100.0, known=known)
+                             max_distance=msg.max_distance / 100.0, known=known, prefer_side=self._last_known_side,
+                             side_margin=self.config.sector_side_margin_m)
         self._emit_sector_reading(tbm, m, src_comp, now, events, m.sector)
 
     def _on_odometry(self, msg: Any, events: list[Any]) -> None:

@@ -40,7 +40,17 @@ minimum):
   one side of the centre line (proximity sectors 1-3 right, 5-7 left). A sector that straddles
   the heading or the tail (proximity sectors 0 and 4, the OBSTACLE_DISTANCE elements containing
   0 or 180 deg) has no side: :func:`derive_minimum` then gives the side of the nearer of the two
-  neighbouring sectors and says so (``side_known`` False; counted by the link). The side feeds
+  neighbouring sectors and says so (``side_known`` False; counted by the link as
+  ``side_guessed``); ``companion.link`` keeps the last side that was known instead whenever there
+  is one, and ``companion.service`` gives the filter the side of its own mean bearing (the
+  reading then constrains the range only). The SITL's OBSTACLE_DISTANCE centres its elements at
+  2.5 + 5 i deg, so none straddles.
+- Side hysteresis (``side_margin``, ``--sector-side-margin``): in a concave corner two walls read
+  within the noise of each other and the noisy minimum flips sides from reading to reading, which
+  rejects the filter's particles again and again. Measured on ``complex`` (5000 particles, noise
+  0.1 m, 72 x 5 deg, 2026-12-17): without it the vehicle stalled in the notch (0.34 laps in
+  400 s, 18 depletions); with a margin of 2 b + 0.01 = 0.21 m it lapped in 160.3 s (1 depletion).
+  The distance reported stays the global minimum, so the safety disk is unchanged. The side feeds
   only the filter's particle rejection, never the safety disk, so a wrong guess can cost a
   re-initialisation (a depletion), not safety.
 """
@@ -94,12 +104,17 @@ def sector_side(bearing: float, half_width: float) -> int:
 
 
 def derive_minimum(distances_m, bearings, width: float, *, min_distance: float, max_distance: float,
-                   known=None) -> SectorMinimum:
+                   known=None, prefer_side: int | None = None, side_margin: float = 0.0) -> SectorMinimum:
     """Minimum distance, side and bearing of a sector set.
 
     distances_m : (n,) m; ``inf`` (or anything > max_distance) = nothing within range.
     bearings : (n,) rad, sector centres clockwise from the heading. width : rad, each sector's.
     known : (n,) bool or None (all known); an unknown sector makes the set invalid.
+    prefer_side, side_margin : side hysteresis. When a sector entirely on ``prefer_side`` reads
+    within ``side_margin`` m of the minimum, that side is reported (the distance stays the global
+    minimum). Two walls within the noise of each other (a concave corner) then do not flip the
+    side at every reading; with ``side_margin`` = 2 b + 0.01 m a flip needs more than the noise can
+    explain, and a filter whose Delta_d_meas >= side_margin + b still holds the preferred wall.
     Coverage: the n sectors must span the full circle (n * width >= 2 pi, within 1e-6)."""
     d = np.asarray(distances_m, dtype=float)
     b = _wrap(bearings)
@@ -125,6 +140,12 @@ def derive_minimum(distances_m, bearings, width: float, *, min_distance: float, 
         # ahead: the clockwise neighbour is on the right; behind, the clockwise one is on the left
         cw_side = +1 if ahead else -1
         side = cw_side if dr <= dl else -cw_side
+    if prefer_side in (-1, +1) and side_margin > 0 and side != prefer_side:
+        pref = [i for i in range(n) if np.isfinite(dd[i]) and sector_side(float(b[i]), width / 2) == prefer_side]
+        if pref:
+            i = min(pref, key=lambda j: dd[j])
+            if dd[i] <= dd[k] + side_margin:
+                side, side_known = prefer_side, True
     valid = covered and not unknown and not too_close
     return SectorMinimum(float(dd[k]), int(side), side_known, float(b[k]), width / 2, k, valid)
 

@@ -175,6 +175,7 @@ class CompanionService:
         self._last_setpoint = (0.0, 0.0)
         self._last_pose = None
         self._takeoff_acked = False  # copters: MAV_CMD_NAV_TAKEOFF accepted since the last arming
+        self._believed_side: int | None = None  # sector forms: side of the filter's mean bearing
         self._stream_start_tbm: int | None = None  # PX4: vehicle time the proof-of-life stream began
         self._last_stream_tbm: int | None = None
         self._last_stream_wall = -math.inf
@@ -257,6 +258,7 @@ class CompanionService:
                   f"{'armed' if self.link.armed else 'disarmed'}, sensor {self.sensor}")
         if tr.reset:
             self.controller.reset()
+            self._believed_side = None
             self.stats.controller_resets += 1
             self._say("controller reset (fresh estimator)")
         if tr.new is State.LINK_LOST:
@@ -297,6 +299,7 @@ class CompanionService:
             self._pending = None
             self._last_fresh_tbm = None
             self.controller.reset()
+            self._believed_side = None
             self.stats.controller_resets += 1
             self._request_streams(now)
 
@@ -514,9 +517,19 @@ class CompanionService:
         return f"stopped: {failed}" if failed else "ok"
 
     def _step(self, r: DistanceReading, pose: Any, now: float) -> None:
-        meas = Measurement(r.time_boot_ms / 1000.0, r.d, r.side, True)
+        side = r.side
+        if not r.side_known and self._believed_side is not None:
+            # a sector straddling the heading or the tail says nothing about the side: give the
+            # filter the side it already believes (sign of its mean bearing), so the reading
+            # constrains the range only (companion.sectors)
+            side = self._believed_side
+        meas = Measurement(r.time_boot_ms / 1000.0, r.d, side, True)
         truth = self.truth() if self.truth is not None else None
         result = self.controller.step(meas, pose)
+        est = getattr(result, "estimate", None)
+        alpha = getattr(est, "alpha_mean", math.nan) if est is not None else math.nan
+        if math.isfinite(alpha) and abs(math.sin(alpha)) > 1e-3:
+            self._believed_side = -1 if math.sin(alpha) > 0 else +1  # bearing CCW positive: left is -1
         sp = result.setpoint
         v, w = float(sp.v), float(sp.yaw_rate)
         if not (math.isfinite(v) and math.isfinite(w)):
@@ -682,6 +695,10 @@ def add_profile_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensor", choices=("distance", "proximity", "obstacle-distance"), default="distance",
                    help="sensor form: distance (one DISTANCE_SENSOR, side in its orientation; default), proximity "
                         "(ArduPilot's 8 DISTANCE_SENSOR sectors) or obstacle-distance (OBSTACLE_DISTANCE, 72 sectors)")
+    p.add_argument("--sector-side-margin", type=float, default=None, metavar="M",
+                   help="sector forms: keep the last side while a sector on it reads within M m of the minimum "
+                        "(side hysteresis; set 2 x the sensor's noise bound + 0.01; default 0.21 on run, "
+                        "2 x --noise + 0.01 on demo)")
 
 
 def add_service_arguments(p: argparse.ArgumentParser) -> None:
@@ -727,6 +744,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _check(args) -> None:
     from protocols.errors import FieldError
 
+    ssm = getattr(args, "sector_side_margin", None)
+    if ssm is not None and not (math.isfinite(ssm) and 0 <= ssm <= 5):
+        raise FieldError("sector-side-margin", f"must be a number of metres in [0, 5], got {ssm}")
     alt = getattr(args, "altitude", 3.0)
     if not (isinstance(alt, (int, float)) and math.isfinite(alt) and 0.5 <= alt <= 100.0):
         raise FieldError("altitude", f"must be a number of metres in [0.5, 100], got {alt}")
@@ -750,7 +770,9 @@ def service_config(args, *, target_system: int, vehicle: str, engage: bool) -> S
     link = LinkConfig(sysid=args.sysid if args.sysid is not None else target_system, compid=args.compid,
                       target_system=target_system, target_component=args.target_component, sensor_components=sensors,
                       signing_key=key, autopilot=getattr(args, "autopilot", None),
-                      vehicle_type=getattr(args, "vehicle", None), sensor_form=getattr(args, "sensor", "distance"))
+                      vehicle_type=getattr(args, "vehicle", None), sensor_form=getattr(args, "sensor", "distance"),
+                      sector_side_margin_m=(0.21 if getattr(args, "sector_side_margin", None) is None
+                                            else float(args.sector_side_margin)))
     return ServiceConfig(link=link, engage=engage, rate_hz=args.rate_hz, sensor_timeout_s=args.sensor_timeout,
                          link_timeout_s=args.link_timeout, vehicle=vehicle, altitude_m=getattr(args, "altitude", 3.0),
                          land_on_exit=bool(getattr(args, "land_on_exit", False)))

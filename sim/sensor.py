@@ -75,7 +75,7 @@ class RangeSensor:
 SECTOR_LAYOUTS = {
     # form: (number of sectors, width deg, centre of sector 0 deg clockwise from the heading)
     "proximity": (8, 45.0, 0.0),  # ArduPilot's proximity sectors, orientation = sector
-    "obstacle-distance": (72, 5.0, 0.0),  # OBSTACLE_DISTANCE, 72 x 5 deg, MAV_FRAME_BODY_FRD
+    "obstacle-distance": (72, 5.0, 2.5),  # OBSTACLE_DISTANCE, 72 x 5 deg from 0 to 360, MAV_FRAME_BODY_FRD
 }
 BOUNDARY_SPACING_M = 0.01  # boundary sampled every 1 cm for the per-sector minimum
 

@@ -113,6 +113,7 @@ MSG_HOME_POSITION = mavlink2.MAVLINK_MSG_ID_HOME_POSITION
 MSG_EXTENDED_SYS_STATE = mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 MSG_OBSTACLE_DISTANCE = mavlink2.MAVLINK_MSG_ID_OBSTACLE_DISTANCE
 PROXIMITY_SENSOR_ID = 10  # ArduPilot streams proximity sector k as DISTANCE_SENSOR id 10 + k
+OBSTACLE_DISTANCE_OFFSET_DEG = 2.5  # angle_offset of the SITL's OBSTACLE_DISTANCE (sim.sensor.SECTOR_LAYOUTS)
 
 # Default stream intervals in ms of simulated time. HEARTBEAT and SYS_STATUS at 1 Hz; the pose and
 # the rangefinder at the 10 Hz sensor rate (one per simulation period, DESIGN section 3);
@@ -793,9 +794,11 @@ class VehicleLink:
             return [mav.distance_sensor_encode(t, cfg.min_distance_cm, cfg.max_distance_cm, cm, C.MAV_DISTANCE_SENSOR_LASER,
                                                PROXIMITY_SENSOR_ID + k, k, 255, 0.0, 0.0, [0.0] * 4, 0)
                     for k, cm in enumerate(cms)]
+        # element i centred at 2.5 + 5 i deg: no element straddles the heading or the tail, so the
+        # side of the nearest element is always known (companion.sectors)
         dist = (cms + [65535] * 72)[:72]
         return [mav.obstacle_distance_encode(t * 1000, C.MAV_DISTANCE_SENSOR_LASER, dist, 5, cfg.min_distance_cm,
-                                             cfg.max_distance_cm, 5.0, 0.0, C.MAV_FRAME_BODY_FRD)]
+                                             cfg.max_distance_cm, 5.0, OBSTACLE_DISTANCE_OFFSET_DEG, C.MAV_FRAME_BODY_FRD)]
 
     def _set_interval(self, p1: float, p2: float) -> int:
         if not (math.isfinite(p1) and math.isfinite(p2)):

@@ -187,3 +187,15 @@ def test_obstacle_distance_unknown_elements_and_earth_frame():
 
 
 # Laps with each sector form: tests/test_profiles.py::test_demo_laps_simple_with_each_identity_and_form
+
+
+def test_side_hysteresis_keeps_the_side_within_the_margin():
+    d = [5.0] * 8
+    d[2], d[6] = 1.00, 0.95  # two walls within the noise: the left reads nearer
+    args = dict(min_distance=0.05, max_distance=20)
+    assert derive_minimum(d, proximity_bearings(), PROXIMITY_WIDTH, **args).side == -1
+    m = derive_minimum(d, proximity_bearings(), PROXIMITY_WIDTH, prefer_side=+1, side_margin=0.21, **args)
+    assert (m.side, m.side_known, m.d) == (+1, True, 0.95)  # the distance stays the global minimum
+    d[6] = 0.70  # beyond the margin: the side flips
+    m = derive_minimum(d, proximity_bearings(), PROXIMITY_WIDTH, prefer_side=+1, side_margin=0.21, **args)
+    assert (m.side, m.d) == (-1, 0.70)
