@@ -267,9 +267,11 @@ def test_copter_takes_off_follows_at_altitude_hovers_when_the_sensor_stops_and_l
         try:
             assert command(c, rig.sitl.sysid, m2.MAV_CMD_DO_SET_MODE, 1, 5) == m2.MAV_RESULT_ACCEPTED
             rig.wait(lambda: rig.state == "override", 10, "override")
-            sent = rig.service.stats.setpoints
+            rig.wait_sim(rig.sitl.time_s + 0.5)  # what was in flight has arrived
+            accepted = rig.sitl.counters["setpoints_accepted"]
             rig.wait_sim(rig.sitl.time_s + 2.0)
-            assert rig.service.stats.setpoints == sent and rig.sitl.truth().v < 0.02
+            assert rig.sitl.counters["setpoints_accepted"] == accepted and rig.sitl.truth().v < 0.02
+            assert rig.sitl.mode == "LOITER" and rig.state == "override"
             assert command(c, rig.sitl.sysid, m2.MAV_CMD_DO_SET_MODE, 1, 4) == m2.MAV_RESULT_ACCEPTED  # hand back
             rig.wait(lambda: rig.state == "commanding", 10, "commanding after GUIDED")
         finally:
