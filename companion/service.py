@@ -445,7 +445,10 @@ class CompanionService:
             self._stream_start_tbm = None
             return
         tbm = self.link.vehicle_time_ms
-        if tbm is None:
+        if tbm is None or self._pending is not None:
+            # a reading waits for its pose: it is answered by _use_reading (a hold or, if it brings
+            # the engagement, the first controller setpoint), never by a hold sent first, so
+            # lockstep runs stay deterministic
             return
         if self._stream_start_tbm is None:
             self._stream_start_tbm = tbm
@@ -491,6 +494,8 @@ class CompanionService:
             self._step(r, pose, now)
         elif self.engagement.holding:
             self._send_zero(r.time_boot_ms, now)
+        else:
+            self._tick_stream(now)  # PX4's proof-of-life stream answers this reading
         if pose is not None:
             if self._last_pose is not None:
                 self.stats.odometer_m += math.hypot(pose.x - self._last_pose.x, pose.y - self._last_pose.y)
