@@ -1,6 +1,8 @@
 """Engagement and failsafe states of the service: one explicit transition table (DESIGN 3 and 7).
 
-The service commands the vehicle only while it is armed and in GUIDED. The table below is the
+The service commands the vehicle only while it is armed and in GUIDED (here and below: the vehicle
+profile's companion-control mode, ``companion.profiles``: GUIDED on ArduPilot, OFFBOARD on PX4; a
+copter must also have taken off before VEHICLE_READY is derived). The table below is the
 whole policy; :class:`Engagement` only looks it up. Inputs are events the service derives from
 the link (each may be fed repeatedly: a missing table entry means "stay")::
 

@@ -23,6 +23,15 @@ rates until asked) and, with ``--engage``, asks for GUIDED and arming, retrying 
 refuses (ArduPilot refuses arming until its pre-arm checks pass). SIGINT/SIGTERM: one last zero
 setpoint, exit 0.
 
+Vehicle profiles (``companion.profiles``, chosen by the link from the first HEARTBEAT, or
+``--autopilot`` / ``--vehicle``): "GUIDED" above means the profile's companion-control mode
+(ArduPilot Rover GUIDED 15, ArduCopter GUIDED 4, PX4 OFFBOARD). Copters are engaged only once
+they have taken off (``--engage``: MAV_CMD_NAV_TAKEOFF to ``--altitude`` right after arming), and
+every setpoint carries the altitude-hold vz; PX4 gets hold setpoints streaming while armed and
+not commanded (its OFFBOARD proof of life), and OFFBOARD is requested after ``proof_of_life_s``.
+Sector sensors (``--sensor proximity|obstacle-distance``, ``companion.sectors``): a reading whose
+nearest sector has no side is given the side of the filter's mean bearing.
+
 The state given to ``SessionLog.on_step`` carries ``extra.controller_resets``: the number of times
 the controller was started over (after a link loss or an override); replay resets its controller
 whenever that count grows.
