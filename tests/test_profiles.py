@@ -381,3 +381,26 @@ def test_copter_link_lost_hovers_then_recovers_or_is_an_override(autopilot):
             rig.wait(lambda: rig.sitl.truth().v > 0.1, 60, "moving again")
         tr = rig.sitl.truth()
         assert tr.collisions == 0 and tr.min_clearance >= 0.3
+
+
+def test_px4_copter_lockstep_demo_is_reproducible(tmp_path, capsys):
+    """Two PX4-copter demos command the same sequence: the take-off, the hold-setpoint stream and the
+    switch to OFFBOARD take a scheduling-dependent time, during which the vehicle does not move
+    horizontally and the SITL repeats its reading (sim.sitl: only a moving setpoint ends that)."""
+    from companion.cli import main
+    from companion.logreader import read_messages
+
+    def run(name):
+        import json
+
+        assert main(["demo", "--json", "--scenario", "rounded-l", "--particles", "300", "--max-time", "30",
+                     "--no-zenoh", "--log-dir", str(tmp_path / name), "--plot", str(tmp_path / f"{name}.png"),
+                     "--autopilot", "px4", "--vehicle", "copter"]) == 0
+        log = json.loads(capsys.readouterr().out)["log_path"]
+        sp = [x.decode() for x in read_messages(log, topics=["setpoint"]).messages]
+        moving = [i for i, m in enumerate(sp) if m["v"] != 0.0 or m["yaw_rate"] != 0.0]
+        return [(m["v"], m["yaw_rate"]) for m in sp[moving[0]:]] if moving else []
+
+    a, b = run("a"), run("b")
+    n = min(len(a), len(b))
+    assert n > 100 and a[:n] == b[:n]
