@@ -23,7 +23,9 @@ What is accepted (DESIGN section 3; everything else is ignored and counted in ``
   ignored. Our own frames routed back to us are ignored.
 - DISTANCE_SENSOR: orientation MAV_SENSOR_ROTATION_YAW_90 (2) is a nearest point on the right
   (side +1), YAW_270 (6) on the left (side -1); other orientations are not side readings and are
-  skipped. Invalid outside [min_distance, max_distance] or with signal_quality 1. A reading is
+  skipped, and so are ArduPilot's proximity sectors (sensor ids 10..17; ``sensor_form``
+  "proximity" reads those, "obstacle-distance" reads OBSTACLE_DISTANCE: companion.sectors).
+  Invalid outside [min_distance, max_distance] or with signal_quality 1. A reading is
   *fresh* when its time_boot_ms is newer than the last one used; the same reading arriving twice
   by two routes (same time_boot_ms, distance and orientation) is used once.
 - Pose: LOCAL_POSITION_NED (position, velocity) with ATTITUDE (yaw), or ODOMETRY, kept in a short
@@ -45,11 +47,14 @@ import math
 import select
 import time
 from collections import deque
+
+import numpy as np
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.profiles import VehicleProfile, select_profile
 from companion.types import Pose
 from protocols import frames
 from protocols import mavlink_contract as mc
@@ -60,6 +65,8 @@ MSG_ATTITUDE = C.MAVLINK_MSG_ID_ATTITUDE  # 30
 MSG_LOCAL_POSITION_NED = C.MAVLINK_MSG_ID_LOCAL_POSITION_NED  # 32
 MSG_DISTANCE_SENSOR = C.MAVLINK_MSG_ID_DISTANCE_SENSOR  # 132
 MSG_ODOMETRY = C.MAVLINK_MSG_ID_ODOMETRY  # 331
+MSG_GLOBAL_POSITION_INT = C.MAVLINK_MSG_ID_GLOBAL_POSITION_INT  # 33
+MSG_EXTENDED_SYS_STATE = C.MAVLINK_MSG_ID_EXTENDED_SYS_STATE  # 245
 
 HISTORY = 64  # pose samples kept per stream (6.4 s at 10 Hz)
 REBOOT_JUMP_MS = 5000  # time_boot_ms going back by more than this: the vehicle rebooted
@@ -78,6 +85,19 @@ class LinkConfig:
     # printed (repr=False); with a key every frame out is signed and unsigned input is refused.
     signing_key: bytes | None = field(default=None, repr=False, compare=False)
     signing_link_id: int = 0
+    # vehicle profile overrides (``--autopilot ardupilot|px4``, ``--vehicle rover|copter``); None:
+    # chosen from the vehicle's first HEARTBEAT (companion.profiles.select_profile)
+    autopilot: str | None = None
+    vehicle_type: str | None = None
+    # sensor form (``--sensor``): "distance" (one DISTANCE_SENSOR, side in its orientation),
+    # "proximity" (8 DISTANCE_SENSOR sectors, orientation = sector), "obstacle-distance"
+    # (OBSTACLE_DISTANCE); the sector forms go through companion.sectors
+    sensor_form: str = "distance"
+    # sector forms: side hysteresis margin in m (companion.sectors.derive_minimum); 0 = off
+    sector_side_margin_m: float = 0.0
+
+
+SENSOR_FORMS = ("distance", "proximity", "obstacle-distance")
 
 
 # --- events -----------------------------------------------------------------------------------
@@ -91,10 +111,12 @@ class VehicleHeartbeat:
     system_status: int
     vehicle_type: int
     autopilot: int
+    in_control: bool | None = None  # in the profile's companion-control mode (GUIDED / OFFBOARD)
 
     @property
     def guided(self) -> bool:
-        return self.mode == mc.MODE_GUIDED
+        """In the mode the companion commands in (the profile's; Rover GUIDED without one)."""
+        return self.mode == mc.MODE_GUIDED if self.in_control is None else self.in_control
 
 
 @dataclass(frozen=True)
@@ -108,6 +130,8 @@ class DistanceReading:
     orientation: int
     component: int  # source component id
     received_s: float  # caller's clock when it arrived
+    side_known: bool = True  # sector forms: False when the nearest sector straddles the heading/tail
+    bearing_error: float = 0.0  # rad: the nearest point is within this of the sector's centre
 
 
 @dataclass(frozen=True)
@@ -149,6 +173,9 @@ class LinkCounters:
     duplicate_readings: int = 0
     old_readings: int = 0  # not newer than the last one used
     not_side_readings: int = 0  # orientation other than YAW_90 / YAW_270
+    sector_sets: int = 0  # sector forms: complete sector sets turned into readings
+    incomplete_sector_sets: int = 0  # proximity sets that ended with sectors missing (invalid readings)
+    side_guessed: int = 0  # sector readings whose nearest sector had no side (neighbour rule)
     heartbeats: int = 0
     reboots: int = 0
     signature_refused: int = 0  # unsigned, wrongly signed or replayed frames (with a signing key)
@@ -216,6 +243,21 @@ class CompanionLink:
         self.last_reading: DistanceReading | None = None
         self.last_valid_reading: DistanceReading | None = None
         self.last_ack: CommandAck | None = None
+        # vehicle profile: fixed by the overrides when both are given, else from the first HEARTBEAT
+        self.profile: VehicleProfile | None = None
+        if config.autopilot is not None and config.vehicle_type is not None:
+            self.profile = select_profile(None, None, autopilot_override=config.autopilot,
+                                          vehicle_override=config.vehicle_type)
+        # altitude above home (m, up) and climb rate (m/s, up): LOCAL_POSITION_NED -z / -vz, or
+        # GLOBAL_POSITION_INT relative_alt when no LOCAL_POSITION_NED has come; None until known
+        self.altitude_m: float | None = None
+        self.climb_mps: float | None = None
+        self._altitude_from_lpn = False
+        self.landed_state: int | None = None  # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE)
+        if config.sensor_form not in SENSOR_FORMS:
+            raise ValueError(f"sensor_form must be one of {SENSOR_FORMS}, got {config.sensor_form!r}")
+        self._sectors: dict[int, tuple[int, int, int, int, int]] = {}  # orientation -> (tbm, cm, min, max, quality)
+        self._last_known_side: int | None = None  # sector forms: side of the last reading that had one
 
     # --- state ----------------------------------------------------------------------------------
 
@@ -301,11 +343,18 @@ class CompanionLink:
             c.other_target += 1
             return
         mtype = msg.get_type()
-        if mtype == "DISTANCE_SENSOR":
+        if mtype in ("DISTANCE_SENSOR", "OBSTACLE_DISTANCE"):
             if src_comp != cfg.target_component and src_comp not in cfg.sensor_components:
                 c.other_component += 1
                 return
-            self._on_distance(msg, src_comp, now, events)
+            if mtype == "OBSTACLE_DISTANCE":
+                if cfg.sensor_form == "obstacle-distance":
+                    self._on_obstacle_distance(msg, src_comp, now, events)
+                return
+            if cfg.sensor_form == "proximity":
+                self._on_proximity_sector(msg, src_comp, now, events)
+            elif cfg.sensor_form == "distance":
+                self._on_distance(msg, src_comp, now, events)
             return
         if src_comp != cfg.target_component:
             c.other_component += 1
@@ -316,8 +365,13 @@ class CompanionLink:
                 return
             c.heartbeats += 1
             armed = bool(msg.base_mode & C.MAV_MODE_FLAG_SAFETY_ARMED)
-            hb = VehicleHeartbeat(int(msg.custom_mode), mc.ROVER_MODE_NAMES.get(int(msg.custom_mode), str(msg.custom_mode)),
-                                  armed, int(msg.system_status), int(msg.type), int(msg.autopilot))
+            if self.profile is None:
+                self.profile = select_profile(int(msg.autopilot), int(msg.type), autopilot_override=cfg.autopilot,
+                                              vehicle_override=cfg.vehicle_type)
+            prof = self.profile
+            hb = VehicleHeartbeat(int(msg.custom_mode), prof.mode_name(int(msg.custom_mode)), armed,
+                                  int(msg.system_status), int(msg.type), int(msg.autopilot),
+                                  prof.in_control_mode(int(msg.custom_mode)))
             self.heartbeat = hb
             self.last_heartbeat_s = now
             self.last_heartbeat_vehicle_ms = self.vehicle_time_ms
@@ -328,6 +382,14 @@ class CompanionLink:
                 x, y = frames.ned_to_map_xy(float(msg.x), float(msg.y))
                 vx, vy = frames.ned_to_map_xy(float(msg.vx), float(msg.vy))
                 self._history.lpn.append((tbm, x, y, vx, vy))
+                if math.isfinite(msg.z) and math.isfinite(msg.vz):
+                    self.altitude_m, self.climb_mps = -float(msg.z), -float(msg.vz)
+                    self._altitude_from_lpn = True
+        elif mtype == "GLOBAL_POSITION_INT":
+            if not self._altitude_from_lpn:
+                self.altitude_m, self.climb_mps = msg.relative_alt / 1000.0, -msg.vz / 100.0
+        elif mtype == "EXTENDED_SYS_STATE":
+            self.landed_state = int(msg.landed_state)
         elif mtype == "ATTITUDE":
             tbm = int(msg.time_boot_ms)
             if self._clock(tbm, events):
@@ -351,6 +413,7 @@ class CompanionLink:
             self._history.clear()
             self._recent_keys.clear()
             self.last_reading = self.last_valid_reading = None
+            self._last_known_side = None
             self.vehicle_time_ms = tbm
             self.last_heartbeat_vehicle_ms = tbm
             events.append(VehicleRebooted(tbm))
@@ -362,7 +425,7 @@ class CompanionLink:
     def _on_distance(self, msg: Any, src_comp: int, now: float, events: list[Any]) -> None:
         c = self.counters
         side = mc.orientation_to_side(int(msg.orientation))
-        if side is None:
+        if side is None or int(msg.id) in mc.PROXIMITY_SECTOR_IDS:  # a proximity sector: --sensor proximity
             c.not_side_readings += 1
             return
         tbm = int(msg.time_boot_ms)
@@ -385,6 +448,95 @@ class CompanionLink:
         if valid:
             self.last_valid_reading = r
         events.append(r)
+
+    # --- sector forms (companion.sectors) --------------------------------------------------------
+
+    def _emit_sector_reading(self, tbm: int, m: Any, src_comp: int, now: float, events: list[Any],
+                             orientation: int) -> None:
+        c = self.counters
+        if self.last_reading is not None and tbm <= self.last_reading.time_boot_ms:
+            c.old_readings += 1
+            return
+        c.sector_sets += 1
+        side = m.side
+        if m.valid and not m.side_known:
+            c.side_guessed += 1
+            if self._last_known_side is not None:
+                # the nearest sector straddles the heading or the tail: keep the last side that was
+                # known (the neighbours' order is at the mercy of their noise; a boundary being
+                # followed does not change sides between two readings)
+                side = self._last_known_side
+        elif m.valid:
+            self._last_known_side = m.side
+        r = DistanceReading(tbm, m.d if math.isfinite(m.d) else math.nan, side, m.valid, orientation, src_comp, now,
+                            m.side_known, m.bearing_error)
+        c.readings += 1
+        if not m.valid:
+            c.invalid_readings += 1
+        self.last_reading = r
+        if m.valid:
+            self.last_valid_reading = r
+        events.append(r)
+
+    def _on_proximity_sector(self, msg: Any, src_comp: int, now: float, events: list[Any]) -> None:
+        """ArduPilot's proximity sectors: orientation 0..7 = sector. A set is complete when all 8
+        have come; a sector arriving twice before that starts a new set and the old one, missing
+        sectors, becomes an invalid reading (a missing sector could hold the nearest point)."""
+        from companion import sectors as S
+
+        c = self.counters
+        o = int(msg.orientation)
+        if not 0 <= o < S.PROXIMITY_SECTORS:
+            c.not_side_readings += 1
+            return
+        tbm = int(msg.time_boot_ms)
+        entry = (tbm, int(msg.current_distance), int(msg.min_distance), int(msg.max_distance), int(msg.signal_quality))
+        old = self._sectors.get(o)
+        if old is not None and old[:2] == entry[:2]:
+            c.duplicate_readings += 1  # the same sector by a second route
+            return
+        self._clock(tbm, events)
+        if old is not None:  # a new set began before the last one completed
+            c.incomplete_sector_sets += 1
+            t_old = max(v[0] for v in self._sectors.values())
+            self._sectors.clear()
+            m = S.SectorMinimum(math.nan, +1, False, 0.0, S.PROXIMITY_WIDTH / 2, -1, False)
+            self._emit_sector_reading(t_old, m, src_comp, now, events, -1)
+        self._sectors[o] = entry
+        if len(self._sectors) < S.PROXIMITY_SECTORS:
+            return
+        sec = [self._sectors[k] for k in range(S.PROXIMITY_SECTORS)]
+        self._sectors.clear()
+        lo, hi = max(v[2] for v in sec) / 100.0, min(v[3] for v in sec) / 100.0
+        d = np.array([v[1] / 100.0 if v[1] <= v[3] else math.inf for v in sec])
+        known = np.array([v[4] != 1 for v in sec])
+        m = S.derive_minimum(d, S.proximity_bearings(), S.PROXIMITY_WIDTH, min_distance=lo, max_distance=hi, known=known,
+                             prefer_side=self._last_known_side, side_margin=self.config.sector_side_margin_m)
+        self._emit_sector_reading(max(v[0] for v in sec), m, src_comp, now, events, m.sector)
+
+    def _on_obstacle_distance(self, msg: Any, src_comp: int, now: float, events: list[Any]) -> None:
+        """OBSTACLE_DISTANCE: one message is one sector set (companion.sectors)."""
+        from companion import sectors as S
+
+        tbm = int(msg.time_usec // 1000)
+        self._clock(tbm, events)
+        d, known, inc, n = S.obstacle_distance_elements(msg.distances, int(msg.max_distance), int(msg.increment),
+                                                        float(msg.increment_f))
+        bearings, width = S.obstacle_distance_geometry(n, inc, float(msg.angle_offset))
+        frame = int(msg.frame)
+        if frame in (C.MAV_FRAME_GLOBAL, C.MAV_FRAME_LOCAL_NED, C.MAV_FRAME_GLOBAL_RELATIVE_ALT):
+            # earth-fixed (0 = north): to the body frame with the vehicle's yaw at that time
+            pose = self.pose_at(tbm)
+            if pose is None:
+                known = np.zeros_like(known)
+            else:
+                bearings = bearings - frames.heading_to_yaw_ned(pose.theta)
+        elif frame not in (C.MAV_FRAME_BODY_FRD, C.MAV_FRAME_BODY_NED):
+            known = np.zeros_like(known)  # a frame we cannot place: nothing certified
+        m = S.derive_minimum(d, bearings, width, min_distance=msg.min_distance / 100.0,
+                             max_distance=msg.max_distance / 100.0, known=known, prefer_side=self._last_known_side,
+                             side_margin=self.config.sector_side_margin_m)
+        self._emit_sector_reading(tbm, m, src_comp, now, events, m.sector)
 
     def _on_odometry(self, msg: Any, events: list[Any]) -> None:
         if msg.frame_id not in (C.MAV_FRAME_LOCAL_NED, C.MAV_FRAME_LOCAL_FRD):
@@ -438,13 +590,15 @@ class CompanionLink:
         self._mav.heartbeat_send(C.MAV_TYPE_ONBOARD_CONTROLLER, C.MAV_AUTOPILOT_INVALID, 0, 0, C.MAV_STATE_ACTIVE)
         return self._take()
 
-    def setpoint(self, time_boot_ms: int, v: float, yaw_rate_map: float) -> bytes:
+    def setpoint(self, time_boot_ms: int, v: float, yaw_rate_map: float, vz: float = 0.0) -> bytes:
         """SET_POSITION_TARGET_LOCAL_NED: body-frame forward speed ``v`` m/s and yaw rate (map
-        frame, CCW positive, sent as NED). Stamped with the reading it answers (contract)."""
+        frame, CCW positive, sent as NED). Stamped with the reading it answers (contract).
+        ``vz``: m/s, NED (down positive), a copter's altitude hold; 0 for rovers."""
         cfg = self.config
+        vz = float(vz) if math.isfinite(vz) else 0.0
         self._mav.set_position_target_local_ned_send(
             int(time_boot_ms) & 0xFFFFFFFF, cfg.target_system, cfg.target_component, mc.SETPOINT_FRAME,
-            mc.TYPE_MASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0, float(v), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            mc.TYPE_MASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0, float(v), 0.0, vz, 0.0, 0.0, 0.0, 0.0,
             frames.yaw_rate_map_to_ned(float(yaw_rate_map)))
         return self._take()
 
@@ -466,6 +620,37 @@ class CompanionLink:
 
     def arm(self, arm: bool = True, retry: bool = False) -> bytes:
         return self.command_long(C.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0, retry=retry)
+
+    def set_control_mode(self, retry: bool = False) -> bytes:
+        """DO_SET_MODE to the profile's companion-control mode (GUIDED 15 / GUIDED 4 / OFFBOARD)."""
+        prof = self.profile
+        if prof is None:
+            return self.set_mode(mc.MODE_GUIDED, retry=retry)
+        return self.command_long(C.MAV_CMD_DO_SET_MODE, *prof.set_mode_params(), retry=retry)
+
+    def takeoff(self, altitude_m: float, retry: bool = False) -> bytes:
+        """MAV_CMD_NAV_TAKEOFF. ArduPilot: param7 = altitude above home in m. PX4: param7 is an
+        AMSL altitude there, so it is sent as NaN after ``PARAM_SET MIS_TAKEOFF_ALT`` (what
+        MAVSDK's ``action.takeoff`` does): PX4 then climbs to MIS_TAKEOFF_ALT above home."""
+        prof = self.profile
+        if prof is not None and prof.px4:
+            out = self.param_set("MIS_TAKEOFF_ALT", altitude_m)
+            nan = math.nan
+            return out + self.command_long(C.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, nan, retry=retry)
+        return self.command_long(C.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float(altitude_m), retry=retry)
+
+    def land(self) -> bytes:
+        """Land where it is: ArduPilot LAND mode (9); PX4 MAV_CMD_NAV_LAND (AUTO.LAND)."""
+        prof = self.profile
+        if prof is not None and prof.px4:
+            nan = math.nan
+            return self.command_long(C.MAV_CMD_NAV_LAND, nan, nan, nan, nan, nan, nan, nan)
+        return self.set_mode(mc.COPTER_MODE_LAND)
+
+    def param_set(self, name: str, value: float) -> bytes:
+        self._mav.param_set_send(self.config.target_system, self.config.target_component, name.encode(),
+                                 float(value), C.MAV_PARAM_TYPE_REAL32)
+        return self._take()
 
 
 # --- transports -------------------------------------------------------------------------------

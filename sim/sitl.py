@@ -209,6 +209,9 @@ class SitlVehicle:
         peer_timeout_s: float = 10.0,
         faults: Any = None,
         signing_key: bytes | None = None,
+        autopilot: str = "ardupilot",
+        vehicle_type: str = "rover",
+        sensor_form: str = "distance",
     ):
         if not (isinstance(speedup, (int, float)) and math.isfinite(speedup) and speedup > 0):
             from protocols.errors import FieldError
@@ -233,6 +236,9 @@ class SitlVehicle:
                 route=route,
                 intervals_ms=tuple(intervals.items()),
                 signing_key=signing_key,
+                autopilot=autopilot,
+                vehicle_type=vehicle_type,
+                sensor_form=sensor_form,
             ),
             vehicle,
         )
@@ -329,12 +335,12 @@ class SitlVehicle:
                     self.reboot()
                 else:
                     with self._lock:
-                        self.link.set_mode(mc.MODE_HOLD)  # another client takes over
+                        self.link.set_mode(self.link.hold_mode)  # another client takes over
                     fc.mode_switches += 1
             if w.kind == "mode_away" and w.end_s <= t and (w, "end") not in self._events_done:
                 self._events_done.add((w, "end"))
                 with self._lock:
-                    self.link.set_mode(mc.MODE_GUIDED)  # ... and hands back
+                    self.link.set_mode(self.link.profile.control_mode)  # ... and hands back
                 fc.mode_switches += 1
 
     # --- public state ---------------------------------------------------------------------
@@ -362,6 +368,11 @@ class SitlVehicle:
         return self.link.armed
 
     @property
+    def altitude_m(self) -> float:
+        """Altitude above home (m): 0 for a ground vehicle."""
+        return float(getattr(self.world, "altitude", 0.0))
+
+    @property
     def time_s(self) -> float:
         return self.t_ms / 1000.0
 
@@ -386,7 +397,10 @@ class SitlVehicle:
         pushes = ", ".join(f"udpout:{h}:{p}" for h, p in self.transport.fixed)
         extra = f", pushing to {pushes}" if pushes else ""
         clock = "lockstep" if self.lockstep else f"paced x{self.speedup:g}"
-        return f"companion sim: listening on udpin:{host}:{port} (clients: udpout:{host}:{port}){extra}, sysid {self.sysid}, {clock}"
+        prof = self.link.profile
+        ident = "" if prof.key == "ardupilot-rover" else f", {prof.key}"
+        return (f"companion sim: listening on udpin:{host}:{port} (clients: udpout:{host}:{port}){extra}, "
+                f"sysid {self.sysid}, {clock}{ident}")
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -432,7 +446,8 @@ class SitlVehicle:
 
     def _snapshot(self) -> VehicleSnapshot:
         s = self.world.state
-        return VehicleSnapshot(s.x, s.y, s.theta, s.v, s.yaw_rate)
+        w = self.world
+        return VehicleSnapshot(s.x, s.y, s.theta, s.v, s.yaw_rate, getattr(w, "altitude", 0.0), getattr(w, "climb", 0.0))
 
     def _flush(self, now: float) -> None:
         peers = self.transport.peers(now)
@@ -448,18 +463,24 @@ class SitlVehicle:
             with self._lock:
                 for data, addr in got:
                     events.extend(self.link.receive_datagram(data, addr, self.time_boot_ms))
-                if not self._commanded and any(isinstance(ev, SetpointAccepted) for ev in events):
+                if not self._commanded and any(isinstance(ev, SetpointAccepted) and self._moves(ev) for ev in events):
                     self._commanded = True
                 if self.link._pending_requests:
                     self.link.flush_requests(self._snapshot(), self._reading_msg(), self.time_boot_ms)
             self._flush(time.monotonic())
         return events
 
+    def _moves(self, ev: SetpointAccepted) -> bool:
+        """Does this setpoint end the lockstep's pre-engagement (repeated readings)? Any setpoint
+        does; on PX4 only one that moves: the hold setpoints PX4 needs streaming around the switch
+        to OFFBOARD come for a wall-clock-dependent number of periods, and must not draw noise."""
+        return not self.link.profile.px4 or ev.v != 0.0 or ev.yaw_rate != 0.0
+
     def _reading_msg(self) -> RangeReading | None:
         r = self.last_reading
         if r is None:
             return None
-        return RangeReading(float(r.d_meas), int(r.side), bool(r.valid))
+        return RangeReading(float(r.d_meas), int(r.side), bool(r.valid), getattr(r, "distances", None))
 
     def run(self) -> None:
         """Run the simulation in the calling thread until ``stop()`` or ``duration``."""
@@ -476,15 +497,17 @@ class SitlVehicle:
                     # still and the same reading is repeated, so how long the (wall-clock)
                     # engagement handshake took changes neither the noise draws nor the run
                     reading = self.last_reading
+                elif self.link.config.sensor_form != "distance":
+                    reading = self.world.read_sectors(self.link.config.sensor_form)
                 else:
                     reading = self.world.read_sensor()
-                if self._sensor_faults is not None:
+                if self._sensor_faults is not None and self.link.config.sensor_form == "distance":
                     reading = self._sensor_faults.apply(reading, t_ms / 1000.0)
                 self.last_reading = reading
                 sent_range = self.link.queue_periodic(self._snapshot(), self._reading_msg(), tbm)
             self._flush(time.monotonic())
             if self.lockstep:
-                engaged = self.link.engaged
+                engaged = self.link.expects_setpoints  # (a copter's take-off is not waited on)
                 deadline = time.monotonic() + (self.lockstep_timeout_s if engaged else self.lockstep_idle_s)
                 matched = False
                 while not self._stop.is_set():
@@ -514,7 +537,11 @@ class SitlVehicle:
                     self._pump(remaining)
                 self._pump(0.0)
             with self._lock:
+                if self.link.profile.multicopter or self.link.profile.px4:
+                    self.link.update(tbm, getattr(self.world, "altitude", 0.0), getattr(self.world, "climb", 0.0))
                 v_cmd, w_cmd = self.link.command(tbm)
+                if self.link.profile.multicopter:
+                    self.world.step_vertical(self.link.climb_command(tbm, self.period_s), self.period_s)
                 self.world.step(v_cmd, w_cmd, self.period_s)
                 self.steps += 1
                 self.t_ms = t_ms + self.period_ms

@@ -54,6 +54,7 @@ class Truth:
     laps: float  # progress_m / perimeter
     min_clearance: float  # m, smallest true distance so far (sub-step resolution)
     collisions: int  # steps during which the true distance fell below d0
+    altitude: float = 0.0  # m above home (copters; 0 for a ground vehicle)
 
 
 def _finite_or_zero(u: float) -> float:
@@ -74,11 +75,26 @@ class World:
         self.start = pose
         self.state = VehicleState(t=0.0, x=float(pose.x), y=float(pose.y), theta=wrap_pi(float(pose.theta)), v=0.0, yaw_rate=0.0)
         self._sensor = RangeSensor(sensor, np.random.default_rng(seed))
+        self._seed = seed
         qx, qy, d, arc = self.obstacle.nearest(self.state.x, self.state.y)
         self._near = (qx, qy, d, arc)
         self._progress = 0.0
         self._min_clearance = d
         self._collisions = 0  # counts steps; the start pose itself is not a step
+        # copters' simple vertical model (step_vertical): altitude above home, climb rate (up)
+        self.altitude = 0.0
+        self.climb = 0.0
+
+    def step_vertical(self, climb_cmd: float, dt: float) -> None:
+        """Copters: hold the climb command (m/s, up positive) for ``dt`` s. No vertical inertia:
+        the climb rate is the command (NaN counts as 0) and the altitude never goes below the
+        ground (0). The horizontal unicycle is :meth:`step`'s; the obstacle is a vertical wall, so
+        the altitude changes neither the distance nor the truth bookkeeping."""
+        c = _finite_or_zero(climb_cmd)
+        alt = self.altitude + c * float(dt)
+        if alt <= 0.0:
+            alt, c = 0.0, 0.0
+        self.altitude, self.climb = alt, c
 
     def step(self, v_cmd: float, yaw_rate_cmd: float, dt: float) -> None:
         """Hold the commands for ``dt`` s. The speed command is clipped to [0, v_max] and reached by
@@ -113,6 +129,18 @@ class World:
         s = self.state
         return self._sensor.read(s.x, s.y, s.theta, self.obstacle)
 
+    def read_sectors(self, form: str):
+        """A sector-sensor reading (``sim.sensor.SectorSensor``: proximity or obstacle-distance) at
+        the current state. Its noise comes from a generator of its own, seeded like the range
+        sensor's, so the distance form's draws are unchanged."""
+        from sim.sensor import SectorSensor
+
+        sensors = self.__dict__.setdefault("_sector_sensors", {})
+        if form not in sensors:
+            sensors[form] = SectorSensor(self.sensor_params, np.random.default_rng(self._seed), form, self.obstacle)
+        s = self.state
+        return sensors[form].read(s.x, s.y, s.theta, self.obstacle)
+
     def truth(self) -> Truth:
         s = self.state
         qx, qy, d, arc = self._near
@@ -121,5 +149,5 @@ class World:
             distance=d, nearest_x=qx, nearest_y=qy, arc=arc,
             side=side_of(s.x, s.y, s.theta, qx, qy),
             progress_m=self._progress, laps=self._progress / self.obstacle.perimeter,
-            min_clearance=self._min_clearance, collisions=self._collisions,
+            min_clearance=self._min_clearance, collisions=self._collisions, altitude=self.altitude,
         )
