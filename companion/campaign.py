@@ -24,6 +24,17 @@ the fastest speed with zero collisions in every episode. Collisions are assumed 
 monotonically with speed (checked afterwards: the chosen speed's campaign is the last probe that
 passed, and the report lists every probe). A probe stops at its first collision.
 
+Engines: without ``--scheduler`` the local pool above; with ``--scheduler tcp://HOST:PORT`` the
+episodes run on a Dask distributed cluster (``companion.cluster``), one task per episode, with the
+same ``run_one`` and so the same record per episode (timings aside). Either engine streams records
+into the same JSON-lines file and never writes an episode key twice; ``--resume`` skips the keys
+already in the file whichever engine wrote them.
+
+Sweeps: ``--sweep KEY=V1,V2,...`` (repeatable; KEY a ``Params`` field, dotted or by its unique
+name, or ``noise``) runs the campaign for every combination of the values; each record carries its
+combination under ``"sweep"`` and the episode key is (seed, combination). The summary gives one
+entry per combination and ``--plot`` draws lap time and min clearance against the swept values.
+
 Library use: ``run_campaign(jobs, workers, out_path, ...)`` and ``summarize(records)``; the CLI is
 ``add_arguments`` / ``run``.
 """
@@ -31,11 +42,15 @@ Library use: ``run_campaign(jobs, workers, out_path, ...)`` and ``summarize(reco
 from __future__ import annotations
 
 import argparse
+import functools
+import hashlib
+import itertools
 import json
 import math
 import os
 import sys
 import time
+from dataclasses import fields
 from datetime import datetime
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -48,6 +63,24 @@ STALL_S = 60.0  # s without 5 cm of progress that ends an episode (not completed
 
 def _init_worker() -> None:
     os.environ["NUMBA_NUM_THREADS"] = "1"
+
+
+@functools.cache
+def code_fingerprint() -> str:
+    """SHA-256 over this process's copy of the project's packages (source and data files): two
+    processes with the same fingerprint run the same episodes."""
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parent.parent
+    for pkg in ("companion", "sim", "protocols"):
+        for f in sorted((root / pkg).rglob("*")):
+            if f.is_file() and f.suffix in (".py", ".json", ".json5") and "__pycache__" not in f.parts:
+                h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def episode_key(rec: dict) -> tuple[int, str]:
+    """What identifies an episode within a campaign file: its seed and its sweep combination."""
+    return int(rec["seed"]), json.dumps(rec.get("sweep") or {}, sort_keys=True)
 
 
 def _make_spec(job: dict):
@@ -139,6 +172,8 @@ def run_one(job: dict) -> dict:
         "noise_m": job["noise"],
         "wall_time_s": time.perf_counter() - wall0,
     }
+    if job.get("sweep"):
+        out["sweep"] = dict(job["sweep"])
     if fault_kw is not None:
         out["faults"] = faults.episode_counters(fault_kw, res)
     if not completed or out["collisions"] > 0:
@@ -180,19 +215,27 @@ def run_campaign(
     *,
     progress: bool = False,
     stop: Callable[[dict], bool] | None = None,
+    client: Any = None,
+    written: set | None = None,
 ) -> tuple[list[dict], float]:
-    """Run ``jobs`` on ``workers`` processes; append each record to ``out_path`` as it arrives.
+    """Run ``jobs`` on ``workers`` local processes, or on the Dask cluster of ``client`` (a
+    ``distributed.Client``, see ``companion.cluster``); append each record to ``out_path`` as it
+    arrives.
 
     Returns (records in completion order, wall time in s). ``stop(record)`` True ends the campaign
-    early (the pool is terminated; episodes in flight are lost)."""
+    early (the pool is terminated or the cluster's tasks cancelled; episodes in flight are lost).
+    ``written``: episode keys (``episode_key``) already in ``out_path``; a record whose key is in
+    it, or was already written by this call, is neither written nor returned again."""
     t0 = time.perf_counter()
     records: list[dict] = []
     if not jobs:
         return records, 0.0
+    written = set() if written is None else set(written)
     fh = None
     if out_path is not None:
         out_path.parent.mkdir(parents=True, exist_ok=True)
         fh = open(out_path, "a", encoding="utf-8")
+        _lock(fh, out_path)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -200,6 +243,10 @@ def run_campaign(
         bar = tqdm(total=len(jobs), unit="ep", desc=f"campaign {jobs[0]['controller']}", file=sys.stderr)
 
     def handle(rec: dict) -> bool:
+        key = episode_key(rec)
+        if key in written:  # an episode delivered twice is recorded once
+            return False
+        written.add(key)
         obst = rec.pop("_obstacle", None)
         if obst is not None and out_path is not None and rec.get("scenario", "").startswith("random-"):
             d = obstacle_dir(out_path)
@@ -218,7 +265,17 @@ def run_campaign(
         return bool(stop and stop(rec))
 
     try:
-        if workers <= 1:
+        if client is not None:
+            from companion import cluster
+
+            results = cluster.map_unordered(client, cluster.run_episode_task, jobs)
+            try:
+                for rec in results:
+                    if handle(rec):
+                        break
+            finally:
+                results.close()  # cancels what is still queued or running
+        elif workers <= 1:
             for job in jobs:
                 if handle(run_one(job)):
                     break
@@ -253,6 +310,24 @@ def run_campaign(
         if fh is not None:
             fh.close()
     return records, time.perf_counter() - t0
+
+
+class FileBusy(RuntimeError):
+    """Another campaign is appending to the same JSON-lines file."""
+
+
+def _lock(fh, path: Path) -> None:
+    """An exclusive advisory lock on the records file for the campaign's life: two campaigns
+    appending to one file would each miss the other's episodes and write some twice."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise FileBusy(f"{path}: another campaign is writing to this file") from None
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -383,7 +458,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             action.help = "first seed: episode i uses random_obstacle(seed + i) and seed + i for noise and filter (default 0)"
     p.add_argument("--random", action="store_true", help="seeded random obstacles, random_obstacle(seed + i) (the default)")
     p.add_argument("--episodes", type=int, default=100, help="number of episodes (default 100)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
+    p.add_argument("--workers", type=int, help="local worker processes (default: all cores; not with --scheduler)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run the episodes on this Dask distributed scheduler's workers instead of local processes")
     p.add_argument("--laps", type=float, default=1.0, help="laps per episode (default 1)")
     p.add_argument("--max-time", type=float, help="simulated time limit per episode in s (default 120 + laps * perimeter / 0.1)")
     p.add_argument("--stall-s", type=float, default=STALL_S, help=f"end an episode after this long without progress (default {STALL_S:.0f} s)")
@@ -391,6 +468,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="skip seeds already in --out")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object (last line)")
     p.add_argument("--faults", action="store_true", help="inject faults in every episode (needs companion.faults)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="parameter override, e.g. planner.j_max=10 or d_des=1.2 (repeatable)")
+    p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="run the campaign for every combination of these values (repeatable; KEY a parameter as "
+                        "for --set, or noise)")
+    p.add_argument("--plot", metavar="FILE.png", help="with --sweep: lap time and min clearance against the swept values")
     p.add_argument("--tune-speed", action="store_true", help="bisect the baseline's fastest collision-free constant speed")
     p.add_argument("--speed-min", type=float, default=0.1, help="tuning: lowest speed in m/s (default 0.1)")
     p.add_argument("--speed-tol", type=float, default=0.025, help="tuning: bisection tolerance in m/s (default 0.025)")
@@ -401,8 +484,14 @@ def _check_args(args) -> None:
 
     if args.episodes < 1:
         raise UsageError("--episodes must be >= 1")
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         raise UsageError("--workers must be >= 1")
+    if args.workers is not None and args.scheduler:
+        raise UsageError("--workers is for the local engine; with --scheduler the cluster's workers run the episodes")
+    if args.plot and not args.sweep:
+        raise UsageError("--plot draws a sweep: it needs --sweep")
+    if args.tune_speed and args.sweep:
+        raise UsageError("--tune-speed and --sweep exclude each other")
     if args.noise < 0:
         raise UsageError("--noise must be >= 0")
     if args.random and (args.scenario or args.obstacle):
@@ -422,11 +511,13 @@ def _check_args(args) -> None:
             raise UsageError("--faults: companion.faults has no run_episode_kwargs(seed) -> dict hook for campaigns")
 
 
-def _jobs(args, params, speed: float | None, seeds: Iterable[int]) -> list[dict]:
+def _jobs(args, params, speed: float | None, seeds: Iterable[int], *, noise: float | None = None,
+          sweep: dict | None = None) -> list[dict]:
     kw = {"speed": speed} if speed is not None else {}
     return [
         {
-            "seed": s, "controller": args.controller, "params": params, "noise": args.noise, "laps": args.laps,
+            "seed": s, "controller": args.controller, "params": params,
+            "noise": args.noise if noise is None else noise, "laps": args.laps, "sweep": sweep or None,
             "max_time": args.max_time, "stall_s": args.stall_s, "controller_kwargs": kw,
             "scenario": None if args.obstacle else args.scenario,
             "obstacle_file": str(Path(args.obstacle).resolve()) if args.obstacle else None,
@@ -442,11 +533,204 @@ def _base(args) -> dict:
             "obstacle_file": args.obstacle}
 
 
+# ---------------------------------------------------------------------------------------------
+# --set and --sweep
+
+
+def _param_key(key: str, flag: str, *, allow_noise: bool = False) -> str:
+    """The dotted Params field for ``key`` (dotted already, or a field name unique across sections)."""
+    from companion.cli import UsageError
+    from companion.config import Params
+
+    key = key.strip()
+    if allow_noise and key == "noise":
+        return key
+    sections = {f.name: type(getattr(Params(), f.name)) for f in fields(Params) if f.name != "direction"}
+    if key == "direction":
+        raise UsageError(f"{flag} direction: each obstacle sets its own travel direction")
+    if "." in key:
+        sec, name = key.split(".", 1)
+        if sec in sections and name in {f.name for f in fields(sections[sec])}:
+            return key
+    else:
+        hits = [f"{sec}.{key}" for sec, cls in sections.items() if key in {f.name for f in fields(cls)}]
+        if len(hits) == 1:
+            return hits[0]
+    known = ", ".join(f"{sec}.{f.name}" for sec, cls in sections.items() for f in fields(cls))
+    raise UsageError(f"{flag} {key}: not a parameter ({'or noise, ' if allow_noise else ''}known: {known})")
+
+
+def _parse_value(text: str) -> Any:
+    text = text.strip()
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text  # e.g. distance_cost=paper, distance_quantile=none
+
+
+def _split_values(text: str) -> list[str]:
+    """``1,2,[3,4]`` -> ``['1', '2', '[3,4]']`` (commas inside brackets belong to a list value)."""
+    out, depth, cur = [], 0, ""
+    for ch in text:
+        if ch == "," and depth == 0:
+            out.append(cur)
+            cur = ""
+            continue
+        depth += {"[": 1, "(": 1, "]": -1, ")": -1}.get(ch, 0)
+        cur += ch
+    out.append(cur)
+    return out
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``--set KEY=VALUE`` items as dotted overrides."""
+    from companion.cli import UsageError
+
+    out = {}
+    for item in items:
+        key, eq, val = item.partition("=")
+        if not eq or not val.strip():
+            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
+        out[_param_key(key, "--set")] = _parse_value(val)
+    return out
+
+
+def parse_sweep(items: list[str]) -> list[tuple[str, list[Any]]]:
+    """``--sweep KEY=V1,V2,...`` items as (dotted key or ``noise``, values), in the given order."""
+    from companion.cli import UsageError
+
+    out: list[tuple[str, list[Any]]] = []
+    for item in items:
+        key, eq, vals = item.partition("=")
+        if not eq:
+            raise UsageError(f"--sweep {item!r}: expected KEY=V1,V2,...")
+        k = _param_key(key, "--sweep", allow_noise=True)
+        if any(k == o for o, _ in out):
+            raise UsageError(f"--sweep {k} given twice")
+        values = [_parse_value(v) for v in _split_values(vals)]
+        if any(v == "" for v in values):
+            raise UsageError(f"--sweep {item!r}: an empty value")
+        if len({json.dumps(v) for v in values}) != len(values):
+            raise UsageError(f"--sweep {item!r}: a value given twice")
+        out.append((k, values))
+    return out
+
+
+def sweep_combinations(params, sweep: list[tuple[str, list[Any]]], noise: float) -> list[tuple[dict, Any, float]]:
+    """Every combination as (values by key, its Params, its noise bound), each validated: a bad
+    value or combination is a ConfigError naming the field, before any episode runs."""
+    from companion.config import ConfigError, with_overrides
+
+    if not sweep:
+        return [({}, params, noise)]
+    keys = [k for k, _ in sweep]
+    out = []
+    for values in itertools.product(*(v for _, v in sweep)):
+        combo = dict(zip(keys, values))
+        over = {k: v for k, v in combo.items() if k != "noise"}
+        n = combo.get("noise", noise)
+        if isinstance(n, bool) or not isinstance(n, (int, float)) or not math.isfinite(n) or n < 0:
+            raise ConfigError("noise", f"must be a number >= 0, got {n!r}")
+        try:
+            p = with_overrides(params, over) if over else params
+        except ConfigError as exc:
+            raise ConfigError(exc.field, f"{exc.rule} (in --sweep combination {_combo_label(combo)})") from None
+        out.append((combo, p, float(n)))
+    return out
+
+
+def _combo_label(combo: dict) -> str:
+    return " ".join(f"{k.split('.')[-1]}={v}" for k, v in combo.items())
+
+
+def plot_sweep(rows: list[dict], keys: list[str], path: Path, title: str = "") -> None:
+    """Lap time p50 and min clearance against the first swept key, one line per combination of
+    the others; episodes with collisions marked. d0 drawn on the clearance panel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x_key, rest = keys[0], keys[1:]
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        label = _combo_label({k: r["values"][k] for k in rest}) or None
+        groups.setdefault(label or "", []).append(r)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for label, rs in groups.items():
+        rs = sorted(rs, key=lambda r: r["values"][x_key])
+        xs = [r["values"][x_key] for r in rs]
+        lap = [math.nan if r["lap_time_s_p50"] is None else r["lap_time_s_p50"] for r in rs]
+        clr = [math.nan if r["min_clearance_m"] is None else r["min_clearance_m"] for r in rs]
+        (line,) = ax1.plot(xs, lap, "o-", label=label or None)
+        ax2.plot(xs, clr, "o-", color=line.get_color(), label=label or None)
+        for r, x, c in zip(rs, xs, clr):
+            if r["collisions"]:
+                ax2.plot([x], [c], "x", color="red", markersize=10, mew=2)
+            if r["completion_rate"] is not None and r["completion_rate"] < 1:
+                ax1.annotate(f"{r['completion_rate']:.0%}", (x, lap[xs.index(x)]), textcoords="offset points",
+                             xytext=(4, 4), fontsize=8)
+    d0 = rows[0].get("d0_m")
+    if d0 is not None:
+        ax2.axhline(d0, color="red", lw=1, ls="--", label=f"d0 = {d0} m")
+    ax1.set_xlabel(x_key)
+    ax2.set_xlabel(x_key)
+    ax1.set_ylabel("lap time p50 (s), completed laps")
+    ax2.set_ylabel("min clearance over all episodes (m)")
+    ax1.grid(alpha=0.3)
+    ax2.grid(alpha=0.3)
+    if rest or d0 is not None:
+        ax2.legend(fontsize=8)
+    if rest:
+        ax1.legend(fontsize=8)
+    fig.suptitle(title or "companion campaign --sweep", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------
+# run
+
+
+def _connect(address: str):
+    from companion.cli import UsageError
+
+    try:
+        from companion import cluster
+    except ImportError:
+        raise UsageError("--scheduler needs the distributed package: pip install 'boundary-companion[cluster]'") from None
+    try:
+        client, info = cluster.connect(address)
+    except cluster.ClusterError as exc:
+        raise UsageError(f"--scheduler: {exc}") from None
+    many = sorted(a for a, w in info.items() if w.get("nthreads", 1) > 1)
+    if many:
+        print(f"companion campaign: warning: {len(many)} Dask worker(s) with more than one thread (e.g. {many[0]}); "
+              "one thread per worker process uses the cores best (dask worker ... --nthreads 1 --nworkers N)",
+              file=sys.stderr)
+    return client, info
+
+
+def _engine_fields(args, client, info) -> dict:
+    if client is None:
+        return {"engine": "local", "workers": args.workers}
+    return {"engine": "dask", "scheduler": args.scheduler, "workers": len(info),
+            "worker_threads": sum(w.get("nthreads", 1) for w in info.values()),
+            "worker_warm_up_s_max": max((w.get("warm_up_s", 0.0) for w in info.values()), default=None)}
+
+
 def run(args) -> int:
+    from companion.config import with_overrides
     from companion.simulate import load_params
 
     _check_args(args)
     params = load_params(args)
+    if args.set:
+        params = with_overrides(params, parse_set(args.set))
+    sweep = parse_sweep(args.sweep)
+    combos = sweep_combinations(params, sweep, args.noise)
     if args.obstacle:
         from sim.obstacles import load_obstacle
 
@@ -455,38 +739,99 @@ def run(args) -> int:
         from sim.scenarios import get_scenario
 
         get_scenario(args.scenario)
-    progress = sys.stderr.isatty()
-    seeds = list(range(args.seed, args.seed + args.episodes))
-    if args.tune_speed:
-        return _tune(args, params, seeds, progress)
     speed = args.speed
-    if args.controller != "pf":
+    if args.controller != "pf" and not args.tune_speed:
         from companion import baselines
 
         speed = speed if speed is not None else baselines.DEFAULT_SPEED[args.controller]
-        baselines.make(args.controller, params, speed=speed)  # validate gains at the edge
+        for _, p, _ in combos:
+            baselines.make(args.controller, p, speed=speed)  # validate gains at the edge
+    if args.workers is None and not args.scheduler:
+        args.workers = os.cpu_count() or 1
+    progress = sys.stderr.isatty()
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    client = info = None
+    if args.scheduler:
+        client, info = _connect(args.scheduler)
+    try:
+        if args.tune_speed:
+            return _tune(args, params, seeds, progress, client)
+        return _run(args, combos, sweep, speed, seeds, progress, client, info)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run(args, combos, sweep, speed, seeds, progress, client, info) -> int:
     if args.out:
         out = Path(args.out)
     else:
         out = Path("logs") / f"campaign-{args.controller}-{datetime.now().strftime('%Y%m%d-%H%M%S')}.jsonl"
-    done = {r["seed"]: r for r in read_records(out)} if args.resume else {}
-    todo = [s for s in seeds if s not in done]
-    new, wall = run_campaign(_jobs(args, params, speed, todo), args.workers, out, progress=progress)
-    by_seed = {**{s: done[s] for s in seeds if s in done}, **{r["seed"]: r for r in new}}
-    records = [by_seed[s] for s in seeds if s in by_seed]
-    summary = summarize(records, _base(args), wall)
-    summary.update({"out": str(out), "resumed": len(seeds) - len(todo), "ran": len(new), "workers": args.workers,
-                    "seed": args.seed, "noise_m": args.noise, "speed_mps": speed,
-                    "particles": params.estimator.n_particles if args.controller == "pf" else None})
+    done = {episode_key(r): r for r in read_records(out)} if args.resume else {}
+    jobs = []
+    for s in seeds:  # seed-major: a stopped sweep has every combination equally far
+        for combo, p, noise in combos:
+            jobs += [j for j in _jobs(args, p, speed, [s], noise=noise, sweep=combo) if episode_key(j) not in done]
+    try:
+        new, wall = run_campaign(jobs, args.workers or 0, out, progress=progress, client=client, written=set(done))
+    except FileBusy as exc:
+        from companion.cli import UsageError
+
+        raise UsageError(str(exc)) from None
+    by_key = {**done, **{episode_key(r): r for r in new}}
+    engine = _engine_fields(args, client, info)
+    ran = {"out": str(out), "ran": len(new), **engine, "seed": args.seed, "speed_mps": speed,
+           "episodes_per_s": (len(new) / wall) if wall > 0 else None}
+    all_records, rows = [], []
+    for combo, p, noise in combos:
+        recs = [by_key[k] for k in ((s, json.dumps(combo, sort_keys=True)) for s in seeds) if k in by_key]
+        all_records += recs
+        if sweep:
+            base = {**_base(args), "particles": p.estimator.n_particles if args.controller == "pf" else None}
+            row = {"values": combo, **summarize(recs, base)}
+            row["d0_m"] = p.vehicle.d0
+            extra = {k: v for k, v in combo.items() if k not in ("noise", "estimator.n_particles")}
+            if extra:
+                note = "  # with " + " ".join(f"{k}={v}" for k, v in extra.items()) + " (in a --config file)"
+                for fs in row["failed_seeds"]:
+                    fs["replay"] += note
+            rows.append(row)
+    summary = summarize(all_records, _base(args), wall)
+    summary.update({"resumed": len(done), **ran, "noise_m": args.noise,
+                    "particles": combos[0][1].estimator.n_particles if args.controller == "pf" else None})
+    if sweep:
+        summary["failed_seeds"] = [dict(fs, sweep=r["values"]) for r in rows for fs in r["failed_seeds"]]
+        summary["sweep"] = {"keys": [k for k, _ in sweep], "values": {k: v for k, v in sweep}, "combinations": rows}
+        if args.plot:
+            plot_sweep(rows, summary["sweep"]["keys"], Path(args.plot),
+                       f"companion campaign: {len(seeds)} episodes per combination (seed {args.seed}), "
+                       f"{args.controller}, noise {args.noise} m")
+            summary["plot"] = args.plot
     if args.json:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
-        print(f"  records {out}")
+        if sweep:
+            print(format_sweep(summary["sweep"]))
+        print(f"  records {out}" + (f"  plot {args.plot}" if args.plot else ""))
     return 0
 
 
-def _tune(args, params, seeds: list[int], progress: bool) -> int:
+def format_sweep(sw: dict) -> str:
+    def f(x, fmt):
+        return "n/a" if x is None else format(x, fmt)
+
+    keys = sw["keys"]
+    head = "  " + "  ".join(f"{k.split('.')[-1]:>12}" for k in keys) + "  episodes  complete  collisions  min clear  lap p50"
+    lines = ["sweep:", head]
+    for r in sw["combinations"]:
+        lines.append("  " + "  ".join(f"{str(r['values'][k]):>12}" for k in keys)
+                     + f"  {r['episodes']:>8}  {f(r['completion_rate'], '8.3f')}  {r['collisions']:>10}"
+                     + f"  {f(r['min_clearance_m'], '9.3f')}  {f(r['lap_time_s_p50'], '7.1f')}")
+    return "\n".join(lines)
+
+
+def _tune(args, params, seeds: list[int], progress: bool, client=None) -> int:
     """Bisection over the constant speed for the fastest with zero collisions on ``seeds``."""
     from companion.cli import UsageError
 
@@ -502,8 +847,8 @@ def _tune(args, params, seeds: list[int], progress: bool) -> int:
         out = out_dir / f"{stem}-v{v:.3f}.jsonl"
         if out.exists():
             out.unlink()
-        recs, wall = run_campaign(_jobs(args, params, v, seeds), args.workers, out, progress=progress,
-                                  stop=lambda r: r["collisions"] > 0)
+        recs, wall = run_campaign(_jobs(args, params, v, seeds), args.workers or 0, out, progress=progress,
+                                  stop=lambda r: r["collisions"] > 0, client=client)
         s = summarize(recs, _base(args), wall)
         res = {"speed_mps": round(v, 4), "episodes_run": len(recs), "collision_free": s["collisions"] == 0 and len(recs) == len(seeds),
                "completion_rate": s["completion_rate"], "min_clearance_m": s["min_clearance_m"],
