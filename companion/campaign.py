@@ -84,6 +84,10 @@ def episode_key(rec: dict) -> tuple[int, str]:
 
 
 def _make_spec(job: dict):
+    if job.get("obstacle_data") is not None:  # the file's content, read by the client: workers need no shared disk
+        from sim.obstacles import parse_obstacle
+
+        return parse_obstacle(job["obstacle_data"], source=job["obstacle_file"])
     if job.get("obstacle_file"):
         from sim.obstacles import load_obstacle
 
@@ -521,10 +525,16 @@ def _jobs(args, params, speed: float | None, seeds: Iterable[int], *, noise: flo
             "max_time": args.max_time, "stall_s": args.stall_s, "controller_kwargs": kw,
             "scenario": None if args.obstacle else args.scenario,
             "obstacle_file": str(Path(args.obstacle).resolve()) if args.obstacle else None,
+            "obstacle_data": _obstacle_data(args.obstacle) if args.obstacle else None,
             "faults": bool(args.faults),
         }
         for s in seeds
     ]
+
+
+@functools.cache
+def _obstacle_data(path: str):
+    return json.loads(Path(path).read_text(encoding="utf-8"))
 
 
 def _base(args) -> dict:

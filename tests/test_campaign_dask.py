@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 TIMING = {"wall_time_s", "update_ms_p50", "update_ms_p99", "obstacle_file"}  # differ run to run
 SMALL = ["--particles", "100", "--max-time", "8"]
+OBSTACLE = "gentle-spline.json"
 
 
 def _records(path: Path) -> list[dict]:
@@ -135,6 +136,12 @@ def test_dask_engine_gives_the_local_engines_episodes_and_resumes_across_engines
     rc, s = _campaign([*common, "--workers", "2", "--out", str(mixed), "--resume"], capsys)
     assert rc == 0 and s["ran"] == 0 and s["resumed"] == 6
     assert _by_key(_records(mixed)) == ref
+    # an obstacle file travels with the job (the workers need not see the client's disk)
+    obst = ["--obstacle", str(ROOT / "tests" / "obstacles" / OBSTACLE), "--episodes", "2", "--seed", "1", *SMALL, "--json"]
+    a, b = tmp_path / "oa.jsonl", tmp_path / "ob.jsonl"
+    rc_a, _ = _campaign([*obst, "--workers", "1", "--out", str(a)], capsys)
+    rc_b, _ = _campaign([*obst, "--scheduler", cluster.address, "--out", str(b)], capsys)
+    assert rc_a == rc_b == 0 and _by_key(_records(a)) == _by_key(_records(b)) and len(_records(b)) == 2
 
 
 def test_a_worker_killed_mid_episode_loses_and_duplicates_nothing(cluster, tmp_path):
