@@ -21,7 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("companion.simulate", "the closed loop in one process, without MAVLink"),
     "replay": ("companion.replay", "replay an MCAP log: --verify, --zenoh, --plot, --info"),
     "bench": ("companion.bench", "performance benchmark of the control update"),
-    "campaign": ("companion.campaign", "many seeded episodes in parallel"),
+    "campaign": ("companion.campaign", "many seeded episodes in parallel, on local cores or a Dask cluster; parameter sweeps"),
     "watch": ("companion.watch", "live table of every vehicle on the Zenoh network"),
     "router": ("companion.router", "a Zenoh router for telemetry across machines"),
 }
