@@ -110,9 +110,12 @@ def connect(address: str, *, timeout_s: float = 10.0, workers_timeout_s: float =
                                f"(start some: dask worker {address} --nthreads 1 --nworkers N)") from None
         try:
             client.register_plugin(CampaignWorker(), name=PLUGIN_NAME)
-        except (ModuleNotFoundError, ImportError) as exc:
-            raise ClusterError(f"a Dask worker cannot import this project ({exc}): start the workers from the "
-                               "project's checkout (or with it on PYTHONPATH), or install boundary-companion there") from None
+        except Exception as exc:  # a worker's error comes back as a bare Exception carrying its text
+            if isinstance(exc, ImportError) or "ModuleNotFoundError" in str(exc) or "ImportError" in str(exc):
+                raise ClusterError(f"a Dask worker cannot import this project ({exc}): start the workers from the "
+                                   "project's checkout (or with it on PYTHONPATH), or install boundary-companion "
+                                   "there") from None
+            raise ClusterError(f"setting up the Dask workers failed: {exc}") from None
         info = client.run(_worker_info)
         mine = code_fingerprint()
         for addr, wi in sorted(info.items()):
