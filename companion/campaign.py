@@ -807,7 +807,7 @@ def _run(args, combos, sweep, speed, seeds, progress, client, info) -> int:
                     fs["replay"] += note
             rows.append(row)
     summary = summarize(all_records, _base(args), wall)
-    summary.update({"resumed": len(done), **ran, "noise_m": args.noise,
+    summary.update({"resumed": len(all_records) - len(new), **ran, "noise_m": args.noise,
                     "particles": combos[0][1].estimator.n_particles if args.controller == "pf" else None})
     if sweep:
         summary["failed_seeds"] = [dict(fs, sweep=r["values"]) for r in rows for fs in r["failed_seeds"]]
