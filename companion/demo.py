@@ -38,6 +38,9 @@ from companion.simulate import add_scenario_arguments, controller_kwargs, format
 
 MSG_SET_POSITION_TARGET_LOCAL_NED = 84
 VEHICLE_SPACING_M = 30.0  # east shift of the obstacle per extra vehicle
+# lockstep: wall s the SITL waits for the service's answer (and the service for the vehicle's heartbeat
+# and readings) before it concludes that the other side is gone; a guard, not a budget
+LOCKSTEP_GUARD_S = 30.0
 
 
 class WireTap:
@@ -171,11 +174,15 @@ def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | N
     from sim.sensor import SensorParams
     from sim.sitl import BASE_PORT, PORT_STRIDE, SitlVehicle
 
-    # lockstep waits up to 1 s for the setpoint answering each reading, so a slow update (a busy
-    # machine) delays the run instead of letting the vehicle step on an old command
+    # lockstep waits for the setpoint answering each reading as long as the service keeps answering
+    # (up to LOCKSTEP_GUARD_S), so a slow update (a busy machine) delays the run instead of letting
+    # the vehicle step on an old command. With injected faults a lost frame is expected and leaves
+    # a reading unanswered: the SITL then waits 1 s, as before (such a run is reproducible only on a
+    # machine fast enough to answer within it).
+    faults = getattr(args, "faults", None) or None
     kw = dict(spec=spec, seed=args.seed + instance, instance=instance, lockstep=lockstep, speedup=1.0, lockstep_timeout_s=1.0,
-              sensor=SensorParams(noise_bound=args.noise), signing_key=signing_key,
-              faults=getattr(args, "faults", None) or None)
+              lockstep_guard_s=None if faults else LOCKSTEP_GUARD_S,
+              sensor=SensorParams(noise_bound=args.noise), signing_key=signing_key, faults=faults)
     try:
         return SitlVehicle(listen=f"udpin:127.0.0.1:{BASE_PORT + PORT_STRIDE * instance}", **kw)
     except OSError:  # the usual port is taken (another SITL): any free one will do
@@ -186,21 +193,23 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
     """SITL instance ``i`` (not started) + tapped transport + service, ready to run."""
     from companion.closed_loop import StepRecord, bearing_check, concave_neighbourhood, make_controller
     from companion.link import Transport
-    from companion.service import CompanionService, ServiceConfig, open_session_log, service_config
+    from companion.service import LOCKSTEP_PAIR_WAIT_S, CompanionService, ServiceConfig, open_session_log, service_config
 
     spec = shifted_spec(base_spec, VEHICLE_SPACING_M * i)
     if params.direction != spec.direction:
         params = replace(params, direction=spec.direction)
     name = f"v{i + 1}"
-    # lockstep: the SITL sends a reading and its pose in one flush, so waiting (up to 1 s) for the
-    # pose of the reading's own time_boot_ms costs nothing and keeps a busy machine from pairing a
-    # reading with the previous pose (which would make the run depend on scheduling)
-    pair_wait = 1.0 if not args.realtime else ServiceConfig.pair_wait_s
-    cfg = replace(service_config(args, target_system=1 + i, vehicle=name, engage=True), status_s=math.inf, pair_wait_s=pair_wait)
+    # lockstep: the SITL sends a reading and its pose in one flush, so waiting for the pose of the
+    # reading's own time_boot_ms costs nothing and keeps a busy machine from pairing a reading with
+    # the previous pose (which would make the run depend on scheduling); the link and sensor
+    # timeouts count on the vehicle's clock (ServiceConfig.lockstep)
+    lockstep = not args.realtime
+    pair_wait = LOCKSTEP_PAIR_WAIT_S if lockstep else ServiceConfig.pair_wait_s
+    clock_kw = dict(status_s=math.inf, pair_wait_s=pair_wait, lockstep=lockstep, lockstep_guard_s=LOCKSTEP_GUARD_S)
+    cfg = replace(service_config(args, target_system=1 + i, vehicle=name, engage=True), **clock_kw)
     sitl = _open_sitl(spec, args, i, lockstep=not args.realtime, signing_key=cfg.link.signing_key)
     if sitl.sysid != cfg.link.target_system:
-        cfg = replace(service_config(args, target_system=sitl.sysid, vehicle=name, engage=True), status_s=math.inf,
-                      pair_wait_s=pair_wait)
+        cfg = replace(service_config(args, target_system=sitl.sysid, vehicle=name, engage=True), **clock_kw)
     tap = WireTap(sitl.transport)
     sitl.transport = tap
     controller = make_controller(args.controller, params, args.seed + i, **controller_kwargs(args))
@@ -272,6 +281,9 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
         "service_latency_ms_p50": svc["service_latency_ms_p50"], "service_latency_ms_p99": svc["service_latency_ms_p99"],
         "setpoints_accepted": vr.sitl.counters.get("setpoints_accepted"),
         "lockstep_timeouts": vr.sitl.counters.get("lockstep_timeouts"),
+        "lockstep_guard_fired": vr.sitl.counters.get("lockstep_guard_fired"),
+        "link_lost": sum(1 for t in svc["transitions"] if t.endswith("->link_lost")),
+        "log_dropped": svc["log_dropped"],  # telemetry items not in the recording (0 in lockstep)
         "controller_resets": svc["controller_resets"], "final_state": svc["state"], "stop_reason": vr.done_reason,
         "startup_s": svc.get("startup_s"),  # process start -> first setpoint computed
         "sim_speedup": truth.t / vr.wall_s if vr.wall_s > 0 else math.nan,

@@ -13,6 +13,8 @@ Layout of a recording (one file per vehicle and run, ``logs/<prefix>-<vehicle>-<
       Message         log_time = publish_time = the message's t_ns (injected clock), sequence =
                       per-channel counter; data = the exact bytes published on Zenoh
     MessageIndex*     after each chunk
+    Metadata "end"    how the run ended (see end_record): messages recorded, items dropped before
+                      the recorder, complete or not; written at close, after the last message
     DataEnd, summary (schemas, channels, statistics, chunk/metadata indexes), Footer, magic
 
 Raw MAVLink frames go on ``/<vehicle>/mavlink/in`` and ``/<vehicle>/mavlink/out`` as
@@ -117,6 +119,19 @@ def _metadata_strings(metadata: Mapping[str, Any]) -> dict[str, str]:
     }
 
 
+def end_record(*, written: int, unrecorded: int = 0, dropped: int = 0, closed_by: str = "service",
+               **extra: Any) -> dict[str, Any]:
+    """The Metadata record "end" of a recording: ``messages`` (recorded), ``dropped`` (items of
+    telemetry that never reached the recorder: a live run's full queue, a pipe that broke, an
+    item that could not be encoded), ``unrecorded`` (messages the recorder got but could not
+    write), ``closed_by`` ("service": closed by the run that made it; anything else says why the
+    run's end may be missing) and ``complete``: True only when closed by the service with nothing
+    dropped or unrecorded. ``extra`` keys are kept (e.g. the per-cause counts)."""
+    dropped, unrecorded = int(dropped), int(unrecorded)
+    return {"complete": closed_by == "service" and dropped == 0 and unrecorded == 0, "messages": int(written),
+            "dropped": dropped, "unrecorded": unrecorded, "closed_by": str(closed_by), **extra}
+
+
 class Recorder:
     """Write one vehicle's telemetry and MAVLink frames to an MCAP file.
 
@@ -212,14 +227,24 @@ class Recorder:
             self._fail(exc)
         return self
 
-    def close(self) -> None:
-        """Finish the file (summary and footer). Safe to call twice or after a failure."""
+    def close(self, end: Mapping[str, Any] | None = None) -> None:
+        """Finish the file (summary and footer). Safe to call twice or after a failure.
+
+        end : what the caller knows about the run's end (e.g. ``{"dropped": 0, "closed_by":
+            "service"}``, see :func:`end_record`): written, after the last message, as the
+            Metadata record "end" with the recorder's own counts (``messages``, ``unrecorded``).
+            Without it the file has no "end" record and ``replay --info`` does not call it
+            complete (nothing says that the run's end is in it)."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
             if self._writer is not None and not self.failed:
                 try:
+                    if end is not None:
+                        self._close_chunk(self._clock())  # the end record follows every message
+                        record = end_record(written=self.written, unrecorded=self.lost, **dict(end))
+                        self._writer.add_metadata("end", _metadata_strings(record))
                     self._writer.finish()
                     self._committed(self._clock())
                 except OSError as exc:
@@ -343,5 +368,5 @@ class NullRecorder:
     def flush(self) -> None:
         pass
 
-    def close(self) -> None:
+    def close(self, end: Any = None) -> None:
         pass

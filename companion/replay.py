@@ -230,6 +230,20 @@ def info(path: str | Path) -> dict[str, Any]:
         "direction": cfg.get("direction") if cfg else None,
         "obstacle": obstacle.get("name") if obstacle else None,
     }
+    # "complete" means the whole run is in the file, not only that the file was closed: its "end"
+    # record (written at close, after the last message) says nothing was dropped. A file without
+    # one (a run that never closed it, or written before end records) is not called complete.
+    end = (d.get("metadata") or {}).get("end")
+    d["closed"] = bool(d["complete"])
+    d["end"] = end
+    d["dropped"] = int(end.get("dropped", 0)) + int(end.get("unrecorded", 0)) if isinstance(end, dict) else None
+    if d["closed"]:
+        if not isinstance(end, dict):
+            d["complete"], d["error"] = False, "closed, but no end record: whether the run's end is in it is unknown"
+        elif end.get("complete") is not True:
+            d["complete"] = False
+            d["error"] = (f"closed by {end.get('closed_by')}" if end.get("closed_by") != "service" else "closed") + (
+                f", {d['dropped']} items dropped" if d["dropped"] else "")
     dur = d["duration_s"]
     for t in d["topics"].values():
         t["rate_hz"] = (t["count"] - 1) / dur if dur > 0 and t["count"] > 1 else None
@@ -239,7 +253,7 @@ def info(path: str | Path) -> dict[str, Any]:
 def format_info(d: Mapping[str, Any]) -> str:
     r = d["run"]
     mb = d["bytes"] / 1e6
-    state = "complete" if d["complete"] else f"UNFINISHED ({d['error']})"
+    state = "complete" if d["complete"] else (f"INCOMPLETE ({d['error']})" if d.get("closed") else f"UNFINISHED ({d['error']})")
     lines = [f"log       {d['path']}  ({mb:.2f} MB, {state})"]
     if any(v is not None for v in r.values()):
         lines.append(

@@ -17,7 +17,10 @@ time_boot_ms, pair it with the pose of that time (or the latest not newer), and
 
 Clocks: timeouts are checked on both the caller's monotonic clock and the vehicle's own clock
 (time_boot_ms of its streams), whichever runs out first, so the service behaves the same against a
-real-time autopilot, a sped-up SITL and a lockstep SITL. The service sends its own HEARTBEAT at
+real-time autopilot and a sped-up SITL. Against a lockstep simulator (``lockstep``: the demo, ``run
+--lockstep``) the vehicle's clock waits for the service, so the link and sensor timeouts count on
+the vehicle's clock alone and the run does not depend on how fast the machine is; the wall clock
+only guards against a vehicle that is gone (``lockstep_guard_s``, said when it fires). The service sends its own HEARTBEAT at
 1 Hz, asks for the streams it needs with SET_MESSAGE_INTERVAL (ArduPilot streams at low default
 rates until asked) and, with ``--engage``, asks for GUIDED and arming, retrying while the vehicle
 refuses (ArduPilot refuses arming until its pre-arm checks pass). SIGINT/SIGTERM: one last zero
@@ -68,6 +71,13 @@ class ServiceConfig:
     interval_retry_s: float = 2.0  # between SET_MESSAGE_INTERVAL retries until acknowledged
     status_s: float = 1.0  # between console status lines (inf: only state changes, as in the demo)
     vehicle: str = "v1"  # name in telemetry and logs
+    lockstep: bool = False  # the vehicle is a lockstep simulator: timeouts count on its clock only
+    lockstep_guard_s: float = 30.0  # lockstep: wall s without heartbeat or fresh reading -> the vehicle is gone
+
+
+# lockstep: the longest wait for the pose of a reading's time_boot_ms (a lockstep SITL sends both in one
+# flush, so this is a guard: pairing a reading with an older pose would make the run depend on timing)
+LOCKSTEP_PAIR_WAIT_S = 10.0
 
 
 @dataclass
@@ -389,15 +399,23 @@ class CompanionService:
             "sensor": {"no_pose": "stale"}.get(self.sensor, self.sensor),
             "failsafe": e.failsafe,
             "extra": {"state": e.state.value, "controller_resets": self.stats.controller_resets,
-                      "logging": self.logging_status()},
+                      "logging": self.logging_status(), "log_dropped": self.log_dropped()},
         }
 
     def logging_status(self) -> str:
-        """"off" (no log), "ok", or "stopped: <reason>" (disk full, unwritable: DESIGN section 7)."""
+        """"off" (no log), "ok", "dropping: <n> items dropped" (a live run's telemetry queue was
+        full) or "stopped: <reason>" (disk full, unwritable: DESIGN section 7)."""
         if self.log is None:
             return "off"
         failed = getattr(self.log, "failed", None)
-        return f"stopped: {failed}" if failed else "ok"
+        if failed:
+            return f"stopped: {failed}"
+        dropped = self.log_dropped()
+        return f"dropping: {dropped} items dropped" if dropped else "ok"
+
+    def log_dropped(self) -> int:
+        """Items of telemetry that will not be in the recording (0 without a log)."""
+        return int(getattr(self.log, "dropped", 0) or 0) if self.log is not None else 0
 
     def _step(self, r: DistanceReading, pose: Any, now: float) -> None:
         meas = Measurement(r.time_boot_ms / 1000.0, r.d, r.side, True)
@@ -445,14 +463,25 @@ class CompanionService:
             self._next_heartbeat = now + cfg.heartbeat_s
         if self.link.vehicle_seen:
             wall, veh = self.link.heartbeat_age(now)
-            if max(wall, veh) > cfg.link_timeout_s:
+            if cfg.lockstep:
+                lost = veh > cfg.link_timeout_s or wall > cfg.lockstep_guard_s
+                if lost and veh <= cfg.link_timeout_s and self.engagement.state is not State.LINK_LOST:
+                    self._say(f"no vehicle heartbeat for {wall:.0f} s of wall time while the vehicle's clock stood "
+                              f"still (lockstep guard {cfg.lockstep_guard_s:g} s): the vehicle is gone")
+            else:
+                lost = max(wall, veh) > cfg.link_timeout_s
+            if lost:
                 self._transition(Event.LINK_TIMEOUT, now)
         if self.engagement.state in ENGAGED_STATES and self._pending is None:
             if self._last_fresh_tbm is None:
                 age = math.inf
             else:
                 age_veh = ((self.link.vehicle_time_ms or 0) - self._last_fresh_tbm) / 1000.0
-                age = max(age_veh, now - self._last_fresh_wall)
+                age_wall = now - self._last_fresh_wall
+                if cfg.lockstep:  # the vehicle's clock alone; the wall clock only as the guard
+                    age = age_veh if age_wall <= cfg.lockstep_guard_s else math.inf
+                else:
+                    age = max(age_veh, age_wall)
             if age > cfg.sensor_timeout_s:
                 if self.sensor == "ok":
                     self.sensor = "stale"
@@ -490,7 +519,9 @@ class CompanionService:
                 f"v {v:4.2f} m/s  cmd {self._last_setpoint[0]:4.2f} m/s {self._last_setpoint[1]:+5.2f} rad/s  "
                 f"odo {self.stats.odometer_m:6.1f} m  steps {self.stats.updates}  "
                 f"depletions {getattr(self.controller, 'depletions', 0)}  ignored {ignored}"
-                + ("" if self.logging_status() in ("ok", "off") else "  LOGGING STOPPED"))
+                + ("" if self.logging_status() in ("ok", "off") else
+                   f"  LOG DROPPED {self.log_dropped()}" if self.logging_status().startswith("dropping") else
+                   "  LOGGING STOPPED"))
 
     def _emit_status(self, now: float) -> None:
         """A status message for the log and Zenoh outside control steps (state changes, 1 Hz)."""
@@ -545,6 +576,7 @@ class CompanionService:
             "transitions": [f"{t.old.value}->{t.new.value}" for t in self.engagement.history],
             "link_counters": self.link.counters.as_dict(),
             "logging": self.logging_status(),
+            "log_dropped": self.log_dropped(),
         }
 
 
@@ -586,6 +618,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", default="v1", help="vehicle name in telemetry and logs (default v1)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s wall time")
     p.add_argument("--quiet", action="store_true", help="no status lines")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the vehicle is a lockstep simulator (companion sim --lockstep): link and sensor timeouts "
+                        "count on its clock, so the run does not depend on this machine's speed")
     add_service_arguments(p)
 
 
@@ -643,14 +678,18 @@ def run(args) -> int:
     if args.direction:
         params = replace(params, direction=args.direction)
     cfg = service_config(args, target_system=args.target_system, vehicle=args.vehicle, engage=args.engage)
+    if getattr(args, "lockstep", False):
+        cfg = replace(cfg, lockstep=True, pair_wait_s=LOCKSTEP_PAIR_WAIT_S)
     controller = make_controller(args.controller, params, args.seed, **controller_kwargs(args))
     if args.controller == "pf":
         from companion.controller import warm_up
 
         warm_up(params)  # kernels loaded before the first reading arrives
     transport = Transport(args.connect, source_system=cfg.link.sysid, source_component=cfg.link.compid)
+    lockstep = bool(getattr(args, "lockstep", False))
     log = open_session_log(args, kind="run", params=params, seed=args.seed, vehicle=args.vehicle,
-                           controller=args.controller, lockstep=False, extra_meta={"connect": args.connect})
+                           controller=args.controller, lockstep=lockstep,
+                           extra_meta={"connect": args.connect, "lockstep": lockstep})
     console = None if args.quiet else (lambda line: print(line, flush=True))
     svc = CompanionService(cfg, controller, transport, log=log, console=console)
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -670,7 +709,7 @@ def run(args) -> int:
     if console:
         s = svc.summary()
         console("companion run: " + json.dumps({k: s[k] for k in ("updates", "setpoints", "zero_setpoints",
-                                                                 "controller_resets", "depletions")}
+                                                                 "controller_resets", "depletions", "log_dropped")}
                                                | {"ignored": {k: v for k, v in s["link_counters"].items()
                                                               if k in ("bad_frames", "truncated", "other_system",
                                                                        "other_component", "other_target",

@@ -133,7 +133,23 @@ class SessionLog:
     def failed(self) -> str | None:
         return getattr(self.hub, "failed", None) or getattr(self.recorder, "failed", None)
 
+    @property
+    def dropped(self) -> int:
+        """Items of telemetry that will not be in the recording (a live run's full queue, items
+        the telemetry process never got, messages the recorder could not write)."""
+        d = getattr(self.hub, "dropped", None)
+        if d is None:  # the hub on a thread
+            d = int(getattr(self.hub, "drops", 0)) + int(getattr(self.hub, "errors", 0)) + int(getattr(self.recorder, "lost", 0) or 0)
+        return int(d)
+
     def close(self) -> None:
         self.hub.close()
-        self.recorder.close()
+        if isinstance(self.hub, TelemetryHub):  # the hub on a thread: the end record is written here
+            left = len(self.hub._queue)  # not drained within the hub's close: counted, never silent
+            self.recorder.close(end={"dropped": self.hub.drops + self.hub.errors + left, "closed_by": "service",
+                                     "queue_full": self.hub.drops, "lost_in_transit": 0, "unpicklable": 0,
+                                     "errors": self.hub.errors,
+                                     "not_written_at_close": left})
+        else:
+            self.recorder.close()
         self.publisher.close()

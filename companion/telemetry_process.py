@@ -1,21 +1,25 @@
-"""Telemetry in a child process: the control loop hands each step over, and a child process at idle
-CPU priority builds, encodes, publishes (Zenoh) and records (MCAP) it.
+"""Telemetry in a child process: the control loop hands each step over, and a child process at a
+lowered CPU priority builds, encodes, publishes (Zenoh) and records (MCAP) it.
 
 Why a process. Building and recording one step's telemetry costs about 1 ms of Python: the
 messages, their JSON, the MCAP writer and the Zenoh puts. In the control loop's own process this
 work runs on a thread that needs the GIL, and it needs one of the two cores exactly when the
 update's parallel kernels want both. The lockstep demo ran at 18.5-19.2x real time with that
 thread, against 23.6-23.8x with its work skipped (complex scenario, 5000 particles). Here the
-loop's side only pickles each batch of queued items, about 0.04 ms per step. The child runs under
-``SCHED_IDLE``, so it gets only the CPU the loop leaves idle, and the demo runs as fast as with the
-telemetry work skipped (see :func:`_idle_priority`).
+loop's side only pickles each batch of queued items, about 0.04 ms per step. The child runs at nice
+``CHILD_NICE``: below the control loop, but a normal share of a busy machine (see
+:func:`_child_priority`; ``SCHED_IDLE``, used before, starved it for good beside busy processes).
 
 :class:`TelemetryProcess` has the interface of :class:`companion.telemetry.TelemetryHub` (``step``,
 ``emit``, ``frame``, ``flush``, ``close``, ``live``, ``drops``) and gives the same bytes, because the
 child runs one. ``when_full`` keeps its meaning:
 
 * ``"wait"`` (lockstep): the loop waits when the child falls behind, so the log stays complete.
-* ``"drop"`` (live): the oldest queued item is dropped and counted.
+* ``"drop"`` (live): the oldest queued item is dropped and counted (:attr:`TelemetryProcess.dropped`).
+
+Nothing is lost silently: at close the parent hands its counts to the child, which writes them in
+the file's "end" metadata record (:func:`companion.recorder.end_record`) after the last message.
+A child whose parent went away without closing writes an end record that says so.
 
 :attr:`TelemetryProcess.recorder` and :attr:`TelemetryProcess.publisher` stand in for the child's
 recorder and publisher. They carry ``failed``, ``counts``, ``lost``, ``written``, ``path``,
@@ -28,7 +32,7 @@ without closing (even by SIGKILL), the child sees the end of its pipe, finishes 
 exits.
 
 Protocol: the parent sends the configuration, then pickled lists of the hub's queue items on one
-pipe, plus the control tuples ``("flush", n)`` and ``("close",)``. The child answers on a second pipe with ``("opened",
+pipe, plus the control tuples ``("flush", n)`` and ``("close", counts)``. The child answers on a second pipe with ``("opened",
 info)``, ``("failed", reason)``, ``("flushed", n, stats)`` and ``("closed", stats)``.
 """
 
@@ -48,7 +52,14 @@ from typing import Any, Mapping
 from companion.telemetry import LoopQueue
 from protocols import topics as T
 
-CLOSE_WAIT_S = 60.0  # s close() waits for the child's final report (then leaves it to finish alone)
+# s close() waits for the child's final report (then leaves it to finish alone, saying so). A guard
+# against a child that is stuck, not a budget: at its priority the child keeps up with the loop, so
+# what is left at close is at most its queues' worth (a few seconds on a saturated machine).
+CLOSE_WAIT_S = 60.0
+# The child's priority: an int nice value (default CHILD_NICE) or "idle" (SCHED_IDLE), from the
+# environment (for measuring; see _child_priority).
+PRIORITY_ENV = "COMPANION_TELEMETRY_PRIORITY"
+CHILD_NICE = 10
 # The child's Zenoh queue: its hub catches up in bursts after the loop has kept the CPU busy, and
 # a burst must not overflow the publisher's queue (1024 by default, measured: ~1.4% of a demo's
 # messages dropped); the loop's side is bounded by the parent's queue anyway.
@@ -266,6 +277,13 @@ class TelemetryProcess(LoopQueue):
         self._child_errors = int(stats.get("hub_errors", 0))
 
     @property
+    def dropped(self) -> int:
+        """Items of telemetry that will not be in the recording: dropped from the full queue of a
+        live run, not handed to the child (it was gone), not picklable, or refused by the child's
+        recorder (it failed)."""
+        return self.drops + self._lost_in_transit + self._unpicklable + int(getattr(self.recorder, "lost", 0) or 0)
+
+    @property
     def errors(self) -> int:
         """Items not handed to the child (it was gone, or they could not be pickled) plus the child
         hub's errors."""
@@ -313,7 +331,9 @@ class TelemetryProcess(LoopQueue):
             return
         deadline = time.monotonic() + CLOSE_WAIT_S
         self._thread.join(CLOSE_WAIT_S)
-        if not self._thread.is_alive() and self._send(("close",)):
+        counts = {"dropped": self.drops + self._lost_in_transit + self._unpicklable, "queue_full": self.drops,
+                  "lost_in_transit": self._lost_in_transit, "unpicklable": self._unpicklable}
+        if not self._thread.is_alive() and self._send(("close", counts)):
             while self._closed_stats is None and time.monotonic() < deadline:
                 if not self._read_replies(0.5):
                     break  # the child's end closed
@@ -321,9 +341,10 @@ class TelemetryProcess(LoopQueue):
             self._proc.wait()
         elif self._proc.poll() is None:
             left = len(self._queue)
-            print(f"companion: the telemetry process (pid {self._proc.pid}) is still writing the log after"
-                  f" {CLOSE_WAIT_S:g} s; it finishes in the background"
-                  + (f" ({left} queued items not yet handed over are lost)" if left else ""), file=sys.stderr)
+            print(f"companion: waited {CLOSE_WAIT_S:g} s for the telemetry process (pid {self._proc.pid}) to write"
+                  f" the rest of the log; it finishes in the background"
+                  + (f" without the {left} items not yet handed over (the file's end record says it is"
+                     f" incomplete)" if left else " (everything was handed over)"), file=sys.stderr)
             return  # our pipe ends close with this process, and the child then finishes the file
         else:
             self._died("no final report")
@@ -335,18 +356,28 @@ class TelemetryProcess(LoopQueue):
 # the child
 
 
-def _idle_priority() -> None:
-    """``SCHED_IDLE`` (nice 19 where that is refused): this process's threads, and those it starts
-    later, run only on CPU the control loop leaves idle, and a waking loop thread preempts them at
-    once. Measured on the lockstep demo (4 interleaved pairs): 22.8-23.7x with SCHED_IDLE against
-    21.4-21.7x at nice 19; 23.6-23.8x with the telemetry work skipped altogether."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):
+def _child_priority() -> None:
+    """Lower this process's priority (its threads, and those it starts later): nice ``CHILD_NICE``,
+    or what the environment's ``COMPANION_TELEMETRY_PRIORITY`` says (an int, or "idle" for
+    ``SCHED_IDLE``).
+
+    Why not ``SCHED_IDLE`` (the earlier choice): it runs only on CPU nobody else wants. On an idle
+    machine that made the lockstep demo as fast as with telemetry off (22.8-23.7x against 21.4-21.7x
+    at nice 19), but beside busy processes the child got no CPU at all: a lockstep run waited for it
+    and a live run's log lost its end. At a nice value the child still yields to the loop (a waking
+    loop thread preempts it) but keeps a share of a busy machine. Figures: the README's reliability
+    table ("under load")."""
+    want = os.environ.get(PRIORITY_ENV, "").strip().lower() or str(CHILD_NICE)
+    if want == "idle":
         try:
-            os.nice(19)
-        except OSError:
-            pass
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            return
+        except (AttributeError, OSError):
+            want = "19"
+    try:
+        os.nice(max(0, min(19, int(want))))
+    except (ValueError, OSError):
+        pass
 
 
 def _normal_priority() -> None:
@@ -366,7 +397,7 @@ def _normal_priority() -> None:
 def _child_main(data: Connection, replies: Connection) -> None:
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # the parent decides when to stop
         signal.signal(sig, signal.SIG_IGN)
-    _idle_priority()
+    _child_priority()
     cfg = pickle.loads(data.recv_bytes())
     from companion.session_log import open_publisher, open_recorder
     from companion.telemetry import NullPublisher, TelemetryHub
@@ -385,6 +416,9 @@ def _child_main(data: Connection, replies: Connection) -> None:
                              "publishing": bool(getattr(publisher, "enabled", False))}))
     hub = TelemetryHub(vehicle, publisher, recorder, when_full="wait", scene_every=cfg["scene_every"])
     reported = recorder.failed
+    # how the run ended, for the file's "end" record: the parent's counts arrive with "close"
+    parent: dict = {}
+    closed_by = "telemetry process: the service went away without closing (what it had not handed over is missing)"
 
     def stats() -> dict:
         return {
@@ -415,11 +449,17 @@ def _child_main(data: Connection, replies: Connection) -> None:
                 hub.flush(60.0)
                 replies.send(("flushed", msg[1], stats()))
             elif msg[0] == "close":
+                parent = dict(msg[1]) if len(msg) > 1 else {}
+                closed_by = "service"
                 break
     finally:
         _normal_priority()
+        hub.flush(CLOSE_WAIT_S)  # everything handed over gets written: the parent decides how long to wait
         hub.close()
-        recorder.close()
+        left = len(hub._queue)  # not written (a hub that could not finish): counted, never silent
+        recorder.close(end={"dropped": int(parent.get("dropped", 0)) + hub.errors + left, "closed_by": closed_by,
+                            **{k: int(v) for k, v in parent.items() if k != "dropped"},
+                            "errors": hub.errors, "not_written_at_close": left})
         publisher.close()
         try:
             replies.send(("closed", stats()))

@@ -33,6 +33,11 @@ LOCAL_POSITION_NED and ATTITUDE of the current state, same time_boot_ms), wait, 
   sent (contract in ``protocols.mavlink_contract``), or after ``lockstep_timeout_s`` (0.5 s) wall
   time when the vehicle is armed in GUIDED, ``lockstep_idle_s`` (5 ms) otherwise (so a vehicle
   waiting for a client to arm it does not stall). Same seed + same commands -> identical truth.
+  With ``lockstep_guard_s`` (``companion sim --lockstep`` and the demo, without faults) a client
+  that answered the previous reading is waited for up to that long instead: how fast the machine
+  is then changes nothing (a busy machine only slows the run). The guard is for a client that went
+  away: when it fires the SITL says so, counts it (``lockstep_guard_fired``) and waits only
+  ``lockstep_timeout_s`` per reading until the client answers again.
 
 Python API (the service and the tests run the SITL in-process in a background thread)::
 
@@ -177,7 +182,8 @@ class SitlVehicle:
     ``sensor`` (SensorParams); ``setpoint_timeout`` (s, simulated); ``duration`` (s simulated, stop
     after); ``intervals_ms`` ({msgid: ms} overriding the default stream intervals, <= 0 disables);
     ``route`` (forward frames between peers); ``world`` (a ready World, replaces spec/scenario);
-    ``start`` (a StartPose for the World); ``lockstep_timeout_s`` / ``lockstep_idle_s``;
+    ``start`` (a StartPose for the World); ``lockstep_timeout_s`` / ``lockstep_idle_s`` /
+    ``lockstep_guard_s`` (see the module docstring);
     ``faults`` (a ``sim.faults.FaultPlan`` or a spec string, see ``sim.faults``; or later
     :meth:`set_faults`); ``signing_key`` (32 bytes: sign everything, refuse unsigned input,
     ``companion.signing``).
@@ -206,6 +212,7 @@ class SitlVehicle:
         start: Any = None,
         lockstep_timeout_s: float = 0.5,
         lockstep_idle_s: float = 0.005,
+        lockstep_guard_s: float | None = None,
         peer_timeout_s: float = 10.0,
         faults: Any = None,
         signing_key: bytes | None = None,
@@ -242,6 +249,9 @@ class SitlVehicle:
         self.lockstep_timeout_s = lockstep_timeout_s
         self._commanded = False  # a setpoint has been accepted (lockstep: readings are drawn from then on)
         self.lockstep_idle_s = lockstep_idle_s
+        self.lockstep_guard_s = lockstep_guard_s
+        self._answering = False  # lockstep: the client answered the last reading of an engaged vehicle
+        self.lockstep_guard_fired = 0
         self.duration = duration
         fixed = [parse_endpoint(u) for u in connect]
         for ep in fixed:
@@ -372,6 +382,7 @@ class SitlVehicle:
         c["steps"] = self.steps
         c["lockstep_matched"] = self.lockstep_matched
         c["lockstep_timeouts"] = self.lockstep_timeouts
+        c["lockstep_guard_fired"] = self.lockstep_guard_fired
         c["send_errors"] = self.transport.send_errors
         c["reboots"] = self.reboots
         return c
@@ -485,13 +496,15 @@ class SitlVehicle:
             self._flush(time.monotonic())
             if self.lockstep:
                 engaged = self.link.engaged
-                deadline = time.monotonic() + (self.lockstep_timeout_s if engaged else self.lockstep_idle_s)
+                guarded = engaged and sent_range and self._answering and self.lockstep_guard_s is not None
+                wait = self.lockstep_guard_s if guarded else (self.lockstep_timeout_s if engaged else self.lockstep_idle_s)
+                deadline = time.monotonic() + wait
                 matched = False
                 while not self._stop.is_set():
                     remaining = deadline - time.monotonic()
                     if remaining <= 0:
                         break
-                    for ev in self._pump(remaining):
+                    for ev in self._pump(min(remaining, 0.1)):  # slices: stop() is prompt during a long wait
                         if isinstance(ev, SetpointAccepted) and ev.time_boot_ms == tbm:
                             matched = True
                     if matched:
@@ -499,8 +512,14 @@ class SitlVehicle:
                 if sent_range and engaged:
                     if matched:
                         self.lockstep_matched += 1
-                    else:
+                    elif not self._stop.is_set():
                         self.lockstep_timeouts += 1
+                        if guarded:
+                            self.lockstep_guard_fired += 1
+                            print(f"companion sim: lockstep: no setpoint answered the reading of t = {tbm / 1000.0:.1f} s"
+                                  f" within {wait:g} s of wall time (the client stopped answering?); stepping on,"
+                                  f" {self.lockstep_timeout_s:g} s per reading until it answers again", file=sys.stderr)
+                    self._answering = matched
             else:
                 target = wall0 + (self.steps - k0 + 1) * self.period_s / self.speedup
                 now = time.monotonic()
