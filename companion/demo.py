@@ -63,6 +63,8 @@ class WireTap:
         self.mutate_out: Callable[[bytes], bytes] | None = None
         self.observe_in: Callable[[bytes], None] | None = None
         self._sent: dict[int, float] = {}
+        self.sent_order: list[int] = []  # time_boot_ms of every reading sent, in order
+        self.answer_ms: dict[int, float] = {}  # time_boot_ms -> latency of its setpoint
         self._lock = threading.Lock()
 
     def __getattr__(self, name: str) -> Any:  # address, fixed, peers, send_errors, close, ...
@@ -78,6 +80,8 @@ class WireTap:
             if msgid == MSG_DISTANCE_SENSOR:
                 tbm = _u32(info[3])
                 with self._lock:
+                    if tbm not in self._sent:
+                        self.sent_order.append(tbm)
                     self._sent.setdefault(tbm, self.clock())
                     if len(self._sent) > 4096:
                         for k in sorted(self._sent)[:2048]:
@@ -106,7 +110,31 @@ class WireTap:
                         t0 = self._sent.pop(tbm, None)
                     if t0 is not None:
                         self.latencies_ms.append((t - t0) * 1e3)
+                        self.answer_ms[tbm] = (t - t0) * 1e3
             out.append((data, addr))
+        return out
+
+
+    def answer_stats(self, period_s: float) -> dict[str, Any]:
+        """Readings sent from the first answered one to the last answered one (the span the client
+        was commanding): ``readings``, ``in_time`` (answered within one period ``period_s``),
+        ``late`` (answered after it: the vehicle stepped on the previous command), ``unanswered``,
+        ``missed`` = late + unanswered; and ``latency_ms_p50`` / ``_p99`` / ``_max``."""
+        with self._lock:
+            answers = dict(self.answer_ms)
+            order = list(self.sent_order)
+        lat = np.asarray(list(answers.values()), dtype=float)
+        out: dict[str, Any] = {"readings": 0, "in_time": 0, "late": 0, "unanswered": 0, "missed": 0,
+                               "latency_ms_p50": _pct(lat, 50), "latency_ms_p99": _pct(lat, 99),
+                               "latency_ms_max": float(lat.max()) if lat.size else math.nan}
+        if not answers:
+            return out
+        first, last = min(answers), max(answers)
+        span = [t for t in order if first <= t <= last]
+        in_time = sum(1 for t in span if answers.get(t, math.inf) <= period_s * 1e3)
+        late = sum(1 for t in span if t in answers and answers[t] > period_s * 1e3)
+        out.update(readings=len(span), in_time=in_time, late=late, unanswered=len(span) - in_time - late,
+                   missed=len(span) - in_time)
         return out
 
 
@@ -168,6 +196,7 @@ class VehicleRun:
     wall_s: float = 0.0
     done_reason: str = ""
     sitl_url: str = ""
+    log_close_s: float = 0.0  # the run's end -> every record written and the log closed
 
 
 def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | None = None):
@@ -393,7 +422,9 @@ def run(args) -> int:
             vr.sitl.stop()
             vr.transport.close()
             if vr.log is not None:
+                t_close = time.perf_counter()
                 vr.log.close()
+                vr.log_close_s = time.perf_counter() - t_close
     wall = time.perf_counter() - wall0
     for vr in runs:
         if vr.error is not None:
@@ -404,6 +435,7 @@ def run(args) -> int:
     for vr in runs:
         s = vehicle_summary(vr, args)
         s["wall_time_s"] = vr.wall_s
+        s["log_close_s"] = vr.log_close_s
         try:
             s["plot_path"] = _plot(vr, s, _plot_path(args, vr, s, len(runs)))
         except Exception as exc:  # a plot must not lose the run's summary

@@ -618,6 +618,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", default="v1", help="vehicle name in telemetry and logs (default v1)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s wall time")
     p.add_argument("--quiet", action="store_true", help="no status lines")
+    p.add_argument("--json", action="store_true", help="no status lines; at the end print the summary as one JSON object")
     p.add_argument("--lockstep", action="store_true",
                    help="the vehicle is a lockstep simulator (companion sim --lockstep): link and sensor timeouts "
                         "count on its clock, so the run does not depend on this machine's speed")
@@ -690,7 +691,8 @@ def run(args) -> int:
     log = open_session_log(args, kind="run", params=params, seed=args.seed, vehicle=args.vehicle,
                            controller=args.controller, lockstep=lockstep,
                            extra_meta={"connect": args.connect, "lockstep": lockstep})
-    console = None if args.quiet else (lambda line: print(line, flush=True))
+    as_json = bool(getattr(args, "json", False))
+    console = None if (args.quiet or as_json) else (lambda line: print(line, flush=True))
     svc = CompanionService(cfg, controller, transport, log=log, console=console)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, svc.request_stop)
@@ -703,9 +705,19 @@ def run(args) -> int:
     try:
         svc.run(max_wall_s=args.duration)
     finally:
+        t_close = time.perf_counter()
         if log is not None:
             log.close()
+        close_s = time.perf_counter() - t_close
         transport.close()
+    if as_json:
+        from companion.demo import _jsonable_deep
+
+        s = svc.summary()
+        s.pop("transitions", None)
+        s.update({"log_path": str(log.path) if log is not None and log.path else None, "log_close_s": close_s,
+                  "link_lost": sum(1 for t in svc.engagement.history if t.new is State.LINK_LOST)})
+        print(json.dumps(_jsonable_deep(s)))
     if console:
         s = svc.summary()
         console("companion run: " + json.dumps({k: s[k] for k in ("updates", "setpoints", "zero_setpoints",

@@ -6,9 +6,9 @@ messages, their JSON, the MCAP writer and the Zenoh puts. In the control loop's 
 work runs on a thread that needs the GIL, and it needs one of the two cores exactly when the
 update's parallel kernels want both. The lockstep demo ran at 18.5-19.2x real time with that
 thread, against 23.6-23.8x with its work skipped (complex scenario, 5000 particles). Here the
-loop's side only pickles each batch of queued items, about 0.04 ms per step. The child runs at nice
-``CHILD_NICE``: below the control loop, but a normal share of a busy machine (see
-:func:`_child_priority`; ``SCHED_IDLE``, used before, starved it for good beside busy processes).
+loop's side only pickles each batch of queued items, about 0.04 ms per step. The child runs in its
+own process at the normal priority (``LOCKSTEP_NICE``, ``LIVE_NICE``: see :func:`_child_priority`
+for why; ``SCHED_IDLE``, used before, starved it for good beside busy processes).
 
 :class:`TelemetryProcess` has the interface of :class:`companion.telemetry.TelemetryHub` (``step``,
 ``emit``, ``frame``, ``flush``, ``close``, ``live``, ``drops``) and gives the same bytes, because the
@@ -56,10 +56,11 @@ from protocols import topics as T
 # against a child that is stuck, not a budget: at its priority the child keeps up with the loop, so
 # what is left at close is at most its queues' worth (a few seconds on a saturated machine).
 CLOSE_WAIT_S = 60.0
-# The child's priority: an int nice value (default CHILD_NICE) or "idle" (SCHED_IDLE), from the
-# environment (for measuring; see _child_priority).
+# The child's priority (see _child_priority): nice LOCKSTEP_NICE in lockstep runs, LIVE_NICE in live
+# ones; the environment may set either (an int, or "idle" for SCHED_IDLE), for measuring.
 PRIORITY_ENV = "COMPANION_TELEMETRY_PRIORITY"
-CHILD_NICE = 10
+LOCKSTEP_NICE = 0
+LIVE_NICE = 0
 # The child's Zenoh queue: its hub catches up in bursts after the loop has kept the CPU busy, and
 # a burst must not overflow the publisher's queue (1024 by default, measured: ~1.4% of a demo's
 # messages dropped); the loop's side is bounded by the parent's queue anyway.
@@ -135,7 +136,7 @@ class TelemetryProcess(LoopQueue):
         cfg = {
             "vehicle": self.vehicle, "path": self.recorder.path, "metadata": dict(metadata or {}),
             "zenoh": bool(zenoh), "zenoh_config": zenoh_config, "scene_every": int(scene_every),
-            "publisher_kwargs": dict(publisher_kwargs or {}),
+            "publisher_kwargs": dict(publisher_kwargs or {}), "lockstep": when_full == "wait",
         }
         self._proc = None
         if not self.live:  # --no-zenoh --no-log: every call returns at once, as the hub's
@@ -356,18 +357,22 @@ class TelemetryProcess(LoopQueue):
 # the child
 
 
-def _child_priority() -> None:
-    """Lower this process's priority (its threads, and those it starts later): nice ``CHILD_NICE``,
-    or what the environment's ``COMPANION_TELEMETRY_PRIORITY`` says (an int, or "idle" for
-    ``SCHED_IDLE``).
+def _child_priority(lockstep: bool) -> None:
+    """Set this process's priority (its threads, and those it starts later): nice
+    ``LOCKSTEP_NICE`` or ``LIVE_NICE``, or what the environment's ``COMPANION_TELEMETRY_PRIORITY``
+    says (an int nice value, or "idle" for ``SCHED_IDLE``).
 
-    Why not ``SCHED_IDLE`` (the earlier choice): it runs only on CPU nobody else wants. On an idle
-    machine that made the lockstep demo as fast as with telemetry off (22.8-23.7x against 21.4-21.7x
-    at nice 19), but beside busy processes the child got no CPU at all: a lockstep run waited for it
-    and a live run's log lost its end. At a nice value the child still yields to the loop (a waking
-    loop thread preempts it) but keeps a share of a busy machine. Figures: the README's reliability
-    table ("under load")."""
-    want = os.environ.get(PRIORITY_ENV, "").strip().lower() or str(CHILD_NICE)
+    Why not lower. ``SCHED_IDLE`` (the earlier choice) runs only on CPU nobody else wants: on an
+    idle machine that made the lockstep demo as fast as with telemetry off (22.8-23.7x against
+    21.4-21.7x at nice 19), but beside busy processes the child got no CPU at all; a lockstep run
+    waited for it and a live run's log lost its end. A nice value is little better on a busy
+    machine: CFS shares a core by weight, and nice 10 weighs 110 against 1024 for each normal
+    process, so beside two busy processes (and the other work of this shared machine) the child of
+    a one-minute lockstep demo was still writing 44-63 s after the run's end, against 1.6-1.7 s at
+    nice 0. In lockstep the loop waits for the child anyway (its work is part of the run), and in
+    a live run it needs about 1% of a core, in a burst right after each control step that the next
+    reading's wake-up preempts. Figures: the README's reliability table ("under load")."""
+    want = os.environ.get(PRIORITY_ENV, "").strip().lower() or str(LOCKSTEP_NICE if lockstep else LIVE_NICE)
     if want == "idle":
         try:
             os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
@@ -397,8 +402,8 @@ def _normal_priority() -> None:
 def _child_main(data: Connection, replies: Connection) -> None:
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # the parent decides when to stop
         signal.signal(sig, signal.SIG_IGN)
-    _child_priority()
     cfg = pickle.loads(data.recv_bytes())
+    _child_priority(bool(cfg.get("lockstep")))
     from companion.session_log import open_publisher, open_recorder
     from companion.telemetry import NullPublisher, TelemetryHub
 

@@ -23,6 +23,8 @@ import sys
 
 from protocols.errors import FieldError
 
+LOCKSTEP_GUARD_S = 30.0  # --lockstep: wall s to wait for a client that answers every reading
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", metavar="URL", default=None,
@@ -36,14 +38,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--instance", type=int, default=0, help="instance N: ports +10*N, sysid +N")
     p.add_argument("--speedup", type=float, default=1.0, help="pace at X times real time (default 1)")
     p.add_argument("--lockstep", action="store_true",
-                   help="advance one sensor period per answering setpoint (bounded wait), as fast as the client")
+                   help="advance one sensor period per answering setpoint, as fast as the client (a client that "
+                        "answers every reading is waited for, up to 30 s wall; otherwise, or with --faults, 0.5 s)")
     p.add_argument("--noise", type=float, default=None, metavar="M", help="sensor noise bound in m (default 0.1)")
     p.add_argument("--setpoint-timeout", type=float, default=3.0, metavar="S",
                    help="stop when no setpoint for S simulated seconds (default 3, ArduPilot's GUIDED timeout)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
     p.add_argument("--attach", metavar="URL", default=None,
                    help="virtual rangefinder for an external vehicle on URL (tcp:HOST:PORT, udpout:..., udpin:...)")
-    p.add_argument("--json", action="store_true", help="on exit print counters and truth as one JSON object")
+    p.add_argument("--json", action="store_true",
+                   help="on exit print counters, truth and the answers (reading -> setpoint latency at the socket, "
+                        "setpoints late or missing) as one JSON object")
     p.add_argument("--faults", metavar="SPEC", default=None,
                    help="inject faults, e.g. loss=5,delay=30,dropout=0.02,invalid=0.01,overnoise=0.05,"
                         "heartbeat_stop_at=20,reboot_at=60,mode_away_at=30 (keys: sim.faults)")
@@ -100,10 +105,21 @@ def run(args: argparse.Namespace) -> int:
         from companion.signing import load_key
 
         key = load_key(args.signing_key)  # FieldError -> exit 2
-    sitl = run_sitl(faults=faults, signing_key=key,
+    taps = []
+
+    def tap(sitl) -> None:  # --json: reading -> setpoint latency at the socket (companion.demo.WireTap)
+        from companion.demo import WireTap
+
+        taps.append(WireTap(sitl.transport))
+        sitl.transport = taps[-1]
+
+    # lockstep without faults: a client that answers every reading is waited for (up to a guard),
+    # so its run does not depend on this machine's speed (sim.sitl, lockstep_guard_s)
+    guard = LOCKSTEP_GUARD_S if args.lockstep and faults is None else None
+    sitl = run_sitl(faults=faults, signing_key=key, before_run=tap if args.json else None,
         spec=spec, seed=args.seed, sysid=args.sysid, instance=args.instance, listen=args.listen,
         connect=args.connect, speedup=args.speedup, lockstep=args.lockstep, vehicle=VehicleParams(),
-        sensor=sensor, setpoint_timeout=args.setpoint_timeout, duration=args.duration,
+        sensor=sensor, setpoint_timeout=args.setpoint_timeout, duration=args.duration, lockstep_guard_s=guard,
     )
     if args.json:
         t = sitl.truth()
@@ -114,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
             out["faults"] = sitl.fault_counters.as_dict()
         if sitl.link.signing is not None:
             out["signing"] = sitl.link.signing.counters.as_dict()
+        if taps:  # the span the client commanded: answered within a period, late, never
+            out["answers"] = taps[0].answer_stats(sitl.period_s)
         print(json.dumps(out))
     return 0
 

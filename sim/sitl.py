@@ -541,13 +541,17 @@ class SitlVehicle:
                 break
 
 
-def run_sitl(on_ready: Callable[[str], None] | None = None, **kwargs: Any) -> SitlVehicle:
+def run_sitl(on_ready: Callable[[str], None] | None = None, before_run: Callable[[SitlVehicle], None] | None = None,
+             **kwargs: Any) -> SitlVehicle:
     """Build a SitlVehicle from ``kwargs`` and run it in this thread until Ctrl-C or ``duration``.
 
-    ``on_ready`` receives the one-line description (where it listens, its sysid) before the loop.
-    Returns the stopped vehicle (its truth and counters stay readable).
+    ``on_ready`` receives the one-line description (where it listens, its sysid) before the loop;
+    ``before_run`` the vehicle (e.g. to wrap its transport). Returns the stopped vehicle (its truth
+    and counters stay readable).
     """
     sitl = SitlVehicle(**kwargs)
+    if before_run is not None:
+        before_run(sitl)
     (on_ready or (lambda line: print(line, flush=True)))(sitl.describe())
     try:
         sitl.run()
