@@ -254,6 +254,12 @@ class CompanionService:
             return
         self._say(f"{tr.old} -> {tr.new} ({tr.event}); mode {self.link.mode_name}, "
                   f"{'armed' if self.link.armed else 'disarmed'}, sensor {self.sensor}")
+        if (self.config.lockstep and self._pending is not None and tr.new in ENGAGED_STATES
+                and tr.old not in ENGAGED_STATES):
+            # lockstep: a reading that came before the vehicle said it is ready is not stepped.
+            # Whether it is still pending here depends only on how the frames were batched (a busy
+            # machine reads more at once), and stepping it would start a different run.
+            self._pending = None
         if tr.reset:
             self.controller.reset()
             self.stats.controller_resets += 1

@@ -114,6 +114,7 @@ def run(args) -> int:
     s = result.summary
     if recorder is not None:
         s["log_path"] = str(recorder.path)
+        s["log_dropped"] = recorder.dropped  # telemetry items not in the recording (0: lockstep waits)
     if args.trace:
         write_trace(args.trace, result.records)
     if args.plot:

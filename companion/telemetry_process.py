@@ -1,5 +1,5 @@
-"""Telemetry in a child process: the control loop hands each step over, and a child process at a
-lowered CPU priority builds, encodes, publishes (Zenoh) and records (MCAP) it.
+"""Telemetry in a child process: the control loop hands each step over, and a child process builds,
+encodes, publishes (Zenoh) and records (MCAP) it.
 
 Why a process. Building and recording one step's telemetry costs about 1 ms of Python: the
 messages, their JSON, the MCAP writer and the Zenoh puts. In the control loop's own process this

@@ -33,11 +33,13 @@ LOCAL_POSITION_NED and ATTITUDE of the current state, same time_boot_ms), wait, 
   sent (contract in ``protocols.mavlink_contract``), or after ``lockstep_timeout_s`` (0.5 s) wall
   time when the vehicle is armed in GUIDED, ``lockstep_idle_s`` (5 ms) otherwise (so a vehicle
   waiting for a client to arm it does not stall). Same seed + same commands -> identical truth.
-  With ``lockstep_guard_s`` (``companion sim --lockstep`` and the demo, without faults) a client
-  that answered the previous reading is waited for up to that long instead: how fast the machine
-  is then changes nothing (a busy machine only slows the run). The guard is for a client that went
-  away: when it fires the SITL says so, counts it (``lockstep_guard_fired``) and waits only
-  ``lockstep_timeout_s`` per reading until the client answers again.
+  With ``lockstep_guard_s`` (``companion sim --lockstep`` and the demo, without faults) every
+  reading of an engaged vehicle is waited for up to that long instead (its first one included), and
+  a change of mode or arming sends a HEARTBEAT at once (so the client knows it may command without
+  waiting for time to pass): how fast the machine is then changes nothing (a busy machine only
+  slows the run). The guard is for a client that went away or never commands: when it fires the
+  SITL says so, counts it (``lockstep_guard_fired``) and waits only ``lockstep_timeout_s`` per
+  reading until the client answers again.
 
 Python API (the service and the tests run the SITL in-process in a background thread)::
 
@@ -62,6 +64,9 @@ from companion.config import VehicleParams
 from protocols import mavlink_contract as mc
 from sim.vehicle_protocol import (
     DEFAULT_INTERVALS_MS,
+    MSG_HEARTBEAT,
+    ArmedChanged,
+    ModeChanged,
     RangeReading,
     SetpointAccepted,
     VehicleLink,
@@ -250,7 +255,7 @@ class SitlVehicle:
         self._commanded = False  # a setpoint has been accepted (lockstep: readings are drawn from then on)
         self.lockstep_idle_s = lockstep_idle_s
         self.lockstep_guard_s = lockstep_guard_s
-        self._answering = False  # lockstep: the client answered the last reading of an engaged vehicle
+        self._stalled = False  # lockstep: a guarded wait ran out; short waits until the client answers again
         self.lockstep_guard_fired = 0
         self.duration = duration
         fixed = [parse_endpoint(u) for u in connect]
@@ -461,6 +466,11 @@ class SitlVehicle:
                     events.extend(self.link.receive_datagram(data, addr, self.time_boot_ms))
                 if not self._commanded and any(isinstance(ev, SetpointAccepted) for ev in events):
                     self._commanded = True
+                if self.lockstep_guard_s is not None and any(isinstance(ev, (ArmedChanged, ModeChanged)) for ev in events):
+                    # the client learns at once that it may command (a guarded wait for its first
+                    # answer must not wait for the next 1 Hz heartbeat, which only comes with time)
+                    self.link._queue(None, self.link.encode(MSG_HEARTBEAT, self._snapshot(), self._reading_msg(),
+                                                            self.time_boot_ms))
                 if self.link._pending_requests:
                     self.link.flush_requests(self._snapshot(), self._reading_msg(), self.time_boot_ms)
             self._flush(time.monotonic())
@@ -496,7 +506,9 @@ class SitlVehicle:
             self._flush(time.monotonic())
             if self.lockstep:
                 engaged = self.link.engaged
-                guarded = engaged and sent_range and self._answering and self.lockstep_guard_s is not None
+                # the guard also covers the first answer: a late first setpoint would make the client
+                # step twice on the reading repeated until then (a different run)
+                guarded = engaged and sent_range and not self._stalled and self.lockstep_guard_s is not None
                 wait = self.lockstep_guard_s if guarded else (self.lockstep_timeout_s if engaged else self.lockstep_idle_s)
                 deadline = time.monotonic() + wait
                 matched = False
@@ -519,7 +531,10 @@ class SitlVehicle:
                             print(f"companion sim: lockstep: no setpoint answered the reading of t = {tbm / 1000.0:.1f} s"
                                   f" within {wait:g} s of wall time (the client stopped answering?); stepping on,"
                                   f" {self.lockstep_timeout_s:g} s per reading until it answers again", file=sys.stderr)
-                    self._answering = matched
+                    if matched:
+                        self._stalled = False
+                    elif guarded:
+                        self._stalled = True
             else:
                 target = wall0 + (self.steps - k0 + 1) * self.period_s / self.speedup
                 now = time.monotonic()

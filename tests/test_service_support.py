@@ -23,9 +23,10 @@ from sim.sitl import SitlVehicle
 
 class Rig:
     def __init__(self, scenario: str = "simple", particles: int = 300, seed: int = 1, lockstep_timeout_s: float = 0.25,
-                 engage: bool = True, **service_kw):
+                 engage: bool = True, lockstep_guard_s: float | None = None, **service_kw):
         self.sitl = SitlVehicle(scenario=scenario, seed=seed, listen="udpin:127.0.0.1:0", lockstep=True,
-                                lockstep_timeout_s=lockstep_timeout_s, sensor=SensorParams(noise_bound=0.1))
+                                lockstep_timeout_s=lockstep_timeout_s, lockstep_guard_s=lockstep_guard_s,
+                                sensor=SensorParams(noise_bound=0.1))
         self.tap = WireTap(self.sitl.transport)
         self.sitl.transport = self.tap
         self.url = self.sitl.url
