@@ -437,7 +437,9 @@ def run(args) -> int:
         s["wall_time_s"] = vr.wall_s
         s["log_close_s"] = vr.log_close_s
         try:
+            t_plot = time.perf_counter()
             s["plot_path"] = _plot(vr, s, _plot_path(args, vr, s, len(runs)))
+            s["plot_s"] = time.perf_counter() - t_plot
         except Exception as exc:  # a plot must not lose the run's summary
             print(f"companion demo: plot failed: {exc}", file=sys.stderr)
         summaries.append(s)

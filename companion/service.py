@@ -373,6 +373,10 @@ class CompanionService:
             self._use_reading(r, now)
 
     def _use_reading(self, r: DistanceReading, now: float) -> None:
+        if self.stop_event.is_set():
+            # asked to stop (Ctrl-C, the demo's lap count): no further step, whatever else this poll
+            # still reads, so where a run ends does not depend on how its frames were batched
+            return
         pose = self.link.pose_at(r.time_boot_ms)
         if not r.valid:
             self.sensor = "invalid"

@@ -369,9 +369,15 @@ def _child_priority(lockstep: bool) -> None:
     machine: CFS shares a core by weight, and nice 10 weighs 110 against 1024 for each normal
     process, so beside two busy processes (and the other work of this shared machine) the child of
     a one-minute lockstep demo was still writing 44-63 s after the run's end, against 1.6-1.7 s at
-    nice 0. In lockstep the loop waits for the child anyway (its work is part of the run), and in
-    a live run it needs about 1% of a core, in a burst right after each control step that the next
-    reading's wake-up preempts. Figures: the README's reliability table ("under load")."""
+    nice 0. In lockstep the loop waits for the child anyway (its work is part of the run). In a
+    live run it needs about 1% of a core, in a burst right after each control step, and lowering it
+    gave the loop nothing back: ``companion run`` against ``companion sim`` beside two busy
+    processes (5000 particles, 45 s, 2 runs each) measured reading -> setpoint p50 46-51 / p99
+    618-785 ms with the child at nice 10 against 52-63 / 293-366 ms at nice 0, nothing dropped in
+    either, and 4.3-4.6 s against 0.4-1.0 s to close. The value is an increment on the service's
+    own: a service started at a raised priority (``nice -n -10``) keeps its child at its level
+    unless ``COMPANION_TELEMETRY_PRIORITY`` says otherwise. Figures: the README's reliability
+    table ("under load")."""
     want = os.environ.get(PRIORITY_ENV, "").strip().lower() or str(LOCKSTEP_NICE if lockstep else LIVE_NICE)
     if want == "idle":
         try:

@@ -35,10 +35,14 @@ ROOT = Path(__file__).resolve().parents[1]
 N_HOGS = os.cpu_count() or 2
 
 
+# a busy loop that also ends when the test process is gone (a killed pytest leaves no hog behind)
+HOG = "import os\nparent = os.getppid()\nwhile os.getppid() == parent:\n    for _ in range(1_000_000): pass\n"
+
+
 @contextmanager
 def cpu_hogs(n: int = N_HOGS):
     """``n`` busy processes (one per core by default), stopped (by their own pids) on exit."""
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    procs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(n)]
     try:
         time.sleep(0.3)  # let them start spinning
         yield procs
