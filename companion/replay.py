@@ -266,6 +266,12 @@ def format_info(d: Mapping[str, Any]) -> str:
     end = (d["end_ns"] or 0) / 1e9
     lines.append(f"duration  {d['duration_s']:.3f} s ({start:.3f} .. {end:.3f} s log time), {d['messages']} messages")
     lines.append(f"vehicles  {', '.join(d['vehicles']) or '-'}")
+    end = d.get("end")
+    if isinstance(end, dict):
+        lines.append(f"end       {end.get('messages')} messages recorded, {end.get('dropped')} items dropped before the"
+                     f" recorder, {end.get('unrecorded')} not written; closed by {end.get('closed_by')}")
+    elif d.get("closed"):
+        lines.append("end       no end record")
     if d["duration_s"] > 0:
         lines.append(f"size      {d['bytes'] / (d['duration_s'] / 60.0) / 1e6:.2f} MB per minute of log time")
     w = max([len(k) for k in d["topics"]] + [5])

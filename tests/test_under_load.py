@@ -189,3 +189,49 @@ def test_live_run_beside_busy_processes_counts_what_it_drops(tmp_path):
           f" {answers['latency_ms_max']:.1f} ms; {answers['missed']} of {answers['readings']} setpoints missed"
           f" ({answers['late']} late, {answers['unanswered']} never); {r['log_dropped']} log items dropped;"
           f" log closed in {r['log_close_s']:.2f} s")
+
+
+# --- what a file says about its end -----------------------------------------------------------------
+
+
+def test_a_live_runs_drops_are_in_the_files_end_record(tmp_path):
+    """A full queue in a live run drops the oldest items: counted on the hub, in the file's "end"
+    record, and ``replay --info`` does not call the file complete."""
+    from companion import telemetry as tel
+    from companion.telemetry_process import TelemetryProcess
+
+    path = tmp_path / "live.mcap"
+    hub = TelemetryProcess("v1", path=path, when_full="drop", queue_size=8)
+    try:
+        with hub._send_lock:  # the feeder cannot hand anything over meanwhile: the queue overflows
+            for i in range(100):
+                hub.emit("log", i, tel.log_message(i, tel.LOG_INFO, f"m{i}"))
+        assert hub.drops > 0 and hub.dropped == hub.drops
+    finally:
+        hub.close()
+    i = replay_info(path)
+    assert i["closed"] and not i["complete"] and "dropped" in i["error"]
+    assert i["end"]["dropped"] == hub.drops and i["end"]["queue_full"] == hub.drops
+    assert i["end"]["messages"] == i["messages"] == 100 - hub.drops
+
+
+def test_a_file_whose_service_went_away_is_not_complete(tmp_path):
+    path = tmp_path / "orphan.mcap"
+    script = (f"import os, sys\nsys.path.insert(0, {str(ROOT)!r})\n"
+              "from companion import telemetry as tel\nfrom companion.telemetry_process import TelemetryProcess\n"
+              f"hub = TelemetryProcess('v1', path={str(path)!r}, when_full='wait')\n"
+              "for i in range(20):\n    hub.emit('log', i, tel.log_message(i, tel.LOG_INFO, 'm%d' % i))\n"
+              "hub.flush(30.0)\nprint(hub._proc.pid, flush=True)\nos._exit(0)\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    pid = int(out.stdout.split()[0])
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    i = replay_info(path)
+    assert i["closed"] and i["messages"] == 20  # everything it was handed is there ...
+    assert not i["complete"] and i["end"]["closed_by"].startswith("telemetry process"), i["end"]  # ... but not the end
