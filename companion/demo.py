@@ -38,6 +38,9 @@ from companion.simulate import add_scenario_arguments, controller_kwargs, format
 
 MSG_SET_POSITION_TARGET_LOCAL_NED = 84
 VEHICLE_SPACING_M = 30.0  # east shift of the obstacle per extra vehicle
+# lockstep: wall s the SITL waits for the service's answer (and the service for the vehicle's heartbeat
+# and readings) before it concludes that the other side is gone; a guard, not a budget
+LOCKSTEP_GUARD_S = 30.0
 
 
 class WireTap:
@@ -60,6 +63,8 @@ class WireTap:
         self.mutate_out: Callable[[bytes], bytes] | None = None
         self.observe_in: Callable[[bytes], None] | None = None
         self._sent: dict[int, float] = {}
+        self.sent_order: list[int] = []  # time_boot_ms of every reading sent, in order
+        self.answer_ms: dict[int, float] = {}  # time_boot_ms -> latency of its setpoint
         self._lock = threading.Lock()
 
     def __getattr__(self, name: str) -> Any:  # address, fixed, peers, send_errors, close, ...
@@ -75,6 +80,8 @@ class WireTap:
             if msgid == MSG_DISTANCE_SENSOR:
                 tbm = _u32(info[3])
                 with self._lock:
+                    if tbm not in self._sent:
+                        self.sent_order.append(tbm)
                     self._sent.setdefault(tbm, self.clock())
                     if len(self._sent) > 4096:
                         for k in sorted(self._sent)[:2048]:
@@ -103,7 +110,31 @@ class WireTap:
                         t0 = self._sent.pop(tbm, None)
                     if t0 is not None:
                         self.latencies_ms.append((t - t0) * 1e3)
+                        self.answer_ms[tbm] = (t - t0) * 1e3
             out.append((data, addr))
+        return out
+
+
+    def answer_stats(self, period_s: float) -> dict[str, Any]:
+        """Readings sent from the first answered one to the last answered one (the span the client
+        was commanding): ``readings``, ``in_time`` (answered within one period ``period_s``),
+        ``late`` (answered after it: the vehicle stepped on the previous command), ``unanswered``,
+        ``missed`` = late + unanswered; and ``latency_ms_p50`` / ``_p99`` / ``_max``."""
+        with self._lock:
+            answers = dict(self.answer_ms)
+            order = list(self.sent_order)
+        lat = np.asarray(list(answers.values()), dtype=float)
+        out: dict[str, Any] = {"readings": 0, "in_time": 0, "late": 0, "unanswered": 0, "missed": 0,
+                               "latency_ms_p50": _pct(lat, 50), "latency_ms_p99": _pct(lat, 99),
+                               "latency_ms_max": float(lat.max()) if lat.size else math.nan}
+        if not answers:
+            return out
+        first, last = min(answers), max(answers)
+        span = [t for t in order if first <= t <= last]
+        in_time = sum(1 for t in span if answers.get(t, math.inf) <= period_s * 1e3)
+        late = sum(1 for t in span if t in answers and answers[t] > period_s * 1e3)
+        out.update(readings=len(span), in_time=in_time, late=late, unanswered=len(span) - in_time - late,
+                   missed=len(span) - in_time)
         return out
 
 
@@ -166,17 +197,22 @@ class VehicleRun:
     done_reason: str = ""
     sitl_url: str = ""
     altitudes: list = field(default_factory=list)  # copters: true altitude (m) at every control step
+    log_close_s: float = 0.0  # the run's end -> every record written and the log closed
 
 
 def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | None = None):
     from sim.sensor import SensorParams
     from sim.sitl import BASE_PORT, PORT_STRIDE, SitlVehicle
 
-    # lockstep waits up to 1 s for the setpoint answering each reading, so a slow update (a busy
-    # machine) delays the run instead of letting the vehicle step on an old command
+    # lockstep waits for the setpoint answering each reading as long as the service keeps answering
+    # (up to LOCKSTEP_GUARD_S), so a slow update (a busy machine) delays the run instead of letting
+    # the vehicle step on an old command. With injected faults a lost frame is expected and leaves
+    # a reading unanswered: the SITL then waits 1 s, as before (such a run is reproducible only on a
+    # machine fast enough to answer within it).
+    faults = getattr(args, "faults", None) or None
     kw = dict(spec=spec, seed=args.seed + instance, instance=instance, lockstep=lockstep, speedup=1.0, lockstep_timeout_s=1.0,
-              sensor=SensorParams(noise_bound=args.noise), signing_key=signing_key,
-              faults=getattr(args, "faults", None) or None,
+              lockstep_guard_s=None if faults else LOCKSTEP_GUARD_S,
+              sensor=SensorParams(noise_bound=args.noise), signing_key=signing_key, faults=faults,
               autopilot=getattr(args, "autopilot", None) or "ardupilot",
               vehicle_type=getattr(args, "vehicle", None) or "rover",
               sensor_form=getattr(args, "sensor", "distance"))
@@ -190,21 +226,23 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
     """SITL instance ``i`` (not started) + tapped transport + service, ready to run."""
     from companion.closed_loop import StepRecord, bearing_check, concave_neighbourhood, make_controller
     from companion.link import Transport
-    from companion.service import CompanionService, ServiceConfig, open_session_log, service_config
+    from companion.service import LOCKSTEP_PAIR_WAIT_S, CompanionService, ServiceConfig, open_session_log, service_config
 
     spec = shifted_spec(base_spec, VEHICLE_SPACING_M * i)
     if params.direction != spec.direction:
         params = replace(params, direction=spec.direction)
     name = f"v{i + 1}"
-    # lockstep: the SITL sends a reading and its pose in one flush, so waiting (up to 1 s) for the
-    # pose of the reading's own time_boot_ms costs nothing and keeps a busy machine from pairing a
-    # reading with the previous pose (which would make the run depend on scheduling)
-    pair_wait = 1.0 if not args.realtime else ServiceConfig.pair_wait_s
-    cfg = replace(service_config(args, target_system=1 + i, vehicle=name, engage=True), status_s=math.inf, pair_wait_s=pair_wait)
+    # lockstep: the SITL sends a reading and its pose in one flush, so waiting for the pose of the
+    # reading's own time_boot_ms costs nothing and keeps a busy machine from pairing a reading with
+    # the previous pose (which would make the run depend on scheduling); the link and sensor
+    # timeouts count on the vehicle's clock (ServiceConfig.lockstep)
+    lockstep = not args.realtime
+    pair_wait = LOCKSTEP_PAIR_WAIT_S if lockstep else ServiceConfig.pair_wait_s
+    clock_kw = dict(status_s=math.inf, pair_wait_s=pair_wait, lockstep=lockstep, lockstep_guard_s=LOCKSTEP_GUARD_S)
+    cfg = replace(service_config(args, target_system=1 + i, vehicle=name, engage=True), **clock_kw)
     sitl = _open_sitl(spec, args, i, lockstep=not args.realtime, signing_key=cfg.link.signing_key)
     if sitl.sysid != cfg.link.target_system:
-        cfg = replace(service_config(args, target_system=sitl.sysid, vehicle=name, engage=True), status_s=math.inf,
-                      pair_wait_s=pair_wait)
+        cfg = replace(service_config(args, target_system=sitl.sysid, vehicle=name, engage=True), **clock_kw)
     # --vehicle / --autopilot choose the SITL's identity; the service finds it from the HEARTBEAT
     cfg = replace(cfg, link=replace(cfg.link, autopilot=None, vehicle_type=None))
     if cfg.link.sensor_form != "distance" and getattr(args, "sector_side_margin", None) is None:
@@ -282,6 +320,9 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
         "service_latency_ms_p50": svc["service_latency_ms_p50"], "service_latency_ms_p99": svc["service_latency_ms_p99"],
         "setpoints_accepted": vr.sitl.counters.get("setpoints_accepted"),
         "lockstep_timeouts": vr.sitl.counters.get("lockstep_timeouts"),
+        "lockstep_guard_fired": vr.sitl.counters.get("lockstep_guard_fired"),
+        "link_lost": sum(1 for t in svc["transitions"] if t.endswith("->link_lost")),
+        "log_dropped": svc["log_dropped"],  # telemetry items not in the recording (0 in lockstep)
         "controller_resets": svc["controller_resets"], "final_state": svc["state"], "stop_reason": vr.done_reason,
         "startup_s": svc.get("startup_s"),  # process start -> first setpoint computed
         "profile": svc.get("profile"),
@@ -426,7 +467,9 @@ def run(args) -> int:
             vr.sitl.stop()
             vr.transport.close()
             if vr.log is not None:
+                t_close = time.perf_counter()
                 vr.log.close()
+                vr.log_close_s = time.perf_counter() - t_close
         if relay is not None:
             relay.close()
     wall = time.perf_counter() - wall0
@@ -439,8 +482,11 @@ def run(args) -> int:
     for vr in runs:
         s = vehicle_summary(vr, args)
         s["wall_time_s"] = vr.wall_s
+        s["log_close_s"] = vr.log_close_s
         try:
+            t_plot = time.perf_counter()
             s["plot_path"] = _plot(vr, s, _plot_path(args, vr, s, len(runs)))
+            s["plot_s"] = time.perf_counter() - t_plot
         except Exception as exc:  # a plot must not lose the run's summary
             print(f"companion demo: plot failed: {exc}", file=sys.stderr)
         summaries.append(s)

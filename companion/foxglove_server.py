@@ -515,12 +515,24 @@ def _serve_connection(conn: Connection, server: FoxgloveServer, conns: list) -> 
         conns.remove(conn)
 
 
-def _relay_main(ctl: Connection, replies: Connection) -> None:
-    from companion.telemetry_process import _idle_priority
+VIEWER_NICE = 10  # the relay's nice increment: below the control loop and the recorder
 
+
+def _viewer_priority() -> None:
+    """Run the relay below the service and its recorder (nice ``VIEWER_NICE``, an increment on the
+    service's own). Not ``SCHED_IDLE``: beside busy processes that gets no CPU at all (the telemetry
+    child's finding, README "under load"), and viewers would see nothing; at nice 10 they get a
+    small share, and what a viewer cannot take is dropped and counted, never waited for."""
+    try:
+        os.nice(VIEWER_NICE)
+    except OSError:
+        pass
+
+
+def _relay_main(ctl: Connection, replies: Connection) -> None:
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
-    _idle_priority()  # before the SDK starts its threads: they inherit it
+    _viewer_priority()  # before the SDK starts its threads: they inherit it
     cfg = ctl.recv()
     server = FoxgloveServer(cfg["host"], cfg["port"], backlog=cfg["backlog"])
     try:

@@ -261,6 +261,20 @@ def info(path: str | Path) -> dict[str, Any]:
         "direction": cfg.get("direction") if cfg else None,
         "obstacle": obstacle.get("name") if obstacle else None,
     }
+    # "complete" means the whole run is in the file, not only that the file was closed: its "end"
+    # record (written at close, after the last message) says nothing was dropped. A file without
+    # one (a run that never closed it, or written before end records) is not called complete.
+    end = (d.get("metadata") or {}).get("end")
+    d["closed"] = bool(d["complete"])
+    d["end"] = end
+    d["dropped"] = int(end.get("dropped", 0)) + int(end.get("unrecorded", 0)) if isinstance(end, dict) else None
+    if d["closed"]:
+        if not isinstance(end, dict):
+            d["complete"], d["error"] = False, "closed, but no end record: whether the run's end is in it is unknown"
+        elif end.get("complete") is not True:
+            d["complete"] = False
+            d["error"] = (f"closed by {end.get('closed_by')}" if end.get("closed_by") != "service" else "closed") + (
+                f", {d['dropped']} items dropped" if d["dropped"] else "")
     dur = d["duration_s"]
     for t in d["topics"].values():
         t["rate_hz"] = (t["count"] - 1) / dur if dur > 0 and t["count"] > 1 else None
@@ -270,7 +284,7 @@ def info(path: str | Path) -> dict[str, Any]:
 def format_info(d: Mapping[str, Any]) -> str:
     r = d["run"]
     mb = d["bytes"] / 1e6
-    state = "complete" if d["complete"] else f"UNFINISHED ({d['error']})"
+    state = "complete" if d["complete"] else (f"INCOMPLETE ({d['error']})" if d.get("closed") else f"UNFINISHED ({d['error']})")
     lines = [f"log       {d['path']}  ({mb:.2f} MB, {state})"]
     if any(v is not None for v in r.values()):
         lines.append(
@@ -283,6 +297,12 @@ def format_info(d: Mapping[str, Any]) -> str:
     end = (d["end_ns"] or 0) / 1e9
     lines.append(f"duration  {d['duration_s']:.3f} s ({start:.3f} .. {end:.3f} s log time), {d['messages']} messages")
     lines.append(f"vehicles  {', '.join(d['vehicles']) or '-'}")
+    end = d.get("end")
+    if isinstance(end, dict):
+        lines.append(f"end       {end.get('messages')} messages recorded, {end.get('dropped')} items dropped before the"
+                     f" recorder, {end.get('unrecorded')} not written; closed by {end.get('closed_by')}")
+    elif d.get("closed"):
+        lines.append("end       no end record")
     if d["duration_s"] > 0:
         lines.append(f"size      {d['bytes'] / (d['duration_s'] / 60.0) / 1e6:.2f} MB per minute of log time")
     w = max([len(k) for k in d["topics"]] + [5])

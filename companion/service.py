@@ -17,7 +17,10 @@ time_boot_ms, pair it with the pose of that time (or the latest not newer), and
 
 Clocks: timeouts are checked on both the caller's monotonic clock and the vehicle's own clock
 (time_boot_ms of its streams), whichever runs out first, so the service behaves the same against a
-real-time autopilot, a sped-up SITL and a lockstep SITL. The service sends its own HEARTBEAT at
+real-time autopilot and a sped-up SITL. Against a lockstep simulator (``lockstep``: the demo, ``run
+--lockstep``) the vehicle's clock waits for the service, so the link and sensor timeouts count on
+the vehicle's clock alone and the run does not depend on how fast the machine is; the wall clock
+only guards against a vehicle that is gone (``lockstep_guard_s``, said when it fires). The service sends its own HEARTBEAT at
 1 Hz, asks for the streams it needs with SET_MESSAGE_INTERVAL (ArduPilot streams at low default
 rates until asked) and, with ``--engage``, asks for GUIDED and arming, retrying while the vehicle
 refuses (ArduPilot refuses arming until its pre-arm checks pass). SIGINT/SIGTERM: one last zero
@@ -84,6 +87,13 @@ class ServiceConfig:
     altitude_hold_gain: float = profiles.ALTITUDE_HOLD_GAIN
     land_on_exit: bool = False
     proof_of_life_s: float = 1.5  # PX4: hold setpoints stream this long (vehicle clock) before OFFBOARD (> 1 s)
+    lockstep: bool = False  # the vehicle is a lockstep simulator: timeouts count on its clock only
+    lockstep_guard_s: float = 30.0  # lockstep: wall s without heartbeat or fresh reading -> the vehicle is gone
+
+
+# lockstep: the longest wait for the pose of a reading's time_boot_ms (a lockstep SITL sends both in one
+# flush, so this is a guard: pairing a reading with an older pose would make the run depend on timing)
+LOCKSTEP_PAIR_WAIT_S = 10.0
 
 
 @dataclass
@@ -265,6 +275,12 @@ class CompanionService:
             return
         self._say(f"{tr.old} -> {tr.new} ({tr.event}); mode {self.link.mode_name}, "
                   f"{'armed' if self.link.armed else 'disarmed'}, sensor {self.sensor}")
+        if (self.config.lockstep and self._pending is not None and tr.new in ENGAGED_STATES
+                and tr.old not in ENGAGED_STATES):
+            # lockstep: a reading that came before the vehicle said it is ready is not stepped.
+            # Whether it is still pending here depends only on how the frames were batched (a busy
+            # machine reads more at once), and stepping it would start a different run.
+            self._pending = None
         if tr.reset:
             self.controller.reset()
             self._believed_side = None
@@ -481,6 +497,10 @@ class CompanionService:
             self._use_reading(r, now)
 
     def _use_reading(self, r: DistanceReading, now: float) -> None:
+        if self.stop_event.is_set():
+            # asked to stop (Ctrl-C, the demo's lap count): no further step, whatever else this poll
+            # still reads, so where a run ends does not depend on how its frames were batched
+            return
         pose = self.link.pose_at(r.time_boot_ms)
         if not r.valid:
             self.sensor = "invalid"
@@ -520,15 +540,23 @@ class CompanionService:
             "sensor": {"no_pose": "stale"}.get(self.sensor, self.sensor),
             "failsafe": e.failsafe,
             "extra": {"state": e.state.value, "controller_resets": self.stats.controller_resets,
-                      "logging": self.logging_status()},
+                      "logging": self.logging_status(), "log_dropped": self.log_dropped()},
         }
 
     def logging_status(self) -> str:
-        """"off" (no log), "ok", or "stopped: <reason>" (disk full, unwritable: DESIGN section 7)."""
+        """"off" (no log), "ok", "dropping: <n> items dropped" (a live run's telemetry queue was
+        full) or "stopped: <reason>" (disk full, unwritable: DESIGN section 7)."""
         if self.log is None:
             return "off"
         failed = getattr(self.log, "failed", None)
-        return f"stopped: {failed}" if failed else "ok"
+        if failed:
+            return f"stopped: {failed}"
+        dropped = self.log_dropped()
+        return f"dropping: {dropped} items dropped" if dropped else "ok"
+
+    def log_dropped(self) -> int:
+        """Items of telemetry that will not be in the recording (0 without a log)."""
+        return int(getattr(self.log, "dropped", 0) or 0) if self.log is not None else 0
 
     def _step(self, r: DistanceReading, pose: Any, now: float) -> None:
         side = r.side
@@ -586,14 +614,25 @@ class CompanionService:
             self._next_heartbeat = now + cfg.heartbeat_s
         if self.link.vehicle_seen:
             wall, veh = self.link.heartbeat_age(now)
-            if max(wall, veh) > cfg.link_timeout_s:
+            if cfg.lockstep:
+                lost = veh > cfg.link_timeout_s or wall > cfg.lockstep_guard_s
+                if lost and veh <= cfg.link_timeout_s and self.engagement.state is not State.LINK_LOST:
+                    self._say(f"no vehicle heartbeat for {wall:.0f} s of wall time while the vehicle's clock stood "
+                              f"still (lockstep guard {cfg.lockstep_guard_s:g} s): the vehicle is gone")
+            else:
+                lost = max(wall, veh) > cfg.link_timeout_s
+            if lost:
                 self._transition(Event.LINK_TIMEOUT, now)
         if self.engagement.state in ENGAGED_STATES and self._pending is None:
             if self._last_fresh_tbm is None:
                 age = math.inf
             else:
                 age_veh = ((self.link.vehicle_time_ms or 0) - self._last_fresh_tbm) / 1000.0
-                age = max(age_veh, now - self._last_fresh_wall)
+                age_wall = now - self._last_fresh_wall
+                if cfg.lockstep:  # the vehicle's clock alone; the wall clock only as the guard
+                    age = age_veh if age_wall <= cfg.lockstep_guard_s else math.inf
+                else:
+                    age = max(age_veh, age_wall)
             if age > cfg.sensor_timeout_s:
                 if self.sensor == "ok":
                     self.sensor = "stale"
@@ -632,7 +671,9 @@ class CompanionService:
                 f"v {v:4.2f} m/s  cmd {self._last_setpoint[0]:4.2f} m/s {self._last_setpoint[1]:+5.2f} rad/s  "
                 f"odo {self.stats.odometer_m:6.1f} m  steps {self.stats.updates}  "
                 f"depletions {getattr(self.controller, 'depletions', 0)}  ignored {ignored}"
-                + ("" if self.logging_status() in ("ok", "off") else "  LOGGING STOPPED"))
+                + ("" if self.logging_status() in ("ok", "off") else
+                   f"  LOG DROPPED {self.log_dropped()}" if self.logging_status().startswith("dropping") else
+                   "  LOGGING STOPPED"))
 
     def _emit_status(self, now: float) -> None:
         """A status message for the log and Zenoh outside control steps (state changes, 1 Hz)."""
@@ -692,6 +733,7 @@ class CompanionService:
             "transitions": [f"{t.old.value}->{t.new.value}" for t in self.engagement.history],
             "link_counters": self.link.counters.as_dict(),
             "logging": self.logging_status(),
+            "log_dropped": self.log_dropped(),
         }
 
 
@@ -755,6 +797,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--name", default="v1", help="vehicle name in telemetry and logs (default v1)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s wall time")
     p.add_argument("--quiet", action="store_true", help="no status lines")
+    p.add_argument("--json", action="store_true", help="no status lines; at the end print the summary as one JSON object")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the vehicle is a lockstep simulator (companion sim --lockstep): link and sensor timeouts "
+                        "count on its clock, so the run does not depend on this machine's speed")
     add_service_arguments(p)
 
 
@@ -824,6 +870,8 @@ def run(args) -> int:
     if args.direction:
         params = replace(params, direction=args.direction)
     cfg = service_config(args, target_system=args.target_system, vehicle=args.name, engage=args.engage)
+    if getattr(args, "lockstep", False):
+        cfg = replace(cfg, lockstep=True, pair_wait_s=LOCKSTEP_PAIR_WAIT_S)
     controller = make_controller(args.controller, params, args.seed, **controller_kwargs(args))
     if args.controller == "pf":
         from companion.controller import warm_up
@@ -833,9 +881,12 @@ def run(args) -> int:
 
     relay = start_relay(args, None if args.quiet else (lambda line: print(line, flush=True)))  # a taken port: exit 2
     transport = Transport(args.connect, source_system=cfg.link.sysid, source_component=cfg.link.compid)
+    lockstep = bool(getattr(args, "lockstep", False))
     log = open_session_log(args, kind="run", params=params, seed=args.seed, vehicle=args.name,
-                           controller=args.controller, lockstep=False, extra_meta={"connect": args.connect})
-    console = None if args.quiet else (lambda line: print(line, flush=True))
+                           controller=args.controller, lockstep=lockstep,
+                           extra_meta={"connect": args.connect, "lockstep": lockstep})
+    as_json = bool(getattr(args, "json", False))
+    console = None if (args.quiet or as_json) else (lambda line: print(line, flush=True))
     svc = CompanionService(cfg, controller, transport, log=log, console=console)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, svc.request_stop)
@@ -848,15 +899,25 @@ def run(args) -> int:
     try:
         svc.run(max_wall_s=args.duration)
     finally:
+        t_close = time.perf_counter()
         if log is not None:
             log.close()
+        close_s = time.perf_counter() - t_close
         if relay is not None:
             relay.close()
         transport.close()
+    if as_json:
+        from companion.demo import _jsonable_deep
+
+        s = svc.summary()
+        s.pop("transitions", None)
+        s.update({"log_path": str(log.path) if log is not None and log.path else None, "log_close_s": close_s,
+                  "link_lost": sum(1 for t in svc.engagement.history if t.new is State.LINK_LOST)})
+        print(json.dumps(_jsonable_deep(s)))
     if console:
         s = svc.summary()
         console("companion run: " + json.dumps({k: s[k] for k in ("updates", "setpoints", "zero_setpoints",
-                                                                 "controller_resets", "depletions")}
+                                                                 "controller_resets", "depletions", "log_dropped")}
                                                | {"ignored": {k: v for k, v in s["link_counters"].items()
                                                               if k in ("bad_frames", "truncated", "other_system",
                                                                        "other_component", "other_target",

@@ -33,6 +33,13 @@ LOCAL_POSITION_NED and ATTITUDE of the current state, same time_boot_ms), wait, 
   sent (contract in ``protocols.mavlink_contract``), or after ``lockstep_timeout_s`` (0.5 s) wall
   time when the vehicle is armed in GUIDED, ``lockstep_idle_s`` (5 ms) otherwise (so a vehicle
   waiting for a client to arm it does not stall). Same seed + same commands -> identical truth.
+  With ``lockstep_guard_s`` (``companion sim --lockstep`` and the demo, without faults) every
+  reading of an engaged vehicle is waited for up to that long instead (its first one included), and
+  a change of mode or arming sends a HEARTBEAT at once (so the client knows it may command without
+  waiting for time to pass): how fast the machine is then changes nothing (a busy machine only
+  slows the run). The guard is for a client that went away or never commands: when it fires the
+  SITL says so, counts it (``lockstep_guard_fired``) and waits only ``lockstep_timeout_s`` per
+  reading until the client answers again.
 
 Python API (the service and the tests run the SITL in-process in a background thread)::
 
@@ -57,6 +64,9 @@ from companion.config import VehicleParams
 from protocols import mavlink_contract as mc
 from sim.vehicle_protocol import (
     DEFAULT_INTERVALS_MS,
+    MSG_HEARTBEAT,
+    ArmedChanged,
+    ModeChanged,
     RangeReading,
     SetpointAccepted,
     VehicleLink,
@@ -177,7 +187,8 @@ class SitlVehicle:
     ``sensor`` (SensorParams); ``setpoint_timeout`` (s, simulated); ``duration`` (s simulated, stop
     after); ``intervals_ms`` ({msgid: ms} overriding the default stream intervals, <= 0 disables);
     ``route`` (forward frames between peers); ``world`` (a ready World, replaces spec/scenario);
-    ``start`` (a StartPose for the World); ``lockstep_timeout_s`` / ``lockstep_idle_s``;
+    ``start`` (a StartPose for the World); ``lockstep_timeout_s`` / ``lockstep_idle_s`` /
+    ``lockstep_guard_s`` (see the module docstring);
     ``faults`` (a ``sim.faults.FaultPlan`` or a spec string, see ``sim.faults``; or later
     :meth:`set_faults`); ``signing_key`` (32 bytes: sign everything, refuse unsigned input,
     ``companion.signing``).
@@ -206,6 +217,7 @@ class SitlVehicle:
         start: Any = None,
         lockstep_timeout_s: float = 0.5,
         lockstep_idle_s: float = 0.005,
+        lockstep_guard_s: float | None = None,
         peer_timeout_s: float = 10.0,
         faults: Any = None,
         signing_key: bytes | None = None,
@@ -248,6 +260,9 @@ class SitlVehicle:
         self.lockstep_timeout_s = lockstep_timeout_s
         self._commanded = False  # a setpoint has been accepted (lockstep: readings are drawn from then on)
         self.lockstep_idle_s = lockstep_idle_s
+        self.lockstep_guard_s = lockstep_guard_s
+        self._stalled = False  # lockstep: a guarded wait ran out; short waits until the client answers again
+        self.lockstep_guard_fired = 0
         self.duration = duration
         fixed = [parse_endpoint(u) for u in connect]
         for ep in fixed:
@@ -383,6 +398,7 @@ class SitlVehicle:
         c["steps"] = self.steps
         c["lockstep_matched"] = self.lockstep_matched
         c["lockstep_timeouts"] = self.lockstep_timeouts
+        c["lockstep_guard_fired"] = self.lockstep_guard_fired
         c["send_errors"] = self.transport.send_errors
         c["reboots"] = self.reboots
         return c
@@ -465,6 +481,11 @@ class SitlVehicle:
                     events.extend(self.link.receive_datagram(data, addr, self.time_boot_ms))
                 if not self._commanded and any(isinstance(ev, SetpointAccepted) and self._moves(ev) for ev in events):
                     self._commanded = True
+                if self.lockstep_guard_s is not None and any(isinstance(ev, (ArmedChanged, ModeChanged)) for ev in events):
+                    # the client learns at once that it may command (a guarded wait for its first
+                    # answer must not wait for the next 1 Hz heartbeat, which only comes with time)
+                    self.link._queue(None, self.link.encode(MSG_HEARTBEAT, self._snapshot(), self._reading_msg(),
+                                                            self.time_boot_ms))
                 if self.link._pending_requests:
                     self.link.flush_requests(self._snapshot(), self._reading_msg(), self.time_boot_ms)
             self._flush(time.monotonic())
@@ -508,13 +529,17 @@ class SitlVehicle:
             self._flush(time.monotonic())
             if self.lockstep:
                 engaged = self.link.expects_setpoints  # (a copter's take-off is not waited on)
-                deadline = time.monotonic() + (self.lockstep_timeout_s if engaged else self.lockstep_idle_s)
+                # the guard also covers the first answer: a late first setpoint would make the client
+                # step twice on the reading repeated until then (a different run)
+                guarded = engaged and sent_range and not self._stalled and self.lockstep_guard_s is not None
+                wait = self.lockstep_guard_s if guarded else (self.lockstep_timeout_s if engaged else self.lockstep_idle_s)
+                deadline = time.monotonic() + wait
                 matched = False
                 while not self._stop.is_set():
                     remaining = deadline - time.monotonic()
                     if remaining <= 0:
                         break
-                    for ev in self._pump(remaining):
+                    for ev in self._pump(min(remaining, 0.1)):  # slices: stop() is prompt during a long wait
                         if isinstance(ev, SetpointAccepted) and ev.time_boot_ms == tbm:
                             matched = True
                     if matched:
@@ -522,8 +547,17 @@ class SitlVehicle:
                 if sent_range and engaged:
                     if matched:
                         self.lockstep_matched += 1
-                    else:
+                    elif not self._stop.is_set():
                         self.lockstep_timeouts += 1
+                        if guarded:
+                            self.lockstep_guard_fired += 1
+                            print(f"companion sim: lockstep: no setpoint answered the reading of t = {tbm / 1000.0:.1f} s"
+                                  f" within {wait:g} s of wall time (the client stopped answering?); stepping on,"
+                                  f" {self.lockstep_timeout_s:g} s per reading until it answers again", file=sys.stderr)
+                    if matched:
+                        self._stalled = False
+                    elif guarded:
+                        self._stalled = True
             else:
                 target = wall0 + (self.steps - k0 + 1) * self.period_s / self.speedup
                 now = time.monotonic()
@@ -549,13 +583,17 @@ class SitlVehicle:
                 break
 
 
-def run_sitl(on_ready: Callable[[str], None] | None = None, **kwargs: Any) -> SitlVehicle:
+def run_sitl(on_ready: Callable[[str], None] | None = None, before_run: Callable[[SitlVehicle], None] | None = None,
+             **kwargs: Any) -> SitlVehicle:
     """Build a SitlVehicle from ``kwargs`` and run it in this thread until Ctrl-C or ``duration``.
 
-    ``on_ready`` receives the one-line description (where it listens, its sysid) before the loop.
-    Returns the stopped vehicle (its truth and counters stay readable).
+    ``on_ready`` receives the one-line description (where it listens, its sysid) before the loop;
+    ``before_run`` the vehicle (e.g. to wrap its transport). Returns the stopped vehicle (its truth
+    and counters stay readable).
     """
     sitl = SitlVehicle(**kwargs)
+    if before_run is not None:
+        before_run(sitl)
     (on_ready or (lambda line: print(line, flush=True)))(sitl.describe())
     try:
         sitl.run()
