@@ -70,7 +70,7 @@ class RangeSensor:
         return SensorReading(d_meas=d_meas, side=side_of(x, y, theta, qx, qy), valid=valid, true_distance=d)
 
 
-# --- sector sensors (``--sensor proximity`` / ``obstacle-distance``; companion.sectors) ----------
+# --- sector sensors (``--sensor proximity`` / ``obstacle-distance``; companion.mavlink.sectors) ----------
 
 SECTOR_LAYOUTS = {
     # form: (number of sectors, width deg, centre of sector 0 deg clockwise from the heading)
@@ -84,7 +84,7 @@ BOUNDARY_SPACING_M = 0.01  # boundary sampled every 1 cm for the per-sector mini
 class SectorSensorReading:
     """One sector set, body frame (bearings clockwise from the heading), and what it implies.
 
-    ``d_meas``, ``side``, ``valid`` are the minimum derived by ``companion.sectors.derive_minimum``
+    ``d_meas``, ``side``, ``valid`` are the minimum derived by ``companion.mavlink.sectors.derive_minimum``
     (what the service will derive), so the SITL can use it like a :class:`SensorReading`."""
 
     distances: tuple  # (n,) m measured per sector; inf = nothing within max_distance
@@ -131,7 +131,7 @@ class SectorSensor:
         return mins, float(d)
 
     def read(self, x: float, y: float, theta: float, obstacle: Obstacle) -> SectorSensorReading:
-        from companion.sectors import derive_minimum
+        from companion.mavlink.sectors import derive_minimum
 
         mins, d = self.true_minima(x, y, theta, obstacle)
         b = self.params.noise_bound

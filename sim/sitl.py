@@ -60,7 +60,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
-from companion.config import VehicleParams
+from companion.core.config import VehicleParams
 from protocols import mavlink_contract as mc
 from sim.vehicle_protocol import (
     DEFAULT_INTERVALS_MS,
@@ -191,7 +191,7 @@ class SitlVehicle:
     ``lockstep_guard_s`` (see the module docstring);
     ``faults`` (a ``sim.faults.FaultPlan`` or a spec string, see ``sim.faults``; or later
     :meth:`set_faults`); ``signing_key`` (32 bytes: sign everything, refuse unsigned input,
-    ``companion.signing``).
+    ``companion.mavlink.signing``).
     """
 
     def __init__(
@@ -603,8 +603,3 @@ def run_sitl(on_ready: Callable[[str], None] | None = None, before_run: Callable
         sitl.transport.close()
     return sitl
 
-
-if __name__ == "__main__":  # pragma: no cover
-    from sim.cli import main
-
-    sys.exit(main())

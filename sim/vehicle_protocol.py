@@ -45,7 +45,7 @@ Behaviour, as ArduPilot Rover answers (GCS_Common.cpp, Rover mode numbers):
   No accepted setpoint for ``setpoint_timeout_s`` of simulated time -> the command is zero (ArduPilot
   GUIDED stops on its 3 s timeout). Disarmed or not in GUIDED -> the command is zero (brake to stop).
 
-Signing (``VehicleLinkConfig.signing_key``, ``companion.signing``): every frame out is signed;
+Signing (``VehicleLinkConfig.signing_key``, ``companion.mavlink.signing``): every frame out is signed;
 unsigned, wrongly signed and replayed frames in are refused before any handling and counted
 (``signature_refused``; setpoints and commands among them separately), so an unsigned client can
 neither arm, switch modes nor steer. Refused frames are not routed.
@@ -56,7 +56,7 @@ forwarded verbatim to the other peers, as ArduPilot and MAVProxy route between l
 virtual rangefinder's DISTANCE_SENSOR reaches the service.
 
 Identities (``VehicleLinkConfig.autopilot`` / ``vehicle_type``, ``companion sim --autopilot
---vehicle``; the mode tables are ``companion.profiles``' and ``protocols.mavlink_contract``'):
+--vehicle``; the mode tables are ``companion.mavlink.profiles``' and ``protocols.mavlink_contract``'):
 
 - ardupilot rover (default): all of the above.
 - ardupilot copter: HEARTBEAT type MAV_TYPE_QUADROTOR, ArduCopter's modes (boots in STABILIZE 0;
@@ -89,8 +89,8 @@ from typing import Any, Hashable, Iterable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from companion.config import VehicleParams
-from companion.profiles import VehicleProfile
+from companion.core.config import VehicleParams
+from companion.mavlink.profiles import VehicleProfile
 from protocols import frames
 from protocols import mavlink_contract as mc
 
@@ -202,7 +202,7 @@ class VehicleLinkConfig:
     max_distance_cm: int = 2000  # DISTANCE_SENSOR.max_distance (SensorParams.max_distance)
     route: bool = True  # forward frames between peers like a MAVLink router
     intervals_ms: tuple[tuple[int, int], ...] = tuple(DEFAULT_INTERVALS_MS.items())
-    # MAVLink 2 signing (companion.signing): 32-byte secret or None; never printed
+    # MAVLink 2 signing (companion.mavlink.signing): 32-byte secret or None; never printed
     signing_key: bytes | None = field(default=None, repr=False, compare=False)
     signing_link_id: int = 0
     autopilot: str = "ardupilot"  # "ardupilot" | "px4" (identity, module docstring)
@@ -313,14 +313,14 @@ class VehicleLink:
     def __init__(self, config: VehicleLinkConfig = VehicleLinkConfig(), vehicle: VehicleParams = VehicleParams(),
                  *, now_unix: float | None = None, signing: Any = None):
         """now_unix: wall clock for the initial signing timestamp (with a key; default now).
-        signing: an existing ``companion.signing.LinkSigning`` to keep (a rebooted vehicle keeps
+        signing: an existing ``companion.mavlink.signing.LinkSigning`` to keep (a rebooted vehicle keeps
         its key and the streams it has seen, as ArduPilot keeps them in storage)."""
         self.config = config
         self.vehicle = vehicle
         self.counters = LinkCounters()
         self.signing = signing
         if self.signing is None and config.signing_key is not None:
-            from companion.signing import LinkSigning
+            from companion.mavlink.signing import LinkSigning
 
             self.signing = LinkSigning(config.signing_key, link_id=config.signing_link_id, now_unix=now_unix)
         self.profile = VehicleProfile(config.autopilot, config.vehicle_type)
@@ -795,7 +795,7 @@ class VehicleLink:
                                                PROXIMITY_SENSOR_ID + k, k, 255, 0.0, 0.0, [0.0] * 4, 0)
                     for k, cm in enumerate(cms)]
         # element i centred at 2.5 + 5 i deg: no element straddles the heading or the tail, so the
-        # side of the nearest element is always known (companion.sectors)
+        # side of the nearest element is always known (companion.mavlink.sectors)
         dist = (cms + [65535] * 72)[:72]
         return [mav.obstacle_distance_encode(t * 1000, C.MAV_DISTANCE_SENSOR_LASER, dist, 5, cfg.min_distance_cm,
                                              cfg.max_distance_cm, 5.0, OBSTACLE_DISTANCE_OFFSET_DEG, C.MAV_FRAME_BODY_FRD)]

@@ -1,7 +1,7 @@
 """The simulated world: one obstacle, the unicycle of eq. (1), the range sensor, and the truth.
 
 Calling convention (a driver owns the clock): ``step(v_cmd, yaw_rate_cmd, dt)`` holds the commands
-for ``dt`` seconds and advances the vehicle exactly (``companion.kinematics.advance``, closed-form,
+for ``dt`` seconds and advances the vehicle exactly (``companion.core.kinematics.advance``, closed-form,
 no sub-stepping error); ``read_sensor()`` takes a reading at the current state; ``truth()`` reports
 what the vehicle cannot know. Map frame: x east, y north, heading CCW from east.
 
@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.config import VehicleParams
-from companion.kinematics import advance
+from companion.core.config import VehicleParams
+from companion.core.kinematics import advance
 from protocols.frames import wrap_pi
 from sim.obstacles import ObstacleSpec, StartPose, default_start
 from sim.sensor import RangeSensor, SensorParams, SensorReading, side_of

@@ -1,7 +1,7 @@
 """Slow, obviously correct twins of the compiled kernels (stumpy-style ``naive.py``).
 
 Each function does the textbook thing in plain Python floats, with no shortcuts, so that the
-kernels in ``companion.kernels`` can be checked against it.
+kernels in ``companion.core.kernels`` can be checked against it.
 """
 
 from __future__ import annotations

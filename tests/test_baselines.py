@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from companion import baselines
-from companion.closed_loop import run_episode
-from companion.config import ConfigError, Params
-from companion.types import Measurement, Pose
+from companion.core import baselines
+from companion.commands.closed_loop import run_episode
+from companion.core.config import ConfigError, Params
+from companion.core.types import Measurement, Pose
 from sim.scenarios import _with_start
 
 
@@ -23,7 +23,7 @@ class _Patched:
     """run_episode with baseline gains (closed_loop forwards kwargs to pf only)."""
 
     def __init__(self, monkeypatch):
-        from companion import closed_loop
+        from companion.commands import closed_loop
 
         orig = closed_loop.make_controller
 

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from companion import campaign
+from companion.commands import campaign
 from companion.cli import main
 
 PY = sys.executable
@@ -101,10 +101,10 @@ def test_baseline_scenario_campaign_and_bad_args(tmp_path, capsys):
 
 def test_faults_flag(tmp_path, capsys):
     try:
-        import companion.faults  # noqa: F401
+        import companion.commands.faults  # noqa: F401
     except ImportError:
         assert main(["campaign", "--faults", "--episodes", "1"]) == 2
-        assert "companion.faults" in capsys.readouterr().err
+        assert "companion.commands.faults" in capsys.readouterr().err
     else:  # fault injection is in: a short baseline campaign carries its counters
         rc = main(["campaign", "--faults", "--controller", "sliding-mode", "--episodes", "1", "--workers", "1",
                    "--max-time", "30", "--out", str(tmp_path / "f.jsonl"), "--json"])

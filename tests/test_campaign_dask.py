@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from companion import campaign
+from companion.commands import campaign
 from companion.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -181,7 +181,7 @@ def test_a_worker_killed_mid_episode_loses_and_duplicates_nothing(cluster, tmp_p
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["ran"] == n and summary["episodes"] == n
     # the episode the killed worker was running ran again elsewhere and gave its own result
-    from companion.config import Params, with_overrides
+    from companion.core.config import Params, with_overrides
 
     params = with_overrides(Params(), {"estimator.n_particles": 100})
     for s in killed:
@@ -269,7 +269,7 @@ def test_sweep_values_parse_like_set():
 
 
 def test_the_writer_records_an_episode_key_once(tmp_path):
-    from companion.config import Params, with_overrides
+    from companion.core.config import Params, with_overrides
 
     params = with_overrides(Params(), {"estimator.n_particles": 50})
     job = {"seed": 7, "controller": "pf", "params": params, "noise": 0.1, "laps": 1.0, "max_time": 0.5,

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.closed_loop import run_episode
-from companion.config import Params, with_overrides
+from companion.commands.closed_loop import run_episode
+from companion.core.config import Params, with_overrides
 from sim.obstacles import load_obstacle
 from sim.scenarios import SCENARIOS, get_scenario, random_obstacle
 

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from companion.config import ConfigError, Params, load, with_overrides
+from companion.core.config import ConfigError, Params, load, with_overrides
 
 
 def test_defaults_are_fig5():

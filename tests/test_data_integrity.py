@@ -1,5 +1,5 @@
 """Data survives faults, end to end: a real ``companion simulate`` killed with SIGKILL leaves a log
-that ``companion.logreader`` reads to its last chunk; an unwritable or full log directory stops
+that ``companion.telemetry.logreader`` reads to its last chunk; an unwritable or full log directory stops
 recording with a clear report while the run (and, for the service, the vehicle) goes on safely;
 and no message is lost between the recorder, the log reader and ``replay --zenoh``.
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from companion import logreader
+from companion.telemetry import logreader
 
 SIMULATE = [sys.executable, "-m", "companion", "simulate", "--scenario", "simple", "--particles", "300", "--seed", "2"]
 
@@ -102,8 +102,8 @@ def test_simulate_disk_full_mid_run_stops_logging_keeps_flying_and_keeps_what_wa
 
 
 def test_service_status_reports_logging_stopped_and_keeps_the_vehicle_safe(tmp_path):
-    from companion.config import Params
-    from companion.session_log import SessionLog
+    from companion.core.config import Params
+    from companion.telemetry.session_log import SessionLog
     from test_service_support import Rig
 
     rig = Rig()
@@ -132,11 +132,11 @@ def test_recorder_logreader_and_replay_zenoh_counts_agree(tmp_path):
     subscriber receives from ``replay --zenoh``."""
     import zenoh
 
-    from companion import replay
-    from companion import telemetry as tel
-    from companion.closed_loop import run_episode
-    from companion.config import Params, with_overrides
-    from companion.session_log import SessionLog
+    from companion.commands import replay
+    from companion.telemetry import hub as tel
+    from companion.commands.closed_loop import run_episode
+    from companion.core.config import Params, with_overrides
+    from companion.telemetry.session_log import SessionLog
     from sim.scenarios import get_scenario
 
     spec = get_scenario("simple")

@@ -49,7 +49,7 @@ def test_lockstep_demo_is_reproducible_with_and_without_telemetry(tmp_path):
     0.1 s steps the engagement handshake takes before the first setpoint depends on scheduling;
     the vehicle stands still and the SITL repeats its reading meanwhile, so the commanded
     sequences agree from the first setpoint on, up to the shorter run's end.)"""
-    from companion.logreader import read_messages
+    from companion.telemetry.logreader import read_messages
 
     def run(name, *extra):
         out = subprocess.run([sys.executable, "-m", "companion", "demo", "--json", "--scenario", "rounded-l",

@@ -15,7 +15,7 @@ import textwrap
 import time
 from pathlib import Path
 
-from companion.telemetry import free_tcp_port
+from companion.telemetry.hub import free_tcp_port
 from protocols import topics as T
 
 PY = sys.executable
@@ -100,7 +100,7 @@ def test_independent_subscriber_sees_every_topic_of_a_demo_and_its_log_verifies(
     # Zenoh drops what is published before the route to the subscriber exists, and (seen here)
     # sometimes the last few hundred ms when the demo's session closes; in between nothing is
     # lost: the setpoints received are one unbroken run of the log's (the log itself is complete)
-    from companion.logreader import read_messages
+    from companion.telemetry.logreader import read_messages
 
     logged = [m.decode()["t_ns"] for m in read_messages(summary["log_path"], topics=["setpoint"]).messages]
     got = report["setpoint_t_ns"]

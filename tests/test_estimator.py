@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from companion import kernels
-from companion.config import EstimatorParams
-from companion.consistency import PRIOR_SPREAD, scripted_run
-from companion.estimator import BoundaryEstimator
+from companion.core import kernels
+from companion.core.config import EstimatorParams
+from companion.commands.consistency import PRIOR_SPREAD, scripted_run
+from companion.core.estimator import BoundaryEstimator
 from sim.obstacles import Circle, RoundedPolygon
 
 

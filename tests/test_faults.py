@@ -214,9 +214,9 @@ def test_random_plan_is_seeded():
 
 
 def test_campaign_hook_runs_an_episode_with_faults_and_counts_them():
-    from companion import faults
-    from companion.closed_loop import run_episode
-    from companion.config import Params, with_overrides
+    from companion.commands import faults
+    from companion.commands.closed_loop import run_episode
+    from companion.core.config import Params, with_overrides
     from sim.scenarios import get_scenario
 
     params = with_overrides(Params(), {"estimator.n_particles": 300})

@@ -1,4 +1,4 @@
-"""Foxglove live view (companion.foxglove_server): a running demo and a replay seen through
+"""Foxglove live view (companion.telemetry.foxglove): a running demo and a replay seen through
 Foxglove's own WebSocket client (``@foxglove/ws-protocol`` under Node, installed into tests/node
 by ``npm install`` as tests/test_mcap_node.py does; skipped where Node/npm or the registry is
 missing), the forwarder that never blocks, and the layout file against the topic table.
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import pytest
 
-from companion import logreader
-from companion.foxglove_server import FoxgloveForwarder, parse_address
+from companion.telemetry import logreader
+from companion.telemetry.foxglove import FoxgloveForwarder, parse_address
 from protocols import topics as T
 from protocols.errors import FieldError
 

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as m2
 
-from companion.link import CompanionLink, LinkConfig
+from companion.mavlink.link import CompanionLink, LinkConfig
 from sim.vehicle_protocol import RangeReading, VehicleLink, VehicleLinkConfig, VehicleSnapshot
 
 FUZZ_INPUTS = {"n": 0}

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import naive
-from companion import kernels, reference
-from companion.kinematics import advance
+from companion.core import kernels, reference
+from companion.core.kinematics import advance
 
 
 def test_nearest_on_polyline_matches_naive_random():
@@ -190,7 +190,7 @@ def test_boundary_queries_weight_the_mean_progress_by_multiplicity():
 def test_boundary_queries_equal_the_reference_bit_for_bit():
     """Same float32 operations in the same order: identical distances, also on curled polylines
     where two far-apart parts of one hypothesis are nearly equally near."""
-    from companion import reference
+    from companion.core import reference
 
     rng = np.random.default_rng(5)
     n, m, k = 300, 21, 40
@@ -285,7 +285,7 @@ def test_select_kth_row_matches_sort_and_keeps_the_row():
 
 
 def test_systematic_counts_matches_searchsorted():
-    from companion import reference
+    from companion.core import reference
 
     rng = np.random.default_rng(5)
     for trial in range(200):
@@ -308,7 +308,7 @@ def test_estimator_moments_and_resampling_kernels_equal_the_reference():
     """The summary, the likelihood weights and the systematic sources: bit for bit the
     reference's (both add in index order and call the C library's exp, cos and sin), and the
     moments agree with numpy's own to rounding."""
-    from companion import reference
+    from companion.core import reference
 
     rng = np.random.default_rng(8)
     for n in (1, 7, 300, 5000):

@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as m2
 
-from companion.engagement import TABLE, Engagement, Event, State
-from companion.link import CommandAck, CompanionLink, DistanceReading, LinkConfig, VehicleHeartbeat, split_frames
-from companion.config import VehicleParams
+from companion.mavlink.engagement import TABLE, Engagement, Event, State
+from companion.mavlink.link import CommandAck, CompanionLink, DistanceReading, LinkConfig, VehicleHeartbeat, split_frames
+from companion.core.config import VehicleParams
 from protocols import frames
 from sim.vehicle_protocol import RangeReading, SetpointAccepted, VehicleLink, VehicleLinkConfig, VehicleSnapshot
 

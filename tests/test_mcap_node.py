@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from companion import logreader
+from companion.telemetry import logreader
 from protocols import topics as T
 from test_recorder import record_run
 

@@ -1,4 +1,4 @@
-"""Vehicle profiles (companion.profiles) and the SITL's copter and PX4 identities
+"""Vehicle profiles (companion.mavlink.profiles) and the SITL's copter and PX4 identities
 (sim.vehicle_protocol), the vehicle side driven in memory by a client codec and by a simple
 vertical model stepped by hand (no sockets)."""
 
@@ -9,9 +9,9 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as m2
 
-from companion.config import VehicleParams
-from companion.link import CompanionLink, LinkConfig
-from companion.profiles import VehicleProfile, altitude_hold_vz, select_profile
+from companion.core.config import VehicleParams
+from companion.mavlink.link import CompanionLink, LinkConfig
+from companion.mavlink.profiles import VehicleProfile, altitude_hold_vz, select_profile
 from protocols import mavlink_contract as mc
 from sim.vehicle_protocol import RangeReading, VehicleLink, VehicleLinkConfig, VehicleSnapshot
 
@@ -388,7 +388,7 @@ def test_px4_copter_lockstep_demo_is_reproducible(tmp_path, capsys):
     switch to OFFBOARD take a scheduling-dependent time, during which the vehicle does not move
     horizontally and the SITL repeats its reading (sim.sitl: only a moving setpoint ends that)."""
     from companion.cli import main
-    from companion.logreader import read_messages
+    from companion.telemetry.logreader import read_messages
 
     def run(name):
         import json

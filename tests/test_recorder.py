@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from companion import logreader, recorder, telemetry as tel
+from companion.telemetry import logreader, recorder, hub as tel
 from protocols import topics as T
 from test_telemetry import OBSTACLE, all_topic_messages, make_step, make_truth
 
@@ -106,7 +106,7 @@ CHILD = textwrap.dedent(
     r"""
     import sys, time
     sys.path.insert(0, sys.argv[2])
-    from companion import recorder, telemetry as tel
+    from companion.telemetry import recorder, hub as tel
     from protocols import topics as T
     from test_telemetry import make_step, make_truth
     rec = recorder.Recorder(sys.argv[1], "v1", {"seed": 1}, chunk_seconds=0.05).open()

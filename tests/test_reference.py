@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from companion.closed_loop import run_episode
-from companion.config import Params, with_overrides
-from companion.controller import BoundaryFollower
+from companion.commands.closed_loop import run_episode
+from companion.core.config import Params, with_overrides
+from companion.core.controller import BoundaryFollower
 from sim.scenarios import get_scenario
 
 
@@ -55,9 +55,9 @@ def test_warm_up_compiles_every_kernel_it_needs():
 
     code = (
         "import json\n"
-        "from companion import kernels\n"
-        "from companion.config import Params\n"
-        "from companion.controller import warm_up\n"
+        "from companion.core import kernels\n"
+        "from companion.core.config import Params\n"
+        "from companion.core.controller import warm_up\n"
         "warm_up(Params())\n"
         "names = ['init_hypotheses', 'update_hypotheses', 'resample_hypotheses', 'rollout', 'check_constraints',"
         " 'boundary_queries', 'query_statistics', 'likelihood_cdf', 'systematic_sources', 'particle_summary']\n"

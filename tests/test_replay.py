@@ -19,7 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from companion import logreader, replay
+from companion.telemetry import logreader
+from companion.commands import replay
 from companion.cli import main
 from protocols import topics as T
 
@@ -170,7 +171,7 @@ def test_verify_rebuilds_params_exactly_from_the_recorded_config(sim_log):
 def test_verify_resets_the_controller_where_the_run_did(sim_log, tmp_path, capsys):
     """A run whose controller was reset (step 1 again, e.g. after a link loss): the same 20
     recorded steps twice, the second time 10 s later. Verify re-seeds at the second step 1."""
-    from companion.recorder import Recorder
+    from companion.telemetry.recorder import Recorder
 
     meta = replay._recorded_meta(sim_log)
     steps = [m for m in logreader.iter_messages(sim_log, replay.VERIFY_TOPICS) if m.log_time < 2_000_000_000]
@@ -218,7 +219,7 @@ def test_info_counts_equal_the_reader_counts(sim_log, capsys):
 def test_zenoh_republishes_the_selected_topics_with_identical_bytes(sim_log, capsys):
     import zenoh
 
-    from companion import telemetry as tel
+    from companion.telemetry import hub as tel
 
     ep = f"tcp/127.0.0.1:{tel.free_tcp_port()}"
     got: list[tuple[str, bytes, str]] = []
@@ -249,7 +250,7 @@ def test_zenoh_window_and_loops_select_the_right_messages(sim_log):
     """--start/--end and --loops through the library call on a session of the test's own."""
     import zenoh
 
-    from companion import telemetry as tel
+    from companion.telemetry import hub as tel
 
     ep = f"tcp/127.0.0.1:{tel.free_tcp_port()}"
     got: list[bytes] = []

@@ -1,4 +1,4 @@
-"""Sector sensors (companion.sectors, sim.sensor.SectorSensor): the minimum and side derived from
+"""Sector sensors (companion.mavlink.sectors, sim.sensor.SectorSensor): the minimum and side derived from
 ArduPilot proximity sectors and OBSTACLE_DISTANCE, against the true geometry, and the stated bound."""
 
 from __future__ import annotations
@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as m2
 
-from companion.link import CompanionLink, LinkConfig
-from companion.sectors import (
+from companion.mavlink.link import CompanionLink, LinkConfig
+from companion.mavlink.sectors import (
     PROXIMITY_WIDTH, QUANTISATION_M, derive_minimum, effective_delta_d_meas, proximity_bearings, sector_side,
 )
-from companion.config import VehicleParams
+from companion.core.config import VehicleParams
 from sim.scenarios import SCENARIOS, get_scenario
 from sim.sensor import SectorSensor, SensorParams, side_of
 from sim.vehicle_protocol import RangeReading, VehicleLink, VehicleLinkConfig

@@ -10,7 +10,7 @@ import time
 
 from pymavlink.dialects.v20 import common as m2
 
-from companion.demo import WireTap
+from sim.wiretap import WireTap
 from sim.sensor import SensorParams
 from sim.sitl import SitlVehicle
 from test_service_support import Rig, command, gcs
@@ -56,7 +56,7 @@ def test_sigterm_sends_a_last_zero_setpoint_and_exits_0(tmp_path):
         assert "commanding" in out
         logs = list(tmp_path.glob("*.mcap"))
         assert logs, "a log was written"
-        from companion import logreader
+        from companion.telemetry import logreader
 
         rec = logreader.read_messages(logs[0])  # closed properly after SIGTERM
         assert rec.complete and any(m.topic == "mavlink/out" for m in rec.messages)

@@ -12,11 +12,11 @@ from dataclasses import replace
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as m2
 
-from companion.closed_loop import make_controller
-from companion.config import Params, with_overrides
-from companion.demo import WireTap
-from companion.link import LinkConfig, Transport
-from companion.service import CompanionService, ServiceConfig
+from companion.commands.closed_loop import make_controller
+from companion.core.config import Params, with_overrides
+from sim.wiretap import WireTap
+from companion.mavlink.link import LinkConfig, Transport
+from companion.mavlink.service import CompanionService, ServiceConfig
 from sim.sensor import SensorParams
 from sim.sitl import SitlVehicle
 

@@ -1,4 +1,4 @@
-"""MAVLink 2 signing (companion.signing): key files, the in-memory pair, and end to end over UDP:
+"""MAVLink 2 signing (companion.mavlink.signing): key files, the in-memory pair, and end to end over UDP:
 a signed SITL + signed service fly; an unsigned pymavlink client can neither arm nor command the
 signed SITL; a captured signed setpoint replayed later is refused; the signed service refuses an
 unsigned vehicle."""
@@ -17,12 +17,12 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as m2
 
-from companion.closed_loop import make_controller
-from companion.config import Params, with_overrides
-from companion.demo import WireTap
-from companion.link import CompanionLink, LinkConfig, Transport
-from companion.service import CompanionService, ServiceConfig
-from companion.signing import key_from_text, load_key, timestamp_at
+from companion.commands.closed_loop import make_controller
+from companion.core.config import Params, with_overrides
+from sim.wiretap import WireTap
+from companion.mavlink.link import CompanionLink, LinkConfig, Transport
+from companion.mavlink.service import CompanionService, ServiceConfig
+from companion.mavlink.signing import key_from_text, load_key, timestamp_at
 from protocols.errors import FieldError
 from sim.sensor import SensorParams
 from sim.sitl import SitlVehicle

@@ -7,7 +7,7 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as m2
 
-from companion.config import VehicleParams
+from companion.core.config import VehicleParams
 from sim.vehicle_protocol import (
     ArmedChanged,
     CommandAnswered,

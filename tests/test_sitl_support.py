@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from companion.config import VehicleParams
+from companion.core.config import VehicleParams
 from sim.scenarios import get_scenario
 from sim.sensor import SensorParams
 from sim.world import World

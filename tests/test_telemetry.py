@@ -20,8 +20,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from companion import telemetry as tel
-from companion.types import Estimate, Measurement, PlanDiagnostics, Pose, Setpoint, StepResult
+from companion.telemetry import hub as tel
+from companion.core.types import Estimate, Measurement, PlanDiagnostics, Pose, Setpoint, StepResult
 from protocols import topics as T
 
 ROOT = Path(__file__).resolve().parents[1]

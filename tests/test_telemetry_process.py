@@ -1,4 +1,4 @@
-"""The telemetry child process (companion.telemetry_process): the same log as the in-process hub,
+"""The telemetry child process (companion.telemetry.process): the same log as the in-process hub,
 counts reported back, Zenoh from the child, and no crash or hang when the child dies or the parent
 goes away."""
 
@@ -16,18 +16,18 @@ from pathlib import Path
 
 import pytest
 
-from companion import logreader
-from companion import telemetry as tel
-from companion.config import Params, with_overrides
-from companion.session_log import SessionLog
-from companion.telemetry_process import TelemetryProcess
+from companion.telemetry import logreader
+from companion.telemetry import hub as tel
+from companion.core.config import Params, with_overrides
+from companion.telemetry.session_log import SessionLog
+from companion.telemetry.process import TelemetryProcess
 from protocols import topics as T
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _episode(tmp: Path, separate_process: bool) -> SessionLog:
-    from companion.closed_loop import run_episode
+    from companion.commands.closed_loop import run_episode
     from sim.scenarios import get_scenario
 
     spec = get_scenario("simple")
@@ -104,8 +104,8 @@ def test_the_child_finishes_the_file_when_the_parent_goes_away(tmp_path):
     script = textwrap.dedent(f"""
         import os, sys
         sys.path.insert(0, {str(ROOT)!r})
-        from companion import telemetry as tel
-        from companion.telemetry_process import TelemetryProcess
+        from companion.telemetry import hub as tel
+        from companion.telemetry.process import TelemetryProcess
         hub = TelemetryProcess("v1", path={str(path)!r}, when_full="wait")
         for i in range(20):
             hub.emit("log", i, tel.log_message(i, tel.LOG_INFO, "m%d" % i))

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import pytest
 
-from companion import logreader
-from companion.replay import info as replay_info
+from companion.telemetry import logreader
+from companion.commands.replay import info as replay_info
 from test_service_support import Rig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -197,8 +197,8 @@ def test_live_run_beside_busy_processes_counts_what_it_drops(tmp_path):
 def test_a_live_runs_drops_are_in_the_files_end_record(tmp_path):
     """A full queue in a live run drops the oldest items: counted on the hub, in the file's "end"
     record, and ``replay --info`` does not call the file complete."""
-    from companion import telemetry as tel
-    from companion.telemetry_process import TelemetryProcess
+    from companion.telemetry import hub as tel
+    from companion.telemetry.process import TelemetryProcess
 
     path = tmp_path / "live.mcap"
     hub = TelemetryProcess("v1", path=path, when_full="drop", queue_size=8)
@@ -218,7 +218,7 @@ def test_a_live_runs_drops_are_in_the_files_end_record(tmp_path):
 def test_a_file_whose_service_went_away_is_not_complete(tmp_path):
     path = tmp_path / "orphan.mcap"
     script = (f"import os, sys\nsys.path.insert(0, {str(ROOT)!r})\n"
-              "from companion import telemetry as tel\nfrom companion.telemetry_process import TelemetryProcess\n"
+              "from companion.telemetry import hub as tel\nfrom companion.telemetry.process import TelemetryProcess\n"
               f"hub = TelemetryProcess('v1', path={str(path)!r}, when_full='wait')\n"
               "for i in range(20):\n    hub.emit('log', i, tel.log_message(i, tel.LOG_INFO, 'm%d' % i))\n"
               "hub.flush(30.0)\nprint(hub._proc.pid, flush=True)\nos._exit(0)\n")

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from companion.config import VehicleParams
-from companion.kinematics import advance
+from companion.core.config import VehicleParams
+from companion.core.kinematics import advance
 from protocols.errors import FieldError
 from sim.obstacles import Circle, ObstacleSpec, StartPose, parse_obstacle
 from sim.sensor import RangeSensor, SensorParams

@@ -1,0 +1,237 @@
+"""The closed loop in one process: simulated world + controller, no MAVLink.
+
+``run_episode`` is what ``companion simulate``, the campaigns and the tests call. Per control
+period: read the simulated sensor, hand the reading and the (exact) odometry pose to the
+controller, apply its setpoint to the simulated unicycle for one period. Observers (recorder,
+telemetry, progress bar) get every step through ``on_step``; they never change the loop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from companion.core.config import Params
+from companion.core.types import Measurement, Pose, StepResult
+from protocols.frames import wrap_pi
+
+
+class Controller(Protocol):
+    name: str
+
+    def step(self, meas: Measurement, pose: Pose) -> StepResult: ...
+
+
+@dataclass
+class StepRecord:
+    """One row of the trace (true state at the start of the period and what was commanded)."""
+
+    t: float
+    x: float
+    y: float
+    theta: float
+    v: float
+    yaw_rate: float
+    d_meas: float
+    side: int
+    valid: bool
+    true_distance: float
+    true_alpha: float
+    progress_m: float
+    curvature: float  # true boundary curvature at the nearest point, signed so + = convex
+    near_concave: bool  # the nearest point is within CONCAVE_REACH_M of a concave part of the boundary
+    v_cmd: float
+    yaw_rate_cmd: float
+    status: str
+    update_ms: float
+    alpha_err: float  # rad, |mean estimated bearing - true bearing|, NaN without estimate
+    in_spread: float  # 1 if the true bearing lies in the particles' range, 0 if not, NaN without estimate
+
+
+@dataclass
+class EpisodeResult:
+    summary: dict[str, Any]
+    records: list[StepRecord] = field(repr=False)
+    obstacle_polyline: np.ndarray = field(repr=False)
+
+
+def bearing_check(estimate, truth, x: float, y: float, theta: float) -> tuple[float, float, float]:
+    """(true bearing of the nearest point, |mean estimated bearing - true| in rad, 1.0 if the true
+    bearing lies in the particles' bearing range else 0.0); NaNs without an estimate."""
+    true_alpha = wrap_pi(math.atan2(truth.nearest_y - y, truth.nearest_x - x) - theta)
+    if estimate is None:
+        return true_alpha, math.nan, math.nan
+    e = estimate
+    rel = wrap_pi(true_alpha - e.alpha_mean)
+    inside = (e.alpha_min - e.alpha_mean) - 1e-9 <= rel <= (e.alpha_max - e.alpha_mean) + 1e-9
+    return true_alpha, abs(wrap_pi(e.alpha_mean - true_alpha)), 1.0 if inside else 0.0
+
+
+def make_controller(name: str, params: Params, seed: int, **kwargs: Any) -> Controller:
+    """Controllers behind the one step interface: ``pf`` (this project) and the baselines."""
+    if name == "pf":
+        from companion.core.controller import BoundaryFollower
+
+        return BoundaryFollower(params, seed=seed, **kwargs)
+    from companion.core import baselines  # issue 7
+
+    return baselines.make(name, params, seed=seed, **kwargs)
+
+
+def run_episode(
+    spec,
+    params: Params,
+    *,
+    seed: int = 0,
+    laps: float = 1.0,
+    controller: str = "pf",
+    noise: float = 0.1,
+    max_time: float | None = None,
+    on_step: Callable[[Measurement, Pose, StepResult, Any], None] | None = None,
+    stop_on_stall_s: float | None = None,
+    controller_kwargs: dict | None = None,
+    world_wrapper: Callable[[Any], Any] | None = None,
+) -> EpisodeResult:
+    """Run one closed-loop episode on obstacle ``spec`` (sim.obstacles.ObstacleSpec).
+
+    world_wrapper : ``f(World) -> world-like`` (same ``read_sensor``/``state``/``step``/``truth``),
+        e.g. ``companion.commands.faults`` injecting sensor and odometry faults; truth stays the world's."""
+    from sim.sensor import SensorParams
+    from sim.world import World
+
+    direction = spec.direction
+    if params.direction != direction:
+        from dataclasses import replace
+
+        params = replace(params, direction=direction)
+    world = World(spec, params.vehicle, SensorParams(noise_bound=noise), seed=seed)
+    if world_wrapper is not None:
+        world = world_wrapper(world)
+    ctrl = make_controller(controller, params, seed, **(controller_kwargs or {}))
+    dt = params.planner.control_period
+    perimeter = world.obstacle.perimeter
+    if max_time is None:
+        max_time = 120.0 + laps * perimeter / 0.1
+    concave_at = concave_neighbourhood(world.obstacle)
+    records: list[StepRecord] = []
+    wall0 = time.perf_counter()
+    target = laps * perimeter
+    last_gain_t, last_gain_p = 0.0, 0.0
+    while True:
+        truth = world.truth()
+        if truth.progress_m >= target or truth.t >= max_time - 1e-9:
+            break
+        if stop_on_stall_s and truth.t - last_gain_t > stop_on_stall_s:
+            break
+        reading = world.read_sensor()
+        st = world.state
+        meas = Measurement(st.t, reading.d_meas, reading.side, reading.valid)
+        pose = Pose(st.t, st.x, st.y, st.theta, st.v)
+        res = ctrl.step(meas, pose)
+        if on_step is not None:
+            on_step(meas, pose, res, truth)
+        true_alpha, err, spread = bearing_check(res.estimate, truth, st.x, st.y, st.theta)
+        records.append(
+            StepRecord(
+                t=st.t, x=st.x, y=st.y, theta=st.theta, v=st.v, yaw_rate=st.yaw_rate,
+                d_meas=reading.d_meas, side=reading.side, valid=reading.valid,
+                true_distance=truth.distance, true_alpha=true_alpha, progress_m=truth.progress_m,
+                curvature=world.obstacle.curvature_at(truth.arc), near_concave=concave_at(truth.arc),
+                v_cmd=res.setpoint.v, yaw_rate_cmd=res.setpoint.yaw_rate, status=res.status,
+                update_ms=res.timings_ms.get("update", math.nan), alpha_err=err, in_spread=spread,
+            )
+        )
+        world.step(res.setpoint.v, res.setpoint.yaw_rate, dt)
+        if truth.progress_m > last_gain_p + 0.05:
+            last_gain_t, last_gain_p = truth.t, truth.progress_m
+    wall = time.perf_counter() - wall0
+    truth = world.truth()
+    summary = summarize(records, truth, perimeter, wall, ctrl, params, laps)
+    summary.update({"scenario": spec.name, "seed": seed, "controller": controller, "noise_m": noise})
+    return EpisodeResult(summary, records, world.obstacle.polyline(0.05))
+
+
+CONCAVE_REACH_M = 2.0  # arc distance from a concave stretch within which the vehicle is "at a concave corner"
+
+
+def concave_neighbourhood(obstacle, reach: float = CONCAVE_REACH_M, ds: float = 0.05):
+    """Function arc -> True where the boundary within ``reach`` of arc length is concave somewhere."""
+    n = max(int(obstacle.perimeter / ds), 8)
+    arcs = np.arange(n) * (obstacle.perimeter / n)
+    concave = np.array([obstacle.curvature_at(a) < -1e-6 for a in arcs])
+    if concave.any():
+        w = int(math.ceil(reach / (obstacle.perimeter / n)))
+        padded = np.concatenate([concave[-w:], concave, concave[:w]])
+        window = np.convolve(padded.astype(int), np.ones(2 * w + 1, dtype=int), mode="valid") > 0
+    else:
+        window = concave
+    step = obstacle.perimeter / n
+    return lambda arc: bool(window[int(arc / step) % n])
+
+
+def _pct(values: np.ndarray, q: float) -> float:
+    values = values[np.isfinite(values)]
+    return float(np.percentile(values, q)) if values.size else math.nan
+
+
+def longest_stall(t: np.ndarray, progress: np.ndarray, eps: float = 0.05) -> float:
+    """Longest time (s) over which progress along the boundary grew by less than ``eps`` metres."""
+    best = 0.0
+    i = 0
+    for j in range(len(t)):
+        while progress[j] - progress[i] >= eps:
+            i += 1
+        best = max(best, t[j] - t[i])
+    return float(best)
+
+
+def summarize(records, truth, perimeter, wall, ctrl, params: Params, laps_target: float) -> dict[str, Any]:
+    t = np.array([r.t for r in records])
+    v = np.array([r.v for r in records])
+    kappa = np.array([r.curvature for r in records])
+    concave = np.array([r.near_concave for r in records], dtype=bool)
+    upd = np.array([r.update_ms for r in records])
+    err = np.array([r.alpha_err for r in records])
+    spread = np.array([r.in_spread for r in records])
+    prog = np.array([r.progress_m for r in records])
+    lap_time = math.nan
+    if records and truth.progress_m >= perimeter * min(laps_target, 1.0):
+        k = int(np.searchsorted(prog, perimeter, side="left"))
+        lap_time = float(t[min(k, len(t) - 1)]) if k < len(t) else float(truth.t)
+
+    def mean_where(mask):
+        return float(v[mask].mean()) if mask.any() else math.nan
+
+    s = {
+        "laps": float(truth.laps),
+        "progress_m": float(truth.progress_m),
+        "perimeter_m": float(perimeter),
+        "min_clearance_m": float(truth.min_clearance),
+        "collisions": int(truth.collisions),
+        "sim_time_s": float(truth.t),
+        "wall_time_s": float(wall),
+        "updates": len(records),
+        "update_ms_p50": _pct(upd, 50),
+        "update_ms_p99": _pct(upd, 99),
+        "mean_speed_mps": float(v.mean()) if v.size else 0.0,
+        "lap_time_s": lap_time,
+        "depletions": int(getattr(ctrl, "depletions", 0)),
+        "fallbacks": int(getattr(ctrl, "fallbacks", 0)),
+        "recoveries": int(getattr(getattr(ctrl, "planner", None), "recoveries", 0)),
+        "alpha_error_deg_p50": math.degrees(_pct(err, 50)),
+        "alpha_error_deg_p95": math.degrees(_pct(err, 95)),
+        "truth_in_spread": float(np.nanmean(spread)) if np.isfinite(spread).any() else math.nan,
+        "max_stall_s": longest_stall(t, prog) if len(t) else 0.0,
+        # adaptive speed: at concave corners (nearest point within 2 m of arc of a concave stretch)
+        # against straight and convex stretches away from them
+        "speed_concave_mps": mean_where(concave),
+        "speed_straight_mps": mean_where(~concave & (np.abs(kappa) <= 0.05)),
+        "speed_convex_mps": mean_where(~concave & (kappa > 0.05)),
+        "particles": params.estimator.n_particles,
+        "log_path": None,
+    }
+    return s

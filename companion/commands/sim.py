@@ -1,0 +1,145 @@
+"""``companion sim``: the built-in SITL vehicle alone, or ``--attach`` as a virtual rangefinder.
+
+Connection strings are pymavlink's (see ``sim.sitl`` for which side listens)::
+
+    companion sim                                   # serve on udpin:127.0.0.1:14550, sysid 1
+    companion sim --instance 1                      # udpin:127.0.0.1:14560, sysid 2
+    companion sim --connect udpout:127.0.0.1:14540  # also push to a listening client (MAVSDK udpin://)
+    companion sim --lockstep --scenario simple --seed 3
+    companion sim --attach tcp:127.0.0.1:5762 --obstacle obstacle.json   # for ArduPilot SITL
+    companion sim --lockstep --faults loss=5,dropout=0.02,reboot_at=60   # fault injection (sim.faults)
+    companion sim --signing-key key.txt             # MAVLink 2 signing (companion.mavlink.signing)
+    companion sim --vehicle copter                  # an ArduCopter look-alike (GUIDED 4, take-off, LAND)
+    companion sim --autopilot px4 --vehicle copter  # a PX4 multicopter (OFFBOARD, proof of life)
+
+Prints one line with where it listens and its sysid, then runs until Ctrl-C or ``--duration``
+simulated seconds. A bad obstacle file raises ObstacleError (a FieldError): the top-level CLI
+prints it and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from protocols.errors import FieldError
+
+LOCKSTEP_GUARD_S = 30.0  # --lockstep: wall s to wait for a client that answers every reading
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--listen", metavar="URL", default=None,
+                   help="serve on this UDP address (udpin:HOST:PORT; default udpin:127.0.0.1:14550 + 10*instance)")
+    p.add_argument("--connect", metavar="URL", action="append", default=[],
+                   help="also push to a listening client (udpout:HOST:PORT); repeatable")
+    p.add_argument("--scenario", default="complex", help="built-in obstacle scenario (default: complex)")
+    p.add_argument("--obstacle", metavar="FILE", default=None, help="obstacle JSON file (overrides --scenario)")
+    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1; +instance)")
+    p.add_argument("--instance", type=int, default=0, help="instance N: ports +10*N, sysid +N")
+    p.add_argument("--speedup", type=float, default=1.0, help="pace at X times real time (default 1)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="advance one sensor period per answering setpoint, as fast as the client (a client that "
+                        "answers every reading is waited for, up to 30 s wall; otherwise, or with --faults, 0.5 s)")
+    p.add_argument("--noise", type=float, default=None, metavar="M", help="sensor noise bound in m (default 0.1)")
+    p.add_argument("--setpoint-timeout", type=float, default=3.0, metavar="S",
+                   help="stop when no setpoint for S simulated seconds (default 3, ArduPilot's GUIDED timeout)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
+    p.add_argument("--attach", metavar="URL", default=None,
+                   help="virtual rangefinder for an external vehicle on URL (tcp:HOST:PORT, udpout:..., udpin:...)")
+    p.add_argument("--json", action="store_true",
+                   help="on exit print counters, truth and the answers (reading -> setpoint latency at the socket, "
+                        "setpoints late or missing) as one JSON object")
+    p.add_argument("--faults", metavar="SPEC", default=None,
+                   help="inject faults, e.g. loss=5,delay=30,dropout=0.02,invalid=0.01,overnoise=0.05,"
+                        "heartbeat_stop_at=20,reboot_at=60,mode_away_at=30 (keys: sim.faults)")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing: file with the secret (64 hex chars) or a passphrase (SHA-256); "
+                        "sign everything, refuse unsigned or replayed input")
+    p.add_argument("--vehicle", choices=("rover", "copter"), default="rover",
+                   help="identity: an ArduPilot Rover (default) or Copter, or with --autopilot px4 a PX4 one")
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="identity's autopilot: ardupilot (default) or px4 (sim.vehicle_protocol)")
+    p.add_argument("--sensor", choices=("distance", "proximity", "obstacle-distance"), default="distance",
+                   help="rangefinder messages: distance (one DISTANCE_SENSOR, default), proximity (8 sector "
+                        "DISTANCE_SENSOR) or obstacle-distance (OBSTACLE_DISTANCE, 72 x 5 deg)")
+
+
+def _check(args: argparse.Namespace) -> None:
+    if not 1 <= args.sysid + args.instance <= 255:
+        raise FieldError("sysid", f"sysid + instance must be in 1..255, got {args.sysid + args.instance}")
+    if args.instance < 0:
+        raise FieldError("instance", "must be >= 0")
+    if not args.speedup > 0:
+        raise FieldError("speedup", f"must be > 0, got {args.speedup}")
+    if args.noise is not None and not args.noise >= 0:
+        raise FieldError("noise", f"must be >= 0, got {args.noise}")
+    if not args.setpoint_timeout > 0:
+        raise FieldError("setpoint-timeout", f"must be > 0, got {args.setpoint_timeout}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.core.config import VehicleParams
+    from sim.sensor import SensorParams
+
+    _check(args)
+    sensor = SensorParams() if args.noise is None else SensorParams(noise_bound=args.noise)
+    if args.obstacle is not None:
+        from sim.obstacles import load_obstacle
+
+        spec = load_obstacle(args.obstacle)  # ObstacleError propagates -> exit 2
+    else:
+        from sim.scenarios import get_scenario
+
+        spec = get_scenario(args.scenario)
+
+    if args.attach:
+        from sim.attach import run_attach
+
+        vr = run_attach(args.attach, spec=spec, sensor=sensor, seed=args.seed, duration=args.duration)
+        if args.json:
+            print(json.dumps({"counters": vr.counters.as_dict(), "truth": vr.truth().__dict__}, default=float))
+        return 0
+
+    from sim.sitl import run_sitl
+
+    faults = None
+    if args.faults:
+        from sim.faults import parse_spec
+
+        faults = parse_spec(args.faults, seed=args.seed, period_s=1.0 / sensor.rate_hz)  # FieldError -> exit 2
+    key = None
+    if args.signing_key:
+        from companion.mavlink.signing import load_key
+
+        key = load_key(args.signing_key)  # FieldError -> exit 2
+    taps = []
+
+    def tap(sitl) -> None:  # --json: reading -> setpoint latency at the socket (sim.wiretap.WireTap)
+        from sim.wiretap import WireTap
+
+        taps.append(WireTap(sitl.transport))
+        sitl.transport = taps[-1]
+
+    # lockstep without faults: a client that answers every reading is waited for (up to a guard),
+    # so its run does not depend on this machine's speed (sim.sitl, lockstep_guard_s)
+    guard = LOCKSTEP_GUARD_S if args.lockstep and faults is None else None
+    sitl = run_sitl(faults=faults, signing_key=key, before_run=tap if args.json else None,
+        spec=spec, seed=args.seed, sysid=args.sysid, instance=args.instance, listen=args.listen,
+        connect=args.connect, speedup=args.speedup, lockstep=args.lockstep, vehicle=VehicleParams(),
+        sensor=sensor, setpoint_timeout=args.setpoint_timeout, duration=args.duration, lockstep_guard_s=guard,
+        autopilot=args.autopilot, vehicle_type=args.vehicle, sensor_form=args.sensor,
+    )
+    if args.json:
+        t = sitl.truth()
+        truth = {k: (float(v) if hasattr(v, "__float__") and not isinstance(v, (bool, int)) else v)
+                 for k, v in getattr(t, "__dict__", {}).items()}
+        out = {"counters": sitl.counters, "truth": truth, "sim_time_s": sitl.time_s}
+        if sitl.fault_counters is not None:
+            out["faults"] = sitl.fault_counters.as_dict()
+        if sitl.link.signing is not None:
+            out["signing"] = sitl.link.signing.counters.as_dict()
+        if taps:  # the span the client commanded: answered within a period, late, never
+            out["answers"] = taps[0].answer_stats(sitl.period_s)
+        print(json.dumps(out))
+    return 0

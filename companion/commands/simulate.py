@@ -1,0 +1,176 @@
+"""``companion simulate``: the closed loop in one process without MAVLink, for fast experiments."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+from companion.core import config as config_mod
+
+
+def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by simulate, demo and campaign."""
+    p.add_argument("--scenario", default="complex", help="scenario name from the library (default: complex)")
+    p.add_argument("--obstacle", metavar="FILE", help="obstacle JSON file (overrides --scenario)")
+    p.add_argument("--seed", type=int, default=0, help="seed for the sensor noise and the filter (default 0)")
+    p.add_argument("--particles", type=int, help="number of particles (default: Fig. 5's 5000)")
+    p.add_argument("--config", metavar="FILE", help="TOML parameters file (sections vehicle, estimator, planner)")
+    p.add_argument("--paper-literal", action="store_true", help="switch every departure from the paper off")
+    p.add_argument("--noise", type=float, default=0.1, help="sensor noise bound in m, uniform (default 0.1)")
+    p.add_argument("--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)")
+    p.add_argument("--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)")
+
+
+def load_params(args) -> config_mod.Params:
+    base = config_mod.Params.paper_literal() if getattr(args, "paper_literal", False) else config_mod.Params()
+    p = config_mod.load(args.config, base) if getattr(args, "config", None) else base
+    if getattr(args, "particles", None) is not None:
+        p = config_mod.with_overrides(p, {"estimator.n_particles": args.particles})
+    return p
+
+
+HYPOTHESES_SAMPLE = 24  # boundary hypotheses handed to telemetry per step (topic particles, the scene)
+
+
+def controller_kwargs(args) -> dict:
+    """Keyword arguments for the chosen controller: a baseline's --speed; for pf, the sample of
+    boundary hypotheses that telemetry draws (it only reads the particle arrays)."""
+    if args.controller == "pf":
+        if getattr(args, "speed", None) is not None:
+            raise config_mod.ConfigError("--speed", "applies to the baseline controllers only (pf adapts its speed)")
+        return {"hypotheses_sample": HYPOTHESES_SAMPLE}
+    return {} if getattr(args, "speed", None) is None else {"speed": args.speed}
+
+
+def flown_params(params: config_mod.Params, spec) -> config_mod.Params:
+    """The parameters actually flown: the travel direction comes from the obstacle file."""
+    from dataclasses import replace
+
+    return params if params.direction == spec.direction else replace(params, direction=spec.direction)
+
+
+def load_spec(args):
+    from sim.obstacles import load_obstacle
+    from sim.scenarios import get_scenario
+
+    return load_obstacle(args.obstacle) if args.obstacle else get_scenario(args.scenario)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_scenario_arguments(p)
+    p.add_argument("--laps", type=float, default=1.0, help="laps to complete (default 1)")
+    p.add_argument("--max-time", type=float, help="simulated time limit in s (default: 120 + laps * perimeter / 0.1 m/s)")
+    p.add_argument("--json", action="store_true", help="print one JSON summary object")
+    p.add_argument("--trace", metavar="FILE.csv", help="write the true state at every control period")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the obstacle and path, speed and turn rate")
+    p.add_argument("--log-dir", default="logs", help="where the MCAP recording goes (default logs/)")
+    p.add_argument("--no-log", action="store_true", help="do not record an MCAP file")
+
+
+def run(args) -> int:
+    from companion.commands.closed_loop import run_episode
+
+    spec = load_spec(args)
+    params = flown_params(load_params(args), spec)
+    if args.noise < 0:
+        raise config_mod.ConfigError("--noise", "must be >= 0")
+    observers = []
+    bar = None
+    if sys.stderr.isatty() and not args.json:
+        from tqdm import tqdm
+
+        bar = tqdm(total=round(args.laps * 100), unit="%lap", desc=f"{spec.name}", leave=False)
+
+        def _progress(meas, pose, res, truth):
+            bar.n = min(int(truth.laps * 100), bar.total)
+            bar.refresh() if int(truth.t * 10) % 20 == 0 else None
+
+        observers.append(_progress)
+    recorder = None
+    if not args.no_log:
+        recorder = _open_recorder(args, params, spec)
+        if recorder is not None:
+            observers.append(recorder.on_step)
+
+    def on_step(meas, pose, res, truth):
+        for ob in observers:
+            ob(meas, pose, res, truth)
+
+    try:
+        result = run_episode(
+            spec, params, seed=args.seed, laps=args.laps, controller=args.controller, noise=args.noise,
+            max_time=args.max_time, on_step=on_step if observers else None,
+            controller_kwargs=controller_kwargs(args),
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+        if recorder is not None:
+            recorder.close()
+    s = result.summary
+    if recorder is not None:
+        s["log_path"] = str(recorder.path)
+        s["log_dropped"] = recorder.dropped  # telemetry items not in the recording (0: lockstep waits)
+    if args.trace:
+        write_trace(args.trace, result.records)
+    if args.plot:
+        r = result.records
+        from companion.telemetry.plot import plot_run
+
+        plot_run(args.plot, result.obstacle_polyline, [q.t for q in r], [q.x for q in r], [q.y for q in r], [q.v for q in r],
+                 [q.yaw_rate for q in r], title=f"{spec.name} ({args.controller}, seed {args.seed})")
+        s["plot_path"] = args.plot
+    print(json.dumps(_jsonable(s)) if args.json else format_summary(s))
+    return 0
+
+
+def _open_recorder(args, params, spec):
+    """MCAP recording of the run (companion.telemetry.recorder); None when recording is unavailable."""
+    try:
+        from companion.telemetry.session_log import SessionLog
+    except ImportError:
+        return None
+    return SessionLog.open(args.log_dir, kind="simulate", params=params, spec=spec, seed=args.seed, controller=args.controller)
+
+
+def write_trace(path, records) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t_s", "x_m", "y_m", "heading_deg", "speed_mps", "yaw_rate_dps", "d_meas_m", "side"])
+        for r in records:
+            w.writerow([f"{r.t:.2f}", f"{r.x:.4f}", f"{r.y:.4f}", f"{math.degrees(r.theta) % 360:.3f}", f"{r.v:.4f}",
+                        f"{math.degrees(r.yaw_rate):.3f}", f"{r.d_meas:.4f}", r.side])
+
+
+def _jsonable(d):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            out[k] = None
+        else:
+            out[k] = v
+    return out
+
+
+def format_summary(s: dict) -> str:
+    lines = [
+        f"scenario {s.get('scenario')}  controller {s.get('controller')}  seed {s.get('seed')}  particles {s.get('particles')}",
+        f"  laps {s['laps']:.2f} ({s['progress_m']:.1f} of {s['perimeter_m']:.1f} m)  lap time {s['lap_time_s']:.1f} s" if math.isfinite(s.get("lap_time_s", math.nan))
+        else f"  laps {s['laps']:.2f} ({s['progress_m']:.1f} of {s['perimeter_m']:.1f} m)  no full lap",
+        f"  min clearance {s['min_clearance_m']:.3f} m  collisions {s['collisions']}",
+        f"  mean speed {s['mean_speed_mps']:.3f} m/s (concave {s['speed_concave_mps']:.3f}, straight {s['speed_straight_mps']:.3f}, convex {s['speed_convex_mps']:.3f})",
+        f"  update {s['update_ms_p50']:.2f} ms p50, {s['update_ms_p99']:.2f} ms p99 over {s['updates']} updates",
+        f"  bearing error {s['alpha_error_deg_p50']:.1f} deg p50, {s['alpha_error_deg_p95']:.1f} p95; truth in spread {s['truth_in_spread']:.3f}",
+        f"  depletions {s['depletions']}  fallbacks {s['fallbacks']}  recoveries {s['recoveries']}  longest stall {s['max_stall_s']:.1f} s",
+        f"  sim {s['sim_time_s']:.1f} s in {s['wall_time_s']:.1f} s wall ({s['sim_time_s'] / max(s['wall_time_s'], 1e-9):.1f}x real time)",
+    ]
+    if s.get("log_path"):
+        lines.append(f"  log {s['log_path']}")
+    if s.get("plot_path"):
+        lines.append(f"  plot {s['plot_path']}")
+    return "\n".join(lines)

@@ -1,0 +1,921 @@
+"""Compiled kernels of the estimator and planner, over plain C-contiguous arrays.
+
+Calling convention (pynndescent style): every kernel takes typed arrays and scalars and writes
+into preallocated outputs; nothing here allocates per particle, reads a clock, or touches global
+random state. Randomness comes from a counter-based generator (SplitMix64) keyed by a 64-bit key
+that the caller draws from its injected ``numpy.random.Generator``: the draw for particle ``i``,
+number ``k`` is a pure function of ``(key, i, k)``, so results do not depend on thread scheduling.
+
+Boundary hypotheses (structure of arrays, ``N`` particles, ``M = 2 H + 1`` points each):
+
+    px, py : (N, M) float64  points of the polyline, map frame, m
+    ph     : (N, M) float64  tangent heading at each point, rad
+    pk     : (N, M) float64  signed curvature of the arc from point m to m+1, rad/m
+                             (+ bends left when walking in increasing index)
+
+Every polyline is oriented along the desired travel direction, so arc position grows with the
+index and the progress e_i of eq. (4) is a difference of arc positions. Consecutive points are
+joined by circular arcs of length ``d_step`` (the stored points are exact arc end points); the
+distance queries use the chords between them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from companion.core.kinematics import advance_series, series
+
+_U64 = np.uint64
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_TWO_PI = 2.0 * math.pi
+_NORMAL_STREAM = 1 << 40  # counter offset of the normal draws
+_BLOCK = 256  # particles per block of the transposed loops: their scratch stays in L1/L2
+
+
+# ---------------------------------------------------------------------------------------------
+# random numbers
+
+
+@njit(cache=True, inline="always")
+def _splitmix(z: np.uint64) -> np.uint64:
+    z = z + _GOLDEN
+    z = (z ^ (z >> _U64(30))) * _MIX1
+    z = (z ^ (z >> _U64(27))) * _MIX2
+    return z ^ (z >> _U64(31))
+
+
+@njit(cache=True, inline="always")
+def rand_bits(key: np.uint64, i: int, k: int) -> np.uint64:
+    """64 random bits, a pure function of (key, i, k)."""
+    return _splitmix(_splitmix(key ^ _splitmix(_U64(i))) + _U64(k))
+
+
+@njit(cache=True, inline="always")
+def _unit(z: np.uint64) -> float:
+    """The top 53 bits of ``z`` as a uniform in (0, 1]."""
+    return ((z >> _U64(11)) + _U64(1)) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True, inline="always")
+def rand_uniform(key: np.uint64, i: int, k: int) -> float:
+    """Uniform in (0, 1], a pure function of (key, i, k)."""
+    return _unit(rand_bits(key, i, k))
+
+
+def ziggurat_tables(layers: int = 256, r: float = 3.6541528853610088):
+    """Marsaglia & Tsang's ziggurat for the standard normal (J. Stat. Softw. 5(8), 2000), in the
+    256-layer, 52-bit form that numpy's legacy generator uses (its tables agree with these to
+    within 1e-14): layer i > 0 is the box under the density f(x) = exp(-x^2 / 2) reaching out to
+    x[i] between the heights f(x[i]) and f(x[i-1]) (x[0] = 0, x[255] = r), layer 0 the base strip
+    with the tail; all of area v. Returns (k, w, f): acceptance thresholds on the 52-bit
+    magnitude, the scale from it to x, and the density at each x[i]."""
+    m = float(1 << 52)
+    v = r * math.exp(-0.5 * r * r) + math.sqrt(0.5 * math.pi) * math.erfc(r / math.sqrt(2.0))
+    k = np.zeros(layers, dtype=np.uint64)
+    w = np.zeros(layers)
+    f = np.zeros(layers)
+    x = r
+    q = v / math.exp(-0.5 * x * x)
+    k[0] = np.uint64((x / q) * m)
+    w[0] = q / m
+    w[layers - 1] = x / m
+    f[0] = 1.0
+    f[layers - 1] = math.exp(-0.5 * x * x)
+    for i in range(layers - 2, 0, -1):
+        inner = math.sqrt(-2.0 * math.log(v / x + math.exp(-0.5 * x * x)))
+        k[i + 1] = np.uint64((inner / x) * m)
+        x = inner
+        f[i] = math.exp(-0.5 * x * x)
+        w[i] = x / m
+    return k, w, f
+
+
+_ZIG_R = 3.6541528853610088
+_ZIG_K, _ZIG_W, _ZIG_F = ziggurat_tables(r=_ZIG_R)
+_MANTISSA = np.uint64((1 << 52) - 1)
+
+
+@njit(cache=True, inline="always")
+def _zig_decode(z: np.uint64):
+    """One ziggurat draw from 64 bits: (layer, magnitude, negative, x); 8 bits pick the layer,
+    one the sign, 52 the magnitude."""
+    layer = z & _U64(0xFF)
+    mag = (z >> _U64(9)) & _MANTISSA
+    negative = (z >> _U64(8)) & _U64(1)
+    x = mag * _ZIG_W[layer]
+    return layer, mag, negative, -x if negative else x
+
+
+@njit(cache=True, inline="always")
+def rand_normal(key: np.uint64, i: int, k: int) -> float:
+    """Standard normal, a pure function of (key, i, k), from a stream of bits separate from
+    ``rand_uniform``'s: the ziggurat method, so 99% of the draws cost one 64-bit number, a table
+    look-up and a compare."""
+    z = rand_bits(key, i, _NORMAL_STREAM + k)
+    layer, mag, negative, x = _zig_decode(z)
+    if mag < _ZIG_K[layer]:
+        return x
+    return _normal_rejected(z, layer, negative, x)
+
+
+@njit(cache=True, nogil=True)
+def _normal_rejected(z: np.uint64, layer, negative, x) -> float:
+    """The rest of the ziggurat when the draw ``z`` (decoded: ``layer``, ``negative``, ``x``) fell
+    outside its layer's inner box: the tail beyond r (Marsaglia 1964), the wedge test, or a fresh
+    draw. Further bits come from a SplitMix64 sequence started at ``z``."""
+    state = z
+    while True:
+        if layer == 0:
+            while True:
+                state += _GOLDEN
+                xx = -math.log(_unit(_splitmix(state))) / _ZIG_R
+                state += _GOLDEN
+                yy = -math.log(_unit(_splitmix(state)))
+                if yy + yy > xx * xx:
+                    return -(_ZIG_R + xx) if negative else _ZIG_R + xx
+        state += _GOLDEN
+        if _ZIG_F[layer] + (_ZIG_F[layer - 1] - _ZIG_F[layer]) * _unit(_splitmix(state)) < math.exp(-0.5 * x * x):
+            return x
+        state += _GOLDEN
+        layer, mag, negative, x = _zig_decode(_splitmix(state))
+        if mag < _ZIG_K[layer]:
+            return x
+
+
+# ---------------------------------------------------------------------------------------------
+# geometry
+
+
+@njit(cache=True, inline="always")
+def wrap(a: float) -> float:
+    """Angle wrapped to [-pi, pi)."""
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+@njit(cache=True, inline="always")
+def _arc_chord(kappa: float, heading: float, ds: float) -> tuple[float, float]:
+    """Displacement along an arc of length ``ds`` and curvature ``kappa`` starting at ``heading``."""
+    half = 0.5 * kappa * ds
+    if abs(half) < 1e-6:
+        length = ds * (1.0 - half * half / 6.0)
+    else:
+        length = 2.0 * math.sin(half) / kappa
+    return length * math.cos(heading + half), length * math.sin(heading + half)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _segment_d2(ax, ay, bx, by, qx, qy) -> tuple[float, float]:
+    """Squared distance from (qx, qy) to the segment from (ax, ay) to (bx, by), and the fraction
+    in [0, 1] of its nearest point (a zero-length segment is its point)."""
+    ex = bx - ax
+    ey = by - ay
+    wx = qx - ax
+    wy = qy - ay
+    ee = ex * ex + ey * ey
+    t = min(max((wx * ex + wy * ey) / ee, 0.0), 1.0) if ee > 0.0 else 0.0
+    dx = wx - t * ex
+    dy = wy - t * ey
+    return dx * dx + dy * dy, t
+
+
+@njit(cache=True, nogil=True)
+def nearest_on_polyline(xs: np.ndarray, ys: np.ndarray, qx: float, qy: float) -> tuple[float, int, float]:
+    """Squared distance from (qx, qy) to the polyline, its segment index and fraction in [0, 1].
+
+    Exact brute force over all segments; a zero-length segment is treated as its point. Ties go
+    to the lowest index. A NaN query gives an infinite distance. Two passes: every segment's
+    squared distance and fraction (branch-free, vectorised), then the first minimum.
+    """
+    m1 = xs.shape[0] - 1
+    d2buf = np.empty(max(m1, 1))
+    tbuf = np.zeros(max(m1, 1))
+    for j in range(m1):
+        d2buf[j], tbuf[j] = _segment_d2(xs[j], ys[j], xs[j + 1], ys[j + 1], qx, qy)
+    best = np.inf
+    best_j = 0
+    for j in range(m1):
+        if d2buf[j] < best:
+            best = d2buf[j]
+            best_j = j
+    return best, best_j, tbuf[best_j]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _transpose_block(px, py, i0, ox, oy, out_x, out_y):
+    """Points of particles i0 .. i0 + w - 1 relative to (ox, oy), transposed into ``out_x``,
+    ``out_y`` (M, w) of the caller's dtype: the particles along the last axis, the vector lanes."""
+    m, w = out_x.shape
+    for b in range(w):
+        for j in range(m):
+            out_x[j, b] = px[i0 + b, j] - ox
+            out_y[j, b] = py[i0 + b, j] - oy
+
+
+# ---------------------------------------------------------------------------------------------
+# boundary hypotheses: generation and extension
+
+
+@njit(cache=True, nogil=True)
+def _walk_forward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_step):
+    """Regenerate points start+1 .. M-1 of particle i from point ``start`` by the curvature random walk.
+
+    Returns the updated draw counter.
+    """
+    m = px.shape[1]
+    for k in range(start, m - 1):
+        dx, dy = _arc_chord(pk[i, k], ph[i, k], d_step)
+        px[i, k + 1] = px[i, k] + dx
+        py[i, k + 1] = py[i, k] + dy
+        ph[i, k + 1] = ph[i, k] + pk[i, k] * d_step
+        kap = pk[i, k] + kappa_step * rand_normal(key, i, ctr)
+        ctr += 1
+        pk[i, k + 1] = min(max(kap, -kappa_max), kappa_max)
+    return ctr
+
+
+@njit(cache=True, nogil=True)
+def _walk_backward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_step):
+    """Regenerate points start-1 .. 0 of particle i walking backward from point ``start``."""
+    for k in range(start, 0, -1):
+        kap = pk[i, k] + kappa_step * rand_normal(key, i, ctr)
+        ctr += 1
+        kap = min(max(kap, -kappa_max), kappa_max)
+        pk[i, k - 1] = kap
+        ph[i, k - 1] = ph[i, k] - kap * d_step
+        dx, dy = _arc_chord(kap, ph[i, k - 1], d_step)
+        px[i, k - 1] = px[i, k] - dx
+        py[i, k - 1] = py[i, k] - dy
+    return ctr
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def init_hypotheses(
+    px, py, ph, pk, sx, sy, theta, d_meas, side, delta, gamma_trans, kappa_max, kappa_sd, d_step, key, max_tries, tried
+):
+    """Draw every hypothesis from the first measurement (section III-A, initialisation).
+
+    d_est ~ U[d_meas - delta, d_meas + delta] (kept > 1e-3), alpha ~ U on the measured side
+    (right: (-pi, 0), left: (0, pi)), curvature at the nearest point ~ U on the values for which
+    that point can be the nearest (convexity > -1/d_est), then the random walk both ways. A draw
+    whose polyline comes nearer to the vehicle than d_est elsewhere is redrawn, up to
+    ``max_tries`` times. ``tried`` (N,) int64 receives the number of draws used.
+    """
+    n, m = px.shape
+    h = m // 2
+    kappa_step = kappa_sd * math.sqrt(d_step)
+    for i in prange(n):
+        ctr = 0
+        for attempt in range(max_tries):
+            d_lo = max(d_meas - delta, 1e-3)
+            d = d_lo + (d_meas + delta - d_lo) * rand_uniform(key, i, ctr)
+            ctr += 1
+            a = math.pi * rand_uniform(key, i, ctr)
+            ctr += 1
+            alpha = -a if side > 0 else a
+            ux = math.cos(theta + alpha)
+            uy = math.sin(theta + alpha)
+            qx = sx + d * ux
+            qy = sy + d * uy
+            # convexity kappa_c = gamma_trans * kappa > -1/d: the boundary may not wrap around the vehicle
+            lo = max(-kappa_max, -1.0 / d)
+            kc = lo + (kappa_max - lo) * rand_uniform(key, i, ctr)
+            ctr += 1
+            px[i, h] = qx
+            py[i, h] = qy
+            ph[i, h] = math.atan2(-gamma_trans * ux, gamma_trans * uy)  # t = gamma (u_y, -u_x)
+            pk[i, h] = gamma_trans * kc
+            ctr = _walk_forward(px, py, ph, pk, i, h, key, ctr, kappa_step, kappa_max, d_step)
+            ctr = _walk_backward(px, py, ph, pk, i, h, key, ctr, kappa_step, kappa_max, d_step)
+            d2, _, _ = nearest_on_polyline(px[i], py[i], sx, sy)
+            tried[i] = attempt + 1
+            if d2 >= (d * (1.0 - 1e-9)) ** 2:
+                break
+
+
+@njit(cache=True, nogil=True)
+def _nearest_block(px, py, i0, w, qx, qy, out_d2, out_j, out_t):
+    """:func:`nearest_on_polyline` of particles i0 .. i0+w-1 to one point, the particles along the
+    vector lanes: the block's points are transposed once, then each segment is one branch-free
+    pass over the block. The same arithmetic and tie rule (first minimum) per particle."""
+    m = px.shape[1]
+    vx = np.empty((m, w))
+    vy = np.empty((m, w))
+    _transpose_block(px, py, i0, 0.0, 0.0, vx, vy)
+    out_d2[:] = np.inf
+    out_j[:] = 0
+    for j in range(m - 1):
+        ax_, ay_, bx_, by_ = vx[j], vy[j], vx[j + 1], vy[j + 1]
+        for b in range(w):
+            d2, t = _segment_d2(ax_[b], ay_[b], bx_[b], by_[b], qx, qy)
+            if j == 0:
+                out_t[b] = t  # a NaN query keeps segment 0, as nearest_on_polyline does
+            if d2 < out_d2[b]:
+                out_d2[b] = d2
+                out_j[b] = j
+                out_t[b] = t
+
+
+@njit(cache=True, nogil=True)
+def _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step) -> int:
+    """Shift particle i's polyline so that its nearest segment j becomes one of the two around
+    the centre point, extending it with fresh random curvature on the side it moved toward.
+    Returns the nearest segment's new index."""
+    m = px.shape[1]
+    h = m // 2
+    if j > h:
+        k = j - h
+        for q in range(m - k):
+            px[i, q] = px[i, q + k]
+            py[i, q] = py[i, q + k]
+            ph[i, q] = ph[i, q + k]
+            pk[i, q] = pk[i, q + k]
+        _walk_forward(px, py, ph, pk, i, m - k - 1, key, 0, kappa_step, kappa_max, d_step)
+        return j - k
+    if j < h - 1:
+        k = h - 1 - j
+        for q in range(m - 1, k - 1, -1):
+            px[i, q] = px[i, q - k]
+            py[i, q] = py[i, q - k]
+            ph[i, q] = ph[i, q - k]
+            pk[i, q] = pk[i, q - k]
+        _walk_backward(px, py, ph, pk, i, k, key, 0, kappa_step, kappa_max, d_step)
+        return j + k
+    return j
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def update_hypotheses(
+    px, py, ph, pk, sx, sy, theta, d_meas, side, delta, kappa_max, kappa_sd, d_step, key,
+    out_d, out_kappa, out_qx, out_qy, out_seg, out_frac, out_valid, out_shifted,
+):
+    """Measurement update of every hypothesis at the new vehicle position (section III-A).
+
+    For each particle: nearest point of its polyline to (sx, sy); shift the polyline so that the
+    nearest segment is one of the two around the centre point, extending with fresh random
+    curvature on the side it moved toward (it always covers +-d_hor); then derive
+    x_s = [alpha, d, kappa] and check it against (d_meas, side). Writes the per-particle outputs:
+    distance, curvature, nearest point, segment index, fraction, validity (1 valid, 0 rejected)
+    and whether the polyline was shifted and extended (1), which makes it differ from any copy it
+    had. The bearing alpha is the angle of the nearest point seen from the vehicle; only its side
+    is needed here, so no angle is computed (``particle_summary`` and the estimator derive it).
+    """
+    n, m = px.shape
+    h = m // 2
+    kappa_step = kappa_sd * math.sqrt(d_step)
+    hx = math.cos(theta)
+    hy = math.sin(theta)
+    blocks = (n + _BLOCK - 1) // _BLOCK
+    for blk in prange(blocks):
+        i0 = blk * _BLOCK
+        w = min(n, i0 + _BLOCK) - i0
+        b_d2 = np.empty(w)
+        b_j = np.empty(w, dtype=np.int64)
+        b_t = np.empty(w)
+        _nearest_block(px, py, i0, w, sx, sy, b_d2, b_j, b_t)
+        for b in range(w):
+            i = i0 + b
+            d2, j, t = b_d2[b], b_j[b], b_t[b]
+            shifted = j > h or j < h - 1
+            out_shifted[i] = 1 if shifted else 0
+            if shifted:  # about one particle in ten per update: kept out of line
+                j = _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step)
+            qx = px[i, j] + t * (px[i, j + 1] - px[i, j])
+            qy = py[i, j] + t * (py[i, j + 1] - py[i, j])
+            rx = qx - sx
+            ry = qy - sy
+            d = math.sqrt(d2)
+            cross = hx * ry - hy * rx
+            est_side = -1 if cross > 0.0 else 1
+            out_d[i] = d
+            out_kappa[i] = pk[i, j]
+            out_qx[i] = qx
+            out_qy[i] = qy
+            out_seg[i] = j
+            out_frac[i] = t
+            out_valid[i] = 1 if (abs(d - d_meas) <= delta and est_side == side) else 0
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def resample_hypotheses(px, py, ph, pk, seg, frac, src, fresh_ahead, kappa_max, kappa_sd, d_step, key):
+    """Replace particle i by a copy of particle src[i] wherever src[i] != i.
+
+    ``src`` must map every rejected particle to a surviving one (survivors map to themselves), so
+    copies read rows that are never written in this call. With ``fresh_ahead`` the copy gets
+    fresh random boundary beyond the end of its nearest segment.
+    """
+    n, m = px.shape
+    kappa_step = kappa_sd * math.sqrt(d_step)
+    for i in prange(n):
+        s = src[i]
+        if s == i:
+            continue
+        for q in range(m):
+            px[i, q] = px[s, q]
+            py[i, q] = py[s, q]
+            ph[i, q] = ph[s, q]
+            pk[i, q] = pk[s, q]
+        seg[i] = seg[s]
+        frac[i] = frac[s]
+        if fresh_ahead:
+            start = seg[i] + 1
+            if start < m - 1:
+                kap = pk[i, start] + kappa_step * rand_normal(key, i, 0)
+                pk[i, start] = min(max(kap, -kappa_max), kappa_max)
+                _walk_forward(px, py, ph, pk, i, start, key, 1, kappa_step, kappa_max, d_step)
+
+
+@njit(cache=True, nogil=True)
+def systematic_counts(cdf, u, out_counts):
+    """How many of the N systematic positions (u + k) / N, k = 0..N-1, fall in each slot of the
+    cumulative weights ``cdf`` (N,): slot i takes the positions p with cdf[i-1] <= p < cdf[i]
+    (the last slot also those beyond the end). One merge of two sorted sequences, the same
+    counts as ``bincount(searchsorted(cdf, positions, "right").clip(0, N - 1))``.
+    """
+    n = cdf.shape[0]
+    out_counts[:] = 0
+    j = 0
+    for k in range(n):
+        pos = (u + k) / n
+        while j < n and cdf[j] <= pos:
+            j += 1
+        out_counts[min(j, n - 1)] += 1
+
+
+@njit(cache=True, nogil=True)
+def likelihood_cdf(valid, d, d_meas, sigma, out_cdf) -> float:
+    """Cumulative normalised weights of the soft measurement weighting: particle i weighs
+    exp(-((d_i - d_meas) / sigma)^2 / 2) if valid, else 0. Returns the total weight; ``out_cdf``
+    is meaningful only when it is > 0. Sums run in index order."""
+    n = d.shape[0]
+    total = 0.0
+    for i in range(n):
+        r = (d[i] - d_meas) / sigma
+        w = math.exp(-0.5 * (r * r)) if valid[i] != 0 else 0.0
+        out_cdf[i] = w
+        total += w
+    acc = 0.0
+    for i in range(n):
+        acc += out_cdf[i] / total
+        out_cdf[i] = acc
+    return total
+
+
+@njit(cache=True, nogil=True)
+def systematic_sources(cdf, u, out_src) -> int:
+    """Source slot of every particle after systematic resampling at offset ``u`` in [0, 1): a
+    slot drawn at least once keeps its particle (maps to itself); the slots drawn zero times
+    take, in index order, the extra copies of the slots drawn more than once, in index order.
+    Returns the number of slots overwritten."""
+    n = cdf.shape[0]
+    counts = np.empty(n, dtype=np.int64)
+    systematic_counts(cdf, u, counts)
+    donor = 0
+    spare = counts[0] - 1 if n else 0  # extra copies the current donor still has to give
+    moved = 0
+    for i in range(n):
+        out_src[i] = i
+        if counts[i] == 0:
+            while spare <= 0:
+                donor += 1
+                spare = counts[donor] - 1
+            out_src[i] = donor
+            spare -= 1
+            moved += 1
+    return moved
+
+
+@njit(cache=True, nogil=True)
+def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
+    """Moments of the particle set for the estimate, sums in index order. ``out`` (10,):
+    circular mean bearing, mean resultant length, smallest and largest bearing deviation from
+    the mean (in (-pi, pi]), mean and standard deviation of d, of kappa, mean nearest point x, y.
+
+    A particle's bearing is the direction of its nearest point (qx, qy) seen from the vehicle at
+    (sx, sy), relative to the heading theta, taken as a unit vector (a nearest point at the
+    vehicle itself counts as bearing -theta, as atan2(0, 0) - theta). The extreme deviations are
+    found by comparing a pseudo-angle (monotone in the angle, no trigonometric call), then one
+    atan2 each.
+    """
+    n = d.shape[0]
+    hx = math.cos(theta)
+    hy = math.sin(theta)
+    vc = np.empty(n)
+    vs = np.empty(n)
+    c = 0.0
+    s = 0.0
+    for i in range(n):
+        vc[i], vs[i] = _bearing_vector(qx[i] - sx, qy[i] - sy, hx, hy)
+        c += vc[i]
+        s += vs[i]
+    c /= n
+    s /= n
+    mean = math.atan2(s, c)
+    mc = math.cos(mean)
+    ms = math.sin(mean)
+    p_lo = np.inf
+    p_hi = -np.inf
+    i_lo = 0
+    i_hi = 0
+    for i in range(n):
+        p = _pseudo_angle(vc[i] * mc + vs[i] * ms, vs[i] * mc - vc[i] * ms)
+        if p < p_lo:
+            p_lo = p
+            i_lo = i
+        if p > p_hi:
+            p_hi = p
+            i_hi = i
+    out[0] = mean
+    out[1] = math.hypot(c, s)
+    for k, i in ((2, i_lo), (3, i_hi)):
+        out[k] = math.atan2(vs[i] * mc - vc[i] * ms, vc[i] * mc + vs[i] * ms)
+    out[4], out[5] = _mean_std(d)
+    out[6], out[7] = _mean_std(kappa)
+    out[8] = _mean(qx)
+    out[9] = _mean(qy)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _bearing_vector(rx, ry, hx, hy) -> tuple[float, float]:
+    """Unit vector of the map-frame offset (rx, ry) in the vehicle frame of heading (hx, hy)."""
+    r = math.sqrt(rx * rx + ry * ry)
+    if r > 0.0:
+        return (rx * hx + ry * hy) / r, (ry * hx - rx * hy) / r
+    return hx, -hy
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pseudo_angle(x, y) -> float:
+    """A number in (-2, 2] increasing with atan2(y, x) (the angle's quadrant and the slope)."""
+    a = abs(x) + abs(y)
+    if a == 0.0:
+        return 0.0
+    q = y / a  # in [-1, 1], increasing with the angle on x >= 0
+    if x >= 0.0:
+        return q
+    return (1.0 - q) + 1.0 if y >= 0.0 else -(1.0 + q) - 1.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mean(x) -> float:
+    acc = 0.0
+    for i in range(x.shape[0]):
+        acc += x[i]
+    return acc / x.shape[0]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mean_std(x) -> tuple[float, float]:
+    m = _mean(x)
+    acc = 0.0
+    for i in range(x.shape[0]):
+        r = x[i] - m
+        acc += r * r
+    return m, math.sqrt(acc / x.shape[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# planner
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
+    """Roll out every candidate's control sequence exactly (eq. 1), with the arithmetic of
+    ``kinematics.advance`` sub-step by sub-step (its series computed once per held yaw rate).
+
+    acc, yaw : (C, S) controls held over sub-steps of ``h`` seconds.
+    out_xy   : (C, S+1, 2) positions, out_xy[:, 0] = start.
+    out_len  : (C, S) path length travelled in each sub-step (speed is monotone within it).
+    out_v, out_th : (C, S+1) speed and heading.
+    """
+    c, s = acc.shape
+    for ci in prange(c):
+        px_, py_, pt, pv = x, y, theta, v
+        out_xy[ci, 0, 0] = px_
+        out_xy[ci, 0, 1] = py_
+        out_v[ci, 0] = pv
+        out_th[ci, 0] = pt
+        w_held = yaw[ci, 0]
+        e1, e2 = series(w_held, h)
+        for k in range(s):
+            if yaw[ci, k] != w_held:  # the yaw rate is held over whole planning steps: few changes
+                w_held = yaw[ci, k]
+                e1, e2 = series(w_held, h)
+            nx, ny, nt, nv = advance_series(px_, py_, pt, pv, acc[ci, k], yaw[ci, k], h, v_max, e1, e2)
+            # speed is linear (then constant) within a sub-step, so the length is its trapezoid,
+            # split where it saturates; (v0 + v1) / 2 * h bounds it from above in every case
+            out_len[ci, k] = 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
+            if acc[ci, k] < 0.0 and pv + acc[ci, k] * h < 0.0:
+                out_len[ci, k] = 0.5 * pv * pv / -acc[ci, k]
+            elif acc[ci, k] > 0.0 and pv + acc[ci, k] * h > v_max:
+                t1 = (v_max - pv) / acc[ci, k]
+                out_len[ci, k] = 0.5 * (pv + v_max) * t1 + v_max * (h - t1)
+            px_, py_, pt, pv = nx, ny, nt, nv
+            out_xy[ci, k + 1, 0] = px_
+            out_xy[ci, k + 1, 1] = py_
+            out_v[ci, k + 1] = pv
+            out_th[ci, k + 1] = pt
+
+
+@njit(cache=True, nogil=True)
+def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d_max, out_safe, out_conv, out_maxd):
+    """Constraints of section III-B on every candidate path.
+
+    Safety: every point of the continuous path lies in the disk of ``safe_radius`` around
+    (sx, sy). Between samples a and b the path (length L) stays within
+    (|a - s| + |b - s| + L) / 2 of s, so that bound is checked per sub-step.
+    Convergence: from the first sample that enters the tightened half-disk
+    {(p - s) . t >= d_dec} on, every sample stays in it, and the last (at rest) is in it.
+    Maximum distance: |p - c| <= d_max at every sample (plus half a sub-step length).
+    Writes boolean results per candidate.
+    """
+    c, s1, _ = xy.shape
+    for ci in range(c):
+        safe = True
+        maxd = True
+        r_prev = math.hypot(xy[ci, 0, 0] - sx, xy[ci, 0, 1] - sy)
+        for k in range(s1 - 1):
+            r_next = math.hypot(xy[ci, k + 1, 0] - sx, xy[ci, k + 1, 1] - sy)
+            if 0.5 * (r_prev + r_next + seg_len[ci, k]) > safe_radius:
+                safe = False
+                break
+            r_prev = r_next
+        if safe:
+            for k in range(s1):
+                if math.hypot(xy[ci, k, 0] - cx, xy[ci, k, 1] - cy) > d_max:
+                    maxd = False
+                    break
+        entered = False
+        conv = True
+        for k in range(s1):
+            inside = (xy[ci, k, 0] - sx) * tx + (xy[ci, k, 1] - sy) * ty >= d_dec
+            if inside:
+                entered = True
+            elif entered:
+                conv = False
+                break
+        if not entered:
+            conv = False
+        out_safe[ci] = safe
+        out_conv[ci] = conv
+        out_maxd[ci] = maxd
+
+
+_LANES = 8  # independent partial sums of _lane_sum
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _lane_sum(x) -> float:
+    """Sum of ``x`` as eight interleaved partial sums, added in order at the end: the additions
+    pipeline (and vectorise) instead of each waiting for the last, in a fixed order."""
+    part = np.zeros(_LANES)
+    body = x.shape[0] - x.shape[0] % _LANES
+    for q0 in range(0, body, _LANES):
+        for lane in range(_LANES):
+            part[lane] += x[q0 + lane]
+    acc = 0.0
+    for lane in range(_LANES):
+        acc += part[lane]
+    for q in range(body, x.shape[0]):
+        acc += x[q]
+    return acc
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c, out_e_mean):
+    """Distance c_i(p) of eq. (4) for every query point and particle, and the progress e_i(p)
+    averaged over the particles.
+
+    weight : (N,) int64 multiplicity of each (distinct) hypothesis; they sum to the particle count.
+    qx, qy : (K,) query points (distinct planned positions), map frame, m.
+    ox, oy : local origin, m (the vehicle position): the arithmetic is float32 relative to it.
+    out_c  : (K, N) float32 distance from each query point to each particle's polyline, m.
+    out_e_mean : (K,) weighted mean over the particles of the arc advance of the nearest point
+             along each polyline relative to its current nearest point (seg0 + frac0), m. Summed
+             per block of particles, eight partial sums each, then over the blocks in order: the
+             same result whatever the thread count.
+
+    Exact brute force over every segment with the arithmetic of ``nearest_on_polyline`` (first
+    minimum wins), in float32 on coordinates relative to (ox, oy): within the 10 m planning disk
+    a distance is within about 1e-6 m of the float64 one. The reference backend repeats the same
+    float32 operations, so both give identical results. Particles are taken in blocks, their
+    segments laid out with the particles along the last axis, so the innermost loop runs over
+    the particles of one segment for one query point: branch-free, contiguous, eight float32
+    lanes per vector instruction. Blocks are split over the threads.
+    """
+    n, m = px.shape
+    k_count = qx.shape[0]
+    s_count = m - 1
+    blocks = (n + _BLOCK - 1) // _BLOCK
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    lqx = np.empty(k_count, np.float32)
+    lqy = np.empty(k_count, np.float32)
+    for k in range(k_count):
+        lqx[k] = qx[k] - ox
+        lqy[k] = qy[k] - oy
+    e_part = np.empty((blocks, k_count))
+    for blk in prange(blocks):
+        i0 = blk * _BLOCK
+        w = min(n, i0 + _BLOCK) - i0
+        # the block's points relative to the origin, transposed (particles along the last axis),
+        # then per segment j its edge vector and 1 / |edge|^2, in contiguous vectorised passes
+        vx = np.empty((m, w), np.float32)
+        vy = np.empty((m, w), np.float32)
+        seg = np.empty((3, s_count, w), np.float32)
+        best = np.full((k_count, w), np.inf, np.float32)
+        best_r = np.zeros((k_count, w), np.float32)
+        _transpose_block(px, py, i0, ox, oy, vx, vy)
+        for j in range(s_count):
+            ax_, ay_, bx_, by_ = vx[j], vy[j], vx[j + 1], vy[j + 1]
+            sex, sey, sinv = seg[0, j], seg[1, j], seg[2, j]
+            for b in range(w):
+                ex = bx_[b] - ax_[b]
+                ey = by_[b] - ay_[b]
+                ee = ex * ex + ey * ey
+                sex[b] = ex
+                sey[b] = ey
+                sinv[b] = one / ee if ee > zero else zero
+        for j in range(s_count):
+            sax, say, sex, sey, sinv = vx[j], vy[j], seg[0, j], seg[1, j], seg[2, j]
+            jf = np.float32(j)
+            for k in range(k_count):
+                x = lqx[k]
+                y = lqy[k]
+                bk = best[k]
+                brk = best_r[k]
+                for b in range(w):
+                    wx = x - sax[b]
+                    wy = y - say[b]
+                    ex = sex[b]
+                    ey = sey[b]
+                    t = min(max((wx * ex + wy * ey) * sinv[b], zero), one)
+                    dx = wx - t * ex
+                    dy = wy - t * ey
+                    d2 = dx * dx + dy * dy
+                    if d2 < bk[b]:
+                        bk[b] = d2
+                        brk[b] = jf + t
+        r0 = np.empty(w)
+        wf = np.empty(w)
+        for b in range(w):
+            r0[b] = seg0[i0 + b] + frac0[i0 + b]
+            wf[b] = weight[i0 + b]
+        e = np.empty(w)
+        for k in range(k_count):
+            for b in range(w):
+                out_c[k, i0 + b] = np.sqrt(best[k, b])
+                e[b] = wf[b] * ((best_r[k, b] - r0[b]) * d_step)
+            e_part[blk, k] = _lane_sum(e)
+    total = 0
+    for i in range(n):
+        total += weight[i]
+    for k in range(k_count):
+        acc = 0.0
+        for blk in range(blocks):
+            acc += e_part[blk, k]
+        out_e_mean[k] = acc / total
+
+
+@njit(cache=True, nogil=True)
+def select_kth_row(row: np.ndarray, kth: int, scratch: np.ndarray) -> float:
+    """The kth smallest of ``row`` (unchanged), exactly, in about two passes over it.
+
+    ``scratch`` is (2, n) of the row's dtype. A stride sample brackets the kth smallest between
+    two of its order statistics (lo, hi), 2 standard deviations of the sample rank either side.
+    A vectorised pass counts the values below lo and up to hi; if the kth lies in the bracket,
+    one branch-free pass copies the values inside it (a few hundred) to scratch, where the
+    answer is selected. A bracket that missed (1% of the planner's rows; more where periodic
+    data fools the sample) falls back to selecting in a copy of the whole row.
+    """
+    n = row.shape[0]
+    lt, gt = scratch[0], scratch[1]
+    stride = 16
+    m = (n + stride - 1) // stride
+    if n < 1024:
+        lt[:n] = row
+        return select_kth(lt[:n], kth, gt)
+    expect = (kth + 0.5) * m / n
+    margin = 2.0 * math.sqrt(max(expect * (1.0 - expect / m), 1.0)) + 1.0
+    r_lo = max(int(expect - margin), 0)
+    r_hi = min(int(expect + margin) + 1, m - 1)
+    for q in range(m):
+        lt[q] = row[q * stride]
+    lo = select_kth(lt[:m], r_lo, gt)
+    for q in range(m):  # the selection reordered the sample: take it again (it is in cache)
+        lt[q] = row[q * stride]
+    hi = select_kth(lt[:m], r_hi, gt)
+    below, upto = _count_brackets(row, lo, hi)
+    if not below <= kth < upto:
+        lt[:n] = row
+        return select_kth(lt[:n], kth, gt)
+    count = 0
+    for q in range(n):  # every value is written, only those in [lo, hi] advance the count
+        v = row[q]
+        lt[count] = v
+        count += 1 if (v >= lo and v <= hi) else 0
+    return select_kth(lt[:count], kth - below, gt)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _count_brackets(row, lo, hi) -> tuple[int, int]:
+    """How many values of ``row`` lie below ``lo``, and how many at or below ``hi`` (one
+    vectorised pass: two compares and two 32-bit counts per value)."""
+    below = np.int32(0)
+    upto = np.int32(0)
+    for q in range(row.shape[0]):
+        v = row[q]
+        below += np.int32(v < lo)
+        upto += np.int32(v <= hi)
+    return int(below), int(upto)
+
+
+@njit(cache=True, nogil=True)
+def select_kth(a: np.ndarray, kth: int, spare: np.ndarray) -> float:
+    """The kth smallest (0-based) of ``a``; reorders ``a`` and overwrites ``spare`` (at least as
+    long). NaN-free input.
+
+    Quickselect without data-dependent branches: each pass splits the values around a
+    median-of-three pivot, writing every value both to the next slot of the lesser ones
+    (compacted in place at the front of ``a``) and to the next slot of the greater ones (at the
+    front of ``spare``), and advancing the one it belongs to; values equal to the pivot are
+    dropped, so every pass shrinks the range and ties cost nothing. Slots written are never
+    ahead of the value being read, so both compactions are safe in place. After an unlucky run
+    of passes (an adversarial order) the rest is sorted instead.
+    """
+    length = a.shape[0]
+    in_spare = False
+    passes = 0
+    while True:
+        src = spare if in_spare else a
+        x = src[0]
+        y = src[length >> 1]
+        z = src[length - 1]
+        pivot = max(min(x, y), min(max(x, y), z))
+        n_lt = 0
+        n_gt = 0
+        for i in range(length):
+            v = src[i]
+            a[n_lt] = v
+            spare[n_gt] = v
+            n_lt += 1 if v < pivot else 0
+            n_gt += 1 if v > pivot else 0
+        if kth < n_lt:
+            length = n_lt
+            in_spare = False
+        elif kth >= length - n_gt:
+            kth -= length - n_gt
+            length = n_gt
+            in_spare = True
+        else:
+            return pivot
+        passes += 1
+        if passes > 64:
+            rest = np.sort((spare if in_spare else a)[:length])
+            return rest[kth]
+
+
+DIST_QUANTILE = 0  # modes of query_statistics' distance statistic
+DIST_MIN_MEAN = 1
+DIST_ABS_MEAN = 2
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def query_statistics(c, weight, mode, kq, d_des, out_dist):
+    """Per query point, over particles given as distinct hypotheses with multiplicities, one
+    distance statistic for eq. (4) or its variants:
+
+    mode DIST_QUANTILE : the kq-th smallest distance, counting multiplicity (0-based);
+    mode DIST_MIN_MEAN : mean of min(c, d_des) (the paper's term);
+    mode DIST_ABS_MEAN : mean of |c - d_des|.
+
+    c      : (K, U) distance per query point and distinct hypothesis.
+    weight : (U,) int64 multiplicities; their sum is the particle count N.
+    """
+    k_count, u = c.shape
+    n = 0
+    for q in range(u):
+        n += weight[q]
+    for k in prange(k_count):
+        if mode == DIST_QUANTILE:
+            if n == u:  # every hypothesis distinct: plain selection
+                out_dist[k] = select_kth_row(c[k], kq, np.empty((2, u), c.dtype))
+            else:
+                order = np.argsort(c[k])
+                acc = 0
+                val = c[k, order[u - 1]]
+                for q in range(u):
+                    acc += weight[order[q]]
+                    if acc > kq:
+                        val = c[k, order[q]]
+                        break
+                out_dist[k] = val
+        else:
+            acc = 0.0
+            for q in range(u):
+                acc += weight[q] * (min(c[k, q], d_des) if mode == DIST_MIN_MEAN else abs(c[k, q] - d_des))
+            out_dist[k] = acc / n

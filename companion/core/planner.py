@@ -1,0 +1,249 @@
+"""Receding-horizon planner (paper sections III-B to III-D).
+
+Each control period it builds the candidate trajectories (eq. 7, 8, and rotate-in-place
+candidates at rest), rolls them out exactly (eq. 1), keeps those that satisfy the three
+constraints (safe disk, convergence half-disk, maximum distance), scores them with eq. (4) over
+the particles' boundary hypotheses and commands the first control period of the best. When none
+is feasible it keeps executing the previous probational trajectory, shifted by one period; that
+trajectory stays inside the previous safe disk and ends at rest, so it is safe (Prop. 4.1).
+
+Time grid: candidates are control sequences over S = j_max * n sub-steps of h = control_period
+seconds (n = dt_plan / control_period), so the first sub-step is exactly what is executed and
+the fallback shift is one sub-step. Costs are evaluated at the planning-step ends j = 1..j_max.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core import kernels
+from companion.core.config import Params
+from companion.core.types import Estimate, PlanDiagnostics, Setpoint
+
+_REST_SPEED = 1e-3  # m/s: below this the vehicle is "at rest" and rotate-in-place candidates are added
+_REST_OFFSETS = np.radians([-60.0, -30.0, 0.0, 30.0, 60.0])
+
+
+@dataclass
+class CandidateSet:
+    """Control sequences of all candidates. acc, yaw: (C, S); first_dv, lam: (C,)."""
+
+    acc: np.ndarray
+    yaw: np.ndarray
+    first_dv: np.ndarray
+    lam: np.ndarray
+
+
+class Planner:
+    def __init__(self, params: Params, kern=kernels):
+        self.kern = kern  # companion.core.kernels (compiled) or companion.core.reference (plain numpy)
+        self.params = params
+        pl = params.planner
+        self.h = pl.control_period
+        self.n_sub = int(round(pl.dt_plan / pl.control_period))
+        self.S = pl.j_max * self.n_sub
+        # eq. (8): u_theta(j) = u_theta,max * sgn(Lambda) * sat_0^1(|Lambda| - j), held per planning step
+        self._lams = np.asarray(pl.lambdas, dtype=np.float64)
+        steps = np.arange(pl.j_max)
+        turn = params.vehicle.yaw_rate_max * np.sign(self._lams)[:, None] * np.clip(np.abs(self._lams)[:, None] - steps[None, :], 0.0, 1.0)
+        self._yaw_moving = np.repeat(turn, self.n_sub, axis=1)  # (L, S), the same every period
+        # the probational trajectory being executed: planned speeds (S+1,), yaw rates (S,), path (S+1, 2)
+        self._prev_v: np.ndarray | None = None
+        self._prev_yaw: np.ndarray | None = None
+        self._prev_xy: np.ndarray | None = None
+        self._prev_k = 0
+        self.fallbacks = 0
+        self.recoveries = 0
+        # work counters for the benchmark: point-to-boundary queries and the time spent on them
+        self.queries = 0
+        self.query_seconds = 0.0
+
+    def reset(self) -> None:
+        self._prev_v = self._prev_yaw = self._prev_xy = None
+        self._prev_k = 0
+
+    # -----------------------------------------------------------------------------------------
+    # candidates
+
+    def first_step_changes(self, v: float) -> np.ndarray:
+        """Speed changes over the first planning step: eq. (7) plus the configured extras."""
+        pl, veh = self.params.planner, self.params.vehicle
+        up = min(pl.u_sp * pl.dt_plan, veh.v_max - v)
+        down = -min(pl.u_sp * pl.dt_plan, v)
+        dvs = [up, down] + [min(max(dv, -v), veh.v_max - v) for dv in pl.extra_first_dv]
+        out: list[float] = []
+        for dv in dvs:
+            if all(abs(dv - o) > 1e-9 for o in out):
+                out.append(dv)
+        return np.array(out)
+
+    def candidates(self, v: float, tangent_heading: float, away_heading: float, theta: float, safe_radius: float = math.inf) -> CandidateSet:
+        pl, veh = self.params.planner, self.params.vehicle
+        n, S = self.n_sub, self.S
+        dvs = self.first_step_changes(v)
+        lams, yaw_moving = self._lams, self._yaw_moving
+        # every (first-step change, Lambda) pair, first-step change major: acc (D, S) x yaw (L, S)
+        acc = np.full((dvs.size, S), -pl.u_sp)
+        acc[:, :n] = (dvs / pl.dt_plan)[:, None]
+        moving = CandidateSet(np.repeat(acc, lams.size, axis=0), np.tile(yaw_moving, (dvs.size, 1)),
+                              np.repeat(dvs, lams.size), np.tile(lams, dvs.size))
+        if v >= _REST_SPEED:
+            return moving
+        acc_list, yaw_list, dv_list, lam_list = [], [], [], []
+        # Assumption 3.1: rotate in place, then equal and opposite accelerations (a forward perturbation)
+        for base in (tangent_heading, away_heading):
+            for off in _REST_OFFSETS:
+                dpsi = kernels.wrap(base + off - theta)
+                n_rot = int(math.ceil(abs(dpsi) / (veh.yaw_rate_max * self.h) - 1e-9))
+                # the paper's perturbation (u_sp), half of it, and one sized to fit the safe disk
+                # (it travels u dt^2, so near a wall it can still move; see README "Departures")
+                fit = min(max(0.8 * safe_radius / pl.dt_plan**2, 0.01 * pl.u_sp), pl.u_sp)
+                for u in (pl.u_sp, 0.5 * pl.u_sp, fit) if pl.fit_perturbation else (pl.u_sp,):
+                    acc = np.full(S, -u)
+                    yaw = np.zeros(S)
+                    if n_rot:
+                        acc[:n_rot] = 0.0
+                        yaw[:n_rot] = dpsi / (n_rot * self.h)
+                    acc[n_rot : n_rot + n] = u
+                    acc_list.append(acc)
+                    yaw_list.append(yaw)
+                    dv_list.append(0.0)
+                    lam_list.append(np.nan)
+        return CandidateSet(np.concatenate([moving.acc, acc_list]), np.concatenate([moving.yaw, yaw_list]),
+                            np.concatenate([moving.first_dv, dv_list]), np.concatenate([moving.lam, lam_list]))
+
+    # -----------------------------------------------------------------------------------------
+
+    def plan(self, x: float, y: float, theta: float, v: float, d_meas: float, est: Estimate, hyp: "HypothesisArrays") -> tuple[Setpoint, PlanDiagnostics]:
+        """Choose the next setpoint. ``hyp`` gives the polylines and the nearest-point views."""
+        params = self.params
+        pl, veh = params.planner, params.vehicle
+        g = params.gamma_trans
+        v = min(max(v, 0.0), veh.v_max)
+        safe_radius = d_meas - params.estimator.delta_d_meas - veh.d0
+        line = theta + est.alpha_mean
+        ux, uy = math.cos(line), math.sin(line)
+        tx, ty = g * uy, -g * ux  # travel direction along the boundary
+        tangent_heading = math.atan2(ty, tx)
+        away_heading = math.atan2(-uy, -ux)
+        cand = self.candidates(v, tangent_heading, away_heading, theta, safe_radius)
+        C = cand.acc.shape[0]
+        xy = np.empty((C, self.S + 1, 2))
+        seg_len = np.empty((C, self.S))
+        vv = np.empty((C, self.S + 1))
+        th = np.empty((C, self.S + 1))
+        self.kern.rollout(x, y, theta, v, cand.acc, cand.yaw, self.h, veh.v_max, xy, seg_len, vv, th)
+        safe = np.empty(C, dtype=np.bool_)
+        conv = np.empty(C, dtype=np.bool_)
+        maxd = np.empty(C, dtype=np.bool_)
+        self.kern.check_constraints(
+            xy, seg_len, x, y, safe_radius, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, safe, conv, maxd
+        )
+        feasible = safe & conv & maxd
+        cost = np.full(C, np.inf)
+        recovery = False
+        pool = feasible
+        if not feasible.any() and pl.recovery and v < _REST_SPEED:
+            # at rest with no convergent move: allow a safe move that ignores convergence (recovery)
+            pool = safe & maxd & (np.abs(xy[:, -1] - [x, y]).sum(axis=1) > 1e-6)
+            recovery = bool(pool.any())
+        if pool.any():
+            cost[pool] = self.costs(xy[pool], cand.first_dv[pool], hyp)
+        chosen = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
+        fallback = chosen < 0
+        if not fallback:
+            self._prev_v = vv[chosen].copy()
+            self._prev_yaw = cand.yaw[chosen].copy()
+            self._prev_xy = xy[chosen].copy()
+            self._prev_k = 1  # next period starts at sample 1 of this trajectory
+            if recovery:
+                self.recoveries += 1
+            setpoint = Setpoint(float(vv[chosen, 1]), float(cand.yaw[chosen, 0]))
+            chosen_path = xy[chosen]
+        else:
+            self.fallbacks += 1
+            setpoint, chosen_path = self._fallback_step()
+        diag = PlanDiagnostics(
+            safe_radius=safe_radius,
+            line_angle=line,
+            candidate_first_dv=cand.first_dv,
+            candidate_lambda=cand.lam,
+            candidate_cost=cost,
+            candidate_feasible=feasible,
+            candidate_paths=xy,
+            chosen=chosen,
+            chosen_path=chosen_path,
+            fallback=fallback,
+            recovery=recovery,
+        )
+        return setpoint, diag
+
+    def _fallback_step(self) -> tuple[Setpoint, np.ndarray]:
+        if self._prev_v is None or self._prev_k >= self.S:
+            return Setpoint.stop(), np.zeros((1, 2))
+        k = self._prev_k
+        self._prev_k += 1
+        return Setpoint(float(self._prev_v[k + 1]), float(self._prev_yaw[k])), self._prev_xy[k:]
+
+    def fallback_setpoint(self) -> tuple[Setpoint, np.ndarray]:
+        """Next setpoint of the previous trajectory (used also while measurements are invalid)."""
+        self.fallbacks += 1
+        return self._fallback_step()
+
+    # -----------------------------------------------------------------------------------------
+
+    def costs(self, xy: np.ndarray, first_dv: np.ndarray, hyp: "HypothesisArrays") -> np.ndarray:
+        """Eq. (4) for candidate paths xy (C, S+1, 2) with first-step speed changes (C,)."""
+        pl = self.params.planner
+        pts = xy[:, self.n_sub :: self.n_sub][:, : pl.j_max]  # (C, j_max, 2): ends of planning steps
+        # distinct positions (a trajectory at rest repeats its last one); as complex numbers the
+        # sort is the same lexicographic (x, y) order as np.unique(axis=0), several times faster
+        flat = np.ascontiguousarray(pts).reshape(-1, 2).view(np.complex128).reshape(-1)
+        uniq_c, inverse = np.unique(flat, return_inverse=True)
+        uniq = uniq_c.view(np.float64).reshape(-1, 2)
+        inverse = inverse.reshape(-1)
+        n = hyp.px.shape[0]
+        k = uniq.shape[0]
+        rep, weight = hyp.representatives, hyp.counts
+        if rep.size == n:
+            px, py, seg, frac = hyp.px, hyp.py, hyp.seg, hyp.frac
+        else:
+            px, py, seg, frac = hyp.px[rep], hyp.py[rep], hyp.seg[rep], hyp.frac[rep]
+        c = np.empty((k, rep.size), dtype=np.float32)
+        progress = np.empty(k)
+        ox, oy = xy[0, 0]  # every candidate starts at the vehicle: the queries' local origin
+        t0 = time.perf_counter()
+        self.kern.boundary_queries(px, py, seg, frac, weight, self.params.estimator.d_step,
+                                   np.ascontiguousarray(uniq[:, 0]), np.ascontiguousarray(uniq[:, 1]),
+                                   float(ox), float(oy), c, progress)
+        self.query_seconds += time.perf_counter() - t0
+        self.queries += k * rep.size
+        if pl.distance_quantile is not None:
+            mode, kq = kernels.DIST_QUANTILE, min(int(pl.distance_quantile * (n - 1)), n - 1)
+        else:
+            mode, kq = (kernels.DIST_MIN_MEAN if pl.distance_cost == "paper" else kernels.DIST_ABS_MEAN), -1
+        dist = np.empty(k)
+        self.kern.query_statistics(c, weight, mode, kq, pl.d_des, dist)
+        if mode == kernels.DIST_QUANTILE:
+            dist_term = -pl.gamma1 * np.minimum(dist, pl.d_des) if pl.distance_cost == "paper" else pl.gamma1 * np.abs(dist - pl.d_des)
+        else:
+            dist_term = (-pl.gamma1 if mode == kernels.DIST_MIN_MEAN else pl.gamma1) * dist
+        per_point = (-progress + dist_term)[inverse].reshape(pts.shape[0], pts.shape[1])
+        return per_point.sum(axis=1) - pl.gamma2 * first_dv / pl.dt_plan
+
+
+@dataclass
+class HypothesisArrays:
+    """What the cost needs of the estimator: polylines (N, M), nearest segment/fraction (N,),
+    and the distinct hypotheses: representative indices (U,) and their multiplicities (U,)."""
+
+    px: np.ndarray
+    py: np.ndarray
+    seg: np.ndarray
+    frac: np.ndarray
+    representatives: np.ndarray
+    counts: np.ndarray

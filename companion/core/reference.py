@@ -1,0 +1,328 @@
+"""Plain-numpy reference implementation of the compiled kernels, same signatures.
+
+``BoundaryFollower(params, seed, backend="numpy")`` runs the same estimator and planner drivers
+on these functions instead of :mod:`companion.core.kernels`. They are written for clarity, vectorised
+with numpy where that is natural and per-particle Python where the algorithm is sequential
+(extending a polyline). ``companion bench`` times both on the same inputs and a test checks that
+they choose the same setpoints.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.core import kernels as _k
+from companion.core.kinematics import advance
+
+DIST_QUANTILE, DIST_MIN_MEAN, DIST_ABS_MEAN = _k.DIST_QUANTILE, _k.DIST_MIN_MEAN, _k.DIST_ABS_MEAN
+_MASK = (1 << 64) - 1
+_GOLDEN, _MIX1, _MIX2 = 0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
+_NORMAL_STREAM = 1 << 40
+
+
+def _splitmix(z: int) -> int:
+    z = (z + _GOLDEN) & _MASK
+    z = ((z ^ (z >> 30)) * _MIX1) & _MASK
+    z = ((z ^ (z >> 27)) * _MIX2) & _MASK
+    return z ^ (z >> 31)
+
+
+def rand_bits(key, i: int, k: int) -> int:
+    return _splitmix((_splitmix(int(key) ^ _splitmix(i)) + k) & _MASK)
+
+
+def _unit(z: int) -> float:
+    return float((z >> 11) + 1) * (1.0 / 9007199254740992.0)
+
+
+def rand_uniform(key, i: int, k: int) -> float:
+    return _unit(rand_bits(key, i, k))
+
+
+_ZIG_K = [int(v) for v in _k._ZIG_K]
+_ZIG_W = [float(v) for v in _k._ZIG_W]
+_ZIG_F = [float(v) for v in _k._ZIG_F]
+_MANTISSA = (1 << 52) - 1
+
+
+def rand_normal(key, i: int, k: int) -> float:
+    """The ziggurat of ``kernels.rand_normal``, draw for draw."""
+    z = rand_bits(key, i, _NORMAL_STREAM + k)
+    state = z
+    while True:
+        layer, negative, mag = z & 0xFF, (z >> 8) & 1, (z >> 9) & _MANTISSA
+        x = mag * _ZIG_W[layer]
+        x = -x if negative else x
+        if mag < _ZIG_K[layer]:
+            return x
+        if layer == 0:  # the tail beyond r
+            while True:
+                state = (state + _GOLDEN) & _MASK
+                xx = -math.log(_unit(_splitmix(state))) / _k._ZIG_R
+                state = (state + _GOLDEN) & _MASK
+                yy = -math.log(_unit(_splitmix(state)))
+                if yy + yy > xx * xx:
+                    return -(_k._ZIG_R + xx) if negative else _k._ZIG_R + xx
+        state = (state + _GOLDEN) & _MASK
+        if _ZIG_F[layer] + (_ZIG_F[layer - 1] - _ZIG_F[layer]) * _unit(_splitmix(state)) < math.exp(-0.5 * x * x):
+            return x
+        state = (state + _GOLDEN) & _MASK
+        z = _splitmix(state)
+
+
+def wrap(a):
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _arc_chord(kappa, heading, ds):
+    half = 0.5 * kappa * ds
+    length = ds * (1.0 - half * half / 6.0) if abs(half) < 1e-6 else 2.0 * math.sin(half) / kappa
+    return length * math.cos(heading + half), length * math.sin(heading + half)
+
+
+def nearest_many(px: np.ndarray, py: np.ndarray, qx, qy):
+    """Nearest point of every polyline (rows) to one point: squared distance, segment, fraction."""
+    ax, ay = px[:, :-1], py[:, :-1]
+    ex, ey = px[:, 1:] - ax, py[:, 1:] - ay
+    wx, wy = qx - ax, qy - ay
+    ee = ex * ex + ey * ey
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(ee > 0.0, np.clip((wx * ex + wy * ey) / np.where(ee > 0.0, ee, 1.0), 0.0, 1.0), 0.0)
+    dx, dy = wx - t * ex, wy - t * ey
+    d2 = dx * dx + dy * dy
+    j = np.argmin(d2, axis=1)  # first minimum, like the kernel's strict "<"
+    rows = np.arange(px.shape[0])
+    return d2[rows, j], j, t[rows, j]
+
+
+def _walk_forward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_step):
+    m = px.shape[1]
+    for k in range(start, m - 1):
+        dx, dy = _arc_chord(pk[i, k], ph[i, k], d_step)
+        px[i, k + 1] = px[i, k] + dx
+        py[i, k + 1] = py[i, k] + dy
+        ph[i, k + 1] = ph[i, k] + pk[i, k] * d_step
+        kap = pk[i, k] + kappa_step * rand_normal(key, i, ctr)
+        ctr += 1
+        pk[i, k + 1] = min(max(kap, -kappa_max), kappa_max)
+    return ctr
+
+
+def _walk_backward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_step):
+    for k in range(start, 0, -1):
+        kap = pk[i, k] + kappa_step * rand_normal(key, i, ctr)
+        ctr += 1
+        kap = min(max(kap, -kappa_max), kappa_max)
+        pk[i, k - 1] = kap
+        ph[i, k - 1] = ph[i, k] - kap * d_step
+        dx, dy = _arc_chord(kap, ph[i, k - 1], d_step)
+        px[i, k - 1] = px[i, k] - dx
+        py[i, k - 1] = py[i, k] - dy
+    return ctr
+
+
+def init_hypotheses(px, py, ph, pk, sx, sy, theta, d_meas, side, delta, gamma_trans, kappa_max, kappa_sd, d_step, key, max_tries, tried):
+    """Same draws as kernels.init_hypotheses, one particle at a time."""
+    n, m = px.shape
+    h = m // 2
+    kappa_step = kappa_sd * math.sqrt(d_step)
+    for i in range(n):
+        ctr = 0
+        for attempt in range(max_tries):
+            d_lo = max(d_meas - delta, 1e-3)
+            d = d_lo + (d_meas + delta - d_lo) * rand_uniform(key, i, ctr)
+            a = math.pi * rand_uniform(key, i, ctr + 1)
+            alpha = -a if side > 0 else a
+            ux, uy = math.cos(theta + alpha), math.sin(theta + alpha)
+            lo = max(-kappa_max, -1.0 / d)
+            kc = lo + (kappa_max - lo) * rand_uniform(key, i, ctr + 2)
+            ctr += 3
+            px[i, h], py[i, h] = sx + d * ux, sy + d * uy
+            ph[i, h] = math.atan2(-gamma_trans * ux, gamma_trans * uy)
+            pk[i, h] = gamma_trans * kc
+            ctr = _walk_forward(px, py, ph, pk, i, h, key, ctr, kappa_step, kappa_max, d_step)
+            ctr = _walk_backward(px, py, ph, pk, i, h, key, ctr, kappa_step, kappa_max, d_step)
+            d2, _, _ = nearest_many(px[i : i + 1], py[i : i + 1], sx, sy)
+            tried[i] = attempt + 1
+            if d2[0] >= (d * (1.0 - 1e-9)) ** 2:
+                break
+
+
+def update_hypotheses(px, py, ph, pk, sx, sy, theta, d_meas, side, delta, kappa_max, kappa_sd, d_step, key,
+                      out_d, out_kappa, out_qx, out_qy, out_seg, out_frac, out_valid, out_shifted):
+    n, m = px.shape
+    h = m // 2
+    kappa_step = kappa_sd * math.sqrt(d_step)
+    d2, j, t = nearest_many(px, py, sx, sy)
+    j = j.copy()
+    out_shifted[:] = (j > h) | (j < h - 1)
+    for i in np.flatnonzero(j > h):  # moved forward: drop behind, extend ahead
+        k = int(j[i] - h)
+        for arr in (px, py, ph, pk):
+            arr[i, : m - k] = arr[i, k:].copy()
+        _walk_forward(px, py, ph, pk, int(i), m - k - 1, key, 0, kappa_step, kappa_max, d_step)
+        j[i] -= k
+    for i in np.flatnonzero(j < h - 1):  # moved backward
+        k = int(h - 1 - j[i])
+        for arr in (px, py, ph, pk):
+            arr[i, k:] = arr[i, : m - k].copy()
+        _walk_backward(px, py, ph, pk, int(i), k, key, 0, kappa_step, kappa_max, d_step)
+        j[i] += k
+    rows = np.arange(n)
+    qx = px[rows, j] + t * (px[rows, j + 1] - px[rows, j])
+    qy = py[rows, j] + t * (py[rows, j + 1] - py[rows, j])
+    rx, ry = qx - sx, qy - sy
+    d = np.sqrt(d2)
+    cross = math.cos(theta) * ry - math.sin(theta) * rx
+    est_side = np.where(cross > 0.0, -1, 1)
+    out_d[:] = d
+    out_kappa[:] = pk[rows, j]
+    out_qx[:], out_qy[:] = qx, qy
+    out_seg[:], out_frac[:] = j, t
+    out_valid[:] = (np.abs(d - d_meas) <= delta) & (est_side == side)
+
+
+def resample_hypotheses(px, py, ph, pk, seg, frac, src, fresh_ahead, kappa_max, kappa_sd, d_step, key):
+    m = px.shape[1]
+    kappa_step = kappa_sd * math.sqrt(d_step)
+    moved = np.flatnonzero(src != np.arange(src.size))
+    for arr in (px, py, ph, pk):
+        arr[moved] = arr[src[moved]]
+    seg[moved], frac[moved] = seg[src[moved]], frac[src[moved]]
+    if fresh_ahead:
+        for i in moved:
+            start = int(seg[i]) + 1
+            if start < m - 1:
+                kap = pk[i, start] + kappa_step * rand_normal(key, int(i), 0)
+                pk[i, start] = min(max(kap, -kappa_max), kappa_max)
+                _walk_forward(px, py, ph, pk, int(i), start, key, 1, kappa_step, kappa_max, d_step)
+
+
+def systematic_counts(cdf, u, out_counts):
+    n = cdf.shape[0]
+    positions = (u + np.arange(n)) / n
+    out_counts[:] = np.bincount(np.searchsorted(cdf, positions, side="right").clip(0, n - 1), minlength=n)
+
+
+def _in_order_sum(x) -> float:
+    """Sum in index order, as the kernels' loops add (``np.sum`` adds pairwise)."""
+    x = np.asarray(x, dtype=np.float64)
+    return float(np.cumsum(x)[-1])
+
+
+def likelihood_cdf(valid, d, d_meas, sigma, out_cdf) -> float:
+    r = (d - d_meas) / sigma
+    # math.exp, the C library's, as the kernel calls (numpy's vectorised exp may differ in the last bit)
+    w = np.array([math.exp(-0.5 * (x * x)) if ok else 0.0 for x, ok in zip(r.tolist(), valid.tolist())])
+    total = _in_order_sum(w)
+    out_cdf[:] = np.cumsum(w / total) if total > 0.0 else w
+    return total
+
+
+def systematic_sources(cdf, u, out_src) -> int:
+    n = cdf.shape[0]
+    counts = np.empty(n, dtype=np.int64)
+    systematic_counts(cdf, u, counts)
+    out_src[:] = np.arange(n)
+    empty = np.flatnonzero(counts == 0)
+    out_src[empty] = np.repeat(np.arange(n), np.maximum(counts - 1, 0))
+    return int(empty.size)
+
+
+def _bearing_vectors(qx, qy, sx, sy, theta):
+    hx, hy = math.cos(theta), math.sin(theta)
+    rx, ry = qx - sx, qy - sy
+    r = np.sqrt(rx * rx + ry * ry)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(r > 0.0, (rx * hx + ry * hy) / r, hx), np.where(r > 0.0, (ry * hx - rx * hy) / r, -hy)
+
+
+def _pseudo_angle(x, y):
+    a = np.abs(x) + np.abs(y)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = np.where(a > 0.0, y / a, 0.0)
+    return np.where(x >= 0.0, q, np.where(y >= 0.0, (1.0 - q) + 1.0, -(1.0 + q) - 1.0))
+
+
+def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
+    n = d.shape[0]
+    bc, bs = _bearing_vectors(qx, qy, sx, sy, theta)
+    c, s = _in_order_sum(bc) / n, _in_order_sum(bs) / n
+    mean = math.atan2(s, c)
+    mc, ms = math.cos(mean), math.sin(mean)
+    x, y = bc * mc + bs * ms, bs * mc - bc * ms
+    p = _pseudo_angle(x, y)
+    out[0], out[1] = mean, math.hypot(c, s)
+    lo, hi = np.argmin(p), np.argmax(p)  # the first extreme, as the kernel's strict comparisons
+    out[2], out[3] = math.atan2(y[lo], x[lo]), math.atan2(y[hi], x[hi])
+    for k, v in ((4, d), (6, kappa)):
+        m = _in_order_sum(v) / n
+        out[k], out[k + 1] = m, math.sqrt(_in_order_sum((v - m) * (v - m)) / n)
+    out[8], out[9] = _in_order_sum(qx) / n, _in_order_sum(qy) / n
+
+
+def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
+    """Exact rollout with the scalar closed form of companion.core.kinematics, candidate by candidate."""
+    c, s = acc.shape
+    for ci in range(c):
+        px_, py_, pt, pv = x, y, theta, v
+        out_xy[ci, 0] = px_, py_
+        out_v[ci, 0], out_th[ci, 0] = pv, pt
+        for k in range(s):
+            a = acc[ci, k]
+            nx, ny, nt, nv = advance(px_, py_, pt, pv, a, yaw[ci, k], h, v_max)
+            length = 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
+            if a < 0.0 and pv + a * h < 0.0:
+                length = 0.5 * pv * pv / -a
+            elif a > 0.0 and pv + a * h > v_max:
+                t1 = (v_max - pv) / a
+                length = 0.5 * (pv + v_max) * t1 + v_max * (h - t1)
+            out_len[ci, k] = length
+            px_, py_, pt, pv = nx, ny, nt, nv
+            out_xy[ci, k + 1] = px_, py_
+            out_v[ci, k + 1], out_th[ci, k + 1] = pv, pt
+
+
+def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d_max, out_safe, out_conv, out_maxd):
+    r = np.hypot(xy[:, :, 0] - sx, xy[:, :, 1] - sy)
+    out_safe[:] = np.all(0.5 * (r[:, :-1] + r[:, 1:] + seg_len) <= safe_radius, axis=1)
+    out_maxd[:] = out_safe & np.all(np.hypot(xy[:, :, 0] - cx, xy[:, :, 1] - cy) <= d_max, axis=1)
+    inside = (xy[:, :, 0] - sx) * tx + (xy[:, :, 1] - sy) * ty >= d_dec
+    entered = np.cumsum(inside, axis=1) > 0
+    out_conv[:] = inside[:, -1] & ~np.any(entered & ~inside, axis=1)
+
+
+def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c, out_e_mean):
+    """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time (the
+    mean progress is added in another order: equal to rounding, not bit for bit)."""
+    f4 = np.float32
+    ax, ay = (px[:, :-1] - ox).astype(f4), (py[:, :-1] - oy).astype(f4)
+    ex, ey = (px[:, 1:] - ox).astype(f4) - ax, (py[:, 1:] - oy).astype(f4) - ay
+    ee = ex * ex + ey * ey
+    with np.errstate(divide="ignore"):
+        inv = np.where(ee > 0, f4(1.0) / ee, f4(0.0))
+    r0 = seg0 + frac0
+    rows = np.arange(px.shape[0])
+    for k in range(qx.shape[0]):
+        wx, wy = f4(qx[k] - ox) - ax, f4(qy[k] - oy) - ay
+        t = np.minimum(np.maximum((wx * ex + wy * ey) * inv, f4(0.0)), f4(1.0))
+        dx, dy = wx - t * ex, wy - t * ey
+        d2 = dx * dx + dy * dy
+        j = np.argmin(d2, axis=1)  # first minimum, like the kernel's strict "<" (NaN-free input)
+        out_c[k] = np.sqrt(d2[rows, j])
+        e = (j.astype(f4) + t[rows, j] - r0) * d_step
+        out_e_mean[k] = (e * weight).sum() / weight.sum()
+
+
+def query_statistics(c, weight, mode, kq, d_des, out_dist):
+    c = c.astype(np.float64)  # as the kernel: float32 distances, float64 statistics
+    n = int(weight.sum())
+    if mode == DIST_QUANTILE:
+        full = np.repeat(c, weight, axis=1)
+        out_dist[:] = np.partition(full, kq, axis=1)[:, kq]
+    elif mode == DIST_MIN_MEAN:
+        out_dist[:] = (np.minimum(c, d_des) * weight).sum(axis=1) / n
+    else:
+        out_dist[:] = (np.abs(c - d_des) * weight).sum(axis=1) / n
