@@ -280,6 +280,8 @@ def replay_command(rec: dict, base: dict) -> str:
         parts.append(f"--config {base['config']}")
     if base.get("paper_literal"):
         parts.append("--paper-literal")
+    if base.get("fast"):
+        parts.append("--fast")
     if base.get("laps", 1.0) != 1.0:
         parts.append(f"--laps {base['laps']}")
     if base.get("max_time") is not None:
@@ -438,7 +440,7 @@ def _jobs(args, params, speed: float | None, seeds: Iterable[int]) -> list[dict]
 
 def _base(args) -> dict:
     return {"controller": args.controller, "particles": args.particles, "config": args.config,
-            "paper_literal": args.paper_literal, "laps": args.laps, "max_time": args.max_time,
+            "paper_literal": args.paper_literal, "fast": getattr(args, "fast", False), "laps": args.laps, "max_time": args.max_time,
             "obstacle_file": args.obstacle}
 
 

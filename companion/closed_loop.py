@@ -203,8 +203,20 @@ def summarize(records, truth, perimeter, wall, ctrl, params: Params, laps_target
         k = int(np.searchsorted(prog, perimeter, side="left"))
         lap_time = float(t[min(k, len(t) - 1)]) if k < len(t) else float(truth.t)
 
-    def mean_where(mask):
-        return float(v[mask].mean()) if mask.any() else math.nan
+    def mean_where(mask, x=v):
+        return float(x[mask].mean()) if mask.any() else math.nan
+
+    # the speed the safe disk allows: sqrt(2 u_sp R), R = d_meas - delta_d_meas - d0 of the
+    # period's reading (0 without a valid one)
+    d_meas = np.array([r.d_meas if r.valid else math.nan for r in records], dtype=float)
+    radius = d_meas - params.estimator.delta_d_meas - params.vehicle.d0
+    bound = np.sqrt(2.0 * params.planner.u_sp * np.clip(np.nan_to_num(radius, nan=0.0), 0.0, None))
+    # smoothness: mean |change of the yaw-rate command| per second, deg/s^2
+    w_cmd = np.array([r.yaw_rate_cmd for r in records], dtype=float)
+    dt = params.planner.control_period
+    tv = float(np.degrees(np.abs(np.diff(w_cmd)).mean() / dt)) if w_cmd.size > 1 else 0.0
+    straight = ~concave & (np.abs(kappa) <= 0.05)
+    convex = ~concave & (kappa > 0.05)
 
     s = {
         "laps": float(truth.laps),
@@ -229,8 +241,13 @@ def summarize(records, truth, perimeter, wall, ctrl, params: Params, laps_target
         # adaptive speed: at concave corners (nearest point within 2 m of arc of a concave stretch)
         # against straight and convex stretches away from them
         "speed_concave_mps": mean_where(concave),
-        "speed_straight_mps": mean_where(~concave & (np.abs(kappa) <= 0.05)),
-        "speed_convex_mps": mean_where(~concave & (kappa > 0.05)),
+        "speed_straight_mps": mean_where(straight),
+        "speed_convex_mps": mean_where(convex),
+        # beside each, the mean of the bound sqrt(2 u_sp R) that the safe disk allows there
+        "speed_bound_concave_mps": mean_where(concave, bound),
+        "speed_bound_straight_mps": mean_where(straight, bound),
+        "speed_bound_convex_mps": mean_where(convex, bound),
+        "yaw_rate_tv_dps2": tv,
         "particles": params.estimator.n_particles,
         "log_path": None,
     }

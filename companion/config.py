@@ -103,6 +103,31 @@ class PlannerParams:
     # half of it and one sized to fit the safe disk, so the vehicle can still move near a wall.
     # Paper: False.
     fit_perturbation: bool = True
+    # Short commitment (README "Departures"): a candidate is certified safe by its backup, the
+    # first control period of its controls followed at once by braking at u_sp (same yaw
+    # profile), instead of by the candidate itself, whose first planning step is held for
+    # dt_plan before it brakes. The candidate (the nominal plan) is still what eq. (4), the
+    # convergence and the maximum-distance constraints judge; the backup alone must stay in the
+    # safe disk, so keeping speed v needs h v + v^2 / (2 u_sp) <= R instead of
+    # dt_plan v + v^2 / (2 u_sp) <= R. The fallback executes the previous backup. Paper and
+    # default: False (``Params.fast()`` switches it on).
+    short_commit: bool = False
+    # Constant-yaw-rate candidates (rad/s, held over the whole horizon) besides eq. (8)'s turns,
+    # so the first-period yaw rate can take finer values than 0, +-0.4, +-0.8; with any of them,
+    # the previous period's yaw-rate command is offered as one more arc. Paper and default: ()
+    # (``Params.fast()``: FAST_ARC_YAW_RATES).
+    arc_yaw_rates: tuple[float, ...] = ()
+    # Cost per rad/s of change of the first-period yaw rate from the previous command (added to
+    # eq. 4). Paper and default: 0 (measured: it trades tracking for smoothness, README).
+    gamma_yaw: float = 0.0
+    # Time constant (s) at v_max of a first-order filter on the yaw-rate command: every moving
+    # candidate's first control period turns at last + (its own rate - last) * h / tau, tau
+    # scaled by v / v_max, so what the cost, the constraints and the backup see is what is
+    # flown. 0 disables it. Paper and default: 0 (measured: smooth, but stalls on complex).
+    yaw_smoothing_s: float = 0.0
+
+
+FAST_ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, Params.fast()
 
 
 @dataclass(frozen=True)
@@ -123,6 +148,13 @@ class Params:
         return 1 if self.direction == "ccw" else -1
 
     @staticmethod
+    def fast(**overrides: Any) -> "Params":
+        """The defaults with the short commitment and the constant-yaw arcs on (``--fast``)."""
+        p = Params()
+        p = replace(p, planner=replace(p.planner, short_commit=True, arc_yaw_rates=FAST_ARC_YAW_RATES))
+        return with_overrides(p, overrides) if overrides else p
+
+    @staticmethod
     def paper_literal(**overrides: Any) -> "Params":
         """The paper's algorithm read literally: every departure switched off."""
         p = Params()
@@ -136,6 +168,10 @@ class Params:
                 distance_quantile=None,
                 recovery=False,
                 fit_perturbation=False,
+                short_commit=False,
+                arc_yaw_rates=(),
+                gamma_yaw=0.0,
+                yaw_smoothing_s=0.0,
             ),
         )
         return with_overrides(p, overrides) if overrides else p
@@ -188,7 +224,7 @@ def validate(p: Params) -> None:
 
     for name in ("dt_plan", "control_period", "u_sp", "d_des", "d_max", "d_dec"):
         _positive(f"planner.{name}", getattr(pl, name))
-    for name in ("gamma1", "gamma2"):
+    for name in ("gamma1", "gamma2", "gamma_yaw", "yaw_smoothing_s"):
         _check_number(f"planner.{name}", getattr(pl, name))
         if getattr(pl, name) < 0:
             raise ConfigError(f"planner.{name}", "must be >= 0")
@@ -229,7 +265,13 @@ def validate(p: Params) -> None:
         _check_number("planner.distance_quantile", pl.distance_quantile)
         if not 0 < pl.distance_quantile <= 1:
             raise ConfigError("planner.distance_quantile", "must be in (0, 1] or absent")
-    for name in ("recovery", "fit_perturbation"):
+    if not isinstance(pl.arc_yaw_rates, tuple):
+        raise ConfigError("planner.arc_yaw_rates", "must be a list of numbers")
+    for w in pl.arc_yaw_rates:
+        _check_number("planner.arc_yaw_rates", w)
+        if abs(w) > v.yaw_rate_max + 1e-12:
+            raise ConfigError("planner.arc_yaw_rates", f"|rate| must be <= vehicle.yaw_rate_max ({v.yaw_rate_max}), got {w}")
+    for name in ("recovery", "fit_perturbation", "short_commit"):
         if not isinstance(getattr(pl, name), bool):
             raise ConfigError(f"planner.{name}", "must be true or false")
     if p.direction not in ("ccw", "cw"):
@@ -242,7 +284,7 @@ def validate(p: Params) -> None:
 # loading
 
 _SECTIONS = {"vehicle": VehicleParams, "estimator": EstimatorParams, "planner": PlannerParams}
-_TUPLE_FIELDS = {"lambdas", "extra_first_dv"}
+_TUPLE_FIELDS = {"lambdas", "extra_first_dv", "arc_yaw_rates"}
 
 
 def _coerce(section: str, cls: type, values: Mapping[str, Any]) -> dict[str, Any]:

@@ -51,6 +51,9 @@ class Planner:
         steps = np.arange(pl.j_max)
         turn = params.vehicle.yaw_rate_max * np.sign(self._lams)[:, None] * np.clip(np.abs(self._lams)[:, None] - steps[None, :], 0.0, 1.0)
         self._yaw_moving = np.repeat(turn, self.n_sub, axis=1)  # (L, S), the same every period
+        # constant-yaw-rate arcs (planner.arc_yaw_rates), Lambda NaN in the diagnostics
+        self._arc_rates = np.asarray(pl.arc_yaw_rates, dtype=np.float64)
+        self._last_yaw = 0.0  # the yaw rate commanded last period (gamma_yaw, the kept arc)
         # the probational trajectory being executed: planned speeds (S+1,), yaw rates (S,), path (S+1, 2)
         self._prev_v: np.ndarray | None = None
         self._prev_yaw: np.ndarray | None = None
@@ -65,6 +68,19 @@ class Planner:
     def reset(self) -> None:
         self._prev_v = self._prev_yaw = self._prev_xy = None
         self._prev_k = 0
+        self._last_yaw = 0.0
+
+    def yaw_profiles(self) -> tuple[np.ndarray, np.ndarray]:
+        """Yaw-rate sequences of the moving candidates (P, S) and their Lambda (P,): eq. (8)'s
+        turns, then the constant arcs of ``arc_yaw_rates`` and, with any of them, the arc of the
+        previous command (NaN Lambda)."""
+        if self._arc_rates.size == 0:
+            return self._yaw_moving, self._lams
+        rates = self._arc_rates
+        if np.all(np.abs(rates - self._last_yaw) > 1e-9) and abs(self._last_yaw) > 1e-9:
+            rates = np.append(rates, self._last_yaw)
+        arcs = np.repeat(rates[:, None], self.S, axis=1)
+        return np.concatenate([self._yaw_moving, arcs]), np.concatenate([self._lams, np.full(rates.size, np.nan)])
 
     # -----------------------------------------------------------------------------------------
     # candidates
@@ -85,10 +101,18 @@ class Planner:
         pl, veh = self.params.planner, self.params.vehicle
         n, S = self.n_sub, self.S
         dvs = self.first_step_changes(v)
-        lams, yaw_moving = self._lams, self._yaw_moving
+        yaw_moving, lams = self.yaw_profiles()
         # every (first-step change, Lambda) pair, first-step change major: acc (D, S) x yaw (L, S)
         acc = np.full((dvs.size, S), -pl.u_sp)
         acc[:, :n] = (dvs / pl.dt_plan)[:, None]
+        yaw_moving = yaw_moving.copy()
+        if pl.yaw_smoothing_s > 0.0:
+            # the first control period turns toward the profile's rate by h / tau of the way,
+            # tau scaled by v / v_max: what a lag costs is the distance flown meanwhile, so at
+            # low speed (a corner, near a wall) the turn is hardly delayed
+            tau = pl.yaw_smoothing_s * v / veh.v_max
+            k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
+            yaw_moving[:, 0] = self._last_yaw + (yaw_moving[:, 0] - self._last_yaw) * k
         moving = CandidateSet(np.repeat(acc, lams.size, axis=0), np.tile(yaw_moving, (dvs.size, 1)),
                               np.repeat(dvs, lams.size), np.tile(lams, dvs.size))
         if v >= _REST_SPEED:
@@ -140,9 +164,33 @@ class Planner:
         safe = np.empty(C, dtype=np.bool_)
         conv = np.empty(C, dtype=np.bool_)
         maxd = np.empty(C, dtype=np.bool_)
-        self.kern.check_constraints(
-            xy, seg_len, x, y, safe_radius, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, safe, conv, maxd
-        )
+        if pl.short_commit:
+            # the backup: the candidate's first control period, then braking at u_sp at once.
+            # Checked straight: a straight path from the vehicle passes the disk check iff its
+            # length fits, and any turn at the same speeds stays within that length of the
+            # start, so the backup executed (which keeps turning at the first period's rate) is
+            # inside the safe disk too. The backup alone must stay in the safe disk; the
+            # candidate itself is judged by convergence, d_max and eq. (4).
+            acc_b = np.full_like(cand.acc, -pl.u_sp)
+            acc_b[:, 0] = cand.acc[:, 0]
+            xy_b = np.empty_like(xy)
+            len_b = np.empty_like(seg_len)
+            vv_b = np.empty_like(vv)
+            th_b = np.empty_like(th)
+            self.kern.rollout(x, y, theta, v, acc_b, np.zeros_like(cand.yaw), self.h, veh.v_max, xy_b, len_b, vv_b, th_b)
+            conv_b = np.empty(C, dtype=np.bool_)
+            maxd_b = np.empty(C, dtype=np.bool_)
+            self.kern.check_constraints(
+                xy_b, len_b, x, y, safe_radius, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, math.inf, safe, conv_b, maxd_b
+            )
+            safe_n = np.empty(C, dtype=np.bool_)
+            self.kern.check_constraints(
+                xy, seg_len, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, safe_n, conv, maxd
+            )
+        else:
+            self.kern.check_constraints(
+                xy, seg_len, x, y, safe_radius, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, safe, conv, maxd
+            )
         feasible = safe & conv & maxd
         cost = np.full(C, np.inf)
         recovery = False
@@ -153,20 +201,31 @@ class Planner:
             recovery = bool(pool.any())
         if pool.any():
             cost[pool] = self.costs(xy[pool], cand.first_dv[pool], hyp)
+            if pl.gamma_yaw > 0.0:
+                cost[pool] += pl.gamma_yaw * np.abs(cand.yaw[pool, 0] - self._last_yaw)
         chosen = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
         fallback = chosen < 0
         if not fallback:
-            self._prev_v = vv[chosen].copy()
-            self._prev_yaw = cand.yaw[chosen].copy()
-            self._prev_xy = xy[chosen].copy()
+            # the trajectory executed from now on if nothing else is feasible: the backup
+            if pl.short_commit:
+                yaw_b = np.full((1, self.S), cand.yaw[chosen, 0])
+                xy_b, len_b, vv_b, th_b = (np.empty((1, self.S + 1, 2)), np.empty((1, self.S)),
+                                           np.empty((1, self.S + 1)), np.empty((1, self.S + 1)))
+                self.kern.rollout(x, y, theta, v, acc_b[chosen : chosen + 1], yaw_b, self.h, veh.v_max, xy_b, len_b, vv_b, th_b)
+                self._prev_v, self._prev_yaw, self._prev_xy = vv_b[0].copy(), yaw_b[0].copy(), xy_b[0].copy()
+            else:
+                self._prev_v = vv[chosen].copy()
+                self._prev_yaw = cand.yaw[chosen].copy()
+                self._prev_xy = xy[chosen].copy()
             self._prev_k = 1  # next period starts at sample 1 of this trajectory
             if recovery:
                 self.recoveries += 1
-            setpoint = Setpoint(float(vv[chosen, 1]), float(cand.yaw[chosen, 0]))
-            chosen_path = xy[chosen]
+            setpoint = Setpoint(float(self._prev_v[1]), float(cand.yaw[chosen, 0]))
+            chosen_path = self._prev_xy
         else:
             self.fallbacks += 1
             setpoint, chosen_path = self._fallback_step()
+        self._last_yaw = setpoint.yaw_rate
         diag = PlanDiagnostics(
             safe_radius=safe_radius,
             line_angle=line,
@@ -192,7 +251,9 @@ class Planner:
     def fallback_setpoint(self) -> tuple[Setpoint, np.ndarray]:
         """Next setpoint of the previous trajectory (used also while measurements are invalid)."""
         self.fallbacks += 1
-        return self._fallback_step()
+        sp, path = self._fallback_step()
+        self._last_yaw = sp.yaw_rate
+        return sp, path
 
     # -----------------------------------------------------------------------------------------
 

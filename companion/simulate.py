@@ -20,13 +20,19 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--particles", type=int, help="number of particles (default: Fig. 5's 5000)")
     p.add_argument("--config", metavar="FILE", help="TOML parameters file (sections vehicle, estimator, planner)")
     p.add_argument("--paper-literal", action="store_true", help="switch every departure from the paper off")
+    p.add_argument("--fast", action="store_true", help="short commitment + constant-yaw arcs (planner.short_commit, planner.arc_yaw_rates)")
     p.add_argument("--noise", type=float, default=0.1, help="sensor noise bound in m, uniform (default 0.1)")
     p.add_argument("--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)")
     p.add_argument("--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)")
 
 
 def load_params(args) -> config_mod.Params:
-    base = config_mod.Params.paper_literal() if getattr(args, "paper_literal", False) else config_mod.Params()
+    if getattr(args, "paper_literal", False) and getattr(args, "fast", False):
+        raise config_mod.ConfigError("--fast", "cannot be combined with --paper-literal")
+    if getattr(args, "paper_literal", False):
+        base = config_mod.Params.paper_literal()
+    else:
+        base = config_mod.Params.fast() if getattr(args, "fast", False) else config_mod.Params()
     p = config_mod.load(args.config, base) if getattr(args, "config", None) else base
     if getattr(args, "particles", None) is not None:
         p = config_mod.with_overrides(p, {"estimator.n_particles": args.particles})
@@ -163,6 +169,7 @@ def format_summary(s: dict) -> str:
         else f"  laps {s['laps']:.2f} ({s['progress_m']:.1f} of {s['perimeter_m']:.1f} m)  no full lap",
         f"  min clearance {s['min_clearance_m']:.3f} m  collisions {s['collisions']}",
         f"  mean speed {s['mean_speed_mps']:.3f} m/s (concave {s['speed_concave_mps']:.3f}, straight {s['speed_straight_mps']:.3f}, convex {s['speed_convex_mps']:.3f})",
+        f"  safe-disk bound sqrt(2 u_sp R): concave {s.get('speed_bound_concave_mps', math.nan):.3f}, straight {s.get('speed_bound_straight_mps', math.nan):.3f}, convex {s.get('speed_bound_convex_mps', math.nan):.3f} m/s;  yaw-rate TV {s.get('yaw_rate_tv_dps2', math.nan):.1f} deg/s^2",
         f"  update {s['update_ms_p50']:.2f} ms p50, {s['update_ms_p99']:.2f} ms p99 over {s['updates']} updates",
         f"  bearing error {s['alpha_error_deg_p50']:.1f} deg p50, {s['alpha_error_deg_p95']:.1f} p95; truth in spread {s['truth_in_spread']:.3f}",
         f"  depletions {s['depletions']}  fallbacks {s['fallbacks']}  recoveries {s['recoveries']}  longest stall {s['max_stall_s']:.1f} s",

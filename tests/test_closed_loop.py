@@ -89,3 +89,18 @@ def test_noise_beyond_the_bound_still_keeps_d0():
     """Noise above Delta_d_meas voids the guarantee in theory; measured here, it still held."""
     r = run_episode(get_scenario("complex"), few(), seed=4, laps=0.5, noise=0.6, max_time=200.0)
     assert r.summary["collisions"] == 0
+
+
+def test_summary_reports_yaw_rate_tv_and_the_safe_disk_bound():
+    """yaw_rate_tv_dps2 is the mean |change of the yaw-rate command| per second; beside each
+    stretch's mean speed, the mean of sqrt(2 u_sp R) over the same periods."""
+    p = Params.fast(**{"estimator.n_particles": 100})
+    r = run_episode(get_scenario("rounded-l"), p, seed=0, laps=1.0, max_time=12.0)
+    s, rec = r.summary, r.records
+    w = np.array([q.yaw_rate_cmd for q in rec])
+    assert s["yaw_rate_tv_dps2"] == pytest.approx(np.degrees(np.abs(np.diff(w)).mean() / p.planner.control_period))
+    straight = [q for q in rec if not q.near_concave and abs(q.curvature) <= 0.05]
+    bound = [math.sqrt(2 * p.planner.u_sp * max(q.d_meas - 0.4 - 0.3, 0.0)) if q.valid else 0.0 for q in straight]
+    assert straight and s["speed_bound_straight_mps"] == pytest.approx(np.mean(bound))
+    for k in ("speed_bound_concave_mps", "speed_bound_convex_mps"):
+        assert k in s

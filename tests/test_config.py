@@ -1,6 +1,7 @@
 """Parameters: Fig. 5 defaults, TOML loading, one clear error per broken rule, exit code 2."""
 
 import math
+from dataclasses import replace
 import subprocess
 import sys
 
@@ -26,6 +27,14 @@ def test_paper_literal_switches_every_departure_off():
     assert p.planner.extra_first_dv == () and p.planner.distance_cost == "paper"
     assert p.planner.distance_quantile is None and p.planner.recovery is False and p.planner.fit_perturbation is False
     assert p.estimator.fresh_ahead is False and p.estimator.likelihood_sigma == 0.0
+    assert p.planner.short_commit is False and p.planner.arc_yaw_rates == ()
+    assert p.planner.gamma_yaw == 0.0 and p.planner.yaw_smoothing_s == 0.0
+
+
+def test_fast_preset_switches_the_short_commitment_on():
+    p = Params.fast()
+    assert p.planner.short_commit is True and len(p.planner.arc_yaw_rates) > 0
+    assert replace(p, planner=replace(p.planner, short_commit=False, arc_yaw_rates=())) == Params()
 
 
 def test_toml_round_trip(tmp_path):

@@ -23,10 +23,14 @@ def _inputs(params, scenario, seconds):
         ("small-circle", {"direction": "cw"}),  # clockwise, tight curvature
         ("rounded-l", {"planner.distance_quantile": "mean"}),  # symmetric mean distance term
         ("rounded-l", "paper"),  # every departure off: the paper's min(c, d_des) term, hard filter
+        ("rounded-l", "fast"),  # short commitment, constant-yaw arcs, yaw smoothing and its cost
     ],
 )
 def test_reference_backend_gives_identical_setpoints(scenario, overrides):
-    base = Params.paper_literal() if overrides == "paper" else with_overrides(Params(), overrides)
+    if overrides == "fast":
+        base = Params.fast(**{"planner.yaw_smoothing_s": 0.6, "planner.gamma_yaw": 20.0})
+    else:
+        base = Params.paper_literal() if overrides == "paper" else with_overrides(Params(), overrides)
     params = with_overrides(base, {"estimator.n_particles": 150})
     inputs = _inputs(params, scenario, 8.0)
     fast = BoundaryFollower(params, seed=3)

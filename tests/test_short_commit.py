@@ -1,0 +1,103 @@
+"""The short commitment (planner.short_commit) against Prop. 4.1.
+
+A candidate is certified by its backup only: one control period of its controls, then braking at
+u_sp. These tests attack that argument: a straight wall, the vehicle started toward it at every
+heading, every reading over-estimating the distance by exactly delta_d_meas (the range error at
+its bound, so the wall sits on the edge of the disk d_meas - delta_d_meas that the reading
+proves free), readings dropped (the fallback executes the previous backup), and a burst of
+dropped readings at the highest speed reached (the fallback taken at full speed). The true
+distance, checked at 20 points per period, must never fall below d0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.config import Params
+from companion.controller import BoundaryFollower
+from companion.kinematics import advance_py
+from companion.types import Measurement, Pose
+
+FAST = {"estimator.n_particles": 200}
+
+
+def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_speed: float = math.inf, steps: int = 250, seed: int = 0):
+    """Fly toward the wall y = 0 from (0, 2.5) at the given heading (0 = along +x, ccw so the
+    wall is on the right); the reading is the true distance + delta_d_meas. Returns (min true
+    distance, max speed, speed at which the fallback ran during the burst, fallbacks)."""
+    veh, pl = params.vehicle, params.planner
+    delta = params.estimator.delta_d_meas
+    ctrl = BoundaryFollower(params, seed=seed, timing=False)
+    x, y, th, v = 0.0, 2.5, math.radians(heading_deg), 0.0
+    dt = pl.control_period
+    min_d, max_v, burst_v, burst_left, after = y, 0.0, None, 0, 0
+    for k in range(steps):
+        if burst_v is not None and burst_left == 0:
+            after += 1
+            if after > 30:  # the burst's backup has long come to rest
+                break
+        side = 1 if math.sin(-math.pi / 2 - th) > 0 else -1  # nearest point (x, 0): left (+1) or right (-1)
+        dropped = (drop_every and k % drop_every == drop_every - 1) or burst_left > 0
+        if burst_left == 0 and burst_v is None and v >= burst_at_speed:
+            burst_left, burst_v, dropped = 8, v, True
+        if burst_left:
+            burst_left -= 1
+        meas = Measurement(k * dt, y + delta, side, valid=not dropped)
+        res = ctrl.step(meas, Pose(k * dt, x, y, th, v))
+        a = min(max((res.setpoint.v - v) / dt, -veh.accel_max), veh.accel_max)
+        w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
+        for j in range(1, 21):
+            _, yj, _, _ = advance_py(x, y, th, v, a, w, dt * j / 20, veh.v_max)
+            min_d = min(min_d, yj)
+        x, y, th, v = advance_py(x, y, th, v, a, w, dt, veh.v_max)
+        max_v = max(max_v, v)
+    return min_d, max_v, burst_v, ctrl.fallbacks
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, -60.0, -90.0, 180.0 + 45.0])
+def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg):
+    params = Params.fast(**FAST)
+    min_d, max_v, _, fallbacks = _fly(params, heading_deg, drop_every=7, steps=160)
+    assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
+    assert fallbacks > 0  # the dropped readings were answered by the previous backup
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, -45.0])
+def test_fallback_taken_at_full_speed(heading_deg):
+    """Eight readings dropped in a row the first time the speed exceeds 0.6 m/s (faster than the
+    0.45 m/s the paper's one-second commitment allows at this distance): the backup brakes to
+    rest inside the last safe disk."""
+    params = Params.fast(**FAST)
+    min_d, max_v, burst_v, _ = _fly(params, heading_deg, burst_at_speed=0.6, steps=300)
+    assert burst_v is not None and burst_v >= 0.6, f"never reached 0.6 m/s (max {max_v:.3f})"
+    assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
+
+
+def test_backup_fits_the_safe_disk_at_its_bound():
+    """R = 0.7 m: below the speed where h v + v^2 / (2 u_sp) = R a candidate that keeps its
+    speed is certified and its backup stays in the disk; above it by more than one period's
+    braking (u_sp h) none is, and the planner falls back."""
+    params = Params.fast(**FAST)
+    pl, veh = params.planner, params.vehicle
+    delta = params.estimator.delta_d_meas
+    h, u = pl.control_period, pl.u_sp
+    d_meas = 1.4
+    radius = d_meas - delta - veh.d0
+    v_bound = (-h + math.sqrt(h * h + 2.0 * radius / u)) * u
+    assert 0.70 < v_bound < 0.72  # the issue's 0.71 m/s
+    for v, feasible in ((v_bound - 0.01, True), (v_bound + u * h + 0.02, False)):
+        ctrl = BoundaryFollower(params, seed=1, timing=False)
+        for k in range(6):  # settle the filter on the wall y = 0, on the right, flying along +x
+            res = ctrl.step(Measurement(k * h, d_meas, -1), Pose(k * h, v * h * k, 1.0, 0.0, v))
+        plan = res.plan
+        if feasible:
+            assert not plan.fallback and plan.chosen >= 0
+            x0, y0 = v * h * 5, 1.0
+            path = plan.chosen_path
+            assert np.hypot(path[:, 0] - x0, path[:, 1] - y0).max() <= radius + 1e-9
+            assert res.setpoint.v >= v - 1e-9  # it keeps (or raises) its speed
+        else:
+            assert plan.fallback and not plan.candidate_feasible.any()
