@@ -101,3 +101,31 @@ def test_backup_fits_the_safe_disk_at_its_bound():
             assert res.setpoint.v >= v - 1e-9  # it keeps (or raises) its speed
         else:
             assert plan.fallback and not plan.candidate_feasible.any()
+
+
+@pytest.mark.parametrize("heading_deg", [-90.0, -60.0])
+def test_fallback_at_full_speed_straight_at_the_wall(heading_deg):
+    """The tightest case: 0.7 m/s (above the paper's 0.45 m/s cap) heading at the wall, the wall
+    on the edge of the proven disk (reading = truth + delta_d_meas) and only 0.65 m of safe radius,
+    so only a candidate that slows in its first period is certified; then every reading is
+    dropped and the backup is flown to rest. The true distance must stay >= d0 (it ends near it)."""
+    params = Params.fast(**FAST)
+    veh, pl = params.vehicle, params.planner
+    delta, dt = params.estimator.delta_d_meas, pl.control_period
+    ctrl = BoundaryFollower(params, seed=2, timing=False)
+    x, y, th, v = 0.0, 0.95, math.radians(heading_deg), 0.7
+    side = 1 if math.sin(-math.pi / 2 - th) > 0 else -1
+    min_d = y
+    for k in range(40):
+        res = ctrl.step(Measurement(k * dt, y + delta, side, valid=(k == 0)), Pose(k * dt, x, y, th, v))
+        if k == 0:
+            assert not res.plan.fallback, "a certified candidate exists at 0.7 m/s with R = 0.65 m"
+            assert res.setpoint.v < 0.7  # it has to slow
+        a = min(max((res.setpoint.v - v) / dt, -veh.accel_max), veh.accel_max)
+        w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
+        for j in range(1, 21):
+            min_d = min(min_d, advance_py(x, y, th, v, a, w, dt * j / 20, veh.v_max)[1])
+        x, y, th, v = advance_py(x, y, th, v, a, w, dt, veh.v_max)
+    assert v == 0.0  # the backup ended at rest
+    assert min_d >= veh.d0, f"true distance {min_d:.3f} m below d0"
+    assert min_d < veh.d0 + 0.35  # the attack did bring it close
