@@ -16,10 +16,10 @@ import math
 import numpy as np
 import pytest
 
-from companion.config import Params
-from companion.controller import BoundaryFollower
-from companion.kinematics import advance_py
-from companion.types import Measurement, Pose
+from companion.core.config import Params
+from companion.core.controller import BoundaryFollower
+from companion.core.kinematics import advance_py
+from companion.core.types import Measurement, Pose
 
 FAST = {"estimator.n_particles": 200}
 
