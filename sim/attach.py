@@ -11,8 +11,11 @@ Timing follows the vehicle's clock: a reading is produced when a LOCAL_POSITION_
 time_boot_ms is at least one sensor period after the previous reading, and is stamped with that
 time_boot_ms (so a sped-up SITL still gets 10 readings per simulated second). The pose streams
 are requested at the sensor rate with MAV_CMD_SET_MESSAGE_INTERVAL, repeated every 2 s until they
-flow. Ground truth (true distance from the external pose, nearest point, minimum clearance) is kept
-in ``truth()``.
+flow. Ground truth (true distance from the external pose, nearest point, minimum clearance, the
+readings below d0, and lap progress as ``sim.world`` counts it: the unwrapped arc advance of the
+nearest point in the obstacle's travel direction) is kept in ``truth()``, all sampled at the
+readings (10 per vehicle second); ``laps=N`` stops once N laps are done, ``summary()`` adds the
+lap time (vehicle time from the first movement to the lap target).
 
 URL forms (pymavlink connection strings): ``tcp:HOST:PORT`` (connect to a TCP server, e.g.
 ArduPilot SITL's extra serial port ``tcp:127.0.0.1:5762`` = SERIAL2), ``udpout:HOST:PORT`` (send
@@ -67,7 +70,13 @@ class AttachTruth:
     side: int = 0
     valid: bool = False
     readings: int = 0
-    min_clearance: float = math.inf  # m, minimum true distance seen
+    min_clearance: float = math.inf  # m, minimum true distance seen (at the readings, 10 per vehicle second)
+    collisions: int = 0  # readings whose true distance was below d0
+    progress_m: float = 0.0  # m, unwrapped arc advance of the nearest point, positive in the travel direction
+    laps: float = 0.0  # progress_m / perimeter
+    first_ms: int = -1  # vehicle time of the first reading
+    moving_ms: int = -1  # vehicle time of the first reading >= 0.05 m from the first pose
+    lap_done_ms: int = -1  # vehicle time at which ``laps`` first reached the target (``laps`` argument)
 
 
 @dataclass
@@ -178,6 +187,9 @@ class VirtualRangefinder:
         target_component: int = mc.AUTOPILOT_COMPONENT_ID,
         component_id: int = mc.VIRTUAL_RANGEFINDER_COMPONENT_ID,
         duration: float | None = None,
+        laps: float | None = None,
+        d0: float | None = None,
+        place_start: tuple[float, float, float] | None = None,
     ):
         from sim.sensor import RangeSensor, SensorParams
 
@@ -200,6 +212,29 @@ class VirtualRangefinder:
         self.target_component = target_component
         self.component_id = component_id
         self.duration = duration
+        self.laps_target = laps
+        if d0 is None:
+            from companion.config import VehicleParams
+
+            d0 = VehicleParams().d0
+        self.d0 = float(d0)
+        self.direction = 1 if getattr(spec, "direction", "ccw") == "ccw" else -1
+        # place_start = (north m, east m, yaw deg clockwise from north) of the vehicle in its local NED
+        # frame that is the obstacle's start pose: vehicle poses are moved rigidly into the obstacle's
+        # frame (distances, sides and arcs unchanged)
+        self._place: tuple[float, float, float, float, float] | None = None
+        if place_start is not None:
+            from sim.obstacles import default_start
+
+            n0, e0, yaw0 = (float(v) for v in place_start)
+            if not all(math.isfinite(v) for v in (n0, e0, yaw0)):
+                raise ValueError(f"place_start must be finite, got {place_start}")
+            st = spec.start or default_start(spec)
+            x0, y0 = frames.ned_to_map_xy(n0, e0)
+            rot = float(st.theta) - frames.yaw_ned_to_heading(math.radians(yaw0))
+            self._place = (x0, y0, float(st.x), float(st.y), rot)
+        self._prev_arc: float | None = None
+        self._first_xy: tuple[float, float] | None = None
         self.counters = AttachCounters()
         self._truth = AttachTruth()
         self._parser = mavlink2.MAVLink(None, srcSystem=target_system or 0, srcComponent=component_id)
@@ -278,6 +313,8 @@ class VirtualRangefinder:
                 if (self.duration is not None and self._first_ms is not None and self._last_reading_ms is not None
                         and self._last_reading_ms - self._first_ms >= self.duration * 1000):
                     break
+                if self.laps_target is not None and self._truth.lap_done_ms >= 0:
+                    break
         finally:
             self._link.close()
 
@@ -319,6 +356,11 @@ class VirtualRangefinder:
             return
         x, y = frames.ned_to_map_xy(x_ned, y_ned)
         theta = frames.yaw_ned_to_heading(self._yaw)
+        if self._place is not None:  # into the obstacle's frame: the placed start pose -> spec.start
+            x0, y0, sx, sy, rot = self._place
+            c, sn = math.cos(rot), math.sin(rot)
+            dx, dy = x - x0, y - y0
+            x, y, theta = sx + c * dx - sn * dy, sy + sn * dx + c * dy, frames.wrap_pi(theta + rot)
         r = self.sensor.read(x, y, theta, self.obstacle)
         qx, qy, dist, arc = self.obstacle.nearest(x, y)
         p = self.params
@@ -337,6 +379,32 @@ class VirtualRangefinder:
             tr.d_meas, tr.side, tr.valid = float(r.d_meas), int(r.side), bool(r.valid)
             tr.readings += 1
             tr.min_clearance = min(tr.min_clearance, float(r.true_distance))
+            if float(r.true_distance) < self.d0:
+                tr.collisions += 1
+            # lap progress as sim.world does it: each arc advance wrapped into [-perimeter/2, perimeter/2)
+            per = self.obstacle.perimeter
+            if self._prev_arc is not None:
+                da = (float(arc) - self._prev_arc + 0.5 * per) % per - 0.5 * per
+                tr.progress_m += self.direction * da
+            self._prev_arc = float(arc)
+            tr.laps = tr.progress_m / per
+            if self._first_xy is None:
+                self._first_xy = (x, y)
+                tr.first_ms = t_ms
+            elif tr.moving_ms < 0 and math.hypot(x - self._first_xy[0], y - self._first_xy[1]) >= 0.05:
+                tr.moving_ms = t_ms
+            if self.laps_target is not None and tr.lap_done_ms < 0 and tr.laps >= self.laps_target:
+                tr.lap_done_ms = t_ms
+
+    def summary(self) -> dict[str, Any]:
+        """The truth as a JSON-ready dict, with the lap time (vehicle time from the first movement to
+        the lap target) when both are known."""
+        tr = self.truth()
+        out: dict[str, Any] = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in tr.__dict__.items()}
+        out["perimeter_m"] = float(self.obstacle.perimeter)
+        out["lap_time_s"] = ((tr.lap_done_ms - tr.moving_ms) / 1000.0
+                             if tr.lap_done_ms >= 0 and tr.moving_ms >= 0 else None)
+        return out
 
 
 def run_attach(url: str, on_ready=None, **kwargs: Any) -> VirtualRangefinder:

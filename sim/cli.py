@@ -7,6 +7,7 @@ Connection strings are pymavlink's (see ``sim.sitl`` for which side listens)::
     companion sim --connect udpout:127.0.0.1:14540  # also push to a listening client (MAVSDK udpin://)
     companion sim --lockstep --scenario simple --seed 3
     companion sim --attach tcp:127.0.0.1:5762 --obstacle obstacle.json   # for ArduPilot SITL
+    companion sim --attach udpin:127.0.0.1:14561 --scenario complex --place-start 0,0,353 --laps 1 --json
     companion sim --lockstep --faults loss=5,dropout=0.02,reboot_at=60   # fault injection (sim.faults)
     companion sim --signing-key key.txt             # MAVLink 2 signing (companion.signing)
     companion sim --vehicle copter                  # an ArduCopter look-alike (GUIDED 4, take-off, LAND)
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 from protocols.errors import FieldError
@@ -45,6 +47,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
     p.add_argument("--attach", metavar="URL", default=None,
                    help="virtual rangefinder for an external vehicle on URL (tcp:HOST:PORT, udpout:..., udpin:...)")
+    p.add_argument("--place-start", metavar="N,E,YAW", default=None,
+                   help="--attach: put the obstacle's start pose (scenario, file 'start', or 1.2 m out at arc 0) at this "
+                        "local NED position (m) and yaw (deg clockwise from north) of the vehicle, e.g. 0,0,353")
+    p.add_argument("--laps", type=float, default=None, metavar="N",
+                   help="--attach: stop once the vehicle has gone N laps around the obstacle (truth)")
     p.add_argument("--json", action="store_true", help="on exit print counters and truth as one JSON object")
     p.add_argument("--faults", metavar="SPEC", default=None,
                    help="inject faults, e.g. loss=5,delay=30,dropout=0.02,invalid=0.01,overnoise=0.05,"
@@ -72,6 +79,16 @@ def _check(args: argparse.Namespace) -> None:
         raise FieldError("noise", f"must be >= 0, got {args.noise}")
     if not args.setpoint_timeout > 0:
         raise FieldError("setpoint-timeout", f"must be > 0, got {args.setpoint_timeout}")
+    if args.place_start is not None:
+        try:
+            vals = tuple(float(v) for v in args.place_start.split(","))
+        except ValueError:
+            vals = ()
+        if not (args.attach and len(vals) == 3 and all(math.isfinite(v) for v in vals)):
+            raise FieldError("place-start", f"needs --attach and three finite numbers N,E,YAW, got {args.place_start!r}")
+        args.place_start = vals
+    if args.laps is not None and not (args.attach and args.laps > 0 and args.laps < float("inf")):
+        raise FieldError("laps", f"needs --attach and a finite number > 0, got {args.laps}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -92,9 +109,16 @@ def run(args: argparse.Namespace) -> int:
     if args.attach:
         from sim.attach import run_attach
 
-        vr = run_attach(args.attach, spec=spec, sensor=sensor, seed=args.seed, duration=args.duration)
+        vr = run_attach(args.attach, spec=spec, sensor=sensor, seed=args.seed, duration=args.duration, laps=args.laps,
+                        place_start=args.place_start)
+        s = vr.summary()
         if args.json:
-            print(json.dumps({"counters": vr.counters.as_dict(), "truth": vr.truth().__dict__}, default=float))
+            print(json.dumps({"counters": vr.counters.as_dict(), "truth": s}))
+        else:
+            lap = "-" if s["lap_time_s"] is None else f"{s['lap_time_s']:.1f} s"
+            mc_ = "-" if s["min_clearance"] is None else f"{s['min_clearance']:.2f} m"
+            print(f"companion sim --attach: {s['laps']:.2f} laps, lap time {lap}, min clearance {mc_}, "
+                  f"{s['collisions']} readings below d0, {s['readings']} readings", flush=True)
         return 0
 
     from sim.sitl import run_sitl

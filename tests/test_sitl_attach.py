@@ -51,3 +51,76 @@ def test_virtual_rangefinder_follows_the_external_vehicle():
         span_s = (at.time_boot_ms - 0) / 1000.0
         assert at.readings <= span_s * 10 + 2
         gcs.close()
+
+
+class _NullLink:
+    stream = False
+
+    def __init__(self):
+        self.sent = 0
+
+    def send(self, packet: bytes) -> None:
+        self.sent += 1
+
+
+def _circle_spec(direction: str):
+    from sim.obstacles import parse_obstacle
+
+    return parse_obstacle({"name": "c", "shape": {"type": "circle", "center": [0.0, 0.0], "radius": 1.0},
+                           "direction": direction})
+
+
+@pytest.mark.parametrize("direction", ["ccw", "cw"])
+def test_virtual_rangefinder_counts_laps_and_clearance_from_the_poses(direction):
+    """Lap progress, lap time, min clearance and readings below d0 from a known external path: a
+    circle of radius 2.2 m around a 1 m circle (1.2 m clearance), once in the obstacle's direction,
+    then one pose 0.2 m from it."""
+    from protocols import frames
+
+    vr = VirtualRangefinder("udpin:127.0.0.1:0", _circle_spec(direction), laps=1.0, target_system=1)
+    vr._link = _NullLink()
+    sgn = 1.0 if direction == "ccw" else -1.0
+    t_ms = 0
+    for _ in range(5):  # standing still first: no progress, not moving
+        vr._yaw = 0.0
+        vr._on_pose(t_ms, *frames.map_to_ned_xy(2.2, 0.0))
+        t_ms += 100
+    n = 400  # one lap in 40 s of vehicle time
+    for k in range(1, n + 11):
+        a = sgn * 2.0 * math.pi * k / n
+        vr._on_pose(t_ms, *frames.map_to_ned_xy(2.2 * math.cos(a), 2.2 * math.sin(a)))
+        t_ms += 100
+    s = vr.summary()
+    assert s["laps"] == pytest.approx((n + 10) / n, abs=1e-6)
+    assert s["min_clearance"] == pytest.approx(1.2, abs=1e-6) and s["collisions"] == 0
+    assert s["first_ms"] == 0 and s["moving_ms"] == 600  # the second step is the first >= 0.05 m away
+    assert abs(s["lap_done_ms"] - (500 + (n - 1) * 100)) <= 100  # k = n closes the lap (float rounding: +-1)
+    assert s["lap_time_s"] == pytest.approx((s["lap_done_ms"] - 600) / 1000.0)
+    assert vr._link.sent == s["readings"] == n + 15
+    vr._on_pose(t_ms, *frames.map_to_ned_xy(1.2, 0.0))
+    s = vr.summary()
+    assert s["collisions"] == 1 and s["min_clearance"] == pytest.approx(0.2, abs=1e-6)
+
+
+def test_place_start_puts_the_scenario_start_at_the_vehicle_pose():
+    """--place-start 0,0,353: the vehicle at its local origin heading 353 deg is at the scenario's
+    start pose (1.2 m out, obstacle on the left for ccw); driving along that heading advances the lap."""
+    from protocols import frames
+
+    spec = get_scenario("complex")
+    vr = VirtualRangefinder("udpin:127.0.0.1:0", spec, place_start=(0.0, 0.0, 353.0), target_system=1, seed=0)
+    vr._link = _NullLink()
+    vr._yaw = math.radians(353.0)
+    heading = frames.yaw_ned_to_heading(vr._yaw)
+    for k in range(11):  # 1 m along the heading, 0.1 m per reading
+        x, y = 0.1 * k * math.cos(heading), 0.1 * k * math.sin(heading)
+        vr._on_pose(100 * k, *frames.map_to_ned_xy(x, y))
+        if k == 0:
+            t0 = vr.truth()
+            assert (t0.x, t0.y) == pytest.approx((spec.start.x, spec.start.y), abs=1e-9)
+            assert t0.theta == pytest.approx(spec.start.theta, abs=1e-9)
+            assert t0.distance == pytest.approx(1.2, abs=1e-6) and t0.side == -1  # left: ccw
+    s = vr.summary()
+    assert s["progress_m"] == pytest.approx(1.0, abs=0.05) and s["min_clearance"] == pytest.approx(1.2, abs=1e-3)
+    with pytest.raises(ValueError):
+        VirtualRangefinder("udpin:127.0.0.1:0", spec, place_start=(0.0, math.nan, 0.0))
