@@ -408,11 +408,21 @@ class VirtualRangefinder:
 
 
 def run_attach(url: str, on_ready=None, **kwargs: Any) -> VirtualRangefinder:
-    """Run the virtual rangefinder in this thread until Ctrl-C or ``duration`` (vehicle seconds)."""
+    """Run the virtual rangefinder in this thread until SIGINT/SIGTERM, ``duration`` (vehicle
+    seconds) or ``laps``; a signal ends the loop cleanly so the caller can report the truth."""
+    import signal
+
     vr = VirtualRangefinder(url, **kwargs)
     (on_ready or (lambda line: print(line, flush=True)))(vr.describe())
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: vr._stop.set())
     try:
         vr.run()
     except KeyboardInterrupt:
         pass
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return vr
