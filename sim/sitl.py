@@ -585,21 +585,31 @@ class SitlVehicle:
 
 def run_sitl(on_ready: Callable[[str], None] | None = None, before_run: Callable[[SitlVehicle], None] | None = None,
              **kwargs: Any) -> SitlVehicle:
-    """Build a SitlVehicle from ``kwargs`` and run it in this thread until Ctrl-C or ``duration``.
+    """Build a SitlVehicle from ``kwargs`` and run it in this thread until SIGINT/SIGTERM or ``duration``.
 
     ``on_ready`` receives the one-line description (where it listens, its sysid) before the loop;
     ``before_run`` the vehicle (e.g. to wrap its transport). Returns the stopped vehicle (its truth
     and counters stay readable).
     """
+    import signal
+
     sitl = SitlVehicle(**kwargs)
     if before_run is not None:
         before_run(sitl)
     (on_ready or (lambda line: print(line, flush=True)))(sitl.describe())
+    # SIGINT and SIGTERM end the loop cleanly (the caller then reports the truth), also where
+    # SIGINT came in ignored (a background job of a non-interactive shell)
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: sitl._stop.set())
     try:
         sitl.run()
     except KeyboardInterrupt:
         pass
     finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         sitl.transport.close()
     return sitl
 

@@ -19,6 +19,7 @@ import json
 import math
 import os
 import socket
+import signal
 import subprocess
 import sys
 import time
@@ -171,7 +172,7 @@ def test_live_run_beside_busy_processes_counts_what_it_drops(tmp_path):
                                   "--particles", "300", "--direction", "ccw", "--duration", "12", "--no-zenoh",
                                   "--log-dir", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT)
         finally:
-            sim.send_signal(2)  # Ctrl-C: the SITL prints its JSON and exits
+            sim.send_signal(signal.SIGTERM)  # the SITL prints its JSON and exits (SIGINT may come in ignored)
             sim_out, sim_err = sim.communicate(timeout=30)
     assert run.returncode == 0, run.stderr
     r = json.loads(run.stdout.strip().splitlines()[-1])
