@@ -377,6 +377,9 @@ def test_copter_link_lost_hovers_then_recovers_or_is_an_override(autopilot):
             rig.wait(lambda: rig.state == "override", 10, "override")
         else:
             rig.wait(lambda: rig.state == "commanding", 10, "commanding after the link returns")
+            # the service counts the reset when it handles the transition, just after the state
+            # changed (this test reads both from another thread): wait for it, then it is exactly one
+            rig.wait(lambda: rig.service.stats.controller_resets >= 1, 5, "a fresh estimator after the link returns")
             assert rig.service.stats.controller_resets == 1
             rig.wait(lambda: rig.sitl.truth().v > 0.1, 60, "moving again")
         tr = rig.sitl.truth()
