@@ -44,9 +44,9 @@ import threading
 import time
 from collections import deque
 from multiprocessing.connection import Client, Connection, Listener
-from pathlib import Path
 from typing import Any, Mapping
 
+from companion.telemetry.child import spawn
 from protocols import topics as T
 from protocols.errors import FieldError
 
@@ -399,23 +399,7 @@ class FoxgloveRelay:
         self.port: int | None = None
         self.stats: dict[str, Any] = {}
         self._authkey = os.urandom(32)
-        ctl_r, ctl_w = os.pipe()
-        rep_r, rep_w = os.pipe()
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
-        try:
-            self._proc = subprocess.Popen([sys.executable, "-m", "companion.telemetry.foxglove", str(ctl_r), str(rep_w)],
-                                          pass_fds=(ctl_r, rep_w), stdin=subprocess.DEVNULL, env=env)
-        except BaseException:
-            os.close(ctl_w)
-            os.close(rep_r)
-            raise
-        finally:
-            os.close(ctl_r)
-            os.close(rep_w)
-        self._ctl = Connection(ctl_w, readable=False)
-        self._replies = Connection(rep_r, writable=False)
+        self._proc, self._ctl, self._replies = spawn("companion.telemetry.foxglove")
         self._ctl.send({"host": host, "port": int(port), "authkey": self._authkey, "backlog": int(backlog)})
         reply = None
         if self._replies.poll(RELAY_START_S):

@@ -41,14 +41,13 @@ from __future__ import annotations
 import os
 import pickle
 import signal
-import subprocess
 import sys
 import threading
 import time
 from multiprocessing.connection import Connection
-from pathlib import Path
 from typing import Any, Mapping
 
+from companion.telemetry.child import spawn
 from companion.telemetry.hub import LoopQueue
 from protocols import topics as T
 
@@ -145,26 +144,7 @@ class TelemetryProcess(LoopQueue):
         self._proc = None
         if not self.live:  # --no-zenoh --no-log: every call returns at once, as the hub's
             return
-        # A fresh interpreter (``python -m``), not multiprocessing: no forked numba/OpenMP/Zenoh
-        # state, and the parent's ``__main__`` is not imported again (a user's script without a
-        # main guard would otherwise run a second time in the child).
-        data_r, data_w = os.pipe()
-        reply_r, reply_w = os.pipe()
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])  # where companion/ and protocols/ are
-        env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
-        try:
-            self._proc = subprocess.Popen([sys.executable, "-m", "companion.telemetry.process", str(data_r), str(reply_w)],
-                                          pass_fds=(data_r, reply_w), stdin=subprocess.DEVNULL, env=env)
-        except BaseException:
-            os.close(data_w)
-            os.close(reply_r)
-            raise
-        finally:
-            os.close(data_r)
-            os.close(reply_w)
-        self._data = Connection(data_w, readable=False)
-        self._replies = Connection(reply_r, writable=False)
+        self._proc, self._data, self._replies = spawn("companion.telemetry.process")
         self._send(cfg)
         self._thread = threading.Thread(target=self._run, name=f"telemetry-feed-{self.vehicle}", daemon=True)
         self._thread.start()
