@@ -686,8 +686,6 @@ def republish(
     keep: list[Any] = []
     publishers: dict[str, Any] = {}
     counts: dict[str, int] = {}
-    published = 0
-    passes = 0
     latest_status = [b"{}"]
     bar = None
     wall0 = time.perf_counter()
@@ -708,25 +706,13 @@ def republish(
         _wait_for_subscriber(publishers.values(), wait_s)
         bar = _bar(len(msgs) * loops if loops else None, progress, "zenoh", "msg")
         wall0 = time.perf_counter()
-        while loops == 0 or passes < loops:
-            if msgs:
-                t0_log = msgs[0].log_time
-                t0_wall = time.perf_counter()
-                for m in msgs:
-                    due = t0_wall + (m.log_time - t0_log) / 1e9 / rate
-                    delay = due - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
-                    publishers[m.topic].put(m.data)
-                    if m.topic == "status":
-                        latest_status[0] = m.data
-                    counts[m.topic] = counts.get(m.topic, 0) + 1
-                    published += 1
-                    if bar is not None:
-                        bar.update(1)
-            passes += 1
-            if not msgs:
-                break
+
+        def put(m) -> None:
+            publishers[m.topic].put(m.data)
+            if m.topic == "status":
+                latest_status[0] = m.data
+
+        published, passes = _play(msgs, rate, loops, put, counts, bar)
     finally:
         if bar is not None:
             bar.close()
@@ -753,6 +739,29 @@ def republish(
         "complete": full.complete,
         "error": full.error,
     }
+
+
+def _play(msgs: list, rate: float, loops: int, send: Callable[[Any], None], counts: dict[str, int], bar: Any) -> tuple[int, int]:
+    """Send ``msgs`` with their recorded spacing divided by ``rate``, ``loops`` times (0: until
+    interrupted); count each topic in ``counts``. Returns (messages sent, passes made)."""
+    published = passes = 0
+    while loops == 0 or passes < loops:
+        if msgs:
+            t0_log = msgs[0].log_time
+            t0_wall = time.perf_counter()
+            for m in msgs:
+                delay = t0_wall + (m.log_time - t0_log) / 1e9 / rate - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                send(m)
+                counts[m.topic] = counts.get(m.topic, 0) + 1
+                published += 1
+                if bar is not None:
+                    bar.update(1)
+        passes += 1
+        if not msgs:
+            break
+    return published, passes
 
 
 def _wait_for_subscriber(publishers: Iterable[Any], wait_s: float) -> bool:
@@ -836,8 +845,6 @@ def serve_foxglove(
     if on_open is not None:
         on_open(server.url)
     counts: dict[str, int] = {}
-    published = 0
-    passes = 0
     bar = None
     viewer = False
     wall0 = time.perf_counter()
@@ -852,23 +859,8 @@ def serve_foxglove(
                 time.sleep(SUBSCRIBE_SETTLE_S)
         bar = _bar(len(msgs) * loops if loops else None, progress, "foxglove", "msg")
         wall0 = time.perf_counter()
-        while loops == 0 or passes < loops:
-            if msgs:
-                t0_log = msgs[0].log_time
-                t0_wall = time.perf_counter()
-                for m in msgs:
-                    due = t0_wall + (m.log_time - t0_log) / 1e9 / rate
-                    delay = due - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
-                    server.write(m.channel, m.log_time, m.data, m.schema or None)
-                    counts[m.topic] = counts.get(m.topic, 0) + 1
-                    published += 1
-                    if bar is not None:
-                        bar.update(1)
-            passes += 1
-            if not msgs:
-                break
+        published, passes = _play(msgs, rate, loops, lambda m: server.write(m.channel, m.log_time, m.data, m.schema or None),
+                                  counts, bar)
     finally:
         if bar is not None:
             bar.close()
