@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from companion.core.config import ConfigError, Params, load, with_overrides
+from companion.core.config import ConfigError, Params, PlannerParams, load, with_overrides
 
 
 def test_defaults_are_fig5():
@@ -29,12 +29,35 @@ def test_paper_literal_switches_every_departure_off():
     assert p.estimator.fresh_ahead is False and p.estimator.likelihood_sigma == 0.0
     assert p.planner.short_commit is False and p.planner.arc_yaw_rates == ()
     assert p.planner.gamma_yaw == 0.0 and p.planner.yaw_smoothing_s == 0.0
+    assert p.planner.memory_m == 0.0 and p.planner.lateral_jerk_max == 0.0 and p.planner.heading_targets == ()
+    assert p.planner.hold_speed is False and p.planner.cost_spacing_m == 0.0 and p.planner.heading_ff_s == 0.0
 
 
 def test_fast_preset_switches_the_short_commitment_on():
     p = Params.fast()
-    assert p.planner.short_commit is True and len(p.planner.arc_yaw_rates) > 0
-    assert replace(p, planner=replace(p.planner, short_commit=False, arc_yaw_rates=())) == Params()
+    assert p.planner.short_commit is True and len(p.planner.arc_yaw_rates) > 0 and p.planner.memory_m > 0
+    assert replace(p, planner=replace(p.planner, short_commit=False, arc_yaw_rates=(), memory_m=0.0)) == Params()
+
+
+def test_smooth_preset():
+    p = Params.smooth()
+    pl = p.planner
+    assert pl.short_commit and pl.hold_speed and pl.memory_m > 0 and pl.heading_targets and pl.lateral_jerk_max > 0
+    assert pl.cost_spacing_m > 0 and pl.heading_ff_s > 0 and pl.arc_yaw_rates == ()
+
+
+@pytest.mark.parametrize("key", ["planner.hold_speed", "planner.memory_m"])
+def test_switches_that_need_the_short_commitment(key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        Params(planner=PlannerParams(**{key.split(".")[1]: True if key.endswith("speed") else 2.0}))
+
+
+@pytest.mark.parametrize("key,value", [("planner.heading_targets", (4.0,)), ("planner.heading_gain", 0.0),
+                                       ("planner.memory_drift", -0.1), ("planner.lateral_jerk_max", -1.0),
+                                       ("planner.cost_spacing_m", float("nan"))])
+def test_new_planner_fields_are_validated(key, value):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        Params.fast(**{key: value})
 
 
 def test_toml_round_trip(tmp_path):

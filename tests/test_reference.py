@@ -23,12 +23,15 @@ def _inputs(params, scenario, seconds):
         ("small-circle", {"direction": "cw"}),  # clockwise, tight curvature
         ("rounded-l", {"planner.distance_quantile": "mean"}),  # symmetric mean distance term
         ("rounded-l", "paper"),  # every departure off: the paper's min(c, d_des) term, hard filter
-        ("rounded-l", "fast"),  # short commitment, constant-yaw arcs, yaw smoothing and its cost
+        ("rounded-l", "fast"),  # short commitment, arcs, past disks, yaw smoothing, its cost, the jerk limit
+        ("complex", "smooth"),  # heading-tracking candidates, held speed, spaced cost points, past disks
     ],
 )
 def test_reference_backend_gives_identical_setpoints(scenario, overrides):
     if overrides == "fast":
-        base = Params.fast(**{"planner.yaw_smoothing_s": 0.6, "planner.gamma_yaw": 20.0})
+        base = Params.fast(**{"planner.yaw_smoothing_s": 0.6, "planner.gamma_yaw": 20.0, "planner.lateral_jerk_max": 0.3})
+    elif overrides == "smooth":
+        base = Params.smooth()
     else:
         base = Params.paper_literal() if overrides == "paper" else with_overrides(Params(), overrides)
     params = with_overrides(base, {"estimator.n_particles": 150})

@@ -24,9 +24,12 @@ from companion.core.types import Measurement, Pose
 FAST = {"estimator.n_particles": 200}
 
 
-def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_speed: float = math.inf, steps: int = 250, seed: int = 0):
+def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_speed: float = math.inf, steps: int = 250, seed: int = 0,
+         odometry_drift: float = 0.0):
     """Fly toward the wall y = 0 from (0, 2.5) at the given heading (0 = along +x, ccw so the
-    wall is on the right); the reading is the true distance + delta_d_meas. Returns (min true
+    wall is on the right); the reading is the true distance + delta_d_meas. With
+    ``odometry_drift`` the pose handed to the controller is off by that much per metre flown,
+    away from the wall (so the past disks look nearer the wall than they are). Returns (min true
     distance, max speed, speed at which the fallback ran during the burst, fallbacks)."""
     veh, pl = params.vehicle, params.planner
     delta = params.estimator.delta_d_meas
@@ -34,6 +37,7 @@ def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_sp
     x, y, th, v = 0.0, 2.5, math.radians(heading_deg), 0.0
     dt = pl.control_period
     min_d, max_v, burst_v, burst_left, after = y, 0.0, None, 0, 0
+    odometer = 0.0
     for k in range(steps):
         if burst_v is not None and burst_left == 0:
             after += 1
@@ -46,20 +50,26 @@ def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_sp
         if burst_left:
             burst_left -= 1
         meas = Measurement(k * dt, y + delta, side, valid=not dropped)
-        res = ctrl.step(meas, Pose(k * dt, x, y, th, v))
+        res = ctrl.step(meas, Pose(k * dt, x, y + odometry_drift * odometer, th, v))
         a = min(max((res.setpoint.v - v) / dt, -veh.accel_max), veh.accel_max)
         w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
         for j in range(1, 21):
             _, yj, _, _ = advance_py(x, y, th, v, a, w, dt * j / 20, veh.v_max)
             min_d = min(min_d, yj)
-        x, y, th, v = advance_py(x, y, th, v, a, w, dt, veh.v_max)
+        x1, y1, th, v1 = advance_py(x, y, th, v, a, w, dt, veh.v_max)
+        odometer += 0.5 * (v + v1) * dt
+        x, y, v = x1, y1, v1
         max_v = max(max_v, v)
     return min_d, max_v, burst_v, ctrl.fallbacks
 
 
+NO_MEMORY = {**FAST, "planner.memory_m": 0.0}
+
+
+@pytest.mark.parametrize("overrides", [FAST, NO_MEMORY], ids=["past-disks", "current-disk-only"])
 @pytest.mark.parametrize("heading_deg", [0.0, -60.0, -90.0, 180.0 + 45.0])
-def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg):
-    params = Params.fast(**FAST)
+def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, overrides):
+    params = Params.fast(**overrides)
     min_d, max_v, _, fallbacks = _fly(params, heading_deg, drop_every=7, steps=160)
     assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
     assert fallbacks > 0  # the dropped readings were answered by the previous backup
@@ -80,7 +90,7 @@ def test_backup_fits_the_safe_disk_at_its_bound():
     """R = 0.7 m: below the speed where h v + v^2 / (2 u_sp) = R a candidate that keeps its
     speed is certified and its backup stays in the disk; above it by more than one period's
     braking (u_sp h) none is, and the planner falls back."""
-    params = Params.fast(**FAST)
+    params = Params.fast(**NO_MEMORY)  # the straight-path certification (with past disks the flown, turning path is checked)
     pl, veh = params.planner, params.vehicle
     delta = params.estimator.delta_d_meas
     h, u = pl.control_period, pl.u_sp
@@ -103,13 +113,16 @@ def test_backup_fits_the_safe_disk_at_its_bound():
             assert plan.fallback and not plan.candidate_feasible.any()
 
 
+@pytest.mark.parametrize("overrides", [FAST, NO_MEMORY], ids=["past-disks", "current-disk-only"])
 @pytest.mark.parametrize("heading_deg", [-90.0, -60.0])
-def test_fallback_at_full_speed_straight_at_the_wall(heading_deg):
+def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
     """The tightest case: 0.7 m/s (above the paper's 0.45 m/s cap) heading at the wall, the wall
     on the edge of the proven disk (reading = truth + delta_d_meas) and only 0.65 m of safe radius,
     so only a candidate that slows in its first period is certified; then every reading is
-    dropped and the backup is flown to rest. The true distance must stay >= d0 (it ends near it)."""
-    params = Params.fast(**FAST)
+    dropped and the backup is flown to rest. The true distance must stay >= d0 (it ends near it).
+    (With the past disks the backup is checked as flown, turning, so a sharp turn away may be
+    certified at full speed instead.)"""
+    params = Params.fast(**overrides)
     veh, pl = params.vehicle, params.planner
     delta, dt = params.estimator.delta_d_meas, pl.control_period
     ctrl = BoundaryFollower(params, seed=2, timing=False)
@@ -120,7 +133,8 @@ def test_fallback_at_full_speed_straight_at_the_wall(heading_deg):
         res = ctrl.step(Measurement(k * dt, y + delta, side, valid=(k == 0)), Pose(k * dt, x, y, th, v))
         if k == 0:
             assert not res.plan.fallback, "a certified candidate exists at 0.7 m/s with R = 0.65 m"
-            assert res.setpoint.v < 0.7  # it has to slow
+            if overrides is NO_MEMORY:
+                assert res.setpoint.v < 0.7  # checked straight, it has to slow
         a = min(max((res.setpoint.v - v) / dt, -veh.accel_max), veh.accel_max)
         w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
         for j in range(1, 21):
@@ -129,3 +143,65 @@ def test_fallback_at_full_speed_straight_at_the_wall(heading_deg):
     assert v == 0.0  # the backup ended at rest
     assert min_d >= veh.d0, f"true distance {min_d:.3f} m below d0"
     assert min_d < veh.d0 + 0.35  # the attack did bring it close
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, -60.0, -90.0])
+def test_past_disks_with_odometry_drift_at_its_bound(heading_deg):
+    """planner.memory_m: the pose drifts by memory_drift per metre flown, in the direction that
+    makes the past disks look nearer the wall than they are; readings at the range-error bound,
+    every 7th dropped. The margin each past disk loses (memory_drift per metre since its reading)
+    must cover the drift: the true distance stays >= d0."""
+    params = Params.fast(**FAST)
+    min_d, _, _, _ = _fly(params, heading_deg, drop_every=7, steps=200, odometry_drift=params.planner.memory_drift)
+    assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
+
+
+def _approach_then_stop(params: Params):
+    """Fly along +x at 0.5 m/s closing in on the wall y = 0 from 1.4 m to 0.65 m, every reading
+    over-reading by the noise bound 0.1 m, then stand still there reading 0.1 m short: the
+    current reading proves no room at all (0.55 - 0.4 - 0.3 < 0). Returns the last result."""
+    ctrl = BoundaryFollower(params, seed=4, timing=False)
+    h, n = params.planner.control_period, 30
+    step = 0.5 * h
+    slope = math.atan2(0.65 - 1.4, n * step)
+    res = None
+    for k in range(n + 10):
+        f = min(k, n) / n
+        x, y = step * min(k, n), 1.4 + (0.65 - 1.4) * f
+        moving = k < n
+        reading = y + 0.1 if moving else y - 0.1
+        res = ctrl.step(Measurement(k * h, reading, -1), Pose(k * h, x, y, slope, 0.5 if moving else 0.0))
+    return res
+
+
+def test_past_disks_let_a_vehicle_move_where_the_current_reading_proves_nothing():
+    """With only the current reading the planner can but fall back; with the past disks it finds
+    certified moves, and the chosen backup keeps the true distance above d0."""
+    alone = _approach_then_stop(Params.fast(**NO_MEMORY))
+    assert alone.plan.safe_radius < 0 and not alone.plan.candidate_feasible.any() and alone.plan.fallback
+    res = _approach_then_stop(Params.fast(**FAST))
+    plan = res.plan
+    assert plan.safe_radius < 0 and plan.candidate_feasible.any() and not plan.fallback
+    assert plan.chosen_path[:, 1].min() >= Params().vehicle.d0
+
+
+def test_union_of_disks_kernel_against_its_twin():
+    from companion.core import kernels, reference
+
+    rng = np.random.default_rng(5)
+    xy = np.cumsum(rng.normal(0.0, 0.05, (40, 31, 2)), axis=1)
+    seg = np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1))
+    dx, dy, dr = rng.normal(0, 0.3, 6), rng.normal(0, 0.3, 6), rng.uniform(0.1, 0.8, 6)
+    a, b = np.empty(40, np.bool_), np.empty(40, np.bool_)
+    kernels.check_safe_union(xy, seg, dx, dy, dr, a)
+    reference.check_safe_union(xy, seg, dx, dy, dr, b)
+    np.testing.assert_array_equal(a, b)
+    assert a.any() and not a.all()  # the draw tests both outcomes
+    # a path inside no single disk but across two overlapping ones is inside their union
+    path = np.array([[[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]]])
+    seg1 = np.array([[0.5, 0.5]])
+    one = np.empty(1, np.bool_)
+    kernels.check_safe_union(path, seg1, np.array([0.0]), np.array([0.0]), np.array([0.6]), one)
+    assert not one[0]
+    kernels.check_safe_union(path, seg1, np.array([0.0, 1.0]), np.array([0.0, 0.0]), np.array([0.6, 0.6]), one)
+    assert one[0]

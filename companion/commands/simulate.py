@@ -20,19 +20,28 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--particles", type=int, help="number of particles (default: Fig. 5's 5000)")
     p.add_argument("--config", metavar="FILE", help="TOML parameters file (sections vehicle, estimator, planner)")
     p.add_argument("--paper-literal", action="store_true", help="switch every departure from the paper off")
-    p.add_argument("--fast", action="store_true", help="short commitment + constant-yaw arcs (planner.short_commit, planner.arc_yaw_rates)")
+    p.add_argument("--fast", action="store_true",
+                   help="short commitment + constant-yaw arcs + past readings' free space (planner.short_commit, arc_yaw_rates, memory_m)")
+    p.add_argument("--smooth", action="store_true",
+                   help="short commitment + past readings' free space + jerk-limited heading-tracking candidates (Params.smooth())")
     p.add_argument("--noise", type=float, default=0.1, help="sensor noise bound in m, uniform (default 0.1)")
     p.add_argument("--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)")
     p.add_argument("--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)")
 
 
 def load_params(args) -> config_mod.Params:
-    if getattr(args, "paper_literal", False) and getattr(args, "fast", False):
-        raise config_mod.ConfigError("--fast", "cannot be combined with --paper-literal")
+    chosen = [flag for flag, on in (("--paper-literal", getattr(args, "paper_literal", False)), ("--fast", getattr(args, "fast", False)),
+                                     ("--smooth", getattr(args, "smooth", False))) if on]
+    if len(chosen) > 1:
+        raise config_mod.ConfigError(chosen[1], f"cannot be combined with {chosen[0]}")
     if getattr(args, "paper_literal", False):
         base = config_mod.Params.paper_literal()
+    elif getattr(args, "fast", False):
+        base = config_mod.Params.fast()
+    elif getattr(args, "smooth", False):
+        base = config_mod.Params.smooth()
     else:
-        base = config_mod.Params.fast() if getattr(args, "fast", False) else config_mod.Params()
+        base = config_mod.Params()
     p = config_mod.load(args.config, base) if getattr(args, "config", None) else base
     if getattr(args, "particles", None) is not None:
         p = config_mod.with_overrides(p, {"estimator.n_particles": args.particles})

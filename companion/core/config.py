@@ -125,9 +125,53 @@ class PlannerParams:
     # scaled by v / v_max, so what the cost, the constraints and the backup see is what is
     # flown. 0 disables it. Paper and default: 0 (measured: smooth, but stalls on complex).
     yaw_smoothing_s: float = 0.0
+    # Lateral-jerk limit (m/s^3) on every moving candidate's whole yaw-rate profile: sub-step k
+    # turns at most jerk * h / v_k faster or slower than sub-step k - 1, starting from the
+    # previous command, so the change of lateral acceleration v * yaw_rate is bounded and at
+    # rest the rate is free. The cost, the constraints and the backup see the limited profile,
+    # which is what is flown. 0 disables it. Paper and default: 0 (``Params.smooth()``:
+    # SMOOTH_LATERAL_JERK; measured: smooth, but slow at concave corners, README).
+    lateral_jerk_max: float = 0.0
+    # Heading-tracking candidates (README "Departures"): offsets (rad) from the estimated
+    # tangent heading; each moving candidate steers toward tangent + offset with yaw rate
+    # heading_gain * (heading error), saturated at yaw_rate_max (and jerk-limited with
+    # lateral_jerk_max), instead of eq. (8)'s turn-then-straight profiles and the arcs. Every
+    # candidate then converges to a heading instead of holding a turn, so the family holds the
+    # smooth plans a boundary follower flies. Paper and default: () (``Params.smooth()``:
+    # SMOOTH_HEADING_TARGETS).
+    heading_targets: tuple[float, ...] = ()
+    heading_gain: float = 1.0  # 1/s, used only with heading_targets
+    # Time constant (s) of the moving average of the yaw-rate command that the heading targets
+    # turn at (a feed-forward: on a curved boundary the targets follow the curve the vehicle has
+    # been turning along; bounded by 0.3 rad/s). 0: the targets are fixed headings.
+    heading_ff_s: float = 0.0
+    # With short_commit: the candidate (what eq. 4 scores) holds its speed after the first
+    # planning step instead of braking at u_sp, so the cost's points lie along the path the
+    # vehicle keeps flying, not around a stop it never makes; the backup still brakes at once
+    # and alone certifies safety. Paper and default: False (``Params.smooth()``: True).
+    hold_speed: bool = False
+    # Where eq. (4) is evaluated: 0 = at the ends of the planning steps (paper); > 0 = at the
+    # points j * cost_spacing_m (m) along each candidate's path, j = 1..j_max, so the distance
+    # and progress terms compare paths over the same stretch whatever their speed, and within
+    # the reach of the boundary hypotheses (d_hor); the speed term alone then rewards speed.
+    # Paper and default: 0 (``Params.smooth()``: SMOOTH_COST_SPACING).
+    cost_spacing_m: float = 0.0
+    # Free space certified by past readings (README "Departures"), with short_commit: each
+    # reading of the last memory_m metres of path proves its own disk of radius
+    # d_meas - delta_d_meas - d0 around the pose it was taken at, shrunk by memory_drift per
+    # metre travelled since (the odometry's error); a backup may use any of these disks. Near a wall the vehicle can then still move back
+    # through the space it came from. 0 disables it. Paper and default: 0 (``Params.fast()``:
+    # FAST_MEMORY_M).
+    memory_m: float = 0.0
+    memory_drift: float = 0.05  # m of odometry error per m travelled, used only with memory_m
 
 
 FAST_ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, Params.fast()
+FAST_MEMORY_M = 3.0  # m, Params.fast() and Params.smooth()
+SMOOTH_HEADING_TARGETS = tuple(math.radians(a) for a in (-90, -60, -40, -25, -15, -8, -3, 0, 3, 8, 15, 25, 40, 60, 90))  # rad
+SMOOTH_HEADING_FF = 4.0  # s, Params.smooth()
+SMOOTH_COST_SPACING = 0.3  # m, Params.smooth(): 7 points over 2.1 m, about d_hor
+SMOOTH_LATERAL_JERK = 0.15  # m/s^3, Params.smooth(): 0.21 rad/s^2 of yaw-rate change at 0.7 m/s
 
 
 @dataclass(frozen=True)
@@ -149,9 +193,22 @@ class Params:
 
     @staticmethod
     def fast(**overrides: Any) -> "Params":
-        """The defaults with the short commitment and the constant-yaw arcs on (``--fast``)."""
+        """The defaults with the short commitment, the constant-yaw arcs and the past readings'
+        free space on (``--fast``)."""
         p = Params()
-        p = replace(p, planner=replace(p.planner, short_commit=True, arc_yaw_rates=FAST_ARC_YAW_RATES))
+        p = replace(p, planner=replace(p.planner, short_commit=True, arc_yaw_rates=FAST_ARC_YAW_RATES, memory_m=FAST_MEMORY_M))
+        return with_overrides(p, overrides) if overrides else p
+
+    @staticmethod
+    def smooth(**overrides: Any) -> "Params":
+        """The short commitment and the past readings' free space with the smooth family:
+        jerk-limited heading-tracking candidates that hold their speed, scored at fixed
+        spacing along the path (``--smooth``; measured in the README: smooth and fast on convex
+        shapes, slow at concave corners)."""
+        p = Params()
+        p = replace(p, planner=replace(p.planner, short_commit=True, memory_m=FAST_MEMORY_M, hold_speed=True,
+                                       heading_targets=SMOOTH_HEADING_TARGETS, heading_ff_s=SMOOTH_HEADING_FF,
+                                       cost_spacing_m=SMOOTH_COST_SPACING, lateral_jerk_max=SMOOTH_LATERAL_JERK))
         return with_overrides(p, overrides) if overrides else p
 
     @staticmethod
@@ -172,6 +229,12 @@ class Params:
                 arc_yaw_rates=(),
                 gamma_yaw=0.0,
                 yaw_smoothing_s=0.0,
+                lateral_jerk_max=0.0,
+                heading_targets=(),
+                hold_speed=False,
+                heading_ff_s=0.0,
+                cost_spacing_m=0.0,
+                memory_m=0.0,
             ),
         )
         return with_overrides(p, overrides) if overrides else p
@@ -224,7 +287,7 @@ def validate(p: Params) -> None:
 
     for name in ("dt_plan", "control_period", "u_sp", "d_des", "d_max", "d_dec"):
         _positive(f"planner.{name}", getattr(pl, name))
-    for name in ("gamma1", "gamma2", "gamma_yaw", "yaw_smoothing_s"):
+    for name in ("gamma1", "gamma2", "gamma_yaw", "yaw_smoothing_s", "lateral_jerk_max", "heading_ff_s", "cost_spacing_m", "memory_m", "memory_drift"):
         _check_number(f"planner.{name}", getattr(pl, name))
         if getattr(pl, name) < 0:
             raise ConfigError(f"planner.{name}", "must be >= 0")
@@ -271,9 +334,22 @@ def validate(p: Params) -> None:
         _check_number("planner.arc_yaw_rates", w)
         if abs(w) > v.yaw_rate_max + 1e-12:
             raise ConfigError("planner.arc_yaw_rates", f"|rate| must be <= vehicle.yaw_rate_max ({v.yaw_rate_max}), got {w}")
-    for name in ("recovery", "fit_perturbation", "short_commit"):
+    if not isinstance(pl.heading_targets, tuple):
+        raise ConfigError("planner.heading_targets", "must be a list of numbers")
+    for a in pl.heading_targets:
+        _check_number("planner.heading_targets", a)
+        if abs(a) > math.pi:
+            raise ConfigError("planner.heading_targets", f"|offset| must be <= pi rad, got {a}")
+    _positive("planner.heading_gain", pl.heading_gain)
+    for name in ("recovery", "fit_perturbation", "short_commit", "hold_speed"):
         if not isinstance(getattr(pl, name), bool):
             raise ConfigError(f"planner.{name}", "must be true or false")
+    if pl.hold_speed and not pl.short_commit:
+        raise ConfigError("planner.hold_speed", "needs planner.short_commit (without it the candidate itself must stop in the safe disk)")
+    if pl.memory_drift >= 0.5:
+        raise ConfigError("planner.memory_drift", f"must be < 0.5 m per m travelled, got {pl.memory_drift}")
+    if pl.memory_m > 0.0 and not pl.short_commit:
+        raise ConfigError("planner.memory_m", "needs planner.short_commit (the backup is what the past disks certify)")
     if p.direction not in ("ccw", "cw"):
         raise ConfigError("direction", f"must be 'ccw' or 'cw', got {p.direction!r}")
     if pl.d_des <= v.d0:
@@ -284,7 +360,7 @@ def validate(p: Params) -> None:
 # loading
 
 _SECTIONS = {"vehicle": VehicleParams, "estimator": EstimatorParams, "planner": PlannerParams}
-_TUPLE_FIELDS = {"lambdas", "extra_first_dv", "arc_yaw_rates"}
+_TUPLE_FIELDS = {"lambdas", "extra_first_dv", "arc_yaw_rates", "heading_targets"}
 
 
 def _coerce(section: str, cls: type, values: Mapping[str, Any]) -> dict[str, Any]:

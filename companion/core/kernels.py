@@ -621,6 +621,102 @@ def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
             out_th[ci, k + 1] = pt
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def rollout_track(x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h, v_max, out_xy, out_len, out_v, out_th, out_yaw):
+    """Roll out heading-tracking candidates: candidate c steers toward the heading
+    target[c] + ff * t, which turns at the feed-forward rate ``ff``, with yaw rate
+    ff + gain * wrap(target - heading), saturated at ``yaw_max`` and, with
+    ``jerk`` > 0, changed by at most jerk * h / v_k per sub-step as :func:`slew_yaw` does
+    (starting from ``last``). Writes what :func:`rollout` writes and the yaw rates (C, S)."""
+    c, s = acc.shape
+    for ci in prange(c):
+        px_, py_, pt, pv = x, y, theta, v
+        out_xy[ci, 0, 0] = px_
+        out_xy[ci, 0, 1] = py_
+        out_v[ci, 0] = pv
+        out_th[ci, 0] = pt
+        w_prev = last
+        for k in range(s):
+            a = acc[ci, k]
+            w = min(max(ff + gain * wrap(target[ci] + ff * (k * h) - pt), -yaw_max), yaw_max)
+            if jerk > 0.0:
+                vk = max(pv, min(max(pv + a * h, 0.0), v_max))
+                if vk > 0.0:
+                    step = jerk * h / vk
+                    if w > w_prev + step:
+                        w = w_prev + step
+                    elif w < w_prev - step:
+                        w = w_prev - step
+            out_yaw[ci, k] = w
+            w_prev = w
+            e1, e2 = series(w, h)
+            nx, ny, nt, nv = advance_series(px_, py_, pt, pv, a, w, h, v_max, e1, e2)
+            out_len[ci, k] = 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
+            if a < 0.0 and pv + a * h < 0.0:
+                out_len[ci, k] = 0.5 * pv * pv / -a
+            elif a > 0.0 and pv + a * h > v_max:
+                t1 = (v_max - pv) / a
+                out_len[ci, k] = 0.5 * (pv + v_max) * t1 + v_max * (h - t1)
+            px_, py_, pt, pv = nx, ny, nt, nv
+            out_xy[ci, k + 1, 0] = px_
+            out_xy[ci, k + 1, 1] = py_
+            out_v[ci, k + 1] = pv
+            out_th[ci, k + 1] = pt
+
+
+@njit(cache=True, nogil=True)
+def check_safe_union(xy, seg_len, dx, dy, dr, out_safe):
+    """Safety against a union of certified disks (centres dx, dy, radii dr): every sub-step of
+    the path lies inside at least one of them, bounded as :func:`check_constraints` bounds it
+    ((|a - c| + |b - c| + L) / 2 <= r for the sub-step from a to b of length L). The union of
+    disks each proved free is free, so such a path keeps the distance the radii keep."""
+    c, s1, _ = xy.shape
+    m = dx.shape[0]
+    for ci in range(c):
+        safe = True
+        for k in range(s1 - 1):
+            inside = False
+            for i in range(m):
+                ra = math.hypot(xy[ci, k, 0] - dx[i], xy[ci, k, 1] - dy[i])
+                rb = math.hypot(xy[ci, k + 1, 0] - dx[i], xy[ci, k + 1, 1] - dy[i])
+                if 0.5 * (ra + rb + seg_len[ci, k]) <= dr[i]:
+                    inside = True
+                    break
+            if not inside:
+                safe = False
+                break
+        out_safe[ci] = safe
+
+
+@njit(cache=True, nogil=True)
+def slew_yaw(yaw, acc, v, h, v_max, last, jerk, out):
+    """Limit each candidate's yaw-rate profile to a lateral jerk of ``jerk`` m/s^3.
+
+    Sub-step k may change the yaw rate by at most ``jerk * h / v_k`` from sub-step k - 1 (the
+    previous period's command ``last`` before the first), with v_k the larger of the speeds at
+    the sub-step's two ends, which follow from ``acc`` alone: the change of lateral
+    acceleration v * yaw_rate is then at most ``jerk * h`` per sub-step at any speed, and at rest
+    the rate may change freely. yaw, acc: (C, S); out: (C, S).
+    """
+    c, s = yaw.shape
+    for ci in range(c):
+        pv = v
+        w = last
+        for k in range(s):
+            nv = min(max(pv + acc[ci, k] * h, 0.0), v_max)
+            vk = max(pv, nv)
+            target = yaw[ci, k]
+            if vk > 0.0:
+                step = jerk * h / vk
+                if target > w + step:
+                    target = w + step
+                elif target < w - step:
+                    target = w - step
+            out[ci, k] = target
+            w = target
+            pv = nv
+
+
 @njit(cache=True, nogil=True)
 def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d_max, out_safe, out_conv, out_maxd):
     """Constraints of section III-B on every candidate path.

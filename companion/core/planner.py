@@ -26,6 +26,10 @@ from companion.core.types import Estimate, PlanDiagnostics, Setpoint
 
 _REST_SPEED = 1e-3  # m/s: below this the vehicle is "at rest" and rotate-in-place candidates are added
 _REST_OFFSETS = np.radians([-60.0, -30.0, 0.0, 30.0, 60.0])
+# bound on the heading targets' feed-forward turn rate (rad/s): it follows the commands, so
+# unbounded it could hold a turn by itself (a vehicle circling in a notch turns ever harder)
+_FF_MAX = 0.3
+_MEMORY_SPACING = 0.1  # m of path between the past disks kept (planner.memory_m)
 
 
 @dataclass
@@ -36,6 +40,10 @@ class CandidateSet:
     yaw: np.ndarray
     first_dv: np.ndarray
     lam: np.ndarray
+    # heading-tracking candidates (planner.heading_targets): the first n_track rows steer
+    # toward these headings (rad) and their yaw rates are written by the rollout
+    target: np.ndarray | None = None
+    n_track: int = 0
 
 
 class Planner:
@@ -54,6 +62,12 @@ class Planner:
         # constant-yaw-rate arcs (planner.arc_yaw_rates), Lambda NaN in the diagnostics
         self._arc_rates = np.asarray(pl.arc_yaw_rates, dtype=np.float64)
         self._last_yaw = 0.0  # the yaw rate commanded last period (gamma_yaw, the kept arc)
+        self._yaw_ff = 0.0  # feed-forward turn rate of the heading targets: the commands' moving average
+        # certified disks of past readings (planner.memory_m): centre x, y, radius, odometer at the reading
+        self._memory: list[tuple[float, float, float, float]] = []
+        self._recent: tuple[float, float, float, float] | None = None
+        self._odometer = 0.0
+        self._last_xy: tuple[float, float] | None = None
         # the probational trajectory being executed: planned speeds (S+1,), yaw rates (S,), path (S+1, 2)
         self._prev_v: np.ndarray | None = None
         self._prev_yaw: np.ndarray | None = None
@@ -69,6 +83,10 @@ class Planner:
         self._prev_v = self._prev_yaw = self._prev_xy = None
         self._prev_k = 0
         self._last_yaw = 0.0
+        self._yaw_ff = 0.0
+        self._memory.clear()
+        self._recent = None
+        self._last_xy = None
 
     def yaw_profiles(self) -> tuple[np.ndarray, np.ndarray]:
         """Yaw-rate sequences of the moving candidates (P, S) and their Lambda (P,): eq. (8)'s
@@ -101,20 +119,31 @@ class Planner:
         pl, veh = self.params.planner, self.params.vehicle
         n, S = self.n_sub, self.S
         dvs = self.first_step_changes(v)
-        yaw_moving, lams = self.yaw_profiles()
-        # every (first-step change, Lambda) pair, first-step change major: acc (D, S) x yaw (L, S)
-        acc = np.full((dvs.size, S), -pl.u_sp)
+        # every (first-step change, profile) pair, first-step change major: acc (D, S) x yaw (L, S)
+        acc = np.full((dvs.size, S), 0.0 if pl.hold_speed else -pl.u_sp)
         acc[:, :n] = (dvs / pl.dt_plan)[:, None]
-        yaw_moving = yaw_moving.copy()
-        if pl.yaw_smoothing_s > 0.0:
-            # the first control period turns toward the profile's rate by h / tau of the way,
-            # tau scaled by v / v_max: what a lag costs is the distance flown meanwhile, so at
-            # low speed (a corner, near a wall) the turn is hardly delayed
-            tau = pl.yaw_smoothing_s * v / veh.v_max
-            k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
-            yaw_moving[:, 0] = self._last_yaw + (yaw_moving[:, 0] - self._last_yaw) * k
-        moving = CandidateSet(np.repeat(acc, lams.size, axis=0), np.tile(yaw_moving, (dvs.size, 1)),
-                              np.repeat(dvs, lams.size), np.tile(lams, dvs.size))
+        if pl.heading_targets:
+            # heading-tracking candidates: their yaw rates come out of the rollout (_rollout)
+            targets = tangent_heading + np.asarray(pl.heading_targets, dtype=np.float64)
+            k = targets.size
+            moving = CandidateSet(np.repeat(acc, k, axis=0), np.zeros((dvs.size * k, S)), np.repeat(dvs, k),
+                                  np.full(dvs.size * k, np.nan), np.tile(targets, dvs.size), dvs.size * k)
+        else:
+            yaw_moving, lams = self.yaw_profiles()
+            yaw_moving = yaw_moving.copy()
+            if pl.yaw_smoothing_s > 0.0:
+                # the first control period turns toward the profile's rate by h / tau of the way,
+                # tau scaled by v / v_max: what a lag costs is the distance flown meanwhile, so at
+                # low speed (a corner, near a wall) the turn is hardly delayed
+                tau = pl.yaw_smoothing_s * v / veh.v_max
+                k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
+                yaw_moving[:, 0] = self._last_yaw + (yaw_moving[:, 0] - self._last_yaw) * k
+            moving = CandidateSet(np.repeat(acc, lams.size, axis=0), np.tile(yaw_moving, (dvs.size, 1)),
+                                  np.repeat(dvs, lams.size), np.tile(lams, dvs.size))
+            if pl.lateral_jerk_max > 0.0:
+                limited = np.empty_like(moving.yaw)
+                self.kern.slew_yaw(moving.yaw, moving.acc, v, self.h, veh.v_max, self._last_yaw, pl.lateral_jerk_max, limited)
+                moving.yaw = limited
         if v >= _REST_SPEED:
             return moving
         acc_list, yaw_list, dv_list, lam_list = [], [], [], []
@@ -138,7 +167,19 @@ class Planner:
                     dv_list.append(0.0)
                     lam_list.append(np.nan)
         return CandidateSet(np.concatenate([moving.acc, acc_list]), np.concatenate([moving.yaw, yaw_list]),
-                            np.concatenate([moving.first_dv, dv_list]), np.concatenate([moving.lam, lam_list]))
+                            np.concatenate([moving.first_dv, dv_list]), np.concatenate([moving.lam, lam_list]),
+                            moving.target, moving.n_track)
+
+    def _rollout(self, x, y, theta, v, cand: CandidateSet, xy, seg_len, vv, th) -> None:
+        """Roll out every candidate; the heading-tracking ones also write their yaw rates."""
+        pl, veh = self.params.planner, self.params.vehicle
+        m = cand.n_track
+        if m:
+            self.kern.rollout_track(x, y, theta, v, cand.acc[:m], cand.target, self._yaw_ff, pl.heading_gain, veh.yaw_rate_max,
+                                    self._last_yaw, pl.lateral_jerk_max, self.h, veh.v_max,
+                                    xy[:m], seg_len[:m], vv[:m], th[:m], cand.yaw[:m])
+        if m < cand.acc.shape[0]:
+            self.kern.rollout(x, y, theta, v, cand.acc[m:], cand.yaw[m:], self.h, veh.v_max, xy[m:], seg_len[m:], vv[m:], th[m:])
 
     # -----------------------------------------------------------------------------------------
 
@@ -160,11 +201,28 @@ class Planner:
         seg_len = np.empty((C, self.S))
         vv = np.empty((C, self.S + 1))
         th = np.empty((C, self.S + 1))
-        self.kern.rollout(x, y, theta, v, cand.acc, cand.yaw, self.h, veh.v_max, xy, seg_len, vv, th)
+        self._rollout(x, y, theta, v, cand, xy, seg_len, vv, th)
         safe = np.empty(C, dtype=np.bool_)
         conv = np.empty(C, dtype=np.bool_)
         maxd = np.empty(C, dtype=np.bool_)
-        if pl.short_commit:
+        if pl.short_commit and pl.memory_m > 0.0:
+            # the backup as it is flown (the first period's yaw rate held while braking) must
+            # stay inside the union of the current disk and the past ones (_memory_disks)
+            acc_b = np.full_like(cand.acc, -pl.u_sp)
+            acc_b[:, 0] = cand.acc[:, 0]
+            yaw_b = np.repeat(cand.yaw[:, :1], self.S, axis=1)
+            xy_b = np.empty_like(xy)
+            len_b = np.empty_like(seg_len)
+            vv_b = np.empty_like(vv)
+            th_b = np.empty_like(th)
+            self.kern.rollout(x, y, theta, v, acc_b, yaw_b, self.h, veh.v_max, xy_b, len_b, vv_b, th_b)
+            dx, dy, dr = self._memory_disks(x, y, safe_radius)
+            self.kern.check_safe_union(xy_b, len_b, dx, dy, dr, safe)
+            safe_n = np.empty(C, dtype=np.bool_)
+            self.kern.check_constraints(
+                xy, seg_len, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, safe_n, conv, maxd
+            )
+        elif pl.short_commit:
             # the backup: the candidate's first control period, then braking at u_sp at once.
             # Checked straight: a straight path from the vehicle passes the disk check iff its
             # length fits, and any turn at the same speeds stays within that length of the
@@ -200,14 +258,16 @@ class Planner:
             pool = safe & maxd & (np.abs(xy[:, -1] - [x, y]).sum(axis=1) > 1e-6)
             recovery = bool(pool.any())
         if pool.any():
-            cost[pool] = self.costs(xy[pool], cand.first_dv[pool], hyp)
+            cost[pool] = self.costs(xy[pool], cand.first_dv[pool], hyp, seg_len[pool])
             if pl.gamma_yaw > 0.0:
                 cost[pool] += pl.gamma_yaw * np.abs(cand.yaw[pool, 0] - self._last_yaw)
         chosen = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
         fallback = chosen < 0
         if not fallback:
             # the trajectory executed from now on if nothing else is feasible: the backup
-            if pl.short_commit:
+            if pl.short_commit and pl.memory_m > 0.0:
+                self._prev_v, self._prev_yaw, self._prev_xy = vv_b[chosen].copy(), yaw_b[chosen].copy(), xy_b[chosen].copy()
+            elif pl.short_commit:
                 yaw_b = np.full((1, self.S), cand.yaw[chosen, 0])
                 xy_b, len_b, vv_b, th_b = (np.empty((1, self.S + 1, 2)), np.empty((1, self.S)),
                                            np.empty((1, self.S + 1)), np.empty((1, self.S + 1)))
@@ -226,6 +286,9 @@ class Planner:
             self.fallbacks += 1
             setpoint, chosen_path = self._fallback_step()
         self._last_yaw = setpoint.yaw_rate
+        if pl.heading_ff_s > 0.0:
+            self._yaw_ff += (setpoint.yaw_rate - self._yaw_ff) * min(self.h / pl.heading_ff_s, 1.0)
+            self._yaw_ff = min(max(self._yaw_ff, -_FF_MAX), _FF_MAX)
         diag = PlanDiagnostics(
             safe_radius=safe_radius,
             line_angle=line,
@@ -240,6 +303,36 @@ class Planner:
             recovery=recovery,
         )
         return setpoint, diag
+
+    def _memory_disks(self, x: float, y: float, safe_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The disks a backup may use: the current reading's first, then the newest past one, then
+        one per _MEMORY_SPACING of path (its largest) over the last memory_m metres, each shrunk
+        by memory_drift per metre travelled since it. Records the current one for the next periods."""
+        pl = self.params.planner
+        if self._last_xy is not None:
+            self._odometer += math.hypot(x - self._last_xy[0], y - self._last_xy[1])
+        self._last_xy = (x, y)
+        keep = max(int(round(pl.memory_m / _MEMORY_SPACING)), 1)
+        # the odometer sums the reported displacements, which the drift itself can shorten by
+        # up to memory_drift per metre (and each period's chord is shorter than its arc by
+        # under 0.1%): the true distance is at most odometer / (1 - memory_drift - 0.001)
+        drift_per_m = pl.memory_drift / (1.0 - pl.memory_drift - 1e-3)
+        dx, dy, dr = [x], [y], [safe_radius]
+        for mx, my, mr, odo in ([self._recent] if self._recent else []) + self._memory[::-1]:
+            r = mr - drift_per_m * (self._odometer - odo)
+            if r > 0.0:
+                dx.append(mx)
+                dy.append(my)
+                dr.append(r)
+        if safe_radius > 0.0:
+            self._recent = (x, y, safe_radius, self._odometer)  # the newest disk, kept whatever the spacing
+            if self._memory and self._odometer - self._memory[-1][3] < _MEMORY_SPACING:
+                if safe_radius > self._memory[-1][2]:  # the same stretch: keep its largest disk
+                    self._memory[-1] = (x, y, safe_radius, self._odometer)
+            else:
+                self._memory.append((x, y, safe_radius, self._odometer))
+        del self._memory[:-keep]
+        return np.array(dx), np.array(dy), np.array(dr)
 
     def _fallback_step(self) -> tuple[Setpoint, np.ndarray]:
         if self._prev_v is None or self._prev_k >= self.S:
@@ -257,10 +350,31 @@ class Planner:
 
     # -----------------------------------------------------------------------------------------
 
-    def costs(self, xy: np.ndarray, first_dv: np.ndarray, hyp: "HypothesisArrays") -> np.ndarray:
+    def cost_points(self, xy: np.ndarray, seg_len: np.ndarray | None) -> np.ndarray:
+        """Where eq. (4) is evaluated on each path (C, j_max, 2): the ends of the planning steps
+        or, with ``planner.cost_spacing_m``, the points j * spacing along the path (its end if it
+        is shorter)."""
+        pl = self.params.planner
+        if pl.cost_spacing_m <= 0.0 or seg_len is None:
+            return xy[:, self.n_sub :: self.n_sub][:, : pl.j_max]
+        cum = np.zeros((xy.shape[0], xy.shape[1]))
+        np.cumsum(seg_len, axis=1, out=cum[:, 1:])
+        want = pl.cost_spacing_m * np.arange(1, pl.j_max + 1)
+        pts = np.empty((xy.shape[0], pl.j_max, 2))
+        rows = np.arange(xy.shape[0])
+        last = xy.shape[1] - 1
+        for j, s_j in enumerate(want):
+            k = np.minimum((cum < s_j).sum(axis=1), last)  # first sample at or beyond s_j
+            k0 = np.maximum(k - 1, 0)
+            span = cum[rows, k] - cum[rows, k0]
+            f = np.where(span > 0.0, np.clip((s_j - cum[rows, k0]) / np.where(span > 0.0, span, 1.0), 0.0, 1.0), 1.0)
+            pts[:, j] = xy[rows, k0] + f[:, None] * (xy[rows, k] - xy[rows, k0])
+        return pts
+
+    def costs(self, xy: np.ndarray, first_dv: np.ndarray, hyp: "HypothesisArrays", seg_len: np.ndarray | None = None) -> np.ndarray:
         """Eq. (4) for candidate paths xy (C, S+1, 2) with first-step speed changes (C,)."""
         pl = self.params.planner
-        pts = xy[:, self.n_sub :: self.n_sub][:, : pl.j_max]  # (C, j_max, 2): ends of planning steps
+        pts = self.cost_points(xy, seg_len)  # (C, j_max, 2)
         # distinct positions (a trajectory at rest repeats its last one); as complex numbers the
         # sort is the same lexicographic (x, y) order as np.unique(axis=0), several times faster
         flat = np.ascontiguousarray(pts).reshape(-1, 2).view(np.complex128).reshape(-1)
