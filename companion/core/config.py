@@ -164,6 +164,10 @@ class PlannerParams:
     # FAST_MEMORY_M).
     memory_m: float = 0.0
     memory_drift: float = 0.05  # m of odometry error per m travelled, used only with memory_m
+    # With memory_m: backups must end this far inside the disks (all of them, the current one
+    # too), so a vehicle at rest always has room to move in the disk that certified its stop,
+    # whatever the next reading says. Safety does not need it; liveness near walls does.
+    memory_margin_m: float = 0.05
 
 
 FAST_ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, Params.fast()
@@ -287,7 +291,7 @@ def validate(p: Params) -> None:
 
     for name in ("dt_plan", "control_period", "u_sp", "d_des", "d_max", "d_dec"):
         _positive(f"planner.{name}", getattr(pl, name))
-    for name in ("gamma1", "gamma2", "gamma_yaw", "yaw_smoothing_s", "lateral_jerk_max", "heading_ff_s", "cost_spacing_m", "memory_m", "memory_drift"):
+    for name in ("gamma1", "gamma2", "gamma_yaw", "yaw_smoothing_s", "lateral_jerk_max", "heading_ff_s", "cost_spacing_m", "memory_m", "memory_drift", "memory_margin_m"):
         _check_number(f"planner.{name}", getattr(pl, name))
         if getattr(pl, name) < 0:
             raise ConfigError(f"planner.{name}", "must be >= 0")

@@ -29,6 +29,7 @@ _REST_OFFSETS = np.radians([-60.0, -30.0, 0.0, 30.0, 60.0])
 # bound on the heading targets' feed-forward turn rate (rad/s): it follows the commands, so
 # unbounded it could hold a turn by itself (a vehicle circling in a notch turns ever harder)
 _FF_MAX = 0.3
+_ESCAPE_OFFSETS = np.radians([-30.0, 0.0, 30.0])  # at rest, around the heading to the roomiest past disk
 _MEMORY_SPACING = 0.1  # m of path between the past disks kept (planner.memory_m)
 
 
@@ -115,7 +116,10 @@ class Planner:
                 out.append(dv)
         return np.array(out)
 
-    def candidates(self, v: float, tangent_heading: float, away_heading: float, theta: float, safe_radius: float = math.inf) -> CandidateSet:
+    def candidates(self, v: float, tangent_heading: float, away_heading: float, theta: float, safe_radius: float = math.inf,
+                   escape: tuple[float, float] | None = None) -> CandidateSet:
+        """Every candidate of this period; ``escape`` = (heading, room in m) adds, at rest, the
+        rotate-then-perturb moves toward the past disk with the most room (planner.memory_m)."""
         pl, veh = self.params.planner, self.params.vehicle
         n, S = self.n_sub, self.S
         dvs = self.first_step_changes(v)
@@ -148,13 +152,16 @@ class Planner:
             return moving
         acc_list, yaw_list, dv_list, lam_list = [], [], [], []
         # Assumption 3.1: rotate in place, then equal and opposite accelerations (a forward perturbation)
-        for base in (tangent_heading, away_heading):
-            for off in _REST_OFFSETS:
+        bases = [(tangent_heading, _REST_OFFSETS, safe_radius), (away_heading, _REST_OFFSETS, safe_radius)]
+        if escape is not None:
+            bases.append((escape[0], _ESCAPE_OFFSETS, escape[1]))
+        for base, offsets, room in bases:
+            for off in offsets:
                 dpsi = kernels.wrap(base + off - theta)
                 n_rot = int(math.ceil(abs(dpsi) / (veh.yaw_rate_max * self.h) - 1e-9))
                 # the paper's perturbation (u_sp), half of it, and one sized to fit the safe disk
                 # (it travels u dt^2, so near a wall it can still move; see README "Departures")
-                fit = min(max(0.8 * safe_radius / pl.dt_plan**2, 0.01 * pl.u_sp), pl.u_sp)
+                fit = min(max(0.8 * room / pl.dt_plan**2, 0.01 * pl.u_sp), pl.u_sp)
                 for u in (pl.u_sp, 0.5 * pl.u_sp, fit) if pl.fit_perturbation else (pl.u_sp,):
                     acc = np.full(S, -u)
                     yaw = np.zeros(S)
@@ -195,7 +202,12 @@ class Planner:
         tx, ty = g * uy, -g * ux  # travel direction along the boundary
         tangent_heading = math.atan2(ty, tx)
         away_heading = math.atan2(-uy, -ux)
-        cand = self.candidates(v, tangent_heading, away_heading, theta, safe_radius)
+        memory = pl.short_commit and pl.memory_m > 0.0
+        escape = None
+        if memory:
+            dx, dy, dr = self._memory_disks(x, y, safe_radius)
+            escape = self._escape(x, y, dx, dy, dr)
+        cand = self.candidates(v, tangent_heading, away_heading, theta, safe_radius, escape)
         C = cand.acc.shape[0]
         xy = np.empty((C, self.S + 1, 2))
         seg_len = np.empty((C, self.S))
@@ -205,7 +217,7 @@ class Planner:
         safe = np.empty(C, dtype=np.bool_)
         conv = np.empty(C, dtype=np.bool_)
         maxd = np.empty(C, dtype=np.bool_)
-        if pl.short_commit and pl.memory_m > 0.0:
+        if memory:
             # the backup as it is flown (the first period's yaw rate held while braking) must
             # stay inside the union of the current disk and the past ones (_memory_disks)
             acc_b = np.full_like(cand.acc, -pl.u_sp)
@@ -216,8 +228,7 @@ class Planner:
             vv_b = np.empty_like(vv)
             th_b = np.empty_like(th)
             self.kern.rollout(x, y, theta, v, acc_b, yaw_b, self.h, veh.v_max, xy_b, len_b, vv_b, th_b)
-            dx, dy, dr = self._memory_disks(x, y, safe_radius)
-            self.kern.check_safe_union(xy_b, len_b, dx, dy, dr, safe)
+            self.kern.check_safe_union(xy_b, len_b, dx, dy, dr - pl.memory_margin_m, safe)
             safe_n = np.empty(C, dtype=np.bool_)
             self.kern.check_constraints(
                 xy, seg_len, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, safe_n, conv, maxd
@@ -265,7 +276,7 @@ class Planner:
         fallback = chosen < 0
         if not fallback:
             # the trajectory executed from now on if nothing else is feasible: the backup
-            if pl.short_commit and pl.memory_m > 0.0:
+            if memory:
                 self._prev_v, self._prev_yaw, self._prev_xy = vv_b[chosen].copy(), yaw_b[chosen].copy(), xy_b[chosen].copy()
             elif pl.short_commit:
                 yaw_b = np.full((1, self.S), cand.yaw[chosen, 0])
@@ -333,6 +344,18 @@ class Planner:
                 self._memory.append((x, y, safe_radius, self._odometer))
         del self._memory[:-keep]
         return np.array(dx), np.array(dy), np.array(dr)
+
+    @staticmethod
+    def _escape(x: float, y: float, dx: np.ndarray, dy: np.ndarray, dr: np.ndarray) -> tuple[float, float] | None:
+        """Heading toward the centre of the past disk that holds the vehicle with the most room
+        ahead on that heading (its radius + the distance to its centre), and that room; None
+        when no past disk holds the vehicle away from its centre."""
+        best = None
+        for cx, cy, r in zip(dx[1:], dy[1:], dr[1:]):
+            dist = math.hypot(cx - x, cy - y)
+            if dist < r and dist > 1e-3 and (best is None or r + dist > best[1]):
+                best = (math.atan2(cy - y, cx - x), r + dist)
+        return best
 
     def _fallback_step(self) -> tuple[Setpoint, np.ndarray]:
         if self._prev_v is None or self._prev_k >= self.S:
