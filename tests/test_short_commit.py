@@ -157,17 +157,17 @@ def test_past_disks_with_odometry_drift_at_its_bound(heading_deg):
 
 
 def _approach_then_stop(params: Params):
-    """Fly along +x at 0.5 m/s closing in on the wall y = 0 from 1.4 m to 0.65 m, every reading
-    over-reading by the noise bound 0.1 m, then stand still there reading 0.1 m short: the
-    current reading proves no room at all (0.55 - 0.4 - 0.3 < 0). Returns the last result."""
+    """Fly along +x at 0.5 m/s closing in on the wall y = 0 from 1.4 m to about 0.68 m, every
+    reading over-reading by the noise bound 0.1 m, then stand still there reading 0.1 m short:
+    the current reading proves no room at all (0.58 - 0.4 - 0.3 < 0). Returns the last result."""
     ctrl = BoundaryFollower(params, seed=4, timing=False)
     h, n = params.planner.control_period, 30
     step = 0.5 * h
     slope = math.atan2(0.65 - 1.4, n * step)
     res = None
     for k in range(n + 10):
-        f = min(k, n) / n
-        x, y = step * min(k, n), 1.4 + (0.65 - 1.4) * f
+        f = min(k, n - 1) / n
+        x, y = step * min(k, n - 1), 1.4 + (0.65 - 1.4) * f  # it stops where its last reading was taken
         moving = k < n
         reading = y + 0.1 if moving else y - 0.1
         res = ctrl.step(Measurement(k * h, reading, -1), Pose(k * h, x, y, slope, 0.5 if moving else 0.0))
