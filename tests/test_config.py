@@ -33,10 +33,15 @@ def test_paper_literal_switches_every_departure_off():
     assert p.planner.hold_speed is False and p.planner.cost_spacing_m == 0.0 and p.planner.heading_ff_s == 0.0
 
 
-def test_fast_preset_switches_the_short_commitment_on():
+def test_defaults_certify_by_the_short_commitment_and_the_past_disks():
+    p = Params()
+    assert p.planner.short_commit is True and p.planner.memory_m > 0 and p.planner.arc_yaw_rates == ()
+
+
+def test_fast_preset_adds_the_arcs():
     p = Params.fast()
-    assert p.planner.short_commit is True and len(p.planner.arc_yaw_rates) > 0 and p.planner.memory_m > 0
-    assert replace(p, planner=replace(p.planner, short_commit=False, arc_yaw_rates=(), memory_m=0.0)) == Params()
+    assert len(p.planner.arc_yaw_rates) > 0
+    assert replace(p, planner=replace(p.planner, arc_yaw_rates=())) == Params()
 
 
 def test_smooth_preset():
@@ -46,10 +51,10 @@ def test_smooth_preset():
     assert pl.cost_spacing_m > 0 and pl.heading_ff_s > 0 and pl.arc_yaw_rates == ()
 
 
-@pytest.mark.parametrize("key", ["planner.hold_speed", "planner.memory_m"])
-def test_switches_that_need_the_short_commitment(key):
-    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        Params(planner=PlannerParams(**{key.split(".")[1]: True if key.endswith("speed") else 2.0}))
+def test_held_speed_needs_the_short_commitment():
+    with pytest.raises(ConfigError, match=r"planner\.hold_speed"):
+        Params(planner=PlannerParams(short_commit=False, hold_speed=True))
+    assert Params(planner=PlannerParams(short_commit=False)).planner.memory_m > 0  # ignored without it, no error
 
 
 @pytest.mark.parametrize("key,value", [("planner.heading_targets", (4.0,)), ("planner.heading_gain", 0.0),

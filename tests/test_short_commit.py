@@ -1,4 +1,5 @@
-"""The short commitment (planner.short_commit) against Prop. 4.1.
+"""The short commitment (planner.short_commit) and the past readings' disks (planner.memory_m)
+against Prop. 4.1.
 
 A candidate is certified by its backup only: one control period of its controls, then braking at
 u_sp. These tests attack that argument: a straight wall, the vehicle started toward it at every
@@ -16,7 +17,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.core.config import Params
+from companion.core.config import Params, with_overrides
 from companion.core.controller import BoundaryFollower
 from companion.core.kinematics import advance_py
 from companion.core.types import Measurement, Pose
@@ -66,10 +67,11 @@ def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_sp
 NO_MEMORY = {**FAST, "planner.memory_m": 0.0}
 
 
-@pytest.mark.parametrize("overrides", [FAST, NO_MEMORY], ids=["past-disks", "current-disk-only"])
+@pytest.mark.parametrize("preset,overrides", [(Params.fast, FAST), (Params.fast, NO_MEMORY), (Params, FAST)],
+                         ids=["past-disks+arcs", "current-disk-only+arcs", "defaults"])
 @pytest.mark.parametrize("heading_deg", [0.0, -60.0, -90.0, 180.0 + 45.0])
-def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, overrides):
-    params = Params.fast(**overrides)
+def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, preset, overrides):
+    params = with_overrides(preset(), overrides)
     min_d, max_v, _, fallbacks = _fly(params, heading_deg, drop_every=7, steps=160)
     assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
     assert fallbacks > 0  # the dropped readings were answered by the previous backup

@@ -344,7 +344,9 @@ def controller_from_metadata(meta: Mapping[str, Any]):
     cfg = meta["config"]
     if not isinstance(cfg, Mapping):
         raise FieldError("metadata.run.config", "must be a JSON object (Params.to_dict())")
-    params = config_mod.from_dict(cfg)
+    # a field the recording lacks did not exist when it was made, and every departure from the
+    # paper came in as a new field: such a run flew the paper's value, not today's default
+    params = config_mod.from_dict(cfg, config_mod.Params.paper_literal())
     notes: list[str] = []
     # closed_loop.run_episode flies the obstacle's travel direction whatever the parameters say
     # (replace(params, direction=spec.direction)), and the session log records the parameters

@@ -109,9 +109,9 @@ class PlannerParams:
     # dt_plan before it brakes. The candidate (the nominal plan) is still what eq. (4), the
     # convergence and the maximum-distance constraints judge; the backup alone must stay in the
     # safe disk, so keeping speed v needs h v + v^2 / (2 u_sp) <= R instead of
-    # dt_plan v + v^2 / (2 u_sp) <= R. The fallback executes the previous backup. Paper and
-    # default: False (``Params.fast()`` switches it on).
-    short_commit: bool = False
+    # dt_plan v + v^2 / (2 u_sp) <= R. The fallback executes the previous backup. Paper:
+    # False.
+    short_commit: bool = True
     # Constant-yaw-rate candidates (rad/s, held over the whole horizon) besides eq. (8)'s turns,
     # so the first-period yaw rate can take finer values than 0, +-0.4, +-0.8; with any of them,
     # the previous period's yaw-rate command is offered as one more arc. Paper and default: ()
@@ -156,13 +156,13 @@ class PlannerParams:
     # the reach of the boundary hypotheses (d_hor); the speed term alone then rewards speed.
     # Paper and default: 0 (``Params.smooth()``: SMOOTH_COST_SPACING).
     cost_spacing_m: float = 0.0
-    # Free space certified by past readings (README "Departures"), with short_commit: each
+    # Free space certified by past readings (README "Departures"), with short_commit (without
+    # it, ignored): each
     # reading of the last memory_m metres of path proves its own disk of radius
     # d_meas - delta_d_meas - d0 around the pose it was taken at, shrunk by memory_drift per
     # metre travelled since (the odometry's error); a backup may use any of these disks. Near a wall the vehicle can then still move back
-    # through the space it came from. 0 disables it. Paper and default: 0 (``Params.fast()``:
-    # FAST_MEMORY_M).
-    memory_m: float = 0.0
+    # through the space it came from. 0 disables it. Paper: 0.
+    memory_m: float = 3.0
     memory_drift: float = 0.05  # m of odometry error per m travelled, used only with memory_m
     # With memory_m: backups must end this far inside the disks (all of them, the current one
     # too), so a vehicle at rest always has room to move in the disk that certified its stop,
@@ -171,7 +171,6 @@ class PlannerParams:
 
 
 FAST_ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, Params.fast()
-FAST_MEMORY_M = 3.0  # m, Params.fast() and Params.smooth()
 SMOOTH_HEADING_TARGETS = tuple(math.radians(a) for a in (-90, -60, -40, -25, -15, -8, -3, 0, 3, 8, 15, 25, 40, 60, 90))  # rad
 SMOOTH_HEADING_FF = 4.0  # s, Params.smooth()
 SMOOTH_COST_SPACING = 0.3  # m, Params.smooth(): 7 points over 2.1 m, about d_hor
@@ -197,20 +196,19 @@ class Params:
 
     @staticmethod
     def fast(**overrides: Any) -> "Params":
-        """The defaults with the short commitment, the constant-yaw arcs and the past readings'
-        free space on (``--fast``)."""
+        """The defaults with the constant-yaw arcs (``--fast``): 2-3% shorter laps for about
+        twice the planner's work (README)."""
         p = Params()
-        p = replace(p, planner=replace(p.planner, short_commit=True, arc_yaw_rates=FAST_ARC_YAW_RATES, memory_m=FAST_MEMORY_M))
+        p = replace(p, planner=replace(p.planner, arc_yaw_rates=FAST_ARC_YAW_RATES))
         return with_overrides(p, overrides) if overrides else p
 
     @staticmethod
     def smooth(**overrides: Any) -> "Params":
-        """The short commitment and the past readings' free space with the smooth family:
-        jerk-limited heading-tracking candidates that hold their speed, scored at fixed
-        spacing along the path (``--smooth``; measured in the README: smooth and fast on convex
-        shapes, slow at concave corners)."""
+        """The defaults with the smooth family: jerk-limited heading-tracking candidates that
+        hold their speed, scored at fixed spacing along the path (``--smooth``; measured in the
+        README: smooth and fast on convex shapes, slow at concave corners)."""
         p = Params()
-        p = replace(p, planner=replace(p.planner, short_commit=True, memory_m=FAST_MEMORY_M, hold_speed=True,
+        p = replace(p, planner=replace(p.planner, hold_speed=True,
                                        heading_targets=SMOOTH_HEADING_TARGETS, heading_ff_s=SMOOTH_HEADING_FF,
                                        cost_spacing_m=SMOOTH_COST_SPACING, lateral_jerk_max=SMOOTH_LATERAL_JERK))
         return with_overrides(p, overrides) if overrides else p
@@ -352,8 +350,6 @@ def validate(p: Params) -> None:
         raise ConfigError("planner.hold_speed", "needs planner.short_commit (without it the candidate itself must stop in the safe disk)")
     if pl.memory_drift >= 0.5:
         raise ConfigError("planner.memory_drift", f"must be < 0.5 m per m travelled, got {pl.memory_drift}")
-    if pl.memory_m > 0.0 and not pl.short_commit:
-        raise ConfigError("planner.memory_m", "needs planner.short_commit (the backup is what the past disks certify)")
     if p.direction not in ("ccw", "cw"):
         raise ConfigError("direction", f"must be 'ccw' or 'cw', got {p.direction!r}")
     if pl.d_des <= v.d0:

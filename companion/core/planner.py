@@ -45,6 +45,7 @@ class CandidateSet:
     # toward these headings (rad) and their yaw rates are written by the rollout
     target: np.ndarray | None = None
     n_track: int = 0
+    arc: np.ndarray | None = None  # (C,) True for the constant-yaw arcs (planner.arc_yaw_rates)
 
 
 class Planner:
@@ -144,6 +145,8 @@ class Planner:
                 yaw_moving[:, 0] = self._last_yaw + (yaw_moving[:, 0] - self._last_yaw) * k
             moving = CandidateSet(np.repeat(acc, lams.size, axis=0), np.tile(yaw_moving, (dvs.size, 1)),
                                   np.repeat(dvs, lams.size), np.tile(lams, dvs.size))
+            if self._arc_rates.size:
+                moving.arc = np.tile(np.isnan(lams), dvs.size)
             if pl.lateral_jerk_max > 0.0:
                 limited = np.empty_like(moving.yaw)
                 self.kern.slew_yaw(moving.yaw, moving.acc, v, self.h, veh.v_max, self._last_yaw, pl.lateral_jerk_max, limited)
@@ -173,9 +176,10 @@ class Planner:
                     yaw_list.append(yaw)
                     dv_list.append(0.0)
                     lam_list.append(np.nan)
+        arc = None if moving.arc is None else np.concatenate([moving.arc, np.zeros(len(acc_list), dtype=np.bool_)])
         return CandidateSet(np.concatenate([moving.acc, acc_list]), np.concatenate([moving.yaw, yaw_list]),
                             np.concatenate([moving.first_dv, dv_list]), np.concatenate([moving.lam, lam_list]),
-                            moving.target, moving.n_track)
+                            moving.target, moving.n_track, arc)
 
     def _rollout(self, x, y, theta, v, cand: CandidateSet, xy, seg_len, vv, th) -> None:
         """Roll out every candidate; the heading-tracking ones also write their yaw rates."""
@@ -269,7 +273,21 @@ class Planner:
             pool = safe & maxd & (np.abs(xy[:, -1] - [x, y]).sum(axis=1) > 1e-6)
             recovery = bool(pool.any())
         if pool.any():
-            cost[pool] = self.costs(xy[pool], cand.first_dv[pool], hyp, seg_len[pool])
+            if cand.arc is not None and cand.arc.any():
+                # two stages: eq. (8)'s turns (and the moves at rest) choose the first-step
+                # change, then the arcs compete at that change only (planner.arc_yaw_rates)
+                first = pool & ~cand.arc
+                if first.any():
+                    cost[first] = self.costs(xy[first], cand.first_dv[first], hyp, seg_len[first])
+                turns = first & ~np.isnan(cand.lam)
+                second = pool & cand.arc
+                if turns.any():
+                    best_dv = cand.first_dv[np.flatnonzero(turns)[np.argmin(cost[turns])]]
+                    second &= np.abs(cand.first_dv - best_dv) < 1e-9
+                if second.any():
+                    cost[second] = self.costs(xy[second], cand.first_dv[second], hyp, seg_len[second])
+            else:
+                cost[pool] = self.costs(xy[pool], cand.first_dv[pool], hyp, seg_len[pool])
             if pl.gamma_yaw > 0.0:
                 cost[pool] += pl.gamma_yaw * np.abs(cand.yaw[pool, 0] - self._last_yaw)
         chosen = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
