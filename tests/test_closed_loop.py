@@ -94,7 +94,7 @@ def test_noise_beyond_the_bound_still_keeps_d0():
 def test_summary_reports_yaw_rate_tv_and_the_safe_disk_bound():
     """yaw_rate_tv_dps2 is the mean |change of the yaw-rate command| per second; beside each
     stretch's mean speed, the mean of sqrt(2 u_sp R) over the same periods."""
-    p = Params.fast(**{"estimator.n_particles": 100})
+    p = with_overrides(Params(), {"estimator.n_particles": 100})
     r = run_episode(get_scenario("rounded-l"), p, seed=0, laps=1.0, max_time=12.0)
     s, rec = r.summary, r.records
     w = np.array([q.yaw_rate_cmd for q in rec])

@@ -1,7 +1,6 @@
 """Parameters: Fig. 5 defaults, TOML loading, one clear error per broken rule, exit code 2."""
 
 import math
-from dataclasses import replace
 import subprocess
 import sys
 
@@ -38,10 +37,6 @@ def test_defaults_certify_by_the_short_commitment_and_the_past_disks():
     assert p.planner.short_commit is True and p.planner.memory_m > 0 and p.planner.arc_yaw_rates == ()
 
 
-def test_fast_preset_adds_the_arcs():
-    p = Params.fast()
-    assert len(p.planner.arc_yaw_rates) > 0
-    assert replace(p, planner=replace(p.planner, arc_yaw_rates=())) == Params()
 
 
 def test_smooth_preset():
@@ -62,7 +57,7 @@ def test_held_speed_needs_the_short_commitment():
                                        ("planner.cost_spacing_m", float("nan"))])
 def test_new_planner_fields_are_validated(key, value):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        Params.fast(**{key: value})
+        with_overrides(Params(), {key: value})
 
 
 def test_toml_round_trip(tmp_path):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from companion.commands.closed_loop import run_episode
-from companion.core.config import Params, with_overrides
+from companion.core.config import ARC_YAW_RATES, Params, with_overrides
 from companion.core.controller import BoundaryFollower
 from sim.scenarios import get_scenario
 
@@ -23,13 +23,14 @@ def _inputs(params, scenario, seconds):
         ("small-circle", {"direction": "cw"}),  # clockwise, tight curvature
         ("rounded-l", {"planner.distance_quantile": "mean"}),  # symmetric mean distance term
         ("rounded-l", "paper"),  # every departure off: the paper's min(c, d_des) term, hard filter
-        ("rounded-l", "fast"),  # short commitment, arcs, past disks, yaw smoothing, its cost, the jerk limit
+        ("rounded-l", "arcs"),  # short commitment, past disks, arcs, yaw smoothing, its cost, the jerk limit
         ("complex", "smooth"),  # heading-tracking candidates, held speed, spaced cost points, past disks
     ],
 )
 def test_reference_backend_gives_identical_setpoints(scenario, overrides):
-    if overrides == "fast":
-        base = Params.fast(**{"planner.yaw_smoothing_s": 0.6, "planner.gamma_yaw": 20.0, "planner.lateral_jerk_max": 0.3})
+    if overrides == "arcs":
+        base = with_overrides(Params(), {"planner.arc_yaw_rates": ARC_YAW_RATES, "planner.yaw_smoothing_s": 0.6,
+                                         "planner.gamma_yaw": 20.0, "planner.lateral_jerk_max": 0.3})
     elif overrides == "smooth":
         base = Params.smooth()
     else:

@@ -17,12 +17,13 @@ import math
 import numpy as np
 import pytest
 
-from companion.core.config import Params, with_overrides
+from companion.core.config import ARC_YAW_RATES, Params, with_overrides
 from companion.core.controller import BoundaryFollower
 from companion.core.kinematics import advance_py
 from companion.core.types import Measurement, Pose
 
 FAST = {"estimator.n_particles": 200}
+ARCS = {**FAST, "planner.arc_yaw_rates": ARC_YAW_RATES}
 
 
 def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_speed: float = math.inf, steps: int = 250, seed: int = 0,
@@ -64,14 +65,13 @@ def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_sp
     return min_d, max_v, burst_v, ctrl.fallbacks
 
 
-NO_MEMORY = {**FAST, "planner.memory_m": 0.0}
+NO_MEMORY = {**ARCS, "planner.memory_m": 0.0}
 
 
-@pytest.mark.parametrize("preset,overrides", [(Params.fast, FAST), (Params.fast, NO_MEMORY), (Params, FAST)],
-                         ids=["past-disks+arcs", "current-disk-only+arcs", "defaults"])
+@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, FAST], ids=["past-disks+arcs", "current-disk-only+arcs", "defaults"])
 @pytest.mark.parametrize("heading_deg", [0.0, -60.0, -90.0, 180.0 + 45.0])
-def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, preset, overrides):
-    params = with_overrides(preset(), overrides)
+def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, overrides):
+    params = with_overrides(Params(), overrides)
     min_d, max_v, _, fallbacks = _fly(params, heading_deg, drop_every=7, steps=160)
     assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
     assert fallbacks > 0  # the dropped readings were answered by the previous backup
@@ -82,7 +82,7 @@ def test_fallback_taken_at_full_speed(heading_deg):
     """Eight readings dropped in a row the first time the speed exceeds 0.6 m/s (faster than the
     0.45 m/s the paper's one-second commitment allows at this distance): the backup brakes to
     rest inside the last safe disk."""
-    params = Params.fast(**FAST)
+    params = with_overrides(Params(), ARCS)
     min_d, max_v, burst_v, _ = _fly(params, heading_deg, burst_at_speed=0.6, steps=300)
     assert burst_v is not None and burst_v >= 0.6, f"never reached 0.6 m/s (max {max_v:.3f})"
     assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
@@ -92,7 +92,7 @@ def test_backup_fits_the_safe_disk_at_its_bound():
     """R = 0.7 m: below the speed where h v + v^2 / (2 u_sp) = R a candidate that keeps its
     speed is certified and its backup stays in the disk; above it by more than one period's
     braking (u_sp h) none is, and the planner falls back."""
-    params = Params.fast(**NO_MEMORY)  # the straight-path certification (with past disks the flown, turning path is checked)
+    params = with_overrides(Params(), NO_MEMORY)  # the straight-path certification (with past disks the flown, turning path is checked)
     pl, veh = params.planner, params.vehicle
     delta = params.estimator.delta_d_meas
     h, u = pl.control_period, pl.u_sp
@@ -115,7 +115,7 @@ def test_backup_fits_the_safe_disk_at_its_bound():
             assert plan.fallback and not plan.candidate_feasible.any()
 
 
-@pytest.mark.parametrize("overrides", [FAST, NO_MEMORY], ids=["past-disks", "current-disk-only"])
+@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY], ids=["past-disks+arcs", "current-disk-only+arcs"])
 @pytest.mark.parametrize("heading_deg", [-90.0, -60.0])
 def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
     """The tightest case: 0.7 m/s (above the paper's 0.45 m/s cap) heading at the wall, the wall
@@ -124,7 +124,7 @@ def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
     dropped and the backup is flown to rest. The true distance must stay >= d0 (it ends near it).
     (With the past disks the backup is checked as flown, turning, so a sharp turn away may be
     certified at full speed instead.)"""
-    params = Params.fast(**overrides)
+    params = with_overrides(Params(), overrides)
     veh, pl = params.vehicle, params.planner
     delta, dt = params.estimator.delta_d_meas, pl.control_period
     ctrl = BoundaryFollower(params, seed=2, timing=False)
@@ -153,7 +153,7 @@ def test_past_disks_with_odometry_drift_at_its_bound(heading_deg):
     makes the past disks look nearer the wall than they are; readings at the range-error bound,
     every 7th dropped. The margin each past disk loses (memory_drift per metre since its reading)
     must cover the drift: the true distance stays >= d0."""
-    params = Params.fast(**FAST)
+    params = with_overrides(Params(), ARCS)
     min_d, _, _, _ = _fly(params, heading_deg, drop_every=7, steps=200, odometry_drift=params.planner.memory_drift)
     assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
 
@@ -179,9 +179,9 @@ def _approach_then_stop(params: Params):
 def test_past_disks_let_a_vehicle_move_where_the_current_reading_proves_nothing():
     """With only the current reading the planner can but fall back; with the past disks it finds
     certified moves, and the chosen backup keeps the true distance above d0."""
-    alone = _approach_then_stop(Params.fast(**NO_MEMORY))
+    alone = _approach_then_stop(with_overrides(Params(), NO_MEMORY))
     assert alone.plan.safe_radius < 0 and not alone.plan.candidate_feasible.any() and alone.plan.fallback
-    res = _approach_then_stop(Params.fast(**FAST))
+    res = _approach_then_stop(with_overrides(Params(), ARCS))
     plan = res.plan
     assert plan.safe_radius < 0 and plan.candidate_feasible.any() and not plan.fallback
     assert plan.chosen_path[:, 1].min() >= Params().vehicle.d0

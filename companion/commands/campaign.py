@@ -228,8 +228,6 @@ def replay_command(rec: dict, base: dict) -> str:
         parts.append(f"--config {base['config']}")
     if base.get("paper_literal"):
         parts.append("--paper-literal")
-    if base.get("fast"):
-        parts.append("--fast")
     if base.get("smooth"):
         parts.append("--smooth")
     if base.get("laps", 1.0) != 1.0:
@@ -412,8 +410,7 @@ def _obstacle_data(path: str):
 
 def _base(args) -> dict:
     return {"controller": args.controller, "particles": args.particles, "config": args.config,
-            "paper_literal": args.paper_literal, "fast": getattr(args, "fast", False),
-            "smooth": getattr(args, "smooth", False), "laps": args.laps, "max_time": args.max_time,
+            "paper_literal": args.paper_literal, "smooth": getattr(args, "smooth", False), "laps": args.laps, "max_time": args.max_time,
             "obstacle_file": args.obstacle}
 
 

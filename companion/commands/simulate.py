@@ -20,7 +20,6 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--particles", type=int, help="number of particles (default: Fig. 5's 5000)")
     p.add_argument("--config", metavar="FILE", help="TOML parameters file (sections vehicle, estimator, planner)")
     p.add_argument("--paper-literal", action="store_true", help="switch every departure from the paper off")
-    p.add_argument("--fast", action="store_true", help="the defaults + constant-yaw arcs (planner.arc_yaw_rates; Params.fast())")
     p.add_argument("--smooth", action="store_true",
                    help="the defaults + jerk-limited heading-tracking candidates that hold their speed (Params.smooth())")
     p.add_argument("--noise", type=float, default=0.1, help="sensor noise bound in m, uniform (default 0.1)")
@@ -29,14 +28,11 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_params(args) -> config_mod.Params:
-    chosen = [flag for flag, on in (("--paper-literal", getattr(args, "paper_literal", False)), ("--fast", getattr(args, "fast", False)),
-                                     ("--smooth", getattr(args, "smooth", False))) if on]
+    chosen = [flag for flag, on in (("--paper-literal", getattr(args, "paper_literal", False)), ("--smooth", getattr(args, "smooth", False))) if on]
     if len(chosen) > 1:
         raise config_mod.ConfigError(chosen[1], f"cannot be combined with {chosen[0]}")
     if getattr(args, "paper_literal", False):
         base = config_mod.Params.paper_literal()
-    elif getattr(args, "fast", False):
-        base = config_mod.Params.fast()
     elif getattr(args, "smooth", False):
         base = config_mod.Params.smooth()
     else:

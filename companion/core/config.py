@@ -115,7 +115,7 @@ class PlannerParams:
     # Constant-yaw-rate candidates (rad/s, held over the whole horizon) besides eq. (8)'s turns,
     # so the first-period yaw rate can take finer values than 0, +-0.4, +-0.8; with any of them,
     # the previous period's yaw-rate command is offered as one more arc. Paper and default: ()
-    # (``Params.fast()``: FAST_ARC_YAW_RATES).
+    # (measured with ARC_YAW_RATES: README).
     arc_yaw_rates: tuple[float, ...] = ()
     # Cost per rad/s of change of the first-period yaw rate from the previous command (added to
     # eq. 4). Paper and default: 0 (measured: it trades tracking for smoothness, README).
@@ -170,7 +170,7 @@ class PlannerParams:
     memory_margin_m: float = 0.05
 
 
-FAST_ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, Params.fast()
+ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, the set measured in the README
 SMOOTH_HEADING_TARGETS = tuple(math.radians(a) for a in (-90, -60, -40, -25, -15, -8, -3, 0, 3, 8, 15, 25, 40, 60, 90))  # rad
 SMOOTH_HEADING_FF = 4.0  # s, Params.smooth()
 SMOOTH_COST_SPACING = 0.3  # m, Params.smooth(): 7 points over 2.1 m, about d_hor
@@ -193,14 +193,6 @@ class Params:
     def gamma_trans(self) -> int:
         """+1 counter-clockwise, -1 clockwise (paper's Gamma_trans)."""
         return 1 if self.direction == "ccw" else -1
-
-    @staticmethod
-    def fast(**overrides: Any) -> "Params":
-        """The defaults with the constant-yaw arcs (``--fast``): 2-3% shorter laps for about
-        twice the planner's work (README)."""
-        p = Params()
-        p = replace(p, planner=replace(p.planner, arc_yaw_rates=FAST_ARC_YAW_RATES))
-        return with_overrides(p, overrides) if overrides else p
 
     @staticmethod
     def smooth(**overrides: Any) -> "Params":
