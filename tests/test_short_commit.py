@@ -207,3 +207,16 @@ def test_union_of_disks_kernel_against_its_twin():
     assert not one[0]
     kernels.check_safe_union(path, seg1, np.array([0.0, 1.0]), np.array([0.0, 0.0]), np.array([0.6, 0.6]), one)
     assert one[0]
+
+
+def test_an_odometry_jump_shrinks_every_past_disk_by_its_size():
+    """A pose that jumps (a glitch, a position reset) moves every past disk by the jump as seen
+    from the vehicle; the displacement its speed and heading do not explain is taken off each."""
+    from companion.core.planner import Planner
+
+    pl = Planner(with_overrides(Params(), FAST))
+    for k in range(21):  # 0.5 m/s along +x, each pose where its speed says; every disk 0.5 m
+        _, _, before = pl._memory_disks(0.05 * k, 1.2, 0.0, 0.5, 0.5)
+    _, _, after = pl._memory_disks(0.05 * 21, 1.2 - 0.3, 0.0, 0.5, 0.5)  # jumped 0.3 m toward the wall
+    assert before.size > 3 and np.all(before[1:] > 0.44)  # consistent poses: only the drift margin (<= 1 m back)
+    assert after.size > 3 and np.all(after[1:] <= 0.5 - 0.3 + 1e-9)  # every past disk recorded at 0.5 m

@@ -65,11 +65,14 @@ class Planner:
         self._arc_rates = np.asarray(pl.arc_yaw_rates, dtype=np.float64)
         self._last_yaw = 0.0  # the yaw rate commanded last period (gamma_yaw, the kept arc)
         self._yaw_ff = 0.0  # feed-forward turn rate of the heading targets: the commands' moving average
-        # certified disks of past readings (planner.memory_m): centre x, y, radius, odometer at the reading
-        self._memory: list[tuple[float, float, float, float]] = []
-        self._recent: tuple[float, float, float, float] | None = None
+        # certified disks of past readings (planner.memory_m)
+        # (centre x, y, radius, odometer and unexplained displacement at the reading)
+        self._memory: list[tuple[float, float, float, float, float]] = []
+        self._recent: tuple[float, float, float, float, float] | None = None
         self._odometer = 0.0
-        self._last_xy: tuple[float, float] | None = None
+        self._unexplained = 0.0  # m: sum of the pose's displacements its speed and heading do not explain
+        self._last_pose: tuple[float, float, float, float] | None = None
+        self._periods = 1  # control periods since the last plan (fallbacks on invalid readings between)
         # the probational trajectory being executed: planned speeds (S+1,), yaw rates (S,), path (S+1, 2)
         self._prev_v: np.ndarray | None = None
         self._prev_yaw: np.ndarray | None = None
@@ -88,7 +91,8 @@ class Planner:
         self._yaw_ff = 0.0
         self._memory.clear()
         self._recent = None
-        self._last_xy = None
+        self._last_pose = None
+        self._periods = 1
 
     def yaw_profiles(self) -> tuple[np.ndarray, np.ndarray]:
         """Yaw-rate sequences of the moving candidates (P, S) and their Lambda (P,): eq. (8)'s
@@ -209,7 +213,7 @@ class Planner:
         memory = pl.short_commit and pl.memory_m > 0.0
         escape = None
         if memory:
-            dx, dy, dr = self._memory_disks(x, y, safe_radius)
+            dx, dy, dr = self._memory_disks(x, y, theta, v, safe_radius)
             escape = self._escape(x, y, dx, dy, dr)
         cand = self.candidates(v, tangent_heading, away_heading, theta, safe_radius, escape)
         C = cand.acc.shape[0]
@@ -333,33 +337,44 @@ class Planner:
         )
         return setpoint, diag
 
-    def _memory_disks(self, x: float, y: float, safe_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _memory_disks(self, x: float, y: float, theta: float, v: float, safe_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The disks a backup may use: the current reading's first, then the newest past one, then
-        one per _MEMORY_SPACING of path (its largest) over the last memory_m metres, each shrunk
-        by memory_drift per metre travelled since it. Records the current one for the next periods."""
+        one per _MEMORY_SPACING of path (its largest) over the last memory_m metres. Each past
+        disk is shrunk by memory_drift per metre travelled since it and by every displacement
+        the reported pose made that its reported speed and heading do not explain (an odometry
+        jump). Records the current one for the next periods."""
         pl = self.params.planner
-        if self._last_xy is not None:
-            self._odometer += math.hypot(x - self._last_xy[0], y - self._last_xy[1])
-        self._last_xy = (x, y)
+        if self._last_pose is not None:
+            px, py, pth, pv = self._last_pose
+            dxy = (x - px, y - py)
+            self._odometer += math.hypot(*dxy)
+            # the displacement the speeds and headings predict over the periods since (the
+            # exact motion differs from it by under 1e-4 m per period)
+            mid = pth + 0.5 * kernels.wrap(theta - pth)
+            run = 0.5 * (pv + v) * self.h * self._periods
+            self._unexplained += math.hypot(dxy[0] - run * math.cos(mid), dxy[1] - run * math.sin(mid))
+        self._last_pose = (x, y, theta, v)
+        self._periods = 1
         keep = max(int(round(pl.memory_m / _MEMORY_SPACING)), 1)
         # the odometer sums the reported displacements, which the drift itself can shorten by
         # up to memory_drift per metre (and each period's chord is shorter than its arc by
         # under 0.1%): the true distance is at most odometer / (1 - memory_drift - 0.001)
         drift_per_m = pl.memory_drift / (1.0 - pl.memory_drift - 1e-3)
         dx, dy, dr = [x], [y], [safe_radius]
-        for mx, my, mr, odo in ([self._recent] if self._recent else []) + self._memory[::-1]:
-            r = mr - drift_per_m * (self._odometer - odo)
+        for mx, my, mr, odo, jumps in ([self._recent] if self._recent else []) + self._memory[::-1]:
+            r = mr - drift_per_m * (self._odometer - odo) - (self._unexplained - jumps)
             if r > 0.0:
                 dx.append(mx)
                 dy.append(my)
                 dr.append(r)
         if safe_radius > 0.0:
-            self._recent = (x, y, safe_radius, self._odometer)  # the newest disk, kept whatever the spacing
+            disk = (x, y, safe_radius, self._odometer, self._unexplained)
+            self._recent = disk  # the newest disk, kept whatever the spacing
             if self._memory and self._odometer - self._memory[-1][3] < _MEMORY_SPACING:
                 if safe_radius > self._memory[-1][2]:  # the same stretch: keep its largest disk
-                    self._memory[-1] = (x, y, safe_radius, self._odometer)
+                    self._memory[-1] = disk
             else:
-                self._memory.append((x, y, safe_radius, self._odometer))
+                self._memory.append(disk)
         del self._memory[:-keep]
         return np.array(dx), np.array(dy), np.array(dr)
 
@@ -385,6 +400,7 @@ class Planner:
     def fallback_setpoint(self) -> tuple[Setpoint, np.ndarray]:
         """Next setpoint of the previous trajectory (used also while measurements are invalid)."""
         self.fallbacks += 1
+        self._periods += 1
         sp, path = self._fallback_step()
         self._last_yaw = sp.yaw_rate
         return sp, path
