@@ -582,6 +582,20 @@ def _mean_std(x) -> tuple[float, float]:
 # planner
 
 
+@njit(cache=True, inline="always")
+def _substep_length(pv, nv, a, h, v_max):
+    """Path length of a sub-step from speed pv to nv at acceleration a: speed is linear (then
+    constant) within it, so the length is its trapezoid, split where it saturates;
+    (pv + nv) / 2 * h bounds it from above in every case."""
+    length = 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
+    if a < 0.0 and pv + a * h < 0.0:
+        length = 0.5 * pv * pv / -a
+    elif a > 0.0 and pv + a * h > v_max:
+        t1 = (v_max - pv) / a
+        length = 0.5 * (pv + v_max) * t1 + v_max * (h - t1)
+    return length
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
     """Roll out every candidate's control sequence exactly (eq. 1), with the arithmetic of
@@ -606,19 +620,26 @@ def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
                 w_held = yaw[ci, k]
                 e1, e2 = series(w_held, h)
             nx, ny, nt, nv = advance_series(px_, py_, pt, pv, acc[ci, k], yaw[ci, k], h, v_max, e1, e2)
-            # speed is linear (then constant) within a sub-step, so the length is its trapezoid,
-            # split where it saturates; (v0 + v1) / 2 * h bounds it from above in every case
-            out_len[ci, k] = 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
-            if acc[ci, k] < 0.0 and pv + acc[ci, k] * h < 0.0:
-                out_len[ci, k] = 0.5 * pv * pv / -acc[ci, k]
-            elif acc[ci, k] > 0.0 and pv + acc[ci, k] * h > v_max:
-                t1 = (v_max - pv) / acc[ci, k]
-                out_len[ci, k] = 0.5 * (pv + v_max) * t1 + v_max * (h - t1)
+            out_len[ci, k] = _substep_length(pv, nv, acc[ci, k], h, v_max)
             px_, py_, pt, pv = nx, ny, nt, nv
             out_xy[ci, k + 1, 0] = px_
             out_xy[ci, k + 1, 1] = py_
             out_v[ci, k + 1] = pv
             out_th[ci, k + 1] = pt
+
+
+@njit(cache=True, inline="always")
+def _slew_limit(w, w_prev, pv, a, h, v_max, jerk):
+    """``w`` clipped to within jerk * h / v_k of ``w_prev``, v_k the larger of the sub-step's end
+    speeds (from pv at acceleration a); at rest it is free."""
+    vk = max(pv, min(max(pv + a * h, 0.0), v_max))
+    if vk > 0.0:
+        step = jerk * h / vk
+        if w > w_prev + step:
+            return w_prev + step
+        if w < w_prev - step:
+            return w_prev - step
+    return w
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -640,23 +661,12 @@ def rollout_track(x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h,
             a = acc[ci, k]
             w = min(max(ff + gain * wrap(target[ci] + ff * (k * h) - pt), -yaw_max), yaw_max)
             if jerk > 0.0:
-                vk = max(pv, min(max(pv + a * h, 0.0), v_max))
-                if vk > 0.0:
-                    step = jerk * h / vk
-                    if w > w_prev + step:
-                        w = w_prev + step
-                    elif w < w_prev - step:
-                        w = w_prev - step
+                w = _slew_limit(w, w_prev, pv, a, h, v_max, jerk)
             out_yaw[ci, k] = w
             w_prev = w
             e1, e2 = series(w, h)
             nx, ny, nt, nv = advance_series(px_, py_, pt, pv, a, w, h, v_max, e1, e2)
-            out_len[ci, k] = 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
-            if a < 0.0 and pv + a * h < 0.0:
-                out_len[ci, k] = 0.5 * pv * pv / -a
-            elif a > 0.0 and pv + a * h > v_max:
-                t1 = (v_max - pv) / a
-                out_len[ci, k] = 0.5 * (pv + v_max) * t1 + v_max * (h - t1)
+            out_len[ci, k] = _substep_length(pv, nv, a, h, v_max)
             px_, py_, pt, pv = nx, ny, nt, nv
             out_xy[ci, k + 1, 0] = px_
             out_xy[ci, k + 1, 1] = py_
@@ -703,18 +713,9 @@ def slew_yaw(yaw, acc, v, h, v_max, last, jerk, out):
         pv = v
         w = last
         for k in range(s):
-            nv = min(max(pv + acc[ci, k] * h, 0.0), v_max)
-            vk = max(pv, nv)
-            target = yaw[ci, k]
-            if vk > 0.0:
-                step = jerk * h / vk
-                if target > w + step:
-                    target = w + step
-                elif target < w - step:
-                    target = w - step
-            out[ci, k] = target
-            w = target
-            pv = nv
+            w = _slew_limit(yaw[ci, k], w, pv, acc[ci, k], h, v_max, jerk)
+            out[ci, k] = w
+            pv = min(max(pv + acc[ci, k] * h, 0.0), v_max)
 
 
 @njit(cache=True, nogil=True)

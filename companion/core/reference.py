@@ -263,6 +263,16 @@ def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
     out[8], out[9] = _in_order_sum(qx) / n, _in_order_sum(qy) / n
 
 
+def _substep_length(pv, nv, a, h, v_max):
+    """The trapezoid of the sub-step's speed, split where it saturates."""
+    if a < 0.0 and pv + a * h < 0.0:
+        return 0.5 * pv * pv / -a
+    if a > 0.0 and pv + a * h > v_max:
+        t1 = (v_max - pv) / a
+        return 0.5 * (pv + v_max) * t1 + v_max * (h - t1)
+    return 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
+
+
 def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
     """Exact rollout with the scalar closed form of companion.core.kinematics, candidate by candidate."""
     c, s = acc.shape
@@ -273,13 +283,7 @@ def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
         for k in range(s):
             a = acc[ci, k]
             nx, ny, nt, nv = advance(px_, py_, pt, pv, a, yaw[ci, k], h, v_max)
-            length = 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
-            if a < 0.0 and pv + a * h < 0.0:
-                length = 0.5 * pv * pv / -a
-            elif a > 0.0 and pv + a * h > v_max:
-                t1 = (v_max - pv) / a
-                length = 0.5 * (pv + v_max) * t1 + v_max * (h - t1)
-            out_len[ci, k] = length
+            out_len[ci, k] = _substep_length(pv, nv, a, h, v_max)
             px_, py_, pt, pv = nx, ny, nt, nv
             out_xy[ci, k + 1] = px_, py_
             out_v[ci, k + 1], out_th[ci, k + 1] = pv, pt
@@ -304,13 +308,7 @@ def rollout_track(x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h,
             out_yaw[ci, k] = w
             w_prev = w
             nx, ny, nt, nv = advance(px_, py_, pt, pv, a, w, h, v_max)
-            length = 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
-            if a < 0.0 and pv + a * h < 0.0:
-                length = 0.5 * pv * pv / -a
-            elif a > 0.0 and pv + a * h > v_max:
-                t1 = (v_max - pv) / a
-                length = 0.5 * (pv + v_max) * t1 + v_max * (h - t1)
-            out_len[ci, k] = length
+            out_len[ci, k] = _substep_length(pv, nv, a, h, v_max)
             px_, py_, pt, pv = nx, ny, nt, nv
             out_xy[ci, k + 1] = px_, py_
             out_v[ci, k + 1], out_th[ci, k + 1] = pv, pt
