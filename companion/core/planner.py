@@ -7,6 +7,11 @@ the particles' boundary hypotheses and commands the first control period of the 
 is feasible it keeps executing the previous probational trajectory, shifted by one period; that
 trajectory stays inside the previous safe disk and ends at rest, so it is safe (Prop. 4.1).
 
+By default (planner.short_commit, planner.memory_m; README "The short commitment and the past
+readings' disks") a candidate is certified by its backup, its first control period followed by
+braking, which must stay inside the union of the current reading's disk and those of the
+readings of the last metres of path; the fallback flies the stored backup.
+
 Time grid: candidates are control sequences over S = j_max * n sub-steps of h = control_period
 seconds (n = dt_plan / control_period), so the first sub-step is exactly what is executed and
 the fallback shift is one sub-step. Costs are evaluated at the planning-step ends j = 1..j_max.
