@@ -85,7 +85,9 @@ def test_independent_subscriber_sees_every_topic_of_a_demo_and_its_log_verifies(
     try:
         assert sub.stdout.readline().strip() == "ready"
         demo = subprocess.run(
-            [PY, "-m", "companion", "demo", "--json", "--scenario", "simple", "--particles", "200", "--max-time", "20",
+            # 60 s of lockstep flight (a few s of wall time): scene/obstacle, which is sent every
+            # 10 s of it for late subscribers, goes out often enough after the route exists
+            [PY, "-m", "companion", "demo", "--json", "--scenario", "simple", "--particles", "200", "--max-time", "60",
              "--zenoh-config", str(_zenoh_file(tmp_path, ep)), "--log-dir", str(tmp_path)],
             capture_output=True, text=True, timeout=300, cwd=tmp_path)
         assert demo.returncode == 0, demo.stderr
