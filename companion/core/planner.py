@@ -230,44 +230,29 @@ class Planner:
         safe = np.empty(C, dtype=np.bool_)
         conv = np.empty(C, dtype=np.bool_)
         maxd = np.empty(C, dtype=np.bool_)
-        if memory:
-            # the backup as it is flown (the first period's yaw rate held while braking) must
-            # stay inside the union of the current disk and the past ones (_memory_disks)
+        if pl.short_commit:
+            # the backup: the candidate's first control period, then braking at u_sp at once;
+            # it alone must stay in certified free space, the candidate itself is judged by
+            # convergence, d_max and eq. (4). With the past disks it is checked as flown (the
+            # first period's yaw rate held while braking) against the union of the current
+            # disk and the past ones (_memory_disks). Without, it is checked straight: a
+            # straight path from the vehicle passes the disk check iff its length fits, and any
+            # turn at the same speeds stays within that length of the start, so the backup
+            # flown (which keeps turning) is inside the safe disk too.
             acc_b = np.full_like(cand.acc, -pl.u_sp)
             acc_b[:, 0] = cand.acc[:, 0]
-            yaw_b = np.repeat(cand.yaw[:, :1], self.S, axis=1)
-            xy_b = np.empty_like(xy)
-            len_b = np.empty_like(seg_len)
-            vv_b = np.empty_like(vv)
-            th_b = np.empty_like(th)
+            yaw_b = np.repeat(cand.yaw[:, :1], self.S, axis=1) if memory else np.zeros_like(cand.yaw)
+            xy_b, len_b, vv_b, th_b = np.empty_like(xy), np.empty_like(seg_len), np.empty_like(vv), np.empty_like(th)
             self.kern.rollout(x, y, theta, v, acc_b, yaw_b, self.h, veh.v_max, xy_b, len_b, vv_b, th_b)
-            self.kern.check_safe_union(xy_b, len_b, dx, dy, dr - pl.memory_margin_m, safe)
-            safe_n = np.empty(C, dtype=np.bool_)
+            unused = np.empty(C, dtype=np.bool_)
+            if memory:
+                self.kern.check_safe_union(xy_b, len_b, dx, dy, dr - pl.memory_margin_m, safe)
+            else:
+                self.kern.check_constraints(
+                    xy_b, len_b, x, y, safe_radius, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, math.inf, safe, unused, unused
+                )
             self.kern.check_constraints(
-                xy, seg_len, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, safe_n, conv, maxd
-            )
-        elif pl.short_commit:
-            # the backup: the candidate's first control period, then braking at u_sp at once.
-            # Checked straight: a straight path from the vehicle passes the disk check iff its
-            # length fits, and any turn at the same speeds stays within that length of the
-            # start, so the backup executed (which keeps turning at the first period's rate) is
-            # inside the safe disk too. The backup alone must stay in the safe disk; the
-            # candidate itself is judged by convergence, d_max and eq. (4).
-            acc_b = np.full_like(cand.acc, -pl.u_sp)
-            acc_b[:, 0] = cand.acc[:, 0]
-            xy_b = np.empty_like(xy)
-            len_b = np.empty_like(seg_len)
-            vv_b = np.empty_like(vv)
-            th_b = np.empty_like(th)
-            self.kern.rollout(x, y, theta, v, acc_b, np.zeros_like(cand.yaw), self.h, veh.v_max, xy_b, len_b, vv_b, th_b)
-            conv_b = np.empty(C, dtype=np.bool_)
-            maxd_b = np.empty(C, dtype=np.bool_)
-            self.kern.check_constraints(
-                xy_b, len_b, x, y, safe_radius, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, math.inf, safe, conv_b, maxd_b
-            )
-            safe_n = np.empty(C, dtype=np.bool_)
-            self.kern.check_constraints(
-                xy, seg_len, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, safe_n, conv, maxd
+                xy, seg_len, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, unused, conv, maxd
             )
         else:
             self.kern.check_constraints(
