@@ -53,6 +53,32 @@ def test_consistent_on_a_straight_wall():
     assert est.depletions == 0
 
 
+def _straight_wall_bias(sigma: float) -> tuple[float, float]:
+    """Mean distance error (m) and bearing lag (deg) of the estimate while moving 0.06 m per update
+    along the wall y = 0 at 1.4 m with exact readings (1000 particles, after 50 updates)."""
+    p = EstimatorParams(n_particles=1000, likelihood_sigma=sigma)
+    est = BoundaryEstimator(p, gamma_trans=1, rng=np.random.default_rng(0))
+    d_err, alpha = [], []
+    for k in range(250):
+        e = est.update(0.06 * k, 1.4, 0.0, 1.4, 1)
+        assert not e.depleted
+        if k >= 50:
+            d_err.append(e.d_mean - 1.4)
+            alpha.append(e.alpha_mean)
+    return float(np.mean(d_err)), float(-90.0 - np.degrees(np.mean(alpha)))
+
+
+def test_moving_along_a_wall_the_estimate_lags_and_reads_far_less_with_the_default_likelihood():
+    """The hypotheses bending away just behind the vehicle stay consistent with the minimum
+    distance for a while: the estimated nearest point trails the vehicle and reads too far. The
+    default likelihood width (0.1 m) keeps both smaller than the previous 0.2 m (README
+    "Departures": +0.041 m / 17 deg against +0.074 m / 24 deg at 5000 particles)."""
+    bias, lag = _straight_wall_bias(EstimatorParams().likelihood_sigma)
+    wide_bias, wide_lag = _straight_wall_bias(0.2)
+    assert 0.0 < bias < 0.055 and 0.0 < lag < 20.0
+    assert wide_bias > bias + 0.02 and wide_lag > lag + 4.0
+
+
 @pytest.mark.parametrize("radius", [1.0, 3.0, 10.0])
 def test_consistent_on_circles(radius):
     r = radius + 1.2

@@ -68,7 +68,13 @@ class EstimatorParams:
     fresh_ahead: bool = True
     # Departure: per-update soft weighting inside the hard bound. 0 disables it (paper: 0).
     # With sigma > 0 survivors are resampled with weight exp(-(d_est - d_meas)^2 / (2 sigma^2)).
-    likelihood_sigma: float = 0.2  # m, Delta_d_meas / 2: consistent for noise up to the bound (README "Departures")
+    # Moving along a wall, the hypotheses that bend away just behind the vehicle stay consistent
+    # with the minimum distance for a while, so the estimate lags and reads too far (exact
+    # readings, straight wall, 0.06 m per update: +0.074 m and 24 deg at sigma 0.2, +0.041 m
+    # and 17 deg at 0.1); a weight closer to the sensor's noise pulls them in. 0.1 m =
+    # Delta_d_meas / 4, 1.7 times the built-in sensor's noise std (uniform +-0.1 m: 0.058 m);
+    # measured also at three times that noise (README "Departures").
+    likelihood_sigma: float = 0.1  # m
 
 
 @dataclass(frozen=True)
