@@ -37,8 +37,6 @@ def test_defaults_certify_by_the_short_commitment_and_the_past_disks():
     assert p.planner.short_commit is True and p.planner.memory_m > 0 and p.planner.arc_yaw_rates == ()
 
 
-
-
 def test_smooth_preset():
     p = Params.smooth()
     pl = p.planner

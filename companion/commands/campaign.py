@@ -410,8 +410,8 @@ def _obstacle_data(path: str):
 
 def _base(args) -> dict:
     return {"controller": args.controller, "particles": args.particles, "config": args.config,
-            "paper_literal": args.paper_literal, "smooth": getattr(args, "smooth", False), "laps": args.laps, "max_time": args.max_time,
-            "obstacle_file": args.obstacle}
+            "paper_literal": args.paper_literal, "smooth": getattr(args, "smooth", False),
+            "laps": args.laps, "max_time": args.max_time, "obstacle_file": args.obstacle}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -163,11 +163,11 @@ class PlannerParams:
     # Paper and default: 0 (``Params.smooth()``: SMOOTH_COST_SPACING).
     cost_spacing_m: float = 0.0
     # Free space certified by past readings (README "Departures"), with short_commit (without
-    # it, ignored): each
-    # reading of the last memory_m metres of path proves its own disk of radius
-    # d_meas - delta_d_meas - d0 around the pose it was taken at, shrunk by memory_drift per
-    # metre travelled since (the odometry's error); a backup may use any of these disks. Near a wall the vehicle can then still move back
-    # through the space it came from. 0 disables it. Paper: 0.
+    # it, ignored): each reading of the last memory_m metres of path proves its own disk of
+    # radius d_meas - delta_d_meas - d0 around the pose it was taken at, shrunk by memory_drift
+    # per metre travelled since (the odometry's error); a backup may use any of these disks.
+    # Near a wall the vehicle can then still move back through the space it came from.
+    # 0 disables it. Paper: 0.
     memory_m: float = 3.0
     memory_drift: float = 0.05  # m of odometry error per m travelled, used only with memory_m
     # With memory_m: backups must end this far inside the disks (all of them, the current one
