@@ -211,6 +211,31 @@ def test_union_of_disks_kernel_against_its_twin():
     assert one[0]
 
 
+def test_inward_kernel_against_its_twin():
+    """planner.memory_inward's check: inside one disk at every sub-step (no margin) and ending no
+    farther from its centre than it starts; paths already certified stay certified."""
+    from companion.core import kernels, reference
+
+    rng = np.random.default_rng(6)
+    xy = np.cumsum(rng.normal(0.0, 0.03, (60, 21, 2)), axis=1)
+    xy[:10] = xy[:10, :1]  # turns in place: zero-length paths
+    seg = np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1))
+    dx, dy, dr = rng.normal(0, 0.3, 5), rng.normal(0, 0.3, 5), rng.uniform(0.2, 0.9, 5)
+    start = rng.random(60) < 0.2
+    a, b = start.copy(), start.copy()
+    kernels.check_safe_inward(xy, seg, dx, dy, dr, a)
+    reference.check_safe_inward(xy, seg, dx, dy, dr, b)
+    np.testing.assert_array_equal(a, b)
+    assert np.all(a[start]) and (a & ~start).any() and not a.all()  # the draw tests every outcome
+    # at 0.55 m from the centre of a 0.6 m disk: moving 0.1 m inward passes, outward or past the edge does not
+    one = np.zeros(1, np.bool_)
+    for end, want in (((0.45, 0.0), True), ((0.59, 0.0), False), ((0.55, 0.0), True), ((0.5, 0.3), False)):
+        path = np.array([[[0.55, 0.0], end]])
+        one[0] = False
+        kernels.check_safe_inward(path, np.hypot(*(path[0, 1] - path[0, 0]))[None, None], np.zeros(1), np.zeros(1), np.array([0.6]), one)
+        assert one[0] == want, (end, want)
+
+
 def test_an_odometry_jump_shrinks_every_past_disk_by_its_size():
     """A pose that jumps (a glitch, a position reset) moves every past disk by the jump as seen
     from the vehicle; the displacement its speed and heading do not explain is taken off each."""
@@ -222,3 +247,48 @@ def test_an_odometry_jump_shrinks_every_past_disk_by_its_size():
     _, _, after = pl._memory_disks(0.05 * 21, 1.2 - 0.3, 0.0, 0.5, 0.5)  # jumped 0.3 m toward the wall
     assert before.size > 3 and np.all(before[1:] > 0.44)  # consistent poses: only the drift margin (<= 1 m back)
     assert after.size > 3 and np.all(after[1:] <= 0.5 - 0.3 + 1e-9)  # every past disk recorded at 0.5 m
+
+
+def _stopped_at_a_past_disks_edge(params: Params):
+    """Head almost straight at the wall y = 0 (80 deg below +x) at 0.5 m/s from 1.5 m, the
+    readings over by the noise bound 0.1 m until 1.05 m and 0.35 m short from there (their disks
+    prove nothing), and stop at 0.66 m: the vehicle is inside the disk of its last useful reading
+    (0.43 m after the drift margin, 0.40 m away) but not 0.05 m (memory_margin_m) inside it, as
+    in ``companion demo --seed 4`` at the notch. Returns the controller and the stop pose."""
+    ctrl = BoundaryFollower(params, seed=2, timing=False)
+    h = params.planner.control_period
+    th = math.radians(-80.0)
+    x, y, k = 0.0, 1.5, 0
+    while y > 0.66 + 1e-9:
+        reading = y + 0.1 if y >= 1.05 else y - 0.35
+        ctrl.step(Measurement(k * h, reading, -1), Pose(k * h, x, y, th, 0.5))
+        run = min(0.5 * h, (y - 0.66) / -math.sin(th))
+        x, y, k = x + run * math.cos(th), y + run * math.sin(th), k + 1
+    return ctrl, (x, y, th), k
+
+
+@pytest.mark.parametrize("inward", [True, False], ids=["inward", "margin-only"])
+def test_stopped_at_the_edge_of_a_past_disk_it_turns_and_moves_back_inside(inward):
+    """planner.memory_inward: at rest where no disk holds the vehicle with the margin to spare,
+    every reading 0.1 m short (the current disk proves nothing), a backup that stays in one
+    disk and ends no farther from its centre is certified, so the vehicle turns in place and
+    moves on through the space it came from (creeping: every reading stays short); the true
+    distance stays >= d0 (checked at 20 points per period). Without it the vehicle hardly moves."""
+    params = with_overrides(Params(), {**FAST, "planner.memory_inward": inward})
+    veh, h = params.vehicle, params.planner.control_period
+    ctrl, (x, y, th), k0 = _stopped_at_a_past_disks_edge(params)
+    v, stop, min_d, moved = 0.0, (x, y), y, 0.0
+    for k in range(k0, k0 + 100):
+        side = 1 if math.sin(-math.pi / 2 - th) > 0 else -1
+        res = ctrl.step(Measurement(k * h, y - 0.1, side), Pose(k * h, x, y, th, v))
+        a = min(max((res.setpoint.v - v) / h, -veh.accel_max), veh.accel_max)
+        w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
+        for j in range(1, 21):
+            min_d = min(min_d, advance_py(x, y, th, v, a, w, h * j / 20, veh.v_max)[1])
+        x, y, th, v = advance_py(x, y, th, v, a, w, h, veh.v_max)
+        moved = max(moved, math.hypot(x - stop[0], y - stop[1]))
+    assert min_d >= veh.d0, f"true distance {min_d:.3f} m below d0"
+    if inward:
+        assert moved >= 0.2, f"moved only {moved:.3f} m in 10 s"
+    else:
+        assert moved < 0.05  # a few millimetres on the rare certified move

@@ -174,6 +174,13 @@ class PlannerParams:
     # too), so a vehicle at rest always has room to move in the disk that certified its stop,
     # whatever the next reading says. Safety does not need it; liveness near walls does.
     memory_margin_m: float = 0.05
+    # With memory_m: a backup that lies in one of the disks without the margin and ends no
+    # farther from that disk's centre than it starts is certified too (a union of free disks is
+    # free; the margin was only for liveness). A vehicle stopped at a disk's edge, where the
+    # current reading proves nothing, can then still turn in place and move back into the
+    # space it came from instead of waiting for a lucky reading (companion demo --seed 4 sat
+    # 17 s 0.67 m from the notch's wall). Paper: False.
+    memory_inward: bool = True
 
 
 ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, the set measured in the README
@@ -235,6 +242,7 @@ class Params:
                 heading_ff_s=0.0,
                 cost_spacing_m=0.0,
                 memory_m=0.0,
+                memory_inward=False,
             ),
         )
         return with_overrides(p, overrides) if overrides else p
@@ -341,7 +349,7 @@ def validate(p: Params) -> None:
         if abs(a) > math.pi:
             raise ConfigError("planner.heading_targets", f"|offset| must be <= pi rad, got {a}")
     _positive("planner.heading_gain", pl.heading_gain)
-    for name in ("recovery", "fit_perturbation", "short_commit", "hold_speed"):
+    for name in ("recovery", "fit_perturbation", "short_commit", "hold_speed", "memory_inward"):
         if not isinstance(getattr(pl, name), bool):
             raise ConfigError(f"planner.{name}", "must be true or false")
     if pl.hold_speed and not pl.short_commit:

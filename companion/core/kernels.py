@@ -699,6 +699,34 @@ def check_safe_union(xy, seg_len, dx, dy, dr, out_safe):
 
 
 @njit(cache=True, nogil=True)
+def check_safe_inward(xy, seg_len, dx, dy, dr, out_safe):
+    """Sets ``out_safe`` also for the paths that lie in one certified disk (every sub-step within
+    its radius, bounded as :func:`check_safe_union` bounds it) and end no farther from its centre
+    than they start: a vehicle stopped near a disk's edge may still turn in place or move inward
+    (planner.memory_inward). Paths already safe are left as they are."""
+    c, s1, _ = xy.shape
+    m = dx.shape[0]
+    for ci in range(c):
+        if out_safe[ci]:
+            continue
+        for i in range(m):
+            r0 = math.hypot(xy[ci, 0, 0] - dx[i], xy[ci, 0, 1] - dy[i])
+            if math.hypot(xy[ci, s1 - 1, 0] - dx[i], xy[ci, s1 - 1, 1] - dy[i]) > r0:
+                continue
+            inside = True
+            ra = r0
+            for k in range(s1 - 1):
+                rb = math.hypot(xy[ci, k + 1, 0] - dx[i], xy[ci, k + 1, 1] - dy[i])
+                if 0.5 * (ra + rb + seg_len[ci, k]) > dr[i]:
+                    inside = False
+                    break
+                ra = rb
+            if inside:
+                out_safe[ci] = True
+                break
+
+
+@njit(cache=True, nogil=True)
 def slew_yaw(yaw, acc, v, h, v_max, last, jerk, out):
     """Limit each candidate's yaw-rate profile to a lateral jerk of ``jerk`` m/s^3.
 

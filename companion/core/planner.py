@@ -242,11 +242,18 @@ class Planner:
             acc_b = np.full_like(cand.acc, -pl.u_sp)
             acc_b[:, 0] = cand.acc[:, 0]
             yaw_b = np.repeat(cand.yaw[:, :1], self.S, axis=1) if memory else np.zeros_like(cand.yaw)
+            if memory and pl.memory_inward and v < _REST_SPEED:
+                # at rest a turn in place moves nothing, so a backup that only turns would
+                # certify a plan that cannot go on: the backup follows the candidate through
+                # its turn in place and its first moving period, then brakes
+                self._through_turn_in_place(cand, acc_b, yaw_b)
             xy_b, len_b, vv_b, th_b = np.empty_like(xy), np.empty_like(seg_len), np.empty_like(vv), np.empty_like(th)
             self.kern.rollout(x, y, theta, v, acc_b, yaw_b, self.h, veh.v_max, xy_b, len_b, vv_b, th_b)
             unused = np.empty(C, dtype=np.bool_)
             if memory:
                 self.kern.check_safe_union(xy_b, len_b, dx, dy, dr - pl.memory_margin_m, safe)
+                if pl.memory_inward:
+                    self.kern.check_safe_inward(xy_b, len_b, dx, dy, dr, safe)
             else:
                 self.kern.check_constraints(
                     xy_b, len_b, x, y, safe_radius, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, math.inf, safe, unused, unused
@@ -326,6 +333,18 @@ class Planner:
             recovery=recovery,
         )
         return setpoint, diag
+
+    def _through_turn_in_place(self, cand: CandidateSet, acc_b: np.ndarray, yaw_b: np.ndarray) -> None:
+        """At rest: each backup (acc_b, yaw_b: (C, S), braking after the first sub-step) made to
+        follow its candidate up to and including the first sub-step that accelerates (the
+        sub-steps before it turn in place), then brake holding that sub-step's yaw rate."""
+        moving = cand.acc > 0.0
+        first = np.where(moving.any(axis=1), np.argmax(moving, axis=1), 0)
+        for c in np.flatnonzero(first):
+            r = first[c]
+            acc_b[c, : r + 1] = cand.acc[c, : r + 1]
+            yaw_b[c, : r + 1] = cand.yaw[c, : r + 1]
+            yaw_b[c, r + 1 :] = cand.yaw[c, r]
 
     def _memory_disks(self, x: float, y: float, theta: float, v: float, safe_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The disks a backup may use: the current reading's first, then the newest past one, then

@@ -322,6 +322,15 @@ def check_safe_union(xy, seg_len, dx, dy, dr, out_safe):
     out_safe[:] = np.all(np.any(inside, axis=2), axis=1)
 
 
+def check_safe_inward(xy, seg_len, dx, dy, dr, out_safe):
+    """Also safe: inside one disk at every sub-step and ending no farther from its centre."""
+    ra = np.hypot(xy[:, :-1, 0, None] - dx, xy[:, :-1, 1, None] - dy)  # (C, S, M)
+    rb = np.hypot(xy[:, 1:, 0, None] - dx, xy[:, 1:, 1, None] - dy)
+    within = np.all(0.5 * (ra + rb + seg_len[:, :, None]) <= dr, axis=1)  # (C, M)
+    inward = rb[:, -1] <= ra[:, 0]
+    out_safe[:] = out_safe | np.any(within & inward, axis=1)
+
+
 def slew_yaw(yaw, acc, v, h, v_max, last, jerk, out):
     """Each sub-step's yaw rate clipped to within jerk * h / v_k of the one before (v_k: the
     larger speed at the sub-step's ends)."""
