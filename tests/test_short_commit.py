@@ -28,8 +28,8 @@ ARCS = {**FAST, "planner.arc_yaw_rates": ARC_YAW_RATES}
 
 def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_speed: float = math.inf, steps: int = 250, seed: int = 0,
          odometry_drift: float = 0.0):
-    """Fly toward the wall y = 0 from (0, 2.5) at the given heading (0 = along +x, ccw so the
-    wall is on the right); the reading is the true distance + delta_d_meas. With
+    """Fly toward the wall y = 0 from (0, 2.5) at the given heading (0 = along +x, the wall
+    on the right, so counter-clockwise travel is along -x); the reading is the true distance + delta_d_meas. With
     ``odometry_drift`` the pose handed to the controller is off by that much per metre flown,
     away from the wall (so the past disks look nearer the wall than they are). Returns (min true
     distance, max speed, speed at which the fallback ran during the burst, fallbacks)."""
@@ -45,7 +45,7 @@ def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_sp
             after += 1
             if after > 30:  # the burst's backup has long come to rest
                 break
-        side = 1 if math.sin(-math.pi / 2 - th) > 0 else -1  # nearest point (x, 0): left (+1) or right (-1)
+        side = 1 if math.sin(-math.pi / 2 - th) < 0 else -1  # nearest point (x, 0): right (+1) or left (-1)
         dropped = (drop_every and k % drop_every == drop_every - 1) or burst_left > 0
         if burst_left == 0 and burst_v is None and v >= burst_at_speed:
             burst_left, burst_v, dropped = 8, v, True
@@ -102,12 +102,12 @@ def test_backup_fits_the_safe_disk_at_its_bound():
     assert 0.70 < v_bound < 0.72  # the issue's 0.71 m/s
     for v, feasible in ((v_bound - 0.01, True), (v_bound + u * h + 0.02, False)):
         ctrl = BoundaryFollower(params, seed=1, timing=False)
-        for k in range(6):  # settle the filter on the wall y = 0, on the right, flying along +x
-            res = ctrl.step(Measurement(k * h, d_meas, -1), Pose(k * h, v * h * k, 1.0, 0.0, v))
+        for k in range(6):  # settle the filter on the wall y = 0, on the left, flying along -x (counter-clockwise)
+            res = ctrl.step(Measurement(k * h, d_meas, -1), Pose(k * h, -v * h * k, 1.0, math.pi, v))
         plan = res.plan
         if feasible:
             assert not plan.fallback and plan.chosen >= 0
-            x0, y0 = v * h * 5, 1.0
+            x0, y0 = -v * h * 5, 1.0
             path = plan.chosen_path
             assert np.hypot(path[:, 0] - x0, path[:, 1] - y0).max() <= radius + 1e-9
             # a candidate that keeps (or raises) its speed is certified; which one eq. (4) picks
@@ -131,7 +131,7 @@ def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
     delta, dt = params.estimator.delta_d_meas, pl.control_period
     ctrl = BoundaryFollower(params, seed=2, timing=False)
     x, y, th, v = 0.0, 0.95, math.radians(heading_deg), 0.7
-    side = 1 if math.sin(-math.pi / 2 - th) > 0 else -1
+    side = 1 if math.sin(-math.pi / 2 - th) < 0 else -1
     min_d = y
     for k in range(40):
         res = ctrl.step(Measurement(k * dt, y + delta, side, valid=(k == 0)), Pose(k * dt, x, y, th, v))
@@ -174,7 +174,7 @@ def _approach_then_stop(params: Params):
         x, y = step * min(k, n - 1), 1.4 + (0.65 - 1.4) * f  # it stops where its last reading was taken
         moving = k < n
         reading = y + 0.1 if moving else y - 0.1
-        res = ctrl.step(Measurement(k * h, reading, -1), Pose(k * h, x, y, slope, 0.5 if moving else 0.0))
+        res = ctrl.step(Measurement(k * h, reading, 1), Pose(k * h, x, y, slope, 0.5 if moving else 0.0))
     return res
 
 
@@ -261,7 +261,7 @@ def _stopped_at_a_past_disks_edge(params: Params):
     x, y, k = 0.0, 1.5, 0
     while y > 0.66 + 1e-9:
         reading = y + 0.1 if y >= 1.05 else y - 0.35
-        ctrl.step(Measurement(k * h, reading, -1), Pose(k * h, x, y, th, 0.5))
+        ctrl.step(Measurement(k * h, reading, 1), Pose(k * h, x, y, th, 0.5))
         run = min(0.5 * h, (y - 0.66) / -math.sin(th))
         x, y, k = x + run * math.cos(th), y + run * math.sin(th), k + 1
     return ctrl, (x, y, th), k
@@ -279,7 +279,7 @@ def test_stopped_at_the_edge_of_a_past_disk_it_turns_and_moves_back_inside(inwar
     ctrl, (x, y, th), k0 = _stopped_at_a_past_disks_edge(params)
     v, stop, min_d, moved = 0.0, (x, y), y, 0.0
     for k in range(k0, k0 + 100):
-        side = 1 if math.sin(-math.pi / 2 - th) > 0 else -1
+        side = 1 if math.sin(-math.pi / 2 - th) < 0 else -1
         res = ctrl.step(Measurement(k * h, y - 0.1, side), Pose(k * h, x, y, th, v))
         a = min(max((res.setpoint.v - v) / h, -veh.accel_max), veh.accel_max)
         w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
@@ -292,3 +292,52 @@ def test_stopped_at_the_edge_of_a_past_disk_it_turns_and_moves_back_inside(inwar
         assert moved >= 0.2, f"moved only {moved:.3f} m in 10 s"
     else:
         assert moved < 0.05  # a few millimetres on the rare certified move
+
+
+def _corridor_distance(x: float, y: float) -> tuple[float, float, float]:
+    """A corridor: the wall y = 0 and, above it, a wall at y = 2.9 for x >= -2 that steps down
+    to y = 1.6 for x < -2. Returns (distance, nearest x, nearest y)."""
+    best = (y, x, 0.0)
+    for (ax, ay), (bx, by) in (((-2.0, 2.9), (50.0, 2.9)), ((-2.0, 1.6), (-2.0, 2.9)), ((-50.0, 1.6), (-2.0, 1.6))):
+        dx, dy = bx - ax, by - ay
+        f = min(max(((x - ax) * dx + (y - ay) * dy) / (dx * dx + dy * dy), 0.0), 1.0)
+        px, py = ax + f * dx, ay + f * dy
+        d = math.hypot(x - px, y - py)
+        if d < best[0]:
+            best = (d, px, py)
+    return best
+
+
+@pytest.mark.parametrize("reverse", [True, False], ids=["reverse-in-motion", "brake-and-turn"])
+def test_a_side_flip_at_speed_reverses_the_travel_direction_safely(reverse):
+    """planner.reverse_in_motion: flying counter-clockwise along the wall y = 0 (on its left) at
+    about 0.6 m/s into a corridor whose upper wall steps down to 1.6 m, the step becomes the
+    nearer boundary at speed: the reading's side flips and the travel direction reverses.
+    Every reading over-estimates the distance by delta_d_meas (the nearer wall on the edge of
+    the disk the reading proves free), every 7th is dropped. The true distance to both walls,
+    checked at 20 points per period, stays >= d0 while the vehicle turns back east; with the
+    switch the turn is planned with the candidates judged as holding their speed, without it
+    never."""
+    params = with_overrides(Params(), {**FAST, "planner.reverse_in_motion": reverse})
+    veh, h, delta = params.vehicle, params.planner.control_period, params.estimator.delta_d_meas
+    ctrl = BoundaryFollower(params, seed=3, timing=False)
+    x, y, th, v = 1.0, 1.2, math.pi, 0.0
+    min_d, sides, v_max, turned = math.inf, set(), 0.0, False
+    for k in range(250):
+        d, nx, ny = _corridor_distance(x, y)
+        side = 1 if math.sin(math.atan2(ny - y, nx - x) - th) < 0 else -1  # right (+1) or left (-1)
+        sides.add(side)
+        res = ctrl.step(Measurement(k * h, d + delta, side, valid=k % 7 != 6), Pose(k * h, x, y, th, v))
+        a = min(max((res.setpoint.v - v) / h, -veh.accel_max), veh.accel_max)
+        w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
+        for j in range(1, 21):
+            xj, yj, _, _ = advance_py(x, y, th, v, a, w, h * j / 20, veh.v_max)
+            min_d = min(min_d, _corridor_distance(xj, yj)[0])
+        x, y, th, v = advance_py(x, y, th, v, a, w, h, veh.v_max)
+        v_max = max(v_max, v)
+        if sides == {-1, 1} and math.cos(th) > 0.7:  # flipped, then heading east: turned around
+            turned = True
+            break
+    assert min_d >= veh.d0, f"true distance {min_d:.3f} m below d0"
+    assert v_max > 0.5 and turned, "the vehicle never reached speed, never saw the side flip or never turned around"
+    assert (ctrl.planner.reversals > 0) == reverse

@@ -151,6 +151,14 @@ class PlannerParams:
     # turn at (a feed-forward: on a curved boundary the targets follow the curve the vehicle has
     # been turning along; bounded by 0.3 rad/s). 0: the targets are fixed headings.
     heading_ff_s: float = 0.0
+    # With short_commit (without it, ignored): when the travel direction reverses while moving
+    # (the reading's side flips between two walls about equally near, e.g. at the mouth of a
+    # notch about 2 d_des wide), no candidate that brakes after its first planning step can
+    # satisfy the convergence half-disk, so the paper's planner falls back, brakes to rest and
+    # turns in place. Then the same candidates are judged as holding their speed after the
+    # first step (as hold_speed does), so the vehicle turns around in motion; the backups,
+    # which alone certify safety, are unchanged. Paper: False.
+    reverse_in_motion: bool = True
     # With short_commit: the candidate (what eq. 4 scores) holds its speed after the first
     # planning step instead of braking at u_sp, so the cost's points lie along the path the
     # vehicle keeps flying, not around a stop it never makes; the backup still brakes at once
@@ -243,6 +251,7 @@ class Params:
                 cost_spacing_m=0.0,
                 memory_m=0.0,
                 memory_inward=False,
+                reverse_in_motion=False,
             ),
         )
         return with_overrides(p, overrides) if overrides else p
@@ -349,7 +358,7 @@ def validate(p: Params) -> None:
         if abs(a) > math.pi:
             raise ConfigError("planner.heading_targets", f"|offset| must be <= pi rad, got {a}")
     _positive("planner.heading_gain", pl.heading_gain)
-    for name in ("recovery", "fit_perturbation", "short_commit", "hold_speed", "memory_inward"):
+    for name in ("recovery", "fit_perturbation", "short_commit", "hold_speed", "memory_inward", "reverse_in_motion"):
         if not isinstance(getattr(pl, name), bool):
             raise ConfigError(f"planner.{name}", "must be true or false")
     if pl.hold_speed and not pl.short_commit:

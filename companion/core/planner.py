@@ -85,6 +85,7 @@ class Planner:
         self._prev_k = 0
         self.fallbacks = 0
         self.recoveries = 0
+        self.reversals = 0  # periods planned by planner.reverse_in_motion
         # work counters for the benchmark: point-to-boundary queries and the time spent on them
         self.queries = 0
         self.query_seconds = 0.0
@@ -266,6 +267,22 @@ class Planner:
                 xy, seg_len, x, y, safe_radius, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, safe, conv, maxd
             )
         feasible = safe & conv & maxd
+        if pl.short_commit and pl.reverse_in_motion and v >= _REST_SPEED and safe.any() and not (conv & maxd).any():
+            # the travel direction reversed (a side flip between two walls about equally near):
+            # no candidate that brakes after its first planning step can come back past the
+            # vehicle, so judge the same candidates as holding their speed after it; the
+            # backups, which alone certify safety, are unchanged
+            acc_h = cand.acc.copy()
+            acc_h[:, self.n_sub :] = 0.0
+            xy_h, len_h, vv_h, th_h = np.empty_like(xy), np.empty_like(seg_len), np.empty_like(vv), np.empty_like(th)
+            self.kern.rollout(x, y, theta, v, acc_h, cand.yaw, self.h, veh.v_max, xy_h, len_h, vv_h, th_h)
+            self.kern.check_constraints(
+                xy_h, len_h, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, unused, conv, maxd
+            )
+            if (safe & conv & maxd).any():
+                xy, seg_len = xy_h, len_h
+                feasible = safe & conv & maxd
+                self.reversals += 1
         cost = np.full(C, np.inf)
         recovery = False
         pool = feasible
