@@ -5,6 +5,7 @@ two reference scenarios. Larger batches run in `companion campaign` (README "Cam
 """
 
 import math
+from types import SimpleNamespace
 from pathlib import Path
 
 import numpy as np
@@ -104,3 +105,23 @@ def test_summary_reports_yaw_rate_tv_and_the_safe_disk_bound():
     assert straight and s["speed_bound_straight_mps"] == pytest.approx(np.mean(bound))
     for k in ("speed_bound_concave_mps", "speed_bound_convex_mps"):
         assert k in s
+
+
+def test_lap_time_counts_from_the_first_control_step():
+    """Through MAVLink the first setpoint comes after a wall-clock handshake (the SITL's clock
+    reads 1.1 or 1.2 s then, the vehicle standing still), so the lap time is measured from the
+    first control step: the same steps shifted in time give the same lap time."""
+    from dataclasses import replace as dc_replace
+
+    from companion.commands.closed_loop import summarize
+
+    p = with_overrides(Params(), {"estimator.n_particles": 100})
+    r = run_episode(get_scenario("small-circle"), p, seed=0, laps=1.0)
+    assert r.summary["laps"] >= 1.0 and r.records[0].t == 0.0
+    truth = SimpleNamespace(progress_m=r.summary["progress_m"], t=r.summary["sim_time_s"], laps=r.summary["laps"],
+                            min_clearance=r.summary["min_clearance_m"], collisions=0)
+    for shift in (1.1, 1.2):
+        later = [dc_replace(q, t=q.t + shift) for q in r.records]
+        s = summarize(later, SimpleNamespace(**{**vars(truth), "t": truth.t + shift}),
+                      r.summary["perimeter_m"], 0.0, None, p, 1.0)
+        assert s["lap_time_s"] == pytest.approx(r.summary["lap_time_s"], abs=1e-9)

@@ -200,8 +200,11 @@ def summarize(records, truth, perimeter, wall, ctrl, params: Params, laps_target
     prog = np.array([r.progress_m for r in records])
     lap_time = math.nan
     if records and truth.progress_m >= perimeter * min(laps_target, 1.0):
+        # from the first control step: through MAVLink (demo) the vehicle stands still, reading
+        # the same range, until the service's first setpoint, which comes after a handshake of
+        # wall-clock length; in the closed loop the first step is at t = 0
         k = int(np.searchsorted(prog, perimeter, side="left"))
-        lap_time = float(t[min(k, len(t) - 1)]) if k < len(t) else float(truth.t)
+        lap_time = (float(t[min(k, len(t) - 1)]) if k < len(t) else float(truth.t)) - float(t[0])
 
     def mean_where(mask, x=v):
         return float(x[mask].mean()) if mask.any() else math.nan

@@ -187,7 +187,9 @@ class PlannerParams:
     # free; the margin was only for liveness). A vehicle stopped at a disk's edge, where the
     # current reading proves nothing, can then still turn in place and move back into the
     # space it came from instead of waiting for a lucky reading (companion demo --seed 4 sat
-    # 17 s 0.67 m from the notch's wall). Paper: False.
+    # 17 s 0.67 m from the notch's wall). At rest a backup then follows its candidate's turn in
+    # place through the first moving period (a backup that only turned would certify a plan
+    # that cannot go on). Paper: False.
     memory_inward: bool = True
 
 

@@ -10,7 +10,10 @@ trajectory stays inside the previous safe disk and ends at rest, so it is safe (
 By default (planner.short_commit, planner.memory_m; README "The short commitment and the past
 readings' disks") a candidate is certified by its backup, its first control period followed by
 braking, which must stay inside the union of the current reading's disk and those of the
-readings of the last metres of path; the fallback flies the stored backup.
+readings of the last metres of path (or, planner.memory_inward, inside one of them without the
+margin and ending no farther from its centre); the fallback flies the stored backup. When a
+side flip reverses the travel direction at speed (planner.reverse_in_motion), the candidates are
+judged as holding their speed, so the vehicle turns around without stopping; backups unchanged.
 
 Time grid: candidates are control sequences over S = j_max * n sub-steps of h = control_period
 seconds (n = dt_plan / control_period), so the first sub-step is exactly what is executed and
