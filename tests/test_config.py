@@ -38,10 +38,22 @@ def test_defaults_certify_by_the_short_commitment_and_the_past_disks():
 
 
 def test_smooth_preset():
-    p = Params.smooth()
-    pl = p.planner
+    pl = Params.smooth().planner
+    assert pl.short_commit and pl.memory_m > 0 and pl.yaw_smoothing_s > 0
+    assert pl.yaw_smoothing_profile and pl.yaw_smoothing_fallback and not pl.heading_targets and not pl.hold_speed
+
+
+def test_heading_family_preset():
+    pl = Params.heading_family().planner
     assert pl.short_commit and pl.hold_speed and pl.memory_m > 0 and pl.heading_targets and pl.lateral_jerk_max > 0
     assert pl.cost_spacing_m > 0 and pl.heading_ff_s > 0 and pl.arc_yaw_rates == ()
+
+
+def test_paper_literal_has_no_yaw_filter():
+    pl = Params.paper_literal().planner
+    assert not pl.yaw_smoothing_profile and not pl.yaw_smoothing_fallback
+    with pytest.raises(ConfigError, match=r"planner\.yaw_smoothing_fallback"):
+        Params(planner=PlannerParams(yaw_smoothing_fallback="yes"))
 
 
 def test_held_speed_needs_the_short_commitment():

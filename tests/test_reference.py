@@ -24,13 +24,16 @@ def _inputs(params, scenario, seconds):
         ("rounded-l", {"planner.distance_quantile": "mean"}),  # symmetric mean distance term
         ("rounded-l", "paper"),  # every departure off: the paper's min(c, d_des) term, hard filter
         ("rounded-l", "arcs"),  # short commitment, past disks, arcs, yaw smoothing, its cost, the jerk limit
-        ("complex", "smooth"),  # heading-tracking candidates, held speed, spaced cost points, past disks
+        ("complex", "heading"),  # heading-tracking candidates, held speed, spaced cost points, past disks
+        ("complex", "smooth"),  # the yaw filter along whole profiles, the unfiltered turns beside
     ],
 )
 def test_reference_backend_gives_identical_setpoints(scenario, overrides):
     if overrides == "arcs":
         base = with_overrides(Params(), {"planner.arc_yaw_rates": ARC_YAW_RATES, "planner.yaw_smoothing_s": 0.6,
                                          "planner.gamma_yaw": 20.0, "planner.lateral_jerk_max": 0.3})
+    elif overrides == "heading":
+        base = Params.heading_family()
     elif overrides == "smooth":
         base = Params.smooth()
     else:

@@ -66,9 +66,11 @@ def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_sp
 
 
 NO_MEMORY = {**ARCS, "planner.memory_m": 0.0}
+# Params.smooth(): the yaw filter along whole profiles, the unfiltered turns only when none of the filtered is feasible
+SMOOTH = {**FAST, "planner.yaw_smoothing_s": 3.0, "planner.yaw_smoothing_profile": True, "planner.yaw_smoothing_fallback": True}
 
 
-@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, FAST], ids=["past-disks+arcs", "current-disk-only+arcs", "defaults"])
+@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, FAST, SMOOTH], ids=["past-disks+arcs", "current-disk-only+arcs", "defaults", "smooth"])
 @pytest.mark.parametrize("heading_deg", [0.0, -60.0, -90.0, 180.0 + 45.0])
 def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, overrides):
     params = with_overrides(Params(), overrides)
@@ -77,12 +79,13 @@ def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, ov
     assert fallbacks > 0  # the dropped readings were answered by the previous backup
 
 
+@pytest.mark.parametrize("overrides", [ARCS, SMOOTH], ids=["arcs", "smooth"])
 @pytest.mark.parametrize("heading_deg", [0.0, -45.0])
-def test_fallback_taken_at_full_speed(heading_deg):
+def test_fallback_taken_at_full_speed(heading_deg, overrides):
     """Eight readings dropped in a row the first time the speed exceeds 0.6 m/s (faster than the
     0.45 m/s the paper's one-second commitment allows at this distance): the backup brakes to
     rest inside the last safe disk."""
-    params = with_overrides(Params(), ARCS)
+    params = with_overrides(Params(), overrides)
     min_d, max_v, burst_v, _ = _fly(params, heading_deg, burst_at_speed=0.6, steps=300)
     assert burst_v is not None and burst_v >= 0.6, f"never reached 0.6 m/s (max {max_v:.3f})"
     assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
@@ -117,7 +120,7 @@ def test_backup_fits_the_safe_disk_at_its_bound():
             assert plan.fallback and not plan.candidate_feasible.any()
 
 
-@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY], ids=["past-disks+arcs", "current-disk-only+arcs"])
+@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, SMOOTH], ids=["past-disks+arcs", "current-disk-only+arcs", "smooth"])
 @pytest.mark.parametrize("heading_deg", [-90.0, -60.0])
 def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
     """The tightest case: 0.7 m/s (above the paper's 0.45 m/s cap) heading at the wall, the wall
@@ -308,8 +311,9 @@ def _corridor_distance(x: float, y: float) -> tuple[float, float, float]:
     return best
 
 
+@pytest.mark.parametrize("smooth", [False, True], ids=["unfiltered", "smooth"])
 @pytest.mark.parametrize("reverse", [True, False], ids=["reverse-in-motion", "brake-and-turn"])
-def test_a_side_flip_at_speed_reverses_the_travel_direction_safely(reverse):
+def test_a_side_flip_at_speed_reverses_the_travel_direction_safely(reverse, smooth):
     """planner.reverse_in_motion: flying counter-clockwise along the wall y = 0 (on its left) at
     about 0.6 m/s into a corridor whose upper wall steps down to 1.6 m, the step becomes the
     nearer boundary at speed: the reading's side flips and the travel direction reverses.
@@ -318,7 +322,7 @@ def test_a_side_flip_at_speed_reverses_the_travel_direction_safely(reverse):
     checked at 20 points per period, stays >= d0 while the vehicle turns back east; with the
     switch the turn is planned with the candidates judged as holding their speed, without it
     never."""
-    params = with_overrides(Params(), {**FAST, "planner.reverse_in_motion": reverse})
+    params = with_overrides(Params(), {**(SMOOTH if smooth else FAST), "planner.reverse_in_motion": reverse})
     veh, h, delta = params.vehicle, params.planner.control_period, params.estimator.delta_d_meas
     ctrl = BoundaryFollower(params, seed=3, timing=False)
     x, y, th, v = 1.0, 1.2, math.pi, 0.0
@@ -339,5 +343,36 @@ def test_a_side_flip_at_speed_reverses_the_travel_direction_safely(reverse):
             turned = True
             break
     assert min_d >= veh.d0, f"true distance {min_d:.3f} m below d0"
-    assert v_max > 0.5 and turned, "the vehicle never reached speed, never saw the side flip or never turned around"
+    # (with the filtered turns it weaves in and reaches 0.42 m/s before the step, not 0.5)
+    assert v_max > (0.4 if smooth else 0.5) and turned, "the vehicle never reached speed, never saw the side flip or never turned around"
     assert (ctrl.planner.reversals > 0) == reverse
+
+
+def test_the_yaw_filter_runs_along_whole_profiles_and_the_unfiltered_turns_come_after():
+    """planner.yaw_smoothing_profile: each moving candidate's profile is the first-order filter,
+    started at the last command, of eq. (8)'s profile; planner.yaw_smoothing_fallback: eq. (8)'s
+    own profiles follow, flagged, so the planner takes them only when no filtered one is
+    feasible."""
+    from companion.core.planner import Planner
+
+    params = with_overrides(Params(), SMOOTH)
+    pl, veh = params.planner, params.vehicle
+    planner = Planner(params)
+    planner._last_yaw = 0.3
+    v = 0.6
+    cand = planner.candidates(v, 0.0, math.pi / 2, 0.0)
+    raw, lams = planner.yaw_profiles()
+    k = pl.control_period / (pl.yaw_smoothing_s * v / veh.v_max)
+    want = np.empty_like(raw)
+    w = np.full(raw.shape[0], 0.3)
+    for j in range(raw.shape[1]):
+        w = w + (raw[:, j] - w) * k
+        want[:, j] = w
+    L = lams.size
+    np.testing.assert_allclose(cand.yaw[:L], want, atol=1e-12)
+    np.testing.assert_array_equal(cand.yaw[L : 2 * L], raw)
+    assert not cand.unfiltered[:L].any() and cand.unfiltered[L : 2 * L].all()
+    assert np.abs(np.diff(cand.yaw[:L], axis=1)).max() <= k * 2 * veh.yaw_rate_max + 1e-12
+    # at rest the filter is open (tau scales with v): no second set
+    rest = planner.candidates(0.0, 0.0, math.pi / 2, 0.0)
+    assert rest.unfiltered is None

@@ -131,11 +131,22 @@ class PlannerParams:
     # scaled by v / v_max, so what the cost, the constraints and the backup see is what is
     # flown. 0 disables it. Paper and default: 0 (measured: smooth, but stalls on complex).
     yaw_smoothing_s: float = 0.0
+    # With yaw_smoothing_s: the filter runs along each moving candidate's whole yaw-rate
+    # profile, starting from the last command, not only over its first control period, so the
+    # plan eq. (4) scores is the one the filter flies if the same candidate is chosen again
+    # every period (a first-period-only filter scores plans whose later turns never happen, and
+    # the choice swings to the extremes). Paper and default: False (``Params.smooth()``: True).
+    yaw_smoothing_profile: bool = False
+    # With yaw_smoothing_s: eq. (8)'s unfiltered turns are candidates as well, chosen only when
+    # no filtered candidate is feasible, so a concave corner that the filtered turns cannot take
+    # at speed is turned at once instead of braked for; both sets are certified by their
+    # backups alike. Paper and default: False (``Params.smooth()``: True).
+    yaw_smoothing_fallback: bool = False
     # Lateral-jerk limit (m/s^3) on every moving candidate's whole yaw-rate profile: sub-step k
     # turns at most jerk * h / v_k faster or slower than sub-step k - 1, starting from the
     # previous command, so the change of lateral acceleration v * yaw_rate is bounded and at
     # rest the rate is free. The cost, the constraints and the backup see the limited profile,
-    # which is what is flown. 0 disables it. Paper and default: 0 (``Params.smooth()``:
+    # which is what is flown. 0 disables it. Paper and default: 0 (``Params.heading_family()``:
     # SMOOTH_LATERAL_JERK; measured: smooth, but slow at concave corners, README).
     lateral_jerk_max: float = 0.0
     # Heading-tracking candidates (README "Departures"): offsets (rad) from the estimated
@@ -143,7 +154,7 @@ class PlannerParams:
     # heading_gain * (heading error), saturated at yaw_rate_max (and jerk-limited with
     # lateral_jerk_max), instead of eq. (8)'s turn-then-straight profiles and the arcs. Every
     # candidate then converges to a heading instead of holding a turn, so the family holds the
-    # smooth plans a boundary follower flies. Paper and default: () (``Params.smooth()``:
+    # smooth plans a boundary follower flies. Paper and default: () (``Params.heading_family()``:
     # SMOOTH_HEADING_TARGETS).
     heading_targets: tuple[float, ...] = ()
     heading_gain: float = 1.0  # 1/s, used only with heading_targets
@@ -162,13 +173,13 @@ class PlannerParams:
     # With short_commit: the candidate (what eq. 4 scores) holds its speed after the first
     # planning step instead of braking at u_sp, so the cost's points lie along the path the
     # vehicle keeps flying, not around a stop it never makes; the backup still brakes at once
-    # and alone certifies safety. Paper and default: False (``Params.smooth()``: True).
+    # and alone certifies safety. Paper and default: False (``Params.heading_family()``: True).
     hold_speed: bool = False
     # Where eq. (4) is evaluated: 0 = at the ends of the planning steps (paper); > 0 = at the
     # points j * cost_spacing_m (m) along each candidate's path, j = 1..j_max, so the distance
     # and progress terms compare paths over the same stretch whatever their speed, and within
     # the reach of the boundary hypotheses (d_hor); the speed term alone then rewards speed.
-    # Paper and default: 0 (``Params.smooth()``: SMOOTH_COST_SPACING).
+    # Paper and default: 0 (``Params.heading_family()``: SMOOTH_COST_SPACING).
     cost_spacing_m: float = 0.0
     # Free space certified by past readings (README "Departures"), with short_commit (without
     # it, ignored): each reading of the last memory_m metres of path proves its own disk of
@@ -194,10 +205,11 @@ class PlannerParams:
 
 
 ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, the set measured in the README
+SMOOTH_YAW_TAU = 3.0  # s, Params.smooth(): yaw_smoothing_s
 SMOOTH_HEADING_TARGETS = tuple(math.radians(a) for a in (-90, -60, -40, -25, -15, -8, -3, 0, 3, 8, 15, 25, 40, 60, 90))  # rad
-SMOOTH_HEADING_FF = 4.0  # s, Params.smooth()
-SMOOTH_COST_SPACING = 0.3  # m, Params.smooth(): 7 points over 2.1 m, about d_hor
-SMOOTH_LATERAL_JERK = 0.15  # m/s^3, Params.smooth(): 0.21 rad/s^2 of yaw-rate change at 0.7 m/s
+SMOOTH_HEADING_FF = 4.0  # s, Params.heading_family()
+SMOOTH_COST_SPACING = 0.3  # m, Params.heading_family(): 7 points over 2.1 m, about d_hor
+SMOOTH_LATERAL_JERK = 0.15  # m/s^3, Params.heading_family(): 0.21 rad/s^2 of yaw-rate change at 0.7 m/s
 
 
 @dataclass(frozen=True)
@@ -219,9 +231,21 @@ class Params:
 
     @staticmethod
     def smooth(**overrides: Any) -> "Params":
-        """The defaults with the smooth family: jerk-limited heading-tracking candidates that
-        hold their speed, scored at fixed spacing along the path (``--smooth``; measured in the
-        README: smooth and fast on convex shapes, slow at concave corners)."""
+        """The defaults with filtered turns (``--smooth``): the yaw-rate filter of time constant
+        SMOOTH_YAW_TAU at v_max along every moving candidate's whole profile, eq. (8)'s unfiltered
+        turns only when no filtered candidate is feasible (measured in the README: smooth
+        commands, slower on straight stretches)."""
+        p = Params()
+        p = replace(p, planner=replace(p.planner, yaw_smoothing_s=SMOOTH_YAW_TAU, yaw_smoothing_profile=True,
+                                       yaw_smoothing_fallback=True))
+        return with_overrides(p, overrides) if overrides else p
+
+    @staticmethod
+    def heading_family(**overrides: Any) -> "Params":
+        """The defaults with the heading-tracking family: jerk-limited candidates that steer
+        toward the tangent plus an offset and hold their speed, scored at fixed spacing along
+        the path (measured in the README: smooth and fast on convex shapes, stalls at concave
+        corners)."""
         p = Params()
         p = replace(p, planner=replace(p.planner, hold_speed=True,
                                        heading_targets=SMOOTH_HEADING_TARGETS, heading_ff_s=SMOOTH_HEADING_FF,
@@ -246,6 +270,8 @@ class Params:
                 arc_yaw_rates=(),
                 gamma_yaw=0.0,
                 yaw_smoothing_s=0.0,
+                yaw_smoothing_profile=False,
+                yaw_smoothing_fallback=False,
                 lateral_jerk_max=0.0,
                 heading_targets=(),
                 hold_speed=False,
@@ -360,7 +386,8 @@ def validate(p: Params) -> None:
         if abs(a) > math.pi:
             raise ConfigError("planner.heading_targets", f"|offset| must be <= pi rad, got {a}")
     _positive("planner.heading_gain", pl.heading_gain)
-    for name in ("recovery", "fit_perturbation", "short_commit", "hold_speed", "memory_inward", "reverse_in_motion"):
+    for name in ("recovery", "fit_perturbation", "short_commit", "hold_speed", "memory_inward", "reverse_in_motion",
+                 "yaw_smoothing_profile", "yaw_smoothing_fallback"):
         if not isinstance(getattr(pl, name), bool):
             raise ConfigError(f"planner.{name}", "must be true or false")
     if pl.hold_speed and not pl.short_commit:

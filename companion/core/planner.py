@@ -54,6 +54,7 @@ class CandidateSet:
     target: np.ndarray | None = None
     n_track: int = 0
     arc: np.ndarray | None = None  # (C,) True for the constant-yaw arcs (planner.arc_yaw_rates)
+    unfiltered: np.ndarray | None = None  # (C,) True for eq. (8)'s unfiltered turns (planner.yaw_smoothing_fallback)
 
 
 class Planner:
@@ -149,15 +150,31 @@ class Planner:
         else:
             yaw_moving, lams = self.yaw_profiles()
             yaw_moving = yaw_moving.copy()
+            unfiltered = None
             if pl.yaw_smoothing_s > 0.0:
                 # the first control period turns toward the profile's rate by h / tau of the way,
                 # tau scaled by v / v_max: what a lag costs is the distance flown meanwhile, so at
                 # low speed (a corner, near a wall) the turn is hardly delayed
                 tau = pl.yaw_smoothing_s * v / veh.v_max
                 k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
-                yaw_moving[:, 0] = self._last_yaw + (yaw_moving[:, 0] - self._last_yaw) * k
+                raw = yaw_moving.copy()
+                if pl.yaw_smoothing_profile:
+                    # the same filter along the whole profile (planner.yaw_smoothing_profile)
+                    w = np.full(yaw_moving.shape[0], self._last_yaw)
+                    for j in range(yaw_moving.shape[1]):
+                        w += (raw[:, j] - w) * k
+                        yaw_moving[:, j] = w
+                else:
+                    yaw_moving[:, 0] = self._last_yaw + (yaw_moving[:, 0] - self._last_yaw) * k
+                if pl.yaw_smoothing_fallback and k < 1.0:
+                    # eq. (8)'s unfiltered turns besides (planner.yaw_smoothing_fallback)
+                    yaw_moving = np.concatenate([yaw_moving, raw])
+                    unfiltered = np.repeat([False, True], lams.size)
+                    lams = np.concatenate([lams, lams])
             moving = CandidateSet(np.repeat(acc, lams.size, axis=0), np.tile(yaw_moving, (dvs.size, 1)),
                                   np.repeat(dvs, lams.size), np.tile(lams, dvs.size))
+            if unfiltered is not None:
+                moving.unfiltered = np.tile(unfiltered, dvs.size)
             if self._arc_rates.size:
                 moving.arc = np.tile(np.isnan(lams), dvs.size)
             if pl.lateral_jerk_max > 0.0:
@@ -189,10 +206,12 @@ class Planner:
                     yaw_list.append(yaw)
                     dv_list.append(0.0)
                     lam_list.append(np.nan)
-        arc = None if moving.arc is None else np.concatenate([moving.arc, np.zeros(len(acc_list), dtype=np.bool_)])
+        none = np.zeros(len(acc_list), dtype=np.bool_)
+        arc = None if moving.arc is None else np.concatenate([moving.arc, none])
+        unfiltered = None if moving.unfiltered is None else np.concatenate([moving.unfiltered, none])
         return CandidateSet(np.concatenate([moving.acc, acc_list]), np.concatenate([moving.yaw, yaw_list]),
                             np.concatenate([moving.first_dv, dv_list]), np.concatenate([moving.lam, lam_list]),
-                            moving.target, moving.n_track, arc)
+                            moving.target, moving.n_track, arc, unfiltered)
 
     def _rollout(self, x, y, theta, v, cand: CandidateSet, xy, seg_len, vv, th) -> None:
         """Roll out every candidate; the heading-tracking ones also write their yaw rates."""
@@ -286,6 +305,9 @@ class Planner:
                 xy, seg_len = xy_h, len_h
                 feasible = safe & conv & maxd
                 self.reversals += 1
+        if cand.unfiltered is not None and (feasible & ~cand.unfiltered).any():
+            # the unfiltered turns only when no filtered candidate is feasible
+            feasible &= ~cand.unfiltered
         cost = np.full(C, np.inf)
         recovery = False
         pool = feasible
