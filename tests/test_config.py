@@ -52,8 +52,11 @@ def test_heading_family_preset():
 def test_paper_literal_has_no_yaw_filter():
     pl = Params.paper_literal().planner
     assert not pl.yaw_smoothing_profile and not pl.yaw_smoothing_fallback
+    assert pl.gamma_heading == 0.0
     with pytest.raises(ConfigError, match=r"planner\.yaw_smoothing_fallback"):
         Params(planner=PlannerParams(yaw_smoothing_fallback="yes"))
+    with pytest.raises(ConfigError, match=r"planner\.gamma_heading"):
+        Params(planner=PlannerParams(gamma_heading=-1.0))
 
 
 def test_held_speed_needs_the_short_commitment():

@@ -25,7 +25,7 @@ def _inputs(params, scenario, seconds):
         ("rounded-l", "paper"),  # every departure off: the paper's min(c, d_des) term, hard filter
         ("rounded-l", "arcs"),  # short commitment, past disks, arcs, yaw smoothing, its cost, the jerk limit
         ("complex", "heading"),  # heading-tracking candidates, held speed, spaced cost points, past disks
-        ("complex", "smooth"),  # the yaw filter along whole profiles, the unfiltered turns beside
+        ("complex", "smooth"),  # the yaw filter along whole profiles, the unfiltered turns beside, the heading term
     ],
 )
 def test_reference_backend_gives_identical_setpoints(scenario, overrides):
@@ -35,7 +35,7 @@ def test_reference_backend_gives_identical_setpoints(scenario, overrides):
     elif overrides == "heading":
         base = Params.heading_family()
     elif overrides == "smooth":
-        base = Params.smooth()
+        base = with_overrides(Params.smooth(), {"planner.gamma_heading": 100.0})
     else:
         base = Params.paper_literal() if overrides == "paper" else with_overrides(Params(), overrides)
     params = with_overrides(base, {"estimator.n_particles": 150})

@@ -142,6 +142,10 @@ class PlannerParams:
     # at speed is turned at once instead of braked for; both sets are certified by their
     # backups alike. Paper and default: False (``Params.smooth()``: True).
     yaw_smoothing_fallback: bool = False
+    # Cost per rad of each candidate's final heading off the estimated tangent heading (added to
+    # eq. 4): a damping term for the weave of the filtered turns, which the distance terms at the
+    # stop do not see. Paper and default: 0 (measured with --smooth: README "Smoothness").
+    gamma_heading: float = 0.0
     # Lateral-jerk limit (m/s^3) on every moving candidate's whole yaw-rate profile: sub-step k
     # turns at most jerk * h / v_k faster or slower than sub-step k - 1, starting from the
     # previous command, so the change of lateral acceleration v * yaw_rate is bounded and at
@@ -272,6 +276,7 @@ class Params:
                 yaw_smoothing_s=0.0,
                 yaw_smoothing_profile=False,
                 yaw_smoothing_fallback=False,
+                gamma_heading=0.0,
                 lateral_jerk_max=0.0,
                 heading_targets=(),
                 hold_speed=False,
@@ -332,7 +337,8 @@ def validate(p: Params) -> None:
 
     for name in ("dt_plan", "control_period", "u_sp", "d_des", "d_max", "d_dec"):
         _positive(f"planner.{name}", getattr(pl, name))
-    for name in ("gamma1", "gamma2", "gamma_yaw", "yaw_smoothing_s", "lateral_jerk_max", "heading_ff_s", "cost_spacing_m", "memory_m", "memory_drift", "memory_margin_m"):
+    for name in ("gamma1", "gamma2", "gamma_yaw", "yaw_smoothing_s", "lateral_jerk_max", "heading_ff_s", "cost_spacing_m", "memory_m", "memory_drift", "memory_margin_m",
+                 "gamma_heading"):
         _check_number(f"planner.{name}", getattr(pl, name))
         if getattr(pl, name) < 0:
             raise ConfigError(f"planner.{name}", "must be >= 0")

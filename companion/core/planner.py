@@ -333,6 +333,9 @@ class Planner:
                 cost[pool] = self.costs(xy[pool], cand.first_dv[pool], hyp, seg_len[pool])
             if pl.gamma_yaw > 0.0:
                 cost[pool] += pl.gamma_yaw * np.abs(cand.yaw[pool, 0] - self._last_yaw)
+            if pl.gamma_heading > 0.0:
+                # the candidate's final heading off the estimated tangent: damps the weave of filtered turns
+                cost[pool] += pl.gamma_heading * np.abs((th[pool, -1] - tangent_heading + math.pi) % (2 * math.pi) - math.pi)
         chosen = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
         fallback = chosen < 0
         if not fallback:
