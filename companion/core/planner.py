@@ -148,8 +148,8 @@ class Planner:
             moving = CandidateSet(np.repeat(acc, k, axis=0), np.zeros((dvs.size * k, S)), np.repeat(dvs, k),
                                   np.full(dvs.size * k, np.nan), np.tile(targets, dvs.size), dvs.size * k)
         else:
-            yaw_moving, lams = self.yaw_profiles()
-            yaw_moving = yaw_moving.copy()
+            raw, lams = self.yaw_profiles()  # read only: eq. (8)'s profiles are shared between periods
+            yaw_moving = raw.copy()
             unfiltered = None
             if pl.yaw_smoothing_s > 0.0:
                 # the first control period turns toward the profile's rate by h / tau of the way,
@@ -157,7 +157,6 @@ class Planner:
                 # low speed (a corner, near a wall) the turn is hardly delayed
                 tau = pl.yaw_smoothing_s * v / veh.v_max
                 k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
-                raw = yaw_moving.copy()
                 if pl.yaw_smoothing_profile:
                     # the same filter along the whole profile (planner.yaw_smoothing_profile)
                     w = np.full(yaw_moving.shape[0], self._last_yaw)
