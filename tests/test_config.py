@@ -38,9 +38,23 @@ def test_defaults_certify_by_the_short_commitment_and_the_past_disks():
 
 
 def test_smooth_preset():
-    pl = Params.smooth().planner
+    p = Params.smooth()
+    pl = p.planner
     assert pl.short_commit and pl.memory_m > 0 and pl.yaw_smoothing_s > 0
     assert pl.yaw_smoothing_profile and pl.yaw_smoothing_fallback and not pl.heading_targets and not pl.hold_speed
+    assert pl.steer_at_hold and pl.yaw_smoothing_room_m > 0 and 0.0 in pl.extra_first_dv
+    assert p.estimator.kappa_sd < Params().estimator.kappa_sd
+
+
+def test_steer_at_hold_needs_eq8_turns_and_a_held_speed():
+    with pytest.raises(ConfigError, match=r"planner\.steer_at_hold"):
+        Params(planner=PlannerParams(steer_at_hold=True, extra_first_dv=(0.2, -0.2)))
+    with pytest.raises(ConfigError, match=r"planner\.steer_at_hold"):
+        Params(planner=PlannerParams(steer_at_hold=True, arc_yaw_rates=(0.1,)))
+    with pytest.raises(ConfigError, match=r"planner\.steer_at_hold"):
+        Params(planner=PlannerParams(steer_at_hold=1))
+    with pytest.raises(ConfigError, match=r"planner\.yaw_smoothing_room_m"):
+        Params(planner=PlannerParams(yaw_smoothing_room_m=-0.5))
 
 
 def test_heading_family_preset():
@@ -52,7 +66,8 @@ def test_heading_family_preset():
 def test_paper_literal_has_no_yaw_filter():
     pl = Params.paper_literal().planner
     assert not pl.yaw_smoothing_profile and not pl.yaw_smoothing_fallback
-    assert pl.gamma_heading == 0.0
+    assert pl.gamma_heading == 0.0 and not pl.steer_at_hold and pl.yaw_smoothing_room_m == 0.0
+    assert Params.paper_literal().estimator.kappa_sd == 5.0  # Fig. 5
     with pytest.raises(ConfigError, match=r"planner\.yaw_smoothing_fallback"):
         Params(planner=PlannerParams(yaw_smoothing_fallback="yes"))
     with pytest.raises(ConfigError, match=r"planner\.gamma_heading"):

@@ -17,7 +17,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.core.config import ARC_YAW_RATES, Params, with_overrides
+from companion.core.config import ARC_YAW_RATES, SMOOTH_KAPPA_SD, SMOOTH_ROOM, SMOOTH_YAW_TAU, Params, with_overrides
 from companion.core.controller import BoundaryFollower
 from companion.core.kinematics import advance_py
 from companion.core.types import Measurement, Pose
@@ -66,8 +66,15 @@ def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_sp
 
 
 NO_MEMORY = {**ARCS, "planner.memory_m": 0.0}
-# Params.smooth(): the yaw filter along whole profiles, the unfiltered turns only when none of the filtered is feasible
-SMOOTH = {**FAST, "planner.yaw_smoothing_s": 3.0, "planner.yaw_smoothing_profile": True, "planner.yaw_smoothing_fallback": True}
+# Params.smooth(): the yaw filter along whole profiles (opened near walls), the unfiltered turns only when none of
+# the filtered is feasible, the turn chosen at the held speed, straighter hypotheses
+SMOOTH = {**FAST, "planner.yaw_smoothing_s": SMOOTH_YAW_TAU, "planner.yaw_smoothing_profile": True,
+          "planner.yaw_smoothing_fallback": True, "planner.steer_at_hold": True, "planner.yaw_smoothing_room_m": SMOOTH_ROOM,
+          "estimator.kappa_sd": SMOOTH_KAPPA_SD}
+
+
+def test_smooth_overrides_are_the_preset():
+    assert with_overrides(Params(), SMOOTH) == with_overrides(Params.smooth(), FAST)
 
 
 @pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, FAST, SMOOTH], ids=["past-disks+arcs", "current-disk-only+arcs", "defaults", "smooth"])
@@ -132,7 +139,11 @@ def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
     params = with_overrides(Params(), overrides)
     veh, pl = params.vehicle, params.planner
     delta, dt = params.estimator.delta_d_meas, pl.control_period
-    ctrl = BoundaryFollower(params, seed=2, timing=False)
+    # From one reading the estimator draws the wall's bearing at random, and the convergence
+    # constraint follows that draw: the seed is one whose draw admits a convergent candidate,
+    # so that the case tests the certified backup (every seed has certified ones), not the stop
+    # without a plan. Params.smooth()'s straighter hypotheses draw differently.
+    ctrl = BoundaryFollower(params, seed=3 if overrides is SMOOTH else 2, timing=False)
     x, y, th, v = 0.0, 0.95, math.radians(heading_deg), 0.7
     side = 1 if math.sin(-math.pi / 2 - th) < 0 else -1
     min_d = y
@@ -376,3 +387,47 @@ def test_the_yaw_filter_runs_along_whole_profiles_and_the_unfiltered_turns_come_
     # at rest the filter is open (tau scales with v): no second set
     rest = planner.candidates(0.0, 0.0, math.pi / 2, 0.0)
     assert rest.unfiltered is None
+    # planner.yaw_smoothing_room_m: with a safe radius below it, tau shrinks in proportion
+    near = planner.candidates(v, 0.0, math.pi / 2, 0.0, safe_radius=0.4 * pl.yaw_smoothing_room_m)
+    k_near = min(k / 0.4, 1.0)
+    np.testing.assert_allclose(near.yaw[:L, 0], 0.3 + (raw[:, 0] - 0.3) * k_near, atol=1e-12)
+
+
+def test_the_turn_is_chosen_at_the_held_speed(monkeypatch):
+    """planner.steer_at_hold: on a noisy run along the wall scenario, every period's choice is
+    the joint choice restricted to the turn (Lambda) that eq. (4) prefers among the feasible
+    candidates holding their speed; the same planner state without the switch serves as the
+    reference. The restriction must bite at least once."""
+    import copy
+
+    from companion.commands.closed_loop import run_episode
+    from companion.core.planner import Planner
+    from sim.scenarios import get_scenario
+
+    params = with_overrides(Params.smooth(), FAST)
+    joint = with_overrides(params, {"planner.steer_at_hold": False})
+    plan = Planner.plan
+    seen = {"checked": 0, "differs": 0}
+
+    def checked(self, *args):
+        ref = copy.copy(self)  # the same state (the kernels module is shared, not copied)
+        for name, value in vars(self).items():
+            if name != "kern":
+                setattr(ref, name, copy.deepcopy(value))
+        ref.params = joint
+        _, d_ref = plan(ref, *args)
+        sp, diag = plan(self, *args)
+        cost, feas, dv, lam = d_ref.candidate_cost, d_ref.candidate_feasible, d_ref.candidate_first_dv, d_ref.candidate_lambda
+        hold = feas & np.isfinite(cost) & (np.abs(dv) < 1e-9) & ~np.isnan(lam)
+        if args[3] >= 1e-3 and hold.any():
+            best = lam[hold][np.argmin(cost[hold])]
+            allowed = np.where(np.isfinite(cost) & (lam == best), cost, np.inf)
+            assert diag.chosen == int(np.argmin(allowed))
+            seen["checked"] += 1
+            seen["differs"] += int(diag.chosen != d_ref.chosen)
+        return sp, diag
+
+    monkeypatch.setattr(Planner, "plan", checked)
+    res = run_episode(get_scenario("wall"), params, seed=0, max_time=12.0)
+    assert res.summary["collisions"] == 0
+    assert seen["checked"] > 50 and seen["differs"] > 0, seen

@@ -21,7 +21,7 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML parameters file (sections vehicle, estimator, planner)")
     p.add_argument("--paper-literal", action="store_true", help="switch every departure from the paper off")
     p.add_argument("--smooth", action="store_true",
-                   help="the defaults + the yaw-rate filter along every candidate (Params.smooth(), README \"Smoothness\")")
+                   help="the defaults + filtered turns chosen at the held speed (Params.smooth(), README \"Smoothness\")")
     p.add_argument("--noise", type=float, default=0.1, help="sensor noise bound in m, uniform (default 0.1)")
     p.add_argument("--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)")
     p.add_argument("--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)")

@@ -146,6 +146,19 @@ class PlannerParams:
     # eq. 4): a damping term for the weave of the filtered turns, which the distance terms at the
     # stop do not see. Paper and default: 0 (measured with --smooth: README "Smoothness").
     gamma_heading: float = 0.0
+    # The turn is chosen among the feasible candidates that hold their speed (first-step change
+    # 0), by eq. (4); the first-step change is then the best feasible one with that turn (eq. 8's
+    # Lambda fixed). Why: the first-step changes that the safe disk allows follow the noisy
+    # reading, and each one prefers its own turn (the braking ones turn away, the accelerating
+    # ones in), so the joint choice swung the turn with the noise. When no candidate that holds
+    # its speed is feasible, the joint choice of eq. (4) is kept. Only eq. (8)'s turns (not with
+    # arc_yaw_rates or heading_targets); extra_first_dv must hold 0. Paper and default: False
+    # (``Params.smooth()``: True).
+    steer_at_hold: bool = False
+    # With yaw_smoothing_s: the filter's time constant is scaled by min(R / room, 1) as well,
+    # R the current reading's safe radius, so near a wall (a concave corner) the turn is hardly
+    # delayed. 0 disables it. Paper and default: 0 (``Params.smooth()``: SMOOTH_ROOM).
+    yaw_smoothing_room_m: float = 0.0
     # Lateral-jerk limit (m/s^3) on every moving candidate's whole yaw-rate profile: sub-step k
     # turns at most jerk * h / v_k faster or slower than sub-step k - 1, starting from the
     # previous command, so the change of lateral acceleration v * yaw_rate is bounded and at
@@ -209,7 +222,9 @@ class PlannerParams:
 
 
 ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, the set measured in the README
-SMOOTH_YAW_TAU = 3.0  # s, Params.smooth(): yaw_smoothing_s
+SMOOTH_YAW_TAU = 2.5  # s, Params.smooth(): yaw_smoothing_s
+SMOOTH_ROOM = 1.0  # m, Params.smooth(): yaw_smoothing_room_m
+SMOOTH_KAPPA_SD = 1.5  # rad/m^2, Params.smooth(): estimator.kappa_sd (Fig. 5: 5)
 SMOOTH_HEADING_TARGETS = tuple(math.radians(a) for a in (-90, -60, -40, -25, -15, -8, -3, 0, 3, 8, 15, 25, 40, 60, 90))  # rad
 SMOOTH_HEADING_FF = 4.0  # s, Params.heading_family()
 SMOOTH_COST_SPACING = 0.3  # m, Params.heading_family(): 7 points over 2.1 m, about d_hor
@@ -236,12 +251,14 @@ class Params:
     @staticmethod
     def smooth(**overrides: Any) -> "Params":
         """The defaults with filtered turns (``--smooth``): the yaw-rate filter of time constant
-        SMOOTH_YAW_TAU at v_max along every moving candidate's whole profile, eq. (8)'s unfiltered
-        turns only when no filtered candidate is feasible (measured in the README: smooth
-        commands, slower on straight stretches)."""
+        SMOOTH_YAW_TAU at v_max (opened within SMOOTH_ROOM of the safe radius) along every moving
+        candidate's whole profile, eq. (8)'s unfiltered turns only when no filtered candidate is
+        feasible, the turn chosen at the held speed, and straighter boundary hypotheses
+        (estimator.kappa_sd SMOOTH_KAPPA_SD), measured in the README "Smoothness"."""
         p = Params()
         p = replace(p, planner=replace(p.planner, yaw_smoothing_s=SMOOTH_YAW_TAU, yaw_smoothing_profile=True,
-                                       yaw_smoothing_fallback=True))
+                                       yaw_smoothing_fallback=True, steer_at_hold=True, yaw_smoothing_room_m=SMOOTH_ROOM),
+                    estimator=replace(p.estimator, kappa_sd=SMOOTH_KAPPA_SD))
         return with_overrides(p, overrides) if overrides else p
 
     @staticmethod
@@ -276,6 +293,8 @@ class Params:
                 yaw_smoothing_s=0.0,
                 yaw_smoothing_profile=False,
                 yaw_smoothing_fallback=False,
+                steer_at_hold=False,
+                yaw_smoothing_room_m=0.0,
                 gamma_heading=0.0,
                 lateral_jerk_max=0.0,
                 heading_targets=(),
@@ -338,7 +357,7 @@ def validate(p: Params) -> None:
     for name in ("dt_plan", "control_period", "u_sp", "d_des", "d_max", "d_dec"):
         _positive(f"planner.{name}", getattr(pl, name))
     for name in ("gamma1", "gamma2", "gamma_yaw", "yaw_smoothing_s", "lateral_jerk_max", "heading_ff_s", "cost_spacing_m", "memory_m", "memory_drift", "memory_margin_m",
-                 "gamma_heading"):
+                 "gamma_heading", "yaw_smoothing_room_m"):
         _check_number(f"planner.{name}", getattr(pl, name))
         if getattr(pl, name) < 0:
             raise ConfigError(f"planner.{name}", "must be >= 0")
@@ -393,11 +412,15 @@ def validate(p: Params) -> None:
             raise ConfigError("planner.heading_targets", f"|offset| must be <= pi rad, got {a}")
     _positive("planner.heading_gain", pl.heading_gain)
     for name in ("recovery", "fit_perturbation", "short_commit", "hold_speed", "memory_inward", "reverse_in_motion",
-                 "yaw_smoothing_profile", "yaw_smoothing_fallback"):
+                 "yaw_smoothing_profile", "yaw_smoothing_fallback", "steer_at_hold"):
         if not isinstance(getattr(pl, name), bool):
             raise ConfigError(f"planner.{name}", "must be true or false")
     if pl.hold_speed and not pl.short_commit:
         raise ConfigError("planner.hold_speed", "needs planner.short_commit (without it the candidate itself must stop in the safe disk)")
+    if pl.steer_at_hold and (pl.arc_yaw_rates or pl.heading_targets):
+        raise ConfigError("planner.steer_at_hold", "chooses among eq. (8)'s turns: not with arc_yaw_rates or heading_targets")
+    if pl.steer_at_hold and all(abs(dv) > 1e-12 for dv in pl.extra_first_dv):
+        raise ConfigError("planner.steer_at_hold", "needs 0 in planner.extra_first_dv (the candidates that hold their speed)")
     if pl.memory_drift >= 0.5:
         raise ConfigError("planner.memory_drift", f"must be < 0.5 m per m travelled, got {pl.memory_drift}")
     if p.direction not in ("ccw", "cw"):

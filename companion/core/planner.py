@@ -156,6 +156,9 @@ class Planner:
                 # tau scaled by v / v_max: what a lag costs is the distance flown meanwhile, so at
                 # low speed (a corner, near a wall) the turn is hardly delayed
                 tau = pl.yaw_smoothing_s * v / veh.v_max
+                if pl.yaw_smoothing_room_m > 0.0:
+                    # near a wall (a small safe disk) the filter opens: a turn that waits costs room
+                    tau *= min(max(safe_radius, 0.0) / pl.yaw_smoothing_room_m, 1.0)
                 k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
                 if pl.yaw_smoothing_profile:
                     # the same filter along the whole profile (planner.yaw_smoothing_profile)
@@ -335,6 +338,14 @@ class Planner:
             if pl.gamma_heading > 0.0:
                 # the candidate's final heading off the estimated tangent: damps the weave of filtered turns
                 cost[pool] += pl.gamma_heading * np.abs((th[pool, -1] - tangent_heading + math.pi) % (2 * math.pi) - math.pi)
+            if pl.steer_at_hold and v >= _REST_SPEED:
+                # the turn is the one eq. (4) prefers among the feasible candidates that hold the
+                # speed, the first-step change then the best feasible one with that turn: which
+                # changes of speed the noisy reading's disk allows no longer swings the turn
+                hold = pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)
+                if hold.any():
+                    lam = cand.lam[hold][np.argmin(cost[hold])]
+                    cost[pool & (cand.lam != lam)] = np.inf
         chosen = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
         fallback = chosen < 0
         if not fallback:
