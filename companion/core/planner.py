@@ -341,7 +341,8 @@ class Planner:
             if pl.steer_at_hold and v >= _REST_SPEED:
                 # the turn is the one eq. (4) prefers among the feasible candidates that hold the
                 # speed, the first-step change then the best feasible one with that turn: which
-                # changes of speed the noisy reading's disk allows no longer swings the turn
+                # changes of speed the noisy reading's disk allows no longer swings the turn (the
+                # feasible candidates with other turns show an infinite cost in the diagnostics)
                 hold = pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)
                 if hold.any():
                     lam = cand.lam[hold][np.argmin(cost[hold])]
