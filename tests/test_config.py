@@ -3,17 +3,19 @@
 import math
 import subprocess
 import sys
+from dataclasses import replace
 
 import pytest
 
 from companion.core.config import ConfigError, Params, PlannerParams, load, with_overrides
 
 
-def test_defaults_are_fig5():
+def test_defaults_are_fig5_but_kappa_sd():
     p = Params()
     assert (p.planner.dt_plan, p.vehicle.yaw_rate_max, p.planner.u_sp, p.vehicle.v_max, p.vehicle.d0) == (1.0, 0.8, 0.4, 0.8, 0.3)
     assert (p.estimator.delta_d_meas, p.estimator.n_particles, p.estimator.d_step, p.estimator.d_hor) == (0.4, 5000, 0.2, 2.0)
-    assert (p.estimator.kappa_max, p.estimator.kappa_sd) == (5.0, 5.0)
+    assert p.estimator.kappa_max == 5.0
+    assert Params.paper_literal().estimator.kappa_sd == 5.0 and p.estimator.kappa_sd == 1.5  # a departure (README)
     assert p.planner.lambdas == tuple(0.5 * k * s for s in (-1,) for k in range(5, 0, -1)) + (0.0,) + tuple(0.5 * k for k in range(1, 6))
     assert (p.planner.d_des, p.planner.d_max, p.planner.gamma1, p.planner.gamma2) == (1.4, 10.0, 100.0, 200.0)
     # Assumption 3.1 holds for the defaults
@@ -37,13 +39,21 @@ def test_defaults_certify_by_the_short_commitment_and_the_past_disks():
     assert p.planner.short_commit is True and p.planner.memory_m > 0 and p.planner.arc_yaw_rates == ()
 
 
-def test_smooth_preset():
-    p = Params.smooth()
+def test_defaults_filter_the_turns_and_the_unfiltered_preset_does_not():
+    p = Params()
     pl = p.planner
     assert pl.short_commit and pl.memory_m > 0 and pl.yaw_smoothing_s > 0
     assert pl.yaw_smoothing_profile and pl.yaw_smoothing_fallback and not pl.heading_targets and not pl.hold_speed
     assert pl.steer_at_hold and pl.yaw_smoothing_room_m > 0 and 0.0 in pl.extra_first_dv
-    assert p.estimator.kappa_sd < Params().estimator.kappa_sd
+    assert p.estimator.kappa_sd < Params.unfiltered().estimator.kappa_sd == 5.0  # Fig. 5
+    u = Params.unfiltered().planner
+    assert u.yaw_smoothing_s == 0.0 and not u.yaw_smoothing_profile and not u.yaw_smoothing_fallback
+    assert not u.steer_at_hold and u.yaw_smoothing_room_m == 0.0
+    assert replace(u, yaw_smoothing_s=pl.yaw_smoothing_s, yaw_smoothing_profile=True, yaw_smoothing_fallback=True,
+                   steer_at_hold=True, yaw_smoothing_room_m=pl.yaw_smoothing_room_m) == pl  # nothing else differs
+    with pytest.raises(ConfigError, match=r"planner\.steer_at_hold"):
+        with_overrides(Params(), {"planner.arc_yaw_rates": (0.1,)})  # the arcs need the unfiltered preset
+    assert with_overrides(Params.unfiltered(), {"planner.arc_yaw_rates": (0.1,)}).planner.arc_yaw_rates == (0.1,)
 
 
 def test_steer_at_hold_needs_eq8_turns_and_a_held_speed():

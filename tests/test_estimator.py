@@ -1,12 +1,13 @@
 """The particle filter: initialisation, consistency on walls and circles, depletion, determinism."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from companion.core import kernels
-from companion.core.config import EstimatorParams
+from companion.core.config import FIG5_KAPPA_SD, EstimatorParams, Params
 from companion.commands.consistency import PRIOR_SPREAD, scripted_run
 from companion.core.estimator import BoundaryEstimator
 from sim.obstacles import Circle, RoundedPolygon
@@ -53,10 +54,25 @@ def test_consistent_on_a_straight_wall():
     assert est.depletions == 0
 
 
+def test_straighter_hypotheses_halve_the_bearing_error_on_a_straight_wall():
+    """estimator.kappa_sd: the default 1.5 rad/m^2 against Fig. 5's 5 (README "Estimator
+    consistency": 9.6 against 16.7 degrees p50 at 5000 particles; 9.6-9.7 against 16.6-17.2 at
+    1000 over seeds 0-2)."""
+    wall = RoundedPolygon([[-60, -1], [60, -1], [60, 0], [-60, 0]], corner_radius=0.2)
+    errs = {}
+    for kappa_sd in (EstimatorParams().kappa_sd, FIG5_KAPPA_SD):
+        e, hits, est = _scripted_run(wall, -10.0, 1.2, 0.0, 0.4, 0.0, gamma=-1, params=EstimatorParams(n_particles=1000, kappa_sd=kappa_sd))
+        assert hits.mean() >= 0.95 and est.depletions == 0
+        errs[kappa_sd] = np.median(e)
+    assert EstimatorParams().kappa_sd < FIG5_KAPPA_SD
+    assert errs[EstimatorParams().kappa_sd] < 0.75 * errs[FIG5_KAPPA_SD]
+
+
 def _straight_wall_bias(sigma: float) -> tuple[float, float]:
     """Mean distance error (m) and bearing lag (deg) of the estimate while moving 0.06 m per update
-    along the wall y = 0 at 1.4 m with exact readings (1000 particles, after 50 updates)."""
-    p = EstimatorParams(n_particles=1000, likelihood_sigma=sigma)
+    along the wall y = 0 at 1.4 m with exact readings (1000 particles, Fig. 5's kappa_sd, after 50
+    updates). With the default kappa_sd (1.5) the lag varies from seed to seed (7-17 degrees)."""
+    p = EstimatorParams(n_particles=1000, likelihood_sigma=sigma, kappa_sd=FIG5_KAPPA_SD)
     est = BoundaryEstimator(p, gamma_trans=1, rng=np.random.default_rng(0))
     d_err, alpha = [], []
     for k in range(250):
@@ -107,6 +123,7 @@ def test_same_seed_same_estimates():
 
 def test_paper_literal_filter_also_consistent():
     """The paper's hard-bound filter (no soft weighting) covers the truth too, with a wider spread."""
-    p = EstimatorParams(n_particles=1000, fresh_ahead=False, likelihood_sigma=0.0)
+    p = replace(Params.paper_literal().estimator, n_particles=1000)
+    assert not p.fresh_ahead and p.likelihood_sigma == 0.0 and p.kappa_sd == FIG5_KAPPA_SD
     errs, hits, _ = _scripted_run(Circle([0, 0], 3.0), 4.2, 0.0, math.pi / 2, 0.4, 0.4 / 4.2, 1, params=p)
     assert hits.mean() >= 0.95

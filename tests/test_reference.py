@@ -30,12 +30,12 @@ def _inputs(params, scenario, seconds):
 )
 def test_reference_backend_gives_identical_setpoints(scenario, overrides):
     if overrides == "arcs":
-        base = with_overrides(Params(), {"planner.arc_yaw_rates": ARC_YAW_RATES, "planner.yaw_smoothing_s": 0.6,
+        base = with_overrides(Params.unfiltered(), {"planner.arc_yaw_rates": ARC_YAW_RATES, "planner.yaw_smoothing_s": 0.6,
                                          "planner.gamma_yaw": 20.0, "planner.lateral_jerk_max": 0.3})
     elif overrides == "heading":
         base = Params.heading_family()
     elif overrides == "smooth":
-        base = with_overrides(Params.smooth(), {"planner.gamma_heading": 100.0})
+        base = with_overrides(Params(), {"planner.gamma_heading": 100.0})
     else:
         base = Params.paper_literal() if overrides == "paper" else with_overrides(Params(), overrides)
     params = with_overrides(base, {"estimator.n_particles": 150})

@@ -17,13 +17,19 @@ import math
 import numpy as np
 import pytest
 
-from companion.core.config import ARC_YAW_RATES, SMOOTH_KAPPA_SD, SMOOTH_ROOM, SMOOTH_YAW_TAU, Params, with_overrides
+from companion.core.config import ARC_YAW_RATES, FIG5_KAPPA_SD, Params, with_overrides
 from companion.core.controller import BoundaryFollower
 from companion.core.kinematics import advance_py
 from companion.core.types import Measurement, Pose
 
 FAST = {"estimator.n_particles": 200}
-ARCS = {**FAST, "planner.arc_yaw_rates": ARC_YAW_RATES}
+# Params.unfiltered(): eq. (8)'s turns chosen jointly with the first-step change, Fig. 5's kappa_sd (the defaults
+# filter the turns along whole profiles, open the filter near walls, keep the unfiltered turns for when none of
+# the filtered is feasible, choose the turn at the held speed and draw straighter hypotheses)
+UNFILTERED = {**FAST, "planner.yaw_smoothing_s": 0.0, "planner.yaw_smoothing_profile": False,
+              "planner.yaw_smoothing_fallback": False, "planner.steer_at_hold": False, "planner.yaw_smoothing_room_m": 0.0,
+              "estimator.kappa_sd": FIG5_KAPPA_SD}
+ARCS = {**UNFILTERED, "planner.arc_yaw_rates": ARC_YAW_RATES}
 
 
 def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_speed: float = math.inf, steps: int = 250, seed: int = 0,
@@ -66,18 +72,11 @@ def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_sp
 
 
 NO_MEMORY = {**ARCS, "planner.memory_m": 0.0}
-# Params.smooth(): the yaw filter along whole profiles (opened near walls), the unfiltered turns only when none of
-# the filtered is feasible, the turn chosen at the held speed, straighter hypotheses
-SMOOTH = {**FAST, "planner.yaw_smoothing_s": SMOOTH_YAW_TAU, "planner.yaw_smoothing_profile": True,
-          "planner.yaw_smoothing_fallback": True, "planner.steer_at_hold": True, "planner.yaw_smoothing_room_m": SMOOTH_ROOM,
-          "estimator.kappa_sd": SMOOTH_KAPPA_SD}
+def test_unfiltered_overrides_are_the_preset():
+    assert with_overrides(Params(), UNFILTERED) == with_overrides(Params.unfiltered(), FAST)
 
 
-def test_smooth_overrides_are_the_preset():
-    assert with_overrides(Params(), SMOOTH) == with_overrides(Params.smooth(), FAST)
-
-
-@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, FAST, SMOOTH], ids=["past-disks+arcs", "current-disk-only+arcs", "defaults", "smooth"])
+@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, UNFILTERED, FAST], ids=["past-disks+arcs", "current-disk-only+arcs", "unfiltered", "defaults"])
 @pytest.mark.parametrize("heading_deg", [0.0, -60.0, -90.0, 180.0 + 45.0])
 def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, overrides):
     params = with_overrides(Params(), overrides)
@@ -86,7 +85,7 @@ def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, ov
     assert fallbacks > 0  # the dropped readings were answered by the previous backup
 
 
-@pytest.mark.parametrize("overrides", [ARCS, SMOOTH], ids=["arcs", "smooth"])
+@pytest.mark.parametrize("overrides", [ARCS, FAST], ids=["arcs", "defaults"])
 @pytest.mark.parametrize("heading_deg", [0.0, -45.0])
 def test_fallback_taken_at_full_speed(heading_deg, overrides):
     """Eight readings dropped in a row the first time the speed exceeds 0.6 m/s (faster than the
@@ -127,7 +126,7 @@ def test_backup_fits_the_safe_disk_at_its_bound():
             assert plan.fallback and not plan.candidate_feasible.any()
 
 
-@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, SMOOTH], ids=["past-disks+arcs", "current-disk-only+arcs", "smooth"])
+@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, FAST], ids=["past-disks+arcs", "current-disk-only+arcs", "defaults"])
 @pytest.mark.parametrize("heading_deg", [-90.0, -60.0])
 def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
     """The tightest case: 0.7 m/s (above the paper's 0.45 m/s cap) heading at the wall, the wall
@@ -142,8 +141,8 @@ def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
     # From one reading the estimator draws the wall's bearing at random, and the convergence
     # constraint follows that draw: the seed is one whose draw admits a convergent candidate,
     # so that the case tests the certified backup (every seed has certified ones), not the stop
-    # without a plan. Params.smooth()'s straighter hypotheses draw differently.
-    ctrl = BoundaryFollower(params, seed=3 if overrides is SMOOTH else 2, timing=False)
+    # without a plan. The defaults' straighter hypotheses (kappa_sd) draw differently.
+    ctrl = BoundaryFollower(params, seed=3 if overrides is FAST else 2, timing=False)
     x, y, th, v = 0.0, 0.95, math.radians(heading_deg), 0.7
     side = 1 if math.sin(-math.pi / 2 - th) < 0 else -1
     min_d = y
@@ -322,7 +321,7 @@ def _corridor_distance(x: float, y: float) -> tuple[float, float, float]:
     return best
 
 
-@pytest.mark.parametrize("smooth", [False, True], ids=["unfiltered", "smooth"])
+@pytest.mark.parametrize("smooth", [False, True], ids=["unfiltered", "defaults"])
 @pytest.mark.parametrize("reverse", [True, False], ids=["reverse-in-motion", "brake-and-turn"])
 def test_a_side_flip_at_speed_reverses_the_travel_direction_safely(reverse, smooth):
     """planner.reverse_in_motion: flying counter-clockwise along the wall y = 0 (on its left) at
@@ -333,7 +332,7 @@ def test_a_side_flip_at_speed_reverses_the_travel_direction_safely(reverse, smoo
     checked at 20 points per period, stays >= d0 while the vehicle turns back east; with the
     switch the turn is planned with the candidates judged as holding their speed, without it
     never."""
-    params = with_overrides(Params(), {**(SMOOTH if smooth else FAST), "planner.reverse_in_motion": reverse})
+    params = with_overrides(Params(), {**(FAST if smooth else UNFILTERED), "planner.reverse_in_motion": reverse})
     veh, h, delta = params.vehicle, params.planner.control_period, params.estimator.delta_d_meas
     ctrl = BoundaryFollower(params, seed=3, timing=False)
     x, y, th, v = 1.0, 1.2, math.pi, 0.0
@@ -366,7 +365,7 @@ def test_the_yaw_filter_runs_along_whole_profiles_and_the_unfiltered_turns_come_
     feasible."""
     from companion.core.planner import Planner
 
-    params = with_overrides(Params(), SMOOTH)
+    params = with_overrides(Params(), FAST)
     pl, veh = params.planner, params.vehicle
     planner = Planner(params)
     planner._last_yaw = 0.3
@@ -404,7 +403,7 @@ def test_the_turn_is_chosen_at_the_held_speed(monkeypatch):
     from companion.core.planner import Planner
     from sim.scenarios import get_scenario
 
-    params = with_overrides(Params.smooth(), FAST)
+    params = with_overrides(Params(), FAST)
     joint = with_overrides(params, {"planner.steer_at_hold": False})
     plan = Planner.plan
     seen = {"checked": 0, "differs": 0}

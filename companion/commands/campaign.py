@@ -228,8 +228,8 @@ def replay_command(rec: dict, base: dict) -> str:
         parts.append(f"--config {base['config']}")
     if base.get("paper_literal"):
         parts.append("--paper-literal")
-    if base.get("smooth"):
-        parts.append("--smooth")
+    if base.get("unfiltered"):
+        parts.append("--unfiltered")
     if base.get("laps", 1.0) != 1.0:
         parts.append(f"--laps {base['laps']}")
     if base.get("max_time") is not None:
@@ -410,7 +410,7 @@ def _obstacle_data(path: str):
 
 def _base(args) -> dict:
     return {"controller": args.controller, "particles": args.particles, "config": args.config,
-            "paper_literal": args.paper_literal, "smooth": getattr(args, "smooth", False),
+            "paper_literal": args.paper_literal, "unfiltered": getattr(args, "unfiltered", False),
             "laps": args.laps, "max_time": args.max_time, "obstacle_file": args.obstacle}
 
 

@@ -20,21 +20,21 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--particles", type=int, help="number of particles (default: Fig. 5's 5000)")
     p.add_argument("--config", metavar="FILE", help="TOML parameters file (sections vehicle, estimator, planner)")
     p.add_argument("--paper-literal", action="store_true", help="switch every departure from the paper off")
-    p.add_argument("--smooth", action="store_true",
-                   help="the defaults + filtered turns chosen at the held speed (Params.smooth(), README \"Smoothness\")")
+    p.add_argument("--unfiltered", action="store_true",
+                   help="the defaults without the filtered turns: eq. (8)'s turns chosen jointly with the first-step change, Fig. 5's kappa_sd (Params.unfiltered(), README \"Smoothness\")")
     p.add_argument("--noise", type=float, default=0.1, help="sensor noise bound in m, uniform (default 0.1)")
     p.add_argument("--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)")
     p.add_argument("--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)")
 
 
 def load_params(args) -> config_mod.Params:
-    chosen = [flag for flag, on in (("--paper-literal", getattr(args, "paper_literal", False)), ("--smooth", getattr(args, "smooth", False))) if on]
+    chosen = [flag for flag, on in (("--paper-literal", getattr(args, "paper_literal", False)), ("--unfiltered", getattr(args, "unfiltered", False))) if on]
     if len(chosen) > 1:
         raise config_mod.ConfigError(chosen[1], f"cannot be combined with {chosen[0]}")
     if getattr(args, "paper_literal", False):
         base = config_mod.Params.paper_literal()
-    elif getattr(args, "smooth", False):
-        base = config_mod.Params.smooth()
+    elif getattr(args, "unfiltered", False):
+        base = config_mod.Params.unfiltered()
     else:
         base = config_mod.Params()
     p = config_mod.load(args.config, base) if getattr(args, "config", None) else base

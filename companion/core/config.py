@@ -60,7 +60,10 @@ class EstimatorParams:
     d_step: float = 0.2  # m, curvature sampling step along the boundary (Fig. 5)
     d_hor: float = 2.0  # m, half-length of each boundary hypothesis (Fig. 5)
     kappa_max: float = 5.0  # rad/m, bound on |curvature| (Fig. 5)
-    kappa_sd: float = 5.0  # rad/m^2, std of d kappa / dr (Fig. 5)
+    # rad/m^2, std of d kappa / dr. Fig. 5: 5 (``Params.paper_literal()``, ``Params.unfiltered()``).
+    # Default (a departure): 1.5, straighter boundary hypotheses; with 5 the estimated bearing on
+    # `wall` was 14.2 deg off (p50), with 1.5 8.3 deg (README "Smoothness").
+    kappa_sd: float = 1.5
     # Departure (not in the paper): resampled copies get fresh random boundary ahead of their
     # nearest point, so the copies of one survivor explore different futures. Without it the
     # population collapses onto a few hypotheses (on a straight wall at 1000 particles the truth
@@ -129,22 +132,23 @@ class PlannerParams:
     # Time constant (s) at v_max of a first-order filter on the yaw-rate command: every moving
     # candidate's first control period turns at last + (its own rate - last) * h / tau, tau
     # scaled by v / v_max, so what the cost, the constraints and the backup see is what is
-    # flown. 0 disables it. Paper and default: 0 (measured: smooth, but stalls on complex).
-    yaw_smoothing_s: float = 0.0
+    # flown. 0 disables it. Paper: 0. Default: 2.5 s, with the next four switches (README
+    # "Smoothness"; alone it stalled on complex).
+    yaw_smoothing_s: float = 2.5
     # With yaw_smoothing_s: the filter runs along each moving candidate's whole yaw-rate
     # profile, starting from the last command, not only over its first control period, so the
     # plan eq. (4) scores is the one the filter flies if the same candidate is chosen again
     # every period (a first-period-only filter scores plans whose later turns never happen, and
-    # the choice swings to the extremes). Paper and default: False (``Params.smooth()``: True).
-    yaw_smoothing_profile: bool = False
+    # the choice swings to the extremes). Paper: False. Default: True.
+    yaw_smoothing_profile: bool = True
     # With yaw_smoothing_s: eq. (8)'s unfiltered turns are candidates as well, chosen only when
     # no filtered candidate is feasible, so a concave corner that the filtered turns cannot take
     # at speed is turned at once instead of braked for; both sets are certified by their
-    # backups alike. Paper and default: False (``Params.smooth()``: True).
-    yaw_smoothing_fallback: bool = False
+    # backups alike. Paper: False. Default: True.
+    yaw_smoothing_fallback: bool = True
     # Cost per rad of each candidate's final heading off the estimated tangent heading (added to
     # eq. 4): a damping term for the weave of the filtered turns, which the distance terms at the
-    # stop do not see. Paper and default: 0 (measured with --smooth: README "Smoothness").
+    # stop do not see. Paper and default: 0 (measured with the filtered turns: README "Smoothness").
     gamma_heading: float = 0.0
     # The turn is chosen among the feasible candidates that hold their speed (first-step change
     # 0), by eq. (4); the first-step change is then the best feasible one with that turn (eq. 8's
@@ -152,13 +156,12 @@ class PlannerParams:
     # reading, and each one prefers its own turn (the braking ones turn away, the accelerating
     # ones in), so the joint choice swung the turn with the noise. When no candidate that holds
     # its speed is feasible, the joint choice of eq. (4) is kept. Only eq. (8)'s turns (not with
-    # arc_yaw_rates or heading_targets); extra_first_dv must hold 0. Paper and default: False
-    # (``Params.smooth()``: True).
-    steer_at_hold: bool = False
+    # arc_yaw_rates or heading_targets); extra_first_dv must hold 0. Paper: False. Default: True.
+    steer_at_hold: bool = True
     # With yaw_smoothing_s: the filter's time constant is scaled by min(R / room, 1) as well,
     # R the current reading's safe radius, so near a wall (a concave corner) the turn is hardly
-    # delayed. 0 disables it. Paper and default: 0 (``Params.smooth()``: SMOOTH_ROOM).
-    yaw_smoothing_room_m: float = 0.0
+    # delayed. 0 disables it. Paper: 0. Default: 1.0 m.
+    yaw_smoothing_room_m: float = 1.0
     # Lateral-jerk limit (m/s^3) on every moving candidate's whole yaw-rate profile: sub-step k
     # turns at most jerk * h / v_k faster or slower than sub-step k - 1, starting from the
     # previous command, so the change of lateral acceleration v * yaw_rate is bounded and at
@@ -222,9 +225,7 @@ class PlannerParams:
 
 
 ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, the set measured in the README
-SMOOTH_YAW_TAU = 2.5  # s, Params.smooth(): yaw_smoothing_s
-SMOOTH_ROOM = 1.0  # m, Params.smooth(): yaw_smoothing_room_m
-SMOOTH_KAPPA_SD = 1.5  # rad/m^2, Params.smooth(): estimator.kappa_sd (Fig. 5: 5)
+FIG5_KAPPA_SD = 5.0  # rad/m^2, Fig. 5's estimator.kappa_sd (Params.paper_literal(), Params.unfiltered())
 SMOOTH_HEADING_TARGETS = tuple(math.radians(a) for a in (-90, -60, -40, -25, -15, -8, -3, 0, 3, 8, 15, 25, 40, 60, 90))  # rad
 SMOOTH_HEADING_FF = 4.0  # s, Params.heading_family()
 SMOOTH_COST_SPACING = 0.3  # m, Params.heading_family(): 7 points over 2.1 m, about d_hor
@@ -249,16 +250,15 @@ class Params:
         return 1 if self.direction == "ccw" else -1
 
     @staticmethod
-    def smooth(**overrides: Any) -> "Params":
-        """The defaults with filtered turns (``--smooth``): the yaw-rate filter of time constant
-        SMOOTH_YAW_TAU at v_max (opened within SMOOTH_ROOM of the safe radius) along every moving
-        candidate's whole profile, eq. (8)'s unfiltered turns only when no filtered candidate is
-        feasible, the turn chosen at the held speed, and straighter boundary hypotheses
-        (estimator.kappa_sd SMOOTH_KAPPA_SD), measured in the README "Smoothness"."""
+    def unfiltered(**overrides: Any) -> "Params":
+        """The defaults without the filtered turns (``--unfiltered``): eq. (8)'s turns chosen
+        jointly with the first-step change, as the paper does, and Fig. 5's kappa_sd. Fast, but
+        the yaw-rate command chatters (README "Smoothness"); the base of the arc and
+        heading-tracking families."""
         p = Params()
-        p = replace(p, planner=replace(p.planner, yaw_smoothing_s=SMOOTH_YAW_TAU, yaw_smoothing_profile=True,
-                                       yaw_smoothing_fallback=True, steer_at_hold=True, yaw_smoothing_room_m=SMOOTH_ROOM),
-                    estimator=replace(p.estimator, kappa_sd=SMOOTH_KAPPA_SD))
+        p = replace(p, planner=replace(p.planner, yaw_smoothing_s=0.0, yaw_smoothing_profile=False,
+                                       yaw_smoothing_fallback=False, steer_at_hold=False, yaw_smoothing_room_m=0.0),
+                    estimator=replace(p.estimator, kappa_sd=FIG5_KAPPA_SD))
         return with_overrides(p, overrides) if overrides else p
 
     @staticmethod
@@ -267,7 +267,7 @@ class Params:
         toward the tangent plus an offset and hold their speed, scored at fixed spacing along
         the path (measured in the README: smooth and fast on convex shapes, stalls at concave
         corners)."""
-        p = Params()
+        p = Params.unfiltered()
         p = replace(p, planner=replace(p.planner, hold_speed=True,
                                        heading_targets=SMOOTH_HEADING_TARGETS, heading_ff_s=SMOOTH_HEADING_FF,
                                        cost_spacing_m=SMOOTH_COST_SPACING, lateral_jerk_max=SMOOTH_LATERAL_JERK))
@@ -279,7 +279,7 @@ class Params:
         p = Params()
         p = replace(
             p,
-            estimator=replace(p.estimator, fresh_ahead=False, likelihood_sigma=0.0),
+            estimator=replace(p.estimator, fresh_ahead=False, likelihood_sigma=0.0, kappa_sd=FIG5_KAPPA_SD),
             planner=replace(
                 p.planner,
                 extra_first_dv=(),
