@@ -112,6 +112,60 @@ def test_rollout_matches_naive():
     assert np.all(vv >= 0) and np.all(vv <= 0.8 + 1e-12)
 
 
+def test_rollout_of_shared_profiles_equals_the_rollout_of_each_candidate():
+    """rollout_rows (each profile's series computed once, shared by the candidates that fly it)
+    gives the paths of rollout on the expanded yaw rates, bit for bit, as the reference does."""
+    from companion.core import reference
+
+    rng = np.random.default_rng(5)
+    p, s, h = 5, 70, 0.1
+    yaw = np.repeat(rng.uniform(-0.8, 0.8, size=(p, 7)), 10, axis=1)
+    yaw[1] = 0.8 * np.cumsum(rng.uniform(-0.05, 0.05, size=s))  # a filtered profile: a new rate every sub-step
+    row = np.array([0, 3, 1, 1, 4, 2, 0, 3, 1])
+    acc = rng.uniform(-0.4, 0.4, size=(row.size, s))
+    acc[2, 30:] = -0.4  # brakes to rest
+    outs = []
+    for kern, fn, args in ((kernels, "rollout", (acc, yaw[row])), (kernels, "rollout_rows", (acc, yaw, row)),
+                           (reference, "rollout_rows", (acc, yaw, row))):
+        out = (np.empty((row.size, s + 1, 2)), np.empty((row.size, s)), np.empty((row.size, s + 1)), np.empty((row.size, s + 1)))
+        getattr(kern, fn)(0.5, 0.2, 1.0, 0.3, *args, h, 0.8, *out)
+        outs.append(out)
+    for other in outs[1:]:
+        for a, b in zip(outs[0], other):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_union_safety_check_equals_the_reference():
+    """The compiled union check (the disk of the last sub-step tried first) and the reference's
+    (every disk for every sub-step) agree on paths that wander in and out of several disks."""
+    from companion.core import reference
+
+    rng = np.random.default_rng(6)
+    c, s = 60, 40
+    xy = np.cumsum(rng.normal(scale=0.05, size=(c, s + 1, 2)), axis=1)
+    ln = np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1)) * rng.uniform(1.0, 1.2, size=(c, s))
+    for m in (0, 1, 6):
+        dx, dy = rng.normal(scale=0.3, size=m), rng.normal(scale=0.3, size=m)
+        dr = rng.uniform(0.2, 0.8, size=m)
+        got, want = np.empty(c, dtype=np.bool_), np.empty(c, dtype=np.bool_)
+        kernels.check_safe_union(xy, ln, dx, dy, dr, got)
+        reference.check_safe_union(xy, ln, dx, dy, dr, want)
+        np.testing.assert_array_equal(got, want)
+        if m == 6:
+            assert 0 < got.sum() < c  # neither vacuous nor all-failing
+
+
+def test_profile_filter_equals_the_reference():
+    from companion.core import reference
+
+    raw = np.random.default_rng(7).uniform(-0.8, 0.8, size=(11, 70))
+    got, want = np.empty_like(raw), np.empty_like(raw)
+    kernels.filter_profiles(raw, 0.3, 0.04, got)
+    reference.filter_profiles(raw, 0.3, 0.04, want)
+    np.testing.assert_array_equal(got, want)
+    assert abs(got[0, 0] - (0.3 + (raw[0, 0] - 0.3) * 0.04)) < 1e-15
+
+
 def test_safety_check_covers_the_continuous_path():
     """A candidate that passes the sampled check has every finely integrated point in the disk."""
     rng = np.random.default_rng(2)

@@ -396,7 +396,8 @@ def test_the_turn_is_chosen_at_the_held_speed(monkeypatch):
     """planner.steer_at_hold: on a noisy run along the wall scenario, every period's choice is
     the joint choice restricted to the turn (Lambda) that eq. (4) prefers among the feasible
     candidates holding their speed; the same planner state without the switch serves as the
-    reference. The restriction must bite at least once."""
+    reference, and the costs it reports are the reference's. The restriction must bite at
+    least once."""
     import copy
 
     from companion.commands.closed_loop import run_episode
@@ -422,6 +423,9 @@ def test_the_turn_is_chosen_at_the_held_speed(monkeypatch):
             best = lam[hold][np.argmin(cost[hold])]
             allowed = np.where(np.isfinite(cost) & (lam == best), cost, np.inf)
             assert diag.chosen == int(np.argmin(allowed))
+            # only the held speed's candidates and the chosen turn's are scored, each to the cost
+            # it has when every feasible candidate is scored
+            np.testing.assert_array_equal(diag.candidate_cost, allowed)
             seen["checked"] += 1
             seen["differs"] += int(diag.chosen != d_ref.chosen)
         return sp, diag

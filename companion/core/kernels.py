@@ -210,8 +210,8 @@ def _transpose_block(px, py, i0, ox, oy, out_x, out_y):
     """Points of particles i0 .. i0 + w - 1 relative to (ox, oy), transposed into ``out_x``,
     ``out_y`` (M, w) of the caller's dtype: the particles along the last axis, the vector lanes."""
     m, w = out_x.shape
-    for b in range(w):
-        for j in range(m):
+    for j in range(m):  # written row by row (read down the columns): twice as fast as row-major reads
+        for b in range(w):
             out_x[j, b] = px[i0 + b, j] - ox
             out_y[j, b] = py[i0 + b, j] - oy
 
@@ -596,7 +596,7 @@ def _substep_length(pv, nv, a, h, v_max):
     return length
 
 
-@njit(cache=True, parallel=True, nogil=True)
+@njit(cache=True, nogil=True)
 def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
     """Roll out every candidate's control sequence exactly (eq. 1), with the arithmetic of
     ``kinematics.advance`` sub-step by sub-step (its series computed once per held yaw rate).
@@ -606,26 +606,54 @@ def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
     out_len  : (C, S) path length travelled in each sub-step (speed is monotone within it).
     out_v, out_th : (C, S+1) speed and heading.
     """
-    c, s = acc.shape
-    for ci in prange(c):
+    rollout_rows(x, y, theta, v, acc, yaw, np.arange(acc.shape[0]), h, v_max, out_xy, out_len, out_v, out_th)
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def rollout_rows(x, y, theta, v, acc, yaw, row, h, v_max, out_xy, out_len, out_v, out_th):
+    """:func:`rollout` of candidate ci with the yaw rates yaw[row[ci]] (yaw: (P, S) profiles,
+    row: (C,) indices): the series of each profile are computed once, per held yaw rate, and
+    shared by the candidates that fly it (eq. 8's turns at every first-step change). The same
+    arithmetic as :func:`rollout`, so the same paths bit for bit."""
+    p, s = yaw.shape
+    e1 = np.empty((p, s), np.complex128)
+    e2 = np.empty((p, s), np.complex128)
+    for r in prange(p):
+        w_held = yaw[r, 0]
+        a1, a2 = series(w_held, h)
+        for k in range(s):
+            if yaw[r, k] != w_held:  # the yaw rate is held over whole planning steps: few changes
+                w_held = yaw[r, k]
+                a1, a2 = series(w_held, h)
+            e1[r, k] = a1
+            e2[r, k] = a2
+    for ci in prange(acc.shape[0]):
+        r = row[ci]
         px_, py_, pt, pv = x, y, theta, v
         out_xy[ci, 0, 0] = px_
         out_xy[ci, 0, 1] = py_
         out_v[ci, 0] = pv
         out_th[ci, 0] = pt
-        w_held = yaw[ci, 0]
-        e1, e2 = series(w_held, h)
         for k in range(s):
-            if yaw[ci, k] != w_held:  # the yaw rate is held over whole planning steps: few changes
-                w_held = yaw[ci, k]
-                e1, e2 = series(w_held, h)
-            nx, ny, nt, nv = advance_series(px_, py_, pt, pv, acc[ci, k], yaw[ci, k], h, v_max, e1, e2)
+            nx, ny, nt, nv = advance_series(px_, py_, pt, pv, acc[ci, k], yaw[r, k], h, v_max, e1[r, k], e2[r, k])
             out_len[ci, k] = _substep_length(pv, nv, acc[ci, k], h, v_max)
             px_, py_, pt, pv = nx, ny, nt, nv
             out_xy[ci, k + 1, 0] = px_
             out_xy[ci, k + 1, 1] = py_
             out_v[ci, k + 1] = pv
             out_th[ci, k + 1] = pt
+
+
+@njit(cache=True, nogil=True)
+def filter_profiles(raw, last, k, out):
+    """First-order filter along each yaw-rate profile (planner.yaw_smoothing_profile):
+    w_0 = last, w_j = w_(j-1) + (raw[:, j] - w_(j-1)) * k, out[:, j] = w_j. raw, out: (P, S)."""
+    p, s = raw.shape
+    for r in range(p):
+        w = last
+        for j in range(s):
+            w += (raw[r, j] - w) * k
+            out[r, j] = w
 
 
 @njit(cache=True, inline="always")
@@ -674,24 +702,33 @@ def rollout_track(x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h,
             out_th[ci, k + 1] = pt
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
+def _substep_in_disk(xy, seg_len, ci, k, dx, dy, dr, i) -> bool:
+    ra = math.hypot(xy[ci, k, 0] - dx[i], xy[ci, k, 1] - dy[i])
+    rb = math.hypot(xy[ci, k + 1, 0] - dx[i], xy[ci, k + 1, 1] - dy[i])
+    return 0.5 * (ra + rb + seg_len[ci, k]) <= dr[i]
+
+
+@njit(cache=True, nogil=True, parallel=True)
 def check_safe_union(xy, seg_len, dx, dy, dr, out_safe):
     """Safety against a union of certified disks (centres dx, dy, radii dr): every sub-step of
     the path lies inside at least one of them, bounded as :func:`check_constraints` bounds it
     ((|a - c| + |b - c| + L) / 2 <= r for the sub-step from a to b of length L). The union of
-    disks each proved free is free, so such a path keeps the distance the radii keep."""
+    disks each proved free is free, so such a path keeps the distance the radii keep. The disk
+    that held the last sub-step is tried first (the answer is the same in any order)."""
     c, s1, _ = xy.shape
     m = dx.shape[0]
-    for ci in range(c):
+    for ci in prange(c):
         safe = True
+        last = 0
         for k in range(s1 - 1):
-            inside = False
-            for i in range(m):
-                ra = math.hypot(xy[ci, k, 0] - dx[i], xy[ci, k, 1] - dy[i])
-                rb = math.hypot(xy[ci, k + 1, 0] - dx[i], xy[ci, k + 1, 1] - dy[i])
-                if 0.5 * (ra + rb + seg_len[ci, k]) <= dr[i]:
-                    inside = True
-                    break
+            inside = m > 0 and _substep_in_disk(xy, seg_len, ci, k, dx, dy, dr, last)
+            if not inside:
+                for i in range(m):
+                    if i != last and _substep_in_disk(xy, seg_len, ci, k, dx, dy, dr, i):
+                        inside = True
+                        last = i
+                        break
             if not inside:
                 safe = False
                 break
@@ -746,7 +783,7 @@ def slew_yaw(yaw, acc, v, h, v_max, last, jerk, out):
             pv = min(max(pv + acc[ci, k] * h, 0.0), v_max)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d_max, out_safe, out_conv, out_maxd):
     """Constraints of section III-B on every candidate path.
 
@@ -759,11 +796,11 @@ def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d
     Writes boolean results per candidate.
     """
     c, s1, _ = xy.shape
-    for ci in range(c):
+    for ci in prange(c):
         safe = True
         maxd = True
         r_prev = math.hypot(xy[ci, 0, 0] - sx, xy[ci, 0, 1] - sy)
-        for k in range(s1 - 1):
+        for k in range(s1 - 1 if safe_radius < math.inf else 0):  # an infinite disk holds every path
             r_next = math.hypot(xy[ci, k + 1, 0] - sx, xy[ci, k + 1, 1] - sy)
             if 0.5 * (r_prev + r_next + seg_len[ci, k]) > safe_radius:
                 safe = False
@@ -852,8 +889,12 @@ def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c,
         vx = np.empty((m, w), np.float32)
         vy = np.empty((m, w), np.float32)
         seg = np.empty((3, s_count, w), np.float32)
-        best = np.full((k_count, w), np.inf, np.float32)
-        best_r = np.zeros((k_count, w), np.float32)
+        # the nearest distance^2 so far and its arc position, in two buffers that the segments
+        # read and write in turn: with one buffer updated in place the compiler turns the update
+        # into masked vector stores, which AMD's Zen 1 and 2 cores microcode (the loop ran 2-3x
+        # slower on this Zen 1 host)
+        best = np.full((2, k_count, w), np.inf, np.float32)
+        best_r = np.zeros((2, k_count, w), np.float32)
         _transpose_block(px, py, i0, ox, oy, vx, vy)
         for j in range(s_count):
             ax_, ay_, bx_, by_ = vx[j], vy[j], vx[j + 1], vy[j + 1]
@@ -868,11 +909,12 @@ def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c,
         for j in range(s_count):
             sax, say, sex, sey, sinv = vx[j], vy[j], seg[0, j], seg[1, j], seg[2, j]
             jf = np.float32(j)
+            src, dst = j & 1, (j + 1) & 1
             for k in range(k_count):
                 x = lqx[k]
                 y = lqy[k]
-                bk = best[k]
-                brk = best_r[k]
+                bk, nbk = best[src, k], best[dst, k]
+                brk, nbrk = best_r[src, k], best_r[dst, k]
                 for b in range(w):
                     wx = x - sax[b]
                     wy = y - say[b]
@@ -882,19 +924,24 @@ def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c,
                     dx = wx - t * ex
                     dy = wy - t * ey
                     d2 = dx * dx + dy * dy
-                    if d2 < bk[b]:
-                        bk[b] = d2
-                        brk[b] = jf + t
+                    cur = bk[b]  # both loaded, selected in registers, stored unconditionally
+                    cur_r = brk[b]
+                    closer = d2 < cur
+                    nd = d2 if closer else cur
+                    nr = (jf + t) if closer else cur_r
+                    nbk[b] = nd
+                    nbrk[b] = nr
         r0 = np.empty(w)
         wf = np.empty(w)
         for b in range(w):
             r0[b] = seg0[i0 + b] + frac0[i0 + b]
             wf[b] = weight[i0 + b]
         e = np.empty(w)
+        last = s_count & 1  # the buffer the last segment wrote
         for k in range(k_count):
             for b in range(w):
-                out_c[k, i0 + b] = np.sqrt(best[k, b])
-                e[b] = wf[b] * ((best_r[k, b] - r0[b]) * d_step)
+                out_c[k, i0 + b] = np.sqrt(best[last, k, b])
+                e[b] = wf[b] * ((best_r[last, k, b] - r0[b]) * d_step)
             e_part[blk, k] = _lane_sum(e)
     total = 0
     for i in range(n):

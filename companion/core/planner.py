@@ -41,6 +41,11 @@ _ESCAPE_OFFSETS = np.radians([-30.0, 0.0, 30.0])  # at rest, around the heading 
 _MEMORY_SPACING = 0.1  # m of path between the past disks kept (planner.memory_m)
 
 
+def _tile(a: np.ndarray, n: int) -> np.ndarray:
+    """``a`` repeated ``n`` times along its first axis (np.tile of its rows, without its overhead)."""
+    return np.concatenate([a] * n)
+
+
 @dataclass
 class CandidateSet:
     """Control sequences of all candidates. acc, yaw: (C, S); first_dv, lam: (C,)."""
@@ -55,6 +60,9 @@ class CandidateSet:
     n_track: int = 0
     arc: np.ndarray | None = None  # (C,) True for the constant-yaw arcs (planner.arc_yaw_rates)
     unfiltered: np.ndarray | None = None  # (C,) True for eq. (8)'s unfiltered turns (planner.yaw_smoothing_fallback)
+    # the distinct yaw-rate profiles (P, S) and each candidate's row in them (C,): yaw = profiles[row]
+    profiles: np.ndarray | None = None
+    row: np.ndarray | None = None
 
 
 class Planner:
@@ -73,6 +81,7 @@ class Planner:
         # constant-yaw-rate arcs (planner.arc_yaw_rates), Lambda NaN in the diagnostics
         self._arc_rates = np.asarray(pl.arc_yaw_rates, dtype=np.float64)
         self._last_yaw = 0.0  # the yaw rate commanded last period (gamma_yaw, the kept arc)
+        self._last_lam = math.nan  # the turn planner.steer_at_hold chose last (a guess for this period's)
         self._yaw_ff = 0.0  # feed-forward turn rate of the heading targets: the commands' moving average
         # certified disks of past readings (planner.memory_m)
         # (centre x, y, radius, odometer and unexplained displacement at the reading)
@@ -98,6 +107,7 @@ class Planner:
         self._prev_v = self._prev_yaw = self._prev_xy = None
         self._prev_k = 0
         self._last_yaw = 0.0
+        self._last_lam = math.nan
         self._yaw_ff = 0.0
         self._memory.clear()
         self._recent = None
@@ -146,7 +156,7 @@ class Planner:
             targets = tangent_heading + np.asarray(pl.heading_targets, dtype=np.float64)
             k = targets.size
             moving = CandidateSet(np.repeat(acc, k, axis=0), np.zeros((dvs.size * k, S)), np.repeat(dvs, k),
-                                  np.full(dvs.size * k, np.nan), np.tile(targets, dvs.size), dvs.size * k)
+                                  np.full(dvs.size * k, np.nan), _tile(targets, dvs.size), dvs.size * k)
         else:
             raw, lams = self.yaw_profiles()  # read only: eq. (8)'s profiles are shared between periods
             yaw_moving = raw.copy()
@@ -162,10 +172,7 @@ class Planner:
                 k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
                 if pl.yaw_smoothing_profile:
                     # the same filter along the whole profile (planner.yaw_smoothing_profile)
-                    w = np.full(yaw_moving.shape[0], self._last_yaw)
-                    for j in range(yaw_moving.shape[1]):
-                        w += (raw[:, j] - w) * k
-                        yaw_moving[:, j] = w
+                    self.kern.filter_profiles(raw, self._last_yaw, k, yaw_moving)
                 else:
                     yaw_moving[:, 0] = self._last_yaw + (yaw_moving[:, 0] - self._last_yaw) * k
                 if pl.yaw_smoothing_fallback and k < 1.0:
@@ -173,16 +180,18 @@ class Planner:
                     yaw_moving = np.concatenate([yaw_moving, raw])
                     unfiltered = np.repeat([False, True], lams.size)
                     lams = np.concatenate([lams, lams])
-            moving = CandidateSet(np.repeat(acc, lams.size, axis=0), np.tile(yaw_moving, (dvs.size, 1)),
-                                  np.repeat(dvs, lams.size), np.tile(lams, dvs.size))
+            moving = CandidateSet(np.repeat(acc, lams.size, axis=0), _tile(yaw_moving, dvs.size),
+                                  np.repeat(dvs, lams.size), _tile(lams, dvs.size))
+            moving.profiles, moving.row = yaw_moving, _tile(np.arange(lams.size), dvs.size)
             if unfiltered is not None:
-                moving.unfiltered = np.tile(unfiltered, dvs.size)
+                moving.unfiltered = _tile(unfiltered, dvs.size)
             if self._arc_rates.size:
-                moving.arc = np.tile(np.isnan(lams), dvs.size)
+                moving.arc = _tile(np.isnan(lams), dvs.size)
             if pl.lateral_jerk_max > 0.0:
                 limited = np.empty_like(moving.yaw)
                 self.kern.slew_yaw(moving.yaw, moving.acc, v, self.h, veh.v_max, self._last_yaw, pl.lateral_jerk_max, limited)
                 moving.yaw = limited
+                moving.profiles = moving.row = None  # limited by each candidate's own speeds
         if v >= _REST_SPEED:
             return moving
         acc_list, yaw_list, dv_list, lam_list = [], [], [], []
@@ -211,9 +220,13 @@ class Planner:
         none = np.zeros(len(acc_list), dtype=np.bool_)
         arc = None if moving.arc is None else np.concatenate([moving.arc, none])
         unfiltered = None if moving.unfiltered is None else np.concatenate([moving.unfiltered, none])
+        profiles = row = None
+        if moving.row is not None:
+            profiles = np.concatenate([moving.profiles, yaw_list])
+            row = np.concatenate([moving.row, moving.profiles.shape[0] + np.arange(len(yaw_list))])
         return CandidateSet(np.concatenate([moving.acc, acc_list]), np.concatenate([moving.yaw, yaw_list]),
                             np.concatenate([moving.first_dv, dv_list]), np.concatenate([moving.lam, lam_list]),
-                            moving.target, moving.n_track, arc, unfiltered)
+                            moving.target, moving.n_track, arc, unfiltered, profiles, row)
 
     def _rollout(self, x, y, theta, v, cand: CandidateSet, xy, seg_len, vv, th) -> None:
         """Roll out every candidate; the heading-tracking ones also write their yaw rates."""
@@ -223,7 +236,9 @@ class Planner:
             self.kern.rollout_track(x, y, theta, v, cand.acc[:m], cand.target, self._yaw_ff, pl.heading_gain, veh.yaw_rate_max,
                                     self._last_yaw, pl.lateral_jerk_max, self.h, veh.v_max,
                                     xy[:m], seg_len[:m], vv[:m], th[:m], cand.yaw[:m])
-        if m < cand.acc.shape[0]:
+        if cand.row is not None:
+            self.kern.rollout_rows(x, y, theta, v, cand.acc, cand.profiles, cand.row, self.h, veh.v_max, xy, seg_len, vv, th)
+        elif m < cand.acc.shape[0]:
             self.kern.rollout(x, y, theta, v, cand.acc[m:], cand.yaw[m:], self.h, veh.v_max, xy[m:], seg_len[m:], vv[m:], th[m:])
 
     # -----------------------------------------------------------------------------------------
@@ -299,7 +314,10 @@ class Planner:
             acc_h = cand.acc.copy()
             acc_h[:, self.n_sub :] = 0.0
             xy_h, len_h, vv_h, th_h = np.empty_like(xy), np.empty_like(seg_len), np.empty_like(vv), np.empty_like(th)
-            self.kern.rollout(x, y, theta, v, acc_h, cand.yaw, self.h, veh.v_max, xy_h, len_h, vv_h, th_h)
+            if cand.row is not None:
+                self.kern.rollout_rows(x, y, theta, v, acc_h, cand.profiles, cand.row, self.h, veh.v_max, xy_h, len_h, vv_h, th_h)
+            else:
+                self.kern.rollout(x, y, theta, v, acc_h, cand.yaw, self.h, veh.v_max, xy_h, len_h, vv_h, th_h)
             self.kern.check_constraints(
                 xy_h, len_h, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, unused, conv, maxd
             )
@@ -331,22 +349,25 @@ class Planner:
                     second &= np.abs(cand.first_dv - best_dv) < 1e-9
                 if second.any():
                     cost[second] = self.costs(xy[second], cand.first_dv[second], hyp, seg_len[second])
-            else:
-                cost[pool] = self.costs(xy[pool], cand.first_dv[pool], hyp, seg_len[pool])
-            if pl.gamma_yaw > 0.0:
-                cost[pool] += pl.gamma_yaw * np.abs(cand.yaw[pool, 0] - self._last_yaw)
-            if pl.gamma_heading > 0.0:
-                # the candidate's final heading off the estimated tangent: damps the weave of filtered turns
-                cost[pool] += pl.gamma_heading * np.abs((th[pool, -1] - tangent_heading + math.pi) % (2 * math.pi) - math.pi)
-            if pl.steer_at_hold and v >= _REST_SPEED:
+                self._add_cost_terms(cost, pool, cand, th, tangent_heading)
+            elif pl.steer_at_hold and v >= _REST_SPEED and (hold := pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)).any():
                 # the turn is the one eq. (4) prefers among the feasible candidates that hold the
                 # speed, the first-step change then the best feasible one with that turn: which
-                # changes of speed the noisy reading's disk allows no longer swings the turn (the
-                # feasible candidates with other turns show an infinite cost in the diagnostics)
-                hold = pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)
-                if hold.any():
-                    lam = cand.lam[hold][np.argmin(cost[hold])]
-                    cost[pool & (cand.lam != lam)] = np.inf
+                # changes of speed the noisy reading's disk allows no longer swings the turn. Only
+                # those candidates are scored (each candidate's cost is its own, whatever else is
+                # scored with it); the feasible ones with other turns keep an infinite cost
+                # The other changes of the last period's turn are scored with them (usually the
+                # turn is kept, and one call of the cost kernel costs less than two)
+                guess = pool & ~hold & (cand.lam == self._last_lam)
+                self._score(cost, hold | guess, cand, xy, seg_len, th, hyp, tangent_heading)
+                lam = cand.lam[hold][np.argmin(cost[hold])]
+                cost[(hold | guess) & (cand.lam != lam)] = np.inf
+                rest = pool & ~hold & ~guess & (cand.lam == lam)
+                if rest.any():
+                    self._score(cost, rest, cand, xy, seg_len, th, hyp, tangent_heading)
+                self._last_lam = lam
+            else:
+                self._score(cost, pool, cand, xy, seg_len, th, hyp, tangent_heading)
         chosen = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
         fallback = chosen < 0
         if not fallback:
@@ -389,6 +410,21 @@ class Planner:
             recovery=recovery,
         )
         return setpoint, diag
+
+    def _score(self, cost: np.ndarray, mask: np.ndarray, cand: CandidateSet, xy: np.ndarray, seg_len: np.ndarray,
+               th: np.ndarray, hyp: "HypothesisArrays", tangent_heading: float) -> None:
+        """cost[mask] = eq. (4) of those candidates, plus the terms added to it (_add_cost_terms)."""
+        cost[mask] = self.costs(xy[mask], cand.first_dv[mask], hyp, seg_len[mask])
+        self._add_cost_terms(cost, mask, cand, th, tangent_heading)
+
+    def _add_cost_terms(self, cost: np.ndarray, mask: np.ndarray, cand: CandidateSet, th: np.ndarray, tangent_heading: float) -> None:
+        """Add the planner.gamma_yaw and planner.gamma_heading terms to cost[mask]."""
+        pl = self.params.planner
+        if pl.gamma_yaw > 0.0:
+            cost[mask] += pl.gamma_yaw * np.abs(cand.yaw[mask, 0] - self._last_yaw)
+        if pl.gamma_heading > 0.0:
+            # the candidate's final heading off the estimated tangent: damps the weave of filtered turns
+            cost[mask] += pl.gamma_heading * np.abs((th[mask, -1] - tangent_heading + math.pi) % (2 * math.pi) - math.pi)
 
     def _through_turn_in_place(self, cand: CandidateSet, acc_b: np.ndarray, yaw_b: np.ndarray) -> None:
         """At rest: each backup (acc_b, yaw_b: (C, S), braking after the first sub-step) made to

@@ -289,6 +289,19 @@ def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
             out_v[ci, k + 1], out_th[ci, k + 1] = pv, pt
 
 
+def rollout_rows(x, y, theta, v, acc, yaw, row, h, v_max, out_xy, out_len, out_v, out_th):
+    """Rollout of candidate ci with the yaw rates yaw[row[ci]]."""
+    rollout(x, y, theta, v, acc, yaw[row], h, v_max, out_xy, out_len, out_v, out_th)
+
+
+def filter_profiles(raw, last, k, out):
+    """First-order filter along each yaw-rate profile, column by column."""
+    w = np.full(raw.shape[0], float(last))
+    for j in range(raw.shape[1]):
+        w += (raw[:, j] - w) * k
+        out[:, j] = w
+
+
 def rollout_track(x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h, v_max, out_xy, out_len, out_v, out_th, out_yaw):
     """Heading-tracking rollout, candidate by candidate, with the scalar closed form."""
     c, s = acc.shape
