@@ -224,8 +224,10 @@ def test_a_running_demo_in_foxglove_s_client(tmp_path, node):
     demo = Command(["demo", "--json", "--vehicles", "2", "--scenario", "simple", "--particles", "200", "--realtime",
                     "--max-time", "8", "--no-zenoh", "--log-dir", str(tmp_path), "--foxglove", "127.0.0.1:0"], ROOT)
     url = demo.url()
-    stalled = viewer(node, url, "--stall", "--seconds", "60")
-    reader = viewer(node, url, "--keep", "setpoint,scene", "--seconds", "90")
+    # the viewers outlast the demo (which closes them): with a cold numba cache its start-up
+    # alone took 88 s on a 2-core machine, longer than the 90 s a reader once had
+    stalled = viewer(node, url, "--stall", "--seconds", "240")
+    reader = viewer(node, url, "--keep", "setpoint,scene", "--seconds", "240")
     try:
         summary = demo.finish()
         got = viewer_report(reader)

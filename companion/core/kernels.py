@@ -306,18 +306,37 @@ def _nearest_block(px, py, i0, w, qx, qy, out_d2, out_j, out_t):
     vx = np.empty((m, w))
     vy = np.empty((m, w))
     _transpose_block(px, py, i0, 0.0, 0.0, vx, vy)
-    out_d2[:] = np.inf
-    out_j[:] = 0
-    for j in range(m - 1):
+    # segment 0 as the first nearest (a NaN query keeps it, as nearest_on_polyline does), then
+    # the nearest so far in two buffers that the segments read and write in turn, selected in
+    # registers and stored unconditionally (no masked stores: see boundary_queries)
+    d2s = np.empty((2, w))
+    js = np.empty((2, w), dtype=np.int64)
+    ts = np.empty((2, w))
+    for b in range(w):
+        d2, t = _segment_d2(vx[0, b], vy[0, b], vx[1, b], vy[1, b], qx, qy)
+        d2s[1, b] = d2 if d2 < np.inf else np.inf
+        js[1, b] = 0
+        ts[1, b] = t
+    for j in range(1, m - 1):
         ax_, ay_, bx_, by_ = vx[j], vy[j], vx[j + 1], vy[j + 1]
+        cur_d2, cur_j, cur_t = d2s[j & 1], js[j & 1], ts[j & 1]
+        new_d2, new_j, new_t = d2s[(j + 1) & 1], js[(j + 1) & 1], ts[(j + 1) & 1]
         for b in range(w):
             d2, t = _segment_d2(ax_[b], ay_[b], bx_[b], by_[b], qx, qy)
-            if j == 0:
-                out_t[b] = t  # a NaN query keeps segment 0, as nearest_on_polyline does
-            if d2 < out_d2[b]:
-                out_d2[b] = d2
-                out_j[b] = j
-                out_t[b] = t
+            c_d2 = cur_d2[b]
+            c_j = cur_j[b]
+            c_t = cur_t[b]
+            closer = d2 < c_d2
+            n_d2 = d2 if closer else c_d2
+            n_j = j if closer else c_j
+            n_t = t if closer else c_t
+            new_d2[b] = n_d2
+            new_j[b] = n_j
+            new_t[b] = n_t
+    last = (m - 1) & 1
+    out_d2[:] = d2s[last]
+    out_j[:] = js[last]
+    out_t[:] = ts[last]
 
 
 @njit(cache=True, nogil=True)
