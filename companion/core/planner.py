@@ -355,7 +355,7 @@ class Planner:
                 # speed, the first-step change then the best feasible one with that turn: which
                 # changes of speed the noisy reading's disk allows no longer swings the turn. Only
                 # those candidates are scored (each candidate's cost is its own, whatever else is
-                # scored with it); the feasible ones with other turns keep an infinite cost
+                # scored with it); the feasible ones with other turns keep an infinite cost.
                 # The other changes of the last period's turn are scored with them (usually the
                 # turn is kept, and one call of the cost kernel costs less than two)
                 guess = pool & ~hold & (cand.lam == self._last_lam)
