@@ -287,6 +287,7 @@ class SitlVehicle:
         self.steps = 0
         self.lockstep_matched = 0  # lockstep periods that ended on the matching setpoint
         self.lockstep_timeouts = 0  # lockstep periods that ended on the bounded wait
+        self.lockstep_wait_s_max = 0.0  # the longest wall-clock wait for an engaged vehicle's answer
         self.last_reading: Any = None
         self.error: BaseException | None = None
         self.boot_ms = 0  # simulated ms at the last (simulated) autopilot boot: time_boot_ms = t_ms - boot_ms
@@ -392,12 +393,13 @@ class SitlVehicle:
         return self.t_ms / 1000.0
 
     @property
-    def counters(self) -> dict[str, int]:
+    def counters(self) -> dict[str, int | float]:
         with self._lock:
             c = self.link.counters.as_dict()
         c["steps"] = self.steps
         c["lockstep_matched"] = self.lockstep_matched
         c["lockstep_timeouts"] = self.lockstep_timeouts
+        c["lockstep_wait_s_max"] = round(self.lockstep_wait_s_max, 6)
         c["lockstep_guard_fired"] = self.lockstep_guard_fired
         c["send_errors"] = self.transport.send_errors
         c["reboots"] = self.reboots
@@ -545,6 +547,7 @@ class SitlVehicle:
                     if matched:
                         break
                 if sent_range and engaged:
+                    self.lockstep_wait_s_max = max(self.lockstep_wait_s_max, time.monotonic() - (deadline - wait))
                     if matched:
                         self.lockstep_matched += 1
                     elif not self._stop.is_set():

@@ -80,6 +80,30 @@ def test_flush_reports_the_childs_counts(tmp_path):
     assert rec.complete and [json.loads(m.data)["message"] for m in rec.messages] == [f"m{i}" for i in range(30)]
 
 
+def test_a_stopped_child_makes_the_loop_wait_and_the_wait_is_counted(tmp_path):
+    # lockstep ("wait"): a child that stops consuming holds the loop, nothing is dropped, and the
+    # hub says how long it held it (the demo reports it as telemetry_wait_s_max)
+    import threading
+
+    n = 5000
+    with TelemetryProcess("v1", path=tmp_path / "x.mcap", when_full="wait", queue_size=2) as hub:
+        hub.emit("log", 0, tel.log_message(0, tel.LOG_INFO, "m0"))
+        assert hub.flush(30.0) and hub.waits == 0 and hub.wait_s_max == 0.0
+        os.kill(hub._proc.pid, signal.SIGSTOP)
+        timer = threading.Timer(0.6, os.kill, (hub._proc.pid, signal.SIGCONT))
+        timer.start()
+        try:
+            for i in range(1, n):  # far more than the pipe and the queue hold
+                hub.emit("log", i, tel.log_message(i, tel.LOG_INFO, f"m{i}"))
+        finally:
+            timer.join()
+            os.kill(hub._proc.pid, signal.SIGCONT)
+        assert hub.flush(60.0)
+        assert hub.drops == 0 and hub.waits > 0 and 0.3 <= hub.wait_s_max < 60.0
+    rec = logreader.read_messages(tmp_path / "x.mcap")
+    assert rec.complete and len(rec.messages) == n
+
+
 def test_a_dead_child_is_reported_and_never_blocks_the_loop(tmp_path, capfd):
     hub = TelemetryProcess("v1", path=tmp_path / "x.mcap", when_full="wait", queue_size=8)
     try:

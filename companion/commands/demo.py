@@ -229,6 +229,11 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
         "zenoh_endpoint": getattr(_publisher(vr), "endpoint", None),
         "zenoh_published": int(getattr(_publisher(vr), "published", 0)),
         "zenoh_drops": int(getattr(_publisher(vr), "drops", 0)),
+        # lockstep: the longest the SITL waited for an answer, and the waits of the loop for its
+        # telemetry child (a full queue): what held a run that took longer than its updates
+        "lockstep_wait_s_max": vr.sitl.counters.get("lockstep_wait_s_max"),
+        "telemetry_waits": int(getattr(getattr(vr.log, "hub", None), "waits", 0)),
+        "telemetry_wait_s_max": float(getattr(getattr(vr.log, "hub", None), "wait_s_max", 0.0)),
     })
     fox = getattr(getattr(vr.log, "hub", None), "foxglove", None)  # the telemetry child's forwarder counts
     if getattr(fox, "enabled", False):

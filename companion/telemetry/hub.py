@@ -826,8 +826,10 @@ class LoopQueue:
     :class:`companion.telemetry.process.TelemetryProcess`).
 
     when_full : "drop" (live runs: drop the oldest item, counted in ``.drops``) or "wait" (lockstep
-    simulation: the loop waits, so the log stays complete). Subclasses set ``.live`` (False: every
-    call returns at once) and may override :meth:`_wake_for` and :meth:`_gone`.
+    simulation: the loop waits, so the log stays complete; ``.waits`` counts the waits and
+    ``.wait_s_max`` is the longest, in s of wall time: a lockstep run that stalled can tell whether
+    its telemetry held it). Subclasses set ``.live`` (False: every call returns at once) and may
+    override :meth:`_wake_for` and :meth:`_gone`.
     The objects given to :meth:`step` must not be mutated afterwards (the core returns new ones).
     """
 
@@ -838,6 +840,8 @@ class LoopQueue:
             raise ValueError("when_full must be 'drop' or 'wait'")
         self.when_full = when_full
         self.drops = 0
+        self.waits = 0
+        self.wait_s_max = 0.0
         self._queue: deque = deque()
         self._queue_size = max(1, int(queue_size))
         self._cv = threading.Condition()
@@ -861,7 +865,10 @@ class LoopQueue:
                 if self.when_full == "wait" and not self._gone():
                     self._wake = True
                     self._cv.notify_all()
+                    t0 = time.monotonic()
                     self._cv.wait_for(lambda: len(self._queue) < self._queue_size or self._gone())
+                    self.waits += 1
+                    self.wait_s_max = max(self.wait_s_max, time.monotonic() - t0)
                 else:
                     self._queue.popleft()
                     self.drops += 1
