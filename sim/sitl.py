@@ -547,7 +547,8 @@ class SitlVehicle:
                     if matched:
                         break
                 if sent_range and engaged:
-                    self.lockstep_wait_s_max = max(self.lockstep_wait_s_max, time.monotonic() - (deadline - wait))
+                    if matched or not self._stop.is_set():  # (not the last wait, cut by stop())
+                        self.lockstep_wait_s_max = max(self.lockstep_wait_s_max, time.monotonic() - (deadline - wait))
                     if matched:
                         self.lockstep_matched += 1
                     elif not self._stop.is_set():

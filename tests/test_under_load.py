@@ -94,6 +94,7 @@ def test_a_stalled_update_is_not_a_lost_link_in_lockstep(lockstep):
             assert rig.service.stats.controller_resets == 0
             c = rig.sitl.counters
             assert c["lockstep_timeouts"] == 0 and c["lockstep_guard_fired"] == 0, c
+            assert 4.0 <= c["lockstep_wait_s_max"] < 30.0, c  # the SITL says how long it waited
         else:
             rig.wait(lambda: "link_lost" in states() or "sensor_stale" in states(), 30, "a wall-clock timeout")
 
