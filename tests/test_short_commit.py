@@ -307,6 +307,35 @@ def test_stopped_at_the_edge_of_a_past_disk_it_turns_and_moves_back_inside(inwar
         assert moved < 0.05  # a few millimetres on the rare certified move
 
 
+@pytest.mark.parametrize("rest_speed", [0.05, 0.0], ids=["rest-speed", "exact-rest"])
+def test_a_speed_estimate_that_never_reads_zero_still_lets_it_plan_from_rest(rest_speed):
+    """planner.rest_speed: as ArduPilot reports it, the speed in the pose reads 0.02 m/s above
+    the truth (0.02 m/s parked), from the first period after the stop on (the stop itself is
+    placed, not braked to: the first period at rest reads 0 and is planned from rest, so the
+    last setpoint asks for speed 0). Stopped at the edge of a past disk (as above), the vehicle
+    still turns in place and moves back inside, the true distance >= d0; with the exact test
+    alone (rest_speed 0) it never plans from rest again and sits in the fallback for good, as
+    ArduPilot's skid-steering Rover did in `complex`'s notch."""
+    params = with_overrides(Params(), {**FAST, "planner.rest_speed": rest_speed})
+    veh, h = params.vehicle, params.planner.control_period
+    ctrl, (x, y, th), k0 = _stopped_at_a_past_disks_edge(params)
+    v, stop, min_d, moved, fallbacks0 = 0.0, (x, y), y, 0.0, ctrl.fallbacks
+    for k in range(k0, k0 + 100):
+        side = 1 if math.sin(-math.pi / 2 - th) < 0 else -1
+        res = ctrl.step(Measurement(k * h, y - 0.1, side), Pose(k * h, x, y, th, v + (0.02 if k > k0 else 0.0)))
+        a = min(max((res.setpoint.v - v) / h, -veh.accel_max), veh.accel_max)
+        w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
+        for j in range(1, 21):
+            min_d = min(min_d, advance_py(x, y, th, v, a, w, h * j / 20, veh.v_max)[1])
+        x, y, th, v = advance_py(x, y, th, v, a, w, h, veh.v_max)
+        moved = max(moved, math.hypot(x - stop[0], y - stop[1]))
+    assert min_d >= veh.d0, f"true distance {min_d:.3f} m below d0"
+    if rest_speed > 0:
+        assert moved >= 0.2, f"moved only {moved:.3f} m in 10 s"
+    else:
+        assert moved < 0.05 and ctrl.fallbacks - fallbacks0 >= 90, (moved, ctrl.fallbacks - fallbacks0)
+
+
 def _corridor_distance(x: float, y: float) -> tuple[float, float, float]:
     """A corridor: the wall y = 0 and, above it, a wall at y = 2.9 for x >= -2 that steps down
     to y = 1.6 for x < -2. Returns (distance, nearest x, nearest y)."""

@@ -222,6 +222,16 @@ class PlannerParams:
     # place through the first moving period (a backup that only turned would certify a plan
     # that cannot go on). Paper: False.
     memory_inward: bool = True
+    # Speed (m/s) below which the vehicle counts as at rest when the last setpoint asked for
+    # speed 0: it is planned from rest (the turns in place, the escape, recovery, the backups
+    # through a turn in place). A real autopilot's speed estimate is never exactly 0 (ArduPilot
+    # SITL's Rover, parked and commanded 0: 0.01-0.03 m/s), and with the exact test alone a
+    # vehicle that braked to rest near a wall never planned from rest again: it sat in the
+    # fallback for good (README "ArduPilot SITL and PX4"). What it moves meanwhile is the
+    # autopilot's settling from that speed under a zero command, about v^2 / (2 u_sp), a few mm;
+    # the backups' 0.05 m margin (memory_margin_m) holds it. 0: at rest only below 1 mm/s.
+    # Paper: 0. Default: 0.05.
+    rest_speed: float = 0.05
 
 
 ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, the set measured in the README
@@ -304,6 +314,7 @@ class Params:
                 memory_m=0.0,
                 memory_inward=False,
                 reverse_in_motion=False,
+                rest_speed=0.0,
             ),
         )
         return with_overrides(p, overrides) if overrides else p
@@ -357,7 +368,7 @@ def validate(p: Params) -> None:
     for name in ("dt_plan", "control_period", "u_sp", "d_des", "d_max", "d_dec"):
         _positive(f"planner.{name}", getattr(pl, name))
     for name in ("gamma1", "gamma2", "gamma_yaw", "yaw_smoothing_s", "lateral_jerk_max", "heading_ff_s", "cost_spacing_m", "memory_m", "memory_drift", "memory_margin_m",
-                 "gamma_heading", "yaw_smoothing_room_m"):
+                 "gamma_heading", "yaw_smoothing_room_m", "rest_speed"):
         _check_number(f"planner.{name}", getattr(pl, name))
         if getattr(pl, name) < 0:
             raise ConfigError(f"planner.{name}", "must be >= 0")

@@ -81,6 +81,7 @@ class Planner:
         # constant-yaw-rate arcs (planner.arc_yaw_rates), Lambda NaN in the diagnostics
         self._arc_rates = np.asarray(pl.arc_yaw_rates, dtype=np.float64)
         self._last_yaw = 0.0  # the yaw rate commanded last period (gamma_yaw, the kept arc)
+        self._last_speed = 0.0  # the speed commanded last period (planner.rest_speed)
         self._last_lam = math.nan  # the turn planner.steer_at_hold chose last (a guess for this period's)
         self._yaw_ff = 0.0  # feed-forward turn rate of the heading targets: the commands' moving average
         # certified disks of past readings (planner.memory_m)
@@ -107,6 +108,7 @@ class Planner:
         self._prev_v = self._prev_yaw = self._prev_xy = None
         self._prev_k = 0
         self._last_yaw = 0.0
+        self._last_speed = 0.0
         self._last_lam = math.nan
         self._yaw_ff = 0.0
         self._memory.clear()
@@ -257,6 +259,10 @@ class Planner:
         away_heading = math.atan2(-uy, -ux)
         memory = pl.short_commit and pl.memory_m > 0.0
         escape = None
+        if v < pl.rest_speed and self._last_speed == 0.0:
+            # asked to stop and about stopped: at rest (planner.rest_speed), also for the past
+            # disks, which then count any movement of the pose as unexplained
+            v = 0.0
         if memory:
             dx, dy, dr = self._memory_disks(x, y, theta, v, safe_radius)
             escape = self._escape(x, y, dx, dy, dr)
@@ -393,6 +399,7 @@ class Planner:
             self.fallbacks += 1
             setpoint, chosen_path = self._fallback_step()
         self._last_yaw = setpoint.yaw_rate
+        self._last_speed = setpoint.v
         if pl.heading_ff_s > 0.0:
             self._yaw_ff += (setpoint.yaw_rate - self._yaw_ff) * min(self.h / pl.heading_ff_s, 1.0)
             self._yaw_ff = min(max(self._yaw_ff, -_FF_MAX), _FF_MAX)
@@ -504,6 +511,7 @@ class Planner:
         self._periods += 1
         sp, path = self._fallback_step()
         self._last_yaw = sp.yaw_rate
+        self._last_speed = sp.v
         return sp, path
 
     # -----------------------------------------------------------------------------------------
