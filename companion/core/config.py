@@ -230,8 +230,11 @@ class PlannerParams:
     # fallback for good (README "ArduPilot SITL and PX4"). What it moves meanwhile is the
     # autopilot's settling from that speed under a zero command, about v^2 / (2 u_sp), a few mm;
     # the backups' 0.05 m margin (memory_margin_m) holds it. 0: at rest only below 1 mm/s.
-    # Paper: 0. Default: 0.05.
-    rest_speed: float = 0.05
+    # Paper and default: 0. Measured against ArduPilot SITL (README "ArduPilot SITL and PX4"):
+    # 0.05 lets a skid-steering Rover and a Copter go on round `complex` where they stalled,
+    # and lets a car-like (Ackermann) Rover, which cannot make the planner's turns, reach the
+    # notch at speed and come below d0: set it for vehicles that turn on the spot.
+    rest_speed: float = 0.0
 
 
 ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, the set measured in the README
