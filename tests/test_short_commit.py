@@ -280,6 +280,26 @@ def _stopped_at_a_past_disks_edge(params: Params):
     return ctrl, (x, y, th), k
 
 
+def _from_the_stop(params: Params, speed_error: float = 0.0):
+    """From the stop of :func:`_stopped_at_a_past_disks_edge`, 100 periods with every reading
+    0.1 m short; the pose's speed reads ``speed_error`` above the truth from the second period on.
+    Returns the min true distance (20 points per period), the farthest it got from the stop and
+    the fallbacks in those periods."""
+    veh, h = params.vehicle, params.planner.control_period
+    ctrl, (x, y, th), k0 = _stopped_at_a_past_disks_edge(params)
+    v, stop, min_d, moved, fallbacks = 0.0, (x, y), y, 0.0, ctrl.fallbacks
+    for k in range(k0, k0 + 100):
+        side = 1 if math.sin(-math.pi / 2 - th) < 0 else -1
+        res = ctrl.step(Measurement(k * h, y - 0.1, side), Pose(k * h, x, y, th, v + (speed_error if k > k0 else 0.0)))
+        a = min(max((res.setpoint.v - v) / h, -veh.accel_max), veh.accel_max)
+        w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
+        for j in range(1, 21):
+            min_d = min(min_d, advance_py(x, y, th, v, a, w, h * j / 20, veh.v_max)[1])
+        x, y, th, v = advance_py(x, y, th, v, a, w, h, veh.v_max)
+        moved = max(moved, math.hypot(x - stop[0], y - stop[1]))
+    return min_d, moved, ctrl.fallbacks - fallbacks
+
+
 @pytest.mark.parametrize("inward", [True, False], ids=["inward", "margin-only"])
 def test_stopped_at_the_edge_of_a_past_disk_it_turns_and_moves_back_inside(inward):
     """planner.memory_inward: at rest where no disk holds the vehicle with the margin to spare,
@@ -288,18 +308,8 @@ def test_stopped_at_the_edge_of_a_past_disk_it_turns_and_moves_back_inside(inwar
     moves on through the space it came from (creeping: every reading stays short); the true
     distance stays >= d0 (checked at 20 points per period). Without it the vehicle hardly moves."""
     params = with_overrides(Params(), {**FAST, "planner.memory_inward": inward})
-    veh, h = params.vehicle, params.planner.control_period
-    ctrl, (x, y, th), k0 = _stopped_at_a_past_disks_edge(params)
-    v, stop, min_d, moved = 0.0, (x, y), y, 0.0
-    for k in range(k0, k0 + 100):
-        side = 1 if math.sin(-math.pi / 2 - th) < 0 else -1
-        res = ctrl.step(Measurement(k * h, y - 0.1, side), Pose(k * h, x, y, th, v))
-        a = min(max((res.setpoint.v - v) / h, -veh.accel_max), veh.accel_max)
-        w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
-        for j in range(1, 21):
-            min_d = min(min_d, advance_py(x, y, th, v, a, w, h * j / 20, veh.v_max)[1])
-        x, y, th, v = advance_py(x, y, th, v, a, w, h, veh.v_max)
-        moved = max(moved, math.hypot(x - stop[0], y - stop[1]))
+    veh = params.vehicle
+    min_d, moved, _ = _from_the_stop(params)
     assert min_d >= veh.d0, f"true distance {min_d:.3f} m below d0"
     if inward:
         assert moved >= 0.2, f"moved only {moved:.3f} m in 10 s"
@@ -317,23 +327,13 @@ def test_a_speed_estimate_that_never_reads_zero_still_lets_it_plan_from_rest(res
     alone (rest_speed 0) it never plans from rest again and sits in the fallback for good, as
     ArduPilot's skid-steering Rover did in `complex`'s notch."""
     params = with_overrides(Params(), {**FAST, "planner.rest_speed": rest_speed})
-    veh, h = params.vehicle, params.planner.control_period
-    ctrl, (x, y, th), k0 = _stopped_at_a_past_disks_edge(params)
-    v, stop, min_d, moved, fallbacks0 = 0.0, (x, y), y, 0.0, ctrl.fallbacks
-    for k in range(k0, k0 + 100):
-        side = 1 if math.sin(-math.pi / 2 - th) < 0 else -1
-        res = ctrl.step(Measurement(k * h, y - 0.1, side), Pose(k * h, x, y, th, v + (0.02 if k > k0 else 0.0)))
-        a = min(max((res.setpoint.v - v) / h, -veh.accel_max), veh.accel_max)
-        w = min(max(res.setpoint.yaw_rate, -veh.yaw_rate_max), veh.yaw_rate_max)
-        for j in range(1, 21):
-            min_d = min(min_d, advance_py(x, y, th, v, a, w, h * j / 20, veh.v_max)[1])
-        x, y, th, v = advance_py(x, y, th, v, a, w, h, veh.v_max)
-        moved = max(moved, math.hypot(x - stop[0], y - stop[1]))
+    veh = params.vehicle
+    min_d, moved, fallbacks = _from_the_stop(params, speed_error=0.02)
     assert min_d >= veh.d0, f"true distance {min_d:.3f} m below d0"
     if rest_speed > 0:
         assert moved >= 0.2, f"moved only {moved:.3f} m in 10 s"
     else:
-        assert moved < 0.05 and ctrl.fallbacks - fallbacks0 >= 90, (moved, ctrl.fallbacks - fallbacks0)
+        assert moved < 0.05 and fallbacks >= 90, (moved, fallbacks)
 
 
 def _corridor_distance(x: float, y: float) -> tuple[float, float, float]:
