@@ -206,6 +206,7 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
     truth = vr.sitl.truth()
     s = summarize(vr.records, truth, vr.spec.obstacle.perimeter, vr.wall_s, vr.controller, vr.params, args.laps)
     svc = vr.service.summary()
+    hub = getattr(vr.log, "hub", None)  # the telemetry worker (None without a log)
     s.update({
         "vehicle": vr.name, "scenario": vr.spec.name, "seed": args.seed, "controller": args.controller,
         "noise_m": args.noise, "sysid": vr.sitl.sysid, "sitl": vr.sitl_url,
@@ -232,10 +233,10 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
         # lockstep: the longest the SITL waited for an answer, and the waits of the loop for its
         # telemetry child (a full queue): what held a run that took longer than its updates
         "lockstep_wait_s_max": vr.sitl.counters.get("lockstep_wait_s_max"),
-        "telemetry_waits": int(getattr(getattr(vr.log, "hub", None), "waits", 0)),
-        "telemetry_wait_s_max": float(getattr(getattr(vr.log, "hub", None), "wait_s_max", 0.0)),
+        "telemetry_waits": int(getattr(hub, "waits", 0)),
+        "telemetry_wait_s_max": float(getattr(hub, "wait_s_max", 0.0)),
     })
-    fox = getattr(getattr(vr.log, "hub", None), "foxglove", None)  # the telemetry child's forwarder counts
+    fox = getattr(hub, "foxglove", None)  # the telemetry child's forwarder counts
     if getattr(fox, "enabled", False):
         s.update({"foxglove_forwarded": int(fox.forwarded), "foxglove_drops": int(fox.drops),
                   "foxglove_errors": int(fox.errors)})

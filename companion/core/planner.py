@@ -238,10 +238,17 @@ class Planner:
             self.kern.rollout_track(x, y, theta, v, cand.acc[:m], cand.target, self._yaw_ff, pl.heading_gain, veh.yaw_rate_max,
                                     self._last_yaw, pl.lateral_jerk_max, self.h, veh.v_max,
                                     xy[:m], seg_len[:m], vv[:m], th[:m], cand.yaw[:m])
+        if m < cand.acc.shape[0]:
+            self._rollout_yaw(x, y, theta, v, cand.acc, cand, xy, seg_len, vv, th, start=m)
+
+    def _rollout_yaw(self, x, y, theta, v, acc, cand: CandidateSet, xy, seg_len, vv, th, start: int = 0) -> None:
+        """Roll out candidates ``start`` on with the controls ``acc`` and their yaw rates: by shared
+        profile when the set has them (eq. 8's turns, no heading-tracking ones), else row by row."""
         if cand.row is not None:
-            self.kern.rollout_rows(x, y, theta, v, cand.acc, cand.profiles, cand.row, self.h, veh.v_max, xy, seg_len, vv, th)
-        elif m < cand.acc.shape[0]:
-            self.kern.rollout(x, y, theta, v, cand.acc[m:], cand.yaw[m:], self.h, veh.v_max, xy[m:], seg_len[m:], vv[m:], th[m:])
+            self.kern.rollout_rows(x, y, theta, v, acc, cand.profiles, cand.row, self.h, self.params.vehicle.v_max, xy, seg_len, vv, th)
+        else:
+            self.kern.rollout(x, y, theta, v, acc[start:], cand.yaw[start:], self.h, self.params.vehicle.v_max,
+                              xy[start:], seg_len[start:], vv[start:], th[start:])
 
     # -----------------------------------------------------------------------------------------
 
@@ -320,10 +327,7 @@ class Planner:
             acc_h = cand.acc.copy()
             acc_h[:, self.n_sub :] = 0.0
             xy_h, len_h, vv_h, th_h = np.empty_like(xy), np.empty_like(seg_len), np.empty_like(vv), np.empty_like(th)
-            if cand.row is not None:
-                self.kern.rollout_rows(x, y, theta, v, acc_h, cand.profiles, cand.row, self.h, veh.v_max, xy_h, len_h, vv_h, th_h)
-            else:
-                self.kern.rollout(x, y, theta, v, acc_h, cand.yaw, self.h, veh.v_max, xy_h, len_h, vv_h, th_h)
+            self._rollout_yaw(x, y, theta, v, acc_h, cand, xy_h, len_h, vv_h, th_h)
             self.kern.check_constraints(
                 xy_h, len_h, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, unused, conv, maxd
             )
