@@ -15,13 +15,19 @@ from protocols.errors import FieldError
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("companion.commands.demo", "the main job: built-in SITL + service over MAVLink/UDP, telemetry, log and plot"),
+    "demo": (
+        "companion.commands.demo",
+        "the main job: built-in SITL + service over MAVLink/UDP, telemetry, log and plot",
+    ),
     "run": ("companion.commands.run", "the service against any MAVLink vehicle (--connect URL)"),
     "sim": ("companion.commands.sim", "the built-in SITL vehicle alone, or --attach as a virtual rangefinder"),
     "simulate": ("companion.commands.simulate", "the closed loop in one process, without MAVLink"),
     "replay": ("companion.commands.replay", "replay an MCAP log: --verify, --zenoh, --plot, --info"),
     "bench": ("companion.commands.bench", "performance benchmark of the control update"),
-    "campaign": ("companion.commands.campaign", "many seeded episodes in parallel, on local cores or a Dask cluster; parameter sweeps"),
+    "campaign": (
+        "companion.commands.campaign",
+        "many seeded episodes in parallel, on local cores or a Dask cluster; parameter sweeps",
+    ),
     "watch": ("companion.telemetry.watch", "live table of every vehicle on the Zenoh network"),
     "router": ("companion.telemetry.router", "a Zenoh router for telemetry across machines"),
 }

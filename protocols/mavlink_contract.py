@@ -11,19 +11,43 @@ from pymavlink.dialects.v20 import common as mavlink2
 # --- identities ----------------------------------------------------------------------------
 COMPANION_COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 AUTOPILOT_COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1  # 1
-VIRTUAL_RANGEFINDER_COMPONENT_ID = mavlink2.MAV_COMP_ID_PERIPHERAL  # 158: the virtual rangefinder of `companion sim --attach`
+VIRTUAL_RANGEFINDER_COMPONENT_ID = (
+    mavlink2.MAV_COMP_ID_PERIPHERAL
+)  # 158: the virtual rangefinder of `companion sim --attach`
 DEFAULT_SYSTEM_ID = 1
 
 # --- ArduPilot Rover custom modes (HEARTBEAT.custom_mode) ----------------------------------
-ROVER_MODES = {"MANUAL": 0, "ACRO": 1, "STEERING": 3, "HOLD": 4, "LOITER": 5, "AUTO": 10, "RTL": 11, "SMART_RTL": 12, "GUIDED": 15, "INITIALISING": 16}
+ROVER_MODES = {
+    "MANUAL": 0,
+    "ACRO": 1,
+    "STEERING": 3,
+    "HOLD": 4,
+    "LOITER": 5,
+    "AUTO": 10,
+    "RTL": 11,
+    "SMART_RTL": 12,
+    "GUIDED": 15,
+    "INITIALISING": 16,
+}
 ROVER_MODE_NAMES = {v: k for k, v in ROVER_MODES.items()}
 MODE_MANUAL = ROVER_MODES["MANUAL"]
 MODE_HOLD = ROVER_MODES["HOLD"]
 MODE_GUIDED = ROVER_MODES["GUIDED"]
 
 # --- ArduPilot Copter custom modes (DESIGN section 3; 15 is AUTOTUNE, not GUIDED) -----------
-COPTER_MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6,
-                "CIRCLE": 7, "LAND": 9, "AUTOTUNE": 15, "BRAKE": 17}
+COPTER_MODES = {
+    "STABILIZE": 0,
+    "ACRO": 1,
+    "ALT_HOLD": 2,
+    "AUTO": 3,
+    "GUIDED": 4,
+    "LOITER": 5,
+    "RTL": 6,
+    "CIRCLE": 7,
+    "LAND": 9,
+    "AUTOTUNE": 15,
+    "BRAKE": 17,
+}
 COPTER_MODE_NAMES = {v: k for k, v in COPTER_MODES.items()}
 COPTER_MODE_GUIDED = COPTER_MODES["GUIDED"]
 COPTER_MODE_LAND = COPTER_MODES["LAND"]
@@ -67,10 +91,18 @@ PX4_OFFBOARD_MIN_RATE_HZ = 2.0  # ... above this rate
 PX4_COM_OF_LOSS_T_S = 1.0  # COM_OF_LOSS_T default: offboard signal lost after this long
 
 # vehicle types (HEARTBEAT.type) that fly as multicopters (ArduCopter's frames, PX4's multirotors)
-MULTICOPTER_TYPES = frozenset({
-    mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_TYPE_HEXAROTOR, mavlink2.MAV_TYPE_OCTOROTOR,
-    mavlink2.MAV_TYPE_TRICOPTER, mavlink2.MAV_TYPE_COAXIAL, mavlink2.MAV_TYPE_HELICOPTER,
-    mavlink2.MAV_TYPE_DODECAROTOR, mavlink2.MAV_TYPE_DECAROTOR})
+MULTICOPTER_TYPES = frozenset(
+    {
+        mavlink2.MAV_TYPE_QUADROTOR,
+        mavlink2.MAV_TYPE_HEXAROTOR,
+        mavlink2.MAV_TYPE_OCTOROTOR,
+        mavlink2.MAV_TYPE_TRICOPTER,
+        mavlink2.MAV_TYPE_COAXIAL,
+        mavlink2.MAV_TYPE_HELICOPTER,
+        mavlink2.MAV_TYPE_DODECAROTOR,
+        mavlink2.MAV_TYPE_DECAROTOR,
+    }
+)
 GROUND_TYPES = frozenset({mavlink2.MAV_TYPE_GROUND_ROVER, mavlink2.MAV_TYPE_SURFACE_BOAT})
 DISARM_DELAY_S = 10.0  # ArduCopter DISARM_DELAY / PX4 COM_DISARM_PRFLT default: armed on the ground -> disarm
 

@@ -43,10 +43,11 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import orjson
 
@@ -144,14 +145,14 @@ def split_mcap_topic(name: str) -> tuple[str, str] | None:
     return (parts[0], parts[1]) if len(parts) == 2 else None
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_schema(schema_name: str) -> dict:
     """The JSON schema named ``schema_name`` (e.g. ``foxglove.SceneUpdate``), from SCHEMA_DIR."""
     path = SCHEMA_DIR / f"{schema_name}.json"
     return json.loads(path.read_text(encoding="utf-8"))
 
 
-@lru_cache(maxsize=None)
+@cache
 def schema_bytes(schema_name: str) -> bytes:
     """Compact schema text for MCAP Schema records (what Foxglove reads)."""
     return json.dumps(load_schema(schema_name), separators=(",", ":"), sort_keys=True).encode()
@@ -162,7 +163,7 @@ def schema_for(topic_name: str) -> dict:
     return load_schema(topic(topic_name).schema)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _validator(schema_name: str):
     import jsonschema  # imported lazily: validation is for tests and tools, not the hot path
 

@@ -42,7 +42,7 @@ import math
 import socket
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -254,12 +254,14 @@ class VirtualRangefinder:
             return AttachTruth(**self._truth.__dict__)
 
     def describe(self) -> str:
-        return (f"companion sim --attach: virtual rangefinder on {self.endpoint}, component {self.component_id}, "
-                f"obstacle {self.spec.name!r}, {self.params.rate_hz:g} Hz")
+        return (
+            f"companion sim --attach: virtual rangefinder on {self.endpoint}, component {self.component_id}, "
+            f"obstacle {self.spec.name!r}, {self.params.rate_hz:g} Hz"
+        )
 
     # --- lifecycle --------------------------------------------------------------------------
 
-    def start(self) -> "VirtualRangefinder":
+    def start(self) -> VirtualRangefinder:
         if self._thread is None:
             self._thread = threading.Thread(target=self.run, name="virtual-rangefinder", daemon=True)
             self._thread.start()
@@ -271,7 +273,7 @@ class VirtualRangefinder:
             self._thread.join(timeout)
             self._thread = None
 
-    def __enter__(self) -> "VirtualRangefinder":
+    def __enter__(self) -> VirtualRangefinder:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:
@@ -289,9 +291,21 @@ class VirtualRangefinder:
     def _request_streams(self) -> None:
         interval_us = float(self.period_ms * 1000)
         for mid in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE):
-            self._send(self._mav.command_long_encode(
-                self.target_system or 0, self.target_component, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                float(mid), interval_us, 0, 0, 0, 0, 0))
+            self._send(
+                self._mav.command_long_encode(
+                    self.target_system or 0,
+                    self.target_component,
+                    mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                    0,
+                    float(mid),
+                    interval_us,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                )
+            )
         self.counters.interval_requests += 1
 
     def run(self) -> None:
@@ -301,8 +315,16 @@ class VirtualRangefinder:
             while not self._stop.is_set():
                 now = time.monotonic()
                 if now >= next_hb:
-                    self._send(self._mav.heartbeat_encode(mavlink2.MAV_TYPE_GENERIC, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                          mavlink2.MAV_STATE_ACTIVE, 3))
+                    self._send(
+                        self._mav.heartbeat_encode(
+                            mavlink2.MAV_TYPE_GENERIC,
+                            mavlink2.MAV_AUTOPILOT_INVALID,
+                            0,
+                            0,
+                            mavlink2.MAV_STATE_ACTIVE,
+                            3,
+                        )
+                    )
                     next_hb = now + 1.0
                 if self.target_system is not None and now >= next_req and self._poses_since_request < 5:
                     self._poses_since_request = 0
@@ -310,8 +332,12 @@ class VirtualRangefinder:
                     next_req = now + 2.0
                 for data in self._link.recv(0.05):
                     self._feed(data)
-                if (self.duration is not None and self._first_ms is not None and self._last_reading_ms is not None
-                        and self._last_reading_ms - self._first_ms >= self.duration * 1000):
+                if (
+                    self.duration is not None
+                    and self._first_ms is not None
+                    and self._last_reading_ms is not None
+                    and self._last_reading_ms - self._first_ms >= self.duration * 1000
+                ):
                     break
                 if self.laps_target is not None and self._truth.lap_done_ms >= 0:
                     break
@@ -328,7 +354,7 @@ class VirtualRangefinder:
             self._parser = mavlink2.MAVLink(None)
             self._parser.robust_parsing = True
             return
-        if not self._link.stream and self._parser.buf_len() > 0:  # datagram ended mid-frame
+        if self._link is not None and not self._link.stream and self._parser.buf_len() > 0:  # datagram ended mid-frame
             self._parser.buf = bytearray()
             self._parser.buf_index = 0
             self._parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
@@ -339,8 +365,12 @@ class VirtualRangefinder:
                 continue
             c.frames_in += 1
             src, comp = m.get_srcSystem(), m.get_srcComponent()
-            if t == "HEARTBEAT" and self.target_system is None and comp == self.target_component \
-                    and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
+            if (
+                t == "HEARTBEAT"
+                and self.target_system is None
+                and comp == self.target_component
+                and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID
+            ):
                 self.target_system = src
             if src != self.target_system or comp != self.target_component:
                 continue
@@ -352,6 +382,8 @@ class VirtualRangefinder:
                 self._on_pose(int(m.time_boot_ms), float(m.x), float(m.y))
 
     def _on_pose(self, t_ms: int, x_ned: float, y_ned: float) -> None:
+        if self._yaw is None:
+            return
         if self._last_reading_ms is not None and 0 <= t_ms - self._last_reading_ms < self.period_ms:
             return
         x, y = frames.ned_to_map_xy(x_ned, y_ned)
@@ -364,8 +396,13 @@ class VirtualRangefinder:
         r = self.sensor.read(x, y, theta, self.obstacle)
         qx, qy, dist, arc = self.obstacle.nearest(x, y)
         p = self.params
-        msg = encode_distance_sensor(self._mav, RangeReading(float(r.d_meas), int(r.side), bool(r.valid)), t_ms,
-                                     int(round(p.min_distance * 100)), int(round(p.max_distance * 100)))
+        msg = encode_distance_sensor(
+            self._mav,
+            RangeReading(float(r.d_meas), int(r.side), bool(r.valid)),
+            t_ms,
+            int(round(p.min_distance * 100)),
+            int(round(p.max_distance * 100)),
+        )
         self._send(msg)
         self.counters.readings_sent += 1
         if self._first_ms is None:
@@ -400,10 +437,13 @@ class VirtualRangefinder:
         """The truth as a JSON-ready dict, with the lap time (vehicle time from the first movement to
         the lap target) when both are known."""
         tr = self.truth()
-        out: dict[str, Any] = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in tr.__dict__.items()}
+        out: dict[str, Any] = {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in tr.__dict__.items()
+        }
         out["perimeter_m"] = float(self.obstacle.perimeter)
-        out["lap_time_s"] = ((tr.lap_done_ms - tr.moving_ms) / 1000.0
-                             if tr.lap_done_ms >= 0 and tr.moving_ms >= 0 else None)
+        out["lap_time_s"] = (
+            (tr.lap_done_ms - tr.moving_ms) / 1000.0 if tr.lap_done_ms >= 0 and tr.moving_ms >= 0 else None
+        )
         return out
 
 

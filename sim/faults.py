@@ -48,8 +48,9 @@ from __future__ import annotations
 import bisect
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -140,11 +141,23 @@ class FaultPlan:
     # --- construction -----------------------------------------------------------------------
 
     @classmethod
-    def random(cls, seed: int, duration_s: float, *, kinds: tuple[str, ...] = SENSOR_KINDS,
-               per_minute: float = 2.0, period_s: float = 0.1, first_s: float = 5.0,
-               dropout_s: tuple[float, float] = (0.3, 2.0), invalid_s: tuple[float, float] = (0.2, 1.0),
-               overnoise_m: tuple[float, float] = (0.1, 0.4), odometry_m: tuple[float, float] = (0.1, 0.5),
-               loss_pct: float = 0.0, delay_ms: float = 0.0, reorder_pct: float = 0.0) -> "FaultPlan":
+    def random(
+        cls,
+        seed: int,
+        duration_s: float,
+        *,
+        kinds: tuple[str, ...] = SENSOR_KINDS,
+        per_minute: float = 2.0,
+        period_s: float = 0.1,
+        first_s: float = 5.0,
+        dropout_s: tuple[float, float] = (0.3, 2.0),
+        invalid_s: tuple[float, float] = (0.2, 1.0),
+        overnoise_m: tuple[float, float] = (0.1, 0.4),
+        odometry_m: tuple[float, float] = (0.1, 0.5),
+        loss_pct: float = 0.0,
+        delay_ms: float = 0.0,
+        reorder_pct: float = 0.0,
+    ) -> FaultPlan:
         """Random windows: about ``per_minute`` faults a simulated minute (Poisson), each of a kind
         drawn uniformly from ``kinds``, none before ``first_s`` (let the filter converge first).
         Durations and magnitudes are uniform in the given ranges; overnoise lasts one reading."""
@@ -179,9 +192,23 @@ class FaultPlan:
 
 
 _SPEC_KEYS = {
-    "loss": "%", "delay": "ms", "reorder": "%", "dropout": "p", "dropout_s": "s", "invalid": "p",
-    "invalid_s": "s", "overnoise": "p", "overnoise_m": "m", "heartbeat_stop_at": "s", "heartbeat_stop_s": "s",
-    "reboot_at": "s", "mode_away_at": "s", "mode_away_s": "s", "seed": "n", "duration": "s", "period": "s",
+    "loss": "%",
+    "delay": "ms",
+    "reorder": "%",
+    "dropout": "p",
+    "dropout_s": "s",
+    "invalid": "p",
+    "invalid_s": "s",
+    "overnoise": "p",
+    "overnoise_m": "m",
+    "heartbeat_stop_at": "s",
+    "heartbeat_stop_s": "s",
+    "reboot_at": "s",
+    "mode_away_at": "s",
+    "mode_away_s": "s",
+    "seed": "n",
+    "duration": "s",
+    "period": "s",
 }
 
 
@@ -216,8 +243,11 @@ def parse_spec(spec: str, *, seed: int = 0, period_s: float = 0.1) -> FaultPlan:
     rng = np.random.default_rng([seed, 0x5EC])
     windows: list[FaultWindow] = []
     n = int(duration / period)
-    for kind, length_key, default_len in (("dropout", "dropout_s", 1.0), ("invalid", "invalid_s", 0.5),
-                                          ("overnoise", None, period)):
+    for kind, length_key, default_len in (
+        ("dropout", "dropout_s", 1.0),
+        ("invalid", "invalid_s", 0.5),
+        ("overnoise", None, period),
+    ):
         p = vals.get(kind, 0.0)
         if p <= 0:
             continue
@@ -238,8 +268,13 @@ def parse_spec(spec: str, *, seed: int = 0, period_s: float = 0.1) -> FaultPlan:
     if "mode_away_at" in vals:
         t0 = vals["mode_away_at"]
         windows.append(FaultWindow("mode_away", t0, t0 + vals.get("mode_away_s", 3.0)))
-    return FaultPlan(tuple(windows), loss_pct=vals.get("loss", 0.0), delay_ms=vals.get("delay", 0.0),
-                     reorder_pct=vals.get("reorder", 0.0), seed=seed)
+    return FaultPlan(
+        tuple(windows),
+        loss_pct=vals.get("loss", 0.0),
+        delay_ms=vals.get("delay", 0.0),
+        reorder_pct=vals.get("reorder", 0.0),
+        seed=seed,
+    )
 
 
 # --- applying it -------------------------------------------------------------------------------
@@ -271,7 +306,8 @@ class FaultCounters:
         d = {k: v for k, v in self.__dict__.items() if k != "windows_started"}
         d["windows_started"] = dict(self.windows_started)
         d["faults_injected"] = sum(self.windows_started.values()) + (
-            1 if (self.frames_lost_out or self.frames_lost_in or self.frames_delayed or self.frames_reordered) else 0)
+            1 if (self.frames_lost_out or self.frames_lost_in or self.frames_delayed or self.frames_reordered) else 0
+        )
         return d
 
 
@@ -281,8 +317,14 @@ class SensorFaults:
     rng : the generator of the fault values (seeded from the plan; separate from the sensor's own
     noise, so the clean readings of a faulty run equal those of a clean run)."""
 
-    def __init__(self, plan: FaultPlan, noise_bound: float, min_distance: float, max_distance: float,
-                 counters: FaultCounters | None = None):
+    def __init__(
+        self,
+        plan: FaultPlan,
+        noise_bound: float,
+        min_distance: float,
+        max_distance: float,
+        counters: FaultCounters | None = None,
+    ):
         self.plan = plan
         self.noise_bound = float(noise_bound)
         self.min_distance = float(min_distance)
@@ -337,8 +379,14 @@ class FaultyTransport:
 
     REORDER_HOLD_S = 0.02  # longest a frame waits for a successor to overtake it
 
-    def __init__(self, inner: Any, plan: FaultPlan, sim_time_s: Callable[[], float],
-                 counters: FaultCounters | None = None, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        inner: Any,
+        plan: FaultPlan,
+        sim_time_s: Callable[[], float],
+        counters: FaultCounters | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.inner = inner
         self.plan = plan
         self.sim_time_s = sim_time_s

@@ -140,7 +140,10 @@ def _rp_eval_many(s, seg, out):
 
 @njit(cache=True)
 def _sp_pos(c, i, u):
-    return (c[i, 0] + u * (c[i, 1] + u * (c[i, 2] + u * c[i, 3])), c[i, 4] + u * (c[i, 5] + u * (c[i, 6] + u * c[i, 7])))
+    return (
+        c[i, 0] + u * (c[i, 1] + u * (c[i, 2] + u * c[i, 3])),
+        c[i, 4] + u * (c[i, 5] + u * (c[i, 6] + u * c[i, 7])),
+    )
 
 
 @njit(cache=True)
@@ -509,7 +512,10 @@ class RoundedPolygon(Obstacle):
         n = len(V)
         i, j = first_self_intersection(np.ascontiguousarray(V))
         if i >= 0:
-            raise ObstacleError("shape.vertices", f"the polygon is self-intersecting: edge {i}-{(i + 1) % n} meets edge {j}-{(j + 1) % n}")
+            raise ObstacleError(
+                "shape.vertices",
+                f"the polygon is self-intersecting: edge {i}-{(i + 1) % n} meets edge {j}-{(j + 1) % n}",
+            )
         E = np.roll(V, -1, axis=0) - V
         L = np.linalg.norm(E, axis=1)
         U = E / L[:, None]
@@ -520,7 +526,9 @@ class RoundedPolygon(Obstacle):
         fold = np.flatnonzero(np.abs(np.abs(phi) - math.pi) < 1e-9)
         if fold.size:
             k = int(fold[0])
-            raise ObstacleError("shape.vertices", f"the polygon is self-intersecting: the edges at vertex {k} fold back onto each other")
+            raise ObstacleError(
+                "shape.vertices", f"the polygon is self-intersecting: the edges at vertex {k} fold back onto each other"
+            )
         tl = r * np.tan(np.abs(phi) / 2.0)  # tangent length at each vertex
         for k in range(n):
             k1 = (k + 1) % n
@@ -575,7 +583,10 @@ class RoundedPolygon(Obstacle):
         dense = self.polyline(min(0.05, r / 4.0, self.perimeter / 64))
         i, j = first_self_intersection(dense)
         if i >= 0:
-            raise ObstacleError("shape.corner_radius", "the rounded boundary is self-intersecting: a rounded corner reaches another edge")
+            raise ObstacleError(
+                "shape.corner_radius",
+                "the rounded boundary is self-intersecting: a rounded corner reaches another edge",
+            )
 
     def _nearest(self, x, y):
         return _rp_nearest(x, y, self._seg, self.perimeter)
@@ -687,7 +698,8 @@ class ClosedSpline(Obstacle):
         if not (vmin > 0.0 and kmax <= _KAPPA_LIMIT):
             raise ObstacleError(
                 "shape.points",
-                f"curvature must be finite: the spline has a cusp (|curvature| reaches {kmax:.3g} rad/m > {_KAPPA_LIMIT:g})",
+                f"curvature must be finite: the spline has a cusp (|curvature| reaches {kmax:.3g} rad/m > "
+                f"{_KAPPA_LIMIT:g})",
             )
         self._P = P
         self._coef = coef
@@ -701,13 +713,42 @@ class ClosedSpline(Obstacle):
         self.max_abs_curvature = kmax
 
     def _nearest(self, x, y):
-        return _sp_nearest(x, y, self._coef, self._S, self._pseg, self._pua, self._pub, self._parc, self._sag, self.perimeter, _GL_X, _GL_W)
+        return _sp_nearest(
+            x,
+            y,
+            self._coef,
+            self._S,
+            self._pseg,
+            self._pua,
+            self._pub,
+            self._parc,
+            self._sag,
+            self.perimeter,
+            _GL_X,
+            _GL_W,
+        )
 
     def _nearest_many(self, pts):
         pts = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))
         n = pts.shape[0]
         q, d, s, ins = np.empty((n, 2)), np.empty(n), np.empty(n), np.empty(n, dtype=np.bool_)
-        _sp_nearest_many(pts, self._coef, self._S, self._pseg, self._pua, self._pub, self._parc, self._sag, self.perimeter, _GL_X, _GL_W, q, d, s, ins)
+        _sp_nearest_many(
+            pts,
+            self._coef,
+            self._S,
+            self._pseg,
+            self._pua,
+            self._pub,
+            self._parc,
+            self._sag,
+            self.perimeter,
+            _GL_X,
+            _GL_W,
+            q,
+            d,
+            s,
+            ins,
+        )
         return q, d, s, ins
 
     def _eval(self, arc):
@@ -748,7 +789,11 @@ class ObstacleSpec:
         """The obstacle-file JSON object (start heading as a compass heading in degrees)."""
         out: dict[str, Any] = {"name": self.name, "shape": self.obstacle.to_dict()}
         if self.start is not None:
-            out["start"] = {"x": self.start.x, "y": self.start.y, "heading_deg": heading_to_compass_deg(self.start.theta)}
+            out["start"] = {
+                "x": self.start.x,
+                "y": self.start.y,
+                "heading_deg": heading_to_compass_deg(self.start.theta),
+            }
         out["direction"] = self.direction
         return out
 
@@ -782,7 +827,9 @@ def _schema_error(err) -> ObstacleError:
     if v == "maxItems":
         return ObstacleError(path, f"takes at most {err.validator_value} items, got {len(inst)}")
     if v == "enum":
-        return ObstacleError(path or "(root)", f"must be one of {', '.join(map(str, err.validator_value))}, got {inst!r}")
+        return ObstacleError(
+            path or "(root)", f"must be one of {', '.join(map(str, err.validator_value))}, got {inst!r}"
+        )
     if v == "const" and path == "shape.closed":
         return ObstacleError(path, "open shapes are not supported: the boundary must be a closed curve")
     return ObstacleError(path or "(root)", err.message)
@@ -824,7 +871,11 @@ def parse_obstacle(data: dict, source: str = "<dict>") -> ObstacleSpec:
         start = StartPose(float(st["x"]), float(st["y"]), compass_deg_to_heading(float(st["heading_deg"])))
         _, _, d, _ = obstacle.nearest(start.x, start.y)
         if obstacle.contains(start.x, start.y) or d <= 0.0:
-            raise ObstacleError("start", f"must be outside the obstacle, but ({start.x}, {start.y}) is {'inside it' if d > 0 else 'on its boundary'}")
+            raise ObstacleError(
+                "start",
+                f"must be outside the obstacle, but ({start.x}, {start.y}) is "
+                f"{'inside it' if d > 0 else 'on its boundary'}",
+            )
     name = data.get("name") or (Path(source).stem if source != "<dict>" else obstacle.kind)
     return ObstacleSpec(name=name, obstacle=obstacle, start=start, direction=data.get("direction", "ccw"))
 

@@ -18,7 +18,7 @@ rules every draw satisfies).
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -161,7 +161,11 @@ def random_obstacle(seed: int, max_tries: int = 500) -> ObstacleSpec:
             n = int(rng.integers(5, 10))
             ang, rad = _star_radii(rng, n, r0)
             pts = np.column_stack((rad * np.cos(ang), rad * np.sin(ang)))
-            shape = {"type": "polygon", "vertices": np.round(pts, 4).tolist(), "corner_radius": round(float(rng.uniform(1.0, 1.5)), 3)}
+            shape = {
+                "type": "polygon",
+                "vertices": np.round(pts, 4).tolist(),
+                "corner_radius": round(float(rng.uniform(1.0, 1.5)), 3),
+            }
         try:
             spec = parse_obstacle({"name": f"random-{seed}", "shape": shape, "direction": direction})
         except ObstacleError:

@@ -140,7 +140,20 @@ class SectorSensor:
         meas = np.where(meas > self.params.max_distance, np.inf, meas)
         meas = np.round(meas * 100.0) / 100.0  # whole centimetres, as both messages carry them
         bearings = np.radians(self.offset_deg + np.arange(self.n) * self.width_deg)
-        m = derive_minimum(meas, bearings, math.radians(self.width_deg), min_distance=self.params.min_distance,
-                           max_distance=self.params.max_distance)
-        return SectorSensorReading(tuple(float(v) for v in meas), tuple(float(v) for v in mins), self.width_deg,
-                                   self.offset_deg, m.d, m.side, m.valid, d)
+        m = derive_minimum(
+            meas,
+            bearings,
+            math.radians(self.width_deg),
+            min_distance=self.params.min_distance,
+            max_distance=self.params.max_distance,
+        )
+        return SectorSensorReading(
+            tuple(float(v) for v in meas),
+            tuple(float(v) for v in mins),
+            self.width_deg,
+            self.offset_deg,
+            m.d,
+            m.side,
+            m.valid,
+            d,
+        )

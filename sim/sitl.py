@@ -57,8 +57,9 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 from companion.core.config import VehicleParams
 from protocols import mavlink_contract as mc
@@ -99,7 +100,9 @@ def parse_endpoint(url: str) -> Endpoint:
         kind, text = text.split("://", 1)
     elif text.count(":") >= 2:
         kind, text = text.split(":", 1)
-    kind = {"udp": "udpin", "udpin": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpin": "tcpin"}.get(kind.lower(), kind)
+    kind = {"udp": "udpin", "udpin": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpin": "tcpin"}.get(
+        kind.lower(), kind
+    )
     if kind not in ("udpin", "udpout", "tcp", "tcpin"):
         raise FieldError("url", f"unsupported connection kind in {url!r} (udpin:, udp:, udpout:, tcp:, tcpin:)")
     host, _, port_s = text.rpartition(":")
@@ -133,7 +136,7 @@ class UdpTransport:
         return list(dict.fromkeys([*self.fixed, *live]))
 
     def recv_ready(self, timeout: float, now: float) -> list[tuple[bytes, tuple[str, int]]]:
-        out = []
+        out: list[tuple[bytes, tuple[str, int]]] = []
         try:
             r, _, _ = select.select([self.sock], [], [], max(timeout, 0.0))
         except (OSError, ValueError):
@@ -161,7 +164,9 @@ class UdpTransport:
         self.sock.close()
 
 
-def _make_world(spec: Any, scenario: str, obstacle: str | None, vehicle: VehicleParams, sensor: Any, seed: int, start: Any):
+def _make_world(
+    spec: Any, scenario: str, obstacle: str | None, vehicle: VehicleParams, sensor: Any, seed: int, start: Any
+):
     from sim.sensor import SensorParams
     from sim.world import World
 
@@ -279,7 +284,7 @@ class SitlVehicle:
 
                 raise FieldError("listen", f"only udpin:HOST:PORT is supported, got {ep}")
             bind = (ep.host, ep.port)
-        self.transport = UdpTransport(bind, [(e.host, e.port) for e in fixed], peer_timeout_s)
+        self.transport: Any = UdpTransport(bind, [(e.host, e.port) for e in fixed], peer_timeout_s)
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -292,9 +297,9 @@ class SitlVehicle:
         self.error: BaseException | None = None
         self.boot_ms = 0  # simulated ms at the last (simulated) autopilot boot: time_boot_ms = t_ms - boot_ms
         self.reboots = 0
-        self.faults = None  # FaultPlan in force (set_faults)
-        self.fault_counters = None
-        self._sensor_faults = None
+        self.faults: Any = None  # sim.faults.FaultPlan in force (set_faults)
+        self.fault_counters: Any = None  # sim.faults.FaultCounters
+        self._sensor_faults: Any = None  # sim.faults.SensorFaults
         self._events_done: set = set()
         self._sensor_params = sp
         if faults is not None:
@@ -310,8 +315,13 @@ class SitlVehicle:
         self.faults = plan
         self.fault_counters = FaultCounters()
         sp = self._sensor_params
-        self._sensor_faults = SensorFaults(plan, getattr(sp, "noise_bound", 0.1), getattr(sp, "min_distance", 0.05),
-                                           getattr(sp, "max_distance", 20.0), self.fault_counters)
+        self._sensor_faults = SensorFaults(
+            plan,
+            getattr(sp, "noise_bound", 0.1),
+            getattr(sp, "min_distance", 0.05),
+            getattr(sp, "max_distance", 20.0),
+            self.fault_counters,
+        )
         if plan.link_faults:
             self.transport = FaultyTransport(self.transport, plan, lambda: self.t_ms / 1000.0, self.fault_counters)
 
@@ -336,7 +346,6 @@ class SitlVehicle:
 
     def _fault_events(self, t_ms: int) -> None:
         """Vehicle events of the fault plan due at ``t_ms`` (reboot, mode switched away and back)."""
-        from protocols import mavlink_contract as mc
 
         t = t_ms / 1000.0
         fc = self.fault_counters
@@ -395,7 +404,7 @@ class SitlVehicle:
     @property
     def counters(self) -> dict[str, int | float]:
         with self._lock:
-            c = self.link.counters.as_dict()
+            c: dict[str, int | float] = dict(self.link.counters.as_dict())
         c["steps"] = self.steps
         c["lockstep_matched"] = self.lockstep_matched
         c["lockstep_timeouts"] = self.lockstep_timeouts
@@ -417,12 +426,14 @@ class SitlVehicle:
         clock = "lockstep" if self.lockstep else f"paced x{self.speedup:g}"
         prof = self.link.profile
         ident = "" if prof.key == "ardupilot-rover" else f", {prof.key}"
-        return (f"companion sim: listening on udpin:{host}:{port} (clients: udpout:{host}:{port}){extra}, "
-                f"sysid {self.sysid}, {clock}{ident}")
+        return (
+            f"companion sim: listening on udpin:{host}:{port} (clients: udpout:{host}:{port}){extra}, "
+            f"sysid {self.sysid}, {clock}{ident}"
+        )
 
     # --- lifecycle --------------------------------------------------------------------------
 
-    def start(self) -> "SitlVehicle":
+    def start(self) -> SitlVehicle:
         if self._thread is None:
             self._thread = threading.Thread(target=self._run_guarded, name=f"sitl-{self.sysid}", daemon=True)
             self._thread.start()
@@ -435,7 +446,7 @@ class SitlVehicle:
         self._thread = None
         self.transport.close()
 
-    def __enter__(self) -> "SitlVehicle":
+    def __enter__(self) -> SitlVehicle:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:
@@ -445,7 +456,7 @@ class SitlVehicle:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
-    def wait_until(self, predicate: Callable[["SitlVehicle"], bool], timeout: float = 5.0) -> bool:
+    def wait_until(self, predicate: Callable[[SitlVehicle], bool], timeout: float = 5.0) -> bool:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             if predicate(self):
@@ -465,7 +476,9 @@ class SitlVehicle:
     def _snapshot(self) -> VehicleSnapshot:
         s = self.world.state
         w = self.world
-        return VehicleSnapshot(s.x, s.y, s.theta, s.v, s.yaw_rate, getattr(w, "altitude", 0.0), getattr(w, "climb", 0.0))
+        return VehicleSnapshot(
+            s.x, s.y, s.theta, s.v, s.yaw_rate, getattr(w, "altitude", 0.0), getattr(w, "climb", 0.0)
+        )
 
     def _flush(self, now: float) -> None:
         peers = self.transport.peers(now)
@@ -483,11 +496,14 @@ class SitlVehicle:
                     events.extend(self.link.receive_datagram(data, addr, self.time_boot_ms))
                 if not self._commanded and any(isinstance(ev, SetpointAccepted) and self._moves(ev) for ev in events):
                     self._commanded = True
-                if self.lockstep_guard_s is not None and any(isinstance(ev, (ArmedChanged, ModeChanged)) for ev in events):
+                if self.lockstep_guard_s is not None and any(
+                    isinstance(ev, (ArmedChanged, ModeChanged)) for ev in events
+                ):
                     # the client learns at once that it may command (a guarded wait for its first
                     # answer must not wait for the next 1 Hz heartbeat, which only comes with time)
-                    self.link._queue(None, self.link.encode(MSG_HEARTBEAT, self._snapshot(), self._reading_msg(),
-                                                            self.time_boot_ms))
+                    self.link._queue(
+                        None, self.link.encode(MSG_HEARTBEAT, self._snapshot(), self._reading_msg(), self.time_boot_ms)
+                    )
                 if self.link._pending_requests:
                     self.link.flush_requests(self._snapshot(), self._reading_msg(), self.time_boot_ms)
             self._flush(time.monotonic())
@@ -533,8 +549,13 @@ class SitlVehicle:
                 engaged = self.link.expects_setpoints  # (a copter's take-off is not waited on)
                 # the guard also covers the first answer: a late first setpoint would make the client
                 # step twice on the reading repeated until then (a different run)
-                guarded = engaged and sent_range and not self._stalled and self.lockstep_guard_s is not None
-                wait = self.lockstep_guard_s if guarded else (self.lockstep_timeout_s if engaged else self.lockstep_idle_s)
+                guard = self.lockstep_guard_s
+                guarded = engaged and sent_range and not self._stalled and guard is not None
+                wait: float = (
+                    guard
+                    if guarded and guard is not None
+                    else (self.lockstep_timeout_s if engaged else self.lockstep_idle_s)
+                )
                 deadline = time.monotonic() + wait
                 matched = False
                 while not self._stop.is_set():
@@ -555,9 +576,12 @@ class SitlVehicle:
                         self.lockstep_timeouts += 1
                         if guarded:
                             self.lockstep_guard_fired += 1
-                            print(f"companion sim: lockstep: no setpoint answered the reading of t = {tbm / 1000.0:.1f} s"
-                                  f" within {wait:g} s of wall time (the client stopped answering?); stepping on,"
-                                  f" {self.lockstep_timeout_s:g} s per reading until it answers again", file=sys.stderr)
+                            print(
+                                f"companion sim: lockstep: no setpoint answered the reading of t = {tbm / 1000.0:.1f} s"
+                                f" within {wait:g} s of wall time (the client stopped answering?); stepping on,"
+                                f" {self.lockstep_timeout_s:g} s per reading until it answers again",
+                                file=sys.stderr,
+                            )
                     if matched:
                         self._stalled = False
                     elif guarded:
@@ -587,8 +611,11 @@ class SitlVehicle:
                 break
 
 
-def run_sitl(on_ready: Callable[[str], None] | None = None, before_run: Callable[[SitlVehicle], None] | None = None,
-             **kwargs: Any) -> SitlVehicle:
+def run_sitl(
+    on_ready: Callable[[str], None] | None = None,
+    before_run: Callable[[SitlVehicle], None] | None = None,
+    **kwargs: Any,
+) -> SitlVehicle:
     """Build a SitlVehicle from ``kwargs`` and run it in this thread until SIGINT/SIGTERM or ``duration``.
 
     ``on_ready`` receives the one-line description (where it listens, its sysid) before the loop;
@@ -616,4 +643,3 @@ def run_sitl(on_ready: Callable[[str], None] | None = None, before_run: Callable
             signal.signal(sig, handler)
         sitl.transport.close()
     return sitl
-

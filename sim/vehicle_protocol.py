@@ -84,8 +84,9 @@ Times: ``now_ms`` is the simulated time in ms, which is also every message's tim
 from __future__ import annotations
 
 import math
+from collections.abc import Hashable, Iterable
 from dataclasses import dataclass, field, fields
-from typing import Any, Hashable, Iterable
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -128,23 +129,27 @@ DEFAULT_INTERVALS_MS: dict[int, int] = {
 }
 
 # Modes this SITL flies: GUIDED follows setpoints, every other one brakes to a stop (no RC input).
-FLYABLE_MODES = frozenset(
-    mc.ROVER_MODES[n] for n in ("MANUAL", "ACRO", "STEERING", "HOLD", "LOITER", "GUIDED")
-)
+FLYABLE_MODES = frozenset(mc.ROVER_MODES[n] for n in ("MANUAL", "ACRO", "STEERING", "HOLD", "LOITER", "GUIDED"))
 COPTER_FLYABLE_MODES = frozenset(
     mc.COPTER_MODES[n] for n in ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "LAND", "BRAKE")
 )
 PX4_FLYABLE_MODES = frozenset(
     [mc.px4_custom_mode(mc.PX4_MAIN_MODES[n]) for n in ("MANUAL", "ALTCTL", "POSCTL", "STABILIZED", "OFFBOARD")]
-    + [mc.PX4_MODE_LOITER])
+    + [mc.PX4_MODE_LOITER]
+)
 PX4_COPTER_ONLY_MODES = frozenset({mc.PX4_MODE_TAKEOFF, mc.PX4_MODE_LAND})
 PX4_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 release, as a PX4 v1.16 build reports
 
 # copters' vertical flight phases -> EXTENDED_SYS_STATE.landed_state
 LANDED, TAKING_OFF, FLYING, LANDING = "landed", "taking_off", "flying", "landing"
-LANDED_STATE = {LANDED: mavlink2.MAV_LANDED_STATE_ON_GROUND, TAKING_OFF: mavlink2.MAV_LANDED_STATE_TAKEOFF,
-                FLYING: mavlink2.MAV_LANDED_STATE_IN_AIR, LANDING: mavlink2.MAV_LANDED_STATE_LANDING}
+LANDED_STATE = {
+    LANDED: mavlink2.MAV_LANDED_STATE_ON_GROUND,
+    TAKING_OFF: mavlink2.MAV_LANDED_STATE_TAKEOFF,
+    FLYING: mavlink2.MAV_LANDED_STATE_IN_AIR,
+    LANDING: mavlink2.MAV_LANDED_STATE_LANDING,
+}
 GROUND_M = 0.05  # below this altitude a copter is on the ground
+
 
 # A short parameter set, named like ArduPilot Rover's, so parameter-hungry clients finish loading.
 def default_params(sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict[str, float]:
@@ -310,8 +315,14 @@ class RangeReading:
 class VehicleLink:
     """State machine of the vehicle's MAVLink endpoint. Not thread-safe: one owner drives it."""
 
-    def __init__(self, config: VehicleLinkConfig = VehicleLinkConfig(), vehicle: VehicleParams = VehicleParams(),
-                 *, now_unix: float | None = None, signing: Any = None):
+    def __init__(
+        self,
+        config: VehicleLinkConfig = VehicleLinkConfig(),
+        vehicle: VehicleParams = VehicleParams(),
+        *,
+        now_unix: float | None = None,
+        signing: Any = None,
+    ):
         """now_unix: wall clock for the initial signing timestamp (with a key; default now).
         signing: an existing ``companion.mavlink.signing.LinkSigning`` to keep (a rebooted vehicle keeps
         its key and the streams it has seen, as ArduPilot keeps them in storage)."""
@@ -393,8 +404,10 @@ class VehicleLink:
         if self._stream_start_ms is None or self._stream_last_ms is None:
             return False
         gap_ms = 1000.0 / mc.PX4_OFFBOARD_MIN_RATE_HZ
-        return (now_ms - self._stream_last_ms <= gap_ms
-                and self._stream_last_ms - self._stream_start_ms > mc.PX4_OFFBOARD_PROOF_S * 1000.0)
+        return (
+            now_ms - self._stream_last_ms <= gap_ms
+            and self._stream_last_ms - self._stream_start_ms > mc.PX4_OFFBOARD_PROOF_S * 1000.0
+        )
 
     def update(self, now_ms: int, altitude: float, climb: float) -> list[Any]:
         """Once per simulation period, before :meth:`command`: the world's altitude (m, up) and
@@ -492,8 +505,11 @@ class VehicleLink:
         if mode != self.mode:
             self.mode = mode
             self._clear_setpoint()
-            if self.profile.multicopter and self.phase == TAKING_OFF and not (
-                    mode == mc.COPTER_MODE_GUIDED or mode == mc.PX4_MODE_TAKEOFF):
+            if (
+                self.profile.multicopter
+                and self.phase == TAKING_OFF
+                and not (mode == mc.COPTER_MODE_GUIDED or mode == mc.PX4_MODE_TAKEOFF)
+            ):
                 self.phase = FLYING if self.altitude > GROUND_M else LANDED  # take-off abandoned
                 self.takeoff_target_m = None
         return True
@@ -557,7 +573,11 @@ class VehicleLink:
             return []
         events: list[Any] = []
         for msg in msgs:
-            if self.signing is not None and msg.get_type() == "BAD_DATA" and "signature" in str(getattr(msg, "reason", "")):
+            if (
+                self.signing is not None
+                and msg.get_type() == "BAD_DATA"
+                and "signature" in str(getattr(msg, "reason", ""))
+            ):
                 self._count_refused(msg)
                 continue
             if msg.get_type() in ("BAD_DATA", "UNKNOWN") or msg.get_msgId() < 0:
@@ -574,12 +594,18 @@ class VehicleLink:
         c = self.counters
         c.signature_refused += 1
         data = bytes(getattr(msg, "data", b"") or b"")
-        msgid = (data[7] | (data[8] << 8) | (data[9] << 16)) if len(data) >= 10 and data[0] == 0xFD else (
-            data[5] if len(data) >= 6 else -1)
+        msgid = (
+            (data[7] | (data[8] << 8) | (data[9] << 16))
+            if len(data) >= 10 and data[0] == 0xFD
+            else (data[5] if len(data) >= 6 else -1)
+        )
         if msgid == mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
             c.setpoints_refused_signature += 1
-        elif msgid in (mavlink2.MAVLINK_MSG_ID_COMMAND_LONG, mavlink2.MAVLINK_MSG_ID_COMMAND_INT,
-                       mavlink2.MAVLINK_MSG_ID_SET_MODE):
+        elif msgid in (
+            mavlink2.MAVLINK_MSG_ID_COMMAND_LONG,
+            mavlink2.MAVLINK_MSG_ID_COMMAND_INT,
+            mavlink2.MAVLINK_MSG_ID_SET_MODE,
+        ):
             c.commands_refused_signature += 1
 
     def _targets_me(self, msg: Any, *, strict: bool = False) -> bool:
@@ -616,10 +642,13 @@ class VehicleLink:
                     self._send_param(peer, name, i)
         elif mtype == "PARAM_REQUEST_READ":
             if self._targets_me(msg):
-                name = msg.param_id if msg.param_index < 0 else (
-                    self._param_names[msg.param_index] if msg.param_index < len(self._param_names) else None)
-                if name in self.params:
-                    self._send_param(peer, name, self._param_names.index(name))
+                wanted: str | None = (
+                    msg.param_id
+                    if msg.param_index < 0
+                    else (self._param_names[msg.param_index] if msg.param_index < len(self._param_names) else None)
+                )
+                if wanted is not None and wanted in self.params:
+                    self._send_param(peer, wanted, self._param_names.index(wanted))
         elif mtype == "PARAM_SET":
             if self._targets_me(msg) and msg.param_id in self.params and math.isfinite(msg.param_value):
                 self.params[msg.param_id] = float(msg.param_value)
@@ -723,8 +752,11 @@ class VehicleLink:
             else:
                 result = C.MAV_RESULT_FAILED
         elif cmd in (C.MAV_CMD_REQUEST_MESSAGE, C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
-            mid = MSG_AUTOPILOT_VERSION if cmd == C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else (
-                int(p1) if math.isfinite(p1) else -1)
+            mid = (
+                MSG_AUTOPILOT_VERSION
+                if cmd == C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+                else (int(p1) if math.isfinite(p1) else -1)
+            )
             result = C.MAV_RESULT_ACCEPTED if mid in self._requestable() else C.MAV_RESULT_FAILED
             if result == C.MAV_RESULT_ACCEPTED:
                 self._pending_requests.append((peer, mid))
@@ -772,8 +804,12 @@ class VehicleLink:
         if not base_mode & C.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return C.MAV_RESULT_UNSUPPORTED
         old = self.mode
-        if (self.profile.px4 and self.profile.in_control_mode(custom_mode) and not self.profile.in_control_mode(old)
-                and not self.proof_of_life(self._now_ms)):
+        if (
+            self.profile.px4
+            and self.profile.in_control_mode(custom_mode)
+            and not self.profile.in_control_mode(old)
+            and not self.proof_of_life(self._now_ms)
+        ):
             self.counters.offboard_refused += 1
             self._statustext(C.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
             return C.MAV_RESULT_TEMPORARILY_REJECTED
@@ -788,17 +824,43 @@ class VehicleLink:
         mav, C, cfg = self._mav, mavlink2, self.config
         t = int(now_ms) & 0xFFFFFFFF
         sec = r.sectors_m if r.sectors_m is not None else ()
-        cms = [cfg.max_distance_cm + 1 if not math.isfinite(d) else min(max(int(round(d * 100.0)), 0), 65534)
-               for d in sec]
+        cms = [
+            cfg.max_distance_cm + 1 if not math.isfinite(d) else min(max(int(round(d * 100.0)), 0), 65534) for d in sec
+        ]
         if cfg.sensor_form == "proximity":
-            return [mav.distance_sensor_encode(t, cfg.min_distance_cm, cfg.max_distance_cm, cm, C.MAV_DISTANCE_SENSOR_LASER,
-                                               PROXIMITY_SENSOR_ID + k, k, 255, 0.0, 0.0, [0.0] * 4, 0)
-                    for k, cm in enumerate(cms)]
+            return [
+                mav.distance_sensor_encode(
+                    t,
+                    cfg.min_distance_cm,
+                    cfg.max_distance_cm,
+                    cm,
+                    C.MAV_DISTANCE_SENSOR_LASER,
+                    PROXIMITY_SENSOR_ID + k,
+                    k,
+                    255,
+                    0.0,
+                    0.0,
+                    [0.0] * 4,
+                    0,
+                )
+                for k, cm in enumerate(cms)
+            ]
         # element i centred at 2.5 + 5 i deg: no element straddles the heading or the tail, so the
         # side of the nearest element is always known (companion.mavlink.sectors)
         dist = (cms + [65535] * 72)[:72]
-        return [mav.obstacle_distance_encode(t * 1000, C.MAV_DISTANCE_SENSOR_LASER, dist, 5, cfg.min_distance_cm,
-                                             cfg.max_distance_cm, 5.0, OBSTACLE_DISTANCE_OFFSET_DEG, C.MAV_FRAME_BODY_FRD)]
+        return [
+            mav.obstacle_distance_encode(
+                t * 1000,
+                C.MAV_DISTANCE_SENSOR_LASER,
+                dist,
+                5,
+                cfg.min_distance_cm,
+                cfg.max_distance_cm,
+                5.0,
+                OBSTACLE_DISTANCE_OFFSET_DEG,
+                C.MAV_FRAME_BODY_FRD,
+            )
+        ]
 
     def _set_interval(self, p1: float, p2: float) -> int:
         if not (math.isfinite(p1) and math.isfinite(p2)):
@@ -818,7 +880,9 @@ class VehicleLink:
         return mavlink2.MAV_RESULT_ACCEPTED
 
     def _ack(self, peer: Any, msg: Any, command: int, result: int, events: list[Any]) -> None:
-        self._queue(peer, self._mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        self._queue(
+            peer, self._mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        )
         events.append(CommandAnswered(command, result))
 
     # --- bytes out --------------------------------------------------------------------------
@@ -832,8 +896,12 @@ class VehicleLink:
         self._queue(None, self._mav.statustext_encode(severity, text.encode()[:50]))
 
     def _send_param(self, peer: Any, name: str, index: int) -> None:
-        self._queue(peer, self._mav.param_value_encode(
-            name.encode(), self.params[name], mavlink2.MAV_PARAM_TYPE_REAL32, len(self._param_names), index))
+        self._queue(
+            peer,
+            self._mav.param_value_encode(
+                name.encode(), self.params[name], mavlink2.MAV_PARAM_TYPE_REAL32, len(self._param_names), index
+            ),
+        )
 
     def packets_to_send(self) -> list[tuple[Any, bytes]]:
         """Drain the outgoing packets: (peer, bytes); peer None = every peer,
@@ -847,8 +915,15 @@ class VehicleLink:
         if reading is not None:
             self.has_reading = True
         sent_range = False
-        for mid in (MSG_HEARTBEAT, MSG_SYS_STATUS, MSG_DISTANCE_SENSOR, MSG_LOCAL_POSITION_NED,
-                    MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT, MSG_EXTENDED_SYS_STATE):
+        for mid in (
+            MSG_HEARTBEAT,
+            MSG_SYS_STATUS,
+            MSG_DISTANCE_SENSOR,
+            MSG_LOCAL_POSITION_NED,
+            MSG_ATTITUDE,
+            MSG_GLOBAL_POSITION_INT,
+            MSG_EXTENDED_SYS_STATE,
+        ):
             iv = self._intervals.get(mid, -1)
             if iv <= 0 or now_ms < self._next_due.get(mid, 0):
                 continue
@@ -856,7 +931,7 @@ class VehicleLink:
                 continue
             nxt = self._next_due.get(mid, 0) + iv
             self._next_due[mid] = nxt if nxt > now_ms else now_ms + iv  # no burst after falling behind
-            if mid == MSG_DISTANCE_SENSOR and self.config.sensor_form != "distance":
+            if mid == MSG_DISTANCE_SENSOR and reading is not None and self.config.sensor_form != "distance":
                 for m in self.encode_sectors(reading, now_ms):
                     self._queue(None, m)
                 sent_range = True
@@ -887,13 +962,17 @@ class VehicleLink:
         if mid == MSG_EXTENDED_SYS_STATE:
             return mav.extended_sys_state_encode(C.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
         if mid == MSG_SYS_STATUS:
-            bits = (C.MAV_SYS_STATUS_SENSOR_3D_GYRO | C.MAV_SYS_STATUS_SENSOR_LASER_POSITION
-                    | C.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+            bits = (
+                C.MAV_SYS_STATUS_SENSOR_3D_GYRO
+                | C.MAV_SYS_STATUS_SENSOR_LASER_POSITION
+                | C.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            )
             healthy = bits if self.has_reading else bits & ~C.MAV_SYS_STATUS_SENSOR_LASER_POSITION
             return mav.sys_status_encode(bits, bits, healthy, 0, 12600, -1, -1, 0, 0, 0, 0, 0, 0)
         if mid == MSG_ATTITUDE:
-            return mav.attitude_encode(t, 0.0, 0.0, frames.heading_to_yaw_ned(s.theta), 0.0, 0.0,
-                                       frames.yaw_rate_map_to_ned(s.yaw_rate))
+            return mav.attitude_encode(
+                t, 0.0, 0.0, frames.heading_to_yaw_ned(s.theta), 0.0, 0.0, frames.yaw_rate_map_to_ned(s.yaw_rate)
+            )
         vx_map, vy_map = s.v * math.cos(s.theta), s.v * math.sin(s.theta)
         vn, ve = frames.map_to_ned_xy(vx_map, vy_map)
         n, e = frames.map_to_ned_xy(s.x, s.y)
@@ -907,28 +986,53 @@ class VehicleLink:
             lon = HOME_LON_DEG + math.degrees(e / (_EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
             hdg = int(round(frames.heading_to_compass_deg(s.theta) * 100)) % 36000
             alt_mm = int(round(float(s.altitude) * 1000))
-            return mav.global_position_int_encode(t, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                                  int(HOME_ALT_M * 1000) + alt_mm, alt_mm, int(round(vn * 100)),
-                                                  int(round(ve * 100)), int(round(-float(s.climb) * 100)), hdg)
+            return mav.global_position_int_encode(
+                t,
+                int(round(lat * 1e7)),
+                int(round(lon * 1e7)),
+                int(HOME_ALT_M * 1000) + alt_mm,
+                alt_mm,
+                int(round(vn * 100)),
+                int(round(ve * 100)),
+                int(round(-float(s.climb) * 100)),
+                hdg,
+            )
         if mid == MSG_DISTANCE_SENSOR:
             assert r is not None
             return encode_distance_sensor(mav, r, t, self.config.min_distance_cm, self.config.max_distance_cm)
         if mid == MSG_HOME_POSITION:
-            return mav.home_position_encode(int(HOME_LAT_DEG * 1e7), int(HOME_LON_DEG * 1e7), int(HOME_ALT_M * 1000),
-                                            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t * 1000)
+            return mav.home_position_encode(
+                int(HOME_LAT_DEG * 1e7),
+                int(HOME_LON_DEG * 1e7),
+                int(HOME_ALT_M * 1000),
+                0.0,
+                0.0,
+                0.0,
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+                0.0,
+                0.0,
+                t * 1000,
+            )
         if mid == MSG_AUTOPILOT_VERSION:
-            caps = (C.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | C.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                    | C.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | C.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
+            caps = (
+                C.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | C.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | C.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | C.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+            )
             version = (4 << 24) | (5 << 16) | (0 << 8) | 255  # 4.5.0 official, like a Rover-4.5 build
             if self.profile.px4:
                 version = PX4_VERSION
-            return mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
-                                                self.config.sysid)
+            return mav.autopilot_version_encode(
+                caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.config.sysid
+            )
         raise ValueError(f"cannot encode message id {mid}")
 
 
-def encode_distance_sensor(mav: Any, r: RangeReading, time_boot_ms: int, min_cm: int, max_cm: int,
-                           sensor_id: int = 0) -> Any:
+def encode_distance_sensor(
+    mav: Any, r: RangeReading, time_boot_ms: int, min_cm: int, max_cm: int, sensor_id: int = 0
+) -> Any:
     """DISTANCE_SENSOR for one reading: cm, side as orientation YAW_90 (right) / YAW_270 (left),
     signal_quality 0 (unknown) when valid and 1 when invalid (DESIGN section 3)."""
     if r.valid and math.isfinite(r.d):
@@ -939,8 +1043,19 @@ def encode_distance_sensor(mav: Any, r: RangeReading, time_boot_ms: int, min_cm:
         cm = max_cm + 1  # no return: out of range, as ArduPilot reports it
     cm = min(max(cm, 0), 65535)
     return mav.distance_sensor_encode(
-        int(time_boot_ms) & 0xFFFFFFFF, min_cm, max_cm, cm, mavlink2.MAV_DISTANCE_SENSOR_LASER, sensor_id,
-        mc.side_to_orientation(r.side), 255, 0.0, 0.0, [0.0, 0.0, 0.0, 0.0], 0 if r.valid else 1)
+        int(time_boot_ms) & 0xFFFFFFFF,
+        min_cm,
+        max_cm,
+        cm,
+        mavlink2.MAV_DISTANCE_SENSOR_LASER,
+        sensor_id,
+        mc.side_to_orientation(r.side),
+        255,
+        0.0,
+        0.0,
+        [0.0, 0.0, 0.0, 0.0],
+        0 if r.valid else 1,
+    )
 
 
 def peer_targets(dest: Any, peers: Iterable[Any]) -> list[Any]:

@@ -7,7 +7,8 @@ import math
 import struct
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -98,7 +99,6 @@ class WireTap:
             out.append((data, addr))
         return out
 
-
     def answer_stats(self, period_s: float) -> dict[str, Any]:
         """Readings sent from the first answered one to the last answered one (the span the client
         was commanding): ``readings``, ``in_time`` (answered within one period ``period_s``),
@@ -108,15 +108,27 @@ class WireTap:
             answers = dict(self.answer_ms)
             order = list(self.sent_order)
         lat = np.asarray(list(answers.values()), dtype=float)
-        out: dict[str, Any] = {"readings": 0, "in_time": 0, "late": 0, "unanswered": 0, "missed": 0,
-                               "latency_ms_p50": percentile(lat, 50), "latency_ms_p99": percentile(lat, 99),
-                               "latency_ms_max": float(lat.max()) if lat.size else math.nan}
+        out: dict[str, Any] = {
+            "readings": 0,
+            "in_time": 0,
+            "late": 0,
+            "unanswered": 0,
+            "missed": 0,
+            "latency_ms_p50": percentile(lat, 50),
+            "latency_ms_p99": percentile(lat, 99),
+            "latency_ms_max": float(lat.max()) if lat.size else math.nan,
+        }
         if not answers:
             return out
         first, last = min(answers), max(answers)
         span = [t for t in order if first <= t <= last]
         in_time = sum(1 for t in span if answers.get(t, math.inf) <= period_s * 1e3)
         late = sum(1 for t in span if t in answers and answers[t] > period_s * 1e3)
-        out.update(readings=len(span), in_time=in_time, late=late, unanswered=len(span) - in_time - late,
-                   missed=len(span) - in_time)
+        out.update(
+            readings=len(span),
+            in_time=in_time,
+            late=late,
+            unanswered=len(span) - in_time - late,
+            missed=len(span) - in_time,
+        )
         return out

@@ -65,7 +65,14 @@ def _finite_or_zero(u: float) -> float:
 class World:
     """One vehicle around one obstacle. ``seed`` seeds the sensor noise (np.random.default_rng)."""
 
-    def __init__(self, spec: ObstacleSpec, vehicle: VehicleParams, sensor: SensorParams, seed: int, start: StartPose | None = None):
+    def __init__(
+        self,
+        spec: ObstacleSpec,
+        vehicle: VehicleParams,
+        sensor: SensorParams,
+        seed: int,
+        start: StartPose | None = None,
+    ):
         self.spec = spec
         self.vehicle = vehicle
         self.sensor_params = sensor
@@ -73,7 +80,9 @@ class World:
         self.direction = 1 if spec.direction == "ccw" else -1
         pose = start or spec.start or default_start(spec)
         self.start = pose
-        self.state = VehicleState(t=0.0, x=float(pose.x), y=float(pose.y), theta=wrap_pi(float(pose.theta)), v=0.0, yaw_rate=0.0)
+        self.state = VehicleState(
+            t=0.0, x=float(pose.x), y=float(pose.y), theta=wrap_pi(float(pose.theta)), v=0.0, yaw_rate=0.0
+        )
         self._sensor = RangeSensor(sensor, np.random.default_rng(seed))
         self._seed = seed
         qx, qy, d, arc = self.obstacle.nearest(self.state.x, self.state.y)
@@ -145,9 +154,19 @@ class World:
         s = self.state
         qx, qy, d, arc = self._near
         return Truth(
-            t=s.t, x=s.x, y=s.y, theta=s.theta, v=s.v,
-            distance=d, nearest_x=qx, nearest_y=qy, arc=arc,
+            t=s.t,
+            x=s.x,
+            y=s.y,
+            theta=s.theta,
+            v=s.v,
+            distance=d,
+            nearest_x=qx,
+            nearest_y=qy,
+            arc=arc,
             side=side_of(s.x, s.y, s.theta, qx, qy),
-            progress_m=self._progress, laps=self._progress / self.obstacle.perimeter,
-            min_clearance=self._min_clearance, collisions=self._collisions, altitude=self.altitude,
+            progress_m=self._progress,
+            laps=self._progress / self.obstacle.perimeter,
+            min_clearance=self._min_clearance,
+            collisions=self._collisions,
+            altitude=self.altitude,
         )

@@ -5,14 +5,24 @@ Rooms, lowest first (a module may import its own room and the rooms below it):
 protocols (the contracts) < companion.core (the pure algorithm) < companion.telemetry (what a run
 publishes and records) < companion.mavlink (the vehicle link and the service) < sim (the simulated
 vehicle and world) < companion.commands and companion.cli (the commands that compose them)."""
+
 from __future__ import annotations
 
 import ast
 import pathlib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-RANK = {"protocols": 0, "companion.core": 1, "companion.telemetry": 2, "companion.mavlink": 3, "sim": 4,
-        "companion.commands": 5, "companion.cli": 5, "companion.__main__": 5, "companion": 5}
+RANK = {
+    "protocols": 0,
+    "companion.core": 1,
+    "companion.telemetry": 2,
+    "companion.mavlink": 3,
+    "sim": 4,
+    "companion.commands": 5,
+    "companion.cli": 5,
+    "companion.__main__": 5,
+    "companion": 5,
+}
 
 
 def modules() -> dict[str, pathlib.Path]:
@@ -33,6 +43,7 @@ def room(name: str) -> str:
 
 def imports(mods: dict[str, pathlib.Path]) -> dict[str, set[str]]:
     """Every project module each module imports, wherever the import statement stands."""
+
     def resolve(name: str) -> str | None:
         while name and name not in mods:
             name = name.rpartition(".")[0]
@@ -54,15 +65,24 @@ def imports(mods: dict[str, pathlib.Path]) -> dict[str, set[str]]:
 
 def test_every_module_is_in_a_room_and_imports_only_downward():
     graph = imports(modules())
-    upward = sorted(f"{m} ({room(m)}) imports {d} ({room(d)})" for m, deps in graph.items() for d in deps
-                    if RANK[room(d)] > RANK[room(m)])
+    upward = sorted(
+        f"{m} ({room(m)}) imports {d} ({room(d)})"
+        for m, deps in graph.items()
+        for d in deps
+        if RANK[room(d)] > RANK[room(m)]
+    )
     assert not upward, "upward imports:\n" + "\n".join(upward)
 
 
 def test_the_core_imports_nothing_of_the_mavlink_telemetry_or_sim_side():
     graph = imports(modules())
-    bad = sorted(f"{m} imports {d}" for m, deps in graph.items() if room(m) == "companion.core"
-                 for d in deps if room(d) not in ("companion.core", "protocols"))
+    bad = sorted(
+        f"{m} imports {d}"
+        for m, deps in graph.items()
+        if room(m) == "companion.core"
+        for d in deps
+        if room(d) not in ("companion.core", "protocols")
+    )
     assert not bad, "\n".join(bad)
 
 

@@ -29,7 +29,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -54,7 +53,11 @@ def _binary(var: str) -> Path:
 
 def _defaults(binary: Path, var: str, parm: str) -> list[str]:
     env = os.environ.get(var)
-    files = env.split(",") if env else [str(binary.parent.parent.parent.parent / "Tools" / "autotest" / "default_params" / parm)]
+    files = (
+        env.split(",")
+        if env
+        else [str(binary.parent.parent.parent.parent / "Tools" / "autotest" / "default_params" / parm)]
+    )
     for f in files:
         if not Path(f).is_file():
             pytest.skip(f"parameter file {f} not found: set {var} to ArduPilot's default_params/{parm}")
@@ -89,8 +92,15 @@ def _obstacle_file(tmp_path: Path) -> Path:
     r = RADIUS + CLEARANCE0
     cx, cy = r * math.cos(theta + math.pi / 2), r * math.sin(theta + math.pi / 2)
     path = tmp_path / "obstacle.json"
-    path.write_text(json.dumps({"name": "ardupilot-circle", "direction": "ccw",
-                                "shape": {"type": "circle", "center": [round(cx, 3), round(cy, 3)], "radius": RADIUS}}))
+    path.write_text(
+        json.dumps(
+            {
+                "name": "ardupilot-circle",
+                "direction": "ccw",
+                "shape": {"type": "circle", "center": [round(cx, 3), round(cy, 3)], "radius": RADIUS},
+            }
+        )
+    )
     return path
 
 
@@ -104,8 +114,9 @@ def _stop(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 15.
             proc.wait(5)
 
 
-def _lap(tmp_path: Path, binary: Path, model: str, defaults: list[str], service_args: list[str],
-         budget_s: float) -> tuple[dict, str, str]:
+def _lap(
+    tmp_path: Path, binary: Path, model: str, defaults: list[str], service_args: list[str], budget_s: float
+) -> tuple[dict, str, str]:
     speedup = float(os.environ.get("ARDUPILOT_SPEEDUP", "5"))
     extra = tmp_path / "companion.parm"
     extra.write_text("AVOID_ENABLE 0\nFENCE_ENABLE 0\n")
@@ -119,20 +130,71 @@ def _lap(tmp_path: Path, binary: Path, model: str, defaults: list[str], service_
     try:
         # listeners first: the autopilot's udpclient serial ports send to them
         service = subprocess.Popen(
-            [sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{p_service}", "--engage",
-             "--no-zenoh", "--log-dir", str(tmp_path), *service_args],
-            stdout=logs["service"], stderr=subprocess.STDOUT, env=env, cwd=tmp_path)
+            [
+                sys.executable,
+                "-m",
+                "companion",
+                "run",
+                "--connect",
+                f"udpin:127.0.0.1:{p_service}",
+                "--engage",
+                "--no-zenoh",
+                "--log-dir",
+                str(tmp_path),
+                *service_args,
+            ],
+            stdout=logs["service"],
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=tmp_path,
+        )
         procs.append(service)
         attach = subprocess.Popen(
-            [sys.executable, "-m", "companion", "sim", "--attach", f"udpin:127.0.0.1:{p_attach}", "--obstacle",
-             str(obstacle), "--laps", "1", "--duration", str(budget_s), "--json"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+            [
+                sys.executable,
+                "-m",
+                "companion",
+                "sim",
+                "--attach",
+                f"udpin:127.0.0.1:{p_attach}",
+                "--obstacle",
+                str(obstacle),
+                "--laps",
+                "1",
+                "--duration",
+                str(budget_s),
+                "--json",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=tmp_path,
+        )
         procs.append(attach)
         ardupilot = subprocess.Popen(
-            [str(binary), "--model", model, "-I", str(_free_instance()), "-w", "--speedup", f"{speedup:g}",
-             "--defaults", ",".join([*defaults, str(extra)]), "--home", HOME,
-             "--serial0", f"udpclient:127.0.0.1:{p_service}", "--serial1", f"udpclient:127.0.0.1:{p_attach}"],
-            stdout=logs["ardupilot"], stderr=subprocess.STDOUT, cwd=tmp_path)
+            [
+                str(binary),
+                "--model",
+                model,
+                "-I",
+                str(_free_instance()),
+                "-w",
+                "--speedup",
+                f"{speedup:g}",
+                "--defaults",
+                ",".join([*defaults, str(extra)]),
+                "--home",
+                HOME,
+                "--serial0",
+                f"udpclient:127.0.0.1:{p_service}",
+                "--serial1",
+                f"udpclient:127.0.0.1:{p_attach}",
+            ],
+            stdout=logs["ardupilot"],
+            stderr=subprocess.STDOUT,
+            cwd=tmp_path,
+        )
         procs.append(ardupilot)
         # the attach process ends by itself after the lap or `budget_s` of vehicle time after its first
         # reading; the wall-clock guard allows a slow machine (speed-up not reached) a factor of 4
@@ -176,7 +238,8 @@ def test_ardupilot_rover_laps_a_circle(tmp_path):
 def test_ardupilot_copter_laps_a_circle(tmp_path):
     binary = _binary("ARDUPILOT_COPTER")
     defaults = _defaults(binary, "ARDUPILOT_COPTER_DEFAULTS", "copter.parm")
-    truth, service_log, _ = _lap(tmp_path, binary, "quad", defaults,
-                                 ["--particles", "1000", "--altitude", "3", "--land-on-exit"], budget_s=300.0)
+    truth, service_log, _ = _lap(
+        tmp_path, binary, "quad", defaults, ["--particles", "1000", "--altitude", "3", "--land-on-exit"], budget_s=300.0
+    )
     _check(truth, service_log)
     assert "ardupilot-copter" in service_log

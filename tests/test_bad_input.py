@@ -26,9 +26,15 @@ OBSTACLE_RULES = [
     ({}, "shape"),
     ({"shape": {"type": "circle", "center": [0, 0], "radius": 2}, "colour": "red"}, "colour"),
     ({"shape": {"type": "polygon", "vertices": [[0, 0], [1, 0]], "corner_radius": 0.2}}, "shape.vertices"),
-    ({"shape": {"type": "polygon", "vertices": [[0, 0], [4, 4], [4, 0], [0, 4]], "corner_radius": 0.2}}, "shape.vertices"),
+    (
+        {"shape": {"type": "polygon", "vertices": [[0, 0], [4, 4], [4, 0], [0, 4]], "corner_radius": 0.2}},
+        "shape.vertices",
+    ),
     ({"shape": {"type": "polygon", "vertices": SQUARE, "corner_radius": 0}}, "shape.corner_radius"),
-    ({"shape": {"type": "polygon", "vertices": [[0, 0], [1, 1], [2, 2], [3, 3]], "corner_radius": 0.1}}, "shape.vertices"),
+    (
+        {"shape": {"type": "polygon", "vertices": [[0, 0], [1, 1], [2, 2], [3, 3]], "corner_radius": 0.1}},
+        "shape.vertices",
+    ),
     ({"shape": {"type": "spline", "points": [[0, 0], [0, 0], [1, 1], [2, 0]]}}, "shape.points"),
     ({**CIRCLE, "direction": "up"}, "direction"),
     ({**CIRCLE, "start": {"x": 0, "y": 0, "heading_deg": 0}}, "start"),
@@ -68,8 +74,14 @@ def test_not_json_and_missing_obstacle_file(tmp_path, capsys):
 def test_other_commands_reject_the_obstacle_file_the_same_way(cmd, tmp_path, capsys):
     path = tmp_path / "bad.json"
     path.write_text(json.dumps({"shape": {"type": "circle", "center": [0, 0], "radius": 0}}))
-    assert main([cmd, "--obstacle", str(path), "--no-log", "--no-zenoh"] if cmd == "demo" else
-                [cmd, "--obstacle", str(path), "--duration", "1"]) == 2
+    assert (
+        main(
+            [cmd, "--obstacle", str(path), "--no-log", "--no-zenoh"]
+            if cmd == "demo"
+            else [cmd, "--obstacle", str(path), "--duration", "1"]
+        )
+        == 2
+    )
     assert "shape.radius" in _one_error_line(capsys)
 
 
@@ -79,11 +91,11 @@ CONFIG_RULES = [
     ("[estimator]\nkappa_sd = -1\n", "estimator.kappa_sd"),
     ("[estimator]\nbogus = 1\n", "estimator.bogus"),
     ("[planner]\nd_des = 0.1\n", "planner.d_des"),
-    ("[planner]\ndistance_cost = \"other\"\n", "planner.distance_cost"),
+    ('[planner]\ndistance_cost = "other"\n', "planner.distance_cost"),
     ("[planner]\nlambdas = []\n", "planner.lambdas"),
-    ("[vehicle]\nv_max = \"fast\"\n", "vehicle.v_max"),
+    ('[vehicle]\nv_max = "fast"\n', "vehicle.v_max"),
     ("[nothing]\nx = 1\n", "nothing"),
-    ("direction = \"up\"\n", "direction"),
+    ('direction = "up"\n', "direction"),
     ("this is = not toml [\n", "not valid TOML"),
 ]
 
@@ -100,8 +112,12 @@ def test_simulate_bad_config_file_one_line_exit_2(text, field, tmp_path, capsys)
 def test_real_process_exit_code_and_single_line(tmp_path):
     path = tmp_path / "bad.json"
     path.write_text(json.dumps({"shape": {"type": "circle", "center": [0, 0], "radius": -3}}))
-    r = subprocess.run([sys.executable, "-m", "companion", "simulate", "--obstacle", str(path), "--no-log"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "companion", "simulate", "--obstacle", str(path), "--no-log"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2
     assert r.stdout == ""
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]

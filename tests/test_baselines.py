@@ -7,16 +7,21 @@ import math
 import numpy as np
 import pytest
 
-from companion.core import baselines
 from companion.commands.closed_loop import run_episode
+from companion.core import baselines
 from companion.core.config import ConfigError, Params
 from companion.core.types import Measurement, Pose
 from sim.scenarios import _with_start
 
 
 def _circle(direction: str, radius: float = 3.0):
-    return _with_start({"name": f"circle-{direction}", "shape": {"type": "circle", "center": [0.0, 0.0], "radius": radius},
-                        "direction": direction})
+    return _with_start(
+        {
+            "name": f"circle-{direction}",
+            "shape": {"type": "circle", "center": [0.0, 0.0], "radius": radius},
+            "direction": direction,
+        }
+    )
 
 
 class _Patched:
@@ -38,7 +43,9 @@ class _Patched:
 def test_circle_both_directions_keep_side_and_distance(name, direction, monkeypatch):
     _Patched(monkeypatch)
     spec = _circle(direction)
-    res = run_episode(spec, Params(), seed=3, controller=name, noise=0.1, controller_kwargs={"speed": 0.5}, stop_on_stall_s=30)
+    res = run_episode(
+        spec, Params(), seed=3, controller=name, noise=0.1, controller_kwargs={"speed": 0.5}, stop_on_stall_s=30
+    )
     s = res.summary
     assert s["collisions"] == 0
     assert s["laps"] >= 1.0  # progress counts only in the required direction

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 
 import pytest
 
-from companion.commands import campaign
 from companion.cli import main
+from companion.commands import campaign
 
 PY = sys.executable
 
@@ -22,23 +21,55 @@ def _run_cli(args, capsys):
 
 def test_pf_campaign_lines_resume_and_summary(tmp_path, capsys):
     out = tmp_path / "c.jsonl"
-    args = ["--episodes", "4", "--workers", "2", "--particles", "200", "--max-time", "15", "--seed", "5",
-            "--out", str(out), "--json"]
+    args = [
+        "--episodes",
+        "4",
+        "--workers",
+        "2",
+        "--particles",
+        "200",
+        "--max-time",
+        "15",
+        "--seed",
+        "5",
+        "--out",
+        str(out),
+        "--json",
+    ]
     rc, lines = _run_cli(args, capsys)
     assert rc == 0
     summary = json.loads(lines[-1])
     recs = [json.loads(x) for x in out.read_text().splitlines()]
     assert len(recs) == 4 and sorted(r["seed"] for r in recs) == [5, 6, 7, 8]
-    for key in ("episodes", "completion_rate", "collisions", "min_clearance_m", "lap_time_s_p50", "failed_seeds",
-                "min_clearance_m_p1", "min_clearance_m_p5", "min_clearance_m_p50", "mean_speed_mps"):
+    for key in (
+        "episodes",
+        "completion_rate",
+        "collisions",
+        "min_clearance_m",
+        "lap_time_s_p50",
+        "failed_seeds",
+        "min_clearance_m_p1",
+        "min_clearance_m_p5",
+        "min_clearance_m_p50",
+        "mean_speed_mps",
+    ):
         assert key in summary
     assert summary["episodes"] == 4 and summary["ran"] == 4
     assert summary["min_clearance_m"] == min(r["min_clearance_m"] for r in recs)
     assert summary["collisions"] == sum(1 for r in recs if r["collisions"] > 0)
     assert summary["completion_rate"] == sum(r["completed"] for r in recs) / 4
     assert all(r["particles"] == 200 and r["controller"] == "pf" for r in recs)
-    for key in ("completed", "collisions", "min_clearance_m", "lap_time_s", "mean_speed_mps", "path_length_m",
-                "depletions", "fallbacks", "wall_time_s"):
+    for key in (
+        "completed",
+        "collisions",
+        "min_clearance_m",
+        "lap_time_s",
+        "mean_speed_mps",
+        "path_length_m",
+        "depletions",
+        "fallbacks",
+        "wall_time_s",
+    ):
         assert key in recs[0]
     # 15 s is too short for a lap: every seed failed and each has a replayable obstacle file
     failed = {f["seed"]: f for f in summary["failed_seeds"]}
@@ -69,8 +100,24 @@ def test_pf_campaign_lines_resume_and_summary(tmp_path, capsys):
 def test_replayed_failure_matches_the_campaign(tmp_path, capsys):
     """The printed command reruns the episode: same obstacle, seed and (pf) result."""
     out = tmp_path / "b.jsonl"
-    rc, lines = _run_cli(["--controller", "sliding-mode", "--episodes", "1", "--workers", "1", "--max-time", "20",
-                          "--seed", "11", "--out", str(out), "--json"], capsys)
+    rc, lines = _run_cli(
+        [
+            "--controller",
+            "sliding-mode",
+            "--episodes",
+            "1",
+            "--workers",
+            "1",
+            "--max-time",
+            "20",
+            "--seed",
+            "11",
+            "--out",
+            str(out),
+            "--json",
+        ],
+        capsys,
+    )
     rec = json.loads(out.read_text().splitlines()[0])
     fs = json.loads(lines[-1])["failed_seeds"][0]
     cmd = fs["replay"].split("#")[0].split()[1:]  # drop "companion"; default speed, so no "#" note
@@ -84,8 +131,24 @@ def test_replayed_failure_matches_the_campaign(tmp_path, capsys):
 
 def test_baseline_scenario_campaign_and_bad_args(tmp_path, capsys):
     out = tmp_path / "s.jsonl"
-    rc, lines = _run_cli(["--controller", "pid-wall", "--scenario", "circle", "--episodes", "2", "--workers", "1",
-                          "--speed", "0.6", "--out", str(out), "--json"], capsys)
+    rc, lines = _run_cli(
+        [
+            "--controller",
+            "pid-wall",
+            "--scenario",
+            "circle",
+            "--episodes",
+            "2",
+            "--workers",
+            "1",
+            "--speed",
+            "0.6",
+            "--out",
+            str(out),
+            "--json",
+        ],
+        capsys,
+    )
     s = json.loads(lines[-1])
     assert rc == 0 and s["completion_rate"] == 1.0 and s["collisions"] == 0 and s["failed_seeds"] == []
     recs = [json.loads(x) for x in out.read_text().splitlines()]
@@ -106,15 +169,45 @@ def test_faults_flag(tmp_path, capsys):
         assert main(["campaign", "--faults", "--episodes", "1"]) == 2
         assert "companion.commands.faults" in capsys.readouterr().err
     else:  # fault injection is in: a short baseline campaign carries its counters
-        rc = main(["campaign", "--faults", "--controller", "sliding-mode", "--episodes", "1", "--workers", "1",
-                   "--max-time", "30", "--out", str(tmp_path / "f.jsonl"), "--json"])
+        rc = main(
+            [
+                "campaign",
+                "--faults",
+                "--controller",
+                "sliding-mode",
+                "--episodes",
+                "1",
+                "--workers",
+                "1",
+                "--max-time",
+                "30",
+                "--out",
+                str(tmp_path / "f.jsonl"),
+                "--json",
+            ]
+        )
         s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert rc == 0 and isinstance(s.get("faults"), dict)
 
 
 def test_tune_speed_on_a_circle(tmp_path, capsys):
-    rc, lines = _run_cli(["--controller", "sliding-mode", "--scenario", "circle", "--episodes", "1", "--workers", "1",
-                          "--tune-speed", "--out", str(tmp_path / "t.jsonl"), "--json"], capsys)
+    rc, lines = _run_cli(
+        [
+            "--controller",
+            "sliding-mode",
+            "--scenario",
+            "circle",
+            "--episodes",
+            "1",
+            "--workers",
+            "1",
+            "--tune-speed",
+            "--out",
+            str(tmp_path / "t.jsonl"),
+            "--json",
+        ],
+        capsys,
+    )
     res = json.loads(lines[-1])
     assert rc == 0 and res["tuned_speed_mps"] == pytest.approx(0.8)  # a 3 m circle is safe at v_max
     assert res["probes"][0]["collision_free"]
@@ -122,12 +215,39 @@ def test_tune_speed_on_a_circle(tmp_path, capsys):
 
 def test_summary_of_records_directly():
     recs = [
-        {"seed": 1, "controller": "pf", "completed": True, "collisions": 0, "min_clearance_m": 0.9, "lap_time_s": 50.0,
-         "mean_speed_mps": 0.4, "path_length_m": 20.0, "depletions": 1, "fallbacks": 2, "wall_time_s": 1.0, "noise_m": 0.1,
-         "laps": 1.0, "scenario": "random-1"},
-        {"seed": 2, "controller": "pf", "completed": False, "collisions": 3, "min_clearance_m": 0.2, "lap_time_s": None,
-         "mean_speed_mps": 0.2, "path_length_m": 10.0, "depletions": 0, "fallbacks": 0, "wall_time_s": 1.0, "noise_m": 0.1,
-         "laps": 0.4, "scenario": "random-2", "obstacle_file": "x.json"},
+        {
+            "seed": 1,
+            "controller": "pf",
+            "completed": True,
+            "collisions": 0,
+            "min_clearance_m": 0.9,
+            "lap_time_s": 50.0,
+            "mean_speed_mps": 0.4,
+            "path_length_m": 20.0,
+            "depletions": 1,
+            "fallbacks": 2,
+            "wall_time_s": 1.0,
+            "noise_m": 0.1,
+            "laps": 1.0,
+            "scenario": "random-1",
+        },
+        {
+            "seed": 2,
+            "controller": "pf",
+            "completed": False,
+            "collisions": 3,
+            "min_clearance_m": 0.2,
+            "lap_time_s": None,
+            "mean_speed_mps": 0.2,
+            "path_length_m": 10.0,
+            "depletions": 0,
+            "fallbacks": 0,
+            "wall_time_s": 1.0,
+            "noise_m": 0.1,
+            "laps": 0.4,
+            "scenario": "random-2",
+            "obstacle_file": "x.json",
+        },
     ]
     s = campaign.summarize(recs, {"particles": 300})
     assert s["episodes"] == 2 and s["completion_rate"] == 0.5 and s["collisions"] == 1

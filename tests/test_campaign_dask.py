@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from companion.commands import campaign
 from companion.cli import main
+from companion.commands import campaign
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
@@ -58,9 +58,26 @@ def _env() -> dict:
 
 def _start_worker(sched_file: Path, name: str, log: Path) -> subprocess.Popen:
     return subprocess.Popen(
-        [PY, "-m", "distributed.cli.dask_worker", "--scheduler-file", str(sched_file), "--nthreads", "1",
-         "--no-nanny", "--no-dashboard", "--host", "127.0.0.1", "--name", name],
-        cwd=ROOT, env=_env(), stdout=log.open("w"), stderr=subprocess.STDOUT)
+        [
+            PY,
+            "-m",
+            "distributed.cli.dask_worker",
+            "--scheduler-file",
+            str(sched_file),
+            "--nthreads",
+            "1",
+            "--no-nanny",
+            "--no-dashboard",
+            "--host",
+            "127.0.0.1",
+            "--name",
+            name,
+        ],
+        cwd=ROOT,
+        env=_env(),
+        stdout=log.open("w"),
+        stderr=subprocess.STDOUT,
+    )
 
 
 class Cluster:
@@ -68,10 +85,26 @@ class Cluster:
         self.tmp = tmp
         self.file = tmp / "scheduler.json"
         self.procs: list[subprocess.Popen] = []
-        self.procs.append(subprocess.Popen(
-            [PY, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-             "--scheduler-file", str(self.file)],
-            cwd=ROOT, env=_env(), stdout=(tmp / "scheduler.log").open("w"), stderr=subprocess.STDOUT))
+        self.procs.append(
+            subprocess.Popen(
+                [
+                    PY,
+                    "-m",
+                    "distributed.cli.dask_scheduler",
+                    "--host",
+                    "127.0.0.1",
+                    "--port",
+                    "0",
+                    "--no-dashboard",
+                    "--scheduler-file",
+                    str(self.file),
+                ],
+                cwd=ROOT,
+                env=_env(),
+                stdout=(tmp / "scheduler.log").open("w"),
+                stderr=subprocess.STDOUT,
+            )
+        )
         t0 = time.monotonic()
         while not (self.file.exists() and self.file.stat().st_size):
             if time.monotonic() - t0 > 60 or self.procs[0].poll() is not None:
@@ -129,7 +162,9 @@ def test_dask_engine_gives_the_local_engines_episodes_and_resumes_across_engines
     assert len(info) == 2
     assert all(w["numba_threads"] == 1 and w["fingerprint"] == campaign.code_fingerprint() for w in info.values())
     # resume across engines: half locally, the rest on the cluster, then nothing left locally
-    rc, s = _campaign(["--episodes", "3", "--seed", "20", *SMALL, "--json", "--workers", "1", "--out", str(mixed)], capsys)
+    rc, s = _campaign(
+        ["--episodes", "3", "--seed", "20", *SMALL, "--json", "--workers", "1", "--out", str(mixed)], capsys
+    )
     assert rc == 0 and s["ran"] == 3
     rc, s = _campaign([*common, "--scheduler", cluster.address, "--out", str(mixed), "--resume"], capsys)
     assert rc == 0 and s["ran"] == 3 and s["resumed"] == 3 and s["min_clearance_m"] == s_local["min_clearance_m"]
@@ -137,7 +172,16 @@ def test_dask_engine_gives_the_local_engines_episodes_and_resumes_across_engines
     assert rc == 0 and s["ran"] == 0 and s["resumed"] == 6
     assert _by_key(_records(mixed)) == ref
     # an obstacle file travels with the job (the workers need not see the client's disk)
-    obst = ["--obstacle", str(ROOT / "tests" / "obstacles" / OBSTACLE), "--episodes", "2", "--seed", "1", *SMALL, "--json"]
+    obst = [
+        "--obstacle",
+        str(ROOT / "tests" / "obstacles" / OBSTACLE),
+        "--episodes",
+        "2",
+        "--seed",
+        "1",
+        *SMALL,
+        "--json",
+    ]
     a, b = tmp_path / "oa.jsonl", tmp_path / "ob.jsonl"
     rc_a, _ = _campaign([*obst, "--workers", "1", "--out", str(a)], capsys)
     rc_b, _ = _campaign([*obst, "--scheduler", cluster.address, "--out", str(b)], capsys)
@@ -154,16 +198,37 @@ def test_a_worker_killed_mid_episode_loses_and_duplicates_nothing(cluster, tmp_p
         addr = next(a for a, w in client.scheduler_info(n_workers=-1)["workers"].items() if w.get("name") == "victim")
         out = tmp_path / "killed.jsonl"
         n, seed = 14, 40
-        proc = subprocess.Popen([PY, "-m", "companion", "campaign", "--scheduler", cluster.address, "--episodes", str(n),
-                                 "--seed", str(seed), *SMALL, "--out", str(out), "--json"],
-                                cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [
+                PY,
+                "-m",
+                "companion",
+                "campaign",
+                "--scheduler",
+                cluster.address,
+                "--episodes",
+                str(n),
+                "--seed",
+                str(seed),
+                *SMALL,
+                "--out",
+                str(out),
+                "--json",
+            ],
+            cwd=ROOT,
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         in_flight: list[str] = []
         t0 = time.monotonic()
         while time.monotonic() - t0 < 90 and proc.poll() is None:  # wait until the victim is inside an episode
             lines = len(out.read_text().splitlines()) if out.exists() else 0
             if lines >= 1:
-                in_flight = client.run(lambda dask_worker: [str(ts.key) for ts in dask_worker.state.executing],
-                                       workers=[addr])[addr]
+                in_flight = client.run(
+                    lambda dask_worker: [str(ts.key) for ts in dask_worker.state.executing], workers=[addr]
+                )[addr]
                 if in_flight:
                     os.kill(victim.pid, signal.SIGKILL)
                     break
@@ -185,8 +250,17 @@ def test_a_worker_killed_mid_episode_loses_and_duplicates_nothing(cluster, tmp_p
 
     params = with_overrides(Params(), {"estimator.n_particles": 100})
     for s in killed:
-        job = {"seed": s, "controller": "pf", "params": params, "noise": 0.1, "laps": 1.0, "max_time": 8.0,
-               "stall_s": campaign.STALL_S, "controller_kwargs": {}, "scenario": None}
+        job = {
+            "seed": s,
+            "controller": "pf",
+            "params": params,
+            "noise": 0.1,
+            "laps": 1.0,
+            "max_time": 8.0,
+            "stall_s": campaign.STALL_S,
+            "controller_kwargs": {},
+            "scenario": None,
+        }
         again = {k: v for k, v in campaign.run_one(job).items() if k not in TIMING | {"_obstacle"}}
         got = next(r for r in recs if r["seed"] == s)
         assert {k: v for k, v in got.items() if k not in TIMING} == again
@@ -203,8 +277,27 @@ def test_bad_scheduler_arguments(capsys):
 
 def test_sweep_combinations_summary_plot_and_resume(tmp_path, capsys):
     out, png = tmp_path / "sw.jsonl", tmp_path / "sw.png"
-    args = ["--episodes", "2", "--seed", "3", "--particles", "100", "--max-time", "6", "--workers", "2",
-            "--sweep", "d_des=1.2,1.6", "--sweep", "noise=0.05,0.1", "--out", str(out), "--plot", str(png), "--json"]
+    args = [
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+        "--particles",
+        "100",
+        "--max-time",
+        "6",
+        "--workers",
+        "2",
+        "--sweep",
+        "d_des=1.2,1.6",
+        "--sweep",
+        "noise=0.05,0.1",
+        "--out",
+        str(out),
+        "--plot",
+        str(png),
+        "--json",
+    ]
     rc, s = _campaign(args, capsys)
     assert rc == 0
     recs = _records(out)
@@ -224,11 +317,34 @@ def test_sweep_combinations_summary_plot_and_resume(tmp_path, capsys):
     assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # one combination run alone (--set, --noise) is the same episode
     single = tmp_path / "one.jsonl"
-    rc, _ = _campaign(["--episodes", "2", "--seed", "3", "--particles", "100", "--max-time", "6", "--workers", "1",
-                       "--set", "planner.d_des=1.6", "--noise", "0.05", "--out", str(single), "--json"], capsys)
+    rc, _ = _campaign(
+        [
+            "--episodes",
+            "2",
+            "--seed",
+            "3",
+            "--particles",
+            "100",
+            "--max-time",
+            "6",
+            "--workers",
+            "1",
+            "--set",
+            "planner.d_des=1.6",
+            "--noise",
+            "0.05",
+            "--out",
+            str(single),
+            "--json",
+        ],
+        capsys,
+    )
     alone = {r["seed"]: {k: v for k, v in r.items() if k not in TIMING} for r in _records(single)}
-    swept = {r["seed"]: {k: v for k, v in r.items() if k not in TIMING | {"sweep"}}
-             for r in recs if r["sweep"] == {"planner.d_des": 1.6, "noise": 0.05}}
+    swept = {
+        r["seed"]: {k: v for k, v in r.items() if k not in TIMING | {"sweep"}}
+        for r in recs
+        if r["sweep"] == {"planner.d_des": 1.6, "noise": 0.05}
+    }
     assert rc == 0 and alone == swept
     # resume: nothing to run, the file unchanged
     rc, again = _campaign([*args, "--resume"], capsys)
@@ -236,21 +352,24 @@ def test_sweep_combinations_summary_plot_and_resume(tmp_path, capsys):
     assert again["sweep"]["combinations"][3]["min_clearance_m"] == rows[3]["min_clearance_m"]
 
 
-@pytest.mark.parametrize("bad, message", [
-    (["--sweep", "d_des=0.2,1.4"], "planner.d_des: must be > vehicle.d0"),
-    (["--sweep", "d_dez=1,2"], "not a parameter"),
-    (["--sweep", "d_des"], "expected KEY=V1,V2"),
-    (["--sweep", "d_des=1.2,"], "an empty value"),
-    (["--sweep", "d_des=1.2,1.2"], "a value given twice"),
-    (["--sweep", "n_particles=100,1.5"], "estimator.n_particles: must be an integer"),
-    (["--sweep", "noise=0.1,-1"], "noise: must be a number >= 0"),
-    (["--sweep", "direction=cw,ccw"], "own travel direction"),
-    (["--sweep", "d_des=1.2", "--sweep", "planner.d_des=1.4"], "given twice"),
-    (["--set", "j_max=3"], "planner.j_max: Assumption 3.1"),
-    (["--set", "j_max"], "expected KEY=VALUE"),
-    (["--plot", "x.png"], "needs --sweep"),
-    (["--sweep", "d_des=1.2,1.4", "--tune-speed", "--controller", "sliding-mode"], "exclude each other"),
-])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (["--sweep", "d_des=0.2,1.4"], "planner.d_des: must be > vehicle.d0"),
+        (["--sweep", "d_dez=1,2"], "not a parameter"),
+        (["--sweep", "d_des"], "expected KEY=V1,V2"),
+        (["--sweep", "d_des=1.2,"], "an empty value"),
+        (["--sweep", "d_des=1.2,1.2"], "a value given twice"),
+        (["--sweep", "n_particles=100,1.5"], "estimator.n_particles: must be an integer"),
+        (["--sweep", "noise=0.1,-1"], "noise: must be a number >= 0"),
+        (["--sweep", "direction=cw,ccw"], "own travel direction"),
+        (["--sweep", "d_des=1.2", "--sweep", "planner.d_des=1.4"], "given twice"),
+        (["--set", "j_max=3"], "planner.j_max: Assumption 3.1"),
+        (["--set", "j_max"], "expected KEY=VALUE"),
+        (["--plot", "x.png"], "needs --sweep"),
+        (["--sweep", "d_des=1.2,1.4", "--tune-speed", "--controller", "sliding-mode"], "exclude each other"),
+    ],
+)
 def test_bad_sweep_and_set_arguments_are_one_clear_error(bad, message, capsys):
     assert main(["campaign", "--episodes", "1", *bad]) == 2
     assert message in capsys.readouterr().err
@@ -258,10 +377,14 @@ def test_bad_sweep_and_set_arguments_are_one_clear_error(bad, message, capsys):
 
 def test_sweep_values_parse_like_set():
     assert campaign.parse_sweep(["d_des=1,1.5", "lambdas=[-1,0,1],[0]", "distance_cost=paper,symmetric"]) == [
-        ("planner.d_des", [1, 1.5]), ("planner.lambdas", [[-1, 0, 1], [0]]),
-        ("planner.distance_cost", ["paper", "symmetric"])]
+        ("planner.d_des", [1, 1.5]),
+        ("planner.lambdas", [[-1, 0, 1], [0]]),
+        ("planner.distance_cost", ["paper", "symmetric"]),
+    ]
     assert campaign.parse_set(["estimator.n_particles=300", "recovery=false"]) == {
-        "estimator.n_particles": 300, "planner.recovery": False}
+        "estimator.n_particles": 300,
+        "planner.recovery": False,
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -272,8 +395,17 @@ def test_the_writer_records_an_episode_key_once(tmp_path):
     from companion.core.config import Params, with_overrides
 
     params = with_overrides(Params(), {"estimator.n_particles": 50})
-    job = {"seed": 7, "controller": "pf", "params": params, "noise": 0.1, "laps": 1.0, "max_time": 0.5,
-           "stall_s": None, "controller_kwargs": {}, "scenario": "circle"}
+    job = {
+        "seed": 7,
+        "controller": "pf",
+        "params": params,
+        "noise": 0.1,
+        "laps": 1.0,
+        "max_time": 0.5,
+        "stall_s": None,
+        "controller_kwargs": {},
+        "scenario": "circle",
+    }
     out = tmp_path / "w.jsonl"
     # the same episode delivered twice (as a rescheduled task could be) is written once
     recs, _ = campaign.run_campaign([job, dict(job)], 1, out)

@@ -5,8 +5,8 @@ two reference scenarios. Larger batches run in `companion campaign` (README "Cam
 """
 
 import math
-from types import SimpleNamespace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -63,7 +63,13 @@ def test_fig5_parameters_full_lap_with_noise(name):
 
 
 def test_paper_literal_variant_is_safe():
-    r = run_episode(get_scenario("rounded-l"), Params.paper_literal(**{"estimator.n_particles": 300}), seed=0, laps=1.0, max_time=120.0)
+    r = run_episode(
+        get_scenario("rounded-l"),
+        Params.paper_literal(**{"estimator.n_particles": 300}),
+        seed=0,
+        laps=1.0,
+        max_time=120.0,
+    )
     assert r.summary["collisions"] == 0 and r.summary["min_clearance_m"] >= D0
 
 
@@ -118,10 +124,16 @@ def test_lap_time_counts_from_the_first_control_step():
     p = with_overrides(Params(), {"estimator.n_particles": 100})
     r = run_episode(get_scenario("small-circle"), p, seed=0, laps=1.0)
     assert r.summary["laps"] >= 1.0 and r.records[0].t == 0.0
-    truth = SimpleNamespace(progress_m=r.summary["progress_m"], t=r.summary["sim_time_s"], laps=r.summary["laps"],
-                            min_clearance=r.summary["min_clearance_m"], collisions=0)
+    truth = SimpleNamespace(
+        progress_m=r.summary["progress_m"],
+        t=r.summary["sim_time_s"],
+        laps=r.summary["laps"],
+        min_clearance=r.summary["min_clearance_m"],
+        collisions=0,
+    )
     for shift in (1.1, 1.2):
         later = [dc_replace(q, t=q.t + shift) for q in r.records]
-        s = summarize(later, SimpleNamespace(**{**vars(truth), "t": truth.t + shift}),
-                      r.summary["perimeter_m"], 0.0, None, p, 1.0)
+        s = summarize(
+            later, SimpleNamespace(**{**vars(truth), "t": truth.t + shift}), r.summary["perimeter_m"], 0.0, None, p, 1.0
+        )
         assert s["lap_time_s"] == pytest.approx(r.summary["lap_time_s"], abs=1e-9)

@@ -33,8 +33,12 @@ def test_simulate_killed_mid_run_reads_back_to_the_last_chunk(tmp_path):
     # SIGKILL to the whole process group, as a power loss: the telemetry child that writes the
     # MCAP file dies too (killing only the parent lets the child finish the file: see
     # tests/test_telemetry_process.py)
-    proc = subprocess.Popen([*SIMULATE, "--laps", "20", "--log-dir", str(tmp_path), "--json"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(
+        [*SIMULATE, "--laps", "20", "--log-dir", str(tmp_path), "--json"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
@@ -73,8 +77,12 @@ def _bad_dir(tmp_path: Path) -> Path:
 
 
 def test_simulate_with_unwritable_log_dir_completes_and_says_logging_stopped(tmp_path):
-    r = subprocess.run([*SIMULATE, "--laps", "0.3", "--log-dir", str(_bad_dir(tmp_path)), "--json"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [*SIMULATE, "--laps", "0.3", "--log-dir", str(_bad_dir(tmp_path)), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout.strip().splitlines()[-1])
     assert s["collisions"] == 0 and s["laps"] >= 0.3
@@ -85,12 +93,18 @@ def _limit_file_size(limit: int):
     def pre() -> None:
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit fail with EFBIG, like ENOSPC
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
     return pre
 
 
 def test_simulate_disk_full_mid_run_stops_logging_keeps_flying_and_keeps_what_was_written(tmp_path):
-    r = subprocess.run([*SIMULATE, "--laps", "0.5", "--log-dir", str(tmp_path), "--json"], capture_output=True,
-                       text=True, timeout=300, preexec_fn=_limit_file_size(400_000))
+    r = subprocess.run(
+        [*SIMULATE, "--laps", "0.5", "--log-dir", str(tmp_path), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=_limit_file_size(400_000),
+    )
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout.strip().splitlines()[-1])
     assert s["collisions"] == 0 and s["laps"] >= 0.5
@@ -102,9 +116,10 @@ def test_simulate_disk_full_mid_run_stops_logging_keeps_flying_and_keeps_what_wa
 
 
 def test_service_status_reports_logging_stopped_and_keeps_the_vehicle_safe(tmp_path):
+    from test_service_support import Rig
+
     from companion.core.config import Params
     from companion.telemetry.session_log import SessionLog
-    from test_service_support import Rig
 
     rig = Rig()
     log = SessionLog.open(_bad_dir(tmp_path), kind="run", params=Params(), seed=1, zenoh=False)
@@ -133,9 +148,9 @@ def test_recorder_logreader_and_replay_zenoh_counts_agree(tmp_path):
     import zenoh
 
     from companion.commands import replay
-    from companion.telemetry import hub as tel
     from companion.commands.closed_loop import run_episode
     from companion.core.config import Params, with_overrides
+    from companion.telemetry import hub as tel
     from companion.telemetry.session_log import SessionLog
     from sim.scenarios import get_scenario
 
@@ -165,8 +180,10 @@ def test_recorder_logreader_and_replay_zenoh_counts_agree(tmp_path):
         topic = str(s.key_expr).split("/", 2)[2]
         got[topic] = got.get(topic, 0) + 1
 
-    with zenoh.open(tel.zenoh_config("peer", [ep], [], multicast=False)) as session, \
-            zenoh.open(tel.zenoh_config("peer", [], [ep], multicast=False)) as replayer:
+    with (
+        zenoh.open(tel.zenoh_config("peer", [ep], [], multicast=False)) as session,
+        zenoh.open(tel.zenoh_config("peer", [], [ep], multicast=False)) as replayer,
+    ):
         sub = session.declare_subscriber("companion/v1/**", on_sample)
         try:
             z = replay.republish(log.path, rate=200, session=replayer)
@@ -178,5 +195,7 @@ def test_recorder_logreader_and_replay_zenoh_counts_agree(tmp_path):
         finally:
             sub.undeclare()
     assert got == read_counts
-    print(f"\nrecording: {sum(rec_counts.values())} messages recorded, {sum(read_counts.values())} read back, "
-          f"{sum(got.values())} received from replay --zenoh; lost 0")
+    print(
+        f"\nrecording: {sum(rec_counts.values())} messages recorded, {sum(read_counts.values())} read back, "
+        f"{sum(got.values())} received from replay --zenoh; lost 0"
+    )

@@ -12,14 +12,44 @@ from companion.cli import main
 
 def test_demo_json_completes_a_lap_of_simple_safely(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "companion", "demo", "--json", "--scenario", "simple", "--particles", "500",
-         "--no-zenoh", "--log-dir", str(tmp_path)],
-        capture_output=True, text=True, timeout=400, cwd=tmp_path)
+        [
+            sys.executable,
+            "-m",
+            "companion",
+            "demo",
+            "--json",
+            "--scenario",
+            "simple",
+            "--particles",
+            "500",
+            "--no-zenoh",
+            "--log-dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=400,
+        cwd=tmp_path,
+    )
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
-    for key in ("laps", "progress_m", "perimeter_m", "min_clearance_m", "collisions", "sim_time_s", "wall_time_s",
-                "updates", "update_ms_p50", "update_ms_p99", "mean_speed_mps", "depletions", "log_path",
-                "latency_ms_p50", "latency_ms_p99"):
+    for key in (
+        "laps",
+        "progress_m",
+        "perimeter_m",
+        "min_clearance_m",
+        "collisions",
+        "sim_time_s",
+        "wall_time_s",
+        "updates",
+        "update_ms_p50",
+        "update_ms_p99",
+        "mean_speed_mps",
+        "depletions",
+        "log_path",
+        "latency_ms_p50",
+        "latency_ms_p99",
+    ):
         assert key in s, key
     assert s["laps"] >= 1.0
     assert s["collisions"] == 0
@@ -30,8 +60,24 @@ def test_demo_json_completes_a_lap_of_simple_safely(tmp_path):
 
 
 def test_demo_two_vehicles_on_zenoh(tmp_path, capsys):
-    rc = main(["demo", "--json", "--vehicles", "2", "--scenario", "simple", "--particles", "200", "--max-time", "6",
-               "--log-dir", str(tmp_path), "--plot", str(tmp_path / "fleet.png")])
+    rc = main(
+        [
+            "demo",
+            "--json",
+            "--vehicles",
+            "2",
+            "--scenario",
+            "simple",
+            "--particles",
+            "200",
+            "--max-time",
+            "6",
+            "--log-dir",
+            str(tmp_path),
+            "--plot",
+            str(tmp_path / "fleet.png"),
+        ]
+    )
     assert rc == 0
     s = json.loads(capsys.readouterr().out)
     assert s["n_vehicles"] == 2
@@ -52,9 +98,28 @@ def test_lockstep_demo_is_reproducible_with_and_without_telemetry(tmp_path):
     from companion.telemetry.logreader import read_messages
 
     def run(name, *extra):
-        out = subprocess.run([sys.executable, "-m", "companion", "demo", "--json", "--scenario", "rounded-l",
-                              "--particles", "300", "--max-time", "25", "--log-dir", str(tmp_path / name), *extra],
-                             capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "companion",
+                "demo",
+                "--json",
+                "--scenario",
+                "rounded-l",
+                "--particles",
+                "300",
+                "--max-time",
+                "25",
+                "--log-dir",
+                str(tmp_path / name),
+                *extra,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=tmp_path,
+        )
         assert out.returncode == 0, out.stderr
         log = json.loads(out.stdout)["log_path"]
         return [(m["v"], m["yaw_rate"]) for m in (x.decode() for x in read_messages(log, topics=["setpoint"]).messages)]

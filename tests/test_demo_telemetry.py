@@ -66,14 +66,35 @@ SUBSCRIBER = textwrap.dedent(
 )
 
 # every topic a pf demo publishes on every run (log only appears on depletion or recovery)
-EXPECTED = {"sensor", "pose", "tf", "estimate", "particles", "plan", "setpoint", "truth", "scene", "scene/obstacle",
-            "status", "mavlink/in", "mavlink/out"}
+EXPECTED = {
+    "sensor",
+    "pose",
+    "tf",
+    "estimate",
+    "particles",
+    "plan",
+    "setpoint",
+    "truth",
+    "scene",
+    "scene/obstacle",
+    "status",
+    "mavlink/in",
+    "mavlink/out",
+}
 
 
 def _zenoh_file(tmp_path: Path, connect: str) -> Path:
     f = tmp_path / "zenoh.json5"
-    f.write_text(json.dumps({"mode": "peer", "connect": {"endpoints": [connect]}, "listen": {"endpoints": []},
-                             "scouting": {"multicast": {"enabled": False}}}))
+    f.write_text(
+        json.dumps(
+            {
+                "mode": "peer",
+                "connect": {"endpoints": [connect]},
+                "listen": {"endpoints": []},
+                "scouting": {"multicast": {"enabled": False}},
+            }
+        )
+    )
     return f
 
 
@@ -81,15 +102,36 @@ def test_independent_subscriber_sees_every_topic_of_a_demo_and_its_log_verifies(
     script = tmp_path / "sub.py"
     script.write_text(SUBSCRIBER)
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    sub = subprocess.Popen([PY, str(script), ep, str(T.SCHEMA_DIR), "3"], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    sub = subprocess.Popen(
+        [PY, str(script), ep, str(T.SCHEMA_DIR), "3"], stdout=subprocess.PIPE, text=True, cwd=tmp_path
+    )
     try:
         assert sub.stdout.readline().strip() == "ready"
         demo = subprocess.run(
             # 60 s of lockstep flight (a few s of wall time): scene/obstacle, which is sent every
             # 10 s of it for late subscribers, goes out often enough after the route exists
-            [PY, "-m", "companion", "demo", "--json", "--scenario", "simple", "--particles", "200", "--max-time", "60",
-             "--zenoh-config", str(_zenoh_file(tmp_path, ep)), "--log-dir", str(tmp_path)],
-            capture_output=True, text=True, timeout=300, cwd=tmp_path)
+            [
+                PY,
+                "-m",
+                "companion",
+                "demo",
+                "--json",
+                "--scenario",
+                "simple",
+                "--particles",
+                "200",
+                "--max-time",
+                "60",
+                "--zenoh-config",
+                str(_zenoh_file(tmp_path, ep)),
+                "--log-dir",
+                str(tmp_path),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=tmp_path,
+        )
         assert demo.returncode == 0, demo.stderr
         summary = json.loads(demo.stdout)
         report = json.loads(sub.communicate(timeout=60)[0].strip().splitlines()[-1])
@@ -108,11 +150,16 @@ def test_independent_subscriber_sees_every_topic_of_a_demo_and_its_log_verifies(
     got = report["setpoint_t_ns"]
     assert got and got[0] in logged
     start = logged.index(got[0])
-    assert got == logged[start:start + len(got)]
+    assert got == logged[start : start + len(got)]
     assert len(logged) == summary["updates"]
     # the same run replays bit for bit from its log
-    rep = subprocess.run([PY, "-m", "companion", "replay", summary["log_path"], "--verify", "--json"],
-                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    rep = subprocess.run(
+        [PY, "-m", "companion", "replay", summary["log_path"], "--verify", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert rep.returncode == 0, rep.stdout + rep.stderr
     v = json.loads(rep.stdout)
     assert v["verified"] and v["setpoints"] == summary["updates"] and v["first_divergence"] is None
@@ -120,17 +167,47 @@ def test_independent_subscriber_sees_every_topic_of_a_demo_and_its_log_verifies(
 
 def test_three_vehicles_share_one_zenoh_network_and_watch_shows_them(tmp_path):
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    router = subprocess.Popen([PY, "-m", "companion", "router", "--listen", ep, "--no-scouting", "--duration", "60"],
-                              stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    router = subprocess.Popen(
+        [PY, "-m", "companion", "router", "--listen", ep, "--no-scouting", "--duration", "60"],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
     try:
         assert "listening" in router.stdout.readline()
         demo = subprocess.Popen(
-            [PY, "-m", "companion", "demo", "--json", "--vehicles", "3", "--scenario", "simple", "--particles", "200",
-             "--realtime", "--max-time", "12", "--no-log", "--zenoh-config", str(_zenoh_file(tmp_path, ep))],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+            [
+                PY,
+                "-m",
+                "companion",
+                "demo",
+                "--json",
+                "--vehicles",
+                "3",
+                "--scenario",
+                "simple",
+                "--particles",
+                "200",
+                "--realtime",
+                "--max-time",
+                "12",
+                "--no-log",
+                "--zenoh-config",
+                str(_zenoh_file(tmp_path, ep)),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=tmp_path,
+        )
         time.sleep(4.0)  # the vehicles are up and publishing (real time, 12 s of flight)
-        watch = subprocess.run([PY, "-m", "companion", "watch", "--connect", ep, "--no-scouting", "--duration", "4", "--json"],
-                               capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        watch = subprocess.run(
+            [PY, "-m", "companion", "watch", "--connect", ep, "--no-scouting", "--duration", "4", "--json"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=tmp_path,
+        )
         out, err = demo.communicate(timeout=120)
     finally:
         router.kill()

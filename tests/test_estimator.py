@@ -6,9 +6,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from companion.commands.consistency import PRIOR_SPREAD, scripted_run
 from companion.core import kernels
 from companion.core.config import FIG5_KAPPA_SD, EstimatorParams, Params
-from companion.commands.consistency import PRIOR_SPREAD, scripted_run
 from companion.core.estimator import BoundaryEstimator
 from sim.obstacles import Circle, RoundedPolygon
 
@@ -40,10 +40,19 @@ def test_initialisation_respects_measurement_side_and_nearest_point():
 
 
 def _scripted_run(obstacle, x, y, th, v, w, gamma, seconds=40.0, noise=0.1, n=1000, seed=0, params=None):
-    return scripted_run(obstacle, x, y, th, v, w, gamma, seconds=seconds, noise=noise, seed=seed,
-                        params=params or EstimatorParams(n_particles=n))
-
-
+    return scripted_run(
+        obstacle,
+        x,
+        y,
+        th,
+        v,
+        w,
+        gamma,
+        seconds=seconds,
+        noise=noise,
+        seed=seed,
+        params=params or EstimatorParams(n_particles=n),
+    )
 
 
 def test_consistent_on_a_straight_wall():
@@ -61,7 +70,9 @@ def test_straighter_hypotheses_halve_the_bearing_error_on_a_straight_wall():
     wall = RoundedPolygon([[-60, -1], [60, -1], [60, 0], [-60, 0]], corner_radius=0.2)
     errs = {}
     for kappa_sd in (EstimatorParams().kappa_sd, FIG5_KAPPA_SD):
-        e, hits, est = _scripted_run(wall, -10.0, 1.2, 0.0, 0.4, 0.0, gamma=-1, params=EstimatorParams(n_particles=1000, kappa_sd=kappa_sd))
+        e, hits, est = _scripted_run(
+            wall, -10.0, 1.2, 0.0, 0.4, 0.0, gamma=-1, params=EstimatorParams(n_particles=1000, kappa_sd=kappa_sd)
+        )
         assert hits.mean() >= 0.95 and est.depletions == 0
         errs[kappa_sd] = np.median(e)
     assert EstimatorParams().kappa_sd < FIG5_KAPPA_SD

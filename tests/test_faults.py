@@ -10,12 +10,11 @@ import subprocess
 import sys
 
 import pytest
-
-from sim.faults import FaultPlan, FaultWindow, parse_spec
-from protocols.errors import FieldError
 from pymavlink.dialects.v20 import common as m2
-
 from test_service_support import Rig, command, gcs
+
+from protocols.errors import FieldError
+from sim.faults import FaultPlan, FaultWindow, parse_spec
 
 D0 = 0.3
 
@@ -160,10 +159,16 @@ def test_random_sensor_faults_over_a_run():
 
 
 def test_spec_parses_and_is_deterministic():
-    a = parse_spec("loss=5,delay=30,reorder=2,dropout=0.02,invalid=0.01,overnoise=0.05,"
-                   "heartbeat_stop_at=20,reboot_at=60,mode_away_at=30,mode_away_s=2", seed=4)
-    b = parse_spec("loss=5,delay=30,reorder=2,dropout=0.02,invalid=0.01,overnoise=0.05,"
-                   "heartbeat_stop_at=20,reboot_at=60,mode_away_at=30,mode_away_s=2", seed=4)
+    a = parse_spec(
+        "loss=5,delay=30,reorder=2,dropout=0.02,invalid=0.01,overnoise=0.05,"
+        "heartbeat_stop_at=20,reboot_at=60,mode_away_at=30,mode_away_s=2",
+        seed=4,
+    )
+    b = parse_spec(
+        "loss=5,delay=30,reorder=2,dropout=0.02,invalid=0.01,overnoise=0.05,"
+        "heartbeat_stop_at=20,reboot_at=60,mode_away_at=30,mode_away_s=2",
+        seed=4,
+    )
     assert a == b and a.loss_pct == 5 and a.delay_ms == 30 and a.reorder_pct == 2
     kinds = {w.kind for w in a.windows}
     assert kinds == {"dropout", "invalid", "overnoise", "heartbeat_stop", "reboot", "mode_away"}
@@ -172,11 +177,19 @@ def test_spec_parses_and_is_deterministic():
     assert parse_spec("", seed=1).empty
 
 
-@pytest.mark.parametrize("spec, field", [
-    ("bogus=1", "faults"), ("loss=abc", "faults.loss"), ("loss=150", "faults.loss"), ("dropout=2", "faults.dropout"),
-    ("reboot_at=3", "faults.reboot_at"), ("loss", "faults.loss"), ("delay=-1", "faults.delay"),
-    ("delay=inf", "faults.delay"),
-])
+@pytest.mark.parametrize(
+    "spec, field",
+    [
+        ("bogus=1", "faults"),
+        ("loss=abc", "faults.loss"),
+        ("loss=150", "faults.loss"),
+        ("dropout=2", "faults.dropout"),
+        ("reboot_at=3", "faults.reboot_at"),
+        ("loss", "faults.loss"),
+        ("delay=-1", "faults.delay"),
+        ("delay=inf", "faults.delay"),
+    ],
+)
 def test_bad_spec_names_the_field(spec, field):
     with pytest.raises(FieldError) as e:
         parse_spec(spec)
@@ -184,8 +197,12 @@ def test_bad_spec_names_the_field(spec, field):
 
 
 def test_sim_cli_bad_faults_exits_2_with_one_line():
-    r = subprocess.run([sys.executable, "-m", "companion", "sim", "--faults", "loss=abc", "--duration", "1"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "companion", "sim", "--faults", "loss=abc", "--duration", "1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "faults.loss" in lines[0], r.stderr
@@ -194,9 +211,28 @@ def test_sim_cli_bad_faults_exits_2_with_one_line():
 def test_sim_cli_runs_with_faults_and_reports_them():
     import json
 
-    r = subprocess.run([sys.executable, "-m", "companion", "sim", "--listen", "udpin:127.0.0.1:0", "--speedup", "50",
-                        "--duration", "12", "--scenario", "simple", "--faults", "dropout=0.05,reboot_at=6", "--json"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "companion",
+            "sim",
+            "--listen",
+            "udpin:127.0.0.1:0",
+            "--speedup",
+            "50",
+            "--duration",
+            "12",
+            "--scenario",
+            "simple",
+            "--faults",
+            "dropout=0.05,reboot_at=6",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["faults"]["reboots"] == 1 and out["faults"]["readings_dropped"] > 0

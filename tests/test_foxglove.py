@@ -41,10 +41,17 @@ def node() -> str:
     node, npm = shutil.which("node"), shutil.which("npm")
     if not node or not npm:
         pytest.skip("node/npm not available")
-    if not (NODE_DIR / "node_modules" / "@foxglove" / "ws-protocol").exists() or not (NODE_DIR / "node_modules" / "ws").exists():
+    if (
+        not (NODE_DIR / "node_modules" / "@foxglove" / "ws-protocol").exists()
+        or not (NODE_DIR / "node_modules" / "ws").exists()
+    ):
         try:
-            proc = subprocess.run([npm, "install", "--prefix", str(NODE_DIR), "--no-audit", "--no-fund"],
-                                  capture_output=True, text=True, timeout=300)
+            proc = subprocess.run(
+                [npm, "install", "--prefix", str(NODE_DIR), "--no-audit", "--no-fund"],
+                capture_output=True,
+                text=True,
+                timeout=300,
+            )
         except subprocess.TimeoutExpired:
             pytest.skip("npm install timed out")
         if proc.returncode != 0:
@@ -56,8 +63,9 @@ class Command:
     """A companion command in the background; ``url`` waits for the server line it prints."""
 
     def __init__(self, argv: list[str], cwd: Path) -> None:
-        self.proc = subprocess.Popen([PY, "-m", "companion", *argv], cwd=cwd, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [PY, "-m", "companion", *argv], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
         self.stderr: list[str] = []
         self._url: str | None = None
         self._seen = threading.Event()
@@ -84,8 +92,9 @@ class Command:
 
 
 def viewer(node: str, url: str, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([node, str(CLIENT), url, *args], cwd=NODE_DIR, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [node, str(CLIENT), url, *args], cwd=NODE_DIR, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def viewer_report(proc: subprocess.Popen, timeout: float = 120.0) -> dict:
@@ -101,7 +110,7 @@ def recorded(path: str | Path) -> list[logreader.LogMessage]:
 def is_contiguous_run(part: list, whole: list) -> bool:
     """``part`` equals ``whole[i:i + len(part)]`` for some i."""
     n = len(part)
-    return any(whole[i:i + n] == part for i in range(len(whole) - n + 1))
+    return any(whole[i : i + n] == part for i in range(len(whole) - n + 1))
 
 
 # --------------------------------------------------------------------------------------------
@@ -127,9 +136,28 @@ def test_a_taken_port_is_one_clear_error(tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        proc = subprocess.run([PY, "-m", "companion", "demo", "--scenario", "simple", "--particles", "50", "--max-time", "1",
-                               "--no-zenoh", "--no-log", "--foxglove", f"127.0.0.1:{port}"], cwd=ROOT,
-                              capture_output=True, text=True, timeout=120)
+        proc = subprocess.run(
+            [
+                PY,
+                "-m",
+                "companion",
+                "demo",
+                "--scenario",
+                "simple",
+                "--particles",
+                "50",
+                "--max-time",
+                "1",
+                "--no-zenoh",
+                "--no-log",
+                "--foxglove",
+                f"127.0.0.1:{port}",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     assert proc.returncode == 2
     assert "--foxglove" in proc.stderr and str(port) in proc.stderr
 
@@ -178,7 +206,7 @@ def test_layout_names_only_topics_the_service_publishes():
         assert m, value
         referenced.append((m.group(1), m.group(2)))
 
-    for panel, cfg in layout["configById"].items():
+    for _panel, cfg in layout["configById"].items():
         for topic in cfg.get("topics", {}):
             referenced.append((topic, None))
         for p in cfg.get("paths", []):
@@ -221,8 +249,27 @@ def test_a_running_demo_in_foxglove_s_client(tmp_path, node):
     """Two vehicles on one server, a reading viewer and a viewer that never reads: every
     recorded channel advertised with its schema, scene and setpoints valid against the project's
     schemas, and each vehicle's setpoints an unbroken run of those its MCAP log recorded."""
-    demo = Command(["demo", "--json", "--vehicles", "2", "--scenario", "simple", "--particles", "200", "--realtime",
-                    "--max-time", "8", "--no-zenoh", "--log-dir", str(tmp_path), "--foxglove", "127.0.0.1:0"], ROOT)
+    demo = Command(
+        [
+            "demo",
+            "--json",
+            "--vehicles",
+            "2",
+            "--scenario",
+            "simple",
+            "--particles",
+            "200",
+            "--realtime",
+            "--max-time",
+            "8",
+            "--no-zenoh",
+            "--log-dir",
+            str(tmp_path),
+            "--foxglove",
+            "127.0.0.1:0",
+        ],
+        ROOT,
+    )
     url = demo.url()
     # the viewers outlast the demo (which closes them): with a cold numba cache its start-up
     # alone took 88 s on a 2-core machine, longer than the 90 s a reader once had
@@ -275,9 +322,27 @@ def test_a_running_demo_in_foxglove_s_client(tmp_path, node):
 
 
 def test_replay_serves_a_log_in_order_at_five_times_speed(tmp_path, node):
-    sim = subprocess.run([PY, "-m", "companion", "simulate", "--json", "--scenario", "simple", "--particles", "200",
-                          "--max-time", "10", "--log-dir", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
-                         timeout=180)
+    sim = subprocess.run(
+        [
+            PY,
+            "-m",
+            "companion",
+            "simulate",
+            "--json",
+            "--scenario",
+            "simple",
+            "--particles",
+            "200",
+            "--max-time",
+            "10",
+            "--log-dir",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert sim.returncode == 0, sim.stderr
     log = json.loads(sim.stdout)["log_path"]
     msgs = recorded(log)
@@ -304,5 +369,7 @@ def test_replay_serves_a_log_in_order_at_five_times_speed(tmp_path, node):
     t0_recv = got["messages"][0]["recv_ms"]
     t0_log = msgs[0].log_time
     ahead = max((m.log_time - t0_log) / 1e9 / 5 - (r["recv_ms"] - t0_recv) / 1e3 for m, r in zip(msgs, got["messages"]))
-    print(f"replay --rate 5: log span {span_s:.2f} s served in {result['wall_s']:.2f} s "
-          f"({span_s / result['wall_s']:.2f}x); viewer at most {ahead * 1e3:.0f} ms ahead of the 5x schedule")
+    print(
+        f"replay --rate 5: log span {span_s:.2f} s served in {result['wall_s']:.2f} s "
+        f"({span_s / result['wall_s']:.2f}x); viewer at most {ahead * 1e3:.0f} ms ahead of the 5x schedule"
+    )

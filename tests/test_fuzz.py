@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import random
 
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as m2
@@ -27,18 +26,52 @@ def _frames(src_sys: int, src_comp: int, rnd: random.Random) -> list[bytes]:
     mav = m2.MAVLink(None, srcSystem=src_sys, srcComponent=src_comp)
     r = rnd.random
     msgs = [
-        mav.heartbeat_encode(m2.MAV_TYPE_GROUND_ROVER, m2.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                             m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (128 if r() < 0.5 else 0), rnd.choice([0, 4, 15]), 3),
-        mav.distance_sensor_encode(rnd.randrange(1 << 32), 5, 2000, rnd.randrange(0, 65535), 0, 0,
-                                   rnd.choice([0, 2, 6, 25]), 255, 0, 0, [0, 0, 0, 0], rnd.choice([0, 1, 50])),
+        mav.heartbeat_encode(
+            m2.MAV_TYPE_GROUND_ROVER,
+            m2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+            m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (128 if r() < 0.5 else 0),
+            rnd.choice([0, 4, 15]),
+            3,
+        ),
+        mav.distance_sensor_encode(
+            rnd.randrange(1 << 32),
+            5,
+            2000,
+            rnd.randrange(0, 65535),
+            0,
+            0,
+            rnd.choice([0, 2, 6, 25]),
+            255,
+            0,
+            0,
+            [0, 0, 0, 0],
+            rnd.choice([0, 1, 50]),
+        ),
         mav.local_position_ned_encode(rnd.randrange(1 << 32), r() * 10, r() * 10, 0, r(), r(), 0),
         mav.attitude_encode(rnd.randrange(1 << 32), 0, 0, r() * 6 - 3, 0, 0, r() - 0.5),
-        mav.command_long_encode(1, 1, rnd.choice([400, 176, 511, 512, 510, 520, 31000]), 0,
-                                r() * 2, r() * 20, 0, 0, 0, 0, 0),
+        mav.command_long_encode(
+            1, 1, rnd.choice([400, 176, 511, 512, 510, 520, 31000]), 0, r() * 2, r() * 20, 0, 0, 0, 0, 0
+        ),
         mav.command_int_encode(1, 1, 0, 176, 0, 0, 1, 15, 0, 0, 0, 0, 0),
         mav.command_ack_encode(rnd.choice([400, 176, 511]), rnd.randrange(0, 6), 0, 0, 1, 191),
-        mav.set_position_target_local_ned_encode(rnd.randrange(1 << 32), 1, 1, rnd.choice([1, 8, 12]),
-                                                 rnd.choice([0x05C7, 0x05E7, 0]), 0, 0, 0, r() * 3, 0, 0, 0, 0, 0, 0, r() - 0.5),
+        mav.set_position_target_local_ned_encode(
+            rnd.randrange(1 << 32),
+            1,
+            1,
+            rnd.choice([1, 8, 12]),
+            rnd.choice([0x05C7, 0x05E7, 0]),
+            0,
+            0,
+            0,
+            r() * 3,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            r() - 0.5,
+        ),
         mav.set_mode_encode(1, 1, rnd.choice([0, 4, 15, 99])),
         mav.statustext_encode(4, b"PreArm: fuzz"),
         mav.param_request_read_encode(1, 1, b"CRUISE_SPEED", rnd.choice([-1, 0, 3, 200])),
@@ -46,8 +79,26 @@ def _frames(src_sys: int, src_comp: int, rnd: random.Random) -> list[bytes]:
         mav.param_request_list_encode(1, 1),
         mav.timesync_encode(0, rnd.randrange(1 << 40)),
         mav.sys_status_encode(0, 0, 0, 0, 12600, -1, -1, 0, 0, 0, 0, 0, 0),
-        mav.odometry_encode(rnd.randrange(1 << 40), 1, 12, r(), r(), 0, [1, 0, 0, 0], r(), 0, 0, 0, 0, 0,
-                            [float("nan")] * 21, [float("nan")] * 21, 0, 0, 0),
+        mav.odometry_encode(
+            rnd.randrange(1 << 40),
+            1,
+            12,
+            r(),
+            r(),
+            0,
+            [1, 0, 0, 0],
+            r(),
+            0,
+            0,
+            0,
+            0,
+            0,
+            [float("nan")] * 21,
+            [float("nan")] * 21,
+            0,
+            0,
+            0,
+        ),
         mav.request_data_stream_encode(1, 1, 0, 10, 1),
         mav.gps_raw_int_encode(0, 3, 0, 0, 0, 0, 0, 0, 0, 10),
     ]
@@ -110,15 +161,36 @@ _INPUT_COUNTERS = {"bytes_in", "bad_frames", "truncated", "unknown"}
 
 def _companion_state(link: CompanionLink):
     c = {k: v for k, v in link.counters.as_dict().items() if k not in _INPUT_COUNTERS}
-    return (c, link.heartbeat, link.last_heartbeat_s, link.last_heartbeat_vehicle_ms, link.vehicle_time_ms,
-            link.last_reading, link.last_valid_reading, link.last_ack, tuple(link._history.lpn),
-            tuple(link._history.att), tuple(link._recent_keys))
+    return (
+        c,
+        link.heartbeat,
+        link.last_heartbeat_s,
+        link.last_heartbeat_vehicle_ms,
+        link.vehicle_time_ms,
+        link.last_reading,
+        link.last_valid_reading,
+        link.last_ack,
+        tuple(link._history.lpn),
+        tuple(link._history.att),
+        tuple(link._recent_keys),
+    )
 
 
 def _vehicle_state(link: VehicleLink):
     c = {k: v for k, v in link.counters.as_dict().items() if k not in _INPUT_COUNTERS}
-    return (c, link.mode, link.armed, link.has_reading, dict(link.params), dict(link._intervals),
-            link._v_cmd, link._w_cmd, link._last_setpoint_ms, len(link._out), tuple(link._pending_requests))
+    return (
+        c,
+        link.mode,
+        link.armed,
+        link.has_reading,
+        dict(link.params),
+        dict(link._intervals),
+        link._v_cmd,
+        link._w_cmd,
+        link._last_setpoint_ms,
+        len(link._out),
+        tuple(link._pending_requests),
+    )
 
 
 def _primed_companion() -> CompanionLink:
@@ -137,8 +209,6 @@ def _primed_vehicle() -> VehicleLink:
     vl.set_armed(True)
     vl.packets_to_send()
     return vl
-
-
 
 
 def _feed_invalid_and_check(data: bytes) -> None:
@@ -192,7 +262,7 @@ def test_bulk_mutations_seeded():
     c, v = _primed_companion(), _primed_vehicle()
     sc, sv = _companion_state(c), _vehicle_state(v)
     n_invalid = 0
-    for k in range(20_000):
+    for _ in range(20_000):
         data = _mutate(rnd.choice(VALID), rnd)
         if rnd.random() < 0.1:
             data = bytes(rnd.randrange(256) for _ in range(rnd.randint(0, 80)))
@@ -212,10 +282,12 @@ def test_valid_frames_from_wrong_systems_and_components_change_nothing():
     c = _primed_companion()
     before = _companion_state(c)[1:]
     for mav in (mav42, mav77):
-        for m in (mav.heartbeat_encode(m2.MAV_TYPE_GROUND_ROVER, m2.MAV_AUTOPILOT_ARDUPILOTMEGA, 129, 4, 3),
-                  mav.local_position_ned_encode(99_000, 5, 5, 0, 0, 0, 0),
-                  mav.attitude_encode(99_000, 0, 0, 1.0, 0, 0, 0),
-                  mav.command_ack_encode(400, 0, 0, 0, 1, 191)):
+        for m in (
+            mav.heartbeat_encode(m2.MAV_TYPE_GROUND_ROVER, m2.MAV_AUTOPILOT_ARDUPILOTMEGA, 129, 4, 3),
+            mav.local_position_ned_encode(99_000, 5, 5, 0, 0, 0, 0),
+            mav.attitude_encode(99_000, 0, 0, 1.0, 0, 0, 0),
+            mav.command_ack_encode(400, 0, 0, 0, 1, 191),
+        ):
             c.receive_datagram(bytes(m.pack(mav)), 3.0)
     # a DISTANCE_SENSOR from component 77 (not a configured sensor component)
     c.receive_datagram(bytes(mav77.distance_sensor_encode(99_000, 5, 2000, 30, 0, 0, 2, 255).pack(mav77)), 3.0)
@@ -229,12 +301,14 @@ def test_valid_frames_from_wrong_systems_and_components_change_nothing():
     v = _primed_vehicle()
     before_v = _vehicle_state(v)[1:9]
     gcs = m2.MAVLink(None, srcSystem=255, srcComponent=190)
-    for m in (gcs.command_long_encode(2, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0),  # disarm system 2
-              gcs.command_long_encode(1, 5, 176, 0, 1, 4, 0, 0, 0, 0, 0),  # HOLD for component 5
-              gcs.set_mode_encode(2, 1, 4),
-              gcs.set_position_target_local_ned_encode(0, 2, 1, 8, 0x05C7, 0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0, 1.0),
-              gcs.set_position_target_local_ned_encode(0, 0, 0, 8, 0x05C7, 0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0, 1.0),  # broadcast
-              gcs.param_set_encode(2, 1, b"CRUISE_SPEED", 9.0, 9)):
+    for m in (
+        gcs.command_long_encode(2, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0),  # disarm system 2
+        gcs.command_long_encode(1, 5, 176, 0, 1, 4, 0, 0, 0, 0, 0),  # HOLD for component 5
+        gcs.set_mode_encode(2, 1, 4),
+        gcs.set_position_target_local_ned_encode(0, 2, 1, 8, 0x05C7, 0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0, 1.0),
+        gcs.set_position_target_local_ned_encode(0, 0, 0, 8, 0x05C7, 0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0, 1.0),  # broadcast
+        gcs.param_set_encode(2, 1, b"CRUISE_SPEED", 9.0, 9),
+    ):
         v.receive_datagram(bytes(m.pack(gcs)), "g", 3000)
     assert _vehicle_state(v)[1:9] == before_v
     assert v.counters.other_target == 6

@@ -2,10 +2,10 @@
 
 import math
 
+import naive
 import numpy as np
 import pytest
 
-import naive
 from companion.core import kernels, reference
 from companion.core.kinematics import advance
 
@@ -45,8 +45,17 @@ def test_nearest_on_polyline_degenerate():
 
 @pytest.mark.parametrize(
     "v,a,w,t",
-    [(0.5, 0.1, 0.8, 1.0), (0.0, 0.4, -0.8, 1.0), (0.8, 0.4, 0.3, 1.0), (0.3, -0.4, 0.8, 1.0), (0.2, 0.0, 0.0, 1.0),
-     (0.5, 0.2, 1e-9, 1.0), (0.5, -0.4, 2.0, 3.0), (0.0, 0.0, 0.8, 1.0), (0.7, 0.4, -5.0, 0.5)],
+    [
+        (0.5, 0.1, 0.8, 1.0),
+        (0.0, 0.4, -0.8, 1.0),
+        (0.8, 0.4, 0.3, 1.0),
+        (0.3, -0.4, 0.8, 1.0),
+        (0.2, 0.0, 0.0, 1.0),
+        (0.5, 0.2, 1e-9, 1.0),
+        (0.5, -0.4, 2.0, 3.0),
+        (0.0, 0.0, 0.8, 1.0),
+        (0.7, 0.4, -5.0, 0.5),
+    ],
 )
 def test_advance_matches_fine_integration(v, a, w, t):
     got = advance(1.0, -2.0, 0.3, v, a, w, t, 0.8)
@@ -87,9 +96,12 @@ def test_ziggurat_normal_is_standard_normal():
     assert np.allclose(areas, areas[0], rtol=1e-9)
     # draws that take the wedge test and the tail go the same way in the twin
     key = np.uint64(77)
-    slow = [k_ for k_ in range(20000)
-            if (kernels.rand_bits(key, 5, kernels._NORMAL_STREAM + k_) >> np.uint64(9)) & kernels._MANTISSA
-            >= k[int(kernels.rand_bits(key, 5, kernels._NORMAL_STREAM + k_) & np.uint64(0xFF))]]
+    slow = [
+        k_
+        for k_ in range(20000)
+        if (kernels.rand_bits(key, 5, kernels._NORMAL_STREAM + k_) >> np.uint64(9)) & kernels._MANTISSA
+        >= k[int(kernels.rand_bits(key, 5, kernels._NORMAL_STREAM + k_) & np.uint64(0xFF))]
+    ]
     assert len(slow) > 50
     assert [kernels.rand_normal(key, 5, k_) for k_ in slow] == [reference.rand_normal(key, 5, k_) for k_ in slow]
 
@@ -125,9 +137,17 @@ def test_rollout_of_shared_profiles_equals_the_rollout_of_each_candidate():
     acc = rng.uniform(-0.4, 0.4, size=(row.size, s))
     acc[2, 30:] = -0.4  # brakes to rest
     outs = []
-    for kern, fn, args in ((kernels, "rollout", (acc, yaw[row])), (kernels, "rollout_rows", (acc, yaw, row)),
-                           (reference, "rollout_rows", (acc, yaw, row))):
-        out = (np.empty((row.size, s + 1, 2)), np.empty((row.size, s)), np.empty((row.size, s + 1)), np.empty((row.size, s + 1)))
+    for kern, fn, args in (
+        (kernels, "rollout", (acc, yaw[row])),
+        (kernels, "rollout_rows", (acc, yaw, row)),
+        (reference, "rollout_rows", (acc, yaw, row)),
+    ):
+        out = (
+            np.empty((row.size, s + 1, 2)),
+            np.empty((row.size, s)),
+            np.empty((row.size, s + 1)),
+            np.empty((row.size, s + 1)),
+        )
         getattr(kern, fn)(0.5, 0.2, 1.0, 0.3, *args, h, 0.8, *out)
         outs.append(out)
     for other in outs[1:]:
@@ -175,12 +195,19 @@ def test_safety_check_covers_the_continuous_path():
         acc = np.repeat(rng.uniform(-0.4, 0.4, size=(1, 3)), 10, axis=1)
         yaw = np.repeat(rng.uniform(-0.8, 0.8, size=(1, 3)), 10, axis=1)
         v0 = rng.uniform(0, 0.8)
-        xy = np.empty((1, s + 1, 2)); ln = np.empty((1, s)); vv = np.empty((1, s + 1)); th = np.empty((1, s + 1))
+        xy = np.empty((1, s + 1, 2))
+        ln = np.empty((1, s))
+        vv = np.empty((1, s + 1))
+        th = np.empty((1, s + 1))
         kernels.rollout(0.0, 0.0, 0.0, v0, acc, yaw, h, 0.8, xy, ln, vv, th)
         radius = rng.uniform(0.3, 2.5)
-        safe = np.empty(1, dtype=np.bool_); conv = np.empty(1, dtype=np.bool_); maxd = np.empty(1, dtype=np.bool_)
+        safe = np.empty(1, dtype=np.bool_)
+        conv = np.empty(1, dtype=np.bool_)
+        maxd = np.empty(1, dtype=np.bool_)
         kernels.check_constraints(xy, ln, 0.0, 0.0, radius, 1.0, 0.0, 0.1, 0.0, 1.0, 10.0, safe, conv, maxd)
-        fine = naive.rollout(0.0, 0.0, 0.0, v0, np.repeat(acc, 10, axis=1), np.repeat(yaw, 10, axis=1), h / 10, 0.8, steps=20)
+        fine = naive.rollout(
+            0.0, 0.0, 0.0, v0, np.repeat(acc, 10, axis=1), np.repeat(yaw, 10, axis=1), h / 10, 0.8, steps=20
+        )
         inside = naive.path_inside_disk(fine[0], 0.0, 0.0, radius)
         if safe[0]:
             passed += 1
@@ -218,9 +245,22 @@ def test_boundary_queries_match_naive_to_float32_accuracy(offset):
     progress agree with the float64 brute force to a few float32 ulps of the local coordinates
     (~5e-7 m at 4 m), even 20 km from the map origin."""
     px, py, seg0, frac0, q = _query_case(np.random.default_rng(3), offset=offset)
-    c = np.empty((7, 30), dtype=np.float32); e_mean = np.empty(7)
-    kernels.boundary_queries(px, py, seg0, frac0, np.ones(30, dtype=np.int64), 0.2, q[:, 0].copy(), q[:, 1].copy(),
-                             offset[0], offset[1], c, e_mean)
+    c = np.empty((7, 30), dtype=np.float32)
+    e_mean = np.empty(7)
+    kernels.boundary_queries(
+        px,
+        py,
+        seg0,
+        frac0,
+        np.ones(30, dtype=np.int64),
+        0.2,
+        q[:, 0].copy(),
+        q[:, 1].copy(),
+        offset[0],
+        offset[1],
+        c,
+        e_mean,
+    )
     cn, en = naive.boundary_queries(px, py, seg0, frac0, 0.2, q)
     np.testing.assert_allclose(c, cn, rtol=0, atol=2e-6)
     np.testing.assert_allclose(e_mean, en / 30, rtol=0, atol=2e-6)
@@ -231,12 +271,26 @@ def test_boundary_queries_weight_the_mean_progress_by_multiplicity():
     rng = np.random.default_rng(4)
     px, py, seg0, frac0, q = _query_case(rng, n=700, k=5)
     w = rng.integers(1, 4, size=700).astype(np.int64)
-    c = np.empty((5, 700), dtype=np.float32); e_mean = np.empty(5)
+    c = np.empty((5, 700), dtype=np.float32)
+    e_mean = np.empty(5)
     kernels.boundary_queries(px, py, seg0, frac0, w, 0.2, q[:, 0].copy(), q[:, 1].copy(), 1.0, 0.0, c, e_mean)
     rep = np.repeat(np.arange(700), w)
-    c_full = np.empty((5, rep.size), dtype=np.float32); e_full = np.empty(5)
-    kernels.boundary_queries(px[rep], py[rep], seg0[rep], frac0[rep], np.ones(rep.size, dtype=np.int64), 0.2,
-                             q[:, 0].copy(), q[:, 1].copy(), 1.0, 0.0, c_full, e_full)
+    c_full = np.empty((5, rep.size), dtype=np.float32)
+    e_full = np.empty(5)
+    kernels.boundary_queries(
+        px[rep],
+        py[rep],
+        seg0[rep],
+        frac0[rep],
+        np.ones(rep.size, dtype=np.int64),
+        0.2,
+        q[:, 0].copy(),
+        q[:, 1].copy(),
+        1.0,
+        0.0,
+        c_full,
+        e_full,
+    )
     np.testing.assert_array_equal(c_full, c[:, rep])
     np.testing.assert_allclose(e_mean, e_full, rtol=1e-12, atol=1e-12)
 
@@ -256,9 +310,11 @@ def test_boundary_queries_equal_the_reference_bit_for_bit():
     q = rng.normal(scale=1.5, size=(k, 2)) + [3.0, -1.0]
     out = []
     for kern in (kernels, reference):
-        c = np.empty((k, n), dtype=np.float32); e_mean = np.empty(k)
-        kern.boundary_queries(px, py, seg0, frac0, np.ones(n, dtype=np.int64), 0.2, q[:, 0].copy(), q[:, 1].copy(),
-                              3.1, -0.9, c, e_mean)
+        c = np.empty((k, n), dtype=np.float32)
+        e_mean = np.empty(k)
+        kern.boundary_queries(
+            px, py, seg0, frac0, np.ones(n, dtype=np.int64), 0.2, q[:, 0].copy(), q[:, 1].copy(), 3.1, -0.9, c, e_mean
+        )
         out.append((c, e_mean))
     np.testing.assert_array_equal(out[0][0], out[1][0])
     # the same per-particle progress, added in another order
@@ -327,10 +383,15 @@ def test_select_kth_row_matches_sort_and_keeps_the_row():
     rng = np.random.default_rng(6)
     for dtype in (np.float64, np.float32):  # the planner's distances are float32
         for n in (10, 255, 256, 1000, 1023, 1024, 4999, 5000):
-            for data in (rng.uniform(size=n), np.full(n, 0.3), np.round(rng.uniform(size=n), 2),
-                         np.sort(rng.uniform(size=n))[::-1].copy(), np.sort(rng.uniform(size=n)),
-                         np.tile(rng.uniform(size=16), n // 16 + 1)[:n],  # periodic: fools a stride sample
-                         rng.permutation(np.concatenate([np.full(n // 2, 0.05), rng.uniform(size=n - n // 2) ** 8]))):  # skewed, half of it tied
+            for data in (
+                rng.uniform(size=n),
+                np.full(n, 0.3),
+                np.round(rng.uniform(size=n), 2),
+                np.sort(rng.uniform(size=n))[::-1].copy(),
+                np.sort(rng.uniform(size=n)),
+                np.tile(rng.uniform(size=16), n // 16 + 1)[:n],  # periodic: fools a stride sample
+                rng.permutation(np.concatenate([np.full(n // 2, 0.05), rng.uniform(size=n - n // 2) ** 8])),
+            ):  # skewed, half of it tied
                 data = data.astype(dtype)
                 for k in {0, n // 10, n // 4, n // 2, n - 1}:
                     row = data.copy()
@@ -390,9 +451,12 @@ def test_estimator_moments_and_resampling_kernels_equal_the_reference():
         np.testing.assert_array_equal(src, src2)
         mean = np.arctan2(np.sin(alpha).mean(), np.cos(alpha).mean())
         dev = (alpha - mean + np.pi) % (2 * np.pi) - np.pi
-        np.testing.assert_allclose(m[[0, 2, 3, 4, 5, 6, 7, 8, 9]],
-                                   [mean, dev.min(), dev.max(), d.mean(), d.std(), kappa.mean(), kappa.std(), qx.mean(), qy.mean()],
-                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            m[[0, 2, 3, 4, 5, 6, 7, 8, 9]],
+            [mean, dev.min(), dev.max(), d.mean(), d.std(), kappa.mean(), kappa.std(), qx.mean(), qy.mean()],
+            rtol=1e-12,
+            atol=1e-12,
+        )
         # every overwritten slot copies a slot that keeps its particle
         kept = src == np.arange(n)
         assert moved == np.count_nonzero(~kept) and kept[src].all()

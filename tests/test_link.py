@@ -3,16 +3,21 @@
 
 from __future__ import annotations
 
-import math
-
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as m2
 
-from companion.mavlink.engagement import TABLE, Engagement, Event, State
-from companion.mavlink.link import CommandAck, CompanionLink, DistanceReading, LinkConfig, VehicleHeartbeat, split_frames
 from companion.core.config import VehicleParams
+from companion.mavlink.engagement import TABLE, Engagement, Event, State
+from companion.mavlink.link import (
+    CommandAck,
+    CompanionLink,
+    DistanceReading,
+    LinkConfig,
+    VehicleHeartbeat,
+    split_frames,
+)
 from protocols import frames
 from sim.vehicle_protocol import RangeReading, SetpointAccepted, VehicleLink, VehicleLinkConfig, VehicleSnapshot
 
@@ -116,7 +121,10 @@ def test_readings_from_sensor_component_dedup_old_and_invalid():
     ap = m2.MAVLink(None, srcSystem=1, srcComponent=1)
     rf = m2.MAVLink(None, srcSystem=1, srcComponent=158)
     other = m2.MAVLink(None, srcSystem=1, srcComponent=99)
-    got = lambda data: [e for e in link.receive_datagram(data, 0.0) if isinstance(e, DistanceReading)]
+
+    def got(data):
+        return [e for e in link.receive_datagram(data, 0.0) if isinstance(e, DistanceReading)]
+
     assert len(got(_ds(rf, 100, 140))) == 1  # the sensor component itself
     assert got(_ds(ap, 100, 140)) == []  # the same reading re-streamed by the autopilot
     assert link.counters.duplicate_readings == 1
@@ -137,7 +145,9 @@ def test_foreign_systems_components_and_targets_are_ignored():
     link = CompanionLink(LinkConfig())
     for sysid, compid in ((2, 1), (1, 250)):
         m = m2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        link.receive_datagram(m.heartbeat_encode(m2.MAV_TYPE_GROUND_ROVER, m2.MAV_AUTOPILOT_ARDUPILOTMEGA, 129, 15, 4, 3).pack(m), 0)
+        link.receive_datagram(
+            m.heartbeat_encode(m2.MAV_TYPE_GROUND_ROVER, m2.MAV_AUTOPILOT_ARDUPILOTMEGA, 129, 15, 4, 3).pack(m), 0
+        )
     assert link.heartbeat is None
     assert link.counters.other_system == 1 and link.counters.other_component == 1
     ap = m2.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -170,7 +180,7 @@ def test_stream_input_reassembles_split_frames():
     data += _ds(ap, 100, 140)
     events = []
     for i in range(0, len(data), 5):
-        events += link.receive_stream(data[i:i + 5], 0)
+        events += link.receive_stream(data[i : i + 5], 0)
     assert any(isinstance(e, VehicleHeartbeat) and e.armed and e.guided for e in events)
     assert any(isinstance(e, DistanceReading) for e in events)
 
@@ -218,7 +228,10 @@ def test_sensor_stale_and_fresh():
     m = Engagement(engage=True)
     run(m, Event.VEHICLE_NOT_READY, Event.VEHICLE_READY)
     assert run(m, Event.SENSOR_STALE, Event.SENSOR_STALE, Event.SENSOR_FRESH) == [
-        State.SENSOR_STALE, State.SENSOR_STALE, State.COMMANDING]
+        State.SENSOR_STALE,
+        State.SENSOR_STALE,
+        State.COMMANDING,
+    ]
     assert m.failsafe == "none"
     m.handle(Event.SENSOR_STALE)
     assert m.holding and not m.commanding and m.failsafe == "sensor_stale"

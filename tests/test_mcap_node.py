@@ -12,10 +12,10 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from test_recorder import record_run
 
 from companion.telemetry import logreader
 from protocols import topics as T
-from test_recorder import record_run
 
 NODE_DIR = Path(__file__).resolve().parent / "node"
 
@@ -27,8 +27,12 @@ def node_reader() -> list[str]:
         pytest.skip("node/npm not available")
     if not (NODE_DIR / "node_modules" / "@mcap" / "core").exists():
         try:
-            proc = subprocess.run([npm, "install", "--prefix", str(NODE_DIR), "--no-audit", "--no-fund"],
-                                  capture_output=True, text=True, timeout=300)
+            proc = subprocess.run(
+                [npm, "install", "--prefix", str(NODE_DIR), "--no-audit", "--no-fund"],
+                capture_output=True,
+                text=True,
+                timeout=300,
+            )
         except subprocess.TimeoutExpired:
             pytest.skip("npm install timed out")
         if proc.returncode != 0:

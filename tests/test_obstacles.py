@@ -153,7 +153,9 @@ def test_rounded_polygon_perimeter_analytic():
     ang[2] = math.pi - ang[0] - ang[1]  # interior angles
     phi = [math.pi - a for a in ang]
     assert sum(phi) == pytest.approx(2 * math.pi)
-    assert tri.perimeter == pytest.approx(edges - sum(2 * 0.3 * math.tan(p / 2) for p in phi) + 0.3 * sum(phi), abs=1e-12)
+    assert tri.perimeter == pytest.approx(
+        edges - sum(2 * 0.3 * math.tan(p / 2) for p in phi) + 0.3 * sum(phi), abs=1e-12
+    )
 
 
 def test_rounded_polygon_corners_and_contains():
@@ -261,10 +263,16 @@ BAD = {
     "start inside": ({"shape": CIRCLE, "start": {"x": 0.2, "y": 0, "heading_deg": 0}}, "start"),
     "start on boundary": ({"shape": CIRCLE, "start": {"x": 1.0, "y": 0, "heading_deg": 0}}, "start"),
     "start inside polygon fillet": (
-        {"shape": {"type": "polygon", "vertices": L_VERTS, "corner_radius": 0.5}, "start": {"x": 2.05, "y": 2.05, "heading_deg": 0}},
+        {
+            "shape": {"type": "polygon", "vertices": L_VERTS, "corner_radius": 0.5},
+            "start": {"x": 2.05, "y": 2.05, "heading_deg": 0},
+        },
         "start",
     ),
-    "polygon two vertices": ({"shape": {"type": "polygon", "vertices": [[0, 0], [1, 0]], "corner_radius": 0.1}}, "shape.vertices"),
+    "polygon two vertices": (
+        {"shape": {"type": "polygon", "vertices": [[0, 0], [1, 0]], "corner_radius": 0.1}},
+        "shape.vertices",
+    ),
     "polygon closed list of two": (
         {"shape": {"type": "polygon", "vertices": [[0, 0], [1, 0], [0, 0]], "corner_radius": 0.1}},
         "shape.vertices",
@@ -281,22 +289,42 @@ BAD = {
         {"shape": {"type": "polygon", "vertices": [[0, 0], [2, 0], [2, 2], [2, 1]], "corner_radius": 0.1}},
         "shape.vertices",
     ),
-    "polygon collinear": ({"shape": {"type": "polygon", "vertices": [[0, 0], [1, 0], [2, 0]], "corner_radius": 0.1}}, "shape.vertices"),
+    "polygon collinear": (
+        {"shape": {"type": "polygon", "vertices": [[0, 0], [1, 0], [2, 0]], "corner_radius": 0.1}},
+        "shape.vertices",
+    ),
     "polygon repeated vertex": (
         {"shape": {"type": "polygon", "vertices": [[0, 0], [1, 0], [1, 0], [0, 1]], "corner_radius": 0.1}},
         "shape.vertices",
     ),
-    "corner radius zero": ({"shape": {"type": "polygon", "vertices": L_VERTS, "corner_radius": 0}}, "shape.corner_radius"),
-    "corner radius too large": ({"shape": {"type": "polygon", "vertices": L_VERTS, "corner_radius": 1.01}}, "shape.corner_radius"),
+    "corner radius zero": (
+        {"shape": {"type": "polygon", "vertices": L_VERTS, "corner_radius": 0}},
+        "shape.corner_radius",
+    ),
+    "corner radius too large": (
+        {"shape": {"type": "polygon", "vertices": L_VERTS, "corner_radius": 1.01}},
+        "shape.corner_radius",
+    ),
     "spline three points": ({"shape": {"type": "spline", "points": [[0, 0], [1, 0], [0, 1]]}}, "shape.points"),
     "spline open": ({"shape": {"type": "spline", "points": ellipse_points(3, 2, 8), "closed": False}}, "shape.closed"),
     "spline self-intersecting": (
-        {"shape": {"type": "spline", "points": [[0, 0], [2, 1], [4, 0], [2, -1], [0, 0.001], [-2, 1], [-4, 0], [-2, -1]]}},
+        {
+            "shape": {
+                "type": "spline",
+                "points": [[0, 0], [2, 1], [4, 0], [2, -1], [0, 0.001], [-2, 1], [-4, 0], [-2, -1]],
+            }
+        },
         "shape.points",
     ),
     "spline cusp": ({"shape": {"type": "spline", "points": [[0, 0], [2, -0.001], [4, 0], [2, 0.001]]}}, "shape.points"),
-    "spline repeated point": ({"shape": {"type": "spline", "points": [[0, 0], [1, 0], [1, 0], [1, 1], [0, 1]]}}, "shape.points"),
-    "spline point not a pair": ({"shape": {"type": "spline", "points": [[0, 0], [1, 0], [1, 1, 1], [0, 1]]}}, "shape.points.2"),
+    "spline repeated point": (
+        {"shape": {"type": "spline", "points": [[0, 0], [1, 0], [1, 0], [1, 1], [0, 1]]}},
+        "shape.points",
+    ),
+    "spline point not a pair": (
+        {"shape": {"type": "spline", "points": [[0, 0], [1, 0], [1, 1, 1], [0, 1]]}},
+        "shape.points.2",
+    ),
 }
 
 

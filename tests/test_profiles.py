@@ -28,14 +28,24 @@ def test_profile_from_heartbeat_and_overrides():
     assert select_profile(m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_HEXAROTOR).key == "ardupilot-copter"
     assert select_profile(m2.MAV_AUTOPILOT_PX4, m2.MAV_TYPE_QUADROTOR).key == "px4-copter"
     assert select_profile(m2.MAV_AUTOPILOT_PX4, m2.MAV_TYPE_GROUND_ROVER).key == "px4-rover"
-    assert select_profile(m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_QUADROTOR, vehicle_override="rover").key == "ardupilot-rover"
-    assert select_profile(m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_QUADROTOR, autopilot_override="px4").key == "px4-copter"
+    assert (
+        select_profile(m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_QUADROTOR, vehicle_override="rover").key
+        == "ardupilot-rover"
+    )
+    assert (
+        select_profile(m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_QUADROTOR, autopilot_override="px4").key
+        == "px4-copter"
+    )
     with pytest.raises(ValueError):
         select_profile(None, None, vehicle_override="plane")
 
 
 def test_mode_tables():
-    rover, copter, px4 = VehicleProfile("ardupilot", "rover"), VehicleProfile("ardupilot", "copter"), VehicleProfile("px4", "copter")
+    rover, copter, px4 = (
+        VehicleProfile("ardupilot", "rover"),
+        VehicleProfile("ardupilot", "copter"),
+        VehicleProfile("px4", "copter"),
+    )
     assert rover.in_control_mode(15) and not rover.in_control_mode(4)
     assert copter.in_control_mode(4) and not copter.in_control_mode(15)  # 15 is AUTOTUNE on a copter
     assert copter.mode_name(15) == "AUTOTUNE" and copter.mode_name(9) == "LAND"
@@ -57,11 +67,12 @@ def test_altitude_hold_term():
 def test_companion_link_reads_copter_and_px4_heartbeats():
     ap = m2.MAVLink(None, srcSystem=1, srcComponent=1)
     for autopilot, vtype, mode, name, control in (
-            (m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_QUADROTOR, 4, "GUIDED", True),
-            (m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_QUADROTOR, 15, "AUTOTUNE", False),
-            (m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_GROUND_ROVER, 15, "GUIDED", True),
-            (m2.MAV_AUTOPILOT_PX4, m2.MAV_TYPE_QUADROTOR, 6 << 16, "OFFBOARD", True),
-            (m2.MAV_AUTOPILOT_PX4, m2.MAV_TYPE_QUADROTOR, mc.PX4_MODE_LOITER, "AUTO.LOITER", False)):
+        (m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_QUADROTOR, 4, "GUIDED", True),
+        (m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_QUADROTOR, 15, "AUTOTUNE", False),
+        (m2.MAV_AUTOPILOT_ARDUPILOTMEGA, m2.MAV_TYPE_GROUND_ROVER, 15, "GUIDED", True),
+        (m2.MAV_AUTOPILOT_PX4, m2.MAV_TYPE_QUADROTOR, 6 << 16, "OFFBOARD", True),
+        (m2.MAV_AUTOPILOT_PX4, m2.MAV_TYPE_QUADROTOR, mc.PX4_MODE_LOITER, "AUTO.LOITER", False),
+    ):
         link = CompanionLink(LinkConfig())
         ev = link.receive_datagram(bytes(ap.heartbeat_encode(vtype, autopilot, 129, mode, 4, 3).pack(ap)), 0.0)
         assert ev[0].mode_name == name and ev[0].guided is control, (autopilot, vtype, mode)
@@ -114,7 +125,9 @@ class Copter:
         return next(m.result for m in reversed(self.msgs) if m.get_type() == "COMMAND_ACK" and m.command == command)
 
     def setpoint(self, vx=0.0, vz=0.0):
-        self.send(self.cli.set_position_target_local_ned_encode(self.now, 1, 1, 8, 0x05C7, 0, 0, 0, vx, 0, vz, 0, 0, 0, 0, 0))
+        self.send(
+            self.cli.set_position_target_local_ned_encode(self.now, 1, 1, 8, 0x05C7, 0, 0, 0, vx, 0, vz, 0, 0, 0, 0, 0)
+        )
 
     def period(self, dt=0.1):
         snap = VehicleSnapshot(0.0, 0.0, 0.0, 0.0, 0.0, self.alt, self.climb)
@@ -135,7 +148,11 @@ def test_ardupilot_copter_identity_takeoff_hover_land():
     c = Copter("ardupilot")
     c.period()
     hb = c.last("HEARTBEAT")
-    assert (hb.type, hb.autopilot, hb.custom_mode) == (m2.MAV_TYPE_QUADROTOR, m2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0)  # STABILIZE
+    assert (hb.type, hb.autopilot, hb.custom_mode) == (
+        m2.MAV_TYPE_QUADROTOR,
+        m2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        0,
+    )  # STABILIZE
     assert c.cmd(m2.MAV_CMD_DO_SET_MODE, 1, 15) == m2.MAV_RESULT_FAILED  # AUTOTUNE: not flown by this SITL
     assert c.cmd(m2.MAV_CMD_DO_SET_MODE, 1, 4) == m2.MAV_RESULT_ACCEPTED and c.link.mode_name == "GUIDED"
     assert c.cmd(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == m2.MAV_RESULT_FAILED  # not armed
@@ -316,9 +333,14 @@ def test_px4_offboard_engagement_and_its_failsafes(vehicle_type):
         assert tr.collisions == 0 and tr.min_clearance >= 0.3
 
 
-@pytest.mark.parametrize("identity,form", [(["--vehicle", "copter"], "proximity"),
-                                           (["--autopilot", "px4", "--vehicle", "copter"], "obstacle-distance"),
-                                           (["--autopilot", "px4", "--vehicle", "rover"], "distance")])
+@pytest.mark.parametrize(
+    "identity,form",
+    [
+        (["--vehicle", "copter"], "proximity"),
+        (["--autopilot", "px4", "--vehicle", "copter"], "obstacle-distance"),
+        (["--autopilot", "px4", "--vehicle", "rover"], "distance"),
+    ],
+)
 def test_demo_laps_simple_with_each_identity_and_form(tmp_path, capsys, identity, form):
     """Every identity and every sensor form laps ``simple`` safely (the other library scenarios:
     README, "Copter, PX4 and the sensor forms")."""
@@ -326,8 +348,23 @@ def test_demo_laps_simple_with_each_identity_and_form(tmp_path, capsys, identity
 
     from companion.cli import main
 
-    rc = main(["demo", "--json", "--scenario", "simple", "--particles", "300", "--no-zenoh", "--no-log",
-               "--plot", str(tmp_path / "p.png"), "--sensor", form, *identity])
+    rc = main(
+        [
+            "demo",
+            "--json",
+            "--scenario",
+            "simple",
+            "--particles",
+            "300",
+            "--no-zenoh",
+            "--no-log",
+            "--plot",
+            str(tmp_path / "p.png"),
+            "--sensor",
+            form,
+            *identity,
+        ]
+    )
     assert rc == 0
     s = json.loads(capsys.readouterr().out)
     assert s["laps"] >= 1.0 and s["collisions"] == 0 and s["min_clearance_m"] >= 0.3
@@ -396,13 +433,34 @@ def test_px4_copter_lockstep_demo_is_reproducible(tmp_path, capsys):
     def run(name):
         import json
 
-        assert main(["demo", "--json", "--scenario", "rounded-l", "--particles", "300", "--max-time", "30",
-                     "--no-zenoh", "--log-dir", str(tmp_path / name), "--plot", str(tmp_path / f"{name}.png"),
-                     "--autopilot", "px4", "--vehicle", "copter"]) == 0
+        assert (
+            main(
+                [
+                    "demo",
+                    "--json",
+                    "--scenario",
+                    "rounded-l",
+                    "--particles",
+                    "300",
+                    "--max-time",
+                    "30",
+                    "--no-zenoh",
+                    "--log-dir",
+                    str(tmp_path / name),
+                    "--plot",
+                    str(tmp_path / f"{name}.png"),
+                    "--autopilot",
+                    "px4",
+                    "--vehicle",
+                    "copter",
+                ]
+            )
+            == 0
+        )
         log = json.loads(capsys.readouterr().out)["log_path"]
         sp = [x.decode() for x in read_messages(log, topics=["setpoint"]).messages]
         moving = [i for i, m in enumerate(sp) if m["v"] != 0.0 or m["yaw_rate"] != 0.0]
-        return [(m["v"], m["yaw_rate"]) for m in sp[moving[0]:]] if moving else []
+        return [(m["v"], m["yaw_rate"]) for m in sp[moving[0] :]] if moving else []
 
     a, b = run("a"), run("b")
     n = min(len(a), len(b))

@@ -12,10 +12,11 @@ import textwrap
 from pathlib import Path
 
 import pytest
-
-from companion.telemetry import logreader, recorder, hub as tel
-from protocols import topics as T
 from test_telemetry import OBSTACLE, all_topic_messages, make_step, make_truth
+
+from companion.telemetry import hub as tel
+from companion.telemetry import logreader, recorder
+from protocols import topics as T
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAME_IN = bytes.fromhex("fd0900000001010000000000000000000000000000")
@@ -25,11 +26,15 @@ FRAME_OUT = bytes.fromhex("fd0d0000050101540000") + bytes(13) + b"\x12\x34"
 def record_run(path: Path, steps: int = 120, **kwargs) -> dict[str, int]:
     """Record ``steps`` 10 Hz steps plus MAVLink frames both ways; returns the expected counts."""
     expected: dict[str, int] = {}
-    with recorder.Recorder(path, "v1", {"seed": 42, "config": {"estimator": {"n_particles": 500}}, "command": "test"}, **kwargs) as rec:
+    with recorder.Recorder(
+        path, "v1", {"seed": 42, "config": {"estimator": {"n_particles": 500}}, "command": "test"}, **kwargs
+    ) as rec:
         for i in range(steps):
             t_ns = i * 100_000_000
             m, p, r = make_step(i)
-            msgs = tel.messages_from_step("v1", t_ns, m, p, r, make_truth(i), obstacle=OBSTACLE if i % 50 == 0 else None)
+            msgs = tel.messages_from_step(
+                "v1", t_ns, m, p, r, make_truth(i), obstacle=OBSTACLE if i % 50 == 0 else None
+            )
             if i == 0:
                 msgs.append(("config", tel.config_message("v1", 0, {"estimator": {"n_particles": 500}}, 42)))
             for topic, msg in msgs:
@@ -129,7 +134,9 @@ def test_sigkill_leaves_a_file_readable_up_to_the_last_completed_chunk(tmp_path)
     path = tmp_path / "killed.mcap"
     script = tmp_path / "child.py"
     script.write_text(CHILD)
-    proc = subprocess.Popen([sys.executable, str(script), str(path), str(ROOT / "tests")], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(path), str(ROOT / "tests")], stdout=subprocess.PIPE, text=True, cwd=ROOT
+    )
     committed = 0
     try:
         for line in proc.stdout:

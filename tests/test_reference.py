@@ -11,8 +11,14 @@ from sim.scenarios import get_scenario
 
 def _inputs(params, scenario, seconds):
     out = []
-    run_episode(get_scenario(scenario), params, seed=1, laps=10.0, max_time=seconds,
-                on_step=lambda m, pose, res, truth: out.append((m, pose)))
+    run_episode(
+        get_scenario(scenario),
+        params,
+        seed=1,
+        laps=10.0,
+        max_time=seconds,
+        on_step=lambda m, pose, res, truth: out.append((m, pose)),
+    )
     return out
 
 
@@ -30,8 +36,15 @@ def _inputs(params, scenario, seconds):
 )
 def test_reference_backend_gives_identical_setpoints(scenario, overrides):
     if overrides == "arcs":
-        base = with_overrides(Params.unfiltered(), {"planner.arc_yaw_rates": ARC_YAW_RATES, "planner.yaw_smoothing_s": 0.6,
-                                         "planner.gamma_yaw": 20.0, "planner.lateral_jerk_max": 0.3})
+        base = with_overrides(
+            Params.unfiltered(),
+            {
+                "planner.arc_yaw_rates": ARC_YAW_RATES,
+                "planner.yaw_smoothing_s": 0.6,
+                "planner.gamma_yaw": 20.0,
+                "planner.lateral_jerk_max": 0.3,
+            },
+        )
     elif overrides == "heading":
         base = Params.heading_family()
     elif overrides == "smooth":

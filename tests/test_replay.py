@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from companion.telemetry import logreader
-from companion.commands import replay
 from companion.cli import main
+from companion.commands import replay
+from companion.telemetry import logreader
 from protocols import topics as T
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,7 +68,9 @@ def rewrite(src: Path, dst: Path, edit) -> None:
             elif isinstance(rec, Schema):
                 schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
             elif isinstance(rec, Channel):
-                channel_ids[rec.id] = w.register_channel(rec.topic, rec.message_encoding, schema_ids[rec.schema_id], dict(rec.metadata))
+                channel_ids[rec.id] = w.register_channel(
+                    rec.topic, rec.message_encoding, schema_ids[rec.schema_id], dict(rec.metadata)
+                )
                 topics[rec.id] = T.split_mcap_topic(rec.topic)[1]
             elif isinstance(rec, Metadata):
                 w.add_metadata(rec.name, dict(rec.metadata))
@@ -88,7 +90,9 @@ def counts_of(path: Path) -> dict[str, int]:
 @pytest.fixture(scope="module")
 def sim_log(tmp_path_factory) -> Path:
     """4 s of the simple scenario (40 control steps), recorded by simulate."""
-    return simulate_log(tmp_path_factory.mktemp("logs"), "--scenario", "simple", "--particles", "300", "--max-time", "4")
+    return simulate_log(
+        tmp_path_factory.mktemp("logs"), "--scenario", "simple", "--particles", "300", "--max-time", "4"
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -130,7 +134,9 @@ def test_verify_finds_a_tampered_reading_at_exactly_that_message(sim_log, tmp_pa
     assert code == 1 and r["verified"] is False
     d = r["first_divergence"]
     assert d["index"] == k and r["setpoints"] == k + 1
-    assert d["t_ns"] == original[k]["t_ns"] and d["input"]["sensor"] == changed[k] and d["input"]["sensor_sequence"] == k
+    assert (
+        d["t_ns"] == original[k]["t_ns"] and d["input"]["sensor"] == changed[k] and d["input"]["sensor_sequence"] == k
+    )
     # the filter moves at once (estimate); the setpoint only when it is not saturated
     assert "estimate" in d["topics"] and "d_mean" in d["fields"]["estimate"]
     code, r = replay_json(capsys, str(bad), "--verify", "--keep-going")
@@ -225,9 +231,13 @@ def test_zenoh_republishes_the_selected_topics_with_identical_bytes(sim_log, cap
     got: list[tuple[str, bytes, str]] = []
     topics = ["sensor", "pose", "setpoint", "scene/obstacle"]
     with zenoh.open(tel.zenoh_config("peer", [ep], [], multicast=False)) as session:
-        sub = session.declare_subscriber("companion/v1/**", lambda s: got.append((str(s.key_expr), bytes(s.payload.to_bytes()), str(s.encoding))))
+        sub = session.declare_subscriber(
+            "companion/v1/**", lambda s: got.append((str(s.key_expr), bytes(s.payload.to_bytes()), str(s.encoding)))
+        )
         try:
-            code, z = replay_json(capsys, str(sim_log), "--zenoh", "--rate", "50", "--connect", ep, "--topics", ",".join(topics))
+            code, z = replay_json(
+                capsys, str(sim_log), "--zenoh", "--rate", "50", "--connect", ep, "--topics", ",".join(topics)
+            )
             assert code == 0
             expected = [m for m in logreader.iter_messages(sim_log, topics)]
             assert z["published"] == len(expected) and z["loops"] == 1
@@ -254,11 +264,17 @@ def test_zenoh_window_and_loops_select_the_right_messages(sim_log):
 
     ep = f"tcp/127.0.0.1:{tel.free_tcp_port()}"
     got: list[bytes] = []
-    with zenoh.open(tel.zenoh_config("peer", [ep], [], multicast=False)) as session, \
-            zenoh.open(tel.zenoh_config("peer", [], [ep], multicast=False)) as replayer:
+    with (
+        zenoh.open(tel.zenoh_config("peer", [ep], [], multicast=False)) as session,
+        zenoh.open(tel.zenoh_config("peer", [], [ep], multicast=False)) as replayer,
+    ):
         sub = session.declare_subscriber("companion/v1/setpoint", lambda s: got.append(bytes(s.payload.to_bytes())))
         z = replay.republish(sim_log, rate=100, loops=2, start_s=1.0, end_s=2.0, topics=["setpoint"], session=replayer)
-        want = [m.data for m in logreader.iter_messages(sim_log, ["setpoint"]) if 1_000_000_000 <= m.log_time <= 2_000_000_000]
+        want = [
+            m.data
+            for m in logreader.iter_messages(sim_log, ["setpoint"])
+            if 1_000_000_000 <= m.log_time <= 2_000_000_000
+        ]
         deadline = time.monotonic() + 20.0
         while len(got) < 2 * len(want) and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -332,7 +348,9 @@ def test_golden_log_reads_and_verifies(capsys):
     code, r = replay_json(capsys, str(GOLDEN_LOG), "--verify")
     assert (r["verified"], r["setpoints"]) == (expected["verify"]["verified"], expected["verify"]["setpoints"]), (
         "the golden log no longer reproduces: the core's numerics changed. If intended, run "
-        "`python tests/test_replay.py --regen-golden` and say so in the commit.", r["first_divergence"])
+        "`python tests/test_replay.py --regen-golden` and say so in the commit.",
+        r["first_divergence"],
+    )
     assert code == 0
 
 

@@ -38,7 +38,9 @@ def test_scenario_loads_within_assumptions(name):
     assert spec.obstacle.max_abs_curvature <= KAPPA_MAX + 1e-9
     back = parse_obstacle(json.loads(json.dumps(spec.to_dict())))
     assert back.obstacle.perimeter == pytest.approx(spec.obstacle.perimeter, rel=1e-12)
-    assert (back.start.x, back.start.y, back.start.theta) == pytest.approx((spec.start.x, spec.start.y, spec.start.theta), abs=1e-9)
+    assert (back.start.x, back.start.y, back.start.theta) == pytest.approx(
+        (spec.start.x, spec.start.y, spec.start.theta), abs=1e-9
+    )
     assert back.direction == spec.direction
 
 
@@ -91,7 +93,14 @@ def test_random_obstacles_valid_for_50_seeds():
 
 def test_exterior_reach_rejects_a_narrow_notch():
     # a U with a 1 m wide slot: a vehicle keeping 1 m off the wall cannot enter it
-    spec = parse_obstacle({"shape": {"type": "polygon", "corner_radius": 0.2,
-                                     "vertices": [[0, 0], [5, 0], [5, 4], [3, 4], [3, 1], [2, 1], [2, 4], [0, 4]]}})
+    spec = parse_obstacle(
+        {
+            "shape": {
+                "type": "polygon",
+                "corner_radius": 0.2,
+                "vertices": [[0, 0], [5, 0], [5, 4], [3, 4], [3, 1], [2, 1], [2, 4], [0, 4]],
+            }
+        }
+    )
     assert not exterior_reach_ok(spec)
     assert exterior_reach_ok(get_scenario("circle"))

@@ -9,11 +9,16 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as m2
 
+from companion.core.config import VehicleParams
 from companion.mavlink.link import CompanionLink, LinkConfig
 from companion.mavlink.sectors import (
-    PROXIMITY_WIDTH, QUANTISATION_M, derive_minimum, effective_delta_d_meas, proximity_bearings, sector_side,
+    PROXIMITY_WIDTH,
+    QUANTISATION_M,
+    derive_minimum,
+    effective_delta_d_meas,
+    proximity_bearings,
+    sector_side,
 )
-from companion.core.config import VehicleParams
 from sim.scenarios import SCENARIOS, get_scenario
 from sim.sensor import SectorSensor, SensorParams, side_of
 from sim.vehicle_protocol import RangeReading, VehicleLink, VehicleLinkConfig
@@ -55,13 +60,18 @@ def test_derive_minimum_rules():
     # an unknown sector, a reading below min_distance, or a gap in coverage: not a certified minimum
     known = [True] * 8
     known[3] = False
-    assert not derive_minimum(far, proximity_bearings(), PROXIMITY_WIDTH, min_distance=0.05, max_distance=20,
-                              known=known).valid
-    assert not derive_minimum([0.01] + far[1:], proximity_bearings(), PROXIMITY_WIDTH, min_distance=0.05,
-                              max_distance=20).valid
-    assert not derive_minimum(far[:7], proximity_bearings()[:7], PROXIMITY_WIDTH, min_distance=0.05, max_distance=20).valid
-    assert not derive_minimum([math.inf] * 8, proximity_bearings(), PROXIMITY_WIDTH, min_distance=0.05,
-                              max_distance=20).valid
+    assert not derive_minimum(
+        far, proximity_bearings(), PROXIMITY_WIDTH, min_distance=0.05, max_distance=20, known=known
+    ).valid
+    assert not derive_minimum(
+        [0.01] + far[1:], proximity_bearings(), PROXIMITY_WIDTH, min_distance=0.05, max_distance=20
+    ).valid
+    assert not derive_minimum(
+        far[:7], proximity_bearings()[:7], PROXIMITY_WIDTH, min_distance=0.05, max_distance=20
+    ).valid
+    assert not derive_minimum(
+        [math.inf] * 8, proximity_bearings(), PROXIMITY_WIDTH, min_distance=0.05, max_distance=20
+    ).valid
 
 
 def _poses(spec, rng, n):
@@ -173,7 +183,9 @@ def test_obstacle_distance_unknown_elements_and_earth_frame():
     (r,) = link.receive_datagram(od(dist), 0.0)
     assert not r.valid
     # 3-degree elements: 72 of them cover only 216 deg -> not a certified minimum
-    bad = bytes(ap.obstacle_distance_encode(3_000_000, 0, [500] * 72, 3, 5, 2000, 3.0, 0.0, m2.MAV_FRAME_BODY_FRD).pack(ap))
+    bad = bytes(
+        ap.obstacle_distance_encode(3_000_000, 0, [500] * 72, 3, 5, 2000, 3.0, 0.0, m2.MAV_FRAME_BODY_FRD).pack(ap)
+    )
     (r,) = link.receive_datagram(bad, 0.0)
     assert not r.valid
     # earth frame (index 0 = north): with the vehicle heading east (yaw 90 deg), an obstacle to the

@@ -6,7 +6,6 @@ from __future__ import annotations
 import time
 
 from pymavlink.dialects.v20 import common as m2
-
 from test_service_support import Rig, command, gcs
 
 DS, HB = 132, 0
@@ -118,15 +117,21 @@ def test_other_systems_on_the_link_do_not_change_what_the_service_does():
         try:
             before = rig.service.link.counters.as_dict()
             transitions = len(rig.service.engagement.history)
-            for k in range(20):
+            for _ in range(20):
                 # a rover-looking heartbeat claiming HOLD and disarmed, from system 42 and from component 77
                 for c in (spoof, same_sys):
-                    c.mav.heartbeat_send(m2.MAV_TYPE_GROUND_ROVER, m2.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                         m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, m2.MAV_STATE_STANDBY)
+                    c.mav.heartbeat_send(
+                        m2.MAV_TYPE_GROUND_ROVER,
+                        m2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                        m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                        4,
+                        m2.MAV_STATE_STANDBY,
+                    )
                     c.mav.distance_sensor_send(int(rig.sitl.t_ms) + 50, 5, 2000, 10, 0, 0, 2, 255)
                 # a setpoint for system 42's vehicle (the SITL routes it on to the service)
-                spoof.mav.set_position_target_local_ned_send(0, 42, 1, m2.MAV_FRAME_BODY_NED, 0x05C7, 0, 0, 0,
-                                                             0.8, 0, 0, 0, 0, 0, 0, 0.8)
+                spoof.mav.set_position_target_local_ned_send(
+                    0, 42, 1, m2.MAV_FRAME_BODY_NED, 0x05C7, 0, 0, 0, 0.8, 0, 0, 0, 0, 0, 0, 0.8
+                )
                 time.sleep(0.05)
             rig.wait_sim(rig.sitl.time_s + 1.0)
             after = rig.service.link.counters.as_dict()

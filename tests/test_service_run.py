@@ -9,16 +9,22 @@ import sys
 import time
 
 from pymavlink.dialects.v20 import common as m2
+from test_service_support import Rig, command, gcs
 
-from sim.wiretap import WireTap
 from sim.sensor import SensorParams
 from sim.sitl import SitlVehicle
-from test_service_support import Rig, command, gcs
+from sim.wiretap import WireTap
 
 
 def test_sigterm_sends_a_last_zero_setpoint_and_exits_0(tmp_path):
-    sitl = SitlVehicle(scenario="simple", seed=2, listen="udpin:127.0.0.1:0", lockstep=True, lockstep_timeout_s=0.25,
-                       sensor=SensorParams(noise_bound=0.1))
+    sitl = SitlVehicle(
+        scenario="simple",
+        seed=2,
+        listen="udpin:127.0.0.1:0",
+        lockstep=True,
+        lockstep_timeout_s=0.25,
+        sensor=SensorParams(noise_bound=0.1),
+    )
     tap = WireTap(sitl.transport)
     sitl.transport = tap
     setpoints = []
@@ -34,9 +40,26 @@ def test_sigterm_sends_a_last_zero_setpoint_and_exits_0(tmp_path):
     with sitl:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.Popen(
-            [sys.executable, "-m", "companion", "run", "--connect", url, "--engage", "--particles", "200",
-             "--no-zenoh", "--log-dir", str(tmp_path)],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path)
+            [
+                sys.executable,
+                "-m",
+                "companion",
+                "run",
+                "--connect",
+                url,
+                "--engage",
+                "--particles",
+                "200",
+                "--no-zenoh",
+                "--log-dir",
+                str(tmp_path),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+            cwd=tmp_path,
+        )
         try:
             end = time.monotonic() + 90
             while time.monotonic() < end and not (sitl.counters["setpoints_accepted"] > 20 and sitl.truth().v > 0.1):

@@ -14,35 +14,54 @@ from pymavlink.dialects.v20 import common as m2
 
 from companion.commands.closed_loop import make_controller
 from companion.core.config import Params, with_overrides
-from sim.wiretap import WireTap
 from companion.mavlink.link import LinkConfig, Transport
 from companion.mavlink.service import CompanionService, ServiceConfig
 from sim.sensor import SensorParams
 from sim.sitl import SitlVehicle
+from sim.wiretap import WireTap
 
 
 class Rig:
-    def __init__(self, scenario: str = "simple", particles: int = 300, seed: int = 1, lockstep_timeout_s: float = 0.25,
-                 engage: bool = True, lockstep_guard_s: float | None = None, sitl_kw: dict | None = None,
-                 link_kw: dict | None = None, **service_kw):
-        self.sitl = SitlVehicle(scenario=scenario, seed=seed, listen="udpin:127.0.0.1:0", lockstep=True,
-                                lockstep_timeout_s=lockstep_timeout_s, lockstep_guard_s=lockstep_guard_s,
-                                sensor=SensorParams(noise_bound=0.1), **(sitl_kw or {}))
+    def __init__(
+        self,
+        scenario: str = "simple",
+        particles: int = 300,
+        seed: int = 1,
+        lockstep_timeout_s: float = 0.25,
+        engage: bool = True,
+        lockstep_guard_s: float | None = None,
+        sitl_kw: dict | None = None,
+        link_kw: dict | None = None,
+        **service_kw,
+    ):
+        self.sitl = SitlVehicle(
+            scenario=scenario,
+            seed=seed,
+            listen="udpin:127.0.0.1:0",
+            lockstep=True,
+            lockstep_timeout_s=lockstep_timeout_s,
+            lockstep_guard_s=lockstep_guard_s,
+            sensor=SensorParams(noise_bound=0.1),
+            **(sitl_kw or {}),
+        )
         self.tap = WireTap(self.sitl.transport)
         self.sitl.transport = self.tap
         self.url = self.sitl.url
         params = with_overrides(Params(), {"estimator.n_particles": particles})
         params = replace(params, direction=self.sitl.world.spec.direction)
         self.controller = make_controller("pf", params, seed)
-        cfg = ServiceConfig(link=LinkConfig(sysid=self.sitl.sysid, target_system=self.sitl.sysid, **(link_kw or {})),
-                            engage=engage,
-                            status_s=math.inf, **service_kw)
+        cfg = ServiceConfig(
+            link=LinkConfig(sysid=self.sitl.sysid, target_system=self.sitl.sysid, **(link_kw or {})),
+            engage=engage,
+            status_s=math.inf,
+            **service_kw,
+        )
         self.transport = Transport(self.url, source_system=cfg.link.sysid, source_component=cfg.link.compid)
         self.lines: list[str] = []
         self.service = CompanionService(cfg, self.controller, self.transport, console=self.lines.append)
         self.thread = threading.Thread(target=self.service.run, daemon=True)
 
-    def __enter__(self) -> "Rig":
+    def __enter__(self) -> Rig:
         self.sitl.start()
         self.thread.start()
         return self
@@ -65,8 +84,10 @@ class Rig:
             if self.sitl.error is not None:
                 raise self.sitl.error
             time.sleep(0.01)
-        raise AssertionError(f"timed out waiting for {what or pred}; state {self.state}, sim t {self.sitl.time_s:.1f} s, "
-                             f"truth {self.sitl.truth()}, lines {self.lines[-6:]}")
+        raise AssertionError(
+            f"timed out waiting for {what or pred}; state {self.state}, sim t {self.sitl.time_s:.1f} s, "
+            f"truth {self.sitl.truth()}, lines {self.lines[-6:]}"
+        )
 
     def wait_sim(self, t_s: float, timeout: float = 60.0) -> None:
         self.wait(lambda: self.sitl.time_s >= t_s, timeout, f"sim time {t_s}")

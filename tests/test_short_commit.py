@@ -26,14 +26,28 @@ FAST = {"estimator.n_particles": 200}
 # Params.unfiltered(): eq. (8)'s turns chosen jointly with the first-step change, Fig. 5's kappa_sd (the defaults
 # filter the turns along whole profiles, open the filter near walls, keep the unfiltered turns for when none of
 # the filtered is feasible, choose the turn at the held speed and draw straighter hypotheses)
-UNFILTERED = {**FAST, "planner.yaw_smoothing_s": 0.0, "planner.yaw_smoothing_profile": False,
-              "planner.yaw_smoothing_fallback": False, "planner.steer_at_hold": False, "planner.yaw_smoothing_room_m": 0.0,
-              "estimator.kappa_sd": FIG5_KAPPA_SD}
+UNFILTERED = {
+    **FAST,
+    "planner.yaw_smoothing_s": 0.0,
+    "planner.yaw_smoothing_profile": False,
+    "planner.yaw_smoothing_fallback": False,
+    "planner.steer_at_hold": False,
+    "planner.yaw_smoothing_room_m": 0.0,
+    "estimator.kappa_sd": FIG5_KAPPA_SD,
+}
 ARCS = {**UNFILTERED, "planner.arc_yaw_rates": ARC_YAW_RATES}
 
 
-def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_speed: float = math.inf, steps: int = 250, seed: int = 0,
-         odometry_drift: float = 0.0):
+def _fly(
+    params: Params,
+    heading_deg: float,
+    *,
+    drop_every: int = 0,
+    burst_at_speed: float = math.inf,
+    steps: int = 250,
+    seed: int = 0,
+    odometry_drift: float = 0.0,
+):
     """Fly toward the wall y = 0 from (0, 2.5) at the given heading (0 = along +x, the wall
     on the right, so counter-clockwise travel is along -x); the reading is the true distance + delta_d_meas. With
     ``odometry_drift`` the pose handed to the controller is off by that much per metre flown,
@@ -72,11 +86,17 @@ def _fly(params: Params, heading_deg: float, *, drop_every: int = 0, burst_at_sp
 
 
 NO_MEMORY = {**ARCS, "planner.memory_m": 0.0}
+
+
 def test_unfiltered_overrides_are_the_preset():
     assert with_overrides(Params(), UNFILTERED) == with_overrides(Params.unfiltered(), FAST)
 
 
-@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, UNFILTERED, FAST], ids=["past-disks+arcs", "current-disk-only+arcs", "unfiltered", "defaults"])
+@pytest.mark.parametrize(
+    "overrides",
+    [ARCS, NO_MEMORY, UNFILTERED, FAST],
+    ids=["past-disks+arcs", "current-disk-only+arcs", "unfiltered", "defaults"],
+)
 @pytest.mark.parametrize("heading_deg", [0.0, -60.0, -90.0, 180.0 + 45.0])
 def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, overrides):
     params = with_overrides(Params(), overrides)
@@ -101,7 +121,9 @@ def test_backup_fits_the_safe_disk_at_its_bound():
     """R = 0.7 m: below the speed where h v + v^2 / (2 u_sp) = R a candidate that keeps its
     speed is certified and its backup stays in the disk; above it by more than one period's
     braking (u_sp h) none is, and the planner falls back."""
-    params = with_overrides(Params(), NO_MEMORY)  # the straight-path certification (with past disks the flown, turning path is checked)
+    params = with_overrides(
+        Params(), NO_MEMORY
+    )  # the straight-path certification (with past disks the flown, turning path is checked)
     pl, veh = params.planner, params.vehicle
     delta = params.estimator.delta_d_meas
     h, u = pl.control_period, pl.u_sp
@@ -126,7 +148,9 @@ def test_backup_fits_the_safe_disk_at_its_bound():
             assert plan.fallback and not plan.candidate_feasible.any()
 
 
-@pytest.mark.parametrize("overrides", [ARCS, NO_MEMORY, FAST], ids=["past-disks+arcs", "current-disk-only+arcs", "defaults"])
+@pytest.mark.parametrize(
+    "overrides", [ARCS, NO_MEMORY, FAST], ids=["past-disks+arcs", "current-disk-only+arcs", "defaults"]
+)
 @pytest.mark.parametrize("heading_deg", [-90.0, -60.0])
 def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
     """The tightest case: 0.7 m/s (above the paper's 0.45 m/s cap) heading at the wall, the wall
@@ -245,7 +269,9 @@ def test_inward_kernel_against_its_twin():
     for end, want in (((0.45, 0.0), True), ((0.59, 0.0), False), ((0.55, 0.0), True), ((0.5, 0.3), False)):
         path = np.array([[[0.55, 0.0], end]])
         one[0] = False
-        kernels.check_safe_inward(path, np.hypot(*(path[0, 1] - path[0, 0]))[None, None], np.zeros(1), np.zeros(1), np.array([0.6]), one)
+        kernels.check_safe_inward(
+            path, np.hypot(*(path[0, 1] - path[0, 0]))[None, None], np.zeros(1), np.zeros(1), np.array([0.6]), one
+        )
         assert one[0] == want, (end, want)
 
 
@@ -383,7 +409,9 @@ def test_a_side_flip_at_speed_reverses_the_travel_direction_safely(reverse, smoo
             break
     assert min_d >= veh.d0, f"true distance {min_d:.3f} m below d0"
     # (with the filtered turns it weaves in and reaches 0.42 m/s before the step, not 0.5)
-    assert v_max > (0.4 if smooth else 0.5) and turned, "the vehicle never reached speed, never saw the side flip or never turned around"
+    assert v_max > (0.4 if smooth else 0.5) and turned, (
+        "the vehicle never reached speed, never saw the side flip or never turned around"
+    )
     assert (ctrl.planner.reversals > 0) == reverse
 
 
@@ -446,7 +474,12 @@ def test_the_turn_is_chosen_at_the_held_speed(monkeypatch):
         ref.params = joint
         _, d_ref = plan(ref, *args)
         sp, diag = plan(self, *args)
-        cost, feas, dv, lam = d_ref.candidate_cost, d_ref.candidate_feasible, d_ref.candidate_first_dv, d_ref.candidate_lambda
+        cost, feas, dv, lam = (
+            d_ref.candidate_cost,
+            d_ref.candidate_feasible,
+            d_ref.candidate_first_dv,
+            d_ref.candidate_lambda,
+        )
         hold = feas & np.isfinite(cost) & (np.abs(dv) < 1e-9) & ~np.isnan(lam)
         if args[3] >= 1e-3 and hold.any():
             best = lam[hold][np.argmin(cost[hold])]

@@ -19,7 +19,6 @@ from pymavlink.dialects.v20 import common as m2
 
 from companion.commands.closed_loop import make_controller
 from companion.core.config import Params, with_overrides
-from sim.wiretap import WireTap
 from companion.mavlink.link import CompanionLink, LinkConfig, Transport
 from companion.mavlink.service import CompanionService, ServiceConfig
 from companion.mavlink.signing import key_from_text, load_key, timestamp_at
@@ -27,6 +26,7 @@ from protocols.errors import FieldError
 from sim.sensor import SensorParams
 from sim.sitl import SitlVehicle
 from sim.vehicle_protocol import RangeReading, VehicleLink, VehicleLinkConfig, VehicleSnapshot
+from sim.wiretap import WireTap
 
 KEY = hashlib.sha256(b"test key").digest()
 OTHER = hashlib.sha256(b"another key").digest()
@@ -48,8 +48,12 @@ def test_key_file_hex_or_passphrase(tmp_path):
 
 @pytest.mark.parametrize("cmd", [["sim", "--duration", "1"], ["run", "--duration", "1", "--no-log", "--no-zenoh"]])
 def test_cli_unreadable_key_file_exits_2_with_one_line(cmd, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "companion", *cmd, "--signing-key", str(tmp_path / "none.key")],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "companion", *cmd, "--signing-key", str(tmp_path / "none.key")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "signing-key" in lines[0]
@@ -128,15 +132,24 @@ class SignedRig:
     """SITL (lockstep) and service with keys (either may be None), over UDP loopback."""
 
     def __init__(self, sitl_key=KEY, service_key=KEY, particles=300):
-        self.sitl = SitlVehicle(scenario="simple", seed=1, listen="udpin:127.0.0.1:0", lockstep=True,
-                                lockstep_timeout_s=0.25, sensor=SensorParams(noise_bound=0.1), signing_key=sitl_key)
+        self.sitl = SitlVehicle(
+            scenario="simple",
+            seed=1,
+            listen="udpin:127.0.0.1:0",
+            lockstep=True,
+            lockstep_timeout_s=0.25,
+            sensor=SensorParams(noise_bound=0.1),
+            signing_key=sitl_key,
+        )
         self.tap = WireTap(self.sitl.transport)
         self.sitl.transport = self.tap
-        params = replace(with_overrides(Params(), {"estimator.n_particles": particles}),
-                         direction=self.sitl.world.spec.direction)
+        params = replace(
+            with_overrides(Params(), {"estimator.n_particles": particles}), direction=self.sitl.world.spec.direction
+        )
         self.controller = make_controller("pf", params, 1)
-        cfg = ServiceConfig(link=LinkConfig(sysid=1, target_system=1, signing_key=service_key), engage=True,
-                            status_s=math.inf)
+        cfg = ServiceConfig(
+            link=LinkConfig(sysid=1, target_system=1, signing_key=service_key), engage=True, status_s=math.inf
+        )
         self.transport = Transport(self.sitl.url, source_system=1, source_component=191)
         self.lines: list[str] = []
         self.service = CompanionService(cfg, self.controller, self.transport, console=self.lines.append)
@@ -159,8 +172,9 @@ class SignedRig:
             if pred():
                 return
             time.sleep(0.01)
-        raise AssertionError(f"timed out: {what}; state {self.service.engagement.state}, {self.lines[-4:]}, "
-                             f"sitl {self.sitl.counters}")
+        raise AssertionError(
+            f"timed out: {what}; state {self.service.engagement.state}, {self.lines[-4:]}, sitl {self.sitl.counters}"
+        )
 
 
 def _unsigned_client(port: int):
@@ -252,9 +266,30 @@ def test_demo_with_signing_key_completes(tmp_path):
     key.write_text("a passphrase for the demo\n")
     import json
 
-    r = subprocess.run([sys.executable, "-m", "companion", "demo", "--scenario", "simple", "--particles", "300",
-                        "--laps", "0.2", "--no-zenoh", "--no-log", "--json", "--signing-key", str(key),
-                        "--plot", str(tmp_path / "p.png")], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "companion",
+            "demo",
+            "--scenario",
+            "simple",
+            "--particles",
+            "300",
+            "--laps",
+            "0.2",
+            "--no-zenoh",
+            "--no-log",
+            "--json",
+            "--signing-key",
+            str(key),
+            "--plot",
+            str(tmp_path / "p.png"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout.strip().splitlines()[-1])
     assert s["collisions"] == 0 and s["laps"] >= 0.2 and s["setpoints_accepted"] > 50

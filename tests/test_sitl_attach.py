@@ -10,18 +10,20 @@ import time
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as m2
+from test_sitl_support import make_world, wait_for
 
 from protocols.mavlink_contract import VIRTUAL_RANGEFINDER_COMPONENT_ID
 from sim.attach import VirtualRangefinder
 from sim.scenarios import get_scenario
 from sim.sitl import SitlVehicle
-from test_sitl_support import make_world, wait_for
 
 
 def test_virtual_rangefinder_follows_the_external_vehicle():
     # the stand-in vehicle streams no rangefinder of its own: DISTANCE_SENSOR interval -1
-    with SitlVehicle(world=make_world(1), listen="udpin:127.0.0.1:0", speedup=10.0, intervals_ms={132: -1}) as sitl, \
-         VirtualRangefinder(f"udpout:127.0.0.1:{sitl.port}", get_scenario("simple"), seed=3) as vr:
+    with (
+        SitlVehicle(world=make_world(1), listen="udpin:127.0.0.1:0", speedup=10.0, intervals_ms={132: -1}) as sitl,
+        VirtualRangefinder(f"udpout:127.0.0.1:{sitl.port}", get_scenario("simple"), seed=3) as vr,
+    ):
         gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{sitl.port}", source_system=255, source_component=190)
         gcs.mav.heartbeat_send(m2.MAV_TYPE_GCS, m2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         ds = gcs.recv_match(type="DISTANCE_SENSOR", blocking=True, timeout=5)
@@ -36,7 +38,9 @@ def test_virtual_rangefinder_follows_the_external_vehicle():
         assert wait_for(lambda: sitl.armed and sitl.mode == "GUIDED")
         start = sitl.time_s
         while sitl.time_s - start < 2.0:
-            gcs.mav.set_position_target_local_ned_send(0, sitl.sysid, 1, 8, 0x05C7, 0, 0, 0, 0.5, 0, 0, 0, 0, 0, 0, -0.3)
+            gcs.mav.set_position_target_local_ned_send(
+                0, sitl.sysid, 1, 8, 0x05C7, 0, 0, 0, 0.5, 0, 0, 0, 0, 0, 0, -0.3
+            )
             time.sleep(0.01)
         gcs.mav.command_long_send(sitl.sysid, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)
         assert wait_for(lambda: not sitl.armed and sitl.truth().v == 0.0)
@@ -66,8 +70,9 @@ class _NullLink:
 def _circle_spec(direction: str):
     from sim.obstacles import parse_obstacle
 
-    return parse_obstacle({"name": "c", "shape": {"type": "circle", "center": [0.0, 0.0], "radius": 1.0},
-                           "direction": direction})
+    return parse_obstacle(
+        {"name": "c", "shape": {"type": "circle", "center": [0.0, 0.0], "radius": 1.0}, "direction": direction}
+    )
 
 
 @pytest.mark.parametrize("direction", ["ccw", "cw"])

@@ -14,11 +14,11 @@ import time
 
 import pytest
 from pymavlink import mavutil
-
-from sim.sitl import SitlVehicle
 from test_sitl_support import make_world
 
-PX4_CLIENT = r'''
+from sim.sitl import SitlVehicle
+
+PX4_CLIENT = r"""
 import json, math, sys, time
 from mavsdk import Mavsdk, Configuration, ComponentType
 from mavsdk.plugins.telemetry import Telemetry, FlightMode
@@ -86,11 +86,13 @@ out["alt_flying"] = tel.position().relative_altitude_m
 print(json.dumps(out), flush=True)
 import os
 os._exit(0)
-'''
+"""
 
 
 def _mavsdk_available() -> str | None:
-    r = subprocess.run([sys.executable, "-c", "import mavsdk; from mavsdk import Mavsdk"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-c", "import mavsdk; from mavsdk import Mavsdk"], capture_output=True, text=True, timeout=60
+    )
     return None if r.returncode == 0 else (r.stderr.strip().splitlines() or ["import failed"])[-1]
 
 
@@ -100,10 +102,15 @@ def test_mavsdk_flies_the_px4_identity(tmp_path):
         pytest.skip(f"mavsdk cannot run here: {reason}")
     script = tmp_path / "mavsdk_px4.py"
     script.write_text(PX4_CLIENT)
-    with SitlVehicle(world=make_world(1), listen="udpin:127.0.0.1:0", speedup=1.0, autopilot="px4",
-                     vehicle_type="copter") as sitl:
-        r = subprocess.run([sys.executable, str(script), f"udpout://127.0.0.1:{sitl.port}"], capture_output=True,
-                           text=True, timeout=120)
+    with SitlVehicle(
+        world=make_world(1), listen="udpin:127.0.0.1:0", speedup=1.0, autopilot="px4", vehicle_type="copter"
+    ) as sitl:
+        r = subprocess.run(
+            [sys.executable, str(script), f"udpout://127.0.0.1:{sitl.port}"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
         assert lines, f"MAVSDK client printed nothing (rc {r.returncode}): {r.stderr[-2000:]}"
         out = json.loads(lines[-1])

@@ -14,11 +14,11 @@ import subprocess
 import sys
 
 import pytest
-
-from sim.sitl import SitlVehicle
 from test_sitl_support import make_world
 
-CLIENT = r'''
+from sim.sitl import SitlVehicle
+
+CLIENT = r"""
 import json, math, sys, time
 from mavsdk import Mavsdk, Configuration, ComponentType
 from mavsdk.plugins.telemetry import Telemetry, FlightMode
@@ -70,11 +70,13 @@ out["pos1"] = [pv.position.north_m, pv.position.east_m]
 print(json.dumps(out), flush=True)
 import os
 os._exit(0)
-'''
+"""
 
 
 def _mavsdk_available() -> str | None:
-    r = subprocess.run([sys.executable, "-c", "import mavsdk; from mavsdk import Mavsdk"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-c", "import mavsdk; from mavsdk import Mavsdk"], capture_output=True, text=True, timeout=60
+    )
     return None if r.returncode == 0 else (r.stderr.strip().splitlines() or ["import failed"])[-1]
 
 
@@ -105,7 +107,9 @@ def _check(out: dict, sitl: SitlVehicle) -> None:
     start = sitl.world.start
     assert out["pos0"] == pytest.approx([start.y, start.x], abs=1e-3)  # NED north = map y
     assert out["ds"] == pytest.approx(1.2, abs=0.11)  # default start 1.2 m from the boundary, noise 0.1
-    assert math.remainder(math.radians(out["yaw_deg"]) - (math.pi / 2 - start.theta), 2 * math.pi) == pytest.approx(0, abs=1e-3)
+    assert math.remainder(math.radians(out["yaw_deg"]) - (math.pi / 2 - start.theta), 2 * math.pi) == pytest.approx(
+        0, abs=1e-3
+    )
     assert out["arm"] == "ok" and out["armed"], out
     assert out["offboard_start"] == "ok" and out["mode_offboard"], out
     assert math.hypot(*out["vel"]) == pytest.approx(0.6, abs=0.05)

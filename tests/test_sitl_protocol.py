@@ -55,8 +55,11 @@ class Pair:
         return msgs
 
     def setpoint(self, vx, yaw_rate, *, frame=m2.MAV_FRAME_BODY_NED, mask=0x05C7, target=1, t=None):
-        return self.send(self.cli.set_position_target_local_ned_encode(
-            self.now if t is None else t, target, 1, frame, mask, 0, 0, 0, vx, 0, 0, 0, 0, 0, 0, yaw_rate))
+        return self.send(
+            self.cli.set_position_target_local_ned_encode(
+                self.now if t is None else t, target, 1, frame, mask, 0, 0, 0, vx, 0, 0, 0, 0, 0, 0, yaw_rate
+            )
+        )
 
     def engage(self):
         self.period()
@@ -123,7 +126,9 @@ def test_modes_and_arming_answer_like_ardupilot():
     assert acks(p.received()) == [(m2.MAVLINK_MSG_ID_SET_MODE, m2.MAV_RESULT_ACCEPTED)]
     p.now += 1000  # next HEARTBEAT due (1 Hz)
     hb = next(m for m in p.period() if m.get_type() == "HEARTBEAT")
-    assert hb.base_mode & m2.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 4 and hb.system_status == m2.MAV_STATE_ACTIVE
+    assert (
+        hb.base_mode & m2.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 4 and hb.system_status == m2.MAV_STATE_ACTIVE
+    )
     assert CommandAnswered(31000, m2.MAV_RESULT_UNSUPPORTED) in p.cmd(31000)
     # addressed to another system: ignored, no answer
     assert p.cmd(400, 0, target=9) == [] or not any(isinstance(e, CommandAnswered) for e in p.cmd(400, 0, target=9))

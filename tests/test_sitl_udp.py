@@ -6,7 +6,6 @@ import math
 import os
 import random
 import socket
-import struct
 import subprocess
 import sys
 import time
@@ -14,9 +13,9 @@ import time
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as m2
+from test_sitl_support import make_world, wait_for
 
 from sim.sitl import SitlVehicle
-from test_sitl_support import make_world, wait_for
 
 MASK = 0x05C7
 
@@ -104,7 +103,11 @@ def test_bad_input_is_ignored_counted_and_limits_hold(sitl):
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rng = random.Random(7)
     codec = m2.MAVLink(None, srcSystem=42, srcComponent=1)
-    good = bytes(codec.set_position_target_local_ned_encode(0, sitl.sysid, 1, 8, MASK, 0, 0, 0, 0.3, 0, 0, 0, 0, 0, 0, 0).pack(codec))
+    good = bytes(
+        codec.set_position_target_local_ned_encode(0, sitl.sysid, 1, 8, MASK, 0, 0, 0, 0.3, 0, 0, 0, 0, 0, 0, 0).pack(
+            codec
+        )
+    )
     for i in range(300):
         kind = i % 6
         if kind == 0:
@@ -116,11 +119,23 @@ def test_bad_input_is_ignored_counted_and_limits_hold(sitl):
             b[rng.randint(10, len(b) - 1)] ^= 0x5A
             pkt = bytes(b)
         elif kind == 3:  # for another system
-            pkt = bytes(codec.set_position_target_local_ned_encode(0, sitl.sysid + 1, 1, 8, MASK, 0, 0, 0, 0.8, 0, 0, 0, 0, 0, 0, 0.8).pack(codec))
+            pkt = bytes(
+                codec.set_position_target_local_ned_encode(
+                    0, sitl.sysid + 1, 1, 8, MASK, 0, 0, 0, 0.8, 0, 0, 0, 0, 0, 0, 0.8
+                ).pack(codec)
+            )
         elif kind == 4:  # NaN / inf
-            pkt = bytes(codec.set_position_target_local_ned_encode(0, sitl.sysid, 1, 8, MASK, 0, 0, 0, float("nan"), 0, 0, 0, 0, 0, 0, float("inf")).pack(codec))
+            pkt = bytes(
+                codec.set_position_target_local_ned_encode(
+                    0, sitl.sysid, 1, 8, MASK, 0, 0, 0, float("nan"), 0, 0, 0, 0, 0, 0, float("inf")
+                ).pack(codec)
+            )
         else:  # absurd
-            pkt = bytes(codec.set_position_target_local_ned_encode(0, sitl.sysid, 1, 8, MASK, 0, 0, 0, 1e9 * rng.choice((1, -1)), 0, 0, 0, 0, 0, 0, -1e9).pack(codec))
+            pkt = bytes(
+                codec.set_position_target_local_ned_encode(
+                    0, sitl.sysid, 1, 8, MASK, 0, 0, 0, 1e9 * rng.choice((1, -1)), 0, 0, 0, 0, 0, 0, -1e9
+                ).pack(codec)
+            )
         raw.sendto(pkt, ("127.0.0.1", sitl.port))
         if i % 20 == 0:
             time.sleep(0.01)
@@ -138,8 +153,10 @@ def test_bad_input_is_ignored_counted_and_limits_hold(sitl):
 
 
 def test_two_instances_do_not_interfere():
-    with SitlVehicle(world=make_world(1), instance=0, sysid=11, listen="udpin:127.0.0.1:0", speedup=10) as a, \
-         SitlVehicle(world=make_world(2), instance=1, sysid=11, listen="udpin:127.0.0.1:0", speedup=10) as b:
+    with (
+        SitlVehicle(world=make_world(1), instance=0, sysid=11, listen="udpin:127.0.0.1:0", speedup=10) as a,
+        SitlVehicle(world=make_world(2), instance=1, sysid=11, listen="udpin:127.0.0.1:0", speedup=10) as b,
+    ):
         assert (a.sysid, b.sysid) == (11, 12) and a.port != b.port
         ca, cb = client(a.port), client(b.port)
         ha, hb = ca.wait_heartbeat(timeout=5), cb.wait_heartbeat(timeout=5)
@@ -195,8 +212,11 @@ def _lockstep_run(seed: int, steps: int):
                     break
                 vx = 0.2 + 0.5 * ((k * 7919) % 13) / 13  # deterministic in the reading's stamp
                 yr = 0.6 * math.sin(k / 9.0)
-                send(codec.set_position_target_local_ned_encode(m.time_boot_ms, s.sysid, 1, 8, MASK,
-                                                                0, 0, 0, vx, 0, 0, 0, 0, 0, 0, yr))
+                send(
+                    codec.set_position_target_local_ned_encode(
+                        m.time_boot_ms, s.sysid, 1, 8, MASK, 0, 0, 0, vx, 0, 0, 0, 0, 0, 0, yr
+                    )
+                )
                 answered += 1
         truth = s.truth()
         c = s.counters
@@ -213,22 +233,52 @@ def test_lockstep_is_reproducible_and_fast():
     # engaging may land on a different idle period in each run (5 ms idle waits); the vehicle is at
     # rest until then, so the truth after the same commands must be bit-identical
     assert c1["lockstep_timeouts"] == 0 and c1["lockstep_matched"] >= steps - 1
-    assert (t1.x, t1.y, t1.theta, t1.v, t1.distance, t1.progress_m) == (t2.x, t2.y, t2.theta, t2.v, t2.distance, t2.progress_m)
+    assert (t1.x, t1.y, t1.theta, t1.v, t1.distance, t1.progress_m) == (
+        t2.x,
+        t2.y,
+        t2.theta,
+        t2.v,
+        t2.distance,
+        t2.progress_m,
+    )
     assert t1.t - s01 / 1000 == pytest.approx(t2.t - s02 / 1000)
-    print(f"\nlockstep: {rate1:.0f} / {rate2:.0f} steps/s, real-time factor {rtf1:.1f}x / {rtf2:.1f}x "
-          f"(sensor period 0.1 s, trivial client)")
+    print(
+        f"\nlockstep: {rate1:.0f} / {rate2:.0f} steps/s, real-time factor {rtf1:.1f}x / {rtf2:.1f}x "
+        f"(sensor period 0.1 s, trivial client)"
+    )
 
 
 def test_cli_runs_and_rejects_bad_obstacle(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"shape": {"type": "circle", "radius": -1, "center": [0, 0]}}')
     env = dict(os.environ)
-    r = subprocess.run([sys.executable, "-m", "companion", "sim", "--obstacle", str(bad)], capture_output=True,
-                       text=True, timeout=60, env=env)
+    r = subprocess.run(
+        [sys.executable, "-m", "companion", "sim", "--obstacle", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
     assert r.returncode == 2 and "error" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "companion", "sim", "--scenario", "simple", "--listen",
-                        "udpin:127.0.0.1:0", "--lockstep", "--duration", "2", "--json"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "companion",
+            "sim",
+            "--scenario",
+            "simple",
+            "--listen",
+            "udpin:127.0.0.1:0",
+            "--lockstep",
+            "--duration",
+            "2",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     first = r.stdout.splitlines()[0]
     assert "listening on udpin:127.0.0.1:" in first and "sysid 1" in first

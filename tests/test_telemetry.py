@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 import textwrap
@@ -20,8 +19,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from companion.telemetry import hub as tel
 from companion.core.types import Estimate, Measurement, PlanDiagnostics, Pose, Setpoint, StepResult
+from companion.telemetry import hub as tel
 from protocols import topics as T
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,10 +39,17 @@ def make_step(i: int = 0, hypotheses: bool = True, plan: bool = True, depleted: 
     cost = np.linspace(-5.0, 5.0, c)
     cost[::3] = np.inf
     pl = PlanDiagnostics(
-        safe_radius=0.5, line_angle=1.2, candidate_first_dv=np.full(c, 0.2),
-        candidate_lambda=np.r_[np.linspace(-2.5, 2.5, c - 1), np.nan], candidate_cost=cost,
-        candidate_feasible=np.isfinite(cost), candidate_paths=paths, chosen=2, chosen_path=paths[2],
-        fallback=False, recovery=recovery,
+        safe_radius=0.5,
+        line_angle=1.2,
+        candidate_first_dv=np.full(c, 0.2),
+        candidate_lambda=np.r_[np.linspace(-2.5, 2.5, c - 1), np.nan],
+        candidate_cost=cost,
+        candidate_feasible=np.isfinite(cost),
+        candidate_paths=paths,
+        chosen=2,
+        chosen_path=paths[2],
+        fallback=False,
+        recovery=recovery,
     )
     rng = np.random.default_rng(i)
     extra = {"hypotheses": np.cumsum(rng.normal(0, 0.2, size=(500, 21, 2)), axis=1)} if hypotheses else {}
@@ -52,22 +58,56 @@ def make_step(i: int = 0, hypotheses: bool = True, plan: bool = True, depleted: 
 
 
 def make_truth(i: int = 0):
-    return SimpleNamespace(t=0.1 * i, x=0.05 * i, y=1.0, theta=0.3, v=0.4, distance=1.1, nearest_x=0.0, nearest_y=2.1,
-                           arc=3.0, side=1, progress_m=0.05 * i, laps=0.01 * i, min_clearance=1.0, collisions=0)
+    return SimpleNamespace(
+        t=0.1 * i,
+        x=0.05 * i,
+        y=1.0,
+        theta=0.3,
+        v=0.4,
+        distance=1.1,
+        nearest_x=0.0,
+        nearest_y=2.1,
+        arc=3.0,
+        side=1,
+        progress_m=0.05 * i,
+        laps=0.01 * i,
+        min_clearance=1.0,
+        collisions=0,
+    )
 
 
-OBSTACLE = np.column_stack([3 * np.cos(np.linspace(0, 2 * np.pi, 60, endpoint=False)), 3 * np.sin(np.linspace(0, 2 * np.pi, 60, endpoint=False))])
+OBSTACLE = np.column_stack(
+    [
+        3 * np.cos(np.linspace(0, 2 * np.pi, 60, endpoint=False)),
+        3 * np.sin(np.linspace(0, 2 * np.pi, 60, endpoint=False)),
+    ]
+)
 
 
 def all_topic_messages(vehicle: str = "v1", i: int = 3) -> list[tuple[str, dict]]:
     """At least one message on every topic in protocols.topics.TOPICS."""
     m, p, r = make_step(i, depleted=True)
-    msgs = tel.messages_from_step(vehicle, i * 100_000_000, m, p, r, make_truth(i), obstacle=OBSTACLE,
-                                  state={"mode": "GUIDED", "armed": True, "commanding": True, "link": "ok"})
+    msgs = tel.messages_from_step(
+        vehicle,
+        i * 100_000_000,
+        m,
+        p,
+        r,
+        make_truth(i),
+        obstacle=OBSTACLE,
+        state={"mode": "GUIDED", "armed": True, "commanding": True, "link": "ok"},
+    )
     t_ns = i * 100_000_000
     msgs.append(("config", tel.config_message(vehicle, t_ns, {"estimator": {"n_particles": 5000}}, 7)))
-    msgs.append(("mavlink/in", tel.mavlink_frame_message("in", t_ns, bytes.fromhex("fd0900000001010000000000000000000000000000"))))
-    msgs.append(("mavlink/out", tel.mavlink_frame_message("out", t_ns, bytes.fromhex("fe0900010101000000000000000000000000"))))
+    msgs.append(
+        (
+            "mavlink/in",
+            tel.mavlink_frame_message("in", t_ns, bytes.fromhex("fd0900000001010000000000000000000000000000")),
+        )
+    )
+    msgs.append(
+        ("mavlink/out", tel.mavlink_frame_message("out", t_ns, bytes.fromhex("fe0900010101000000000000000000000000")))
+    )
     return msgs
 
 
@@ -149,7 +189,8 @@ SUBSCRIBER = textwrap.dedent(
     # the schema of each sample is named by its Zenoh encoding ("application/json;<schema>").
     import json, sys, time, pathlib
     import jsonschema, zenoh
-    endpoint, vehicle, schema_dir, expected = sys.argv[1], sys.argv[2], pathlib.Path(sys.argv[3]), set(sys.argv[4].split(","))
+    endpoint, vehicle, schema_dir = sys.argv[1], sys.argv[2], pathlib.Path(sys.argv[3])
+    expected = set(sys.argv[4].split(","))
     validators = {}
     def validator(name):
         if name not in validators:
@@ -200,8 +241,12 @@ def test_independent_subscriber_receives_every_topic_and_all_validate(tmp_path):
     expected = sorted({t for t, _ in msgs})
     with tel.TelemetryPublisher("veh_a", listen=[ep], multicast=False) as pub:
         pub.set_config({"estimator": {"n_particles": 5000}}, seed=7)
-        proc = subprocess.Popen([PY, str(script), ep, "veh_a", str(T.SCHEMA_DIR), ",".join(expected)],
-                                stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+        proc = subprocess.Popen(
+            [PY, str(script), ep, "veh_a", str(T.SCHEMA_DIR), ",".join(expected)],
+            stdout=subprocess.PIPE,
+            text=True,
+            cwd=tmp_path,
+        )
         assert proc.stdout.readline().strip() == "ready"
         # keep publishing until the subscriber has everything (its declaration propagates
         # asynchronously, so the first rounds may reach nobody)
@@ -229,7 +274,9 @@ def test_liveliness_token_disappears_when_the_publisher_closes():
     ep = _endpoint()
     events = []
     with zenoh.open(tel.zenoh_config("peer", [ep], [], False)) as session:
-        sub = session.liveliness().declare_subscriber("companion/*/alive", lambda s: events.append((str(s.key_expr), s.kind)), history=True)
+        sub = session.liveliness().declare_subscriber(
+            "companion/*/alive", lambda s: events.append((str(s.key_expr), s.kind)), history=True
+        )
         with tel.TelemetryPublisher("veh_b", listen=[], connect=[ep], multicast=False):
             deadline = time.monotonic() + 5
             while not events and time.monotonic() < deadline:
@@ -279,7 +326,10 @@ def test_publish_cost_report(capsys):
             sub.undeclare()
         drops = pub.drops
     with capsys.disabled():
-        print(f"\npublish(): {alone:.2f} us/call without subscriber, {slow:.2f} us/call with a slow subscriber (drops {drops})")
+        print(
+            f"\npublish(): {alone:.2f} us/call without subscriber, {slow:.2f} us/call with a slow "
+            f"subscriber (drops {drops})"
+        )
     assert pub.errors == 0
 
 
@@ -319,8 +369,10 @@ def test_watch_finds_two_vehicles_through_liveliness_and_keeps_their_keys_apart(
     # as on one machine by default: alpha holds the well-known port, beta its own port and a
     # connection to alpha; watch connects to alpha only and learns beta by gossip
     ep = _endpoint()
-    with tel.TelemetryPublisher("alpha", listen=[ep], multicast=False) as a, \
-            tel.TelemetryPublisher("beta", listen=[_endpoint()], connect=[ep], multicast=False) as b:
+    with (
+        tel.TelemetryPublisher("alpha", listen=[ep], multicast=False) as a,
+        tel.TelemetryPublisher("beta", listen=[_endpoint()], connect=[ep], multicast=False) as b,
+    ):
         import threading
 
         stop = threading.Event()
@@ -354,8 +406,12 @@ def test_router_forwards_between_peers_that_only_know_the_router():
     import zenoh
 
     ep = _endpoint()
-    router = subprocess.Popen([PY, "-m", "companion", "router", "--listen", ep, "--no-scouting", "--duration", "20"],
-                              stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    router = subprocess.Popen(
+        [PY, "-m", "companion", "router", "--listen", ep, "--no-scouting", "--duration", "20"],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     try:
         assert "listening" in router.stdout.readline()
         got = []

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import pytest
 
-from companion.telemetry import logreader
-from companion.telemetry import hub as tel
 from companion.core.config import Params, with_overrides
-from companion.telemetry.session_log import SessionLog
+from companion.telemetry import hub as tel
+from companion.telemetry import logreader
 from companion.telemetry.process import TelemetryProcess
+from companion.telemetry.session_log import SessionLog
 from protocols import topics as T
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,8 +32,9 @@ def _episode(tmp: Path, separate_process: bool) -> SessionLog:
 
     spec = get_scenario("simple")
     params = replace(with_overrides(Params(), {"estimator.n_particles": 200}), direction=spec.direction)
-    log = SessionLog.open(tmp, kind="simulate", params=params, spec=spec, seed=3, zenoh=False,
-                          separate_process=separate_process)
+    log = SessionLog.open(
+        tmp, kind="simulate", params=params, spec=spec, seed=3, zenoh=False, separate_process=separate_process
+    )
     try:
         run_episode(spec, params, seed=3, laps=0.03, on_step=log.on_step)
         log.frame("in", 1.0, b"\xfd\x09\x00\x00\x00\x01\x01\x00\x00\x00")
@@ -167,8 +168,9 @@ def test_zenoh_from_the_child_reaches_a_subscriber():
     zenoh = pytest.importorskip("zenoh")
     ep = f"tcp/127.0.0.1:{tel.free_tcp_port()}"
     got: list[str] = []
-    hub = TelemetryProcess("v1", path=None, zenoh=True, when_full="wait",
-                           publisher_kwargs={"listen": [ep], "multicast": False})
+    hub = TelemetryProcess(
+        "v1", path=None, zenoh=True, when_full="wait", publisher_kwargs={"listen": [ep], "multicast": False}
+    )
     conf = tel.zenoh_config("peer", [], [ep], multicast=False)
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(T.zenoh_key("v1", "**"), lambda s: got.append(str(s.key_expr)))

@@ -18,8 +18,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import socket
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -27,10 +27,10 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-
-from companion.telemetry import logreader
-from companion.commands.replay import info as replay_info
 from test_service_support import Rig
+
+from companion.commands.replay import info as replay_info
+from companion.telemetry import logreader
 
 ROOT = Path(__file__).resolve().parents[1]
 N_HOGS = os.cpu_count() or 2
@@ -119,9 +119,26 @@ def test_lockstep_guard_fires_once_for_a_client_that_went_away(capfd):
 
 
 def _demo(tmp_path: Path, name: str) -> tuple[dict, float]:
-    cmd = [sys.executable, "-m", "companion", "demo", "--json", "--scenario", "simple", "--particles", "300",
-           "--laps", "0.2", "--max-time", "20", "--no-zenoh", "--log-dir", str(tmp_path / name), "--plot",
-           str(tmp_path / f"{name}.png")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "companion",
+        "demo",
+        "--json",
+        "--scenario",
+        "simple",
+        "--particles",
+        "300",
+        "--laps",
+        "0.2",
+        "--max-time",
+        "20",
+        "--no-zenoh",
+        "--log-dir",
+        str(tmp_path / name),
+        "--plot",
+        str(tmp_path / f"{name}.png"),
+    ]
     t0 = time.monotonic()
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     wall = time.monotonic() - t0
@@ -147,10 +164,12 @@ def test_lockstep_demo_beside_busy_processes_is_the_idle_run(tmp_path):
         assert i["topics"]["setpoint"]["count"] == s["updates"]  # the log holds every update
     a, b = _setpoints(idle["log_path"]), _setpoints(busy["log_path"])
     assert len(a) == idle["updates"] and a == b  # the same run, setpoint for setpoint
-    print(f"\nlockstep demo (simple, 300 particles, 0.2 lap, {N_HOGS} busy processes): {len(a)} identical setpoints;"
-          f" loop {idle['wall_time_s']:.2f} s idle, {busy['wall_time_s']:.2f} s busy"
-          f" ({busy['wall_time_s'] / idle['wall_time_s']:.2f}x); log closed in {idle['log_close_s']:.2f} /"
-          f" {busy['log_close_s']:.2f} s; whole command {idle_cmd:.1f} / {busy_cmd:.1f} s")
+    print(
+        f"\nlockstep demo (simple, 300 particles, 0.2 lap, {N_HOGS} busy processes): {len(a)} identical setpoints;"
+        f" loop {idle['wall_time_s']:.2f} s idle, {busy['wall_time_s']:.2f} s busy"
+        f" ({busy['wall_time_s'] / idle['wall_time_s']:.2f}x); log closed in {idle['log_close_s']:.2f} /"
+        f" {busy['log_close_s']:.2f} s; whole command {idle_cmd:.1f} / {busy_cmd:.1f} s"
+    )
 
 
 # --- live run beside busy processes ----------------------------------------------------------------
@@ -166,12 +185,37 @@ def test_live_run_beside_busy_processes_counts_what_it_drops(tmp_path):
     port = _free_udp_port()
     py = [sys.executable, "-m", "companion"]
     with cpu_hogs():
-        sim = subprocess.Popen([*py, "sim", "--scenario", "simple", "--listen", f"udpin:127.0.0.1:{port}", "--json",
-                                "--duration", "120"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        sim = subprocess.Popen(
+            [*py, "sim", "--scenario", "simple", "--listen", f"udpin:127.0.0.1:{port}", "--json", "--duration", "120"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+        )
         try:
-            run = subprocess.run([*py, "run", "--connect", f"udpout:127.0.0.1:{port}", "--engage", "--json",
-                                  "--particles", "300", "--direction", "ccw", "--duration", "12", "--no-zenoh",
-                                  "--log-dir", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+            run = subprocess.run(
+                [
+                    *py,
+                    "run",
+                    "--connect",
+                    f"udpout:127.0.0.1:{port}",
+                    "--engage",
+                    "--json",
+                    "--particles",
+                    "300",
+                    "--direction",
+                    "ccw",
+                    "--duration",
+                    "12",
+                    "--no-zenoh",
+                    "--log-dir",
+                    str(tmp_path),
+                ],
+                capture_output=True,
+                text=True,
+                timeout=120,
+                cwd=ROOT,
+            )
         finally:
             sim.send_signal(signal.SIGTERM)  # the SITL prints its JSON and exits (SIGINT may come in ignored)
             sim_out, sim_err = sim.communicate(timeout=30)
@@ -185,12 +229,18 @@ def test_live_run_beside_busy_processes_counts_what_it_drops(tmp_path):
     assert i["end"] is not None and i["end"]["closed_by"] == "service", i["end"]
     assert i["end"]["dropped"] == r["log_dropped"] and i["complete"] == (r["log_dropped"] == 0)
     setpoints = i["topics"]["setpoint"]["count"]
-    assert setpoints == r["updates"] if r["log_dropped"] == 0 else r["updates"] - r["log_dropped"] <= setpoints <= r["updates"]
-    print(f"\nlive run (simple, 300 particles, {N_HOGS} busy processes, 12 s): reading -> setpoint at the SITL"
-          f" p50 {answers['latency_ms_p50']:.1f} ms, p99 {answers['latency_ms_p99']:.1f} ms, max"
-          f" {answers['latency_ms_max']:.1f} ms; {answers['missed']} of {answers['readings']} setpoints missed"
-          f" ({answers['late']} late, {answers['unanswered']} never); {r['log_dropped']} log items dropped;"
-          f" log closed in {r['log_close_s']:.2f} s")
+    assert (
+        setpoints == r["updates"]
+        if r["log_dropped"] == 0
+        else r["updates"] - r["log_dropped"] <= setpoints <= r["updates"]
+    )
+    print(
+        f"\nlive run (simple, 300 particles, {N_HOGS} busy processes, 12 s): reading -> setpoint at the SITL"
+        f" p50 {answers['latency_ms_p50']:.1f} ms, p99 {answers['latency_ms_p99']:.1f} ms, max"
+        f" {answers['latency_ms_max']:.1f} ms; {answers['missed']} of {answers['readings']} setpoints missed"
+        f" ({answers['late']} late, {answers['unanswered']} never); {r['log_dropped']} log items dropped;"
+        f" log closed in {r['log_close_s']:.2f} s"
+    )
 
 
 # --- what a file says about its end -----------------------------------------------------------------
@@ -219,11 +269,13 @@ def test_a_live_runs_drops_are_in_the_files_end_record(tmp_path):
 
 def test_a_file_whose_service_went_away_is_not_complete(tmp_path):
     path = tmp_path / "orphan.mcap"
-    script = (f"import os, sys\nsys.path.insert(0, {str(ROOT)!r})\n"
-              "from companion.telemetry import hub as tel\nfrom companion.telemetry.process import TelemetryProcess\n"
-              f"hub = TelemetryProcess('v1', path={str(path)!r}, when_full='wait')\n"
-              "for i in range(20):\n    hub.emit('log', i, tel.log_message(i, tel.LOG_INFO, 'm%d' % i))\n"
-              "hub.flush(30.0)\nprint(hub._proc.pid, flush=True)\nos._exit(0)\n")
+    script = (
+        f"import os, sys\nsys.path.insert(0, {str(ROOT)!r})\n"
+        "from companion.telemetry import hub as tel\nfrom companion.telemetry.process import TelemetryProcess\n"
+        f"hub = TelemetryProcess('v1', path={str(path)!r}, when_full='wait')\n"
+        "for i in range(20):\n    hub.emit('log', i, tel.log_message(i, tel.LOG_INFO, 'm%d' % i))\n"
+        "hub.flush(30.0)\nprint(hub._proc.pid, flush=True)\nos._exit(0)\n"
+    )
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     pid = int(out.stdout.split()[0])

@@ -120,7 +120,9 @@ def test_truth_fields_and_side_convention():
 
 
 def test_world_uses_spec_start_then_default():
-    spec = parse_obstacle({"shape": {"type": "circle", "center": [0, 0], "radius": 2}, "start": {"x": 0, "y": -3, "heading_deg": 90}})
+    spec = parse_obstacle(
+        {"shape": {"type": "circle", "center": [0, 0], "radius": 2}, "start": {"x": 0, "y": -3, "heading_deg": 90}}
+    )
     w = World(spec, VP, SensorParams(), seed=0)
     assert (w.state.x, w.state.y, w.state.theta) == pytest.approx((0.0, -3.0, 0.0))
     w = World(circle_spec(2.0, "cw"), VP, SensorParams(), seed=0)
@@ -142,7 +144,9 @@ def test_sensor_noise_bounded_deterministic_and_clipped():
     rs = [close.read(0.0, -1.02, 0.0, ob) for _ in range(500)]
     assert min(r.d_meas for r in rs) == 0.0
     assert all(r.valid == (r.d_meas >= 0.05) for r in rs)
-    far = RangeSensor(SensorParams(noise_bound=0.0, max_distance=5.0), np.random.default_rng(0)).read(0.0, -7.0, 0.0, ob)
+    far = RangeSensor(SensorParams(noise_bound=0.0, max_distance=5.0), np.random.default_rng(0)).read(
+        0.0, -7.0, 0.0, ob
+    )
     assert not far.valid and far.d_meas == pytest.approx(6.0)
 
 

@@ -30,7 +30,9 @@ def test_secure_example_is_a_valid_zenoh_config():
     assert len(get("access_control/policies")) == 2
 
 
-def _receive(listen_conf, connect_conf, key: str = "companion/v1/status", n: int = 3, publish=None, wait_s: float = 15.0) -> list[bytes]:
+def _receive(
+    listen_conf, connect_conf, key: str = "companion/v1/status", n: int = 3, publish=None, wait_s: float = 15.0
+) -> list[bytes]:
     got: list[bytes] = []
     with zenoh.open(listen_conf) as a:
         sub = a.declare_subscriber(key, lambda s: got.append(bytes(s.payload.to_bytes())))
@@ -55,8 +57,16 @@ def test_zenoh_config_file_replaces_the_defaults(tmp_path):
     port = tel.free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
     cfg = tmp_path / "plain.json5"
-    cfg.write_text(json.dumps({"mode": "peer", "connect": {"endpoints": [ep]}, "listen": {"endpoints": []},
-                               "scouting": {"multicast": {"enabled": False}}}))
+    cfg.write_text(
+        json.dumps(
+            {
+                "mode": "peer",
+                "connect": {"endpoints": [ep]},
+                "listen": {"endpoints": []},
+                "scouting": {"multicast": {"enabled": False}},
+            }
+        )
+    )
     listener = tel.zenoh_config("peer", [ep], [], multicast=False)
 
     def publish() -> None:
@@ -85,30 +95,82 @@ def _openssl(*args: str, cwd: Path) -> None:
 
 
 def _make_certs(d: Path) -> None:
-    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
-             "-subj", "/CN=companion-test-ca", cwd=d)
-    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "node.key", "-out", "node.csr",
-             "-subj", "/CN=localhost", cwd=d)
-    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
-                               "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n")
-    _openssl("x509", "-req", "-in", "node.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
-             "-out", "node.pem", "-days", "2", "-extfile", "ext.cnf", cwd=d)
+    _openssl(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=companion-test-ca",
+        cwd=d,
+    )
+    _openssl(
+        "req",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "node.key",
+        "-out",
+        "node.csr",
+        "-subj",
+        "/CN=localhost",
+        cwd=d,
+    )
+    (d / "ext.cnf").write_text(
+        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
+        "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n"
+    )
+    _openssl(
+        "x509",
+        "-req",
+        "-in",
+        "node.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        "node.pem",
+        "-days",
+        "2",
+        "-extfile",
+        "ext.cnf",
+        cwd=d,
+    )
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed: cannot make test certificates")
 def test_tls_loopback_session_carries_telemetry(tmp_path):
     _make_certs(tmp_path)
     port = tel.free_tcp_port()
-    tls = {"root_ca_certificate": str(tmp_path / "ca.pem"), "listen_private_key": str(tmp_path / "node.key"),
-           "listen_certificate": str(tmp_path / "node.pem"), "enable_mtls": True,
-           "connect_private_key": str(tmp_path / "node.key"), "connect_certificate": str(tmp_path / "node.pem")}
-    base = {"mode": "peer", "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            "transport": {"link": {"protocols": ["tls"], "tls": tls}}}
+    tls = {
+        "root_ca_certificate": str(tmp_path / "ca.pem"),
+        "listen_private_key": str(tmp_path / "node.key"),
+        "listen_certificate": str(tmp_path / "node.pem"),
+        "enable_mtls": True,
+        "connect_private_key": str(tmp_path / "node.key"),
+        "connect_certificate": str(tmp_path / "node.pem"),
+    }
+    base = {
+        "mode": "peer",
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"protocols": ["tls"], "tls": tls}},
+    }
     listen = tmp_path / "listen.json5"
     listen.write_text(json.dumps({**base, "listen": {"endpoints": [f"tls/localhost:{port}"]}}))
     connect = tmp_path / "connect.json5"
-    connect.write_text(json.dumps({**base, "listen": {"endpoints": []},
-                                   "connect": {"endpoints": [f"tls/localhost:{port}"]}}))
+    connect.write_text(
+        json.dumps({**base, "listen": {"endpoints": []}, "connect": {"endpoints": [f"tls/localhost:{port}"]}})
+    )
     got = _receive(zenoh.Config.from_file(str(listen)), zenoh.Config.from_file(str(connect)))
     assert len(got) >= 3
     # a peer without the CA (plain defaults, tcp) cannot talk to the TLS-only listener

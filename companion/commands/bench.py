@@ -19,6 +19,7 @@ import json
 import os
 import platform
 import time
+from typing import Any
 
 import numpy as np
 
@@ -26,18 +27,44 @@ from companion.core.config import Params, with_overrides
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--particles", type=int, nargs="+", default=[1000, 5000, 20000, 50000], help="particle counts (default 1000 5000 20000 50000)")
+    p.add_argument(
+        "--particles",
+        type=int,
+        nargs="+",
+        default=[1000, 5000, 20000, 50000],
+        help="particle counts (default 1000 5000 20000 50000)",
+    )
     p.add_argument("--scenario", default="complex", help="scenario the inputs come from (default complex)")
     p.add_argument("--steps", type=int, default=300, help="timed updates per particle count (default 300)")
     p.add_argument("--warmup", type=int, default=20, help="updates before timing starts (default 20)")
-    p.add_argument("--reference-steps", type=int, default=15, help="updates of the numpy reference per count (default 15; 0 skips it)")
+    p.add_argument(
+        "--reference-steps",
+        type=int,
+        default=15,
+        help="updates of the numpy reference per count (default 15; 0 skips it)",
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--period", type=float, default=0.0, metavar="S",
-                   help="start one update every S seconds, sleeping in between, as a live 10 Hz loop does with 0.1 "
-                        "(default 0: back to back)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="parameter override, e.g. planner.j_max=10 (repeatable)")
-    p.add_argument("--no-jitter", dest="jitter", action="store_false",
-                   help="skip timing a fixed compute loop as long as the median update (the machine's own p99)")
+    p.add_argument(
+        "--period",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="start one update every S seconds, sleeping in between, as a live 10 Hz loop does with 0.1 "
+        "(default 0: back to back)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="parameter override, e.g. planner.j_max=10 (repeatable)",
+    )
+    p.add_argument(
+        "--no-jitter",
+        dest="jitter",
+        action="store_false",
+        help="skip timing a fixed compute loop as long as the median update (the machine's own p99)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -58,8 +85,14 @@ def record_inputs(params: Params, scenario: str, seed: int, count: int):
 
     inputs = []
     spec = get_scenario(scenario)
-    run_episode(spec, params, seed=seed, laps=100.0, max_time=count * params.planner.control_period,
-                on_step=lambda m, pose, res, truth: inputs.append((m, pose)))
+    run_episode(
+        spec,
+        params,
+        seed=seed,
+        laps=100.0,
+        max_time=count * params.planner.control_period,
+        on_step=lambda m, pose, res, truth: inputs.append((m, pose)),
+    )
     return inputs, spec.direction
 
 
@@ -92,7 +125,11 @@ def machine_jitter(work_ms: float, reps: int) -> dict:
         t0 = time.perf_counter()
         spin(n)
         ts.append((time.perf_counter() - t0) * 1e3)
-    return {"fixed_work_ms_p50": float(np.median(ts)), "fixed_work_ms_p99": float(np.percentile(ts, 99)), "fixed_work_ms_max": float(np.max(ts))}
+    return {
+        "fixed_work_ms_p50": float(np.median(ts)),
+        "fixed_work_ms_p99": float(np.percentile(ts, 99)),
+        "fixed_work_ms_max": float(np.max(ts)),
+    }
 
 
 def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: int, period: float = 0.0) -> dict:
@@ -119,7 +156,7 @@ def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: i
     n = params.estimator.n_particles
     m_points = 2 * int(round(params.estimator.d_hor / params.estimator.d_step)) + 1
     q_rate = fast.planner.queries / fast.planner.query_seconds if fast.planner.query_seconds else float("nan")
-    res = {
+    res: dict[str, Any] = {
         "particles": n,
         "period_s": period,
         "updates": len(upd),
@@ -154,7 +191,7 @@ def bench_one(params: Params, inputs, warmup: int, reference_steps: int, seed: i
 
 
 def run(args) -> int:
-    from companion.mavlink.service import freeze_start_up_objects, bound_omp_spinning
+    from companion.mavlink.service import bound_omp_spinning, freeze_start_up_objects
 
     bound_omp_spinning()  # the process settings of `companion run` and `demo`, so the figures are theirs
     base = with_overrides(Params(), _overrides(args.set)) if args.set else Params()
@@ -171,19 +208,27 @@ def run(args) -> int:
             r.update(machine_jitter(r["update_ms_p50"], min(r["updates"], max(int(2000 / r["update_ms_p50"]), 20))))
         results.append(r)
         if not args.json:
-            line = (f"{n:>7} particles: update {r['update_ms_p50']:.2f} ms p50, {r['update_ms_p99']:.2f} ms p99 "
-                    f"(estimator {r['estimator_ms_p50']:.2f}, planner {r['planner_ms_p50']:.2f}); "
-                    f"{r['queries_per_s'] / 1e6:.1f} M queries/s")
+            line = (
+                f"{n:>7} particles: update {r['update_ms_p50']:.2f} ms p50, {r['update_ms_p99']:.2f} ms p99 "
+                f"(estimator {r['estimator_ms_p50']:.2f}, planner {r['planner_ms_p50']:.2f}); "
+                f"{r['queries_per_s'] / 1e6:.1f} M queries/s"
+            )
             if "fixed_work_ms_p99" in r:
-                line += f"; fixed work of the same length: {r['fixed_work_ms_p50']:.2f} ms p50, {r['fixed_work_ms_p99']:.2f} ms p99"
+                line += f"; fixed work of the same length: {r['fixed_work_ms_p50']:.2f} ms p50, "
+                f"{r['fixed_work_ms_p99']:.2f} ms p99"
             if "reference_ms_p50" in r:
-                line += f"; numpy reference {r['reference_ms_p50']:.1f} ms ({r['speedup_vs_reference']:.0f}x), setpoints equal {r['setpoints_match_reference']}"
+                line += f"; numpy reference {r['reference_ms_p50']:.1f} ms "
+                f"({r['speedup_vs_reference']:.0f}x), setpoints equal {r['setpoints_match_reference']}"
             print(line, flush=True)
     out = {
         "scenario": args.scenario,
         "steps": args.steps,
         "threads": int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count() or 1)),
-        "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(), "python": platform.python_version()},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "processor": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+        },
         "results": results,
     }
     if args.json:

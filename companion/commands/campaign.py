@@ -49,13 +49,19 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import fields
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 from companion.commands.episode import (  # noqa: F401  (run_one, code_fingerprint: the campaign's API)
-    STALL_S, _clean, _init_worker, code_fingerprint, episode_key, run_one,
+    STALL_S,
+    _clean,
+    _init_worker,
+    code_fingerprint,
+    episode_key,
+    run_one,
 )
 
 # ---------------------------------------------------------------------------------------------
@@ -64,7 +70,7 @@ from companion.commands.episode import (  # noqa: F401  (run_one, code_fingerpri
 
 def read_records(path: Path) -> list[dict]:
     """Episode records already in ``path`` (unparsable lines, e.g. a line cut by a kill, skipped)."""
-    out = []
+    out: list[dict] = []
     if not path.exists():
         return out
     for line in path.read_text(encoding="utf-8").splitlines():
@@ -287,7 +293,11 @@ def summarize(records: list[dict], base: dict | None = None, wall_time_s: float 
         agg: dict[str, float] = {}
         for fr in fault_recs:
             for k, v in fr.items():
-                if isinstance(v, (int, float)) and not isinstance(v, bool) and k not in ("collisions", "min_clearance_m"):
+                if (
+                    isinstance(v, (int, float))
+                    and not isinstance(v, bool)
+                    and k not in ("collisions", "min_clearance_m")
+                ):
                     agg[k] = agg.get(k, 0) + v
         s["faults"] = agg
     if wall_time_s is not None:
@@ -330,26 +340,60 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         if action.dest == "scenario":
             action.help = "run every episode on this library scenario (default: random obstacles)"
         elif action.dest == "seed":
-            action.help = "first seed: episode i uses random_obstacle(seed + i) and seed + i for noise and filter (default 0)"
-    p.add_argument("--random", action="store_true", help="seeded random obstacles, random_obstacle(seed + i) (the default)")
+            action.help = (
+                "first seed: episode i uses random_obstacle(seed + i) and seed + i for noise and filter (default 0)"
+            )
+    p.add_argument(
+        "--random", action="store_true", help="seeded random obstacles, random_obstacle(seed + i) (the default)"
+    )
     p.add_argument("--episodes", type=int, default=100, help="number of episodes (default 100)")
     p.add_argument("--workers", type=int, help="local worker processes (default: all cores; not with --scheduler)")
-    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
-                   help="run the episodes on this Dask distributed scheduler's workers instead of local processes")
+    p.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="run the episodes on this Dask distributed scheduler's workers instead of local processes",
+    )
     p.add_argument("--laps", type=float, default=1.0, help="laps per episode (default 1)")
-    p.add_argument("--max-time", type=float, help="simulated time limit per episode in s (default 120 + laps * perimeter / 0.1)")
-    p.add_argument("--stall-s", type=float, default=STALL_S, help=f"end an episode after this long without progress (default {STALL_S:.0f} s)")
-    p.add_argument("--out", metavar="FILE.jsonl", help="episode records, appended (default logs/campaign-<controller>-<time>.jsonl)")
+    p.add_argument(
+        "--max-time", type=float, help="simulated time limit per episode in s (default 120 + laps * perimeter / 0.1)"
+    )
+    p.add_argument(
+        "--stall-s",
+        type=float,
+        default=STALL_S,
+        help=f"end an episode after this long without progress (default {STALL_S:.0f} s)",
+    )
+    p.add_argument(
+        "--out",
+        metavar="FILE.jsonl",
+        help="episode records, appended (default logs/campaign-<controller>-<time>.jsonl)",
+    )
     p.add_argument("--resume", action="store_true", help="skip seeds already in --out")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object (last line)")
-    p.add_argument("--faults", action="store_true", help="inject faults in every episode (needs companion.commands.faults)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="parameter override, e.g. planner.j_max=10 or d_des=1.2 (repeatable)")
-    p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
-                   help="run the campaign for every combination of these values (repeatable; KEY a parameter as "
-                        "for --set, or noise)")
-    p.add_argument("--plot", metavar="FILE.png", help="with --sweep: lap time and min clearance against the swept values")
-    p.add_argument("--tune-speed", action="store_true", help="bisect the baseline's fastest collision-free constant speed")
+    p.add_argument(
+        "--faults", action="store_true", help="inject faults in every episode (needs companion.commands.faults)"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="parameter override, e.g. planner.j_max=10 or d_des=1.2 (repeatable)",
+    )
+    p.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help="run the campaign for every combination of these values (repeatable; KEY a parameter as "
+        "for --set, or noise)",
+    )
+    p.add_argument(
+        "--plot", metavar="FILE.png", help="with --sweep: lap time and min clearance against the swept values"
+    )
+    p.add_argument(
+        "--tune-speed", action="store_true", help="bisect the baseline's fastest collision-free constant speed"
+    )
     p.add_argument("--speed-min", type=float, default=0.1, help="tuning: lowest speed in m/s (default 0.1)")
     p.add_argument("--speed-tol", type=float, default=0.025, help="tuning: bisection tolerance in m/s (default 0.025)")
 
@@ -381,19 +425,30 @@ def _check_args(args) -> None:
         try:
             from companion.commands import faults
         except ImportError:
-            raise UsageError("--faults needs fault injection (companion.commands.faults), which is not in this checkout yet") from None
+            raise UsageError(
+                "--faults needs fault injection (companion.commands.faults), which is not in this checkout yet"
+            ) from None
         if not hasattr(faults, "run_episode_kwargs"):
-            raise UsageError("--faults: companion.commands.faults has no run_episode_kwargs(seed) -> dict hook for campaigns")
+            raise UsageError(
+                "--faults: companion.commands.faults has no run_episode_kwargs(seed) -> dict hook for campaigns"
+            )
 
 
-def _jobs(args, params, speed: float | None, seeds: Iterable[int], *, noise: float | None = None,
-          sweep: dict | None = None) -> list[dict]:
+def _jobs(
+    args, params, speed: float | None, seeds: Iterable[int], *, noise: float | None = None, sweep: dict | None = None
+) -> list[dict]:
     kw = {"speed": speed} if speed is not None else {}
     return [
         {
-            "seed": s, "controller": args.controller, "params": params,
-            "noise": args.noise if noise is None else noise, "laps": args.laps, "sweep": sweep or None,
-            "max_time": args.max_time, "stall_s": args.stall_s, "controller_kwargs": kw,
+            "seed": s,
+            "controller": args.controller,
+            "params": params,
+            "noise": args.noise if noise is None else noise,
+            "laps": args.laps,
+            "sweep": sweep or None,
+            "max_time": args.max_time,
+            "stall_s": args.stall_s,
+            "controller_kwargs": kw,
             "scenario": None if args.obstacle else args.scenario,
             "obstacle_file": str(Path(args.obstacle).resolve()) if args.obstacle else None,
             "obstacle_data": _obstacle_data(args.obstacle) if args.obstacle else None,
@@ -409,9 +464,16 @@ def _obstacle_data(path: str):
 
 
 def _base(args) -> dict:
-    return {"controller": args.controller, "particles": args.particles, "config": args.config,
-            "paper_literal": args.paper_literal, "unfiltered": getattr(args, "unfiltered", False),
-            "laps": args.laps, "max_time": args.max_time, "obstacle_file": args.obstacle}
+    return {
+        "controller": args.controller,
+        "particles": args.particles,
+        "config": args.config,
+        "paper_literal": args.paper_literal,
+        "unfiltered": getattr(args, "unfiltered", False),
+        "laps": args.laps,
+        "max_time": args.max_time,
+        "obstacle_file": args.obstacle,
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -549,8 +611,13 @@ def plot_sweep(rows: list[dict], keys: list[str], path: Path, title: str = "") -
             if r["collisions"]:
                 ax2.plot([x], [c], "x", color="red", markersize=10, mew=2)
             if r["completion_rate"] is not None and r["completion_rate"] < 1:
-                ax1.annotate(f"{r['completion_rate']:.0%}", (x, lap[xs.index(x)]), textcoords="offset points",
-                             xytext=(4, 4), fontsize=8)
+                ax1.annotate(
+                    f"{r['completion_rate']:.0%}",
+                    (x, lap[xs.index(x)]),
+                    textcoords="offset points",
+                    xytext=(4, 4),
+                    fontsize=8,
+                )
     d0 = rows[0].get("d0_m")
     if d0 is not None:
         ax2.axhline(d0, color="red", lw=1, ls="--", label=f"d0 = {d0} m")
@@ -581,30 +648,38 @@ def _connect(address: str):
     try:
         from companion.commands import cluster
     except ImportError:
-        raise UsageError("--scheduler needs the distributed package: pip install 'boundary-companion[cluster]'") from None
+        raise UsageError(
+            "--scheduler needs the distributed package: pip install 'boundary-companion[cluster]'"
+        ) from None
     try:
         client, info = cluster.connect(address)
     except cluster.ClusterError as exc:
         raise UsageError(f"--scheduler: {exc}") from None
     many = sorted(a for a, w in info.items() if w.get("nthreads", 1) > 1)
     if many:
-        print(f"companion campaign: warning: {len(many)} Dask worker(s) with more than one thread (e.g. {many[0]}); "
-              "one thread per worker process uses the cores best (dask worker ... --nthreads 1 --nworkers N)",
-              file=sys.stderr)
+        print(
+            f"companion campaign: warning: {len(many)} Dask worker(s) with more than one thread (e.g. {many[0]}); "
+            "one thread per worker process uses the cores best (dask worker ... --nthreads 1 --nworkers N)",
+            file=sys.stderr,
+        )
     return client, info
 
 
 def _engine_fields(args, client, info) -> dict:
     if client is None:
         return {"engine": "local", "workers": args.workers}
-    return {"engine": "dask", "scheduler": args.scheduler, "workers": len(info),
-            "worker_threads": sum(w.get("nthreads", 1) for w in info.values()),
-            "worker_warm_up_s_max": max((w.get("warm_up_s", 0.0) for w in info.values()), default=None)}
+    return {
+        "engine": "dask",
+        "scheduler": args.scheduler,
+        "workers": len(info),
+        "worker_threads": sum(w.get("nthreads", 1) for w in info.values()),
+        "worker_warm_up_s_max": max((w.get("warm_up_s", 0.0) for w in info.values()), default=None),
+    }
 
 
 def run(args) -> int:
-    from companion.core.config import with_overrides
     from companion.commands.simulate import load_params
+    from companion.core.config import with_overrides
 
     _check_args(args)
     params = load_params(args)
@@ -661,10 +736,16 @@ def _run(args, combos, sweep, speed, seeds, progress, client, info) -> int:
         raise UsageError(str(exc)) from None
     by_key = {**done, **{episode_key(r): r for r in new}}
     engine = _engine_fields(args, client, info)
-    ran = {"out": str(out), "ran": len(new), **engine, "seed": args.seed, "speed_mps": speed,
-           "episodes_per_s": (len(new) / wall) if wall > 0 else None}
+    ran = {
+        "out": str(out),
+        "ran": len(new),
+        **engine,
+        "seed": args.seed,
+        "speed_mps": speed,
+        "episodes_per_s": (len(new) / wall) if wall > 0 else None,
+    }
     all_records, rows = [], []
-    for combo, p, noise in combos:
+    for combo, p, _noise in combos:
         recs = [by_key[k] for k in ((s, json.dumps(combo, sort_keys=True)) for s in seeds) if k in by_key]
         all_records += recs
         if sweep:
@@ -678,15 +759,25 @@ def _run(args, combos, sweep, speed, seeds, progress, client, info) -> int:
                     fs["replay"] += note
             rows.append(row)
     summary = summarize(all_records, _base(args), wall)
-    summary.update({"resumed": len(all_records) - len(new), **ran, "noise_m": args.noise,
-                    "particles": combos[0][1].estimator.n_particles if args.controller == "pf" else None})
+    summary.update(
+        {
+            "resumed": len(all_records) - len(new),
+            **ran,
+            "noise_m": args.noise,
+            "particles": combos[0][1].estimator.n_particles if args.controller == "pf" else None,
+        }
+    )
     if sweep:
         summary["failed_seeds"] = [dict(fs, sweep=r["values"]) for r in rows for fs in r["failed_seeds"]]
         summary["sweep"] = {"keys": [k for k, _ in sweep], "values": {k: v for k, v in sweep}, "combinations": rows}
         if args.plot:
-            plot_sweep(rows, summary["sweep"]["keys"], Path(args.plot),
-                       f"companion campaign: {len(seeds)} episodes per combination (seed {args.seed}), "
-                       f"{args.controller}, noise {args.noise} m")
+            plot_sweep(
+                rows,
+                summary["sweep"]["keys"],
+                Path(args.plot),
+                f"companion campaign: {len(seeds)} episodes per combination (seed {args.seed}), "
+                f"{args.controller}, noise {args.noise} m",
+            )
             summary["plot"] = args.plot
     if args.json:
         print(json.dumps(summary))
@@ -703,12 +794,19 @@ def format_sweep(sw: dict) -> str:
         return "n/a" if x is None else format(x, fmt)
 
     keys = sw["keys"]
-    head = "  " + "  ".join(f"{k.split('.')[-1]:>12}" for k in keys) + "  episodes  complete  collisions  min clear  lap p50"
+    head = (
+        "  "
+        + "  ".join(f"{k.split('.')[-1]:>12}" for k in keys)
+        + "  episodes  complete  collisions  min clear  lap p50"
+    )
     lines = ["sweep:", head]
     for r in sw["combinations"]:
-        lines.append("  " + "  ".join(f"{str(r['values'][k]):>12}" for k in keys)
-                     + f"  {r['episodes']:>8}  {f(r['completion_rate'], '8.3f')}  {r['collisions']:>10}"
-                     + f"  {f(r['min_clearance_m'], '9.3f')}  {f(r['lap_time_s_p50'], '7.1f')}")
+        lines.append(
+            "  "
+            + "  ".join(f"{str(r['values'][k]):>12}" for k in keys)
+            + f"  {r['episodes']:>8}  {f(r['completion_rate'], '8.3f')}  {r['collisions']:>10}"
+            + f"  {f(r['min_clearance_m'], '9.3f')}  {f(r['lap_time_s_p50'], '7.1f')}"
+        )
     return "\n".join(lines)
 
 
@@ -728,17 +826,34 @@ def _tune(args, params, seeds: list[int], progress: bool, client=None) -> int:
         out = out_dir / f"{stem}-v{v:.3f}.jsonl"
         if out.exists():
             out.unlink()
-        recs, wall = run_campaign(_jobs(args, params, v, seeds), args.workers or 0, out, progress=progress,
-                                  stop=lambda r: r["collisions"] > 0, client=client)
+        recs, wall = run_campaign(
+            _jobs(args, params, v, seeds),
+            args.workers or 0,
+            out,
+            progress=progress,
+            stop=lambda r: r["collisions"] > 0,
+            client=client,
+        )
         s = summarize(recs, _base(args), wall)
-        res = {"speed_mps": round(v, 4), "episodes_run": len(recs), "collision_free": s["collisions"] == 0 and len(recs) == len(seeds),
-               "completion_rate": s["completion_rate"], "min_clearance_m": s["min_clearance_m"],
-               "lap_time_s_p50": s["lap_time_s_p50"], "wall_time_s": wall, "out": str(out),
-               "first_collision_seed": next((r["seed"] for r in recs if r["collisions"]), None)}
+        res = {
+            "speed_mps": round(v, 4),
+            "episodes_run": len(recs),
+            "collision_free": s["collisions"] == 0 and len(recs) == len(seeds),
+            "completion_rate": s["completion_rate"],
+            "min_clearance_m": s["min_clearance_m"],
+            "lap_time_s_p50": s["lap_time_s_p50"],
+            "wall_time_s": wall,
+            "out": str(out),
+            "first_collision_seed": next((r["seed"] for r in recs if r["collisions"]), None),
+        }
         probes.append(res)
         if not args.json:
-            print(f"  speed {v:.3f} m/s: {'collision-free' if res['collision_free'] else 'collision at seed ' + str(res['first_collision_seed'])}"
-                  f" ({len(recs)} episodes, {wall:.0f} s)", flush=True)
+            print(
+                f"  speed {v:.3f} m/s: "
+                + ("collision-free" if res["collision_free"] else f"collision at seed {res['first_collision_seed']}")
+                + f" ({len(recs)} episodes, {wall:.0f} s)",
+                flush=True,
+            )
         return res
 
     best = None
@@ -756,12 +871,21 @@ def _tune(args, params, seeds: list[int], progress: bool, client=None) -> int:
                     lo, best = mid, r
                 else:
                     hi = mid
-    result = {"controller": args.controller, "episodes": len(seeds), "seed": args.seed, "noise_m": args.noise,
-              "tuned_speed_mps": best["speed_mps"] if best else None, "at_tuned": best, "probes": probes}
+    result = {
+        "controller": args.controller,
+        "episodes": len(seeds),
+        "seed": args.seed,
+        "noise_m": args.noise,
+        "tuned_speed_mps": best["speed_mps"] if best else None,
+        "at_tuned": best,
+        "probes": probes,
+    }
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"tuned {args.controller}: fastest collision-free speed "
-              f"{'none >= ' + str(lo) if best is None else format(best['speed_mps'], '.3f') + ' m/s'}"
-              f" over {len(seeds)} episodes (seed {args.seed})")
+        print(
+            f"tuned {args.controller}: fastest collision-free speed "
+            f"{'none >= ' + str(lo) if best is None else format(best['speed_mps'], '.3f') + ' m/s'}"
+            f" over {len(seeds)} episodes (seed {args.seed})"
+        )
     return 0

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -137,12 +138,26 @@ def run_episode(
         true_alpha, err, spread = bearing_check(res.estimate, truth, st.x, st.y, st.theta)
         records.append(
             StepRecord(
-                t=st.t, x=st.x, y=st.y, theta=st.theta, v=st.v, yaw_rate=st.yaw_rate,
-                d_meas=reading.d_meas, side=reading.side, valid=reading.valid,
-                true_distance=truth.distance, true_alpha=true_alpha, progress_m=truth.progress_m,
-                curvature=world.obstacle.curvature_at(truth.arc), near_concave=concave_at(truth.arc),
-                v_cmd=res.setpoint.v, yaw_rate_cmd=res.setpoint.yaw_rate, status=res.status,
-                update_ms=res.timings_ms.get("update", math.nan), alpha_err=err, in_spread=spread,
+                t=st.t,
+                x=st.x,
+                y=st.y,
+                theta=st.theta,
+                v=st.v,
+                yaw_rate=st.yaw_rate,
+                d_meas=reading.d_meas,
+                side=reading.side,
+                valid=reading.valid,
+                true_distance=truth.distance,
+                true_alpha=true_alpha,
+                progress_m=truth.progress_m,
+                curvature=world.obstacle.curvature_at(truth.arc),
+                near_concave=concave_at(truth.arc),
+                v_cmd=res.setpoint.v,
+                yaw_rate_cmd=res.setpoint.yaw_rate,
+                status=res.status,
+                update_ms=res.timings_ms.get("update", math.nan),
+                alpha_err=err,
+                in_spread=spread,
             )
         )
         world.step(res.setpoint.v, res.setpoint.yaw_rate, dt)

@@ -27,7 +27,8 @@ import os
 import sys
 import time
 import uuid
-from typing import Any, Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable
+from typing import Any
 
 from distributed import Client, WorkerPlugin, as_completed
 
@@ -42,16 +43,31 @@ def _warm_up() -> dict[str, Any]:
 
     t0 = time.perf_counter()
     params = with_overrides(Params(), {"estimator.n_particles": 16})
-    episode.run_one({"seed": 0, "controller": "pf", "params": params, "noise": 0.1, "laps": 1.0,
-                      "max_time": 0.3, "stall_s": None, "controller_kwargs": {}, "scenario": "circle"})
+    episode.run_one(
+        {
+            "seed": 0,
+            "controller": "pf",
+            "params": params,
+            "noise": 0.1,
+            "laps": 1.0,
+            "max_time": 0.3,
+            "stall_s": None,
+            "controller_kwargs": {},
+            "scenario": "circle",
+        }
+    )
     import numba
 
     global _FIRST_WARM_UP_S
     if _FIRST_WARM_UP_S is None:
         _FIRST_WARM_UP_S = time.perf_counter() - t0
-    return {"warm_up_s": _FIRST_WARM_UP_S, "fingerprint": episode.code_fingerprint(),
-            "numba_threads": int(numba.config.NUMBA_NUM_THREADS), "pid": os.getpid(),
-            "python": sys.version.split()[0]}
+    return {
+        "warm_up_s": _FIRST_WARM_UP_S,
+        "fingerprint": episode.code_fingerprint(),
+        "numba_threads": int(numba.config.NUMBA_NUM_THREADS),  # type: ignore[attr-defined]
+        "pid": os.getpid(),
+        "python": sys.version.split()[0],
+    }
 
 
 class CampaignWorker(WorkerPlugin):
@@ -106,15 +122,19 @@ def connect(address: str, *, timeout_s: float = 10.0, workers_timeout_s: float =
         try:
             client.wait_for_workers(1, timeout=workers_timeout_s)
         except TimeoutError:
-            raise ClusterError(f"the Dask scheduler at {address} has no workers after {workers_timeout_s:.0f} s "
-                               f"(start some: dask worker {address} --nthreads 1 --nworkers N)") from None
+            raise ClusterError(
+                f"the Dask scheduler at {address} has no workers after {workers_timeout_s:.0f} s "
+                f"(start some: dask worker {address} --nthreads 1 --nworkers N)"
+            ) from None
         try:
             client.register_plugin(CampaignWorker(), name=PLUGIN_NAME)
         except Exception as exc:  # a worker's error comes back as a bare Exception carrying its text
             if isinstance(exc, ImportError) or "ModuleNotFoundError" in str(exc) or "ImportError" in str(exc):
-                raise ClusterError(f"a Dask worker cannot import this project ({exc}): start the workers from the "
-                                   "project's checkout (or with it on PYTHONPATH), or install boundary-companion "
-                                   "there") from None
+                raise ClusterError(
+                    f"a Dask worker cannot import this project ({exc}): start the workers from the "
+                    "project's checkout (or with it on PYTHONPATH), or install boundary-companion "
+                    "there"
+                ) from None
             raise ClusterError(f"setting up the Dask workers failed: {exc}") from None
         info = client.run(_worker_info)
         mine = code_fingerprint()
@@ -122,15 +142,17 @@ def connect(address: str, *, timeout_s: float = 10.0, workers_timeout_s: float =
             if "error" in wi:
                 raise ClusterError(f"Dask worker {addr} cannot run episodes: {wi['error']}")
             if wi["fingerprint"] != mine:
-                raise ClusterError(f"Dask worker {addr} runs different companion code (fingerprint "
-                                   f"{wi['fingerprint'][:12]}, here {mine[:12]}): its episodes would differ")
+                raise ClusterError(
+                    f"Dask worker {addr} runs different companion code (fingerprint "
+                    f"{wi['fingerprint'][:12]}, here {mine[:12]}): its episodes would differ"
+                )
         return client, info
     except BaseException:
         client.close()
         raise
 
 
-def map_unordered(client: Client, fn: Callable[[dict], dict], jobs: Iterable[dict]) -> Iterator[dict]:
+def map_unordered(client: Client, fn: Callable[[dict], dict], jobs: Iterable[dict]) -> Generator[dict, None, None]:
     """Run ``fn(job)`` for every job on the cluster; yield the results as they finish.
 
     Closing the generator early (the driver's stop condition, an error, Ctrl-C) cancels the

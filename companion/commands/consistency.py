@@ -68,16 +68,46 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rows = []
     for name, obstacle, x, y, th, v, w, g in cases():
-        errs, hits, est = scripted_run(obstacle, x, y, th, v, w, g, noise=args.noise, seed=args.seed,
-                                       params=EstimatorParams(n_particles=args.particles))
-        rows.append({"case": name, "truth_in_spread": float(hits.mean()), "alpha_error_deg_p50": math.degrees(float(np.median(errs))),
-                     "alpha_error_deg_p95": math.degrees(float(np.percentile(errs, 95))), "depletions": est.depletions})
+        errs, hits, est = scripted_run(
+            obstacle,
+            x,
+            y,
+            th,
+            v,
+            w,
+            g,
+            noise=args.noise,
+            seed=args.seed,
+            params=EstimatorParams(n_particles=args.particles),
+        )
+        rows.append(
+            {
+                "case": name,
+                "truth_in_spread": float(hits.mean()),
+                "alpha_error_deg_p50": math.degrees(float(np.median(errs))),
+                "alpha_error_deg_p95": math.degrees(float(np.percentile(errs, 95))),
+                "depletions": est.depletions,
+            }
+        )
     if args.json:
-        print(json.dumps({"particles": args.particles, "noise_m": args.noise, "prior_spread_deg": math.degrees(PRIOR_SPREAD), "cases": rows}))
+        print(
+            json.dumps(
+                {
+                    "particles": args.particles,
+                    "noise_m": args.noise,
+                    "prior_spread_deg": math.degrees(PRIOR_SPREAD),
+                    "cases": rows,
+                }
+            )
+        )
     else:
         for r in rows:
-            print(f"{r['case']:>16}: truth in spread {r['truth_in_spread']:.3f}, bearing error {r['alpha_error_deg_p50']:.1f} deg p50 "
-                  f"({r['alpha_error_deg_p95']:.1f} p95; prior spread {math.degrees(PRIOR_SPREAD):.0f}), depletions {r['depletions']}")
+            print(
+                f"{r['case']:>16}: truth in spread {r['truth_in_spread']:.3f}, bearing error "
+                f"{r['alpha_error_deg_p50']:.1f} deg p50 "
+                f"({r['alpha_error_deg_p95']:.1f} p95; prior spread {math.degrees(PRIOR_SPREAD):.0f}), "
+                f"depletions {r['depletions']}"
+            )
     return 0
 
 

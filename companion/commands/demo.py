@@ -26,15 +26,23 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sim.wiretap import WireTap, percentile as _pct
 from companion.commands.run import jsonable_deep
-from companion.commands.simulate import add_scenario_arguments, controller_kwargs, format_summary, load_params, load_spec
+from companion.commands.simulate import (
+    add_scenario_arguments,
+    controller_kwargs,
+    format_summary,
+    load_params,
+    load_spec,
+)
+from sim.wiretap import WireTap
+from sim.wiretap import percentile as _pct
 
 VEHICLE_SPACING_M = 30.0  # east shift of the obstacle per extra vehicle
 # lockstep: wall s the SITL waits for the service's answer (and the service for the vehicle's heartbeat
@@ -67,11 +75,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--laps", type=float, default=1.0, help="laps to complete (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
     p.add_argument("--realtime", action="store_true", help="pace the SITL at 1x real time (default: lockstep)")
-    p.add_argument("--max-time", type=float, help="simulated time limit in s (default: 120 + laps * perimeter / 0.1 m/s)")
+    p.add_argument(
+        "--max-time", type=float, help="simulated time limit in s (default: 120 + laps * perimeter / 0.1 m/s)"
+    )
     p.add_argument("--plot", metavar="FILE.png", help="plot file (default logs/<log name>.png)")
-    p.add_argument("--vehicles", type=int, default=1, help="number of vehicles, each with its SITL and service (default 1)")
-    p.add_argument("--faults", metavar="SPEC", default=None,
-                   help="inject faults into the SITL (same SPEC as companion sim --faults; keys: sim.faults)")
+    p.add_argument(
+        "--vehicles", type=int, default=1, help="number of vehicles, each with its SITL and service (default 1)"
+    )
+    p.add_argument(
+        "--faults",
+        metavar="SPEC",
+        default=None,
+        help="inject faults into the SITL (same SPEC as companion sim --faults; keys: sim.faults)",
+    )
     add_service_arguments(p)
 
 
@@ -110,12 +126,21 @@ def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | N
     # a reading unanswered: the SITL then waits 1 s, as before (such a run is reproducible only on a
     # machine fast enough to answer within it).
     faults = getattr(args, "faults", None) or None
-    kw = dict(spec=spec, seed=args.seed + instance, instance=instance, lockstep=lockstep, speedup=1.0, lockstep_timeout_s=1.0,
-              lockstep_guard_s=None if faults else LOCKSTEP_GUARD_S,
-              sensor=SensorParams(noise_bound=args.noise), signing_key=signing_key, faults=faults,
-              autopilot=getattr(args, "autopilot", None) or "ardupilot",
-              vehicle_type=getattr(args, "vehicle", None) or "rover",
-              sensor_form=getattr(args, "sensor", "distance"))
+    kw = dict(
+        spec=spec,
+        seed=args.seed + instance,
+        instance=instance,
+        lockstep=lockstep,
+        speedup=1.0,
+        lockstep_timeout_s=1.0,
+        lockstep_guard_s=None if faults else LOCKSTEP_GUARD_S,
+        sensor=SensorParams(noise_bound=args.noise),
+        signing_key=signing_key,
+        faults=faults,
+        autopilot=getattr(args, "autopilot", None) or "ardupilot",
+        vehicle_type=getattr(args, "vehicle", None) or "rover",
+        sensor_form=getattr(args, "sensor", "distance"),
+    )
     try:
         return SitlVehicle(listen=f"udpin:127.0.0.1:{BASE_PORT + PORT_STRIDE * instance}", **kw)
     except OSError:  # the usual port is taken (another SITL): any free one will do
@@ -125,8 +150,8 @@ def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | N
 def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRun:
     """SITL instance ``i`` (not started) + tapped transport + service, ready to run."""
     from companion.commands.closed_loop import StepRecord, bearing_check, concave_neighbourhood, make_controller
-    from companion.mavlink.link import Transport
     from companion.commands.run import open_session_log, service_config
+    from companion.mavlink.link import Transport
     from companion.mavlink.service import LOCKSTEP_PAIR_WAIT_S, CompanionService, ServiceConfig
 
     spec = shifted_spec(base_spec, VEHICLE_SPACING_M * i)
@@ -139,7 +164,9 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
     # timeouts count on the vehicle's clock (ServiceConfig.lockstep)
     lockstep = not args.realtime
     pair_wait = LOCKSTEP_PAIR_WAIT_S if lockstep else ServiceConfig.pair_wait_s
-    clock_kw = dict(status_s=math.inf, pair_wait_s=pair_wait, lockstep=lockstep, lockstep_guard_s=LOCKSTEP_GUARD_S)
+    clock_kw: dict[str, Any] = dict(
+        status_s=math.inf, pair_wait_s=pair_wait, lockstep=lockstep, lockstep_guard_s=LOCKSTEP_GUARD_S
+    )
     cfg = replace(service_config(args, target_system=1 + i, vehicle=name, engage=True), **clock_kw)
     sitl = _open_sitl(spec, args, i, lockstep=not args.realtime, signing_key=cfg.link.signing_key)
     if sitl.sysid != cfg.link.target_system:
@@ -157,9 +184,17 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
 
         warm_up(params)
     transport = Transport(sitl.url, source_system=cfg.link.sysid, source_component=cfg.link.compid)
-    log = open_session_log(args, kind="demo", params=params, spec=spec, seed=args.seed + i, vehicle=name,
-                           controller=args.controller, lockstep=not args.realtime,
-                           extra_meta={"sitl": sitl.url, "realtime": bool(args.realtime)})
+    log = open_session_log(
+        args,
+        kind="demo",
+        params=params,
+        spec=spec,
+        seed=args.seed + i,
+        vehicle=name,
+        controller=args.controller,
+        lockstep=not args.realtime,
+        extra_meta={"sitl": sitl.url, "realtime": bool(args.realtime)},
+    )
     perimeter = spec.obstacle.perimeter
     max_time = args.max_time if args.max_time is not None else 120.0 + args.laps * perimeter / 0.1
     vr = VehicleRun(name, spec, params, sitl, tap, None, controller, log, transport, args.laps * perimeter, max_time)
@@ -171,12 +206,30 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
         if truth is None:
             return
         true_alpha, err, spread = bearing_check(res.estimate, truth, truth.x, truth.y, truth.theta)
-        vr.records.append(StepRecord(
-            t=truth.t, x=truth.x, y=truth.y, theta=truth.theta, v=truth.v, yaw_rate=res.setpoint.yaw_rate,
-            d_meas=meas.d, side=meas.side, valid=meas.valid, true_distance=truth.distance, true_alpha=true_alpha,
-            progress_m=truth.progress_m, curvature=obstacle.curvature_at(truth.arc), near_concave=concave_at(truth.arc),
-            v_cmd=res.setpoint.v, yaw_rate_cmd=res.setpoint.yaw_rate, status=res.status,
-            update_ms=res.timings_ms.get("update", math.nan), alpha_err=err, in_spread=spread))
+        vr.records.append(
+            StepRecord(
+                t=truth.t,
+                x=truth.x,
+                y=truth.y,
+                theta=truth.theta,
+                v=truth.v,
+                yaw_rate=res.setpoint.yaw_rate,
+                d_meas=meas.d,
+                side=meas.side,
+                valid=meas.valid,
+                true_distance=truth.distance,
+                true_alpha=true_alpha,
+                progress_m=truth.progress_m,
+                curvature=obstacle.curvature_at(truth.arc),
+                near_concave=concave_at(truth.arc),
+                v_cmd=res.setpoint.v,
+                yaw_rate_cmd=res.setpoint.yaw_rate,
+                status=res.status,
+                update_ms=res.timings_ms.get("update", math.nan),
+                alpha_err=err,
+                in_spread=spread,
+            )
+        )
         vr.altitudes.append(float(getattr(truth, "altitude", 0.0)))
         if truth.progress_m >= vr.target_m:
             vr.done_reason = "laps"
@@ -185,8 +238,9 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
             vr.done_reason = "max time"
             vr.service.request_stop()
 
-    vr.service = CompanionService(cfg, controller, transport, log=log, truth=sitl.truth, on_step=on_step,
-                                  console=console)
+    vr.service = CompanionService(
+        cfg, controller, transport, log=log, truth=sitl.truth, on_step=on_step, console=console
+    )
     return vr
 
 
@@ -207,50 +261,68 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
     s = summarize(vr.records, truth, vr.spec.obstacle.perimeter, vr.wall_s, vr.controller, vr.params, args.laps)
     svc = vr.service.summary()
     hub = getattr(vr.log, "hub", None)  # the telemetry worker (None without a log)
-    s.update({
-        "vehicle": vr.name, "scenario": vr.spec.name, "seed": args.seed, "controller": args.controller,
-        "noise_m": args.noise, "sysid": vr.sitl.sysid, "sitl": vr.sitl_url,
-        "clock": "realtime" if args.realtime else "lockstep",
-        "latency_ms_p50": _pct(vr.tap.latencies_ms, 50), "latency_ms_p99": _pct(vr.tap.latencies_ms, 99),
-        "latency_samples": len(vr.tap.latencies_ms),
-        "service_latency_ms_p50": svc["service_latency_ms_p50"], "service_latency_ms_p99": svc["service_latency_ms_p99"],
-        "setpoints_accepted": vr.sitl.counters.get("setpoints_accepted"),
-        "lockstep_timeouts": vr.sitl.counters.get("lockstep_timeouts"),
-        "lockstep_guard_fired": vr.sitl.counters.get("lockstep_guard_fired"),
-        "link_lost": sum(1 for t in svc["transitions"] if t.endswith("->link_lost")),
-        "log_dropped": svc["log_dropped"],  # telemetry items not in the recording (0 in lockstep)
-        "controller_resets": svc["controller_resets"], "final_state": svc["state"], "stop_reason": vr.done_reason,
-        "startup_s": svc.get("startup_s"),  # process start -> first setpoint computed
-        "profile": svc.get("profile"),
-        "sensor": vr.service.config.link.sensor_form,
-        "sector_sides_guessed": vr.service.link.counters.side_guessed,
-        "incomplete_sector_sets": vr.service.link.counters.incomplete_sector_sets,
-        "sim_speedup": truth.t / vr.wall_s if vr.wall_s > 0 else math.nan,
-        "log_path": str(vr.log.path) if vr.log is not None and vr.log.path else None,
-        "zenoh_endpoint": getattr(_publisher(vr), "endpoint", None),
-        "zenoh_published": int(getattr(_publisher(vr), "published", 0)),
-        "zenoh_drops": int(getattr(_publisher(vr), "drops", 0)),
-        # lockstep: the longest the SITL waited for an answer, and the waits of the loop for its
-        # telemetry child (a full queue): what held a run that took longer than its updates
-        "lockstep_wait_s_max": vr.sitl.counters.get("lockstep_wait_s_max"),
-        "telemetry_waits": int(getattr(hub, "waits", 0)),
-        "telemetry_wait_s_max": float(getattr(hub, "wait_s_max", 0.0)),
-    })
+    s.update(
+        {
+            "vehicle": vr.name,
+            "scenario": vr.spec.name,
+            "seed": args.seed,
+            "controller": args.controller,
+            "noise_m": args.noise,
+            "sysid": vr.sitl.sysid,
+            "sitl": vr.sitl_url,
+            "clock": "realtime" if args.realtime else "lockstep",
+            "latency_ms_p50": _pct(vr.tap.latencies_ms, 50),
+            "latency_ms_p99": _pct(vr.tap.latencies_ms, 99),
+            "latency_samples": len(vr.tap.latencies_ms),
+            "service_latency_ms_p50": svc["service_latency_ms_p50"],
+            "service_latency_ms_p99": svc["service_latency_ms_p99"],
+            "setpoints_accepted": vr.sitl.counters.get("setpoints_accepted"),
+            "lockstep_timeouts": vr.sitl.counters.get("lockstep_timeouts"),
+            "lockstep_guard_fired": vr.sitl.counters.get("lockstep_guard_fired"),
+            "link_lost": sum(1 for t in svc["transitions"] if t.endswith("->link_lost")),
+            "log_dropped": svc["log_dropped"],  # telemetry items not in the recording (0 in lockstep)
+            "controller_resets": svc["controller_resets"],
+            "final_state": svc["state"],
+            "stop_reason": vr.done_reason,
+            "startup_s": svc.get("startup_s"),  # process start -> first setpoint computed
+            "profile": svc.get("profile"),
+            "sensor": vr.service.config.link.sensor_form,
+            "sector_sides_guessed": vr.service.link.counters.side_guessed,
+            "incomplete_sector_sets": vr.service.link.counters.incomplete_sector_sets,
+            "sim_speedup": truth.t / vr.wall_s if vr.wall_s > 0 else math.nan,
+            "log_path": str(vr.log.path) if vr.log is not None and vr.log.path else None,
+            "zenoh_endpoint": getattr(_publisher(vr), "endpoint", None),
+            "zenoh_published": int(getattr(_publisher(vr), "published", 0)),
+            "zenoh_drops": int(getattr(_publisher(vr), "drops", 0)),
+            # lockstep: the longest the SITL waited for an answer, and the waits of the loop for its
+            # telemetry child (a full queue): what held a run that took longer than its updates
+            "lockstep_wait_s_max": vr.sitl.counters.get("lockstep_wait_s_max"),
+            "telemetry_waits": int(getattr(hub, "waits", 0)),
+            "telemetry_wait_s_max": float(getattr(hub, "wait_s_max", 0.0)),
+        }
+    )
     fox = getattr(hub, "foxglove", None)  # the telemetry child's forwarder counts
-    if getattr(fox, "enabled", False):
-        s.update({"foxglove_forwarded": int(fox.forwarded), "foxglove_drops": int(fox.drops),
-                  "foxglove_errors": int(fox.errors)})
+    if fox is not None and getattr(fox, "enabled", False):
+        s.update(
+            {
+                "foxglove_forwarded": int(fox.forwarded),
+                "foxglove_drops": int(fox.drops),
+                "foxglove_errors": int(fox.errors),
+            }
+        )
     if vr.sitl.link.profile.multicopter:
         # the copter's altitude over the lap: every control step (commanding), from the SITL's truth
         alt = np.asarray(vr.altitudes, dtype=float)
         target = float(vr.service.config.altitude_m)
-        s.update({
-            "altitude_target_m": target,
-            "altitude_min_m": float(alt.min()) if alt.size else math.nan,
-            "altitude_max_m": float(alt.max()) if alt.size else math.nan,
-            "altitude_max_error_m": float(np.abs(alt - target).max()) if alt.size else math.nan,
-            "altitude_samples": int(alt.size),
-        })
+        s.update(
+            {
+                "altitude_target_m": target,
+                "altitude_min_m": float(alt.min()) if alt.size else math.nan,
+                "altitude_max_m": float(alt.max()) if alt.size else math.nan,
+                "altitude_max_error_m": float(np.abs(alt - target).max()) if alt.size else math.nan,
+                "altitude_samples": int(alt.size),
+            }
+        )
     return s
 
 
@@ -263,10 +335,17 @@ def _plot(vr: VehicleRun, s: dict, path: str) -> str:
     from companion.telemetry.plot import plot_run
 
     r = vr.records
-    plot_run(path, vr.spec.obstacle.polyline(0.05), [q.t for q in r], [q.x for q in r], [q.y for q in r],
-             [q.v for q in r], [q.yaw_rate for q in r],
-             title=f"demo {vr.spec.name} {vr.name} ({s['controller']}, seed {s['seed']}, {s['clock']})",
-             d0=vr.params.vehicle.d0)
+    plot_run(
+        path,
+        vr.spec.obstacle.polyline(0.05),
+        [q.t for q in r],
+        [q.x for q in r],
+        [q.y for q in r],
+        [q.v for q in r],
+        [q.yaw_rate for q in r],
+        title=f"demo {vr.spec.name} {vr.name} ({s['controller']}, seed {s['seed']}, {s['clock']})",
+        d0=vr.params.vehicle.d0,
+    )
     return path
 
 
@@ -307,8 +386,11 @@ def run(args) -> int:
 
         need = effective_delta_d_meas(args.noise)
         if params.estimator.delta_d_meas < need:
-            raise ConfigError("estimator.delta_d_meas", f"must be >= {need:g} m for --sensor {args.sensor} "
-                              f"(noise bound {args.noise:g} m + 0.005 m cm rounding: companion.mavlink.sectors)")
+            raise ConfigError(
+                "estimator.delta_d_meas",
+                f"must be >= {need:g} m for --sensor {args.sensor} "
+                f"(noise bound {args.noise:g} m + 0.005 m cm rounding: companion.mavlink.sectors)",
+            )
     base = load_spec(args)
     tty = sys.stderr.isatty() and not args.json
     bar = None
@@ -316,10 +398,13 @@ def run(args) -> int:
         from tqdm import tqdm
 
         bar = tqdm(total=round(args.laps * 100), unit="%lap", desc=f"demo {base.name}", leave=False)
-    say = None
+    say: Callable[[str], None] | None = None
     if not args.json:
-        def say(line: str) -> None:
+
+        def _say(line: str) -> None:
             (bar.write if bar is not None else (lambda s: print(s, file=sys.stderr, flush=True)))(line)
+
+        say = _say
 
     from companion.telemetry.foxglove import start_relay
 
@@ -332,17 +417,21 @@ def run(args) -> int:
         raise
     if say:
         for vr in runs:
-            say(f"{vr.name}: SITL {vr.sitl.describe().split(': ', 1)[-1]}; service connects {vr.sitl.url}"
-                + (f"; log {vr.log.path}" if vr.log is not None and vr.log.path else ""))
+            say(
+                f"{vr.name}: SITL {vr.sitl.describe().split(': ', 1)[-1]}; service connects {vr.sitl.url}"
+                + (f"; log {vr.log.path}" if vr.log is not None and vr.log.path else "")
+            )
     freeze_start_up_objects()  # set-up done: full collections during the run stay short
     wall0 = time.perf_counter()
     interrupted = False
     try:
+        threads = []
         for vr in runs:
             vr.sitl.start()
             vr.thread = threading.Thread(target=_run_vehicle, args=(vr,), name=f"service-{vr.name}", daemon=True)
             vr.thread.start()
-        while any(vr.thread.is_alive() for vr in runs):
+            threads.append(vr.thread)
+        while any(t.is_alive() for t in threads):
             time.sleep(0.1)
             for vr in runs:
                 if vr.sitl.error is not None:
@@ -358,7 +447,8 @@ def run(args) -> int:
             vr.service.request_stop()
             vr.done_reason = "interrupted"
         for vr in runs:
-            vr.thread.join(5.0)
+            if vr.thread is not None:
+                vr.thread.join(5.0)
     finally:
         if bar is not None:
             bar.close()
@@ -400,11 +490,15 @@ def run(args) -> int:
     else:
         for s in summaries:
             print(f"{s['vehicle']}: " + format_summary(s))
-            print(f"  latency DISTANCE_SENSOR -> setpoint at the SITL {s['latency_ms_p50']:.1f} ms p50, "
-                  f"{s['latency_ms_p99']:.1f} ms p99 ({s['latency_samples']} samples); in the service "
-                  f"{s['service_latency_ms_p50']:.1f} / {s['service_latency_ms_p99']:.1f} ms")
-            print(f"  {s['clock']}: sim {s['sim_time_s']:.1f} s in {s['wall_time_s']:.1f} s wall; "
-                  f"stopped on {s['stop_reason'] or 'request'}")
+            print(
+                f"  latency DISTANCE_SENSOR -> setpoint at the SITL {s['latency_ms_p50']:.1f} ms p50, "
+                f"{s['latency_ms_p99']:.1f} ms p99 ({s['latency_samples']} samples); in the service "
+                f"{s['service_latency_ms_p50']:.1f} / {s['service_latency_ms_p99']:.1f} ms"
+            )
+            print(
+                f"  {s['clock']}: sim {s['sim_time_s']:.1f} s in {s['wall_time_s']:.1f} s wall; "
+                f"stopped on {s['stop_reason'] or 'request'}"
+            )
     return 130 if interrupted else 0
 
 

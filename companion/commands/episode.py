@@ -15,7 +15,6 @@ from pathlib import Path
 STALL_S = 60.0  # s without 5 cm of progress that ends an episode (not completed)
 
 
-
 def _init_worker() -> None:
     os.environ["NUMBA_NUM_THREADS"] = "1"
 
@@ -66,8 +65,15 @@ def _run_with_kwargs(spec, params, job: dict):
 
     kw = dict(job.get("controller_kwargs") or {})
     run_kw = dict(job.get("run_kwargs") or {})
-    args = dict(seed=job["seed"], laps=job["laps"], controller=job["controller"], noise=job["noise"],
-                max_time=job.get("max_time"), stop_on_stall_s=job.get("stall_s"), **run_kw)
+    args = dict(
+        seed=job["seed"],
+        laps=job["laps"],
+        controller=job["controller"],
+        noise=job["noise"],
+        max_time=job.get("max_time"),
+        stop_on_stall_s=job.get("stall_s"),
+        **run_kw,
+    )
     if job["controller"] == "pf" or not kw:
         return closed_loop.run_episode(spec, params, controller_kwargs=kw or None, **args)
     from companion.core import baselines

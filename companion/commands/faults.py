@@ -46,7 +46,14 @@ from typing import Any
 import numpy as np
 
 from sim.faults import (  # noqa: F401  (re-exported: the campaign's one import)
-    KINDS, ODOMETRY_KINDS, SENSOR_KINDS, FaultCounters, FaultPlan, FaultWindow, SensorFaults, parse_spec,
+    KINDS,
+    ODOMETRY_KINDS,
+    SENSOR_KINDS,
+    FaultCounters,
+    FaultPlan,
+    FaultWindow,
+    SensorFaults,
+    parse_spec,
 )
 
 DEFAULT_KINDS = SENSOR_KINDS + ODOMETRY_KINDS
@@ -119,8 +126,9 @@ class FaultInjection:
         return self.world
 
 
-def run_episode_kwargs(seed: int, *, duration_s: float = 3600.0, per_minute: float = 2.0,
-                       kinds: tuple[str, ...] = DEFAULT_KINDS) -> dict[str, Any]:
+def run_episode_kwargs(
+    seed: int, *, duration_s: float = 3600.0, per_minute: float = 2.0, kinds: tuple[str, ...] = DEFAULT_KINDS
+) -> dict[str, Any]:
     """Keyword arguments for ``closed_loop.run_episode`` that inject random faults (seeded)."""
     plan = FaultPlan.random(int(seed), duration_s, kinds=kinds, per_minute=per_minute)
     return {"world_wrapper": FaultInjection(plan)}
@@ -178,8 +186,15 @@ def episode_counters(kwargs_or_injection: Any, result: Any) -> dict[str, Any]:
     }
 
 
-def run_fault_episodes(episodes: int, *, particles: int = 300, laps: float = 1.0, per_minute: float = 4.0,
-                       seed0: int = 0, scenario: str | None = None) -> dict[str, Any]:
+def run_fault_episodes(
+    episodes: int,
+    *,
+    particles: int = 300,
+    laps: float = 1.0,
+    per_minute: float = 4.0,
+    seed0: int = 0,
+    scenario: str | None = None,
+) -> dict[str, Any]:
     """Seeded episodes with random faults (random obstacles unless ``scenario``), one process;
     the per-episode counters and their totals. What ``python -m companion.commands.faults`` prints."""
     from dataclasses import replace as _replace
@@ -193,16 +208,30 @@ def run_fault_episodes(episodes: int, *, particles: int = 300, laps: float = 1.0
     for seed in range(seed0, seed0 + episodes):
         spec = get_scenario(scenario) if scenario else random_obstacle(seed)
         kw = run_episode_kwargs(seed, per_minute=per_minute)
-        res = run_episode(spec, _replace(params, direction=spec.direction), seed=seed, laps=laps,
-                          stop_on_stall_s=60.0, **kw)
+        res = run_episode(
+            spec, _replace(params, direction=spec.direction), seed=seed, laps=laps, stop_on_stall_s=60.0, **kw
+        )
         c = episode_counters(kw, res)
         c.update(seed=seed, completed=bool(res.summary["progress_m"] >= laps * res.summary["perimeter_m"] - 1e-9))
         rows.append(c)
-    total = {k: sum(r[k] for r in rows) for k in ("faults_injected", "faulted_readings", "odometry_glitches",
-                                                  "recoveries", "unrecovered", "cut_by_end", "collisions")}
-    total.update(episodes=len(rows), completed=sum(r["completed"] for r in rows),
-                 time_stopped_s=sum(r["time_stopped_s"] for r in rows),
-                 min_clearance_m=min((r["min_clearance_m"] for r in rows), default=math.nan))
+    total = {
+        k: sum(r[k] for r in rows)
+        for k in (
+            "faults_injected",
+            "faulted_readings",
+            "odometry_glitches",
+            "recoveries",
+            "unrecovered",
+            "cut_by_end",
+            "collisions",
+        )
+    }
+    total.update(
+        episodes=len(rows),
+        completed=sum(r["completed"] for r in rows),
+        time_stopped_s=sum(r["time_stopped_s"] for r in rows),
+        min_clearance_m=min((r["min_clearance_m"] for r in rows), default=math.nan),
+    )
     return {"total": total, "episodes": rows}
 
 
@@ -210,8 +239,10 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import json
 
-    p = argparse.ArgumentParser(prog="python -m companion.commands.faults",
-                                description="one-process episodes with random sensor and odometry faults")
+    p = argparse.ArgumentParser(
+        prog="python -m companion.commands.faults",
+        description="one-process episodes with random sensor and odometry faults",
+    )
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--particles", type=int, default=300)
     p.add_argument("--laps", type=float, default=1.0)
@@ -219,8 +250,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     p.add_argument("--scenario", default=None, help="built-in scenario (default: random obstacles)")
     args = p.parse_args(argv)
-    r = run_fault_episodes(args.episodes, particles=args.particles, laps=args.laps, per_minute=args.per_minute,
-                           seed0=args.seed, scenario=args.scenario)
+    r = run_fault_episodes(
+        args.episodes,
+        particles=args.particles,
+        laps=args.laps,
+        per_minute=args.per_minute,
+        seed0=args.seed,
+        scenario=args.scenario,
+    )
     print(json.dumps(r["total"]))
     return 0
 

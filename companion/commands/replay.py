@@ -43,9 +43,10 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 from companion.telemetry import logreader
 from protocols import topics as T
@@ -64,28 +65,60 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", metavar="LOG", help="MCAP recording (or a directory: its newest .mcap)")
     m = p.add_argument_group("modes (any combination; default --info)")
     m.add_argument("--info", action="store_true", help="topics, counts, duration, metadata, finished or not")
-    m.add_argument("--verify", action="store_true", help="re-run the controller on the recorded inputs; exit 1 unless every setpoint is bit-identical")
-    m.add_argument("--zenoh", action="store_true", help="republish the recorded messages on Zenoh with their original spacing")
+    m.add_argument(
+        "--verify",
+        action="store_true",
+        help="re-run the controller on the recorded inputs; exit 1 unless every setpoint is bit-identical",
+    )
+    m.add_argument(
+        "--zenoh", action="store_true", help="republish the recorded messages on Zenoh with their original spacing"
+    )
     from companion.telemetry.foxglove import add_argument as add_foxglove_argument
 
     add_foxglove_argument(m, what="the log, paced as --zenoh,")
-    m.add_argument("--plot", metavar="FILE.png", help="draw obstacle and path, speed and turn rate (as simulate --plot)")
+    m.add_argument(
+        "--plot", metavar="FILE.png", help="draw obstacle and path, speed and turn rate (as simulate --plot)"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--vehicle", help="vehicle to use when the log holds several (default: the recorded one)")
     v = p.add_argument_group("--verify options")
-    v.add_argument("--keep-going", action="store_true", help="after the first divergence, go on and count every mismatch")
+    v.add_argument(
+        "--keep-going", action="store_true", help="after the first divergence, go on and count every mismatch"
+    )
     v.add_argument("--limit", type=int, metavar="N", help="verify only the first N setpoints")
     z = p.add_argument_group("--zenoh and --foxglove options")
-    z.add_argument("--rate", type=float, default=1.0, metavar="R", help="speed factor: 2 plays twice as fast (default 1)")
+    z.add_argument(
+        "--rate", type=float, default=1.0, metavar="R", help="speed factor: 2 plays twice as fast (default 1)"
+    )
     z.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
     z.add_argument("--loops", type=int, metavar="N", help="play N times (implies --loop)")
     z.add_argument("--start", type=float, default=0.0, metavar="S", help="begin S seconds after the log start")
     z.add_argument("--end", type=float, metavar="S", help="stop S seconds after the log start")
-    z.add_argument("--topics", metavar="a,b", help="only these topics, names without the vehicle prefix (e.g. pose,setpoint,scene/obstacle)")
+    z.add_argument(
+        "--topics",
+        metavar="a,b",
+        help="only these topics, names without the vehicle prefix (e.g. pose,setpoint,scene/obstacle)",
+    )
     z.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config; replaces every default below")
-    z.add_argument("--connect", metavar="ENDPOINT", action="append", help="connect to this endpoint (e.g. tcp/127.0.0.1:7447); repeatable; turns multicast scouting off")
-    z.add_argument("--listen", metavar="ENDPOINT", action="append", help="listen on this endpoint (default without --connect: tcp/127.0.0.1:7447 or a free port)")
-    z.add_argument("--wait", type=float, default=2.0, metavar="S", help="wait up to S s for a subscriber (Zenoh) or viewer (Foxglove) before starting (default 2)")
+    z.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        help="connect to this endpoint (e.g. tcp/127.0.0.1:7447); repeatable; turns multicast scouting off",
+    )
+    z.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        help="listen on this endpoint (default without --connect: tcp/127.0.0.1:7447 or a free port)",
+    )
+    z.add_argument(
+        "--wait",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="wait up to S s for a subscriber (Zenoh) or viewer (Foxglove) before starting (default 2)",
+    )
 
 
 def run(args) -> int:
@@ -102,8 +135,11 @@ def _run(args) -> int:
     from companion.cli import UsageError
 
     path = resolve_log(args.log)
-    modes = [name for name in ("info", "verify", "zenoh", "foxglove", "plot") if getattr(args, name) is not None
-             and getattr(args, name) is not False]
+    modes = [
+        name
+        for name in ("info", "verify", "zenoh", "foxglove", "plot")
+        if getattr(args, name) is not None and getattr(args, name) is not False
+    ]
     if not modes:
         modes = ["info"]
     if args.rate is not None and not (args.rate > 0 and math.isfinite(args.rate)):
@@ -128,7 +164,10 @@ def _run(args) -> int:
         elif mode == "plot":
             out["plot"] = plot_log(path, args.plot, vehicle=args.vehicle)
             if not args.json:
-                print(f"plot {out['plot']['plot_path']} ({out['plot']['steps']} steps, path from {out['plot']['path_from']})")
+                print(
+                    f"plot {out['plot']['plot_path']} ({out['plot']['steps']} steps, path from "
+                    f"{out['plot']['path_from']})"
+                )
         elif mode == "zenoh":
             loops = args.loops if args.loops is not None else (0 if args.loop else 1)
             if loops < 0:
@@ -140,16 +179,28 @@ def _run(args) -> int:
 
             try:
                 out["zenoh"] = republish(
-                    path, rate=args.rate, loops=loops, start_s=args.start, end_s=args.end, topics=topics,
-                    vehicle=args.vehicle, zenoh_config=args.zenoh_config, connect=args.connect, listen=args.listen,
-                    wait_s=args.wait, progress=tty, on_open=announce,
+                    path,
+                    rate=args.rate,
+                    loops=loops,
+                    start_s=args.start,
+                    end_s=args.end,
+                    topics=topics,
+                    vehicle=args.vehicle,
+                    zenoh_config=args.zenoh_config,
+                    connect=args.connect,
+                    listen=args.listen,
+                    wait_s=args.wait,
+                    progress=tty,
+                    on_open=announce,
                 )
             except KeyboardInterrupt:
                 return 130
             if not args.json:
                 z = out["zenoh"]
-                print(f"zenoh: published {z['published']} messages on {len(z['topics'])} topics in {z['wall_s']:.1f} s "
-                      f"({z['loops']} pass{'es' if z['loops'] != 1 else ''}, rate {z['rate']}x)")
+                print(
+                    f"zenoh: published {z['published']} messages on {len(z['topics'])} topics in {z['wall_s']:.1f} s "
+                    f"({z['loops']} pass{'es' if z['loops'] != 1 else ''}, rate {z['rate']}x)"
+                )
         elif mode == "foxglove":
             from companion.telemetry.foxglove import parse_address
 
@@ -163,15 +214,27 @@ def _run(args) -> int:
 
             try:
                 out["foxglove"] = serve_foxglove(
-                    path, host=host, port=port, rate=args.rate, loops=loops, start_s=args.start, end_s=args.end,
-                    topics=topics, vehicle=args.vehicle, wait_s=args.wait, progress=tty, on_open=announce_url,
+                    path,
+                    host=host,
+                    port=port,
+                    rate=args.rate,
+                    loops=loops,
+                    start_s=args.start,
+                    end_s=args.end,
+                    topics=topics,
+                    vehicle=args.vehicle,
+                    wait_s=args.wait,
+                    progress=tty,
+                    on_open=announce_url,
                 )
             except KeyboardInterrupt:
                 return 130
             if not args.json:
                 z = out["foxglove"]
-                print(f"foxglove: sent {z['published']} messages on {len(z['channels'])} channels in {z['wall_s']:.1f} s "
-                      f"({z['loops']} pass{'es' if z['loops'] != 1 else ''}, rate {z['rate']}x)")
+                print(
+                    f"foxglove: sent {z['published']} messages on {len(z['channels'])} channels in {z['wall_s']:.1f} s "
+                    f"({z['loops']} pass{'es' if z['loops'] != 1 else ''}, rate {z['rate']}x)"
+                )
     if args.json:
         obj = out[modes[0]] if len(modes) == 1 else out
         print(json.dumps(obj, default=_json_default, allow_nan=False))
@@ -274,7 +337,8 @@ def info(path: str | Path) -> dict[str, Any]:
         elif end.get("complete") is not True:
             d["complete"] = False
             d["error"] = (f"closed by {end.get('closed_by')}" if end.get("closed_by") != "service" else "closed") + (
-                f", {d['dropped']} items dropped" if d["dropped"] else "")
+                f", {d['dropped']} items dropped" if d["dropped"] else ""
+            )
     dur = d["duration_s"]
     for t in d["topics"].values():
         t["rate_hz"] = (t["count"] - 1) / dur if dur > 0 and t["count"] > 1 else None
@@ -284,7 +348,11 @@ def info(path: str | Path) -> dict[str, Any]:
 def format_info(d: Mapping[str, Any]) -> str:
     r = d["run"]
     mb = d["bytes"] / 1e6
-    state = "complete" if d["complete"] else (f"INCOMPLETE ({d['error']})" if d.get("closed") else f"UNFINISHED ({d['error']})")
+    state = (
+        "complete"
+        if d["complete"]
+        else (f"INCOMPLETE ({d['error']})" if d.get("closed") else f"UNFINISHED ({d['error']})")
+    )
     lines = [f"log       {d['path']}  ({mb:.2f} MB, {state})"]
     if any(v is not None for v in r.values()):
         lines.append(
@@ -292,15 +360,17 @@ def format_info(d: Mapping[str, Any]) -> str:
             f"particles {r['particles']}  obstacle {r['obstacle']}  direction {r['direction']}"
         )
     else:
-        lines.append("run       no \"run\" metadata record")
+        lines.append('run       no "run" metadata record')
     start = (d["start_ns"] or 0) / 1e9
     end = (d["end_ns"] or 0) / 1e9
     lines.append(f"duration  {d['duration_s']:.3f} s ({start:.3f} .. {end:.3f} s log time), {d['messages']} messages")
     lines.append(f"vehicles  {', '.join(d['vehicles']) or '-'}")
     end = d.get("end")
     if isinstance(end, dict):
-        lines.append(f"end       {end.get('messages')} messages recorded, {end.get('dropped')} items dropped before the"
-                     f" recorder, {end.get('unrecorded')} not written; closed by {end.get('closed_by')}")
+        lines.append(
+            f"end       {end.get('messages')} messages recorded, {end.get('dropped')} items dropped before the"
+            f" recorder, {end.get('unrecorded')} not written; closed by {end.get('closed_by')}"
+        )
     elif d.get("closed"):
         lines.append("end       no end record")
     if d["duration_s"] > 0:
@@ -328,7 +398,7 @@ def _recorded_run(path: Path, vehicle: str | None) -> tuple[dict[str, Any], str]
         raise FieldError(str(path), rec.error)
     meta = run_metadata(rec.metadata)
     if not meta:
-        raise FieldError(f"{path}: metadata", "no \"run\" record (not a companion recording, or cut off before it)")
+        raise FieldError(f"{path}: metadata", 'no "run" record (not a companion recording, or cut off before it)')
     for key in ("config", "seed"):
         if key not in meta:
             raise FieldError(f"{path}: metadata.run.{key}", "missing; needed to re-run the controller")
@@ -338,8 +408,8 @@ def _recorded_run(path: Path, vehicle: str | None) -> tuple[dict[str, Any], str]
 def controller_from_metadata(meta: Mapping[str, Any]):
     """(controller, params, notes): the recorded controller, rebuilt from the recorded
     configuration, seed and controller name with ``closed_loop.make_controller``."""
-    from companion.core import config as config_mod
     from companion.commands.closed_loop import make_controller
+    from companion.core import config as config_mod
 
     cfg = meta["config"]
     if not isinstance(cfg, Mapping):
@@ -352,8 +422,15 @@ def controller_from_metadata(meta: Mapping[str, Any]):
     # (replace(params, direction=spec.direction)), and the session log records the parameters
     # before that: follow the obstacle, as the run did.
     obstacle = meta.get("obstacle")
-    if isinstance(obstacle, Mapping) and obstacle.get("direction") in ("ccw", "cw") and obstacle["direction"] != params.direction:
-        notes.append(f"direction {params.direction} in the config, {obstacle['direction']} from the obstacle: using the obstacle's (as run_episode does)")
+    if (
+        isinstance(obstacle, Mapping)
+        and obstacle.get("direction") in ("ccw", "cw")
+        and obstacle["direction"] != params.direction
+    ):
+        notes.append(
+            f"direction {params.direction} in the config, {obstacle['direction']} from the obstacle: using "
+            "the obstacle's (as run_episode does)"
+        )
         params = replace(params, direction=obstacle["direction"])
     seed = meta["seed"]
     if isinstance(seed, bool) or not isinstance(seed, int):
@@ -463,15 +540,25 @@ def verify(
             div = None
             if s_msg is None or p_msg is None:
                 unpaired += 1
-                div = {"reason": "no sensor and pose recorded at this setpoint's t_ns", "topics": ["setpoint"], "fields": {},
-                       "recorded": _sp_view(sp), "reproduced": None}
+                div = {
+                    "reason": "no sensor and pose recorded at this setpoint's t_ns",
+                    "topics": ["setpoint"],
+                    "fields": {},
+                    "recorded": _sp_view(sp),
+                    "reproduced": None,
+                }
             else:
                 if sp.get("step") == 1 and n > 0:
                     ctrl.reset()
                     resets += 1
                 meas, pose = _measurement(s_msg), _pose(p_msg)
                 res = ctrl.step(meas, pose)
-                mine = {"v": res.setpoint.v, "yaw_rate": res.setpoint.yaw_rate, "status": res.status, "step": (res.extra or {}).get("step")}
+                mine = {
+                    "v": res.setpoint.v,
+                    "yaw_rate": res.setpoint.yaw_rate,
+                    "status": res.status,
+                    "step": (res.extra or {}).get("step"),
+                }
                 diff_topics: list[str] = []
                 fields: dict[str, list[str]] = {}
                 compared["setpoint"] += 1
@@ -495,13 +582,27 @@ def verify(
                             have = built.get(topic) or {}
                             fields[topic] = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
                 if diff_topics:
-                    div = {"reason": f"{', '.join(diff_topics)} differ{'s' if len(diff_topics) == 1 else ''}",
-                           "topics": diff_topics, "fields": fields, "recorded": _sp_view(sp), "reproduced": mine}
+                    div = {
+                        "reason": f"{', '.join(diff_topics)} differ{'s' if len(diff_topics) == 1 else ''}",
+                        "topics": diff_topics,
+                        "fields": fields,
+                        "recorded": _sp_view(sp),
+                        "reproduced": mine,
+                    }
             if div is not None:
                 mismatches += 1
                 if first is None:
-                    first = {"index": n, "t_ns": t_ns, "t": float(s_msg["t"]) if s_msg else t_ns / 1e9, **div,
-                             "input": {"sensor": s_msg, "pose": p_msg, "sensor_sequence": s_m.sequence if s_m is not None else None}}
+                    first = {
+                        "index": n,
+                        "t_ns": t_ns,
+                        "t": float(s_msg["t"]) if s_msg else t_ns / 1e9,
+                        **div,
+                        "input": {
+                            "sensor": s_msg,
+                            "pose": p_msg,
+                            "sensor_sequence": s_m.sequence if s_m is not None else None,
+                        },
+                    }
             n += 1
             if bar is not None:
                 bar.update(1)
@@ -542,7 +643,11 @@ def file_state(path: str | Path) -> tuple[bool, str | None]:
     prefix, footer, size = logreader._complete_prefix(Path(path))
     if footer:
         return True, None
-    return False, (f"truncated: {size - prefix} trailing bytes of an unfinished record dropped" if size > prefix else "unfinished: no footer")
+    return False, (
+        f"truncated: {size - prefix} trailing bytes of an unfinished record dropped"
+        if size > prefix
+        else "unfinished: no footer"
+    )
 
 
 def _sp_view(sp: Mapping[str, Any]) -> dict[str, Any]:
@@ -555,7 +660,8 @@ def format_verify(r: Mapping[str, Any]) -> str:
         lines.append(f"note: {note}")
     if not r["complete"]:
         lines.append(f"file is unfinished ({r['error']}): verifying the {r['setpoints']} setpoints it holds")
-    head = f"{r['controller']} seed {r['seed']} particles {r['particles']}, {r['setpoints']} setpoints in {r['wall_s']:.1f} s"
+    head = f"{r['controller']} seed {r['seed']} particles {r['particles']}, {r['setpoints']} setpoints in "
+    f"{r['wall_s']:.1f} s"
     if r["setpoints_per_s"]:
         head += f" ({r['setpoints_per_s']:.1f}/s)"
     if r["resets"]:
@@ -563,21 +669,33 @@ def format_verify(r: Mapping[str, Any]) -> str:
     d = r["first_divergence"]
     if r["verified"]:
         c = r["compared"]
-        lines.append(f"verified: all {r['setpoints']} setpoints bit-identical, and {c['estimate']} estimates and {c['plan']} plans byte-identical ({head})")
+        lines.append(
+            f"verified: all {r['setpoints']} setpoints bit-identical, and {c['estimate']} estimates and "
+            f"{c['plan']} plans byte-identical ({head})"
+        )
     elif d is None:
         lines.append(f"NOT verified: nothing to compare ({head})")
     else:
-        lines.append(f"DIVERGED at setpoint {d['index']} (t = {d['t']:.3f} s, t_ns {d['t_ns']}): {d['reason']} ({head})")
+        lines.append(
+            f"DIVERGED at setpoint {d['index']} (t = {d['t']:.3f} s, t_ns {d['t_ns']}): {d['reason']} ({head})"
+        )
         for topic, names in d.get("fields", {}).items():
             lines.append(f"  {topic} fields that differ: {', '.join(names) or '(presence)'}")
         rec, rep = d["recorded"], d["reproduced"]
-        lines.append(f"  recorded   v {rec['v']!r}  yaw_rate {rec['yaw_rate']!r}  status {rec['status']}  step {rec['step']}")
+        lines.append(
+            f"  recorded   v {rec['v']!r}  yaw_rate {rec['yaw_rate']!r}  status {rec['status']}  step {rec['step']}"
+        )
         if rep is not None:
-            lines.append(f"  reproduced v {rep['v']!r}  yaw_rate {rep['yaw_rate']!r}  status {rep['status']}  step {rep['step']}")
+            lines.append(
+                f"  reproduced v {rep['v']!r}  yaw_rate {rep['yaw_rate']!r}  status {rep['status']}  step {rep['step']}"
+            )
         lines.append(f"  input sensor {json.dumps(d['input'].get('sensor'))}")
         lines.append(f"  input pose   {json.dumps(d['input'].get('pose'))}")
         if r["mismatches"] is not None:
-            lines.append(f"  {r['mismatches']} of {r['setpoints']} steps differ; first setpoint divergence at {r['first_setpoint_divergence']}")
+            lines.append(
+                f"  {r['mismatches']} of {r['setpoints']} steps differ; first setpoint divergence at "
+                f"{r['first_setpoint_divergence']}"
+            )
     return "\n".join(lines)
 
 
@@ -602,7 +720,8 @@ def _open_session(zenoh_config: str | None, connect: list[str] | None, listen: l
             raise FieldError(f"--zenoh-config {zenoh_config}", str(exc)) from None
     if connect or listen:
         try:
-            return zenoh.open(tel.zenoh_config("peer", listen or [], connect or [], multicast=not connect)), (listen or [None])[0]
+            session = zenoh.open(tel.zenoh_config("peer", listen or [], connect or [], multicast=not connect))
+            return session, (listen[0] if listen else None)
         except zenoh.ZError as exc:
             raise FieldError("--connect/--listen", str(exc)) from None
     try:
@@ -658,7 +777,8 @@ def republish(
     log_start = None
     msgs = []
     config_bytes = None
-    lo = hi = None
+    lo: int = 0
+    hi: int | None = None
     full = logreader.Recovered(str(path))
     for m in logreader.iter_messages(path, None, full):
         if log_start is None:
@@ -696,14 +816,20 @@ def republish(
         json_enc = zenoh.Encoding.APPLICATION_JSON
         status_key, config_key = T.zenoh_key(vehicle, T.QUERY_STATUS), T.zenoh_key(vehicle, T.QUERY_CONFIG)
         if config_bytes is not None:
-            keep.append(session.declare_queryable(config_key, lambda q: q.reply(config_key, config_bytes, encoding=json_enc)))
-        keep.append(session.declare_queryable(status_key, lambda q: q.reply(status_key, latest_status[0], encoding=json_enc)))
+            keep.append(
+                session.declare_queryable(config_key, lambda q: q.reply(config_key, config_bytes, encoding=json_enc))
+            )
+        keep.append(
+            session.declare_queryable(status_key, lambda q: q.reply(status_key, latest_status[0], encoding=json_enc))
+        )
         for m in msgs:
             if m.topic not in publishers:
                 schema = m.schema or (T.TOPICS[m.topic].schema if m.topic in T.TOPICS else "")
                 enc = json_enc.with_schema(schema) if schema else json_enc
                 publishers[m.topic] = session.declare_publisher(
-                    T.zenoh_key(vehicle, m.topic), encoding=enc, congestion_control=zenoh.CongestionControl.BLOCK,
+                    T.zenoh_key(vehicle, m.topic),
+                    encoding=enc,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
                 )
         _wait_for_subscriber(publishers.values(), wait_s)
         bar = _bar(len(msgs) * loops if loops else None, progress, "zenoh", "msg")
@@ -743,7 +869,9 @@ def republish(
     }
 
 
-def _play(msgs: list, rate: float, loops: int, send: Callable[[Any], None], counts: dict[str, int], bar: Any) -> tuple[int, int]:
+def _play(
+    msgs: list, rate: float, loops: int, send: Callable[[Any], None], counts: dict[str, int], bar: Any
+) -> tuple[int, int]:
     """Send ``msgs`` with their recorded spacing divided by ``rate``, ``loops`` times (0: until
     interrupted); count each topic in ``counts``. Returns (messages sent, passes made)."""
     published = passes = 0
@@ -826,7 +954,8 @@ def serve_foxglove(
         raise UsageError(f"--end {end_s} is before --start {start_s}")
     log_start = None
     msgs = []
-    lo = hi = None
+    lo: int = 0
+    hi: int | None = None
     full = logreader.Recovered(str(path))
     for m in logreader.iter_messages(path, None, full):
         if log_start is None:
@@ -861,8 +990,9 @@ def serve_foxglove(
                 time.sleep(SUBSCRIBE_SETTLE_S)
         bar = _bar(len(msgs) * loops if loops else None, progress, "foxglove", "msg")
         wall0 = time.perf_counter()
-        published, passes = _play(msgs, rate, loops, lambda m: server.write(m.channel, m.log_time, m.data, m.schema or None),
-                                  counts, bar)
+        published, passes = _play(
+            msgs, rate, loops, lambda m: server.write(m.channel, m.log_time, m.data, m.schema or None), counts, bar
+        )
     finally:
         if bar is not None:
             bar.close()
@@ -960,7 +1090,9 @@ def plot_log(path: str | Path, out_png: str | Path, *, vehicle: str | None = Non
     y = [truth[k][1] if use_truth and k in truth else rows[k]["y"] for k in keys]
     v = [rows[k]["v"] for k in keys]
     w = [yaw.get(k, math.nan) for k in keys]
-    obstacle = meta.get("obstacle") if isinstance(meta.get("obstacle"), Mapping) else {}
-    title = f"{obstacle.get('name', Path(path).stem)} ({meta.get('controller', '?')}, seed {meta.get('seed', '?')}) replay"
+    obstacle: Mapping[str, Any] = meta["obstacle"] if isinstance(meta.get("obstacle"), Mapping) else {}
+    title = (
+        f"{obstacle.get('name', Path(path).stem)} ({meta.get('controller', '?')}, seed {meta.get('seed', '?')}) replay"
+    )
     plot_run(out_png, np.asarray(poly), t, x, y, v, w, title=title)
     return {"plot_path": str(out_png), "steps": len(keys), "path_from": "truth" if use_truth else "pose"}

@@ -17,6 +17,8 @@ import signal
 import sys
 import time
 
+import numpy as np
+
 from companion.mavlink import profiles
 from companion.mavlink.engagement import State
 from companion.mavlink.link import LinkConfig, Transport
@@ -27,26 +29,46 @@ from companion.mavlink.service import (
     bound_omp_spinning,
     freeze_start_up_objects,
 )
-import numpy as np
-
 from protocols import mavlink_contract as mc
 
 
 def add_profile_arguments(p: argparse.ArgumentParser) -> None:
     """Vehicle profile options (``companion.mavlink.profiles``), shared by ``run``, ``demo`` and ``sim``."""
-    p.add_argument("--vehicle", choices=profiles.VEHICLES, default=None,
-                   help="vehicle type: rover or copter (default: from the vehicle's HEARTBEAT; sim/demo: rover)")
-    p.add_argument("--autopilot", choices=profiles.AUTOPILOTS, default=None,
-                   help="autopilot: ardupilot or px4 (default: from the vehicle's HEARTBEAT; sim/demo: ardupilot)")
-    p.add_argument("--altitude", type=float, default=3.0, metavar="M",
-                   help="copters: take-off and hold altitude above home in m (default 3)")
-    p.add_argument("--sensor", choices=("distance", "proximity", "obstacle-distance"), default="distance",
-                   help="sensor form: distance (one DISTANCE_SENSOR, side in its orientation; default), proximity "
-                        "(ArduPilot's 8 DISTANCE_SENSOR sectors) or obstacle-distance (OBSTACLE_DISTANCE, 72 sectors)")
-    p.add_argument("--sector-side-margin", type=float, default=None, metavar="M",
-                   help="sector forms: keep the last side while a sector on it reads within M m of the minimum "
-                        "(side hysteresis; set 2 x the sensor's noise bound + 0.01; default 0.21 on run, "
-                        "2 x --noise + 0.01 on demo)")
+    p.add_argument(
+        "--vehicle",
+        choices=profiles.VEHICLES,
+        default=None,
+        help="vehicle type: rover or copter (default: from the vehicle's HEARTBEAT; sim/demo: rover)",
+    )
+    p.add_argument(
+        "--autopilot",
+        choices=profiles.AUTOPILOTS,
+        default=None,
+        help="autopilot: ardupilot or px4 (default: from the vehicle's HEARTBEAT; sim/demo: ardupilot)",
+    )
+    p.add_argument(
+        "--altitude",
+        type=float,
+        default=3.0,
+        metavar="M",
+        help="copters: take-off and hold altitude above home in m (default 3)",
+    )
+    p.add_argument(
+        "--sensor",
+        choices=("distance", "proximity", "obstacle-distance"),
+        default="distance",
+        help="sensor form: distance (one DISTANCE_SENSOR, side in its orientation; default), proximity "
+        "(ArduPilot's 8 DISTANCE_SENSOR sectors) or obstacle-distance (OBSTACLE_DISTANCE, 72 sectors)",
+    )
+    p.add_argument(
+        "--sector-side-margin",
+        type=float,
+        default=None,
+        metavar="M",
+        help="sector forms: keep the last side while a sector on it reads within M m of the minimum "
+        "(side hysteresis; set 2 x the sensor's noise bound + 0.01; default 0.21 on run, "
+        "2 x --noise + 0.01 on demo)",
+    )
 
 
 def add_service_arguments(p: argparse.ArgumentParser) -> None:
@@ -55,12 +77,32 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--land-on-exit", action="store_true", help="copters: land when the service stops")
     p.add_argument("--sysid", type=int, default=None, help="our MAVLink system id (default: the target system's)")
     p.add_argument("--compid", type=int, default=mc.COMPANION_COMPONENT_ID, help="our component id (default 191)")
-    p.add_argument("--target-component", type=int, default=mc.AUTOPILOT_COMPONENT_ID, help="autopilot component (default 1)")
-    p.add_argument("--sensor-component", type=int, action="append", default=None, metavar="ID",
-                   help="also accept DISTANCE_SENSOR from this component of the target system (repeatable; default 158)")
+    p.add_argument(
+        "--target-component", type=int, default=mc.AUTOPILOT_COMPONENT_ID, help="autopilot component (default 1)"
+    )
+    p.add_argument(
+        "--sensor-component",
+        type=int,
+        action="append",
+        default=None,
+        metavar="ID",
+        help="also accept DISTANCE_SENSOR from this component of the target system (repeatable; default 158)",
+    )
     p.add_argument("--rate-hz", type=float, default=10.0, help="sensor/pose stream rate to request (default 10)")
-    p.add_argument("--sensor-timeout", type=float, default=0.5, metavar="S", help="sensor_stale after S s without a fresh reading (default 0.5)")
-    p.add_argument("--link-timeout", type=float, default=3.0, metavar="S", help="link_lost after S s without a heartbeat (default 3)")
+    p.add_argument(
+        "--sensor-timeout",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="sensor_stale after S s without a fresh reading (default 0.5)",
+    )
+    p.add_argument(
+        "--link-timeout",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="link_lost after S s without a heartbeat (default 3)",
+    )
     p.add_argument("--log-dir", default="logs", help="where the MCAP log goes (default logs/)")
     p.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish telemetry on Zenoh")
@@ -68,31 +110,53 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
     from companion.telemetry.foxglove import add_argument as add_foxglove_argument
 
     add_foxglove_argument(p)
-    p.add_argument("--signing-key", metavar="FILE", default=None,
-                   help="MAVLink 2 signing: file with the secret (64 hex chars) or a passphrase (SHA-256); "
-                        "sign everything sent, refuse unsigned input (companion.mavlink.signing)")
+    p.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        default=None,
+        help="MAVLink 2 signing: file with the secret (64 hex chars) or a passphrase (SHA-256); "
+        "sign everything sent, refuse unsigned input (companion.mavlink.signing)",
+    )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", default="udpout:127.0.0.1:14550", metavar="URL",
-                   help="vehicle connection (pymavlink form: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT, "
-                        "/dev/ttyUSB0,57600; default udpout:127.0.0.1:14550, the built-in SITL)")
+    p.add_argument(
+        "--connect",
+        default="udpout:127.0.0.1:14550",
+        metavar="URL",
+        help="vehicle connection (pymavlink form: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT, "
+        "/dev/ttyUSB0,57600; default udpout:127.0.0.1:14550, the built-in SITL)",
+    )
     p.add_argument("--engage", action="store_true", help="request GUIDED and arming (otherwise wait for the pilot)")
     p.add_argument("--target-system", type=int, default=mc.DEFAULT_SYSTEM_ID, help="vehicle system id (default 1)")
     p.add_argument("--config", metavar="FILE", help="TOML parameters file (sections vehicle, estimator, planner)")
     p.add_argument("--particles", type=int, help="number of particles (default: Fig. 5's 5000)")
     p.add_argument("--paper-literal", action="store_true", help="switch every departure from the paper off")
     p.add_argument("--seed", type=int, default=0, help="seed of the filter (default 0)")
-    p.add_argument("--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)")
-    p.add_argument("--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)")
-    p.add_argument("--direction", choices=["ccw", "cw"], default=None, help="travel direction around the obstacle (default: config)")
+    p.add_argument(
+        "--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)"
+    )
+    p.add_argument(
+        "--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)"
+    )
+    p.add_argument(
+        "--direction",
+        choices=["ccw", "cw"],
+        default=None,
+        help="travel direction around the obstacle (default: config)",
+    )
     p.add_argument("--name", default="v1", help="vehicle name in telemetry and logs (default v1)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s wall time")
     p.add_argument("--quiet", action="store_true", help="no status lines")
-    p.add_argument("--json", action="store_true", help="no status lines; at the end print the summary as one JSON object")
-    p.add_argument("--lockstep", action="store_true",
-                   help="the vehicle is a lockstep simulator (companion sim --lockstep): link and sensor timeouts "
-                        "count on its clock, so the run does not depend on this machine's speed")
+    p.add_argument(
+        "--json", action="store_true", help="no status lines; at the end print the summary as one JSON object"
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="the vehicle is a lockstep simulator (companion sim --lockstep): link and sensor timeouts "
+        "count on its clock, so the run does not depend on this machine's speed",
+    )
     add_service_arguments(p)
 
 
@@ -122,31 +186,69 @@ def service_config(args, *, target_system: int, vehicle: str, engage: bool) -> S
         from companion.mavlink.signing import load_key
 
         key = load_key(args.signing_key)  # FieldError -> exit 2
-    link = LinkConfig(sysid=args.sysid if args.sysid is not None else target_system, compid=args.compid,
-                      target_system=target_system, target_component=args.target_component, sensor_components=sensors,
-                      signing_key=key, autopilot=getattr(args, "autopilot", None),
-                      vehicle_type=getattr(args, "vehicle", None), sensor_form=getattr(args, "sensor", "distance"),
-                      sector_side_margin_m=(0.21 if getattr(args, "sector_side_margin", None) is None
-                                            else float(args.sector_side_margin)))
-    return ServiceConfig(link=link, engage=engage, rate_hz=args.rate_hz, sensor_timeout_s=args.sensor_timeout,
-                         link_timeout_s=args.link_timeout, vehicle=vehicle, altitude_m=getattr(args, "altitude", 3.0),
-                         land_on_exit=bool(getattr(args, "land_on_exit", False)))
+    link = LinkConfig(
+        sysid=args.sysid if args.sysid is not None else target_system,
+        compid=args.compid,
+        target_system=target_system,
+        target_component=args.target_component,
+        sensor_components=sensors,
+        signing_key=key,
+        autopilot=getattr(args, "autopilot", None),
+        vehicle_type=getattr(args, "vehicle", None),
+        sensor_form=getattr(args, "sensor", "distance"),
+        sector_side_margin_m=(
+            0.21 if getattr(args, "sector_side_margin", None) is None else float(args.sector_side_margin)
+        ),
+    )
+    return ServiceConfig(
+        link=link,
+        engage=engage,
+        rate_hz=args.rate_hz,
+        sensor_timeout_s=args.sensor_timeout,
+        link_timeout_s=args.link_timeout,
+        vehicle=vehicle,
+        altitude_m=getattr(args, "altitude", 3.0),
+        land_on_exit=bool(getattr(args, "land_on_exit", False)),
+    )
 
 
-def open_session_log(args, *, kind: str, params, spec=None, seed: int, vehicle: str, controller: str, lockstep: bool,
-                     extra_meta: dict | None = None):
+def open_session_log(
+    args,
+    *,
+    kind: str,
+    params,
+    spec=None,
+    seed: int,
+    vehicle: str,
+    controller: str,
+    lockstep: bool,
+    extra_meta: dict | None = None,
+):
     """The SessionLog for ``run``/``demo`` per --log-dir/--no-log/--no-zenoh; a failure to log
     never stops the service (it says so and goes on without)."""
     from companion.telemetry.session_log import SessionLog
 
     relay = getattr(args, "foxglove_relay", None)  # companion.telemetry.foxglove.start_relay
     try:
-        return SessionLog.open(None if args.no_log else args.log_dir, kind=kind, params=params, spec=spec, seed=seed,
-                               vehicle=vehicle, controller=controller, zenoh=not args.no_zenoh,
-                               zenoh_config=args.zenoh_config, lockstep=lockstep, extra_meta=extra_meta or {},
-                               foxglove=relay.sink_config() if relay is not None else None)
+        return SessionLog.open(
+            None if args.no_log else args.log_dir,
+            kind=kind,
+            params=params,
+            spec=spec,
+            seed=seed,
+            vehicle=vehicle,
+            controller=controller,
+            zenoh=not args.no_zenoh,
+            zenoh_config=args.zenoh_config,
+            lockstep=lockstep,
+            extra_meta=extra_meta or {},
+            foxglove=relay.sink_config() if relay is not None else None,
+        )
     except Exception as exc:  # e.g. Zenoh unavailable
-        print(f"companion {kind}: telemetry/log unavailable ({type(exc).__name__}: {exc}); continuing without", file=sys.stderr)
+        print(
+            f"companion {kind}: telemetry/log unavailable ({type(exc).__name__}: {exc}); continuing without",
+            file=sys.stderr,
+        )
         return None
 
 
@@ -174,9 +276,16 @@ def run(args) -> int:
     relay = start_relay(args, None if args.quiet else (lambda line: print(line, flush=True)))  # a taken port: exit 2
     transport = Transport(args.connect, source_system=cfg.link.sysid, source_component=cfg.link.compid)
     lockstep = bool(getattr(args, "lockstep", False))
-    log = open_session_log(args, kind="run", params=params, seed=args.seed, vehicle=args.name,
-                           controller=args.controller, lockstep=lockstep,
-                           extra_meta={"connect": args.connect, "lockstep": lockstep})
+    log = open_session_log(
+        args,
+        kind="run",
+        params=params,
+        seed=args.seed,
+        vehicle=args.name,
+        controller=args.controller,
+        lockstep=lockstep,
+        extra_meta={"connect": args.connect, "lockstep": lockstep},
+    )
     as_json = bool(getattr(args, "json", False))
     console = None if (args.quiet or as_json) else (lambda line: print(line, flush=True))
     svc = CompanionService(cfg, controller, transport, log=log, console=console)
@@ -184,10 +293,16 @@ def run(args) -> int:
         signal.signal(sig, svc.request_stop)
     freeze_start_up_objects()
     if console:
-        console(f"companion run: {args.connect} as {cfg.link.sysid}/{cfg.link.compid}, vehicle "
-                f"{cfg.link.target_system}/{cfg.link.target_component}, "
-                f"{'--engage: will request the control mode (GUIDED / OFFBOARD), arming and take-off (copters)' if args.engage else 'waiting for the pilot (armed in GUIDED / OFFBOARD)'}"
-                + (f", log {log.path}" if log is not None and log.path else ""))
+        console(
+            f"companion run: {args.connect} as {cfg.link.sysid}/{cfg.link.compid}, vehicle "
+            f"{cfg.link.target_system}/{cfg.link.target_component}, "
+            + (
+                "--engage: will request the control mode (GUIDED / OFFBOARD), arming and take-off (copters)"
+                if args.engage
+                else "waiting for the pilot (armed in GUIDED / OFFBOARD)"
+            )
+            + (f", log {log.path}" if log is not None and log.path else "")
+        )
     try:
         svc.run(max_wall_s=args.duration)
     finally:
@@ -201,17 +316,48 @@ def run(args) -> int:
     if as_json:
         s = svc.summary()
         s.pop("transitions", None)
-        s.update({"log_path": str(log.path) if log is not None and log.path else None, "log_close_s": close_s,
-                  "link_lost": sum(1 for t in svc.engagement.history if t.new is State.LINK_LOST)})
+        s.update(
+            {
+                "log_path": str(log.path) if log is not None and log.path else None,
+                "log_close_s": close_s,
+                "link_lost": sum(1 for t in svc.engagement.history if t.new is State.LINK_LOST),
+            }
+        )
         print(json.dumps(jsonable_deep(s)))
     if console:
         s = svc.summary()
-        console("companion run: " + json.dumps({k: s[k] for k in ("updates", "setpoints", "zero_setpoints",
-                                                                 "controller_resets", "depletions", "log_dropped")}
-                                               | {"ignored": {k: v for k, v in s["link_counters"].items()
-                                                              if k in ("bad_frames", "truncated", "other_system",
-                                                                       "other_component", "other_target",
-                                                                       "signature_refused") and v}}))
+        console(
+            "companion run: "
+            + json.dumps(
+                {
+                    k: s[k]
+                    for k in (
+                        "updates",
+                        "setpoints",
+                        "zero_setpoints",
+                        "controller_resets",
+                        "depletions",
+                        "log_dropped",
+                    )
+                }
+                | {
+                    "ignored": {
+                        k: v
+                        for k, v in s["link_counters"].items()
+                        if k
+                        in (
+                            "bad_frames",
+                            "truncated",
+                            "other_system",
+                            "other_component",
+                            "other_target",
+                            "signature_refused",
+                        )
+                        and v
+                    }
+                }
+            )
+        )
     return 0
 
 

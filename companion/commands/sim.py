@@ -30,46 +30,99 @@ LOCKSTEP_GUARD_S = 30.0  # --lockstep: wall s to wait for a client that answers 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--listen", metavar="URL", default=None,
-                   help="serve on this UDP address (udpin:HOST:PORT; default udpin:127.0.0.1:14550 + 10*instance)")
-    p.add_argument("--connect", metavar="URL", action="append", default=[],
-                   help="also push to a listening client (udpout:HOST:PORT); repeatable")
+    p.add_argument(
+        "--listen",
+        metavar="URL",
+        default=None,
+        help="serve on this UDP address (udpin:HOST:PORT; default udpin:127.0.0.1:14550 + 10*instance)",
+    )
+    p.add_argument(
+        "--connect",
+        metavar="URL",
+        action="append",
+        default=[],
+        help="also push to a listening client (udpout:HOST:PORT); repeatable",
+    )
     p.add_argument("--scenario", default="complex", help="built-in obstacle scenario (default: complex)")
     p.add_argument("--obstacle", metavar="FILE", default=None, help="obstacle JSON file (overrides --scenario)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1; +instance)")
     p.add_argument("--instance", type=int, default=0, help="instance N: ports +10*N, sysid +N")
     p.add_argument("--speedup", type=float, default=1.0, help="pace at X times real time (default 1)")
-    p.add_argument("--lockstep", action="store_true",
-                   help="advance one sensor period per answering setpoint, as fast as the client (a client that "
-                        "answers every reading is waited for, up to 30 s wall; otherwise, or with --faults, 0.5 s)")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance one sensor period per answering setpoint, as fast as the client (a client that "
+        "answers every reading is waited for, up to 30 s wall; otherwise, or with --faults, 0.5 s)",
+    )
     p.add_argument("--noise", type=float, default=None, metavar="M", help="sensor noise bound in m (default 0.1)")
-    p.add_argument("--setpoint-timeout", type=float, default=3.0, metavar="S",
-                   help="stop when no setpoint for S simulated seconds (default 3, ArduPilot's GUIDED timeout)")
+    p.add_argument(
+        "--setpoint-timeout",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="stop when no setpoint for S simulated seconds (default 3, ArduPilot's GUIDED timeout)",
+    )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
-    p.add_argument("--attach", metavar="URL", default=None,
-                   help="virtual rangefinder for an external vehicle on URL (tcp:HOST:PORT, udpout:..., udpin:...)")
-    p.add_argument("--place-start", metavar="N,E,YAW", default=None,
-                   help="--attach: put the obstacle's start pose (scenario, file 'start', or 1.2 m out at arc 0) at this "
-                        "local NED position (m) and yaw (deg clockwise from north) of the vehicle, e.g. 0,0,353")
-    p.add_argument("--laps", type=float, default=None, metavar="N",
-                   help="--attach: stop once the vehicle has gone N laps around the obstacle (truth)")
-    p.add_argument("--json", action="store_true",
-                   help="on exit print counters, truth and the answers (reading -> setpoint latency at the socket, "
-                        "setpoints late or missing) as one JSON object")
-    p.add_argument("--faults", metavar="SPEC", default=None,
-                   help="inject faults, e.g. loss=5,delay=30,dropout=0.02,invalid=0.01,overnoise=0.05,"
-                        "heartbeat_stop_at=20,reboot_at=60,mode_away_at=30 (keys: sim.faults)")
-    p.add_argument("--signing-key", metavar="FILE", default=None,
-                   help="MAVLink 2 signing: file with the secret (64 hex chars) or a passphrase (SHA-256); "
-                        "sign everything, refuse unsigned or replayed input")
-    p.add_argument("--vehicle", choices=("rover", "copter"), default="rover",
-                   help="identity: an ArduPilot Rover (default) or Copter, or with --autopilot px4 a PX4 one")
-    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
-                   help="identity's autopilot: ardupilot (default) or px4 (sim.vehicle_protocol)")
-    p.add_argument("--sensor", choices=("distance", "proximity", "obstacle-distance"), default="distance",
-                   help="rangefinder messages: distance (one DISTANCE_SENSOR, default), proximity (8 sector "
-                        "DISTANCE_SENSOR) or obstacle-distance (OBSTACLE_DISTANCE, 72 x 5 deg)")
+    p.add_argument(
+        "--attach",
+        metavar="URL",
+        default=None,
+        help="virtual rangefinder for an external vehicle on URL (tcp:HOST:PORT, udpout:..., udpin:...)",
+    )
+    p.add_argument(
+        "--place-start",
+        metavar="N,E,YAW",
+        default=None,
+        help="--attach: put the obstacle's start pose (scenario, file 'start', or 1.2 m out at arc 0) at this "
+        "local NED position (m) and yaw (deg clockwise from north) of the vehicle, e.g. 0,0,353",
+    )
+    p.add_argument(
+        "--laps",
+        type=float,
+        default=None,
+        metavar="N",
+        help="--attach: stop once the vehicle has gone N laps around the obstacle (truth)",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="on exit print counters, truth and the answers (reading -> setpoint latency at the socket, "
+        "setpoints late or missing) as one JSON object",
+    )
+    p.add_argument(
+        "--faults",
+        metavar="SPEC",
+        default=None,
+        help="inject faults, e.g. loss=5,delay=30,dropout=0.02,invalid=0.01,overnoise=0.05,"
+        "heartbeat_stop_at=20,reboot_at=60,mode_away_at=30 (keys: sim.faults)",
+    )
+    p.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        default=None,
+        help="MAVLink 2 signing: file with the secret (64 hex chars) or a passphrase (SHA-256); "
+        "sign everything, refuse unsigned or replayed input",
+    )
+    p.add_argument(
+        "--vehicle",
+        choices=("rover", "copter"),
+        default="rover",
+        help="identity: an ArduPilot Rover (default) or Copter, or with --autopilot px4 a PX4 one",
+    )
+    p.add_argument(
+        "--autopilot",
+        choices=("ardupilot", "px4"),
+        default="ardupilot",
+        help="identity's autopilot: ardupilot (default) or px4 (sim.vehicle_protocol)",
+    )
+    p.add_argument(
+        "--sensor",
+        choices=("distance", "proximity", "obstacle-distance"),
+        default="distance",
+        help="rangefinder messages: distance (one DISTANCE_SENSOR, default), proximity (8 sector "
+        "DISTANCE_SENSOR) or obstacle-distance (OBSTACLE_DISTANCE, 72 x 5 deg)",
+    )
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -89,7 +142,9 @@ def _check(args: argparse.Namespace) -> None:
         except ValueError:
             vals = ()
         if not (args.attach and len(vals) == 3 and all(math.isfinite(v) for v in vals)):
-            raise FieldError("place-start", f"needs --attach and three finite numbers N,E,YAW, got {args.place_start!r}")
+            raise FieldError(
+                "place-start", f"needs --attach and three finite numbers N,E,YAW, got {args.place_start!r}"
+            )
         args.place_start = vals
     if args.laps is not None and not (args.attach and args.laps > 0 and args.laps < float("inf")):
         raise FieldError("laps", f"needs --attach and a finite number > 0, got {args.laps}")
@@ -113,8 +168,15 @@ def run(args: argparse.Namespace) -> int:
     if args.attach:
         from sim.attach import run_attach
 
-        vr = run_attach(args.attach, spec=spec, sensor=sensor, seed=args.seed, duration=args.duration, laps=args.laps,
-                        place_start=args.place_start)
+        vr = run_attach(
+            args.attach,
+            spec=spec,
+            sensor=sensor,
+            seed=args.seed,
+            duration=args.duration,
+            laps=args.laps,
+            place_start=args.place_start,
+        )
         s = vr.summary()
         if args.json:
             from companion.commands.run import jsonable_deep
@@ -123,8 +185,11 @@ def run(args: argparse.Namespace) -> int:
         else:
             lap = "-" if s["lap_time_s"] is None else f"{s['lap_time_s']:.1f} s"
             mc_ = "-" if s["min_clearance"] is None else f"{s['min_clearance']:.2f} m"
-            print(f"companion sim --attach: {s['laps']:.2f} laps, lap time {lap}, min clearance {mc_}, "
-                  f"{s['collisions']} readings below d0, {s['readings']} readings", flush=True)
+            print(
+                f"companion sim --attach: {s['laps']:.2f} laps, lap time {lap}, min clearance {mc_}, "
+                f"{s['collisions']} readings below d0, {s['readings']} readings",
+                flush=True,
+            )
         return 0
 
     from sim.sitl import run_sitl
@@ -150,16 +215,33 @@ def run(args: argparse.Namespace) -> int:
     # lockstep without faults: a client that answers every reading is waited for (up to a guard),
     # so its run does not depend on this machine's speed (sim.sitl, lockstep_guard_s)
     guard = LOCKSTEP_GUARD_S if args.lockstep and faults is None else None
-    sitl = run_sitl(faults=faults, signing_key=key, before_run=tap if args.json else None,
-        spec=spec, seed=args.seed, sysid=args.sysid, instance=args.instance, listen=args.listen,
-        connect=args.connect, speedup=args.speedup, lockstep=args.lockstep, vehicle=VehicleParams(),
-        sensor=sensor, setpoint_timeout=args.setpoint_timeout, duration=args.duration, lockstep_guard_s=guard,
-        autopilot=args.autopilot, vehicle_type=args.vehicle, sensor_form=args.sensor,
+    sitl = run_sitl(
+        faults=faults,
+        signing_key=key,
+        before_run=tap if args.json else None,
+        spec=spec,
+        seed=args.seed,
+        sysid=args.sysid,
+        instance=args.instance,
+        listen=args.listen,
+        connect=args.connect,
+        speedup=args.speedup,
+        lockstep=args.lockstep,
+        vehicle=VehicleParams(),
+        sensor=sensor,
+        setpoint_timeout=args.setpoint_timeout,
+        duration=args.duration,
+        lockstep_guard_s=guard,
+        autopilot=args.autopilot,
+        vehicle_type=args.vehicle,
+        sensor_form=args.sensor,
     )
     if args.json:
         t = sitl.truth()
-        truth = {k: (float(v) if hasattr(v, "__float__") and not isinstance(v, (bool, int)) else v)
-                 for k, v in getattr(t, "__dict__", {}).items()}
+        truth = {
+            k: (float(v) if hasattr(v, "__float__") and not isinstance(v, (bool, int)) else v)
+            for k, v in getattr(t, "__dict__", {}).items()
+        }
         out = {"counters": sitl.counters, "truth": truth, "sim_time_s": sitl.time_s}
         if sitl.fault_counters is not None:
             out["faults"] = sitl.fault_counters.as_dict()

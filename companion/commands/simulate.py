@@ -20,15 +20,30 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--particles", type=int, help="number of particles (default: Fig. 5's 5000)")
     p.add_argument("--config", metavar="FILE", help="TOML parameters file (sections vehicle, estimator, planner)")
     p.add_argument("--paper-literal", action="store_true", help="switch every departure from the paper off")
-    p.add_argument("--unfiltered", action="store_true",
-                   help="the defaults without the filtered turns: eq. (8)'s turns chosen jointly with the first-step change, Fig. 5's kappa_sd (Params.unfiltered(), README \"Smoothness\")")
+    p.add_argument(
+        "--unfiltered",
+        action="store_true",
+        help="the defaults without the filtered turns: eq. (8)'s turns chosen jointly with the first-step "
+        'change, Fig. 5\'s kappa_sd (Params.unfiltered(), README "Smoothness")',
+    )
     p.add_argument("--noise", type=float, default=0.1, help="sensor noise bound in m, uniform (default 0.1)")
-    p.add_argument("--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)")
-    p.add_argument("--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)")
+    p.add_argument(
+        "--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)"
+    )
+    p.add_argument(
+        "--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)"
+    )
 
 
 def load_params(args) -> config_mod.Params:
-    chosen = [flag for flag, on in (("--paper-literal", getattr(args, "paper_literal", False)), ("--unfiltered", getattr(args, "unfiltered", False))) if on]
+    chosen = [
+        flag
+        for flag, on in (
+            ("--paper-literal", getattr(args, "paper_literal", False)),
+            ("--unfiltered", getattr(args, "unfiltered", False)),
+        )
+        if on
+    ]
     if len(chosen) > 1:
         raise config_mod.ConfigError(chosen[1], f"cannot be combined with {chosen[0]}")
     if getattr(args, "paper_literal", False):
@@ -73,7 +88,9 @@ def load_spec(args):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_scenario_arguments(p)
     p.add_argument("--laps", type=float, default=1.0, help="laps to complete (default 1)")
-    p.add_argument("--max-time", type=float, help="simulated time limit in s (default: 120 + laps * perimeter / 0.1 m/s)")
+    p.add_argument(
+        "--max-time", type=float, help="simulated time limit in s (default: 120 + laps * perimeter / 0.1 m/s)"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
     p.add_argument("--trace", metavar="FILE.csv", help="write the true state at every control period")
     p.add_argument("--plot", metavar="FILE.png", help="draw the obstacle and path, speed and turn rate")
@@ -112,8 +129,14 @@ def run(args) -> int:
 
     try:
         result = run_episode(
-            spec, params, seed=args.seed, laps=args.laps, controller=args.controller, noise=args.noise,
-            max_time=args.max_time, on_step=on_step if observers else None,
+            spec,
+            params,
+            seed=args.seed,
+            laps=args.laps,
+            controller=args.controller,
+            noise=args.noise,
+            max_time=args.max_time,
+            on_step=on_step if observers else None,
             controller_kwargs=controller_kwargs(args),
         )
     finally:
@@ -131,8 +154,16 @@ def run(args) -> int:
         r = result.records
         from companion.telemetry.plot import plot_run
 
-        plot_run(args.plot, result.obstacle_polyline, [q.t for q in r], [q.x for q in r], [q.y for q in r], [q.v for q in r],
-                 [q.yaw_rate for q in r], title=f"{spec.name} ({args.controller}, seed {args.seed})")
+        plot_run(
+            args.plot,
+            result.obstacle_polyline,
+            [q.t for q in r],
+            [q.x for q in r],
+            [q.y for q in r],
+            [q.v for q in r],
+            [q.yaw_rate for q in r],
+            title=f"{spec.name} ({args.controller}, seed {args.seed})",
+        )
         s["plot_path"] = args.plot
     print(json.dumps(_jsonable(s)) if args.json else format_summary(s))
     return 0
@@ -144,7 +175,9 @@ def _open_recorder(args, params, spec):
         from companion.telemetry.session_log import SessionLog
     except ImportError:
         return None
-    return SessionLog.open(args.log_dir, kind="simulate", params=params, spec=spec, seed=args.seed, controller=args.controller)
+    return SessionLog.open(
+        args.log_dir, kind="simulate", params=params, spec=spec, seed=args.seed, controller=args.controller
+    )
 
 
 def write_trace(path, records) -> None:
@@ -153,8 +186,18 @@ def write_trace(path, records) -> None:
         w = csv.writer(f)
         w.writerow(["t_s", "x_m", "y_m", "heading_deg", "speed_mps", "yaw_rate_dps", "d_meas_m", "side"])
         for r in records:
-            w.writerow([f"{r.t:.2f}", f"{r.x:.4f}", f"{r.y:.4f}", f"{math.degrees(r.theta) % 360:.3f}", f"{r.v:.4f}",
-                        f"{math.degrees(r.yaw_rate):.3f}", f"{r.d_meas:.4f}", r.side])
+            w.writerow(
+                [
+                    f"{r.t:.2f}",
+                    f"{r.x:.4f}",
+                    f"{r.y:.4f}",
+                    f"{math.degrees(r.theta) % 360:.3f}",
+                    f"{r.v:.4f}",
+                    f"{math.degrees(r.yaw_rate):.3f}",
+                    f"{r.d_meas:.4f}",
+                    r.side,
+                ]
+            )
 
 
 def _jsonable(d):
@@ -169,16 +212,25 @@ def _jsonable(d):
 
 def format_summary(s: dict) -> str:
     lines = [
-        f"scenario {s.get('scenario')}  controller {s.get('controller')}  seed {s.get('seed')}  particles {s.get('particles')}",
-        f"  laps {s['laps']:.2f} ({s['progress_m']:.1f} of {s['perimeter_m']:.1f} m)  lap time {s['lap_time_s']:.1f} s" if math.isfinite(s.get("lap_time_s", math.nan))
+        f"scenario {s.get('scenario')}  controller {s.get('controller')}  seed {s.get('seed')}  particles "
+        f"{s.get('particles')}",
+        f"  laps {s['laps']:.2f} ({s['progress_m']:.1f} of {s['perimeter_m']:.1f} m)  lap time {s['lap_time_s']:.1f} s"
+        if math.isfinite(s.get("lap_time_s", math.nan))
         else f"  laps {s['laps']:.2f} ({s['progress_m']:.1f} of {s['perimeter_m']:.1f} m)  no full lap",
         f"  min clearance {s['min_clearance_m']:.3f} m  collisions {s['collisions']}",
-        f"  mean speed {s['mean_speed_mps']:.3f} m/s (concave {s['speed_concave_mps']:.3f}, straight {s['speed_straight_mps']:.3f}, convex {s['speed_convex_mps']:.3f})",
-        f"  safe-disk bound sqrt(2 u_sp R): concave {s.get('speed_bound_concave_mps', math.nan):.3f}, straight {s.get('speed_bound_straight_mps', math.nan):.3f}, convex {s.get('speed_bound_convex_mps', math.nan):.3f} m/s;  yaw-rate TV {s.get('yaw_rate_tv_dps2', math.nan):.1f} deg/s^2",
+        f"  mean speed {s['mean_speed_mps']:.3f} m/s (concave {s['speed_concave_mps']:.3f}, straight "
+        f"{s['speed_straight_mps']:.3f}, convex {s['speed_convex_mps']:.3f})",
+        f"  safe-disk bound sqrt(2 u_sp R): concave {s.get('speed_bound_concave_mps', math.nan):.3f}, "
+        f"straight {s.get('speed_bound_straight_mps', math.nan):.3f}, "
+        f"convex {s.get('speed_bound_convex_mps', math.nan):.3f} m/s;  "
+        f"yaw-rate TV {s.get('yaw_rate_tv_dps2', math.nan):.1f} deg/s^2",
         f"  update {s['update_ms_p50']:.2f} ms p50, {s['update_ms_p99']:.2f} ms p99 over {s['updates']} updates",
-        f"  bearing error {s['alpha_error_deg_p50']:.1f} deg p50, {s['alpha_error_deg_p95']:.1f} p95; truth in spread {s['truth_in_spread']:.3f}",
-        f"  depletions {s['depletions']}  fallbacks {s['fallbacks']}  recoveries {s['recoveries']}  longest stall {s['max_stall_s']:.1f} s",
-        f"  sim {s['sim_time_s']:.1f} s in {s['wall_time_s']:.1f} s wall ({s['sim_time_s'] / max(s['wall_time_s'], 1e-9):.1f}x real time)",
+        f"  bearing error {s['alpha_error_deg_p50']:.1f} deg p50, {s['alpha_error_deg_p95']:.1f} p95; "
+        f"truth in spread {s['truth_in_spread']:.3f}",
+        f"  depletions {s['depletions']}  fallbacks {s['fallbacks']}  recoveries {s['recoveries']}  "
+        f"longest stall {s['max_stall_s']:.1f} s",
+        f"  sim {s['sim_time_s']:.1f} s in {s['wall_time_s']:.1f} s wall "
+        f"({s['sim_time_s'] / max(s['wall_time_s'], 1e-9):.1f}x real time)",
     ]
     if s.get("log_path"):
         lines.append(f"  log {s['log_path']}")

@@ -53,9 +53,18 @@ def _stats(a: list[float]) -> dict[str, float]:
     return {"median_ms": float(np.median(x)), "p99_ms": float(np.percentile(x, 99)), "n": int(x.size)}
 
 
-def soak(updates: int = 10_000, *, particles: int = 300, scenario: str = "complex", seed: int = 0,
-         faults_per_minute: float = 4.0, loss_pct: float = 2.0, reorder_pct: float = 2.0, window: int = 1000,
-         progress: Any = None) -> dict[str, Any]:
+def soak(
+    updates: int = 10_000,
+    *,
+    particles: int = 300,
+    scenario: str = "complex",
+    seed: int = 0,
+    faults_per_minute: float = 4.0,
+    loss_pct: float = 2.0,
+    reorder_pct: float = 2.0,
+    window: int = 1000,
+    progress: Any = None,
+) -> dict[str, Any]:
     from companion.commands.closed_loop import make_controller
     from companion.core.config import Params, with_overrides
     from companion.mavlink.link import LinkConfig, Transport
@@ -65,12 +74,26 @@ def soak(updates: int = 10_000, *, particles: int = 300, scenario: str = "comple
     from sim.sitl import SitlVehicle
 
     horizon_s = updates * 0.1 * 3 + 600  # sim time is >= updates x period; faults stop the clock's updates
-    plan = FaultPlan.random(seed, horizon_s, kinds=SENSOR_KINDS + ("heartbeat_stop", "mode_away"),
-                            per_minute=faults_per_minute, loss_pct=loss_pct, reorder_pct=reorder_pct)
-    sitl = SitlVehicle(scenario=scenario, seed=seed, listen="udpin:127.0.0.1:0", lockstep=True,
-                       lockstep_timeout_s=0.25, sensor=SensorParams(noise_bound=0.1), faults=plan)
-    params = replace(with_overrides(Params(), {"estimator.n_particles": int(particles)}),
-                     direction=sitl.world.spec.direction)
+    plan = FaultPlan.random(
+        seed,
+        horizon_s,
+        kinds=SENSOR_KINDS + ("heartbeat_stop", "mode_away"),
+        per_minute=faults_per_minute,
+        loss_pct=loss_pct,
+        reorder_pct=reorder_pct,
+    )
+    sitl = SitlVehicle(
+        scenario=scenario,
+        seed=seed,
+        listen="udpin:127.0.0.1:0",
+        lockstep=True,
+        lockstep_timeout_s=0.25,
+        sensor=SensorParams(noise_bound=0.1),
+        faults=plan,
+    )
+    params = replace(
+        with_overrides(Params(), {"estimator.n_particles": int(particles)}), direction=sitl.world.spec.direction
+    )
     controller = make_controller("pf", params, seed)
     cfg = ServiceConfig(link=LinkConfig(sysid=sitl.sysid, target_system=sitl.sysid), engage=True, status_s=math.inf)
     transport = Transport(sitl.url, source_system=cfg.link.sysid, source_component=cfg.link.compid)
@@ -143,17 +166,20 @@ def soak(updates: int = 10_000, *, particles: int = 300, scenario: str = "comple
 
 def format_report(r: dict[str, Any]) -> str:
     uf, ul = r["update_first"], r["update_last"]
-    return "\n".join([
-        f"soak: {r['updates']} updates, {r['particles']} particles, {r['scenario']}, seed {r['seed']}, "
-        f"{r['sim_time_s']:.0f} s simulated ({r['laps']:.1f} laps) in {r['wall_time_s']:.0f} s wall",
-        f"  RSS {r['rss_mb_start']:.1f} MiB after {r['window']} updates -> {r['rss_mb_end']:.1f} MiB at the end "
-        f"(peak {r['rss_mb_peak']:.1f})",
-        f"  update first {r['window']}: {uf['median_ms']:.2f} ms median, {uf['p99_ms']:.2f} ms p99; "
-        f"last {r['window']}: {ul['median_ms']:.2f} / {ul['p99_ms']:.2f} ms",
-        f"  faults: {r['faults']['plan']}; injected {r['faults']['faults_injected']}",
-        f"  collisions {r['collisions']}  min clearance {r['min_clearance_m']:.3f} m  transitions {r['transitions']}  "
-        f"controller resets {r['controller_resets']}",
-    ])
+    return "\n".join(
+        [
+            f"soak: {r['updates']} updates, {r['particles']} particles, {r['scenario']}, seed {r['seed']}, "
+            f"{r['sim_time_s']:.0f} s simulated ({r['laps']:.1f} laps) in {r['wall_time_s']:.0f} s wall",
+            f"  RSS {r['rss_mb_start']:.1f} MiB after {r['window']} updates -> {r['rss_mb_end']:.1f} MiB at the end "
+            f"(peak {r['rss_mb_peak']:.1f})",
+            f"  update first {r['window']}: {uf['median_ms']:.2f} ms median, {uf['p99_ms']:.2f} ms p99; "
+            f"last {r['window']}: {ul['median_ms']:.2f} / {ul['p99_ms']:.2f} ms",
+            f"  faults: {r['faults']['plan']}; injected {r['faults']['faults_injected']}",
+            f"  collisions {r['collisions']}  min clearance {r['min_clearance_m']:.3f} m  transitions "
+            f"{r['transitions']}  "
+            f"controller resets {r['controller_resets']}",
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -162,7 +188,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--particles", type=int, default=300, help="particles (default 300)")
     p.add_argument("--scenario", default="complex", help="built-in scenario (default complex)")
     p.add_argument("--seed", type=int, default=0, help="seed of the world, filter and faults (default 0)")
-    p.add_argument("--faults-per-minute", type=float, default=4.0, help="random faults per simulated minute (default 4)")
+    p.add_argument(
+        "--faults-per-minute", type=float, default=4.0, help="random faults per simulated minute (default 4)"
+    )
     p.add_argument("--loss", type=float, default=2.0, help="frame loss %% each way (default 2)")
     p.add_argument("--reorder", type=float, default=2.0, help="reordered frames %% (default 2)")
     p.add_argument("--window", type=int, default=1000, help="updates in the first/last window (default 1000)")
@@ -172,9 +200,17 @@ def main(argv: list[str] | None = None) -> int:
         print("soak: error: --updates must be >= 2 x --window", file=sys.stderr)
         return 2
     prog = None if args.json else (lambda n: print(f"  {n} updates", file=sys.stderr, flush=True))
-    r = soak(args.updates, particles=args.particles, scenario=args.scenario, seed=args.seed,
-             faults_per_minute=args.faults_per_minute, loss_pct=args.loss, reorder_pct=args.reorder,
-             window=args.window, progress=prog)
+    r = soak(
+        args.updates,
+        particles=args.particles,
+        scenario=args.scenario,
+        seed=args.seed,
+        faults_per_minute=args.faults_per_minute,
+        loss_pct=args.loss,
+        reorder_pct=args.reorder,
+        window=args.window,
+        progress=prog,
+    )
     print(json.dumps(r) if args.json else format_report(r))
     return 0
 

@@ -85,7 +85,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from companion.core.config import ConfigError, Params
@@ -168,7 +168,9 @@ class SlidingModeGains:
     """Gains of the sliding-mode law (Matveev, Teimoori & Savkin 2011)."""
 
     speed: float = DEFAULT_SPEED["sliding-mode"]  # m/s, constant forward speed v
-    d_target: float | None = None  # m, distance to hold; None: planner.d_des (1.4 m, Fig. 5) for a like-for-like comparison
+    d_target: float | None = (
+        None  # m, distance to hold; None: planner.d_des (1.4 m, Fig. 5) for a like-for-like comparison
+    )
     gamma: float = 0.5  # 1/s, slope of chi: in sliding mode d - d_target decays as exp(-gamma t)
     mu_fraction: float = 0.5  # mu = gamma * delta = mu_fraction * v (< v, the published condition)
     window: int = 8  # readings in the d_dot least-squares fit (0.7 s at 10 Hz)
@@ -189,7 +191,9 @@ class PidWallGains:
 
 def _validate_common(prefix: str, speed: float, params: Params) -> None:
     if not (isinstance(speed, (int, float)) and math.isfinite(speed) and 0 < speed <= params.vehicle.v_max):
-        raise ConfigError(f"{prefix}.speed", f"must be in (0, vehicle.v_max = {params.vehicle.v_max}] m/s, got {speed!r}")
+        raise ConfigError(
+            f"{prefix}.speed", f"must be in (0, vehicle.v_max = {params.vehicle.v_max}] m/s, got {speed!r}"
+        )
 
 
 class SlidingModeFollower:
@@ -223,7 +227,14 @@ class SlidingModeFollower:
         if not _usable(meas):
             self.stops += 1
             sp = Setpoint(_ramp(pose.v, 0.0, vp.accel_max, self.dt), 0.0)
-            return StepResult(sp, None, None, "invalid_measurement", {"update": (time.perf_counter() - t0) * 1e3}, {"step": self.steps})
+            return StepResult(
+                sp,
+                None,
+                None,
+                "invalid_measurement",
+                {"update": (time.perf_counter() - t0) * 1e3},
+                {"step": self.steps},
+            )
         self.rate.add(meas.t, meas.d)
         s = self.rate.rate + chi(self.rate.value - self.d_target, self.gains.gamma, self.delta)
         u = self.params.gamma_trans * vp.yaw_rate_max * _sgn(s)
@@ -261,7 +272,14 @@ class PidWallFollower:
         if not _usable(meas):
             self.stops += 1
             sp = Setpoint(_ramp(pose.v, 0.0, vp.accel_max, self.dt), 0.0)
-            return StepResult(sp, None, None, "invalid_measurement", {"update": (time.perf_counter() - t0) * 1e3}, {"step": self.steps})
+            return StepResult(
+                sp,
+                None,
+                None,
+                "invalid_measurement",
+                {"update": (time.perf_counter() - t0) * 1e3},
+                {"step": self.steps},
+            )
         self.rate.add(meas.t, meas.d)
         e = self.rate.value - self.d_target  # m, > 0 too far: turn toward the obstacle
         i_term = g.ki * self.integral
@@ -291,7 +309,7 @@ def make(name: str, params: Params, seed: int = 0, **kw: Any):
         cls = CONTROLLERS[name]
     except KeyError:
         raise ConfigError("controller", f"unknown controller {name!r} (known: pf, {', '.join(CONTROLLERS)})") from None
-    known = set(GAINS[name].__dataclass_fields__)
+    known = {f.name for f in fields(GAINS[name])}
     bad = sorted(set(kw) - known)
     if bad:
         raise ConfigError(f"{name}.{bad[0]}", f"unknown gain (known: {', '.join(sorted(known))})")

@@ -25,9 +25,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from protocols.errors import FieldError
 
@@ -237,9 +238,24 @@ class PlannerParams:
     rest_speed: float = 0.0
 
 
-ARC_YAW_RATES = (-0.4, -0.3, -0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)  # rad/s, the set measured in the README
+ARC_YAW_RATES = (
+    -0.4,
+    -0.3,
+    -0.2,
+    -0.15,
+    -0.1,
+    -0.05,
+    0.05,
+    0.1,
+    0.15,
+    0.2,
+    0.3,
+    0.4,
+)  # rad/s, the set measured in the README
 FIG5_KAPPA_SD = 5.0  # rad/m^2, Fig. 5's estimator.kappa_sd (Params.paper_literal(), Params.unfiltered())
-SMOOTH_HEADING_TARGETS = tuple(math.radians(a) for a in (-90, -60, -40, -25, -15, -8, -3, 0, 3, 8, 15, 25, 40, 60, 90))  # rad
+SMOOTH_HEADING_TARGETS = tuple(
+    math.radians(a) for a in (-90, -60, -40, -25, -15, -8, -3, 0, 3, 8, 15, 25, 40, 60, 90)
+)  # rad
 SMOOTH_HEADING_FF = 4.0  # s, Params.heading_family()
 SMOOTH_COST_SPACING = 0.3  # m, Params.heading_family(): 7 points over 2.1 m, about d_hor
 SMOOTH_LATERAL_JERK = 0.15  # m/s^3, Params.heading_family(): 0.21 rad/s^2 of yaw-rate change at 0.7 m/s
@@ -263,31 +279,48 @@ class Params:
         return 1 if self.direction == "ccw" else -1
 
     @staticmethod
-    def unfiltered(**overrides: Any) -> "Params":
+    def unfiltered(**overrides: Any) -> Params:
         """The defaults without the filtered turns (``--unfiltered``): eq. (8)'s turns chosen
         jointly with the first-step change, as the paper does, and Fig. 5's kappa_sd. Fast, but
         the yaw-rate command chatters (README "Smoothness"); the base of the arc and
         heading-tracking families."""
         p = Params()
-        p = replace(p, planner=replace(p.planner, yaw_smoothing_s=0.0, yaw_smoothing_profile=False,
-                                       yaw_smoothing_fallback=False, steer_at_hold=False, yaw_smoothing_room_m=0.0),
-                    estimator=replace(p.estimator, kappa_sd=FIG5_KAPPA_SD))
+        p = replace(
+            p,
+            planner=replace(
+                p.planner,
+                yaw_smoothing_s=0.0,
+                yaw_smoothing_profile=False,
+                yaw_smoothing_fallback=False,
+                steer_at_hold=False,
+                yaw_smoothing_room_m=0.0,
+            ),
+            estimator=replace(p.estimator, kappa_sd=FIG5_KAPPA_SD),
+        )
         return with_overrides(p, overrides) if overrides else p
 
     @staticmethod
-    def heading_family(**overrides: Any) -> "Params":
+    def heading_family(**overrides: Any) -> Params:
         """The defaults with the heading-tracking family: jerk-limited candidates that steer
         toward the tangent plus an offset and hold their speed, scored at fixed spacing along
         the path (measured in the README: smooth and fast on convex shapes, stalls at concave
         corners)."""
         p = Params.unfiltered()
-        p = replace(p, planner=replace(p.planner, hold_speed=True,
-                                       heading_targets=SMOOTH_HEADING_TARGETS, heading_ff_s=SMOOTH_HEADING_FF,
-                                       cost_spacing_m=SMOOTH_COST_SPACING, lateral_jerk_max=SMOOTH_LATERAL_JERK))
+        p = replace(
+            p,
+            planner=replace(
+                p.planner,
+                hold_speed=True,
+                heading_targets=SMOOTH_HEADING_TARGETS,
+                heading_ff_s=SMOOTH_HEADING_FF,
+                cost_spacing_m=SMOOTH_COST_SPACING,
+                lateral_jerk_max=SMOOTH_LATERAL_JERK,
+            ),
+        )
         return with_overrides(p, overrides) if overrides else p
 
     @staticmethod
-    def paper_literal(**overrides: Any) -> "Params":
+    def paper_literal(**overrides: Any) -> Params:
         """The paper's algorithm read literally: every departure switched off."""
         p = Params()
         p = replace(
@@ -370,8 +403,21 @@ def validate(p: Params) -> None:
 
     for name in ("dt_plan", "control_period", "u_sp", "d_des", "d_max", "d_dec"):
         _positive(f"planner.{name}", getattr(pl, name))
-    for name in ("gamma1", "gamma2", "gamma_yaw", "yaw_smoothing_s", "lateral_jerk_max", "heading_ff_s", "cost_spacing_m", "memory_m", "memory_drift", "memory_margin_m",
-                 "gamma_heading", "yaw_smoothing_room_m", "rest_speed"):
+    for name in (
+        "gamma1",
+        "gamma2",
+        "gamma_yaw",
+        "yaw_smoothing_s",
+        "lateral_jerk_max",
+        "heading_ff_s",
+        "cost_spacing_m",
+        "memory_m",
+        "memory_drift",
+        "memory_margin_m",
+        "gamma_heading",
+        "yaw_smoothing_room_m",
+        "rest_speed",
+    ):
         _check_number(f"planner.{name}", getattr(pl, name))
         if getattr(pl, name) < 0:
             raise ConfigError(f"planner.{name}", "must be >= 0")
@@ -394,7 +440,8 @@ def validate(p: Params) -> None:
     if not pl.d_dec < v.accel_max * pl.dt_plan**2:
         raise ConfigError(
             "planner.d_dec",
-            f"Assumption 3.1 (eq. 6) needs d_dec < u_v,max * dt_plan^2 = {v.accel_max * pl.dt_plan**2:.3f}, got {pl.d_dec}",
+            "Assumption 3.1 (eq. 6) needs d_dec < u_v,max * dt_plan^2 = "
+            f"{v.accel_max * pl.dt_plan**2:.3f}, got {pl.d_dec}",
         )
     if not isinstance(pl.lambdas, tuple) or len(pl.lambdas) == 0:
         raise ConfigError("planner.lambdas", "must be a non-empty list of numbers")
@@ -417,7 +464,9 @@ def validate(p: Params) -> None:
     for w in pl.arc_yaw_rates:
         _check_number("planner.arc_yaw_rates", w)
         if abs(w) > v.yaw_rate_max + 1e-12:
-            raise ConfigError("planner.arc_yaw_rates", f"|rate| must be <= vehicle.yaw_rate_max ({v.yaw_rate_max}), got {w}")
+            raise ConfigError(
+                "planner.arc_yaw_rates", f"|rate| must be <= vehicle.yaw_rate_max ({v.yaw_rate_max}), got {w}"
+            )
     if not isinstance(pl.heading_targets, tuple):
         raise ConfigError("planner.heading_targets", "must be a list of numbers")
     for a in pl.heading_targets:
@@ -425,16 +474,32 @@ def validate(p: Params) -> None:
         if abs(a) > math.pi:
             raise ConfigError("planner.heading_targets", f"|offset| must be <= pi rad, got {a}")
     _positive("planner.heading_gain", pl.heading_gain)
-    for name in ("recovery", "fit_perturbation", "short_commit", "hold_speed", "memory_inward", "reverse_in_motion",
-                 "yaw_smoothing_profile", "yaw_smoothing_fallback", "steer_at_hold"):
+    for name in (
+        "recovery",
+        "fit_perturbation",
+        "short_commit",
+        "hold_speed",
+        "memory_inward",
+        "reverse_in_motion",
+        "yaw_smoothing_profile",
+        "yaw_smoothing_fallback",
+        "steer_at_hold",
+    ):
         if not isinstance(getattr(pl, name), bool):
             raise ConfigError(f"planner.{name}", "must be true or false")
     if pl.hold_speed and not pl.short_commit:
-        raise ConfigError("planner.hold_speed", "needs planner.short_commit (without it the candidate itself must stop in the safe disk)")
+        raise ConfigError(
+            "planner.hold_speed",
+            "needs planner.short_commit (without it the candidate itself must stop in the safe disk)",
+        )
     if pl.steer_at_hold and (pl.arc_yaw_rates or pl.heading_targets):
-        raise ConfigError("planner.steer_at_hold", "chooses among eq. (8)'s turns: not with arc_yaw_rates or heading_targets")
+        raise ConfigError(
+            "planner.steer_at_hold", "chooses among eq. (8)'s turns: not with arc_yaw_rates or heading_targets"
+        )
     if pl.steer_at_hold and all(abs(dv) > 1e-12 for dv in pl.extra_first_dv):
-        raise ConfigError("planner.steer_at_hold", "needs 0 in planner.extra_first_dv (the candidates that hold their speed)")
+        raise ConfigError(
+            "planner.steer_at_hold", "needs 0 in planner.extra_first_dv (the candidates that hold their speed)"
+        )
     if pl.memory_drift >= 0.5:
         raise ConfigError("planner.memory_drift", f"must be < 0.5 m per m travelled, got {pl.memory_drift}")
     if p.direction not in ("ccw", "cw"):

@@ -26,7 +26,9 @@ class BoundaryFollower:
 
     name = "pf"
 
-    def __init__(self, params: Params, seed: int = 0, *, timing: bool = True, hypotheses_sample: int = 0, backend: str = "numba"):
+    def __init__(
+        self, params: Params, seed: int = 0, *, timing: bool = True, hypotheses_sample: int = 0, backend: str = "numba"
+    ):
         """backend: "numba" (compiled kernels) or "numpy" (the plain reference, for checks and bench)."""
         if backend == "numba":
             from companion.core import kernels as kern
@@ -73,7 +75,9 @@ class BoundaryFollower:
         hyp = HypothesisArrays(e.px, e.py, e.seg, e.frac, rep, counts)
         sp, plan = self.planner.plan(pose.x, pose.y, pose.theta, pose.v, meas.d, est, hyp)
         t2 = clock()
-        status = "depleted" if est.depleted else ("fallback" if plan.fallback else ("recovery" if plan.recovery else "ok"))
+        status = (
+            "depleted" if est.depleted else ("fallback" if plan.fallback else ("recovery" if plan.recovery else "ok"))
+        )
         extra = {"step": self.steps}
         if self.hypotheses_sample:
             extra["hypotheses"] = e.hypotheses_sample(self.hypotheses_sample)

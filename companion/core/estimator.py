@@ -86,9 +86,23 @@ class BoundaryEstimator:
         """Draw all hypotheses from one measurement (the first, or after depletion)."""
         p = self.params
         self.kern.init_hypotheses(
-            self.px, self.py, self.ph, self.pk, float(x), float(y), float(theta), float(d_meas), int(side),
-            float(p.delta_d_meas), self.gamma_trans, float(p.kappa_max), float(p.kappa_sd), float(p.d_step),
-            self._key(), 50, self._tried,
+            self.px,
+            self.py,
+            self.ph,
+            self.pk,
+            float(x),
+            float(y),
+            float(theta),
+            float(d_meas),
+            int(side),
+            float(p.delta_d_meas),
+            self.gamma_trans,
+            float(p.kappa_max),
+            float(p.kappa_sd),
+            float(p.d_step),
+            self._key(),
+            50,
+            self._tried,
         )
         self._fresh_idents(np.ones(self.n, dtype=bool))
         self.initialized = True
@@ -113,8 +127,18 @@ class BoundaryEstimator:
         src = self._resample_map(d_meas, n_valid)
         if src is not None:
             self.kern.resample_hypotheses(
-                self.px, self.py, self.ph, self.pk, self.seg, self.frac, src, bool(p.fresh_ahead),
-                float(p.kappa_max), float(p.kappa_sd), float(p.d_step), self._key(),
+                self.px,
+                self.py,
+                self.ph,
+                self.pk,
+                self.seg,
+                self.frac,
+                src,
+                bool(p.fresh_ahead),
+                float(p.kappa_max),
+                float(p.kappa_sd),
+                float(p.d_step),
+                self._key(),
             )
             moved = np.flatnonzero(src != np.arange(self.n))
             from_ = src[moved]
@@ -153,9 +177,28 @@ class BoundaryEstimator:
     def _measure(self, x, y, theta, d_meas, side) -> int:
         p = self.params
         self.kern.update_hypotheses(
-            self.px, self.py, self.ph, self.pk, float(x), float(y), float(theta), float(d_meas), int(side),
-            float(p.delta_d_meas), float(p.kappa_max), float(p.kappa_sd), float(p.d_step), self._key(),
-            self.d, self.kappa, self.qx, self.qy, self.seg, self.frac, self.valid, self.shifted,
+            self.px,
+            self.py,
+            self.ph,
+            self.pk,
+            float(x),
+            float(y),
+            float(theta),
+            float(d_meas),
+            int(side),
+            float(p.delta_d_meas),
+            float(p.kappa_max),
+            float(p.kappa_sd),
+            float(p.d_step),
+            self._key(),
+            self.d,
+            self.kappa,
+            self.qx,
+            self.qy,
+            self.seg,
+            self.frac,
+            self.valid,
+            self.shifted,
         )
         if not p.fresh_ahead:
             self._fresh_idents(self.shifted != 0)

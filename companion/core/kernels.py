@@ -369,8 +369,28 @@ def _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step) -> int:
 
 @njit(cache=True, parallel=True, nogil=True)
 def update_hypotheses(
-    px, py, ph, pk, sx, sy, theta, d_meas, side, delta, kappa_max, kappa_sd, d_step, key,
-    out_d, out_kappa, out_qx, out_qy, out_seg, out_frac, out_valid, out_shifted,
+    px,
+    py,
+    ph,
+    pk,
+    sx,
+    sy,
+    theta,
+    d_meas,
+    side,
+    delta,
+    kappa_max,
+    kappa_sd,
+    d_step,
+    key,
+    out_d,
+    out_kappa,
+    out_qx,
+    out_qy,
+    out_seg,
+    out_frac,
+    out_valid,
+    out_shifted,
 ):
     """Measurement update of every hypothesis at the new vehicle position (section III-A).
 
@@ -690,7 +710,9 @@ def _slew_limit(w, w_prev, pv, a, h, v_max, jerk):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def rollout_track(x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h, v_max, out_xy, out_len, out_v, out_th, out_yaw):
+def rollout_track(
+    x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h, v_max, out_xy, out_len, out_v, out_th, out_yaw
+):
     """Roll out heading-tracking candidates: candidate c steers toward the heading
     target[c] + ff * t, which turns at the feed-forward rate ``ff``, with yaw rate
     ff + gain * wrap(target - heading), saturated at ``yaw_max`` and, with

@@ -71,7 +71,9 @@ def series(w: float, t: float) -> tuple[complex, complex]:
 
 
 @njit(cache=True)
-def advance_series(x: float, y: float, th: float, v: float, a: float, w: float, t: float, v_max: float, e1: complex, e2: complex):
+def advance_series(
+    x: float, y: float, th: float, v: float, a: float, w: float, t: float, v_max: float, e1: complex, e2: complex
+):
     """:func:`advance` given ``e1, e2 = series(w, t)`` (used when the speed does not saturate:
     the same arithmetic, so the same result bit for bit)."""
     if a > 0.0 and v + a * t > v_max:
@@ -90,4 +92,6 @@ def advance_series(x: float, y: float, th: float, v: float, a: float, w: float, 
 
 def advance_py(x: float, y: float, th: float, v: float, a: float, w: float, t: float, v_max: float):
     """Python-float convenience wrapper of :func:`advance`."""
-    return tuple(float(q) for q in advance(float(x), float(y), float(th), float(v), float(a), float(w), float(t), float(v_max)))
+    return tuple(
+        float(q) for q in advance(float(x), float(y), float(th), float(v), float(a), float(w), float(t), float(v_max))
+    )

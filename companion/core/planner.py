@@ -76,7 +76,11 @@ class Planner:
         # eq. (8): u_theta(j) = u_theta,max * sgn(Lambda) * sat_0^1(|Lambda| - j), held per planning step
         self._lams = np.asarray(pl.lambdas, dtype=np.float64)
         steps = np.arange(pl.j_max)
-        turn = params.vehicle.yaw_rate_max * np.sign(self._lams)[:, None] * np.clip(np.abs(self._lams)[:, None] - steps[None, :], 0.0, 1.0)
+        turn = (
+            params.vehicle.yaw_rate_max
+            * np.sign(self._lams)[:, None]
+            * np.clip(np.abs(self._lams)[:, None] - steps[None, :], 0.0, 1.0)
+        )
         self._yaw_moving = np.repeat(turn, self.n_sub, axis=1)  # (L, S), the same every period
         # constant-yaw-rate arcs (planner.arc_yaw_rates), Lambda NaN in the diagnostics
         self._arc_rates = np.asarray(pl.arc_yaw_rates, dtype=np.float64)
@@ -143,8 +147,15 @@ class Planner:
                 out.append(dv)
         return np.array(out)
 
-    def candidates(self, v: float, tangent_heading: float, away_heading: float, theta: float, safe_radius: float = math.inf,
-                   escape: tuple[float, float] | None = None) -> CandidateSet:
+    def candidates(
+        self,
+        v: float,
+        tangent_heading: float,
+        away_heading: float,
+        theta: float,
+        safe_radius: float = math.inf,
+        escape: tuple[float, float] | None = None,
+    ) -> CandidateSet:
         """Every candidate of this period; ``escape`` = (heading, room in m) adds, at rest, the
         rotate-then-perturb moves toward the past disk with the most room (planner.memory_m)."""
         pl, veh = self.params.planner, self.params.vehicle
@@ -157,8 +168,14 @@ class Planner:
             # heading-tracking candidates: their yaw rates come out of the rollout (_rollout)
             targets = tangent_heading + np.asarray(pl.heading_targets, dtype=np.float64)
             k = targets.size
-            moving = CandidateSet(np.repeat(acc, k, axis=0), np.zeros((dvs.size * k, S)), np.repeat(dvs, k),
-                                  np.full(dvs.size * k, np.nan), _tile(targets, dvs.size), dvs.size * k)
+            moving = CandidateSet(
+                np.repeat(acc, k, axis=0),
+                np.zeros((dvs.size * k, S)),
+                np.repeat(dvs, k),
+                np.full(dvs.size * k, np.nan),
+                _tile(targets, dvs.size),
+                dvs.size * k,
+            )
         else:
             raw, lams = self.yaw_profiles()  # read only: eq. (8)'s profiles are shared between periods
             yaw_moving = raw.copy()
@@ -182,8 +199,12 @@ class Planner:
                     yaw_moving = np.concatenate([yaw_moving, raw])
                     unfiltered = np.repeat([False, True], lams.size)
                     lams = np.concatenate([lams, lams])
-            moving = CandidateSet(np.repeat(acc, lams.size, axis=0), _tile(yaw_moving, dvs.size),
-                                  np.repeat(dvs, lams.size), _tile(lams, dvs.size))
+            moving = CandidateSet(
+                np.repeat(acc, lams.size, axis=0),
+                _tile(yaw_moving, dvs.size),
+                np.repeat(dvs, lams.size),
+                _tile(lams, dvs.size),
+            )
             moving.profiles, moving.row = yaw_moving, _tile(np.arange(lams.size), dvs.size)
             if unfiltered is not None:
                 moving.unfiltered = _tile(unfiltered, dvs.size)
@@ -191,7 +212,9 @@ class Planner:
                 moving.arc = _tile(np.isnan(lams), dvs.size)
             if pl.lateral_jerk_max > 0.0:
                 limited = np.empty_like(moving.yaw)
-                self.kern.slew_yaw(moving.yaw, moving.acc, v, self.h, veh.v_max, self._last_yaw, pl.lateral_jerk_max, limited)
+                self.kern.slew_yaw(
+                    moving.yaw, moving.acc, v, self.h, veh.v_max, self._last_yaw, pl.lateral_jerk_max, limited
+                )
                 moving.yaw = limited
                 moving.profiles = moving.row = None  # limited by each candidate's own speeds
         if v >= _REST_SPEED:
@@ -226,18 +249,44 @@ class Planner:
         if moving.row is not None:
             profiles = np.concatenate([moving.profiles, yaw_list])
             row = np.concatenate([moving.row, moving.profiles.shape[0] + np.arange(len(yaw_list))])
-        return CandidateSet(np.concatenate([moving.acc, acc_list]), np.concatenate([moving.yaw, yaw_list]),
-                            np.concatenate([moving.first_dv, dv_list]), np.concatenate([moving.lam, lam_list]),
-                            moving.target, moving.n_track, arc, unfiltered, profiles, row)
+        return CandidateSet(
+            np.concatenate([moving.acc, acc_list]),
+            np.concatenate([moving.yaw, yaw_list]),
+            np.concatenate([moving.first_dv, dv_list]),
+            np.concatenate([moving.lam, lam_list]),
+            moving.target,
+            moving.n_track,
+            arc,
+            unfiltered,
+            profiles,
+            row,
+        )
 
     def _rollout(self, x, y, theta, v, cand: CandidateSet, xy, seg_len, vv, th) -> None:
         """Roll out every candidate; the heading-tracking ones also write their yaw rates."""
         pl, veh = self.params.planner, self.params.vehicle
         m = cand.n_track
         if m:
-            self.kern.rollout_track(x, y, theta, v, cand.acc[:m], cand.target, self._yaw_ff, pl.heading_gain, veh.yaw_rate_max,
-                                    self._last_yaw, pl.lateral_jerk_max, self.h, veh.v_max,
-                                    xy[:m], seg_len[:m], vv[:m], th[:m], cand.yaw[:m])
+            self.kern.rollout_track(
+                x,
+                y,
+                theta,
+                v,
+                cand.acc[:m],
+                cand.target,
+                self._yaw_ff,
+                pl.heading_gain,
+                veh.yaw_rate_max,
+                self._last_yaw,
+                pl.lateral_jerk_max,
+                self.h,
+                veh.v_max,
+                xy[:m],
+                seg_len[:m],
+                vv[:m],
+                th[:m],
+                cand.yaw[:m],
+            )
         if m < cand.acc.shape[0]:
             self._rollout_yaw(x, y, theta, v, cand.acc, cand, xy, seg_len, vv, th, start=m)
 
@@ -245,14 +294,30 @@ class Planner:
         """Roll out candidates ``start`` on with the controls ``acc`` and their yaw rates: by shared
         profile when the set has them (eq. 8's turns, no heading-tracking ones), else row by row."""
         if cand.row is not None:
-            self.kern.rollout_rows(x, y, theta, v, acc, cand.profiles, cand.row, self.h, self.params.vehicle.v_max, xy, seg_len, vv, th)
+            self.kern.rollout_rows(
+                x, y, theta, v, acc, cand.profiles, cand.row, self.h, self.params.vehicle.v_max, xy, seg_len, vv, th
+            )
         else:
-            self.kern.rollout(x, y, theta, v, acc[start:], cand.yaw[start:], self.h, self.params.vehicle.v_max,
-                              xy[start:], seg_len[start:], vv[start:], th[start:])
+            self.kern.rollout(
+                x,
+                y,
+                theta,
+                v,
+                acc[start:],
+                cand.yaw[start:],
+                self.h,
+                self.params.vehicle.v_max,
+                xy[start:],
+                seg_len[start:],
+                vv[start:],
+                th[start:],
+            )
 
     # -----------------------------------------------------------------------------------------
 
-    def plan(self, x: float, y: float, theta: float, v: float, d_meas: float, est: Estimate, hyp: "HypothesisArrays") -> tuple[Setpoint, PlanDiagnostics]:
+    def plan(
+        self, x: float, y: float, theta: float, v: float, d_meas: float, est: Estimate, hyp: HypothesisArrays
+    ) -> tuple[Setpoint, PlanDiagnostics]:
         """Choose the next setpoint. ``hyp`` gives the polylines and the nearest-point views."""
         params = self.params
         pl, veh = params.planner, params.vehicle
@@ -309,14 +374,53 @@ class Planner:
                     self.kern.check_safe_inward(xy_b, len_b, dx, dy, dr, safe)
             else:
                 self.kern.check_constraints(
-                    xy_b, len_b, x, y, safe_radius, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, math.inf, safe, unused, unused
+                    xy_b,
+                    len_b,
+                    x,
+                    y,
+                    safe_radius,
+                    tx,
+                    ty,
+                    pl.d_dec,
+                    est.nearest_mean_x,
+                    est.nearest_mean_y,
+                    math.inf,
+                    safe,
+                    unused,
+                    unused,
                 )
             self.kern.check_constraints(
-                xy, seg_len, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, unused, conv, maxd
+                xy,
+                seg_len,
+                x,
+                y,
+                math.inf,
+                tx,
+                ty,
+                pl.d_dec,
+                est.nearest_mean_x,
+                est.nearest_mean_y,
+                pl.d_max,
+                unused,
+                conv,
+                maxd,
             )
         else:
             self.kern.check_constraints(
-                xy, seg_len, x, y, safe_radius, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, safe, conv, maxd
+                xy,
+                seg_len,
+                x,
+                y,
+                safe_radius,
+                tx,
+                ty,
+                pl.d_dec,
+                est.nearest_mean_x,
+                est.nearest_mean_y,
+                pl.d_max,
+                safe,
+                conv,
+                maxd,
             )
         feasible = safe & conv & maxd
         if pl.short_commit and pl.reverse_in_motion and v >= _REST_SPEED and safe.any() and not (conv & maxd).any():
@@ -329,7 +433,20 @@ class Planner:
             xy_h, len_h, vv_h, th_h = np.empty_like(xy), np.empty_like(seg_len), np.empty_like(vv), np.empty_like(th)
             self._rollout_yaw(x, y, theta, v, acc_h, cand, xy_h, len_h, vv_h, th_h)
             self.kern.check_constraints(
-                xy_h, len_h, x, y, math.inf, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max, unused, conv, maxd
+                xy_h,
+                len_h,
+                x,
+                y,
+                math.inf,
+                tx,
+                ty,
+                pl.d_dec,
+                est.nearest_mean_x,
+                est.nearest_mean_y,
+                pl.d_max,
+                unused,
+                conv,
+                maxd,
             )
             if (safe & conv & maxd).any():
                 xy, seg_len = xy_h, len_h
@@ -360,7 +477,11 @@ class Planner:
                 if second.any():
                     cost[second] = self.costs(xy[second], cand.first_dv[second], hyp, seg_len[second])
                 self._add_cost_terms(cost, pool, cand, th, tangent_heading)
-            elif pl.steer_at_hold and v >= _REST_SPEED and (hold := pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)).any():
+            elif (
+                pl.steer_at_hold
+                and v >= _REST_SPEED
+                and (hold := pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)).any()
+            ):
                 # the turn is the one eq. (4) prefers among the feasible candidates that hold the
                 # speed, the first-step change then the best feasible one with that turn: which
                 # changes of speed the noisy reading's disk allows no longer swings the turn. Only
@@ -383,12 +504,22 @@ class Planner:
         if not fallback:
             # the trajectory executed from now on if nothing else is feasible: the backup
             if memory:
-                self._prev_v, self._prev_yaw, self._prev_xy = vv_b[chosen].copy(), yaw_b[chosen].copy(), xy_b[chosen].copy()
+                self._prev_v, self._prev_yaw, self._prev_xy = (
+                    vv_b[chosen].copy(),
+                    yaw_b[chosen].copy(),
+                    xy_b[chosen].copy(),
+                )
             elif pl.short_commit:
                 yaw_b = np.full((1, self.S), cand.yaw[chosen, 0])
-                xy_b, len_b, vv_b, th_b = (np.empty((1, self.S + 1, 2)), np.empty((1, self.S)),
-                                           np.empty((1, self.S + 1)), np.empty((1, self.S + 1)))
-                self.kern.rollout(x, y, theta, v, acc_b[chosen : chosen + 1], yaw_b, self.h, veh.v_max, xy_b, len_b, vv_b, th_b)
+                xy_b, len_b, vv_b, th_b = (
+                    np.empty((1, self.S + 1, 2)),
+                    np.empty((1, self.S)),
+                    np.empty((1, self.S + 1)),
+                    np.empty((1, self.S + 1)),
+                )
+                self.kern.rollout(
+                    x, y, theta, v, acc_b[chosen : chosen + 1], yaw_b, self.h, veh.v_max, xy_b, len_b, vv_b, th_b
+                )
                 self._prev_v, self._prev_yaw, self._prev_xy = vv_b[0].copy(), yaw_b[0].copy(), xy_b[0].copy()
             else:
                 self._prev_v = vv[chosen].copy()
@@ -422,20 +553,33 @@ class Planner:
         )
         return setpoint, diag
 
-    def _score(self, cost: np.ndarray, mask: np.ndarray, cand: CandidateSet, xy: np.ndarray, seg_len: np.ndarray,
-               th: np.ndarray, hyp: "HypothesisArrays", tangent_heading: float) -> None:
+    def _score(
+        self,
+        cost: np.ndarray,
+        mask: np.ndarray,
+        cand: CandidateSet,
+        xy: np.ndarray,
+        seg_len: np.ndarray,
+        th: np.ndarray,
+        hyp: HypothesisArrays,
+        tangent_heading: float,
+    ) -> None:
         """cost[mask] = eq. (4) of those candidates, plus the terms added to it (_add_cost_terms)."""
         cost[mask] = self.costs(xy[mask], cand.first_dv[mask], hyp, seg_len[mask])
         self._add_cost_terms(cost, mask, cand, th, tangent_heading)
 
-    def _add_cost_terms(self, cost: np.ndarray, mask: np.ndarray, cand: CandidateSet, th: np.ndarray, tangent_heading: float) -> None:
+    def _add_cost_terms(
+        self, cost: np.ndarray, mask: np.ndarray, cand: CandidateSet, th: np.ndarray, tangent_heading: float
+    ) -> None:
         """Add the planner.gamma_yaw and planner.gamma_heading terms to cost[mask]."""
         pl = self.params.planner
         if pl.gamma_yaw > 0.0:
             cost[mask] += pl.gamma_yaw * np.abs(cand.yaw[mask, 0] - self._last_yaw)
         if pl.gamma_heading > 0.0:
             # the candidate's final heading off the estimated tangent: damps the weave of filtered turns
-            cost[mask] += pl.gamma_heading * np.abs((th[mask, -1] - tangent_heading + math.pi) % (2 * math.pi) - math.pi)
+            cost[mask] += pl.gamma_heading * np.abs(
+                (th[mask, -1] - tangent_heading + math.pi) % (2 * math.pi) - math.pi
+            )
 
     def _through_turn_in_place(self, cand: CandidateSet, acc_b: np.ndarray, yaw_b: np.ndarray) -> None:
         """At rest: each backup (acc_b, yaw_b: (C, S), braking after the first sub-step) made to
@@ -449,7 +593,9 @@ class Planner:
             yaw_b[c, : r + 1] = cand.yaw[c, : r + 1]
             yaw_b[c, r + 1 :] = cand.yaw[c, r]
 
-    def _memory_disks(self, x: float, y: float, theta: float, v: float, safe_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _memory_disks(
+        self, x: float, y: float, theta: float, v: float, safe_radius: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The disks a backup may use: the current reading's first, then the newest past one, then
         one per _MEMORY_SPACING of path (its largest) over the last memory_m metres. Each past
         disk is shrunk by memory_drift per metre travelled since it and by every displacement
@@ -541,7 +687,9 @@ class Planner:
             pts[:, j] = xy[rows, k0] + f[:, None] * (xy[rows, k] - xy[rows, k0])
         return pts
 
-    def costs(self, xy: np.ndarray, first_dv: np.ndarray, hyp: "HypothesisArrays", seg_len: np.ndarray | None = None) -> np.ndarray:
+    def costs(
+        self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays, seg_len: np.ndarray | None = None
+    ) -> np.ndarray:
         """Eq. (4) for candidate paths xy (C, S+1, 2) with first-step speed changes (C,)."""
         pl = self.params.planner
         pts = self.cost_points(xy, seg_len)  # (C, j_max, 2)
@@ -562,9 +710,20 @@ class Planner:
         progress = np.empty(k)
         ox, oy = xy[0, 0]  # every candidate starts at the vehicle: the queries' local origin
         t0 = time.perf_counter()
-        self.kern.boundary_queries(px, py, seg, frac, weight, self.params.estimator.d_step,
-                                   np.ascontiguousarray(uniq[:, 0]), np.ascontiguousarray(uniq[:, 1]),
-                                   float(ox), float(oy), c, progress)
+        self.kern.boundary_queries(
+            px,
+            py,
+            seg,
+            frac,
+            weight,
+            self.params.estimator.d_step,
+            np.ascontiguousarray(uniq[:, 0]),
+            np.ascontiguousarray(uniq[:, 1]),
+            float(ox),
+            float(oy),
+            c,
+            progress,
+        )
         self.query_seconds += time.perf_counter() - t0
         self.queries += k * rep.size
         if pl.distance_quantile is not None:
@@ -574,7 +733,11 @@ class Planner:
         dist = np.empty(k)
         self.kern.query_statistics(c, weight, mode, kq, pl.d_des, dist)
         if mode == kernels.DIST_QUANTILE:
-            dist_term = -pl.gamma1 * np.minimum(dist, pl.d_des) if pl.distance_cost == "paper" else pl.gamma1 * np.abs(dist - pl.d_des)
+            dist_term = (
+                -pl.gamma1 * np.minimum(dist, pl.d_des)
+                if pl.distance_cost == "paper"
+                else pl.gamma1 * np.abs(dist - pl.d_des)
+            )
         else:
             dist_term = (-pl.gamma1 if mode == kernels.DIST_MIN_MEAN else pl.gamma1) * dist
         per_point = (-progress + dist_term)[inverse].reshape(pts.shape[0], pts.shape[1])

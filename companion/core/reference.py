@@ -123,7 +123,9 @@ def _walk_backward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_
     return ctr
 
 
-def init_hypotheses(px, py, ph, pk, sx, sy, theta, d_meas, side, delta, gamma_trans, kappa_max, kappa_sd, d_step, key, max_tries, tried):
+def init_hypotheses(
+    px, py, ph, pk, sx, sy, theta, d_meas, side, delta, gamma_trans, kappa_max, kappa_sd, d_step, key, max_tries, tried
+):
     """Same draws as kernels.init_hypotheses, one particle at a time."""
     n, m = px.shape
     h = m // 2
@@ -150,8 +152,30 @@ def init_hypotheses(px, py, ph, pk, sx, sy, theta, d_meas, side, delta, gamma_tr
                 break
 
 
-def update_hypotheses(px, py, ph, pk, sx, sy, theta, d_meas, side, delta, kappa_max, kappa_sd, d_step, key,
-                      out_d, out_kappa, out_qx, out_qy, out_seg, out_frac, out_valid, out_shifted):
+def update_hypotheses(
+    px,
+    py,
+    ph,
+    pk,
+    sx,
+    sy,
+    theta,
+    d_meas,
+    side,
+    delta,
+    kappa_max,
+    kappa_sd,
+    d_step,
+    key,
+    out_d,
+    out_kappa,
+    out_qx,
+    out_qy,
+    out_seg,
+    out_frac,
+    out_valid,
+    out_shifted,
+):
     n, m = px.shape
     h = m // 2
     kappa_step = kappa_sd * math.sqrt(d_step)
@@ -302,7 +326,9 @@ def filter_profiles(raw, last, k, out):
         out[:, j] = w
 
 
-def rollout_track(x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h, v_max, out_xy, out_len, out_v, out_th, out_yaw):
+def rollout_track(
+    x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h, v_max, out_xy, out_len, out_v, out_th, out_yaw
+):
     """Heading-tracking rollout, candidate by candidate, with the scalar closed form."""
     c, s = acc.shape
     for ci in range(c):

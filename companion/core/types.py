@@ -41,7 +41,7 @@ class Setpoint:
     yaw_rate: float  # rad/s, map frame (CCW positive)
 
     @staticmethod
-    def stop() -> "Setpoint":
+    def stop() -> Setpoint:
         return Setpoint(0.0, 0.0)
 
 

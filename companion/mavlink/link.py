@@ -47,15 +47,14 @@ import math
 import select
 import time
 from collections import deque
-
-import numpy as np
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from companion.mavlink.profiles import VehicleProfile, select_profile
 from companion.core.types import Pose
+from companion.mavlink.profiles import VehicleProfile, select_profile
 from protocols import frames
 from protocols import mavlink_contract as mc
 
@@ -246,8 +245,9 @@ class CompanionLink:
         # vehicle profile: fixed by the overrides when both are given, else from the first HEARTBEAT
         self.profile: VehicleProfile | None = None
         if config.autopilot is not None and config.vehicle_type is not None:
-            self.profile = select_profile(None, None, autopilot_override=config.autopilot,
-                                          vehicle_override=config.vehicle_type)
+            self.profile = select_profile(
+                None, None, autopilot_override=config.autopilot, vehicle_override=config.vehicle_type
+            )
         # altitude above home (m, up) and climb rate (m/s, up): LOCAL_POSITION_NED -z / -vz, or
         # GLOBAL_POSITION_INT relative_alt when no LOCAL_POSITION_NED has come; None until known
         self.altitude_m: float | None = None
@@ -366,12 +366,22 @@ class CompanionLink:
             c.heartbeats += 1
             armed = bool(msg.base_mode & C.MAV_MODE_FLAG_SAFETY_ARMED)
             if self.profile is None:
-                self.profile = select_profile(int(msg.autopilot), int(msg.type), autopilot_override=cfg.autopilot,
-                                              vehicle_override=cfg.vehicle_type)
+                self.profile = select_profile(
+                    int(msg.autopilot),
+                    int(msg.type),
+                    autopilot_override=cfg.autopilot,
+                    vehicle_override=cfg.vehicle_type,
+                )
             prof = self.profile
-            hb = VehicleHeartbeat(int(msg.custom_mode), prof.mode_name(int(msg.custom_mode)), armed,
-                                  int(msg.system_status), int(msg.type), int(msg.autopilot),
-                                  prof.in_control_mode(int(msg.custom_mode)))
+            hb = VehicleHeartbeat(
+                int(msg.custom_mode),
+                prof.mode_name(int(msg.custom_mode)),
+                armed,
+                int(msg.system_status),
+                int(msg.type),
+                int(msg.autopilot),
+                prof.in_control_mode(int(msg.custom_mode)),
+            )
             self.heartbeat = hb
             self.last_heartbeat_s = now
             self.last_heartbeat_vehicle_ms = self.vehicle_time_ms
@@ -438,8 +448,9 @@ class CompanionLink:
             c.old_readings += 1
             return
         self._recent_keys.append(key)
-        valid = mc.distance_reading_valid(int(msg.current_distance), int(msg.min_distance), int(msg.max_distance),
-                                          int(msg.signal_quality))
+        valid = mc.distance_reading_valid(
+            int(msg.current_distance), int(msg.min_distance), int(msg.max_distance), int(msg.signal_quality)
+        )
         r = DistanceReading(tbm, msg.current_distance / 100.0, side, valid, int(msg.orientation), src_comp, now)
         c.readings += 1
         if not valid:
@@ -451,8 +462,9 @@ class CompanionLink:
 
     # --- sector forms (companion.mavlink.sectors) --------------------------------------------------------
 
-    def _emit_sector_reading(self, tbm: int, m: Any, src_comp: int, now: float, events: list[Any],
-                             orientation: int) -> None:
+    def _emit_sector_reading(
+        self, tbm: int, m: Any, src_comp: int, now: float, events: list[Any], orientation: int
+    ) -> None:
         c = self.counters
         if self.last_reading is not None and tbm <= self.last_reading.time_boot_ms:
             c.old_readings += 1
@@ -468,8 +480,17 @@ class CompanionLink:
                 side = self._last_known_side
         elif m.valid:
             self._last_known_side = m.side
-        r = DistanceReading(tbm, m.d if math.isfinite(m.d) else math.nan, side, m.valid, orientation, src_comp, now,
-                            m.side_known, m.bearing_error)
+        r = DistanceReading(
+            tbm,
+            m.d if math.isfinite(m.d) else math.nan,
+            side,
+            m.valid,
+            orientation,
+            src_comp,
+            now,
+            m.side_known,
+            m.bearing_error,
+        )
         c.readings += 1
         if not m.valid:
             c.invalid_readings += 1
@@ -510,8 +531,16 @@ class CompanionLink:
         lo, hi = max(v[2] for v in sec) / 100.0, min(v[3] for v in sec) / 100.0
         d = np.array([v[1] / 100.0 if v[1] <= v[3] else math.inf for v in sec])
         known = np.array([v[4] != 1 for v in sec])
-        m = S.derive_minimum(d, S.proximity_bearings(), S.PROXIMITY_WIDTH, min_distance=lo, max_distance=hi, known=known,
-                             prefer_side=self._last_known_side, side_margin=self.config.sector_side_margin_m)
+        m = S.derive_minimum(
+            d,
+            S.proximity_bearings(),
+            S.PROXIMITY_WIDTH,
+            min_distance=lo,
+            max_distance=hi,
+            known=known,
+            prefer_side=self._last_known_side,
+            side_margin=self.config.sector_side_margin_m,
+        )
         self._emit_sector_reading(max(v[0] for v in sec), m, src_comp, now, events, m.sector)
 
     def _on_obstacle_distance(self, msg: Any, src_comp: int, now: float, events: list[Any]) -> None:
@@ -520,8 +549,9 @@ class CompanionLink:
 
         tbm = int(msg.time_usec // 1000)
         self._clock(tbm, events)
-        d, known, inc, n = S.obstacle_distance_elements(msg.distances, int(msg.max_distance), int(msg.increment),
-                                                        float(msg.increment_f))
+        d, known, inc, n = S.obstacle_distance_elements(
+            msg.distances, int(msg.max_distance), int(msg.increment), float(msg.increment_f)
+        )
         bearings, width = S.obstacle_distance_geometry(n, inc, float(msg.angle_offset))
         frame = int(msg.frame)
         if frame in (C.MAV_FRAME_GLOBAL, C.MAV_FRAME_LOCAL_NED, C.MAV_FRAME_GLOBAL_RELATIVE_ALT):
@@ -533,9 +563,16 @@ class CompanionLink:
                 bearings = bearings - frames.heading_to_yaw_ned(pose.theta)
         elif frame not in (C.MAV_FRAME_BODY_FRD, C.MAV_FRAME_BODY_NED):
             known = np.zeros_like(known)  # a frame we cannot place: nothing certified
-        m = S.derive_minimum(d, bearings, width, min_distance=msg.min_distance / 100.0,
-                             max_distance=msg.max_distance / 100.0, known=known, prefer_side=self._last_known_side,
-                             side_margin=self.config.sector_side_margin_m)
+        m = S.derive_minimum(
+            d,
+            bearings,
+            width,
+            min_distance=msg.min_distance / 100.0,
+            max_distance=msg.max_distance / 100.0,
+            known=known,
+            prefer_side=self._last_known_side,
+            side_margin=self.config.sector_side_margin_m,
+        )
         self._emit_sector_reading(tbm, m, src_comp, now, events, m.sector)
 
     def _on_odometry(self, msg: Any, events: list[Any]) -> None:
@@ -597,9 +634,23 @@ class CompanionLink:
         cfg = self.config
         vz = float(vz) if math.isfinite(vz) else 0.0
         self._mav.set_position_target_local_ned_send(
-            int(time_boot_ms) & 0xFFFFFFFF, cfg.target_system, cfg.target_component, mc.SETPOINT_FRAME,
-            mc.TYPE_MASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0, float(v), 0.0, vz, 0.0, 0.0, 0.0, 0.0,
-            frames.yaw_rate_map_to_ned(float(yaw_rate_map)))
+            int(time_boot_ms) & 0xFFFFFFFF,
+            cfg.target_system,
+            cfg.target_component,
+            mc.SETPOINT_FRAME,
+            mc.TYPE_MASK_VELOCITY_YAW_RATE,
+            0.0,
+            0.0,
+            0.0,
+            float(v),
+            0.0,
+            vz,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            frames.yaw_rate_map_to_ned(float(yaw_rate_map)),
+        )
         return self._take()
 
     def command_long(self, command: int, *params: float, retry: bool = False) -> bytes:
@@ -608,8 +659,9 @@ class CompanionLink:
         else:
             self._confirmation = 0
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        self._mav.command_long_send(self.config.target_system, self.config.target_component, command,
-                                    self._confirmation, *p[:7])
+        self._mav.command_long_send(
+            self.config.target_system, self.config.target_component, command, self._confirmation, *p[:7]
+        )
         return self._take()
 
     def set_message_interval(self, msgid: int, interval_us: float) -> bytes:
@@ -648,8 +700,13 @@ class CompanionLink:
         return self.set_mode(mc.COPTER_MODE_LAND)
 
     def param_set(self, name: str, value: float) -> bytes:
-        self._mav.param_set_send(self.config.target_system, self.config.target_component, name.encode(),
-                                 float(value), C.MAV_PARAM_TYPE_REAL32)
+        self._mav.param_set_send(
+            self.config.target_system,
+            self.config.target_component,
+            name.encode(),
+            float(value),
+            C.MAV_PARAM_TYPE_REAL32,
+        )
         return self._take()
 
 
@@ -671,8 +728,9 @@ class Transport:
 
         self.url = url
         self.datagram = url.startswith(("udpin:", "udpout:", "udp:", "udpbcast:"))
-        self.conn = mavutil.mavlink_connection(url, source_system=source_system, source_component=source_component,
-                                               baud=baud, autoreconnect=True)
+        self.conn = mavutil.mavlink_connection(
+            url, source_system=source_system, source_component=source_component, baud=baud, autoreconnect=True
+        )
         self.write_errors = 0
 
     def fileno(self) -> int | None:
@@ -735,7 +793,7 @@ def split_frames(data: bytes) -> list[bytes]:
         else:
             out.append(data[i:])
             break
-        out.append(data[i:i + length])
+        out.append(data[i : i + length])
         i += length
     return out
 
@@ -747,4 +805,4 @@ def frame_info(frame: bytes) -> tuple[int, int, int, bytes] | None:
         return None
     n = frame[1]
     msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
-    return msgid, frame[5], frame[6], bytes(frame[10:10 + n])
+    return msgid, frame[5], frame[6], bytes(frame[10 : 10 + n])

@@ -107,8 +107,9 @@ class VehicleProfile:
             return base, float(main), float(sub)
         return base, float(m)
 
-    def takeoff_done(self, custom_mode: int, altitude_m: float | None, climb_mps: float | None,
-                     target_m: float) -> bool:
+    def takeoff_done(
+        self, custom_mode: int, altitude_m: float | None, climb_mps: float | None, target_m: float
+    ) -> bool:
         """Airborne and settled at the take-off altitude (copters; rovers: always True).
 
         ArduPilot: within ``TAKEOFF_TOLERANCE_M`` of ``target_m`` and no longer climbing. PX4: its
@@ -128,8 +129,13 @@ class VehicleProfile:
         return settled and altitude_m >= target_m - TAKEOFF_TOLERANCE_M
 
 
-def select_profile(autopilot: int | None, vehicle_type: int | None, *, autopilot_override: str | None = None,
-                   vehicle_override: str | None = None) -> VehicleProfile:
+def select_profile(
+    autopilot: int | None,
+    vehicle_type: int | None,
+    *,
+    autopilot_override: str | None = None,
+    vehicle_override: str | None = None,
+) -> VehicleProfile:
     """The profile for a vehicle's HEARTBEAT (``autopilot``, ``type``), with CLI overrides."""
     if autopilot_override is not None and autopilot_override not in AUTOPILOTS:
         raise ValueError(f"autopilot must be one of {AUTOPILOTS}, got {autopilot_override!r}")
@@ -140,8 +146,9 @@ def select_profile(autopilot: int | None, vehicle_type: int | None, *, autopilot
     return VehicleProfile(ap, veh)
 
 
-def altitude_hold_vz(altitude_m: float | None, target_m: float, gain: float = ALTITUDE_HOLD_GAIN,
-                     limit: float = ALTITUDE_HOLD_MAX_MPS) -> float:
+def altitude_hold_vz(
+    altitude_m: float | None, target_m: float, gain: float = ALTITUDE_HOLD_GAIN, limit: float = ALTITUDE_HOLD_MAX_MPS
+) -> float:
     """vz (m/s, NED: down positive) of a copter setpoint that holds ``target_m`` above home:
     ``gain * (altitude - target)`` clipped to ``+-limit``; 0 when the altitude is unknown (vz 0 is
     what ArduCopter holds its altitude with: DESIGN section 3)."""

@@ -103,8 +103,17 @@ def sector_side(bearing: float, half_width: float) -> int:
     return 0
 
 
-def derive_minimum(distances_m, bearings, width: float, *, min_distance: float, max_distance: float,
-                   known=None, prefer_side: int | None = None, side_margin: float = 0.0) -> SectorMinimum:
+def derive_minimum(
+    distances_m,
+    bearings,
+    width: float,
+    *,
+    min_distance: float,
+    max_distance: float,
+    known=None,
+    prefer_side: int | None = None,
+    side_margin: float = 0.0,
+) -> SectorMinimum:
     """Minimum distance, side and bearing of a sector set.
 
     distances_m : (n,) m; ``inf`` (or anything > max_distance) = nothing within range.
@@ -161,8 +170,9 @@ def obstacle_distance_geometry(n: int, increment_deg: float, angle_offset_deg: f
     return np.radians(angle_offset_deg + np.arange(n) * increment_deg), width
 
 
-def obstacle_distance_elements(distances_cm, max_distance_cm: int, increment: int, increment_f: float) -> tuple[
-        np.ndarray, np.ndarray, float, int]:
+def obstacle_distance_elements(
+    distances_cm, max_distance_cm: int, increment: int, increment_f: float
+) -> tuple[np.ndarray, np.ndarray, float, int]:
     """Decode OBSTACLE_DISTANCE's array: (distances m with inf = nothing in range, known mask,
     increment deg, number of elements used). Elements beyond 360 deg of coverage are not used;
     a message with no increment covers nothing."""

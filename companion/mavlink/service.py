@@ -20,11 +20,11 @@ Clocks: timeouts are checked on both the caller's monotonic clock and the vehicl
 real-time autopilot and a sped-up SITL. Against a lockstep simulator (``lockstep``: the demo, ``run
 --lockstep``) the vehicle's clock waits for the service, so the link and sensor timeouts count on
 the vehicle's clock alone and the run does not depend on how fast the machine is; the wall clock
-only guards against a vehicle that is gone (``lockstep_guard_s``, said when it fires). The service sends its own HEARTBEAT at
-1 Hz, asks for the streams it needs with SET_MESSAGE_INTERVAL (ArduPilot streams at low default
-rates until asked) and, with ``--engage``, asks for GUIDED and arming, retrying while the vehicle
-refuses (ArduPilot refuses arming until its pre-arm checks pass). SIGINT/SIGTERM: one last zero
-setpoint, exit 0.
+only guards against a vehicle that is gone (``lockstep_guard_s``, said when it fires). The service
+sends its own HEARTBEAT at 1 Hz, asks for the streams it needs with SET_MESSAGE_INTERVAL
+(ArduPilot streams at low default rates until asked) and, with ``--engage``, asks for GUIDED and
+arming, retrying while the vehicle refuses (ArduPilot refuses arming until its pre-arm checks
+pass). SIGINT/SIGTERM: one last zero setpoint, exit 0.
 
 Vehicle profiles (``companion.mavlink.profiles``, chosen by the link from the first HEARTBEAT, or
 ``--autopilot`` / ``--vehicle``): "GUIDED" above means the profile's companion-control mode
@@ -46,20 +46,31 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.core.types import Measurement, Pose
 from companion.mavlink import profiles
 from companion.mavlink.engagement import ENGAGED_STATES, Engagement, Event, State
 from companion.mavlink.link import (
-    MSG_ATTITUDE, MSG_DISTANCE_SENSOR, MSG_EXTENDED_SYS_STATE, MSG_HEARTBEAT, MSG_LOCAL_POSITION_NED, CommandAck,
-    CompanionLink, DistanceReading, LinkConfig, StatusText, VehicleHeartbeat, VehicleRebooted,
+    MSG_ATTITUDE,
+    MSG_DISTANCE_SENSOR,
+    MSG_EXTENDED_SYS_STATE,
+    MSG_HEARTBEAT,
+    MSG_LOCAL_POSITION_NED,
+    CommandAck,
+    CompanionLink,
+    DistanceReading,
+    LinkConfig,
+    StatusText,
+    VehicleHeartbeat,
+    VehicleRebooted,
 )
-from companion.core.types import Measurement
 from protocols import mavlink_contract as mc
-from pymavlink.dialects.v20 import common as mavlink2
 
 
 @dataclass(frozen=True)
@@ -151,14 +162,24 @@ class CompanionService:
     transport : :class:`companion.mavlink.link.Transport` or anything with ``read(timeout) -> [bytes]``,
         ``write(bytes)``, ``datagram``.
     log : a ``SessionLog`` (or None). truth : callable returning the simulator's truth for the log
-        (the demo), or None. on_step : ``f(meas, pose, result, state, truth)`` after every control step (truth: what ``truth()`` gave, or None).
+        (the demo), or None. on_step : ``f(meas, pose, result, state, truth)`` after every control
+        step (truth: what ``truth()`` gave, or None).
     console : ``f(line)`` for status lines and state changes, or None (quiet).
     clock : monotonic seconds (injected).
     """
 
-    def __init__(self, config: ServiceConfig, controller: Any, transport: Any, *, log: Any = None,
-                 truth: Callable[[], Any] | None = None, on_step: Callable[..., None] | None = None,
-                 console: Callable[[str], None] | None = None, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        config: ServiceConfig,
+        controller: Any,
+        transport: Any,
+        *,
+        log: Any = None,
+        truth: Callable[[], Any] | None = None,
+        on_step: Callable[..., None] | None = None,
+        console: Callable[[str], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.config = config
         self.controller = controller
         self.transport = transport
@@ -188,7 +209,7 @@ class CompanionService:
         self._interval_tries = 0
         self._last_statustext = ""
         self._last_setpoint = (0.0, 0.0)
-        self._last_pose = None
+        self._last_pose: Pose | None = None
         self._takeoff_acked = False  # copters: MAV_CMD_NAV_TAKEOFF accepted since the last arming
         self._believed_side: int | None = None  # sector forms: side of the filter's mean bearing
         self._stream_start_tbm: int | None = None  # PX4: vehicle time the proof-of-life stream began
@@ -269,10 +290,16 @@ class CompanionService:
         tr = self.engagement.handle(event)
         if tr is None:
             return
-        self._say(f"{tr.old} -> {tr.new} ({tr.event}); mode {self.link.mode_name}, "
-                  f"{'armed' if self.link.armed else 'disarmed'}, sensor {self.sensor}")
-        if (self.config.lockstep and self._pending is not None and tr.new in ENGAGED_STATES
-                and tr.old not in ENGAGED_STATES):
+        self._say(
+            f"{tr.old} -> {tr.new} ({tr.event}); mode {self.link.mode_name}, "
+            f"{'armed' if self.link.armed else 'disarmed'}, sensor {self.sensor}"
+        )
+        if (
+            self.config.lockstep
+            and self._pending is not None
+            and tr.new in ENGAGED_STATES
+            and tr.old not in ENGAGED_STATES
+        ):
             # lockstep: a reading that came before the vehicle said it is ready is not stepped.
             # Whether it is still pending here depends only on how the frames were batched (a busy
             # machine reads more at once), and stepping it would start a different run.
@@ -295,8 +322,10 @@ class CompanionService:
     def _on_event(self, ev: Any, now: float) -> None:
         if isinstance(ev, VehicleHeartbeat):
             if self.link.counters.heartbeats == 1:
-                self._say(f"vehicle {self.config.link.target_system}/{self.config.link.target_component}: "
-                          f"mode {ev.mode_name}, {'armed' if ev.armed else 'disarmed'}")
+                self._say(
+                    f"vehicle {self.config.link.target_system}/{self.config.link.target_component}: "
+                    f"mode {ev.mode_name}, {'armed' if ev.armed else 'disarmed'}"
+                )
                 prof = self.link.profile
                 if prof is not None:
                     self._say(f"vehicle profile {prof.key} (companion control in {prof.control_mode_name})")
@@ -335,8 +364,9 @@ class CompanionService:
             return True
         if self.engagement.state in (State.OVERRIDE, State.LINK_LOST):  # handed back in the air
             alt = self.link.altitude_m
-            return (self.link.landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR
-                    or (alt is not None and alt >= 0.5 * self.config.altitude_m))
+            return self.link.landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR or (
+                alt is not None and alt >= 0.5 * self.config.altitude_m
+            )
         return prof.takeoff_done(hb.mode, self.link.altitude_m, self.link.climb_mps, self.config.altitude_m)
 
     def _vz(self) -> float:
@@ -391,10 +421,12 @@ class CompanionService:
 
     def _request_streams(self, now: float) -> None:
         us = 1e6 / self.config.rate_hz
-        rng_msg = (mavlink2.MAVLINK_MSG_ID_OBSTACLE_DISTANCE if self.config.link.sensor_form == "obstacle-distance"
-                   else MSG_DISTANCE_SENSOR)
-        self._intervals_todo = [(rng_msg, us), (MSG_LOCAL_POSITION_NED, us), (MSG_ATTITUDE, us),
-                                (MSG_HEARTBEAT, 1e6)]
+        rng_msg = (
+            mavlink2.MAVLINK_MSG_ID_OBSTACLE_DISTANCE
+            if self.config.link.sensor_form == "obstacle-distance"
+            else MSG_DISTANCE_SENSOR
+        )
+        self._intervals_todo = [(rng_msg, us), (MSG_LOCAL_POSITION_NED, us), (MSG_ATTITUDE, us), (MSG_HEARTBEAT, 1e6)]
         if self.link.profile is not None and self.link.profile.multicopter:
             self._intervals_todo.append((MSG_EXTENDED_SYS_STATE, 1e6))  # landed state
         self._intervals_inflight = []
@@ -459,9 +491,14 @@ class CompanionService:
         altitude hold), one per new vehicle time or control period. PX4 ignores them outside
         OFFBOARD; they let ``--engage`` (or the pilot) switch to it."""
         prof, hb = self.link.profile, self.link.heartbeat
-        streaming = (prof is not None and prof.needs_proof_of_life and hb is not None and hb.armed
-                     and self.engagement.state in (State.WAITING_FOR_PILOT, State.ENGAGING, State.OVERRIDE)
-                     and self._airborne())
+        streaming = (
+            prof is not None
+            and prof.needs_proof_of_life
+            and hb is not None
+            and hb.armed
+            and self.engagement.state in (State.WAITING_FOR_PILOT, State.ENGAGING, State.OVERRIDE)
+            and self._airborne()
+        )
         if not streaming:
             self._stream_start_tbm = None
             return
@@ -474,7 +511,8 @@ class CompanionService:
         if self._stream_start_tbm is None:
             self._stream_start_tbm = tbm
         if self.engagement.requesting and self._proof_of_life_s() >= self.config.proof_of_life_s > (
-                ((self._last_stream_tbm or tbm) - self._stream_start_tbm) / 1000.0):
+            ((self._last_stream_tbm or tbm) - self._stream_start_tbm) / 1000.0
+        ):
             self._next_engage = now  # the stream just became long enough: ask for OFFBOARD now
         new_time = self._last_stream_tbm is None or tbm > self._last_stream_tbm
         if new_time or now - self._last_stream_wall >= 1.0 / self.config.rate_hz:
@@ -505,8 +543,13 @@ class CompanionService:
         else:
             self.sensor = "ok"
         hb, prof = self.link.heartbeat, self.link.profile
-        if (hb is not None and prof is not None and prof.multicopter
-                and self.engagement.state in (State.WAITING_FOR_PILOT, State.ENGAGING) and self._vehicle_ready(hb)):
+        if (
+            hb is not None
+            and prof is not None
+            and prof.multicopter
+            and self.engagement.state in (State.WAITING_FOR_PILOT, State.ENGAGING)
+            and self._vehicle_ready(hb)
+        ):
             # a copter reaches its altitude between heartbeats: engage on the pose that shows it
             self._transition(Event.VEHICLE_READY, now)
         if self.sensor == "ok":
@@ -535,12 +578,16 @@ class CompanionService:
             "link": "lost" if e.state is State.LINK_LOST else ("ok" if self.link.vehicle_seen else "unknown"),
             "sensor": {"no_pose": "stale"}.get(self.sensor, self.sensor),
             "failsafe": e.failsafe,
-            "extra": {"state": e.state.value, "controller_resets": self.stats.controller_resets,
-                      "logging": self.logging_status(), "log_dropped": self.log_dropped()},
+            "extra": {
+                "state": e.state.value,
+                "controller_resets": self.stats.controller_resets,
+                "logging": self.logging_status(),
+                "log_dropped": self.log_dropped(),
+            },
         }
 
     def logging_status(self) -> str:
-        """"off" (no log), "ok", "dropping: <n> items dropped" (a live run's telemetry queue was
+        """ "off" (no log), "ok", "dropping: <n> items dropped" (a live run's telemetry queue was
         full) or "stopped: <reason>" (disk full, unwritable: DESIGN section 7)."""
         if self.log is None:
             return "off"
@@ -613,8 +660,10 @@ class CompanionService:
             if cfg.lockstep:
                 lost = veh > cfg.link_timeout_s or wall > cfg.lockstep_guard_s
                 if lost and veh <= cfg.link_timeout_s and self.engagement.state is not State.LINK_LOST:
-                    self._say(f"no vehicle heartbeat for {wall:.0f} s of wall time while the vehicle's clock stood "
-                              f"still (lockstep guard {cfg.lockstep_guard_s:g} s): the vehicle is gone")
+                    self._say(
+                        f"no vehicle heartbeat for {wall:.0f} s of wall time while the vehicle's clock stood "
+                        f"still (lockstep guard {cfg.lockstep_guard_s:g} s): the vehicle is gone"
+                    )
             else:
                 lost = max(wall, veh) > cfg.link_timeout_s
             if lost:
@@ -663,27 +712,45 @@ class CompanionService:
         link = "lost" if e.state is State.LINK_LOST else ("ok" if L.vehicle_seen else "none")
         c = L.counters
         ignored = c.bad_frames + c.truncated + c.other_system + c.other_component + c.other_target
-        return (f"{e.state.value:<19} mode {L.mode_name:<7} {armed:<8} {sens}  link {link}  "
-                f"v {v:4.2f} m/s  cmd {self._last_setpoint[0]:4.2f} m/s {self._last_setpoint[1]:+5.2f} rad/s  "
-                f"odo {self.stats.odometer_m:6.1f} m  steps {self.stats.updates}  "
-                f"depletions {getattr(self.controller, 'depletions', 0)}  ignored {ignored}"
-                + ("" if self.logging_status() in ("ok", "off") else
-                   f"  LOG DROPPED {self.log_dropped()}" if self.logging_status().startswith("dropping") else
-                   "  LOGGING STOPPED"))
+        return (
+            f"{e.state.value:<19} mode {L.mode_name:<7} {armed:<8} {sens}  link {link}  "
+            f"v {v:4.2f} m/s  cmd {self._last_setpoint[0]:4.2f} m/s {self._last_setpoint[1]:+5.2f} rad/s  "
+            f"odo {self.stats.odometer_m:6.1f} m  steps {self.stats.updates}  "
+            f"depletions {getattr(self.controller, 'depletions', 0)}  ignored {ignored}"
+            + (
+                ""
+                if self.logging_status() in ("ok", "off")
+                else f"  LOG DROPPED {self.log_dropped()}"
+                if self.logging_status().startswith("dropping")
+                else "  LOGGING STOPPED"
+            )
+        )
 
     def _emit_status(self, now: float) -> None:
         """A status message for the log and Zenoh outside control steps (state changes, 1 Hz)."""
         if self.log is None or self.engagement.commanding:
             return  # while commanding, every step carries its status
         st = self._state()
-        health = "failed" if st["failsafe"] not in ("none",) or st["link"] == "lost" else (
-            "degraded" if st["sensor"] != "ok" else "ok")
+        health = (
+            "failed"
+            if st["failsafe"] not in ("none",) or st["link"] == "lost"
+            else ("degraded" if st["sensor"] != "ok" else "ok")
+        )
         msg = {
-            "t_ns": int(round(self._t_log() * 1e9)), "vehicle": self.config.vehicle, "mode": st["mode"],
-            "armed": st["armed"], "commanding": False, "link": st["link"], "sensor": st["sensor"],
-            "failsafe": st["failsafe"], "step_status": self.engagement.state.value, "health": health,
+            "t_ns": int(round(self._t_log() * 1e9)),
+            "vehicle": self.config.vehicle,
+            "mode": st["mode"],
+            "armed": st["armed"],
+            "commanding": False,
+            "link": st["link"],
+            "sensor": st["sensor"],
+            "failsafe": st["failsafe"],
+            "step_status": self.engagement.state.value,
+            "health": health,
             "speed": float(self._last_pose.v) if self._last_pose is not None else 0.0,
-            "depletions": int(getattr(self.controller, "depletions", 0)), "laps": None, "timings_ms": {},
+            "depletions": int(getattr(self.controller, "depletions", 0)),
+            "laps": None,
+            "timings_ms": {},
             "extra": st["extra"],
         }
         try:
@@ -722,8 +789,10 @@ class CompanionService:
             "zero_setpoints": self.stats.zero_setpoints,
             "controller_resets": self.stats.controller_resets,
             "startup_s": self.stats.first_setpoint_process_age_s,
-            "update_ms_p50": pct(upd, 50), "update_ms_p99": pct(upd, 99),
-            "service_latency_ms_p50": pct(lat, 50), "service_latency_ms_p99": pct(lat, 99),
+            "update_ms_p50": pct(upd, 50),
+            "update_ms_p99": pct(upd, 99),
+            "service_latency_ms_p50": pct(lat, 50),
+            "service_latency_ms_p99": pct(lat, 99),
             "depletions": int(getattr(self.controller, "depletions", 0)),
             "odometer_m": self.stats.odometer_m,
             "transitions": [f"{t.old.value}->{t.new.value}" for t in self.engagement.history],

@@ -86,9 +86,14 @@ class SigningCounters:
         return self.bad_signature + self.replayed + self.unsigned
 
     def as_dict(self) -> dict[str, Any]:
-        return {"good": self.good, "bad_signature": self.bad_signature, "replayed": self.replayed,
-                "unsigned": self.unsigned, "refused": self.refused,
-                "refused_by_msgid": dict(self.refused_by_msgid)}
+        return {
+            "good": self.good,
+            "bad_signature": self.bad_signature,
+            "replayed": self.replayed,
+            "unsigned": self.unsigned,
+            "refused": self.refused,
+            "refused_by_msgid": dict(self.refused_by_msgid),
+        }
 
 
 class LinkSigning:
@@ -98,8 +103,14 @@ class LinkSigning:
     (injected; the edge passes ``time.time()``), the initial timestamp.
     """
 
-    def __init__(self, key: bytes, *, link_id: int = 0, now_unix: float | None = None,
-                 allow_unsigned: frozenset[int] = frozenset()):
+    def __init__(
+        self,
+        key: bytes,
+        *,
+        link_id: int = 0,
+        now_unix: float | None = None,
+        allow_unsigned: frozenset[int] = frozenset(),
+    ):
         if len(key) != 32:
             raise FieldError("signing-key", f"the secret must be 32 bytes, got {len(key)}")
         self.key = bytes(key)

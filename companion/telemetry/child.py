@@ -24,8 +24,12 @@ def spawn(module: str) -> tuple[subprocess.Popen, Connection, Connection]:
     root = str(Path(__file__).resolve().parents[2])  # where companion/ and protocols/ are
     env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     try:
-        proc = subprocess.Popen([sys.executable, "-m", module, str(to_r), str(from_w)],
-                                pass_fds=(to_r, from_w), stdin=subprocess.DEVNULL, env=env)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", module, str(to_r), str(from_w)],
+            pass_fds=(to_r, from_w),
+            stdin=subprocess.DEVNULL,
+            env=env,
+        )
     except BaseException:
         os.close(to_w)
         os.close(from_r)

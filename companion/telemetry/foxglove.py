@@ -43,8 +43,9 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Mapping
 from multiprocessing.connection import Client, Connection, Listener
-from typing import Any, Mapping
+from typing import Any
 
 from companion.telemetry.child import spawn
 from protocols import topics as T
@@ -104,7 +105,7 @@ def schema_name_of(topic_name: str) -> str | None:
 class _Listener:
     """The SDK's server listener: counts subscriptions and asks for latched messages again."""
 
-    def __init__(self, server: "FoxgloveServer") -> None:
+    def __init__(self, server: FoxgloveServer) -> None:
         self._server = server
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
@@ -122,8 +123,14 @@ class FoxgloveServer:
     (advertised to viewers), or None for live data.
     """
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, backlog: int = VIEWER_BACKLOG,
-                 name: str = SERVER_NAME) -> None:
+    def __init__(
+        self,
+        host: str = DEFAULT_HOST,
+        port: int = DEFAULT_PORT,
+        *,
+        backlog: int = VIEWER_BACKLOG,
+        name: str = SERVER_NAME,
+    ) -> None:
         self.host = host
         self.requested_port = int(port)
         self.port: int | None = None
@@ -133,8 +140,8 @@ class FoxgloveServer:
         self.errors = 0
         self.subscriptions = 0  # current (viewer, channel) subscriptions
         self.subscribed_ever = 0
-        self._context = None
-        self._server = None
+        self._context: Any = None
+        self._server: Any = None
         self._channels: dict[str, Any] = {}
         self._latest: dict[str, tuple[int, bytes]] = {}  # latched topics: last (t_ns, data)
         self._lock = threading.Lock()
@@ -144,15 +151,20 @@ class FoxgloveServer:
         self._resender: threading.Thread | None = None
         self._closing = False
 
-    def open(self) -> "FoxgloveServer":
+    def open(self) -> FoxgloveServer:
         """Start listening; a taken port or a bad host is a :class:`FieldError` (``--foxglove``)."""
         import foxglove
 
         self._context = foxglove.Context()
         try:
-            self._server = foxglove.start_server(name=self.name, host=self.host, port=self.requested_port,
-                                                 context=self._context, server_listener=_Listener(self),
-                                                 message_backlog_size=self.backlog)
+            self._server = foxglove.start_server(
+                name=self.name,
+                host=self.host,
+                port=self.requested_port,
+                context=self._context,
+                server_listener=_Listener(self),  # type: ignore[arg-type]  # duck-typed listener
+                message_backlog_size=self.backlog,
+            )
         except Exception as exc:  # the SDK raises a RuntimeError-like error for a taken port
             raise FieldError("--foxglove", f"cannot serve on {self.host}:{self.requested_port}: {exc}") from None
         self.port = int(self._server.port)
@@ -178,8 +190,9 @@ class FoxgloveServer:
             with self._channels_lock:
                 ch = self._channels.get(mcap_topic)
                 if ch is None:
-                    ch = foxglove.Channel(mcap_topic, schema=schema, message_encoding=T.MESSAGE_ENCODING,
-                                          context=self._context)
+                    ch = foxglove.Channel(
+                        mcap_topic, schema=schema, message_encoding=T.MESSAGE_ENCODING, context=self._context
+                    )
                     self._channels[mcap_topic] = ch
         return ch
 
@@ -199,7 +212,9 @@ class FoxgloveServer:
         except Exception as exc:  # one bad message must not stop the others
             self.errors += 1
             if self.errors == 1:
-                print(f"companion: Foxglove: could not send on {mcap_topic}: {type(exc).__name__}: {exc}", file=sys.stderr)
+                print(
+                    f"companion: Foxglove: could not send on {mcap_topic}: {type(exc).__name__}: {exc}", file=sys.stderr
+                )
 
     def _subscribed(self, mcap_topic: str, delta: int) -> None:
         # runs on the SDK's thread: only note it; the resender thread logs
@@ -233,8 +248,13 @@ class FoxgloveServer:
             return self._cv.wait_for(lambda: self.subscribed_ever > 0, max(0.0, timeout))
 
     def stats(self) -> dict[str, Any]:
-        return {"port": self.port, "logged": self.logged, "errors": self.errors, "channels": len(self._channels),
-                "subscriptions": self.subscriptions}
+        return {
+            "port": self.port,
+            "logged": self.logged,
+            "errors": self.errors,
+            "channels": len(self._channels),
+            "subscriptions": self.subscriptions,
+        }
 
     def close(self) -> None:
         """Stop serving. With a viewer subscribed, first give the messages still in its backlog
@@ -258,7 +278,7 @@ class FoxgloveServer:
             except Exception:
                 pass
 
-    def __enter__(self) -> "FoxgloveServer":
+    def __enter__(self) -> FoxgloveServer:
         return self.open() if self._server is None else self
 
     def __exit__(self, *exc: Any) -> None:
@@ -399,6 +419,7 @@ class FoxgloveRelay:
         self.port: int | None = None
         self.stats: dict[str, Any] = {}
         self._authkey = os.urandom(32)
+        self._proc: subprocess.Popen | None
         self._proc, self._ctl, self._replies = spawn("companion.telemetry.foxglove")
         self._ctl.send({"host": host, "port": int(port), "authkey": self._authkey, "backlog": int(backlog)})
         reply = None
@@ -448,7 +469,7 @@ class FoxgloveRelay:
         self._proc = None
         return self.stats
 
-    def __enter__(self) -> "FoxgloveRelay":
+    def __enter__(self) -> FoxgloveRelay:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -457,9 +478,15 @@ class FoxgloveRelay:
 
 def add_argument(p: Any, *, what: str = "the telemetry") -> None:
     """``--foxglove [HOST:]PORT`` on a subcommand's parser (``run``, ``demo``, ``replay``)."""
-    p.add_argument("--foxglove", nargs="?", const="", default=None, metavar="[HOST:]PORT",
-                   help=f"serve {what} to Foxglove/Lichtblick on a WebSocket (default 127.0.0.1:{DEFAULT_PORT}; "
-                        "a HOST such as 0.0.0.0 serves the network; PORT 0 picks a free one)")
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="[HOST:]PORT",
+        help=f"serve {what} to Foxglove/Lichtblick on a WebSocket (default 127.0.0.1:{DEFAULT_PORT}; "
+        "a HOST such as 0.0.0.0 serves the network; PORT 0 picks a free one)",
+    )
 
 
 def start_relay(args: Any, say: Any = None) -> FoxgloveRelay | None:

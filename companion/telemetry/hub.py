@@ -56,9 +56,10 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from functools import lru_cache
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -189,10 +190,10 @@ def convergence_halfdisk(
     # arc from the line (+u end) through the normal to (-u end), at radius r, offset by the strip
     a0 = math.asin(min(strip / r, 1.0)) if r > 0 else 0.0
     a = np.linspace(a0, math.pi - a0, n)
-    arc = np.column_stack(
-        [x + r * (np.cos(a) * ux + np.sin(a) * nx), y + r * (np.cos(a) * uy + np.sin(a) * ny)]
+    arc = np.column_stack([x + r * (np.cos(a) * ux + np.sin(a) * nx), y + r * (np.cos(a) * uy + np.sin(a) * ny)])
+    chord = np.array(
+        [[x - h * ux + strip * nx, y - h * uy + strip * ny], [x + h * ux + strip * nx, y + h * uy + strip * ny]]
     )
-    chord = np.array([[x - h * ux + strip * nx, y - h * uy + strip * ny], [x + h * ux + strip * nx, y + h * uy + strip * ny]])
     return np.vstack([arc, chord])
 
 
@@ -297,7 +298,14 @@ def scene_message(
             "top_scale": 1.0,
             "color": _rgba(0.2, 0.8, 0.3, 0.12),
         }
-        add(_entity(stamp, "safe_disk", cylinders=[disk], lines=[_line(_circle(pose.x, pose.y, r), _rgba(0.2, 0.8, 0.3, 0.8), 0.02, loop=True)]))
+        add(
+            _entity(
+                stamp,
+                "safe_disk",
+                cylinders=[disk],
+                lines=[_line(_circle(pose.x, pose.y, r), _rgba(0.2, 0.8, 0.3, 0.8), 0.02, loop=True)],
+            )
+        )
         if _f(plan.line_angle) is not None:
             # Kept half: the one toward the travel direction. The planner may report it
             # (extra["travel_side"] = +1 left of the line, -1 right); otherwise the half that
@@ -305,10 +313,20 @@ def scene_message(
             side = extra.get("travel_side")
             if side is None:
                 la = float(plan.line_angle)
-                side = 1.0 if (-math.sin(la) * math.cos(pose.theta) + math.cos(la) * math.sin(pose.theta)) >= 0 else -1.0
-            outline = convergence_halfdisk(pose.x, pose.y, r, float(plan.line_angle), float(side), float(extra.get("d_dec", 0.0)))
+                side = (
+                    1.0 if (-math.sin(la) * math.cos(pose.theta) + math.cos(la) * math.sin(pose.theta)) >= 0 else -1.0
+                )
+            outline = convergence_halfdisk(
+                pose.x, pose.y, r, float(plan.line_angle), float(side), float(extra.get("d_dec", 0.0))
+            )
             if len(outline):
-                add(_entity(stamp, "convergence_halfdisk", lines=[_line(outline, _rgba(0.3, 0.5, 1.0, 0.9), 0.015, loop=True)]))
+                add(
+                    _entity(
+                        stamp,
+                        "convergence_halfdisk",
+                        lines=[_line(outline, _rgba(0.3, 0.5, 1.0, 0.9), 0.015, loop=True)],
+                    )
+                )
     if hypotheses is not None and len(hypotheses):
         rows = _hypothesis_rows_ if _hypothesis_rows_ is not None else _hypothesis_rows(hypotheses)
         color = _rgba(0.1, 0.4, 1.0, 0.35)
@@ -320,14 +338,28 @@ def scene_message(
         add(_entity(stamp, "plan", lines=lines))
     if estimate is not None and _f(estimate.nearest_mean_x) is not None and _f(estimate.nearest_mean_y) is not None:
         sph = {
-            "pose": {"position": {"x": round(float(estimate.nearest_mean_x), _ROUND), "y": round(float(estimate.nearest_mean_y), _ROUND), "z": 0.0}, "orientation": _quat_yaw(0.0)},
+            "pose": {
+                "position": {
+                    "x": round(float(estimate.nearest_mean_x), _ROUND),
+                    "y": round(float(estimate.nearest_mean_y), _ROUND),
+                    "z": 0.0,
+                },
+                "orientation": _quat_yaw(0.0),
+            },
             "size": {"x": 0.08, "y": 0.08, "z": 0.08},
             "color": _rgba(0.1, 0.3, 1.0, 1.0),
         }
         add(_entity(stamp, "nearest_mean", spheres=[sph]))
     if truth is not None:
         sph = {
-            "pose": {"position": {"x": round(float(truth.nearest_x), _ROUND), "y": round(float(truth.nearest_y), _ROUND), "z": 0.0}, "orientation": _quat_yaw(0.0)},
+            "pose": {
+                "position": {
+                    "x": round(float(truth.nearest_x), _ROUND),
+                    "y": round(float(truth.nearest_y), _ROUND),
+                    "z": 0.0,
+                },
+                "orientation": _quat_yaw(0.0),
+            },
             "size": {"x": 0.06, "y": 0.06, "z": 0.06},
             "color": _rgba(0.0, 0.0, 0.0, 1.0),
         }
@@ -340,7 +372,12 @@ def scene_message(
 def obstacle_message(t_ns: int, polyline: Any, closed: bool = True) -> dict:
     """``scene/obstacle``: the obstacle boundary (M, 2) m as one grey line (loop when closed)."""
     stamp = T.foxglove_time(t_ns)
-    return {"deletions": [], "entities": [_entity(stamp, "obstacle", lines=[_line(polyline, _rgba(0.35, 0.35, 0.35, 1.0), 0.05, loop=closed)])]}
+    return {
+        "deletions": [],
+        "entities": [
+            _entity(stamp, "obstacle", lines=[_line(polyline, _rgba(0.35, 0.35, 0.35, 1.0), 0.05, loop=closed)])
+        ],
+    }
 
 
 def tf_message(vehicle: str, t_ns: int, pose: Any) -> dict:
@@ -359,12 +396,24 @@ LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
 
 def log_message(t_ns: int, level: int, text: str, name: str = "companion") -> dict:
     """foxglove.Log (level: 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL)."""
-    return {"timestamp": T.foxglove_time(t_ns), "level": int(level), "message": str(text), "name": name, "file": "", "line": 0}
+    return {
+        "timestamp": T.foxglove_time(t_ns),
+        "level": int(level),
+        "message": str(text),
+        "name": name,
+        "file": "",
+        "line": 0,
+    }
 
 
 def config_message(vehicle: str, t_ns: int, config: Mapping[str, Any], seed: int | None) -> dict:
     """companion.Config: the run's configuration (a JSON-able mapping) and seed."""
-    return {"t_ns": int(t_ns), "vehicle": vehicle, "seed": None if seed is None else int(seed), "config": json.loads(json.dumps(config, default=str))}
+    return {
+        "t_ns": int(t_ns),
+        "vehicle": vehicle,
+        "seed": None if seed is None else int(seed),
+        "config": json.loads(json.dumps(config, default=str)),
+    }
 
 
 def _mavlink_header(data: bytes) -> tuple[int | None, int | None, int | None]:
@@ -452,20 +501,54 @@ def messages_from_step(
     est = result.estimate
     plan = result.plan
     out: list[tuple[str, dict]] = []
-    out.append(("sensor", {"t_ns": t_ns, "t": float(measurement.t), "d": _f(measurement.d), "side": int(measurement.side), "valid": bool(measurement.valid)}))
-    out.append(("pose", {"t_ns": t_ns, "t": float(pose.t), "x": float(pose.x), "y": float(pose.y), "theta": float(pose.theta), "v": float(pose.v)}))
+    out.append(
+        (
+            "sensor",
+            {
+                "t_ns": t_ns,
+                "t": float(measurement.t),
+                "d": _f(measurement.d),
+                "side": int(measurement.side),
+                "valid": bool(measurement.valid),
+            },
+        )
+    )
+    out.append(
+        (
+            "pose",
+            {
+                "t_ns": t_ns,
+                "t": float(pose.t),
+                "x": float(pose.x),
+                "y": float(pose.y),
+                "theta": float(pose.theta),
+                "v": float(pose.v),
+            },
+        )
+    )
     out.append(("tf", tf_message(vehicle, t_ns, pose)))
     if est is not None:
-        out.append(("estimate", {
-            "t_ns": t_ns,
-            "alpha_mean": _f(est.alpha_mean), "alpha_std": _f(est.alpha_std),
-            "alpha_min": _f(est.alpha_min), "alpha_max": _f(est.alpha_max),
-            "d_mean": _f(est.d_mean), "d_std": _f(est.d_std),
-            "kappa_mean": _f(est.kappa_mean), "kappa_std": _f(est.kappa_std),
-            "valid_particles": int(est.valid_particles), "depletions": int(est.depletions),
-            "depleted": bool(est.depleted),
-            "nearest_mean_x": _f(est.nearest_mean_x), "nearest_mean_y": _f(est.nearest_mean_y),
-        }))
+        out.append(
+            (
+                "estimate",
+                {
+                    "t_ns": t_ns,
+                    "alpha_mean": _f(est.alpha_mean),
+                    "alpha_std": _f(est.alpha_std),
+                    "alpha_min": _f(est.alpha_min),
+                    "alpha_max": _f(est.alpha_max),
+                    "d_mean": _f(est.d_mean),
+                    "d_std": _f(est.d_std),
+                    "kappa_mean": _f(est.kappa_mean),
+                    "kappa_std": _f(est.kappa_std),
+                    "valid_particles": int(est.valid_particles),
+                    "depletions": int(est.depletions),
+                    "depleted": bool(est.depleted),
+                    "nearest_mean_x": _f(est.nearest_mean_x),
+                    "nearest_mean_y": _f(est.nearest_mean_y),
+                },
+            )
+        )
     hyp = result.extra.get("hypotheses") if (visual and result.extra) else None
     sample = None
     sample_rows = None
@@ -481,50 +564,104 @@ def messages_from_step(
         cand = [
             {"first_dv": _f(dv), "lambda": _f(lam), "cost": _f(c), "feasible": bool(ok)}
             for dv, lam, c, ok in zip(
-                np.asarray(plan.candidate_first_dv).tolist(), np.asarray(plan.candidate_lambda).tolist(),
-                np.asarray(plan.candidate_cost).tolist(), np.asarray(plan.candidate_feasible).tolist(),
+                np.asarray(plan.candidate_first_dv).tolist(),
+                np.asarray(plan.candidate_lambda).tolist(),
+                np.asarray(plan.candidate_cost).tolist(),
+                np.asarray(plan.candidate_feasible).tolist(),
             )
         ]
         chosen_full, chosen_rows = _chosen_rows(plan.chosen_path)
-        out.append(("plan", {
-            "t_ns": t_ns, "safe_radius": _f(plan.safe_radius), "line_angle": _f(plan.line_angle),
-            "chosen": int(plan.chosen), "fallback": bool(plan.fallback), "recovery": bool(plan.recovery),
-            "chosen_path": chosen_full, "candidates": cand,
-        }))
+        out.append(
+            (
+                "plan",
+                {
+                    "t_ns": t_ns,
+                    "safe_radius": _f(plan.safe_radius),
+                    "line_angle": _f(plan.line_angle),
+                    "chosen": int(plan.chosen),
+                    "fallback": bool(plan.fallback),
+                    "recovery": bool(plan.recovery),
+                    "chosen_path": chosen_full,
+                    "candidates": cand,
+                },
+            )
+        )
     sp = result.setpoint
     setpoint = {"t_ns": t_ns, "v": float(sp.v), "yaw_rate": float(sp.yaw_rate), "status": str(result.status)}
     if result.extra and "step" in result.extra:
         setpoint["step"] = int(result.extra["step"])
     out.append(("setpoint", setpoint))
     if truth is not None:
-        out.append(("truth", {
-            "t_ns": t_ns, "t": float(truth.t), "x": float(truth.x), "y": float(truth.y), "theta": float(truth.theta),
-            "v": float(truth.v), "distance": float(truth.distance), "nearest_x": float(truth.nearest_x),
-            "nearest_y": float(truth.nearest_y), "arc": float(truth.arc), "side": int(truth.side),
-            "progress_m": float(truth.progress_m), "laps": float(truth.laps),
-            "min_clearance": float(truth.min_clearance), "collisions": int(truth.collisions),
-        }))
+        out.append(
+            (
+                "truth",
+                {
+                    "t_ns": t_ns,
+                    "t": float(truth.t),
+                    "x": float(truth.x),
+                    "y": float(truth.y),
+                    "theta": float(truth.theta),
+                    "v": float(truth.v),
+                    "distance": float(truth.distance),
+                    "nearest_x": float(truth.nearest_x),
+                    "nearest_y": float(truth.nearest_y),
+                    "arc": float(truth.arc),
+                    "side": int(truth.side),
+                    "progress_m": float(truth.progress_m),
+                    "laps": float(truth.laps),
+                    "min_clearance": float(truth.min_clearance),
+                    "collisions": int(truth.collisions),
+                },
+            )
+        )
     if visual:
-        out.append(("scene", scene_message(t_ns, pose, plan, est, sample, result.extra, truth, max_candidates,
-                                           _hypothesis_rows_=sample_rows, _chosen_rows_=chosen_rows)))
+        out.append(
+            (
+                "scene",
+                scene_message(
+                    t_ns,
+                    pose,
+                    plan,
+                    est,
+                    sample,
+                    result.extra,
+                    truth,
+                    max_candidates,
+                    _hypothesis_rows_=sample_rows,
+                    _chosen_rows_=chosen_rows,
+                ),
+            )
+        )
     if obstacle is not None:
         out.append(("scene/obstacle", obstacle_message(t_ns, obstacle)))
     if est is not None and est.depleted:
-        out.append(("log", log_message(t_ns, LOG_WARNING, f"particle depletion #{int(est.depletions)}: filter re-initialised")))
+        out.append(
+            ("log", log_message(t_ns, LOG_WARNING, f"particle depletion #{int(est.depletions)}: filter re-initialised"))
+        )
     if plan is not None and plan.recovery:
         out.append(("log", log_message(t_ns, LOG_INFO, "recovery move")))
-    out.append(("status", {
-        "t_ns": t_ns, "vehicle": vehicle,
-        "mode": str(state.get("mode", "unknown")), "armed": state.get("armed"),
-        "commanding": bool(state.get("commanding", False)),
-        "link": str(state.get("link", "unknown")), "sensor": str(state.get("sensor", "ok" if measurement.valid else "invalid")),
-        "failsafe": str(state.get("failsafe", "none")), "step_status": str(result.status),
-        "health": _health(result, state), "speed": float(pose.v),
-        "depletions": int(est.depletions) if est is not None else int(state.get("depletions", 0)),
-        "laps": float(truth.laps) if truth is not None else state.get("laps"),
-        "timings_ms": {str(k): float(v) for k, v in (result.timings_ms or {}).items()},
-        "extra": dict(state.get("extra", {})),
-    }))
+    out.append(
+        (
+            "status",
+            {
+                "t_ns": t_ns,
+                "vehicle": vehicle,
+                "mode": str(state.get("mode", "unknown")),
+                "armed": state.get("armed"),
+                "commanding": bool(state.get("commanding", False)),
+                "link": str(state.get("link", "unknown")),
+                "sensor": str(state.get("sensor", "ok" if measurement.valid else "invalid")),
+                "failsafe": str(state.get("failsafe", "none")),
+                "step_status": str(result.status),
+                "health": _health(result, state),
+                "speed": float(pose.v),
+                "depletions": int(est.depletions) if est is not None else int(state.get("depletions", 0)),
+                "laps": float(truth.laps) if truth is not None else state.get("laps"),
+                "timings_ms": {str(k): float(v) for k, v in (result.timings_ms or {}).items()},
+                "extra": dict(state.get("extra", {})),
+            },
+        )
+    )
     return out
 
 
@@ -575,7 +712,7 @@ class NullPublisher:
         self.drops = 0
         self.errors = 0
 
-    def __enter__(self) -> "NullPublisher":
+    def __enter__(self) -> NullPublisher:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -646,7 +783,7 @@ class TelemetryPublisher:
         self._gate.set()
         self._busy = False
         self._closing = False
-        self._session = None
+        self._session: Any = None
         self._publishers: dict[str, Any] = {}
         self._latest_status: bytes = b"{}"
         self._config_bytes: bytes = b"{}"
@@ -655,14 +792,14 @@ class TelemetryPublisher:
 
     # -- lifecycle -------------------------------------------------------------------------
 
-    def __enter__(self) -> "TelemetryPublisher":
+    def __enter__(self) -> TelemetryPublisher:
         self.open()
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
-    def open(self) -> "TelemetryPublisher":
+    def open(self) -> TelemetryPublisher:
         if not self.enabled or self._session is not None:
             return self
         import zenoh
@@ -680,7 +817,9 @@ class TelemetryPublisher:
             self.endpoint = self._listen[0] if self._listen else None
         else:
             try:
-                self._session = zenoh.open(zenoh_config("peer", [DEFAULT_ENDPOINT], self._connect or [], self._multicast))
+                self._session = zenoh.open(
+                    zenoh_config("peer", [DEFAULT_ENDPOINT], self._connect or [], self._multicast)
+                )
                 self.endpoint = DEFAULT_ENDPOINT
             except zenoh.ZError:
                 last: Exception | None = None
@@ -701,8 +840,12 @@ class TelemetryPublisher:
         config_key = T.zenoh_key(self.vehicle, T.QUERY_CONFIG)
         json_enc = zenoh.Encoding.APPLICATION_JSON
         # Replies run on Zenoh's threads and read a bytes reference: no lock with the loop needed.
-        self._keepalive.append(s.declare_queryable(status_key, lambda q: q.reply(status_key, self._latest_status, encoding=json_enc)))
-        self._keepalive.append(s.declare_queryable(config_key, lambda q: q.reply(config_key, self._config_bytes, encoding=json_enc)))
+        self._keepalive.append(
+            s.declare_queryable(status_key, lambda q: q.reply(status_key, self._latest_status, encoding=json_enc))
+        )
+        self._keepalive.append(
+            s.declare_queryable(config_key, lambda q: q.reply(config_key, self._config_bytes, encoding=json_enc))
+        )
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{self.vehicle}", daemon=True)
         self._thread.start()
         return self
@@ -884,8 +1027,16 @@ class LoopQueue:
             self._cv.notify_all()
             return self._cv.wait_for(lambda: (not self._queue and not self._busy) or self._gone(), timeout)
 
-    def step(self, t_ns: int, measurement: Any, pose: Any, result: Any, truth: Any | None = None,
-             state: Mapping[str, Any] | None = None, obstacle: Any | None = None) -> None:
+    def step(
+        self,
+        t_ns: int,
+        measurement: Any,
+        pose: Any,
+        result: Any,
+        truth: Any | None = None,
+        state: Mapping[str, Any] | None = None,
+        obstacle: Any | None = None,
+    ) -> None:
         """Queue one control step (see :func:`messages_from_step` for the arguments)."""
         self._put(("step", int(t_ns), measurement, pose, result, truth, dict(state) if state else None, obstacle))
 
@@ -978,8 +1129,9 @@ class TelemetryHub(LoopQueue):
             self._steps += 1
             visual = (self._steps - 1) % self.scene_every == 0
             # the visual topics of the steps in between are not even built
-            for topic, msg in messages_from_step(self.vehicle, t_ns, measurement, pose, result, truth, state=state,
-                                                 obstacle=obstacle, visual=visual):
+            for topic, msg in messages_from_step(
+                self.vehicle, t_ns, measurement, pose, result, truth, state=state, obstacle=obstacle, visual=visual
+            ):
                 self._send(topic, t_ns, T.encode(topic, msg))
         elif kind == "msg":
             _, _, topic, message = item

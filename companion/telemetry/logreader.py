@@ -21,9 +21,10 @@ import io
 import json
 import os
 import struct
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 from protocols import topics as T
 
@@ -109,7 +110,9 @@ def _complete_prefix(path: Path) -> tuple[int, bool, int]:
                 return (pos + 8, True, size) if size >= pos + 8 else (pos, False, size)
 
 
-def iter_messages(path: str | os.PathLike, topics: Iterable[str] | None = None, result: Recovered | None = None) -> Iterator[LogMessage]:
+def iter_messages(
+    path: str | os.PathLike, topics: Iterable[str] | None = None, result: Recovered | None = None
+) -> Iterator[LogMessage]:
     """Yield recorded messages in file order (= log-time order per chunk), optionally only the
     given bare topics (``"sensor"``, ``"mavlink/in"``). Stops cleanly at a truncation; the
     optional ``result`` receives metadata, completeness and the error if any."""
@@ -141,7 +144,9 @@ def iter_messages(path: str | os.PathLike, topics: Iterable[str] | None = None, 
                         continue
                     if wanted is not None and ch[2] not in wanted:
                         continue
-                    yield LogMessage(ch[2], ch[1], ch[0], ch[3], rec.log_time, rec.publish_time, rec.sequence, bytes(rec.data))
+                    yield LogMessage(
+                        ch[2], ch[1], ch[0], ch[3], rec.log_time, rec.publish_time, rec.sequence, bytes(rec.data)
+                    )
                 elif isinstance(rec, Channel):
                     split = T.split_mcap_topic(rec.topic) or ("", rec.topic)
                     channels[rec.id] = (rec.topic, split[0], split[1], schemas.get(rec.schema_id, ""))
@@ -157,7 +162,11 @@ def iter_messages(path: str | os.PathLike, topics: Iterable[str] | None = None, 
             result.error = f"{type(exc).__name__}: {exc}"
             return
     if not result.complete and result.error is None:
-        result.error = f"truncated: {size - prefix} trailing bytes of an unfinished record dropped" if size > prefix else "unfinished: no footer"
+        result.error = (
+            f"truncated: {size - prefix} trailing bytes of an unfinished record dropped"
+            if size > prefix
+            else "unfinished: no footer"
+        )
 
 
 def read_messages(path: str | os.PathLike, topics: Iterable[str] | None = None) -> Recovered:
@@ -174,7 +183,8 @@ def info(path: str | os.PathLike) -> dict[str, Any]:
     JSON values decoded), ``complete``, ``error``, ``bytes``."""
     result = Recovered(str(path))
     topics: dict[str, dict[str, Any]] = {}
-    start = end = None
+    start: int | None = None
+    end: int | None = None
     vehicles: set[str] = set()
     n = 0
     for m in iter_messages(path, None, result):
@@ -184,7 +194,7 @@ def info(path: str | os.PathLike) -> dict[str, Any]:
         end = m.log_time if end is None else max(end, m.log_time)
         vehicles.add(m.vehicle)
         n += 1
-    meta = {}
+    meta: dict[str, dict[str, Any]] = {}
     for name, kv in result.metadata.items():
         meta[name] = {}
         for k, v in kv.items():
@@ -198,7 +208,7 @@ def info(path: str | os.PathLike) -> dict[str, Any]:
         "messages": n,
         "start_ns": start,
         "end_ns": end,
-        "duration_s": (end - start) / 1e9 if start is not None else 0.0,
+        "duration_s": (end - start) / 1e9 if start is not None and end is not None else 0.0,
         "vehicles": sorted(vehicles),
         "metadata": meta,
         "complete": result.complete,

@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 
 
-def plot_run(path: str | Path, obstacle_xy: np.ndarray, t, x, y, v, yaw_rate, title: str = "", d0: float | None = None) -> Path:
+def plot_run(
+    path: str | Path, obstacle_xy: np.ndarray, t, x, y, v, yaw_rate, title: str = "", d0: float | None = None
+) -> Path:
     """Write a three-panel PNG: top-down map (path coloured by speed), speed and turn rate vs time."""
     import matplotlib
 

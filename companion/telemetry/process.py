@@ -32,8 +32,8 @@ without closing (even by SIGKILL), the child sees the end of its pipe, finishes 
 exits.
 
 Protocol: the parent sends the configuration, then pickled lists of the hub's queue items on one
-pipe, plus the control tuples ``("flush", n)`` and ``("close", counts)``. The child answers on a second pipe with ``("opened",
-info)``, ``("failed", reason)``, ``("flushed", n, stats)`` and ``("closed", stats)``.
+pipe, plus the control tuples ``("flush", n)`` and ``("close", counts)``. The child answers on a
+second pipe with ``("opened", info)``, ``("failed", reason)``, ``("flushed", n, stats)`` and ``("closed", stats)``.
 """
 
 from __future__ import annotations
@@ -44,8 +44,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from multiprocessing.connection import Connection
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any
 
 from companion.telemetry.child import spawn
 from companion.telemetry.hub import LoopQueue
@@ -78,9 +79,14 @@ class _Stats:
     """Attribute bag standing in for the child's recorder or publisher (``close`` is a no-op:
     the child closes the real one)."""
 
-    def __init__(self, owner: "TelemetryProcess", **values: Any) -> None:
+    def __init__(self, owner: TelemetryProcess, **values: Any) -> None:
         self._owner = owner
         self.__dict__.update(values)
+
+    if TYPE_CHECKING:  # the fields are the keyword arguments given
+
+        def __getattr__(self, name: str) -> Any: ...
+        def __setattr__(self, name: str, value: Any) -> None: ...
 
     def close(self) -> None:
         pass
@@ -131,14 +137,26 @@ class TelemetryProcess(LoopQueue):
         self._flushes = 0
         self._acked = 0
         self._closed_stats: dict | None = None
-        self.recorder = _RecorderStats(self, path=None if path is None else os.fspath(path), counts={}, lost=0,
-                                       written=0, bytes_written=0, enabled=path is not None)
+        self.recorder = _RecorderStats(
+            self,
+            path=None if path is None else os.fspath(path),
+            counts={},
+            lost=0,
+            written=0,
+            bytes_written=0,
+            enabled=path is not None,
+        )
         self.publisher = _Stats(self, enabled=bool(zenoh), endpoint=None, published=0, drops=0, errors=0)
         self.foxglove = _Stats(self, enabled=bool(foxglove), forwarded=0, drops=0, errors=0, failed=None)
         cfg = {
-            "vehicle": self.vehicle, "path": self.recorder.path, "metadata": dict(metadata or {}),
-            "zenoh": bool(zenoh), "zenoh_config": zenoh_config, "scene_every": int(scene_every),
-            "publisher_kwargs": dict(publisher_kwargs or {}), "foxglove": dict(foxglove) if foxglove else None,
+            "vehicle": self.vehicle,
+            "path": self.recorder.path,
+            "metadata": dict(metadata or {}),
+            "zenoh": bool(zenoh),
+            "zenoh_config": zenoh_config,
+            "scene_every": int(scene_every),
+            "publisher_kwargs": dict(publisher_kwargs or {}),
+            "foxglove": dict(foxglove) if foxglove else None,
             "lockstep": when_full == "wait",
         }
         self._proc = None
@@ -211,7 +229,7 @@ class TelemetryProcess(LoopQueue):
         with self._cv:
             if self._dead is not None:
                 return
-            code = self._proc.poll()
+            code = self._proc.poll() if self._proc is not None else None
             self._dead = f"telemetry process exited ({why}{'' if code is None else f', exit code {code}'})"
             self._failed = self._failed or self._dead
             self._cv.notify_all()
@@ -318,8 +336,12 @@ class TelemetryProcess(LoopQueue):
             return
         deadline = time.monotonic() + CLOSE_WAIT_S
         self._thread.join(CLOSE_WAIT_S)
-        counts = {"dropped": self.drops + self._lost_in_transit + self._unpicklable, "queue_full": self.drops,
-                  "lost_in_transit": self._lost_in_transit, "unpicklable": self._unpicklable}
+        counts = {
+            "dropped": self.drops + self._lost_in_transit + self._unpicklable,
+            "queue_full": self.drops,
+            "lost_in_transit": self._lost_in_transit,
+            "unpicklable": self._unpicklable,
+        }
         if not self._thread.is_alive() and self._send(("close", counts)):
             while self._closed_stats is None and time.monotonic() < deadline:
                 if not self._read_replies(0.5):
@@ -328,10 +350,16 @@ class TelemetryProcess(LoopQueue):
             self._proc.wait()
         elif self._proc.poll() is None:
             left = len(self._queue)
-            print(f"companion: waited {CLOSE_WAIT_S:g} s for the telemetry process (pid {self._proc.pid}) to write"
-                  f" the rest of the log; it finishes in the background"
-                  + (f" without the {left} items not yet handed over (the file's end record says it is"
-                     f" incomplete)" if left else " (everything was handed over)"), file=sys.stderr)
+            print(
+                f"companion: waited {CLOSE_WAIT_S:g} s for the telemetry process (pid {self._proc.pid}) to write"
+                f" the rest of the log; it finishes in the background"
+                + (
+                    f" without the {left} items not yet handed over (the file's end record says it is incomplete)"
+                    if left
+                    else " (everything was handed over)"
+                ),
+                file=sys.stderr,
+            )
             return  # our pipe ends close with this process, and the child then finishes the file
         else:
             self._died("no final report")
@@ -396,26 +424,44 @@ def _child_main(data: Connection, replies: Connection) -> None:
         signal.signal(sig, signal.SIG_IGN)
     cfg = pickle.loads(data.recv_bytes())
     _child_priority(bool(cfg.get("lockstep")))
-    from companion.telemetry.sinks import open_publisher, open_recorder
     from companion.telemetry.hub import NullPublisher, TelemetryHub
+    from companion.telemetry.sinks import open_publisher, open_recorder
 
     vehicle = cfg["vehicle"]
     recorder = open_recorder(cfg["path"], vehicle, cfg["metadata"])
     publisher: Any = NullPublisher(vehicle)
     if cfg["zenoh"]:
         try:
-            publisher = open_publisher(vehicle, cfg["metadata"], cfg["zenoh_config"],
-                                       **{"queue_size": CHILD_PUBLISH_QUEUE, **cfg["publisher_kwargs"]})
+            publisher = open_publisher(
+                vehicle,
+                cfg["metadata"],
+                cfg["zenoh_config"],
+                **{"queue_size": CHILD_PUBLISH_QUEUE, **cfg["publisher_kwargs"]},
+            )
         except Exception as exc:  # e.g. Zenoh unavailable: record anyway
             print(f"companion: Zenoh unavailable ({type(exc).__name__}: {exc}); recording only", file=sys.stderr)
             publisher = NullPublisher(vehicle)
-    replies.send(("opened", {"failed": recorder.failed, "endpoint": publisher.endpoint,
-                             "publishing": bool(getattr(publisher, "enabled", False))}))
+    replies.send(
+        (
+            "opened",
+            {
+                "failed": recorder.failed,
+                "endpoint": publisher.endpoint,
+                "publishing": bool(getattr(publisher, "enabled", False)),
+            },
+        )
+    )
     from companion.telemetry.foxglove import open_forwarder
 
     foxglove = open_forwarder(vehicle, cfg.get("foxglove"))
-    hub = TelemetryHub(vehicle, publisher, recorder, when_full="wait", scene_every=cfg["scene_every"],
-                       sinks=[foxglove] if foxglove is not None else [])
+    hub = TelemetryHub(
+        vehicle,
+        publisher,
+        recorder,
+        when_full="wait",
+        scene_every=cfg["scene_every"],
+        sinks=[foxglove] if foxglove is not None else [],
+    )
     reported = recorder.failed
     # how the run ended, for the file's "end" record: the parent's counts arrive with "close"
     parent: dict = {}
@@ -423,8 +469,13 @@ def _child_main(data: Connection, replies: Connection) -> None:
 
     def stats() -> dict:
         return {
-            "recorder": {"failed": recorder.failed, "counts": dict(recorder.counts), "lost": recorder.lost,
-                         "written": recorder.written, "bytes_written": getattr(recorder, "bytes_written", 0)},
+            "recorder": {
+                "failed": recorder.failed,
+                "counts": dict(recorder.counts),
+                "lost": recorder.lost,
+                "written": recorder.written,
+                "bytes_written": getattr(recorder, "bytes_written", 0),
+            },
             "publisher": {"published": publisher.published, "drops": publisher.drops, "errors": publisher.errors},
             "hub_errors": hub.errors,
             "foxglove": foxglove.stats() if foxglove is not None else {},
@@ -459,9 +510,15 @@ def _child_main(data: Connection, replies: Connection) -> None:
         hub.flush(CLOSE_WAIT_S)  # everything handed over gets written: the parent decides how long to wait
         hub.close()
         left = len(hub._queue)  # not written (a hub that could not finish): counted, never silent
-        recorder.close(end={"dropped": int(parent.get("dropped", 0)) + hub.errors + left, "closed_by": closed_by,
-                            **{k: int(v) for k, v in parent.items() if k != "dropped"},
-                            "errors": hub.errors, "not_written_at_close": left})
+        recorder.close(
+            end={
+                "dropped": int(parent.get("dropped", 0)) + hub.errors + left,
+                "closed_by": closed_by,
+                **{k: int(v) for k, v in parent.items() if k != "dropped"},
+                "errors": hub.errors,
+                "not_written_at_close": left,
+            }
+        )
         publisher.close()
         if foxglove is not None:
             foxglove.close()

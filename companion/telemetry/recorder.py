@@ -45,9 +45,10 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 from protocols import topics as T
 
@@ -119,8 +120,9 @@ def _metadata_strings(metadata: Mapping[str, Any]) -> dict[str, str]:
     }
 
 
-def end_record(*, written: int, unrecorded: int = 0, dropped: int = 0, closed_by: str = "service",
-               **extra: Any) -> dict[str, Any]:
+def end_record(
+    *, written: int, unrecorded: int = 0, dropped: int = 0, closed_by: str = "service", **extra: Any
+) -> dict[str, Any]:
     """The Metadata record "end" of a recording: ``messages`` (recorded), ``dropped`` (items of
     telemetry that never reached the recorder: a live run's full queue, a pipe that broke, an
     item that could not be encoded), ``unrecorded`` (messages the recorder got but could not
@@ -128,8 +130,14 @@ def end_record(*, written: int, unrecorded: int = 0, dropped: int = 0, closed_by
     run's end may be missing) and ``complete``: True only when closed by the service with nothing
     dropped or unrecorded. ``extra`` keys are kept (e.g. the per-cause counts)."""
     dropped, unrecorded = int(dropped), int(unrecorded)
-    return {"complete": closed_by == "service" and dropped == 0 and unrecorded == 0, "messages": int(written),
-            "dropped": dropped, "unrecorded": unrecorded, "closed_by": str(closed_by), **extra}
+    return {
+        "complete": closed_by == "service" and dropped == 0 and unrecorded == 0,
+        "messages": int(written),
+        "dropped": dropped,
+        "unrecorded": unrecorded,
+        "closed_by": str(closed_by),
+        **extra,
+    }
 
 
 class Recorder:
@@ -171,7 +179,7 @@ class Recorder:
         self.failed: str | None = None
         self.counts: dict[str, int] = {}
         self._lock = threading.Lock()
-        self._writer = None
+        self._writer: Any = None
         self._file: _UnbufferedFile | None = None
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
@@ -182,7 +190,7 @@ class Recorder:
 
     # -- lifecycle -------------------------------------------------------------------------
 
-    def __enter__(self) -> "Recorder":
+    def __enter__(self) -> Recorder:
         self.open()
         return self
 
@@ -195,20 +203,23 @@ class Recorder:
 
     _final_bytes = 0
 
-    def open(self) -> "Recorder":
+    def open(self) -> Recorder:
         if self._writer is not None or self.failed:
             return self
         try:
-            from mcap import __version__ as mcap_version  # type: ignore[attr-defined]
+            from mcap import __version__ as mcap_version
         except Exception:  # pragma: no cover
             mcap_version = "?"
         from mcap.writer import CompressionType, Writer
 
-        ctype = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[self.compression]
+        ctype = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[
+            self.compression
+        ]
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = _UnbufferedFile(self.path)
-            w = Writer(self._file, chunk_size=self.chunk_size, compression=ctype)
+            # Writer wants an IO; it only calls write() and tell(), which _UnbufferedFile has
+            w = Writer(self._file, chunk_size=self.chunk_size, compression=ctype)  # type: ignore[arg-type]
             w.start(profile="", library=f"boundary-companion mcap-python/{mcap_version}")
             w.add_metadata("run", _metadata_strings({"vehicle": self.vehicle, **self.metadata}))
             schema_ids: dict[str, int] = {}
@@ -218,7 +229,9 @@ class Recorder:
                     sid = w.register_schema(topic.schema, T.SCHEMA_ENCODING, T.schema_bytes(topic.schema))
                     schema_ids[topic.schema] = sid
                 self._channels[name] = w.register_channel(
-                    T.mcap_topic(self.vehicle, name), T.MESSAGE_ENCODING, sid,
+                    T.mcap_topic(self.vehicle, name),
+                    T.MESSAGE_ENCODING,
+                    sid,
                     {"zenoh_key": T.zenoh_key(self.vehicle, name)},
                 )
             self._writer = w
@@ -262,7 +275,7 @@ class Recorder:
         if channel is None:
             T.topic(topic)  # raises UnknownTopic for a name that is not in the list
         with self._lock:
-            if self._writer is None or self.failed or self._closed:
+            if self._writer is None or self._file is None or self.failed or self._closed:
                 self.lost += 1
                 return False
             if isinstance(message, (bytes, bytearray, memoryview)):
@@ -353,13 +366,13 @@ class NullRecorder:
         self.written = self.lost = self.bytes_written = 0
         self.counts: dict[str, int] = {}
 
-    def __enter__(self) -> "NullRecorder":
+    def __enter__(self) -> NullRecorder:
         return self
 
     def __exit__(self, *exc: Any) -> None:
         pass
 
-    def open(self) -> "NullRecorder":
+    def open(self) -> NullRecorder:
         return self
 
     def write(self, topic: str, t_ns: int, message: Any) -> bool:

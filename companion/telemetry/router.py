@@ -27,16 +27,25 @@ import time
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", default=[],
-                        help="another router to connect to (repeatable)")
+    parser.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)",
+    )
+    parser.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", default=[], help="another router to connect to (repeatable)"
+    )
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config; replaces the defaults")
     parser.add_argument("--no-scouting", action="store_true", help="turn multicast scouting off")
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    parser.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)"
+    )
 
 
-def main(listen: list[str], connect: list[str], multicast: bool, config_file: str | None, duration: float | None) -> int:
+def main(
+    listen: list[str], connect: list[str], multicast: bool, config_file: str | None, duration: float | None
+) -> int:
     import zenoh
 
     from companion.telemetry.hub import zenoh_config
@@ -55,4 +64,6 @@ def main(listen: list[str], connect: list[str], multicast: bool, config_file: st
 
 
 def run(args: argparse.Namespace) -> int:
-    return main(args.listen or ["tcp/0.0.0.0:7447"], args.connect, not args.no_scouting, args.zenoh_config, args.duration)
+    return main(
+        args.listen or ["tcp/0.0.0.0:7447"], args.connect, not args.no_scouting, args.zenoh_config, args.duration
+    )

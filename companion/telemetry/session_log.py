@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from companion.core.config import Params
-from companion.telemetry.recorder import log_path
 from companion.telemetry.hub import NullPublisher, TelemetryHub, config_message
+from companion.telemetry.recorder import log_path
 from companion.telemetry.sinks import open_publisher, open_recorder
 
 LOG_FORMAT_VERSION = 1
@@ -59,7 +59,7 @@ class SessionLog:
         obstacle_polyline=None,
         separate_process: bool = True,
         foxglove: dict | None = None,
-    ) -> "SessionLog":
+    ) -> SessionLog:
         """Open the recorder (``log_dir`` None: no recording) and the publisher (``zenoh``).
 
         separate_process : build, publish and record in a child process at idle CPU priority
@@ -68,7 +68,7 @@ class SessionLog:
         foxglove : also serve the messages on a Foxglove server process
             (``companion.telemetry.foxglove.FoxgloveRelay.sink_config()``), or None.
         """
-        meta = {
+        meta: dict[str, Any] = {
             "format": LOG_FORMAT_VERSION,
             "kind": kind,
             "vehicle": vehicle,
@@ -88,11 +88,21 @@ class SessionLog:
             from companion.telemetry.process import TelemetryProcess
 
             try:
-                hub = TelemetryProcess(vehicle, path=path, metadata=meta, zenoh=zenoh, zenoh_config=zenoh_config,
-                                       when_full=when_full, scene_every=SCENE_EVERY, foxglove=foxglove)
+                hub: Any = TelemetryProcess(
+                    vehicle,
+                    path=path,
+                    metadata=meta,
+                    zenoh=zenoh,
+                    zenoh_config=zenoh_config,
+                    when_full=when_full,
+                    scene_every=SCENE_EVERY,
+                    foxglove=foxglove,
+                )
             except (OSError, ValueError) as exc:  # no child process here (e.g. no fd passing): a thread
-                print(f"companion: telemetry process unavailable ({type(exc).__name__}: {exc}); using a thread",
-                      file=sys.stderr)
+                print(
+                    f"companion: telemetry process unavailable ({type(exc).__name__}: {exc}); using a thread",
+                    file=sys.stderr,
+                )
             else:
                 hub.emit("config", 0, config_message(vehicle, 0, meta["config"], int(seed)))
                 return cls(vehicle, hub, hub.recorder, hub.publisher, path, obstacle_polyline)
@@ -101,8 +111,14 @@ class SessionLog:
         from companion.telemetry.foxglove import open_forwarder
 
         forwarder = open_forwarder(vehicle, foxglove)
-        hub = TelemetryHub(vehicle, publisher, recorder, when_full=when_full, scene_every=SCENE_EVERY,
-                           sinks=[forwarder] if forwarder is not None else [])
+        hub = TelemetryHub(
+            vehicle,
+            publisher,
+            recorder,
+            when_full=when_full,
+            scene_every=SCENE_EVERY,
+            sinks=[forwarder] if forwarder is not None else [],
+        )
         hub.emit("config", 0, config_message(vehicle, 0, meta["config"], int(seed)))
         return cls(vehicle, hub, recorder, publisher, path, obstacle_polyline)
 
@@ -126,17 +142,28 @@ class SessionLog:
         the telemetry process never got, messages the recorder could not write)."""
         d = getattr(self.hub, "dropped", None)
         if d is None:  # the hub on a thread
-            d = int(getattr(self.hub, "drops", 0)) + int(getattr(self.hub, "errors", 0)) + int(getattr(self.recorder, "lost", 0) or 0)
+            d = (
+                int(getattr(self.hub, "drops", 0))
+                + int(getattr(self.hub, "errors", 0))
+                + int(getattr(self.recorder, "lost", 0) or 0)
+            )
         return int(d)
 
     def close(self) -> None:
         self.hub.close()
         if isinstance(self.hub, TelemetryHub):  # the hub on a thread: the end record is written here
             left = len(self.hub._queue)  # not drained within the hub's close: counted, never silent
-            self.recorder.close(end={"dropped": self.hub.drops + self.hub.errors + left, "closed_by": "service",
-                                     "queue_full": self.hub.drops, "lost_in_transit": 0, "unpicklable": 0,
-                                     "errors": self.hub.errors,
-                                     "not_written_at_close": left})
+            self.recorder.close(
+                end={
+                    "dropped": self.hub.drops + self.hub.errors + left,
+                    "closed_by": "service",
+                    "queue_full": self.hub.drops,
+                    "lost_in_transit": 0,
+                    "unpicklable": 0,
+                    "errors": self.hub.errors,
+                    "not_written_at_close": left,
+                }
+            )
         else:
             self.recorder.close()
         self.publisher.close()

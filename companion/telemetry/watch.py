@@ -30,14 +30,26 @@ from protocols import topics as T
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)",
+    )
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config; replaces the defaults")
     parser.add_argument("--no-scouting", action="store_true", help="turn multicast scouting off")
-    parser.add_argument("--once", action="store_true",
-                        help="exit as soon as every vehicle found has reported a status (or after --duration)")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
-                        help="stop after S seconds (default: until Ctrl-C; 5 s with --once)")
+    parser.add_argument(
+        "--once",
+        action="store_true",
+        help="exit as soon as every vehicle found has reported a status (or after --duration)",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds (default: until Ctrl-C; 5 s with --once)",
+    )
     parser.add_argument("--interval", type=float, default=1.0, metavar="S", help="refresh period (default 1 s)")
     parser.add_argument("--json", action="store_true", help="print a final JSON snapshot instead of a table")
 
@@ -55,8 +67,18 @@ class Fleet:
         if row is None:
             self.last_new = time.monotonic()
             row = self.vehicles[vehicle] = {
-                "alive": False, "mode": None, "armed": None, "health": None, "link": None, "sensor": None,
-                "step_status": None, "speed": None, "laps": None, "depletions": None, "messages": {}, "last_seen": None,
+                "alive": False,
+                "mode": None,
+                "armed": None,
+                "health": None,
+                "link": None,
+                "sensor": None,
+                "step_status": None,
+                "speed": None,
+                "laps": None,
+                "depletions": None,
+                "messages": {},
+                "last_seen": None,
             }
         return row
 
@@ -118,7 +140,8 @@ def _fmt(v: Any, spec: str = "") -> str:
 
 
 def table(snapshot: dict[str, dict[str, Any]]) -> list[str]:
-    head = f"{'vehicle':<12} {'alive':<5} {'mode':<10} {'armed':<5} {'health':<8} {'sensor':<8} {'speed':>6} {'laps':>6} {'depl':>5} {'msgs':>7}"
+    head = f"{'vehicle':<12} {'alive':<5} {'mode':<10} {'armed':<5} {'health':<8} {'sensor':<8} "
+    f"{'speed':>6} {'laps':>6} {'depl':>5} {'msgs':>7}"
     lines = [head]
     for name in sorted(snapshot):
         r = snapshot[name]
@@ -132,8 +155,17 @@ def table(snapshot: dict[str, dict[str, Any]]) -> list[str]:
     return lines
 
 
-def main(connect: list[str], multicast: bool, config_file: str | None, once: bool, duration: float | None,
-         interval: float, as_json: bool, out: Any = None, mode: str = "peer") -> int:
+def main(
+    connect: list[str],
+    multicast: bool,
+    config_file: str | None,
+    once: bool,
+    duration: float | None,
+    interval: float,
+    as_json: bool,
+    out: Any = None,
+    mode: str = "peer",
+) -> int:
     import zenoh
 
     from companion.telemetry.hub import zenoh_config
@@ -182,5 +214,13 @@ def main(connect: list[str], multicast: bool, config_file: str | None, once: boo
 def run(args: argparse.Namespace) -> int:
     # an explicit --connect (a router, a remote vehicle) is used as a client: everything comes
     # through that one endpoint; by default it joins the local peers (gossip finds the others)
-    return main(args.connect or ["tcp/127.0.0.1:7447"], not args.no_scouting, args.zenoh_config,
-                args.once, args.duration, args.interval, args.json, mode="client" if args.connect else "peer")
+    return main(
+        args.connect or ["tcp/127.0.0.1:7447"],
+        not args.no_scouting,
+        args.zenoh_config,
+        args.once,
+        args.duration,
+        args.interval,
+        args.json,
+        mode="client" if args.connect else "peer",
+    )
