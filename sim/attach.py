@@ -50,6 +50,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from protocols import frames
 from protocols import mavlink_contract as mc
+from protocols.mavlink_frames import discard_partial_frame
 from sim.sitl import Endpoint, UdpTransport, parse_endpoint
 from sim.vehicle_protocol import RangeReading, encode_distance_sensor
 
@@ -355,9 +356,7 @@ class VirtualRangefinder:
             self._parser.robust_parsing = True
             return
         if self._link is not None and not self._link.stream and self._parser.buf_len() > 0:  # datagram ended mid-frame
-            self._parser.buf = bytearray()
-            self._parser.buf_index = 0
-            self._parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            discard_partial_frame(self._parser)
         for m in msgs:
             t = m.get_type()
             if t in ("BAD_DATA", "UNKNOWN"):

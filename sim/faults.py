@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from protocols.errors import FieldError
+from protocols.mavlink_frames import read_header
 
 SENSOR_KINDS = ("dropout", "invalid", "overnoise")
 ODOMETRY_KINDS = ("odometry",)
@@ -364,14 +365,6 @@ class SensorFaults:
         return reading
 
 
-def frame_msgid(packet: bytes) -> int:
-    if len(packet) >= 10 and packet[0] == 0xFD:
-        return packet[7] | (packet[8] << 8) | (packet[9] << 16)
-    if len(packet) >= 6 and packet[0] == 0xFE:
-        return packet[5]
-    return -1
-
-
 class FaultyTransport:
     """Wraps a SITL transport (``send(packet, peer)``, ``recv_ready(timeout, now)``, ...) with the
     link impairments of a plan. ``sim_time_s`` gives the simulated time (for the heartbeat windows);
@@ -411,7 +404,8 @@ class FaultyTransport:
 
     def send(self, packet: bytes, peer: Any) -> None:
         c, p = self.counters, self.plan
-        if frame_msgid(packet) == MSG_HEARTBEAT:
+        h = read_header(packet)
+        if h is not None and h.msgid == MSG_HEARTBEAT:
             w = p.active("heartbeat_stop", self.sim_time_s())
             if w is not None:
                 c.started(w, self._seen)

@@ -94,6 +94,7 @@ from companion.core.config import VehicleParams
 from companion.mavlink.profiles import VehicleProfile
 from protocols import frames
 from protocols import mavlink_contract as mc
+from protocols.mavlink_frames import discard_partial_frame, read_header
 
 Peer = Hashable  # transport address of a peer, e.g. ("127.0.0.1", 14551); None = every peer
 
@@ -547,9 +548,7 @@ class VehicleLink:
         parser = self._parsers.get(peer)
         if parser is not None and parser.buf_len() > 0:
             self.counters.truncated += 1
-            parser.buf = bytearray()
-            parser.buf_index = 0
-            parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            discard_partial_frame(parser)
         return events
 
     def receive_stream(self, data: bytes, peer: Any, now_ms: int) -> list[Any]:
@@ -567,9 +566,7 @@ class VehicleLink:
             msgs = parser.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some malformed input even when robust
             self.counters.bad_frames += 1
-            parser.buf = bytearray()
-            parser.buf_index = 0
-            parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            discard_partial_frame(parser)
             return []
         events: list[Any] = []
         for msg in msgs:
@@ -593,12 +590,8 @@ class VehicleLink:
     def _count_refused(self, msg: Any) -> None:
         c = self.counters
         c.signature_refused += 1
-        data = bytes(getattr(msg, "data", b"") or b"")
-        msgid = (
-            (data[7] | (data[8] << 8) | (data[9] << 16))
-            if len(data) >= 10 and data[0] == 0xFD
-            else (data[5] if len(data) >= 6 else -1)
-        )
+        h = read_header(bytes(getattr(msg, "data", b"") or b""))  # the refused frame's bytes
+        msgid = -1 if h is None else h.msgid
         if msgid == mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
             c.setpoints_refused_signature += 1
         elif msgid in (

@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from companion.mavlink.link import MSG_DISTANCE_SENSOR, frame_info
+from companion.mavlink.link import MSG_DISTANCE_SENSOR
+from protocols.mavlink_frames import read_header
 
 MSG_SET_POSITION_TARGET_LOCAL_NED = 84
 
@@ -56,14 +57,14 @@ class WireTap:
         return getattr(self.inner, name)
 
     def send(self, packet: bytes, peer: Any) -> None:
-        info = frame_info(packet)
-        if info is not None:
-            msgid = info[0]
+        h = read_header(packet)
+        if h is not None:
+            msgid = h.msgid
             if msgid in self.drop_out:
                 self.dropped[msgid] = self.dropped.get(msgid, 0) + 1
                 return
             if msgid == MSG_DISTANCE_SENSOR:
-                tbm = _u32(info[3])
+                tbm = _u32(h.payload)
                 with self._lock:
                     if tbm not in self._sent:
                         self.sent_order.append(tbm)
@@ -82,15 +83,15 @@ class WireTap:
         t = self.clock()
         out = []
         for data, addr in got:
-            info = frame_info(data)
+            h = read_header(data)
             if self.observe_in is not None:
                 self.observe_in(data)
-            if info is not None:
-                if info[0] in self.drop_in:
-                    self.dropped[info[0]] = self.dropped.get(info[0], 0) + 1
+            if h is not None:
+                if h.msgid in self.drop_in:
+                    self.dropped[h.msgid] = self.dropped.get(h.msgid, 0) + 1
                     continue
-                if info[0] == MSG_SET_POSITION_TARGET_LOCAL_NED:
-                    tbm = _u32(info[3])
+                if h.msgid == MSG_SET_POSITION_TARGET_LOCAL_NED:
+                    tbm = _u32(h.payload)
                     with self._lock:
                         t0 = self._sent.pop(tbm, None)
                     if t0 is not None:

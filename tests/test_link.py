@@ -16,9 +16,9 @@ from companion.mavlink.link import (
     DistanceReading,
     LinkConfig,
     VehicleHeartbeat,
-    split_frames,
 )
 from protocols import frames
+from protocols.mavlink_frames import split_frames
 from sim.vehicle_protocol import RangeReading, SetpointAccepted, VehicleLink, VehicleLinkConfig, VehicleSnapshot
 
 PEER = ("companion", 0)

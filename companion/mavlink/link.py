@@ -57,6 +57,7 @@ from companion.core.types import Pose
 from companion.mavlink.profiles import VehicleProfile, select_profile
 from protocols import frames
 from protocols import mavlink_contract as mc
+from protocols.mavlink_frames import split_frames
 
 C = mavlink2
 MSG_HEARTBEAT = C.MAVLINK_MSG_ID_HEARTBEAT  # 0
@@ -779,30 +780,3 @@ class Transport:
             self.conn.close()
         except Exception:
             pass
-
-
-def split_frames(data: bytes) -> list[bytes]:
-    """Split concatenated well-formed MAVLink 1/2 frames (as produced by :class:`CompanionLink`)."""
-    out, i, n = [], 0, len(data)
-    while i < n:
-        magic = data[i]
-        if magic == 0xFD and i + 3 <= n:
-            length = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
-        elif magic == 0xFE and i + 2 <= n:
-            length = 8 + data[i + 1]
-        else:
-            out.append(data[i:])
-            break
-        out.append(data[i : i + length])
-        i += length
-    return out
-
-
-def frame_info(frame: bytes) -> tuple[int, int, int, bytes] | None:
-    """(msgid, sysid, compid, payload) of one MAVLink 2 frame without decoding it; None otherwise.
-    The payload is zero-padded back from MAVLink 2 trailing-zero truncation by the caller."""
-    if len(frame) < 12 or frame[0] != 0xFD:
-        return None
-    n = frame[1]
-    msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
-    return msgid, frame[5], frame[6], bytes(frame[10 : 10 + n])

@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 
 from protocols import topics as T
+from protocols.mavlink_frames import read_header
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -416,15 +417,6 @@ def config_message(vehicle: str, t_ns: int, config: Mapping[str, Any], seed: int
     }
 
 
-def _mavlink_header(data: bytes) -> tuple[int | None, int | None, int | None]:
-    """(msgid, sysid, compid) from a MAVLink 1 (0xFE) or 2 (0xFD) frame; Nones if not a frame."""
-    if len(data) >= 10 and data[0] == 0xFD:
-        return data[7] | (data[8] << 8) | (data[9] << 16), data[5], data[6]
-    if len(data) >= 6 and data[0] == 0xFE:
-        return data[5], data[3], data[4]
-    return None, None, None
-
-
 _MSG_NAMES: dict[int, str] | None = None
 
 
@@ -445,14 +437,15 @@ def _msg_name(msgid: int | None) -> str | None:
 def mavlink_frame_message(direction: str, t_ns: int, data: bytes) -> dict:
     """companion.MavlinkFrame for ``mavlink/in`` (direction "in") or ``mavlink/out`` ("out")."""
     data = bytes(data)
-    msgid, sysid, compid = _mavlink_header(data)
+    h = read_header(data)  # None: not a frame (the bytes are recorded all the same)
+    msgid = None if h is None else h.msgid
     return {
         "t_ns": int(t_ns),
         "direction": direction,
         "msgid": msgid,
         "name": _msg_name(msgid),
-        "sysid": sysid,
-        "compid": compid,
+        "sysid": None if h is None else h.sysid,
+        "compid": None if h is None else h.compid,
         "data": base64.b64encode(data).decode("ascii"),
     }
 
