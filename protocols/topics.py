@@ -187,7 +187,7 @@ def encode(topic_name: str, message: Mapping[str, Any]) -> bytes:
     topic(topic_name)
     # orjson writes the same compact, key-sorted JSON as json.dumps(separators=(",", ":"),
     # sort_keys=True) about 20x faster (a scene of 50 KB: 0.2 ms instead of 3 ms); the builders in
-    # companion.telemetry.hub turn non-finite floats into null before this
+    # companion.telemetry.messages and .scene turn non-finite floats into null before this
     return orjson.dumps(message, option=orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY)
 
 

@@ -150,7 +150,7 @@ def test_recorder_logreader_and_replay_zenoh_counts_agree(tmp_path):
     from companion.commands import replay
     from companion.commands.closed_loop import run_episode
     from companion.core.config import Params, with_overrides
-    from companion.telemetry import hub as tel
+    from companion.telemetry import publisher as tel
     from companion.telemetry.session_log import SessionLog
     from sim.scenarios import get_scenario
 

@@ -15,7 +15,7 @@ import textwrap
 import time
 from pathlib import Path
 
-from companion.telemetry.hub import free_tcp_port
+from companion.telemetry.publisher import free_tcp_port
 from protocols import topics as T
 
 PY = sys.executable

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 from test_telemetry import OBSTACLE, all_topic_messages, make_step, make_truth
 
-from companion.telemetry import hub as tel
 from companion.telemetry import logreader, recorder
+from companion.telemetry import messages as tel
 from protocols import topics as T
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,7 +111,7 @@ CHILD = textwrap.dedent(
     r"""
     import sys, time
     sys.path.insert(0, sys.argv[2])
-    from companion.telemetry import recorder, hub as tel
+    from companion.telemetry import recorder, messages as tel
     from protocols import topics as T
     from test_telemetry import make_step, make_truth
     rec = recorder.Recorder(sys.argv[1], "v1", {"seed": 1}, chunk_seconds=0.05).open()

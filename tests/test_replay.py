@@ -225,7 +225,7 @@ def test_info_counts_equal_the_reader_counts(sim_log, capsys):
 def test_zenoh_republishes_the_selected_topics_with_identical_bytes(sim_log, capsys):
     import zenoh
 
-    from companion.telemetry import hub as tel
+    from companion.telemetry import publisher as tel
 
     ep = f"tcp/127.0.0.1:{tel.free_tcp_port()}"
     got: list[tuple[str, bytes, str]] = []
@@ -260,7 +260,7 @@ def test_zenoh_window_and_loops_select_the_right_messages(sim_log):
     """--start/--end and --loops through the library call on a session of the test's own."""
     import zenoh
 
-    from companion.telemetry import hub as tel
+    from companion.telemetry import publisher as tel
 
     ep = f"tcp/127.0.0.1:{tel.free_tcp_port()}"
     got: list[bytes] = []

@@ -20,7 +20,10 @@ import numpy as np
 import pytest
 
 from companion.core.types import Estimate, Measurement, PlanDiagnostics, Pose, Setpoint, StepResult
-from companion.telemetry import hub as tel
+from companion.telemetry import messages as tel
+from companion.telemetry.hub import TelemetryHub
+from companion.telemetry.publisher import TelemetryPublisher, free_tcp_port, zenoh_config
+from companion.telemetry.scene import convergence_halfdisk
 from protocols import topics as T
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,7 +177,7 @@ def test_particles_are_a_bounded_even_sample_and_sensor_pose_keep_full_precision
 
 
 def test_convergence_halfdisk_lies_in_the_safe_disk_on_the_requested_side():
-    pts = tel.convergence_halfdisk(1.0, 2.0, 0.8, 0.3, +1.0, strip=0.1)
+    pts = convergence_halfdisk(1.0, 2.0, 0.8, 0.3, +1.0, strip=0.1)
     rel = pts - [1.0, 2.0]
     assert np.all(np.hypot(rel[:, 0], rel[:, 1]) <= 0.8 + 1e-9)
     normal = np.array([-math.sin(0.3), math.cos(0.3)])
@@ -230,7 +233,7 @@ SUBSCRIBER = textwrap.dedent(
 
 
 def _endpoint() -> str:
-    return f"tcp/127.0.0.1:{tel.free_tcp_port()}"
+    return f"tcp/127.0.0.1:{free_tcp_port()}"
 
 
 def test_independent_subscriber_receives_every_topic_and_all_validate(tmp_path):
@@ -239,7 +242,7 @@ def test_independent_subscriber_receives_every_topic_and_all_validate(tmp_path):
     ep = _endpoint()
     msgs = all_topic_messages("veh_a")
     expected = sorted({t for t, _ in msgs})
-    with tel.TelemetryPublisher("veh_a", listen=[ep], multicast=False) as pub:
+    with TelemetryPublisher("veh_a", listen=[ep], multicast=False) as pub:
         pub.set_config({"estimator": {"n_particles": 5000}}, seed=7)
         proc = subprocess.Popen(
             [PY, str(script), ep, "veh_a", str(T.SCHEMA_DIR), ",".join(expected)],
@@ -273,11 +276,11 @@ def test_liveliness_token_disappears_when_the_publisher_closes():
 
     ep = _endpoint()
     events = []
-    with zenoh.open(tel.zenoh_config("peer", [ep], [], False)) as session:
+    with zenoh.open(zenoh_config("peer", [ep], [], False)) as session:
         sub = session.liveliness().declare_subscriber(
             "companion/*/alive", lambda s: events.append((str(s.key_expr), s.kind)), history=True
         )
-        with tel.TelemetryPublisher("veh_b", listen=[], connect=[ep], multicast=False):
+        with TelemetryPublisher("veh_b", listen=[], connect=[ep], multicast=False):
             deadline = time.monotonic() + 5
             while not events and time.monotonic() < deadline:
                 time.sleep(0.02)
@@ -292,7 +295,7 @@ def test_liveliness_token_disappears_when_the_publisher_closes():
 def test_publish_never_blocks_a_full_queue_drops_oldest_and_counts():
     ep = _endpoint()
     msgs = all_topic_messages("veh_c")
-    with tel.TelemetryPublisher("veh_c", listen=[ep], multicast=False, queue_size=8) as pub:
+    with TelemetryPublisher("veh_c", listen=[ep], multicast=False, queue_size=8) as pub:
         with pub.paused():  # the background thread is held: nothing leaves the queue
             for k in range(100):
                 pub.publish(*msgs[k % len(msgs)])
@@ -316,10 +319,10 @@ def test_publish_cost_report(capsys):
 
     ep = _endpoint()
     msgs = [(t, T.encode(t, m)) for t, m in all_topic_messages("veh_d")]
-    with tel.TelemetryPublisher("veh_d", listen=[ep], multicast=False) as pub:
+    with TelemetryPublisher("veh_d", listen=[ep], multicast=False) as pub:
         alone = _cost_us(pub, msgs)
         pub.flush(10)
-        with zenoh.open(tel.zenoh_config("peer", [], [ep], False)) as session:
+        with zenoh.open(zenoh_config("peer", [], [ep], False)) as session:
             sub = session.declare_subscriber("companion/**", lambda s: time.sleep(0.02))
             time.sleep(0.3)
             slow = _cost_us(pub, msgs)
@@ -345,7 +348,7 @@ def test_hub_sends_the_same_bytes_to_publisher_and_recorder():
             self.items.append((topic, data))
 
     pub, rec = Capture(), Capture()
-    with tel.TelemetryHub("v1", pub, rec, when_full="wait", scene_every=2) as hub:
+    with TelemetryHub("v1", pub, rec, when_full="wait", scene_every=2) as hub:
         for i in range(4):
             m, p, r = make_step(i)
             hub.step(i * 100_000_000, m, p, r, make_truth(i))
@@ -370,8 +373,8 @@ def test_watch_finds_two_vehicles_through_liveliness_and_keeps_their_keys_apart(
     # connection to alpha; watch connects to alpha only and learns beta by gossip
     ep = _endpoint()
     with (
-        tel.TelemetryPublisher("alpha", listen=[ep], multicast=False) as a,
-        tel.TelemetryPublisher("beta", listen=[_endpoint()], connect=[ep], multicast=False) as b,
+        TelemetryPublisher("alpha", listen=[ep], multicast=False) as a,
+        TelemetryPublisher("beta", listen=[_endpoint()], connect=[ep], multicast=False) as b,
     ):
         import threading
 
@@ -415,9 +418,9 @@ def test_router_forwards_between_peers_that_only_know_the_router():
     try:
         assert "listening" in router.stdout.readline()
         got = []
-        with zenoh.open(tel.zenoh_config("client", None, [ep], False)) as session:
+        with zenoh.open(zenoh_config("client", None, [ep], False)) as session:
             sub = session.declare_subscriber("companion/veh_r/**", lambda s: got.append(str(s.key_expr)))
-            with tel.TelemetryPublisher("veh_r", listen=[], connect=[ep], multicast=False) as pub:
+            with TelemetryPublisher("veh_r", listen=[], connect=[ep], multicast=False) as pub:
                 deadline = time.monotonic() + 10
                 while not got and time.monotonic() < deadline:
                     pub.publish("log", tel.log_message(0, tel.LOG_INFO, "via router"))

@@ -17,9 +17,11 @@ from pathlib import Path
 import pytest
 
 from companion.core.config import Params, with_overrides
-from companion.telemetry import hub as tel
 from companion.telemetry import logreader
+from companion.telemetry import messages as tel
+from companion.telemetry.hub import TelemetryHub
 from companion.telemetry.process import TelemetryProcess
+from companion.telemetry.publisher import free_tcp_port, zenoh_config
 from companion.telemetry.session_log import SessionLog
 from protocols import topics as T
 
@@ -129,7 +131,7 @@ def test_the_child_finishes_the_file_when_the_parent_goes_away(tmp_path):
     script = textwrap.dedent(f"""
         import os, sys
         sys.path.insert(0, {str(ROOT)!r})
-        from companion.telemetry import hub as tel
+        from companion.telemetry import messages as tel
         from companion.telemetry.process import TelemetryProcess
         hub = TelemetryProcess("v1", path={str(path)!r}, when_full="wait")
         for i in range(20):
@@ -166,12 +168,12 @@ def test_the_child_ignores_ctrl_c_and_sigterm(tmp_path):
 
 def test_zenoh_from_the_child_reaches_a_subscriber():
     zenoh = pytest.importorskip("zenoh")
-    ep = f"tcp/127.0.0.1:{tel.free_tcp_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     got: list[str] = []
     hub = TelemetryProcess(
         "v1", path=None, zenoh=True, when_full="wait", publisher_kwargs={"listen": [ep], "multicast": False}
     )
-    conf = tel.zenoh_config("peer", [], [ep], multicast=False)
+    conf = zenoh_config("peer", [], [ep], multicast=False)
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(T.zenoh_key("v1", "**"), lambda s: got.append(str(s.key_expr)))
         try:
@@ -206,7 +208,7 @@ def test_session_log_falls_back_to_a_thread_when_no_child_can_start(tmp_path, mo
     monkeypatch.setattr(sp, "Popen", refuse)
     log = SessionLog.open(tmp_path, kind="simulate", params=Params(), seed=1, zenoh=False)
     try:
-        assert isinstance(log.hub, tel.TelemetryHub)
+        assert isinstance(log.hub, TelemetryHub)
         log.hub.emit("log", 0, tel.log_message(0, tel.LOG_INFO, "on a thread"))
     finally:
         log.close()

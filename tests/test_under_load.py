@@ -249,7 +249,7 @@ def test_live_run_beside_busy_processes_counts_what_it_drops(tmp_path):
 def test_a_live_runs_drops_are_in_the_files_end_record(tmp_path):
     """A full queue in a live run drops the oldest items: counted on the hub, in the file's "end"
     record, and ``replay --info`` does not call the file complete."""
-    from companion.telemetry import hub as tel
+    from companion.telemetry import messages as tel
     from companion.telemetry.process import TelemetryProcess
 
     path = tmp_path / "live.mcap"
@@ -271,7 +271,7 @@ def test_a_file_whose_service_went_away_is_not_complete(tmp_path):
     path = tmp_path / "orphan.mcap"
     script = (
         f"import os, sys\nsys.path.insert(0, {str(ROOT)!r})\n"
-        "from companion.telemetry import hub as tel\nfrom companion.telemetry.process import TelemetryProcess\n"
+        "from companion.telemetry import messages as tel\nfrom companion.telemetry.process import TelemetryProcess\n"
         f"hub = TelemetryProcess('v1', path={str(path)!r}, when_full='wait')\n"
         "for i in range(20):\n    hub.emit('log', i, tel.log_message(i, tel.LOG_INFO, 'm%d' % i))\n"
         "hub.flush(30.0)\nprint(hub._proc.pid, flush=True)\nos._exit(0)\n"

@@ -15,7 +15,7 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from companion.telemetry import hub as tel  # noqa: E402
+from companion.telemetry import publisher as tel  # noqa: E402
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "protocols" / "zenoh" / "secure-example.json5"
 

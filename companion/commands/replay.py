@@ -497,7 +497,7 @@ def verify(
     "error", "resets", "unpaired", "setpoints_per_s", "wall_s", ...}``. Without ``keep_going``
     it stops at the first divergence. ``verified`` needs at least one step compared.
     """
-    from companion.telemetry.hub import messages_from_step
+    from companion.telemetry.messages import messages_from_step
 
     path = Path(path)
     meta, vehicle = _recorded_run(path, vehicle)
@@ -706,12 +706,12 @@ def format_verify(r: Mapping[str, Any]) -> str:
 
 def _open_session(zenoh_config: str | None, connect: list[str] | None, listen: list[str] | None):
     """(session, endpoint listened on or None), as the live service opens its own
-    (companion.telemetry.hub): a config file replaces every default; ``connect`` endpoints turn
+    (companion.telemetry.publisher): a config file replaces every default; ``connect`` endpoints turn
     multicast scouting off (the user said where to go); without ``connect`` or ``listen`` the
     peer listens on tcp/127.0.0.1:7447 or, when taken, a free loopback port."""
     import zenoh
 
-    from companion.telemetry import hub as tel
+    from companion.telemetry import publisher as tel
 
     if zenoh_config:
         try:

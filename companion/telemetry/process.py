@@ -49,7 +49,7 @@ from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING, Any
 
 from companion.telemetry.child import spawn
-from companion.telemetry.hub import LoopQueue
+from companion.telemetry.loop_queue import LoopQueue
 from protocols import topics as T
 
 # s close() waits for the child's final report (then leaves it to finish alone, saying so). A guard
@@ -103,7 +103,7 @@ class TelemetryProcess(LoopQueue):
 
     vehicle : key chunk. path : MCAP file to record (None: no recording). metadata : the file's
     ``run`` metadata. zenoh : publish on Zenoh (``zenoh_config`` as in
-    :class:`companion.telemetry.hub.TelemetryPublisher`). when_full, scene_every, queue_size : as in
+    :class:`companion.telemetry.publisher.TelemetryPublisher`). when_full, scene_every, queue_size : as in
     :class:`companion.telemetry.hub.TelemetryHub`. publisher_kwargs : extra keyword arguments of the
     publisher (``listen``, ``connect``, ``multicast``). foxglove : forward the same bytes to a
     Foxglove server process (``companion.telemetry.foxglove.FoxgloveRelay.sink_config()``), or None.
@@ -424,7 +424,8 @@ def _child_main(data: Connection, replies: Connection) -> None:
         signal.signal(sig, signal.SIG_IGN)
     cfg = pickle.loads(data.recv_bytes())
     _child_priority(bool(cfg.get("lockstep")))
-    from companion.telemetry.hub import NullPublisher, TelemetryHub
+    from companion.telemetry.hub import TelemetryHub
+    from companion.telemetry.publisher import NullPublisher
     from companion.telemetry.sinks import open_publisher, open_recorder
 
     vehicle = cfg["vehicle"]

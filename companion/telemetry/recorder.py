@@ -281,7 +281,7 @@ class Recorder:
             if isinstance(message, (bytes, bytearray, memoryview)):
                 data = bytes(message)
                 if topic in T.MAVLINK_TOPICS and not data.startswith(b"{"):
-                    from companion.telemetry.hub import mavlink_frame_message
+                    from companion.telemetry.messages import mavlink_frame_message
 
                     data = T.encode(topic, mavlink_frame_message(topic.rsplit("/", 1)[1], t_ns, data))
             else:

@@ -48,7 +48,7 @@ def main(
 ) -> int:
     import zenoh
 
-    from companion.telemetry.hub import zenoh_config
+    from companion.telemetry.publisher import zenoh_config
 
     conf = zenoh_config("router", listen, connect, multicast, config_file)
     with zenoh.open(conf) as session:

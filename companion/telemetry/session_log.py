@@ -15,7 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from companion.core.config import Params
-from companion.telemetry.hub import NullPublisher, TelemetryHub, config_message
+from companion.telemetry.hub import TelemetryHub
+from companion.telemetry.messages import config_message
+from companion.telemetry.publisher import NullPublisher
 from companion.telemetry.recorder import log_path
 from companion.telemetry.sinks import open_publisher, open_recorder
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from companion.telemetry.hub import make_publisher
+from companion.telemetry.publisher import make_publisher
 from companion.telemetry.recorder import NullRecorder, Recorder
 
 

@@ -168,7 +168,7 @@ def main(
 ) -> int:
     import zenoh
 
-    from companion.telemetry.hub import zenoh_config
+    from companion.telemetry.publisher import zenoh_config
 
     out = out or sys.stdout
     tty = hasattr(out, "isatty") and out.isatty() and not as_json
