@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("companion.commands.run", "the service against any MAVLink vehicle (--connect URL)"),
     "sim": ("companion.commands.sim", "the built-in SITL vehicle alone, or --attach as a virtual rangefinder"),
     "simulate": ("companion.commands.simulate", "the closed loop in one process, without MAVLink"),
-    "replay": ("companion.commands.replay", "replay an MCAP log: --verify, --zenoh, --plot, --info"),
+    "replay": ("companion.commands.replay.cli", "replay an MCAP log: --verify, --zenoh, --plot, --info"),
     "bench": ("companion.commands.bench", "performance benchmark of the control update"),
     "campaign": (
         "companion.commands.campaign",

@@ -147,8 +147,8 @@ def test_recorder_logreader_and_replay_zenoh_counts_agree(tmp_path):
     subscriber receives from ``replay --zenoh``."""
     import zenoh
 
-    from companion.commands import replay
     from companion.commands.closed_loop import run_episode
+    from companion.commands.replay import republish as replay
     from companion.core.config import Params, with_overrides
     from companion.telemetry import publisher as tel
     from companion.telemetry.session_log import SessionLog

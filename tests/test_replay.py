@@ -20,7 +20,8 @@ from pathlib import Path
 import pytest
 
 from companion.cli import main
-from companion.commands import replay
+from companion.commands.replay import recording, verify
+from companion.commands.replay.republish import republish
 from companion.telemetry import logreader
 from protocols import topics as T
 
@@ -167,8 +168,8 @@ def test_verify_on_an_unfinished_file_verifies_what_it_holds(sim_log, tmp_path, 
 
 
 def test_verify_rebuilds_params_exactly_from_the_recorded_config(sim_log):
-    meta = replay._recorded_meta(sim_log)
-    ctrl, params, notes = replay.controller_from_metadata(meta)
+    meta = recording.recorded_meta(sim_log)
+    ctrl, params, notes = verify.controller_from_metadata(meta)
     assert json.loads(json.dumps(params.to_dict())) == meta["config"] and notes == []
     assert type(params.planner.lambdas) is tuple and type(params.planner.extra_first_dv) is tuple
     assert ctrl.seed == meta["seed"] == 0
@@ -179,8 +180,8 @@ def test_verify_resets_the_controller_where_the_run_did(sim_log, tmp_path, capsy
     recorded steps twice, the second time 10 s later. Verify re-seeds at the second step 1."""
     from companion.telemetry.recorder import Recorder
 
-    meta = replay._recorded_meta(sim_log)
-    steps = [m for m in logreader.iter_messages(sim_log, replay.VERIFY_TOPICS) if m.log_time < 2_000_000_000]
+    meta = recording.recorded_meta(sim_log)
+    steps = [m for m in logreader.iter_messages(sim_log, verify.VERIFY_TOPICS) if m.log_time < 2_000_000_000]
     twice = tmp_path / "reset.mcap"
     with Recorder(twice, "v1", {k: v for k, v in meta.items() if k != "vehicle"}) as rec:
         for offset in (0, 10_000_000_000):
@@ -195,7 +196,7 @@ def test_verify_resets_the_controller_where_the_run_did(sim_log, tmp_path, capsy
 def test_verify_follows_the_obstacle_direction_as_the_run_did(tmp_path, capsys):
     """simulate flies the obstacle's direction (cw here) and records the parameters it flew."""
     log = simulate_log(tmp_path, "--scenario", "small-circle", "--particles", "200", "--max-time", "1.5")
-    assert replay._recorded_meta(log)["config"]["direction"] == "cw"
+    assert recording.recorded_meta(log)["config"]["direction"] == "cw"
     code, r = replay_json(capsys, str(log), "--verify")
     assert code == 0 and r["verified"] and r["setpoints"] == 15
 
@@ -269,7 +270,7 @@ def test_zenoh_window_and_loops_select_the_right_messages(sim_log):
         zenoh.open(tel.zenoh_config("peer", [], [ep], multicast=False)) as replayer,
     ):
         sub = session.declare_subscriber("companion/v1/setpoint", lambda s: got.append(bytes(s.payload.to_bytes())))
-        z = replay.republish(sim_log, rate=100, loops=2, start_s=1.0, end_s=2.0, topics=["setpoint"], session=replayer)
+        z = republish(sim_log, rate=100, loops=2, start_s=1.0, end_s=2.0, topics=["setpoint"], session=replayer)
         want = [
             m.data
             for m in logreader.iter_messages(sim_log, ["setpoint"])

@@ -29,7 +29,7 @@ from pathlib import Path
 import pytest
 from test_service_support import Rig
 
-from companion.commands.replay import info as replay_info
+from companion.commands.replay.info import info as replay_info
 from companion.telemetry import logreader
 
 ROOT = Path(__file__).resolve().parents[1]
