@@ -14,8 +14,9 @@ from pymavlink.dialects.v20 import common as m2
 
 from companion.commands.closed_loop import make_controller
 from companion.core.config import Params, with_overrides
-from companion.mavlink.link import LinkConfig, Transport
+from companion.mavlink.link import LinkConfig
 from companion.mavlink.service import CompanionService, ServiceConfig
+from companion.mavlink.transport import Transport
 from sim.sensor import SensorParams
 from sim.sitl import SitlVehicle
 from sim.wiretap import WireTap

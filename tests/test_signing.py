@@ -19,9 +19,10 @@ from pymavlink.dialects.v20 import common as m2
 
 from companion.commands.closed_loop import make_controller
 from companion.core.config import Params, with_overrides
-from companion.mavlink.link import CompanionLink, LinkConfig, Transport
+from companion.mavlink.link import CompanionLink, LinkConfig
 from companion.mavlink.service import CompanionService, ServiceConfig
 from companion.mavlink.signing import key_from_text, load_key, timestamp_at
+from companion.mavlink.transport import Transport
 from protocols.errors import FieldError
 from sim.sensor import SensorParams
 from sim.sitl import SitlVehicle

@@ -151,8 +151,8 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
     """SITL instance ``i`` (not started) + tapped transport + service, ready to run."""
     from companion.commands.closed_loop import StepRecord, bearing_check, concave_neighbourhood, make_controller
     from companion.commands.run import open_session_log, service_config
-    from companion.mavlink.link import Transport
     from companion.mavlink.service import LOCKSTEP_PAIR_WAIT_S, CompanionService, ServiceConfig
+    from companion.mavlink.transport import Transport
 
     spec = shifted_spec(base_spec, VEHICLE_SPACING_M * i)
     if params.direction != spec.direction:

@@ -21,7 +21,7 @@ import numpy as np
 
 from companion.mavlink import profiles
 from companion.mavlink.engagement import State
-from companion.mavlink.link import LinkConfig, Transport
+from companion.mavlink.link import LinkConfig
 from companion.mavlink.service import (
     LOCKSTEP_PAIR_WAIT_S,
     CompanionService,
@@ -29,6 +29,7 @@ from companion.mavlink.service import (
     bound_omp_spinning,
     freeze_start_up_objects,
 )
+from companion.mavlink.transport import Transport
 from protocols import mavlink_contract as mc
 
 

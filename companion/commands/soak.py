@@ -67,8 +67,9 @@ def soak(
 ) -> dict[str, Any]:
     from companion.commands.closed_loop import make_controller
     from companion.core.config import Params, with_overrides
-    from companion.mavlink.link import LinkConfig, Transport
+    from companion.mavlink.link import LinkConfig
     from companion.mavlink.service import CompanionService, ServiceConfig
+    from companion.mavlink.transport import Transport
     from sim.faults import SENSOR_KINDS, FaultPlan
     from sim.sensor import SensorParams
     from sim.sitl import SitlVehicle

@@ -1,8 +1,7 @@
-"""The companion's MAVLink link: a sans-IO protocol layer and thin byte transports around it.
+"""The companion's side of one MAVLink link, sans-IO: the vehicle's frames in, events and state out.
 
-Sans-IO (h11's shape, STYLE.md): no sockets and no clock inside :class:`CompanionLink`; the caller
-feeds bytes with the time it read them and takes events out, and asks for outgoing frames as
-bytes::
+No sockets and no clock inside :class:`CompanionLink` (the sans-IO shape of h11): the caller feeds
+bytes with the time it read them and takes events out, and asks for outgoing frames as bytes::
 
     link = CompanionLink(LinkConfig(sysid=1, compid=191, target_system=1, target_component=1))
     for event in link.receive_datagram(data, now_s):     # bytes in -> events (and state)
@@ -10,9 +9,11 @@ bytes::
     pose = link.pose_at(reading.time_boot_ms)             # map-frame Pose paired by time_boot_ms
     transport.write(link.setpoint(reading.time_boot_ms, v, yaw_rate_map))   # frames -> bytes
 
-Built on pymavlink's generated ``pymavlink.dialects.v20.common.MAVLink`` codec (``parse_buffer``
-with ``robust_parsing``, ``*_send`` into an in-memory sink); ``pymavlink.mavutil`` is used only as
-a byte transport (:func:`open_transport`), never for its parser or its state.
+Decoding is pymavlink's generated ``pymavlink.dialects.v20.common.MAVLink`` codec (``parse_buffer``
+with ``robust_parsing``). The frames out are packed by :mod:`companion.mavlink.outgoing`, the poses
+kept by :mod:`companion.mavlink.pose_history`, and the bytes carried by
+:class:`companion.mavlink.transport.Transport` (``pymavlink.mavutil`` as a byte transport only,
+never for its parser or its state).
 
 What is accepted (DESIGN section 3; everything else is ignored and counted in ``counters``):
 
@@ -44,8 +45,6 @@ vehicle's clock, and ``vehicle_time_ms`` is the newest time_boot_ms seen from th
 from __future__ import annotations
 
 import math
-import select
-import time
 from collections import deque
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -54,10 +53,11 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.core.types import Pose
+from companion.mavlink.outgoing import OutgoingFrames
+from companion.mavlink.pose_history import PoseHistory
 from companion.mavlink.profiles import VehicleProfile, select_profile
 from protocols import frames
 from protocols import mavlink_contract as mc
-from protocols.mavlink_frames import split_frames
 
 C = mavlink2
 MSG_HEARTBEAT = C.MAVLINK_MSG_ID_HEARTBEAT  # 0
@@ -68,7 +68,6 @@ MSG_ODOMETRY = C.MAVLINK_MSG_ID_ODOMETRY  # 331
 MSG_GLOBAL_POSITION_INT = C.MAVLINK_MSG_ID_GLOBAL_POSITION_INT  # 33
 MSG_EXTENDED_SYS_STATE = C.MAVLINK_MSG_ID_EXTENDED_SYS_STATE  # 245
 
-HISTORY = 64  # pose samples kept per stream (6.4 s at 10 Hz)
 REBOOT_JUMP_MS = 5000  # time_boot_ms going back by more than this: the vehicle rebooted
 
 
@@ -186,36 +185,10 @@ class LinkCounters:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-class _Sink:
-    """File-like target of pymavlink's ``*_send``: collects the packed frames."""
-
-    def __init__(self) -> None:
-        self.frames: list[bytes] = []
-
-    def write(self, buf: bytes) -> None:
-        self.frames.append(bytes(buf))
-
-
-@dataclass
-class _PoseHistory:
-    lpn: deque = field(default_factory=lambda: deque(maxlen=HISTORY))  # (tbm, x, y, vx, vy) map frame
-    att: deque = field(default_factory=lambda: deque(maxlen=HISTORY))  # (tbm, theta)
-
-    def clear(self) -> None:
-        self.lpn.clear()
-        self.att.clear()
-
-
-def _latest_not_newer(samples: deque, tbm: int):
-    best = None
-    for s in samples:  # short deque, in arrival order (monotone except after reboots)
-        if s[0] <= tbm and (best is None or s[0] >= best[0]):
-            best = s
-    return best
-
-
-class CompanionLink:
-    """Protocol state of the companion side of one MAVLink link. Not thread-safe: one owner."""
+class CompanionLink(OutgoingFrames):
+    """Protocol state of the companion side of one MAVLink link: the vehicle's frames in, events
+    and state out (and, from :class:`~companion.mavlink.outgoing.OutgoingFrames`, the frames to send).
+    Not thread-safe: one owner."""
 
     def __init__(self, config: LinkConfig = LinkConfig(), *, now_unix: float | None = None):
         """now_unix: wall clock for the initial signing timestamp (only with a signing key;
@@ -227,14 +200,12 @@ class CompanionLink:
             from companion.mavlink.signing import LinkSigning
 
             self.signing = LinkSigning(config.signing_key, link_id=config.signing_link_id, now_unix=now_unix)
-        self._sink = _Sink()
-        self._mav = mavlink2.MAVLink(self._sink, srcSystem=config.sysid, srcComponent=config.compid)
-        if self.signing is not None:
-            self.signing.setup_sender(self._mav)
+        super().__init__(
+            config.sysid, config.compid, config.target_system, config.target_component, self.signing, self.counters
+        )
         self._parser = self._new_parser()
-        self._history = _PoseHistory()
+        self._history = PoseHistory()
         self._recent_keys: deque = deque(maxlen=32)
-        self._confirmation = 0
         # vehicle state (None until known)
         self.heartbeat: VehicleHeartbeat | None = None
         self.last_heartbeat_s: float | None = None  # caller's clock
@@ -392,7 +363,7 @@ class CompanionLink:
             if self._clock(tbm, events):
                 x, y = frames.ned_to_map_xy(float(msg.x), float(msg.y))
                 vx, vy = frames.ned_to_map_xy(float(msg.vx), float(msg.vy))
-                self._history.lpn.append((tbm, x, y, vx, vy))
+                self._history.add_position(tbm, x, y, vx, vy)
                 if math.isfinite(msg.z) and math.isfinite(msg.vz):
                     self.altitude_m, self.climb_mps = -float(msg.z), -float(msg.vz)
                     self._altitude_from_lpn = True
@@ -404,7 +375,7 @@ class CompanionLink:
         elif mtype == "ATTITUDE":
             tbm = int(msg.time_boot_ms)
             if self._clock(tbm, events):
-                self._history.att.append((tbm, frames.yaw_ned_to_heading(float(msg.yaw))))
+                self._history.add_heading(tbm, frames.yaw_ned_to_heading(float(msg.yaw)))
         elif mtype == "ODOMETRY":
             self._on_odometry(msg, events)
         elif mtype == "COMMAND_ACK":
@@ -593,190 +564,15 @@ class CompanionLink:
         else:
             vx, vy = frames.ned_to_map_xy(float(msg.vx), float(msg.vy))
         x, y = frames.ned_to_map_xy(float(msg.x), float(msg.y))
-        self._history.lpn.append((tbm, x, y, vx, vy))
-        self._history.att.append((tbm, theta))
+        self._history.add_position(tbm, x, y, vx, vy)
+        self._history.add_heading(tbm, theta)
 
     # --- pairing --------------------------------------------------------------------------------
 
     def pose_complete(self, time_boot_ms: int) -> bool:
         """Both pose streams have reached ``time_boot_ms`` (nothing closer can still come)."""
-        h = self._history
-        return bool(h.lpn and h.att and h.lpn[-1][0] >= time_boot_ms and h.att[-1][0] >= time_boot_ms)
+        return self._history.complete(time_boot_ms)
 
     def pose_at(self, time_boot_ms: int) -> Pose | None:
         """Map-frame pose of the same time_boot_ms, or the latest not newer; None if none yet."""
-        p = _latest_not_newer(self._history.lpn, time_boot_ms)
-        a = _latest_not_newer(self._history.att, time_boot_ms)
-        if p is None or a is None:
-            return None
-        tbm, x, y, vx, vy = p
-        theta = a[1]
-        v = max(0.0, vx * math.cos(theta) + vy * math.sin(theta))
-        return Pose(tbm / 1000.0, x, y, theta, v)
-
-    # --- frames out -----------------------------------------------------------------------------
-
-    def _take(self) -> bytes:
-        out = b"".join(self._sink.frames)
-        self.counters.frames_out += len(self._sink.frames)
-        self.counters.bytes_out += len(out)
-        self._sink.frames.clear()
-        return out
-
-    def heartbeat_frame(self) -> bytes:
-        """Our HEARTBEAT: an onboard controller, not an autopilot (DESIGN section 3)."""
-        self._mav.heartbeat_send(C.MAV_TYPE_ONBOARD_CONTROLLER, C.MAV_AUTOPILOT_INVALID, 0, 0, C.MAV_STATE_ACTIVE)
-        return self._take()
-
-    def setpoint(self, time_boot_ms: int, v: float, yaw_rate_map: float, vz: float = 0.0) -> bytes:
-        """SET_POSITION_TARGET_LOCAL_NED: body-frame forward speed ``v`` m/s and yaw rate (map
-        frame, CCW positive, sent as NED). Stamped with the reading it answers (contract).
-        ``vz``: m/s, NED (down positive), a copter's altitude hold; 0 for rovers."""
-        cfg = self.config
-        vz = float(vz) if math.isfinite(vz) else 0.0
-        self._mav.set_position_target_local_ned_send(
-            int(time_boot_ms) & 0xFFFFFFFF,
-            cfg.target_system,
-            cfg.target_component,
-            mc.SETPOINT_FRAME,
-            mc.TYPE_MASK_VELOCITY_YAW_RATE,
-            0.0,
-            0.0,
-            0.0,
-            float(v),
-            0.0,
-            vz,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            frames.yaw_rate_map_to_ned(float(yaw_rate_map)),
-        )
-        return self._take()
-
-    def command_long(self, command: int, *params: float, retry: bool = False) -> bytes:
-        if retry:
-            self._confirmation = (self._confirmation + 1) % 256
-        else:
-            self._confirmation = 0
-        p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        self._mav.command_long_send(
-            self.config.target_system, self.config.target_component, command, self._confirmation, *p[:7]
-        )
-        return self._take()
-
-    def set_message_interval(self, msgid: int, interval_us: float) -> bytes:
-        return self.command_long(C.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, interval_us)
-
-    def set_mode(self, custom_mode: int = mc.MODE_GUIDED, retry: bool = False) -> bytes:
-        return self.command_long(C.MAV_CMD_DO_SET_MODE, C.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode, retry=retry)
-
-    def arm(self, arm: bool = True, retry: bool = False) -> bytes:
-        return self.command_long(C.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0, retry=retry)
-
-    def set_control_mode(self, retry: bool = False) -> bytes:
-        """DO_SET_MODE to the profile's companion-control mode (GUIDED 15 / GUIDED 4 / OFFBOARD)."""
-        prof = self.profile
-        if prof is None:
-            return self.set_mode(mc.MODE_GUIDED, retry=retry)
-        return self.command_long(C.MAV_CMD_DO_SET_MODE, *prof.set_mode_params(), retry=retry)
-
-    def takeoff(self, altitude_m: float, retry: bool = False) -> bytes:
-        """MAV_CMD_NAV_TAKEOFF. ArduPilot: param7 = altitude above home in m. PX4: param7 is an
-        AMSL altitude there, so it is sent as NaN after ``PARAM_SET MIS_TAKEOFF_ALT`` (what
-        MAVSDK's ``action.takeoff`` does): PX4 then climbs to MIS_TAKEOFF_ALT above home."""
-        prof = self.profile
-        if prof is not None and prof.px4:
-            out = self.param_set("MIS_TAKEOFF_ALT", altitude_m)
-            nan = math.nan
-            return out + self.command_long(C.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, nan, retry=retry)
-        return self.command_long(C.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float(altitude_m), retry=retry)
-
-    def land(self) -> bytes:
-        """Land where it is: ArduPilot LAND mode (9); PX4 MAV_CMD_NAV_LAND (AUTO.LAND)."""
-        prof = self.profile
-        if prof is not None and prof.px4:
-            nan = math.nan
-            return self.command_long(C.MAV_CMD_NAV_LAND, nan, nan, nan, nan, nan, nan, nan)
-        return self.set_mode(mc.COPTER_MODE_LAND)
-
-    def param_set(self, name: str, value: float) -> bytes:
-        self._mav.param_set_send(
-            self.config.target_system,
-            self.config.target_component,
-            name.encode(),
-            float(value),
-            C.MAV_PARAM_TYPE_REAL32,
-        )
-        return self._take()
-
-
-# --- transports -------------------------------------------------------------------------------
-
-
-class Transport:
-    """Bytes to and from a MAVLink peer through a pymavlink connection string.
-
-    ``udpin:HOST:PORT`` (listen, answer whoever sent), ``udpout:HOST:PORT`` (send first: what the
-    built-in SITL and MAVProxy ``--out`` ports expect), ``tcp:HOST:PORT`` (ArduPilot SITL's
-    serial ports 5760, 5762, ...), ``tcpin:``, or a serial device ``/dev/ttyUSB0[,BAUD]``.
-    Uses ``pymavlink.mavutil.mavlink_connection`` for the socket / port only. ``datagram`` tells
-    whether each read is a whole number of frames (UDP) or a piece of a stream.
-    """
-
-    def __init__(self, url: str, *, source_system: int = 1, source_component: int = 191, baud: int = 115200):
-        from pymavlink import mavutil
-
-        self.url = url
-        self.datagram = url.startswith(("udpin:", "udpout:", "udp:", "udpbcast:"))
-        self.conn = mavutil.mavlink_connection(
-            url, source_system=source_system, source_component=source_component, baud=baud, autoreconnect=True
-        )
-        self.write_errors = 0
-
-    def fileno(self) -> int | None:
-        return getattr(self.conn, "fd", None)
-
-    def read(self, timeout: float) -> list[bytes]:
-        """Wait up to ``timeout`` s for input; return what is there (datagrams or stream chunks)."""
-        fd = self.fileno()
-        if fd is not None:
-            try:
-                r, _, _ = select.select([fd], [], [], max(0.0, timeout))
-            except (OSError, ValueError):
-                return []
-            if not r:
-                return []
-        elif timeout > 0:
-            time.sleep(min(timeout, 0.005))
-        out: list[bytes] = []
-        for _ in range(256):
-            try:
-                data = self.conn.recv(65535)
-            except (OSError, ValueError):
-                break
-            if not data:
-                break
-            out.append(bytes(data) if not isinstance(data, str) else data.encode("latin-1"))
-            if not self.datagram:
-                break
-        return out
-
-    def write(self, data: bytes) -> None:
-        if not data:
-            return
-        try:
-            if self.datagram:
-                # one datagram per frame, as autopilots and routers send them
-                for frame in split_frames(data):
-                    self.conn.write(frame)
-            else:
-                self.conn.write(data)
-        except (OSError, ValueError):
-            self.write_errors += 1
-
-    def close(self) -> None:
-        try:
-            self.conn.close()
-        except Exception:
-            pass
+        return self._history.pose_at(time_boot_ms)

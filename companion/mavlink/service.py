@@ -159,7 +159,7 @@ class CompanionService:
     """The service loop over one transport. Drive it with :meth:`run` (until ``stop`` is set).
 
     controller : object with ``step(Measurement, Pose) -> StepResult`` and ``reset()``.
-    transport : :class:`companion.mavlink.link.Transport` or anything with ``read(timeout) -> [bytes]``,
+    transport : :class:`companion.mavlink.transport.Transport` or anything with ``read(timeout) -> [bytes]``,
         ``write(bytes)``, ``datagram``.
     log : a ``SessionLog`` (or None). truth : callable returning the simulator's truth for the log
         (the demo), or None. on_step : ``f(meas, pose, result, state, truth)`` after every control
