@@ -52,7 +52,7 @@ from protocols import frames
 from protocols import mavlink_contract as mc
 from protocols.mavlink_frames import discard_partial_frame
 from sim.sitl import Endpoint, UdpTransport, parse_endpoint
-from sim.vehicle_protocol import RangeReading, encode_distance_sensor
+from sim.vehicle_telemetry import RangeReading, encode_distance_sensor
 
 
 @dataclass

@@ -63,18 +63,9 @@ from typing import Any
 
 from companion.core.config import VehicleParams
 from protocols import mavlink_contract as mc
-from sim.vehicle_protocol import (
-    DEFAULT_INTERVALS_MS,
-    MSG_HEARTBEAT,
-    ArmedChanged,
-    ModeChanged,
-    RangeReading,
-    SetpointAccepted,
-    VehicleLink,
-    VehicleLinkConfig,
-    VehicleSnapshot,
-    peer_targets,
-)
+from sim.vehicle_protocol import VehicleLink, VehicleLinkConfig, peer_targets
+from sim.vehicle_state import ArmedChanged, ModeChanged, SetpointAccepted
+from sim.vehicle_telemetry import DEFAULT_INTERVALS_MS, MSG_HEARTBEAT, RangeReading, VehicleSnapshot
 
 BASE_PORT = 14550
 PORT_STRIDE = 10  # --instance N shifts ports by 10 N (ArduPilot's sim_vehicle.py -I N convention)

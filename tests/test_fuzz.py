@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as m2
 
 from companion.mavlink.link import CompanionLink, LinkConfig
-from sim.vehicle_protocol import RangeReading, VehicleLink, VehicleLinkConfig, VehicleSnapshot
+from sim.vehicle_protocol import VehicleLink, VehicleLinkConfig
+from sim.vehicle_telemetry import RangeReading, VehicleSnapshot
 
 FUZZ_INPUTS = {"n": 0}
 SEED_FRAMES_PER_SOURCE = 3
@@ -184,7 +185,7 @@ def _vehicle_state(link: VehicleLink):
         link.armed,
         link.has_reading,
         dict(link.params),
-        dict(link._intervals),
+        dict(link.streams.intervals),
         link._v_cmd,
         link._w_cmd,
         link._last_setpoint_ms,

@@ -19,7 +19,9 @@ from companion.mavlink.link import (
 )
 from protocols import frames
 from protocols.mavlink_frames import split_frames
-from sim.vehicle_protocol import RangeReading, SetpointAccepted, VehicleLink, VehicleLinkConfig, VehicleSnapshot
+from sim.vehicle_protocol import VehicleLink, VehicleLinkConfig
+from sim.vehicle_state import SetpointAccepted
+from sim.vehicle_telemetry import RangeReading, VehicleSnapshot
 
 PEER = ("companion", 0)
 

@@ -13,7 +13,8 @@ from companion.core.config import VehicleParams
 from companion.mavlink.link import CompanionLink, LinkConfig
 from companion.mavlink.profiles import VehicleProfile, altitude_hold_vz, select_profile
 from protocols import mavlink_contract as mc
-from sim.vehicle_protocol import RangeReading, VehicleLink, VehicleLinkConfig, VehicleSnapshot
+from sim.vehicle_protocol import VehicleLink, VehicleLinkConfig
+from sim.vehicle_telemetry import RangeReading, VehicleSnapshot
 
 PEER = ("client", 1)
 READ = RangeReading(1.23, +1, True)

@@ -21,7 +21,8 @@ from companion.mavlink.sectors import (
 )
 from sim.scenarios import SCENARIOS, get_scenario
 from sim.sensor import SectorSensor, SensorParams, side_of
-from sim.vehicle_protocol import RangeReading, VehicleLink, VehicleLinkConfig
+from sim.vehicle_protocol import VehicleLink, VehicleLinkConfig
+from sim.vehicle_telemetry import RangeReading
 
 DEG = math.pi / 180.0
 

@@ -26,7 +26,8 @@ from companion.mavlink.transport import Transport
 from protocols.errors import FieldError
 from sim.sensor import SensorParams
 from sim.sitl import SitlVehicle
-from sim.vehicle_protocol import RangeReading, VehicleLink, VehicleLinkConfig, VehicleSnapshot
+from sim.vehicle_protocol import VehicleLink, VehicleLinkConfig
+from sim.vehicle_telemetry import RangeReading, VehicleSnapshot
 from sim.wiretap import WireTap
 
 KEY = hashlib.sha256(b"test key").digest()

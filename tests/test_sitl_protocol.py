@@ -8,16 +8,9 @@ import pytest
 from pymavlink.dialects.v20 import common as m2
 
 from companion.core.config import VehicleParams
-from sim.vehicle_protocol import (
-    ArmedChanged,
-    CommandAnswered,
-    ModeChanged,
-    RangeReading,
-    SetpointAccepted,
-    VehicleLink,
-    VehicleLinkConfig,
-    VehicleSnapshot,
-)
+from sim.vehicle_protocol import CommandAnswered, VehicleLink, VehicleLinkConfig
+from sim.vehicle_state import ArmedChanged, ModeChanged, SetpointAccepted
+from sim.vehicle_telemetry import RangeReading, VehicleSnapshot
 
 PEER = ("client", 1)
 SNAP = VehicleSnapshot(1.0, 2.0, 0.3, 0.4, 0.1)
