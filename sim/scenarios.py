@@ -22,13 +22,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sim.obstacles import (
-    ObstacleError,
-    ObstacleSpec,
-    StartPose,
-    default_start,
-    parse_obstacle,
-)
+from sim.obstacles import ObstacleSpec, StartPose, default_start, parse_obstacle
+from sim.shapes import ObstacleError
 
 KAPPA_MAX = 5.0  # rad/m, paper Fig. 5
 START_DISTANCE = 1.2  # m from the boundary

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocols.errors import FieldError
-from sim.obstacles import Obstacle
+from sim.shapes import Obstacle
 
 
 @dataclass(frozen=True)

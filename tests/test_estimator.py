@@ -10,7 +10,7 @@ from companion.commands.consistency import PRIOR_SPREAD, scripted_run
 from companion.core import kernels
 from companion.core.config import FIG5_KAPPA_SD, EstimatorParams, Params
 from companion.core.estimator import BoundaryEstimator
-from sim.obstacles import Circle, RoundedPolygon
+from sim.shapes import Circle, RoundedPolygon
 
 
 def _side(x, y, th, qx, qy):

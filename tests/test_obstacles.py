@@ -9,16 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from sim.obstacles import (
-    Circle,
-    ClosedSpline,
-    ObstacleError,
-    RoundedPolygon,
-    default_start,
-    first_self_intersection,
-    load_obstacle,
-    parse_obstacle,
-)
+from sim.geometry_kernels import first_self_intersection
+from sim.obstacles import default_start, load_obstacle, parse_obstacle
+from sim.shapes import Circle, ClosedSpline, ObstacleError, RoundedPolygon
 
 L_VERTS = [[0, 0], [6, 0], [6, 2], [2, 2], [2, 6], [0, 6]]
 

@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from sim.obstacles import ObstacleError, parse_obstacle
+from sim.obstacles import parse_obstacle
 from sim.scenarios import KAPPA_MAX, SCENARIOS, exterior_reach_ok, get_scenario, random_obstacle
+from sim.shapes import ObstacleError
 
 
 def check_start(spec, distance=1.2):

@@ -10,8 +10,9 @@ import pytest
 from companion.core.config import VehicleParams
 from companion.core.kinematics import advance
 from protocols.errors import FieldError
-from sim.obstacles import Circle, ObstacleSpec, StartPose, parse_obstacle
+from sim.obstacles import ObstacleSpec, StartPose, parse_obstacle
 from sim.sensor import RangeSensor, SensorParams
+from sim.shapes import Circle
 from sim.world import World
 
 VP = VehicleParams()

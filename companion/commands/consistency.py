@@ -50,7 +50,7 @@ def scripted_run(obstacle, x, y, th, v, w, gamma, *, seconds=40.0, noise=0.1, pa
 
 def cases():
     """(name, obstacle, start x, y, heading, speed, turn rate, gamma_trans)."""
-    from sim.obstacles import Circle, RoundedPolygon
+    from sim.shapes import Circle, RoundedPolygon
 
     wall = RoundedPolygon([[-60, -1], [60, -1], [60, 0], [-60, 0]], corner_radius=0.2)
     out = [("straight wall", wall, -10.0, 1.2, 0.0, 0.4, 0.0, -1)]
