@@ -1,7 +1,7 @@
 """MAVLink conventions between the companion, the SITL vehicle and the virtual rangefinder.
 
 Everything here is data: numbers fixed by the MAVLink common dialect, ArduPilot Rover, or by this
-project's contract (DESIGN section 3). No I/O.
+project's contract (companion/DESIGN.md §6). No I/O.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ MODE_MANUAL = ROVER_MODES["MANUAL"]
 MODE_HOLD = ROVER_MODES["HOLD"]
 MODE_GUIDED = ROVER_MODES["GUIDED"]
 
-# --- ArduPilot Copter custom modes (DESIGN section 3; 15 is AUTOTUNE, not GUIDED) -----------
+# --- ArduPilot Copter custom modes (companion/DESIGN.md §6; 15 is AUTOTUNE, not GUIDED) -----------
 COPTER_MODES = {
     "STABILIZE": 0,
     "ACRO": 1,
@@ -107,7 +107,7 @@ GROUND_TYPES = frozenset({mavlink2.MAV_TYPE_GROUND_ROVER, mavlink2.MAV_TYPE_SURF
 DISARM_DELAY_S = 10.0  # ArduCopter DISARM_DELAY / PX4 COM_DISARM_PRFLT default: armed on the ground -> disarm
 
 # --- setpoints -----------------------------------------------------------------------------
-# use vx, vy, vz and yaw_rate; ignore position, acceleration and yaw (DESIGN section 3)
+# use vx, vy, vz and yaw_rate; ignore position, acceleration and yaw (companion/DESIGN.md §6)
 TYPE_MASK_VELOCITY_YAW_RATE = 0x05C7  # 1479
 # the form ArduPilot Rover documents (also ignores vz)
 TYPE_MASK_VELOCITY_YAW_RATE_ROVER = 0x05E7  # 1511
@@ -142,5 +142,5 @@ def orientation_to_side(orientation: int) -> int | None:
 
 
 def distance_reading_valid(current_cm: int, min_cm: int, max_cm: int, signal_quality: int) -> bool:
-    """DESIGN section 3: invalid outside [min, max] or with signal_quality 1."""
+    """companion/DESIGN.md §6: invalid outside [min, max] or with signal_quality 1."""
     return min_cm <= current_cm <= max_cm and signal_quality != 1

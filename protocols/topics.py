@@ -4,7 +4,7 @@ Every message the service emits is a JSON object described by a schema in
 ``protocols/schemas/telemetry/<schema name>.json``. The same bytes (``encode``) are published on
 Zenoh under ``companion/<vehicle>/<topic>`` (``zenoh_key``) and recorded in MCAP on channel
 ``/<vehicle>/<topic>`` (``mcap_topic``) with schema encoding ``jsonschema`` and message encoding
-``json``, so a log replays onto Zenoh exactly as it was published live (DESIGN section 4).
+``json``, so a log replays onto Zenoh exactly as it was published live (companion/DESIGN.md §7).
 
 Topics (name -> schema):
 

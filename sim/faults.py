@@ -348,7 +348,7 @@ class SensorFaults:
         if w is not None:
             c.started(w, self._seen)
             c.readings_invalid += 1
-            # alternate the two ways a reading is invalid (DESIGN section 3): out of range, or
+            # alternate the two ways a reading is invalid (companion/DESIGN.md §6): out of range, or
             # flagged by the sensor (signal_quality 1) with a plausible-looking distance
             if self.rng.random() < 0.5:
                 d = float(self.rng.choice([0.0, self.max_distance + 1.0]))

@@ -1,5 +1,5 @@
 """Obstacle files: the JSON that describes an obstacle, its start pose and travel direction
-(schema ``protocols/schemas/obstacle.schema.json``, DESIGN section 5), parsed and validated into
+(schema ``protocols/schemas/obstacle.schema.json``, companion/DESIGN.md §8), parsed and validated into
 an :class:`ObstacleSpec` (:func:`load_obstacle`, :func:`parse_obstacle`). The shape is one of
 :mod:`sim.shapes`; the start heading is a compass heading in degrees (0 = north, 90 = east).
 

@@ -1,7 +1,7 @@
 """Simulated minimum-distance sensor: distance to the nearest obstacle point and its side.
 
 The reading is the true distance plus uniform noise in [-noise_bound, +noise_bound], clipped at 0
-(DESIGN section 2: noise within the bound keeps the filter's guarantee, so ``noise_bound`` must be
+(companion/DESIGN.md §3: noise within the bound keeps the filter's guarantee, so ``noise_bound`` must be
 <= the estimator's Delta_d_meas; that is the caller's choice and is not enforced here). The side is
 the paper's Gamma_meas: +1 when the nearest point is right of the centre line, -1 left.
 Map frame: x east, y north, heading CCW from east.

@@ -35,7 +35,7 @@ PROXIMITY_SENSOR_ID = 10  # ArduPilot streams proximity sector k as DISTANCE_SEN
 OBSTACLE_DISTANCE_OFFSET_DEG = 2.5  # angle_offset of the SITL's OBSTACLE_DISTANCE (sim.sensor.SECTOR_LAYOUTS)
 
 # Default stream intervals in ms of simulated time. HEARTBEAT and SYS_STATUS at 1 Hz; the pose and
-# the rangefinder at the 10 Hz sensor rate (one per simulation period, DESIGN section 3);
+# the rangefinder at the 10 Hz sensor rate (one per simulation period, companion/DESIGN.md §6);
 # GLOBAL_POSITION_INT at 4 Hz like ArduPilot SITL after MAVProxy's default stream request.
 DEFAULT_INTERVALS_MS: dict[int, int] = {
     MSG_HEARTBEAT: 1000,
@@ -233,7 +233,7 @@ def encode_distance_sensor(
     mav: Any, r: RangeReading, time_boot_ms: int, min_cm: int, max_cm: int, sensor_id: int = 0
 ) -> Any:
     """DISTANCE_SENSOR for one reading: cm, side as orientation YAW_90 (right) / YAW_270 (left),
-    signal_quality 0 (unknown) when valid and 1 when invalid (DESIGN section 3)."""
+    signal_quality 0 (unknown) when valid and 1 when invalid (companion/DESIGN.md §6)."""
     if r.valid and math.isfinite(r.d):
         cm = int(round(r.d * 100.0))
     elif math.isfinite(r.d):

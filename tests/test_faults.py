@@ -1,5 +1,5 @@
 """Fault injection end to end: the built-in SITL with a ``sim.faults.FaultPlan``, the service over
-UDP (the shared Rig: lockstep, 300 particles), each fault's reaction (DESIGN section 7) asserted
+UDP (the shared Rig: lockstep, 300 particles), each fault's reaction (companion/DESIGN.md §9) asserted
 from the SITL's own truth: never closer than d0 while the reaction is in force, and the run goes
 on (resumes) afterwards. Plus the plan, the spec parser and the campaign hooks in one process."""
 

@@ -4,7 +4,7 @@ The SITL (``sim.sitl.SitlVehicle``, lockstep by default, ``--realtime`` paces it
 one thread, the service (``companion.mavlink.service.CompanionService``, the same loop as
 ``companion run``, with ``--engage``) in another; they talk only through real UDP sockets on
 127.0.0.1. The demo engages, follows the boundary for ``--laps`` of the scenario, then stops the
-service (one last zero setpoint) and prints the summary (``--json``: DESIGN section 5 fields plus
+service (one last zero setpoint) and prints the summary (``--json``: companion/DESIGN.md §8 fields plus
 latency), writes the MCAP log and a PNG plot into ``logs/``. Ground truth (clearance, collisions,
 laps) comes from the SITL's world, never from the service's own report.
 

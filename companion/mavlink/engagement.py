@@ -1,4 +1,4 @@
-"""Engagement and failsafe states of the service: one explicit transition table (DESIGN 3 and 7).
+"""Engagement and failsafe states of the service: one explicit transition table (companion/DESIGN.md §6 and §9).
 
 The service commands the vehicle only while it is armed and in GUIDED (here and below: the vehicle
 profile's companion-control mode, ``companion.mavlink.profiles``: GUIDED on ArduPilot, OFFBOARD on PX4; a

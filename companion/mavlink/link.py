@@ -15,7 +15,7 @@ kept by :mod:`companion.mavlink.pose_history`, and the bytes carried by
 :class:`companion.mavlink.transport.Transport` (``pymavlink.mavutil`` as a byte transport only,
 never for its parser or its state).
 
-What is accepted (DESIGN section 3; everything else is ignored and counted in ``counters``):
+What is accepted (companion/DESIGN.md §6; everything else is ignored and counted in ``counters``):
 
 - from the configured ``target_system`` only; from its ``target_component`` (the autopilot) for
   HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE, ODOMETRY, COMMAND_ACK, STATUSTEXT; DISTANCE_SENSOR also
@@ -75,7 +75,7 @@ REBOOT_JUMP_MS = 5000  # time_boot_ms going back by more than this: the vehicle 
 class LinkConfig:
     """Identity of the companion and of the vehicle it talks to."""
 
-    sysid: int = mc.DEFAULT_SYSTEM_ID  # our system id: the vehicle's (DESIGN section 3)
+    sysid: int = mc.DEFAULT_SYSTEM_ID  # our system id: the vehicle's (companion/DESIGN.md §6)
     compid: int = mc.COMPANION_COMPONENT_ID  # 191, MAV_COMP_ID_ONBOARD_COMPUTER
     target_system: int = mc.DEFAULT_SYSTEM_ID
     target_component: int = mc.AUTOPILOT_COMPONENT_ID  # 1

@@ -60,7 +60,7 @@ class OutgoingFrames:
         return out
 
     def heartbeat_frame(self) -> bytes:
-        """Our HEARTBEAT: an onboard controller, not an autopilot (DESIGN section 3)."""
+        """Our HEARTBEAT: an onboard controller, not an autopilot (companion/DESIGN.md §6)."""
         self._mav.heartbeat_send(C.MAV_TYPE_ONBOARD_CONTROLLER, C.MAV_AUTOPILOT_INVALID, 0, 0, C.MAV_STATE_ACTIVE)
         return self._take()
 

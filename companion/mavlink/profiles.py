@@ -1,11 +1,11 @@
 """Vehicle profiles: what "companion control" means on each autopilot and vehicle type.
 
-MAVSDK's shape (STYLE.md): the autopilot is detected once from the vehicle's HEARTBEAT
+In MAVSDK's manner, the autopilot is detected once from the vehicle's HEARTBEAT
 (``autopilot``, ``type``), and one small profile per autopilot and vehicle type owns its mode table,
 its engagement sequence and what "stop" means; the service above asks the profile and never
 compares custom-mode numbers itself. Pure data and pure functions: no I/O, no clock.
 
-Profiles (DESIGN section 3; the numbers live in ``protocols.mavlink_contract``):
+Profiles (companion/DESIGN.md §6; the numbers live in ``protocols.mavlink_contract``):
 
 ==================  ==================  =====================================================
 profile             control mode        engagement (``--engage``)
@@ -151,7 +151,7 @@ def altitude_hold_vz(
 ) -> float:
     """vz (m/s, NED: down positive) of a copter setpoint that holds ``target_m`` above home:
     ``gain * (altitude - target)`` clipped to ``+-limit``; 0 when the altitude is unknown (vz 0 is
-    what ArduCopter holds its altitude with: DESIGN section 3)."""
+    what ArduCopter holds its altitude with: companion/DESIGN.md §6)."""
     if altitude_m is None or not math.isfinite(altitude_m) or gain <= 0:
         return 0.0
     return min(max(gain * (altitude_m - target_m), -limit), limit)

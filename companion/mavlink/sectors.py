@@ -8,7 +8,7 @@ Forms (``--sensor``):
 
 - ``proximity``: ArduPilot re-streams its proximity sensor as 8 DISTANCE_SENSOR messages,
   orientation = sector 0..7 (MAV_SENSOR_ROTATION_NONE .. YAW_315), sector k centred at k * 45 deg
-  clockwise from the heading, 45 deg wide, each the minimum inside its sector (DESIGN section 3).
+  clockwise from the heading, 45 deg wide, each the minimum inside its sector (companion/DESIGN.md §6).
 - ``obstacle-distance``: OBSTACLE_DISTANCE (330): ``distances[72]`` in cm, element i centred at
   ``angle_offset + i * increment`` deg (``increment_f`` when non-zero, else ``increment``),
   clockwise; in MAV_FRAME_BODY_FRD relative to the heading, in MAV_FRAME_LOCAL_NED /

@@ -588,7 +588,7 @@ class CompanionService:
 
     def logging_status(self) -> str:
         """ "off" (no log), "ok", "dropping: <n> items dropped" (a live run's telemetry queue was
-        full) or "stopped: <reason>" (disk full, unwritable: DESIGN section 7)."""
+        full) or "stopped: <reason>" (disk full, unwritable: companion/DESIGN.md §9)."""
         if self.log is None:
             return "off"
         failed = getattr(self.log, "failed", None)

@@ -15,7 +15,7 @@ Zenoh layout for vehicle ``<v>`` (see ``protocols/topics.py`` for the topic tabl
     companion/<v>/status      also a queryable: answers the latest status message
     companion/<v>/config      also a queryable: answers the configuration and seed
 
-Default session (DESIGN section 4): peer mode, listening on ``tcp/127.0.0.1:7447``; when that port
+Default session (companion/DESIGN.md §7): peer mode, listening on ``tcp/127.0.0.1:7447``; when that port
 is taken (a second service on the same machine), on a free loopback port that is reported in
 ``.endpoint`` and printed by the CLI, and the session also connects to ``tcp/127.0.0.1:7447`` so the
 services on one machine form one mesh. Zenoh's own multicast and gossip scouting stay on by

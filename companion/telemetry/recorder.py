@@ -27,7 +27,7 @@ non-seeking reader and stops cleanly at the truncation. (The mcap library has no
 close a chunk early; the time bound uses its private ``_Writer__finalize_chunk`` when present and
 otherwise falls back to the size bound alone.)
 
-Failure policy (DESIGN section 7): any ``OSError`` (disk full, unwritable directory, file removed
+Failure policy (companion/DESIGN.md §9): any ``OSError`` (disk full, unwritable directory, file removed
 under it) stops the recording: ``.failed`` holds the reason, ``.lost`` counts messages that were
 not recorded (including those of the chunk that could not be written), and ``write`` keeps
 returning quietly, so the control loop flies on. The caller reports ``.failed`` (status/log).
