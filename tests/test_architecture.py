@@ -139,3 +139,22 @@ def test_the_checker_sees_a_planted_upward_import_and_cycle(tmp_path, monkeypatc
         except AssertionError:
             continue
         raise AssertionError(f"{check.__name__} missed the planted fault")
+
+
+def test_the_mavlink_frame_layout_is_read_in_one_module():
+    """protocols.mavlink_frames is the one reader of MAVLink frame headers and lengths: no other module
+    tests a frame's magic byte (0xFD, 0xFE), uses the header lengths or resets pymavlink's parser
+    buffer by hand."""
+    import re
+
+    pattern = re.compile(r"\b0x[fF][dDeE]\b|HEADER_LEN|buf_index|expected_length")
+    owner = ROOT / "protocols" / "mavlink_frames.py"
+    found = sorted(
+        f"{path.relative_to(ROOT)}:{i}: {line.strip()}"
+        for path in modules().values()
+        if path != owner
+        for i, line in enumerate(path.read_text().splitlines(), 1)
+        if pattern.search(line)
+    )
+    assert not found, "MAVLink frames read outside protocols/mavlink_frames.py:\n" + "\n".join(found)
+    assert pattern.search(owner.read_text())  # the check looks for what the owner really contains
