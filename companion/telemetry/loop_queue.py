@@ -15,7 +15,7 @@ from typing import Any
 class LoopQueue:
     """The control loop's side of a telemetry worker: :meth:`step`, :meth:`emit` and :meth:`frame`
     append to a bounded queue in constant time and wake the worker (a thread for
-    :class:`TelemetryHub`, a feeder to a child process for
+    :class:`companion.telemetry.hub.TelemetryHub`, a feeder to a child process for
     :class:`companion.telemetry.process.TelemetryProcess`).
 
     when_full : "drop" (live runs: drop the oldest item, counted in ``.drops``) or "wait" (lockstep

@@ -7,19 +7,20 @@ Modes (any combination; with none, ``--info``):
   service leaves an unfinished file; ``companion.telemetry.logreader`` reads it up to its last whole chunk).
 * ``--verify``: re-runs the controller on the recorded inputs and checks that every recorded
   setpoint comes out bit-identical (``==`` on the floats, never approximately), and the recorded
-  ``estimate`` and ``plan`` messages byte-identical. See :func:`verify` for the pairing and reset
+  ``estimate`` and ``plan`` messages byte-identical. See :func:`.verify.verify` for the pairing and reset
   rules. Exit 1 on a divergence.
 * ``--zenoh``: republishes the recorded bytes under ``companion/<vehicle>/<topic>`` with the live
   encoding (``application/json;<schema name>``), the original spacing of the log times divided
   by ``--rate``, optionally ``--loop``-ed, cut to ``--start``/``--end`` seconds from the log
   start and to ``--topics``. Like the live service it also holds the liveliness token
   ``companion/<vehicle>/alive`` and answers the ``status`` and ``config`` queries, so
-  ``companion watch`` shows a replay as it showed the run. See :func:`republish`.
+  ``companion watch`` shows a replay as it showed the run. See :func:`.republish.republish`.
 * ``--foxglove [HOST:]PORT``: serves the recording to Foxglove (or Lichtblick) on a WebSocket
   (``companion.telemetry.foxglove``; default 127.0.0.1:8765): every recorded message on its MCAP
   channel ``/<vehicle>/<topic>`` with its schema, its exact bytes and its recorded log time, paced
   and cut as for ``--zenoh`` (``--rate``, ``--loop``/``--loops``, ``--start``/``--end``,
-  ``--topics``, ``--wait``; all vehicles of the log unless ``--vehicle``). See :func:`serve_foxglove`.
+  ``--topics``, ``--wait``; all vehicles of the log unless ``--vehicle``). See
+  :func:`.foxglove.serve_foxglove`.
 * ``--plot FILE.png``: the figure ``simulate --plot`` draws (companion.telemetry.plot.plot_run).
 
 ``--json`` prints one JSON object: the mode's object when one mode is chosen, otherwise
