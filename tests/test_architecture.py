@@ -158,3 +158,23 @@ def test_the_mavlink_frame_layout_is_read_in_one_module():
     )
     assert not found, "MAVLink frames read outside protocols/mavlink_frames.py:\n" + "\n".join(found)
     assert pattern.search(owner.read_text())  # the check looks for what the owner really contains
+
+
+def test_no_dangling_string_statements():
+    """A string literal standing alone as a statement after the first (a docstring) is text that
+    was meant to continue the line above it, cut off by a line break outside parentheses: it is
+    silently dropped. The whole tree, tests included."""
+    found = []
+    for f in sorted(ROOT.glob("*/**/*.py")):
+        if "node_modules" in f.parts or ".venv" in f.parts:
+            continue
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            body = getattr(node, "body", None)
+            if not isinstance(body, list):
+                continue
+            for i, st in enumerate(body):
+                if not (isinstance(st, ast.Expr) and isinstance(st.value, (ast.JoinedStr, ast.Constant))):
+                    continue
+                if isinstance(st.value, ast.JoinedStr) or (isinstance(st.value.value, str) and i > 0):
+                    found.append(f"{f.relative_to(ROOT)}:{st.lineno}")
+    assert not found, f"string statements that do nothing: {found}"

@@ -140,8 +140,10 @@ def _fmt(v: Any, spec: str = "") -> str:
 
 
 def table(snapshot: dict[str, dict[str, Any]]) -> list[str]:
-    head = f"{'vehicle':<12} {'alive':<5} {'mode':<10} {'armed':<5} {'health':<8} {'sensor':<8} "
-    f"{'speed':>6} {'laps':>6} {'depl':>5} {'msgs':>7}"
+    head = (
+        f"{'vehicle':<12} {'alive':<5} {'mode':<10} {'armed':<5} {'health':<8} {'sensor':<8} "
+        f"{'speed':>6} {'laps':>6} {'depl':>5} {'msgs':>7}"
+    )
     lines = [head]
     for name in sorted(snapshot):
         r = snapshot[name]

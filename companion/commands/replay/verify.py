@@ -268,8 +268,10 @@ def format_verify(r: Mapping[str, Any]) -> str:
         lines.append(f"note: {note}")
     if not r["complete"]:
         lines.append(f"file is unfinished ({r['error']}): verifying the {r['setpoints']} setpoints it holds")
-    head = f"{r['controller']} seed {r['seed']} particles {r['particles']}, {r['setpoints']} setpoints in "
-    f"{r['wall_s']:.1f} s"
+    head = (
+        f"{r['controller']} seed {r['seed']} particles {r['particles']}, {r['setpoints']} setpoints in "
+        f"{r['wall_s']:.1f} s"
+    )
     if r["setpoints_per_s"]:
         head += f" ({r['setpoints_per_s']:.1f}/s)"
     if r["resets"]:
