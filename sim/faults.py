@@ -298,9 +298,13 @@ class FaultCounters:
     windows_started: dict = field(default_factory=dict)  # kind -> windows that took effect
 
     def started(self, w: FaultWindow, seen: set) -> None:
+        """Count ``w`` once (``seen``: the windows counted so far by this caller; the windows that
+        ended before ``w`` started are forgotten now and then, as simulated time only goes on)."""
         if w not in seen:
             seen.add(w)
             self.windows_started[w.kind] = self.windows_started.get(w.kind, 0) + 1
+            if len(seen) > 256:
+                seen.difference_update([x for x in seen if x.end_s < w.start_s])
 
     def as_dict(self) -> dict[str, Any]:
         d = {k: v for k, v in self.__dict__.items() if k != "windows_started"}

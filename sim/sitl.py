@@ -300,7 +300,9 @@ class SitlVehicle:
         self.faults: Any = None  # sim.faults.FaultPlan in force (set_faults)
         self.fault_counters: Any = None  # sim.faults.FaultCounters
         self._sensor_faults: Any = None  # sim.faults.SensorFaults
-        self._events_done: set = set()
+        self._events_done: set = set()  # (window, "start" | "end") of the windows from _events_lo on
+        self._event_windows: list = []  # the plan's reboot and mode_away windows, by start
+        self._events_lo = 0  # the windows before this index are done
         self._sensor_params = sp
         if faults is not None:
             self.set_faults(faults, seed=seed)
@@ -313,6 +315,9 @@ class SitlVehicle:
         if not isinstance(plan, FaultPlan):
             plan = parse_spec(str(plan), seed=seed, period_s=self.period_s)
         self.faults = plan
+        self._event_windows = plan.of_kind("reboot", "mode_away")
+        self._events_lo = 0
+        self._events_done = set()
         self.fault_counters = FaultCounters()
         sp = self._sensor_params
         self._sensor_faults = SensorFaults(
@@ -349,7 +354,18 @@ class SitlVehicle:
 
         t = t_ms / 1000.0
         fc = self.fault_counters
-        for w in self.faults.of_kind("reboot", "mode_away"):
+        ws, done = self._event_windows, self._events_done
+        # the windows before _events_lo are done: skip them (a day-long run's plan has thousands),
+        # and forget them, so the work and the memory per step do not grow with the run
+        while self._events_lo < len(ws):
+            w = ws[self._events_lo]
+            if (w, "start") not in done or (w.kind == "mode_away" and (w, "end") not in done):
+                break
+            done.discard((w, "start"))
+            done.discard((w, "end"))
+            self._events_lo += 1
+        for i in range(self._events_lo, len(ws)):
+            w = ws[i]
             if w.start_s > t:
                 break
             key = (w, "start")

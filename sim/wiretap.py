@@ -3,25 +3,16 @@ tests use to time each reading's answer and to drop or rewrite frames (fault inj
 
 from __future__ import annotations
 
-import math
 import struct
 import threading
 import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
 from companion.mavlink.link import MSG_DISTANCE_SENSOR, frame_info
+from companion.telemetry.stats import LogHistogram
 
 MSG_SET_POSITION_TARGET_LOCAL_NED = 84
-
-
-def percentile(a, q) -> float:
-    """The q-th percentile of the finite values of ``a`` (NaN when there are none)."""
-    a = np.asarray(a, dtype=float)
-    a = a[np.isfinite(a)]
-    return float(np.percentile(a, q)) if a.size else math.nan
 
 
 def _u32(payload: bytes) -> int:
@@ -32,24 +23,34 @@ class WireTap:
     """Wraps a SITL's UDP transport (``sim.sitl.UdpTransport``) at the socket.
 
     Timestamps DISTANCE_SENSOR frames going out and setpoints coming in (pairs by time_boot_ms ->
-    ``latencies_ms``), and can drop frames in either direction: ``drop_out`` / ``drop_in`` are
-    sets of message ids to drop (fault injection for tests; mutable while running); ``mutate_out``
-    (``f(frame) -> frame``) may rewrite an outgoing frame and ``observe_in`` (``f(frame)``) sees
-    every incoming one. Everything else is delegated to the wrapped transport.
+    ``latencies_ms``, a fixed-size :class:`companion.telemetry.stats.LogHistogram`), and can drop
+    frames in either direction: ``drop_out`` / ``drop_in`` are sets of message ids to drop (fault
+    injection for tests; mutable while running); ``mutate_out`` (``f(frame) -> frame``) may rewrite
+    an outgoing frame and ``observe_in`` (``f(frame)``) sees every incoming one. Everything else is
+    delegated to the wrapped transport.
+
+    ``period_s``: the control period an answer must come within to be in time (the SITL's sensor
+    period; :meth:`answer_stats`). Answers are counted as they come, so the tap's memory does not
+    grow with the run: readings are numbered in the order they are sent, and the span the client
+    commanded runs from the earliest-sent answered reading to the latest-sent one.
     """
 
-    def __init__(self, inner: Any, clock: Callable[[], float] = time.monotonic):
+    def __init__(self, inner: Any, clock: Callable[[], float] = time.monotonic, period_s: float | None = None):
         self.inner = inner
         self.clock = clock
+        self.period_s = period_s
         self.drop_out: set[int] = set()
         self.drop_in: set[int] = set()
         self.dropped: dict[int, int] = {}
-        self.latencies_ms: list[float] = []
+        self.latencies_ms = LogHistogram()
         self.mutate_out: Callable[[bytes], bytes] | None = None
         self.observe_in: Callable[[bytes], None] | None = None
-        self._sent: dict[int, float] = {}
-        self.sent_order: list[int] = []  # time_boot_ms of every reading sent, in order
-        self.answer_ms: dict[int, float] = {}  # time_boot_ms -> latency of its setpoint
+        self._sent: dict[int, tuple[float, int]] = {}  # time_boot_ms -> (send time, sequence number)
+        self.readings_sent = 0  # distinct readings sent (their sequence numbers are 0, 1, ...)
+        self._first_answered: int | None = None  # sequence numbers of the span's ends
+        self._last_answered: int | None = None
+        self._in_time = 0  # answers within period_s
+        self._late = 0  # answers after it
         self._lock = threading.Lock()
 
     def __getattr__(self, name: str) -> Any:  # address, fixed, peers, send_errors, close, ...
@@ -66,9 +67,9 @@ class WireTap:
                 tbm = _u32(info[3])
                 with self._lock:
                     if tbm not in self._sent:
-                        self.sent_order.append(tbm)
-                    self._sent.setdefault(tbm, self.clock())
-                    if len(self._sent) > 4096:
+                        self._sent[tbm] = (self.clock(), self.readings_sent)
+                        self.readings_sent += 1
+                    if len(self._sent) > 4096:  # never answered: forget the oldest
                         for k in sorted(self._sent)[:2048]:
                             del self._sent[k]
             if self.mutate_out is not None:
@@ -92,43 +93,61 @@ class WireTap:
                 if info[0] == MSG_SET_POSITION_TARGET_LOCAL_NED:
                     tbm = _u32(info[3])
                     with self._lock:
-                        t0 = self._sent.pop(tbm, None)
-                    if t0 is not None:
-                        self.latencies_ms.append((t - t0) * 1e3)
-                        self.answer_ms[tbm] = (t - t0) * 1e3
+                        sent = self._sent.pop(tbm, None)
+                        if sent is not None:
+                            self._answered(sent[1], (t - sent[0]) * 1e3)
             out.append((data, addr))
         return out
 
-    def answer_stats(self, period_s: float) -> dict[str, Any]:
+    def _answered(self, seq: int, ms: float) -> None:
+        self.latencies_ms.add(ms)
+        if self._first_answered is None or seq < self._first_answered:
+            self._first_answered = seq
+        if self._last_answered is None or seq > self._last_answered:
+            self._last_answered = seq
+        if self.period_s is not None:
+            if ms <= self.period_s * 1e3:
+                self._in_time += 1
+            else:
+                self._late += 1
+
+    def answer_stats(self, period_s: float | None = None) -> dict[str, Any]:
         """Readings sent from the first answered one to the last answered one (the span the client
-        was commanding): ``readings``, ``in_time`` (answered within one period ``period_s``),
-        ``late`` (answered after it: the vehicle stepped on the previous command), ``unanswered``,
-        ``missed`` = late + unanswered; and ``latency_ms_p50`` / ``_p99`` / ``_max``."""
+        was commanding): ``readings``, ``in_time`` (answered within one period), ``late`` (answered
+        after it: the vehicle stepped on the previous command), ``unanswered``, ``missed`` = late +
+        unanswered; ``latency_ms_p50`` / ``_p99`` / ``_max`` and ``latency_samples``.
+
+        The period is the tap's ``period_s``; a different ``period_s`` given here (or one given
+        only here) splits the answers by the latency histogram instead, to its bins' resolution
+        (1 %)."""
         with self._lock:
-            answers = dict(self.answer_ms)
-            order = list(self.sent_order)
-        lat = np.asarray(list(answers.values()), dtype=float)
-        out: dict[str, Any] = {
-            "readings": 0,
-            "in_time": 0,
-            "late": 0,
-            "unanswered": 0,
-            "missed": 0,
-            "latency_ms_p50": percentile(lat, 50),
-            "latency_ms_p99": percentile(lat, 99),
-            "latency_ms_max": float(lat.max()) if lat.size else math.nan,
-        }
-        if not answers:
-            return out
-        first, last = min(answers), max(answers)
-        span = [t for t in order if first <= t <= last]
-        in_time = sum(1 for t in span if answers.get(t, math.inf) <= period_s * 1e3)
-        late = sum(1 for t in span if t in answers and answers[t] > period_s * 1e3)
+            lat = self.latencies_ms
+            out: dict[str, Any] = {
+                "readings": 0,
+                "in_time": 0,
+                "late": 0,
+                "unanswered": 0,
+                "missed": 0,
+                **lat.summary("latency_ms"),
+                "latency_samples": lat.count,
+            }
+            if self._first_answered is None or self._last_answered is None:
+                return out
+            readings = self._last_answered - self._first_answered + 1
+            if period_s is None or period_s == self.period_s:
+                if self.period_s is None:
+                    raise ValueError(
+                        "answer_stats needs a period: give WireTap(period_s=...) or answer_stats(period_s)"
+                    )
+                in_time, late = self._in_time, self._late
+            else:
+                in_time = lat.count_at_most(period_s * 1e3)
+                late = lat.count - in_time
         out.update(
-            readings=len(span),
+            readings=readings,
             in_time=in_time,
             late=late,
-            unanswered=len(span) - in_time - late,
-            missed=len(span) - in_time,
+            unanswered=readings - in_time - late,
+            missed=readings - in_time,
         )
         return out

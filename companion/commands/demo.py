@@ -42,7 +42,6 @@ from companion.commands.simulate import (
     load_spec,
 )
 from sim.wiretap import WireTap
-from sim.wiretap import percentile as _pct
 
 VEHICLE_SPACING_M = 30.0  # east shift of the obstacle per extra vehicle
 # lockstep: wall s the SITL waits for the service's answer (and the service for the vehicle's heartbeat
@@ -176,7 +175,7 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
     if cfg.link.sensor_form != "distance" and getattr(args, "sector_side_margin", None) is None:
         # the demo knows its sensor's noise bound: side hysteresis of 2 b + 1 cm (companion.mavlink.sectors)
         cfg = replace(cfg, link=replace(cfg.link, sector_side_margin_m=2.0 * args.noise + 0.01))
-    tap = WireTap(sitl.transport)
+    tap = WireTap(sitl.transport, period_s=sitl.period_s)
     sitl.transport = tap
     controller = make_controller(args.controller, params, args.seed + i, **controller_kwargs(args))
     if args.controller == "pf":
@@ -271,15 +270,15 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
             "sysid": vr.sitl.sysid,
             "sitl": vr.sitl_url,
             "clock": "realtime" if args.realtime else "lockstep",
-            "latency_ms_p50": _pct(vr.tap.latencies_ms, 50),
-            "latency_ms_p99": _pct(vr.tap.latencies_ms, 99),
-            "latency_samples": len(vr.tap.latencies_ms),
+            "latency_ms_p50": vr.tap.latencies_ms.percentile(50),
+            "latency_ms_p99": vr.tap.latencies_ms.percentile(99),
+            "latency_samples": vr.tap.latencies_ms.count,
             "service_latency_ms_p50": svc["service_latency_ms_p50"],
             "service_latency_ms_p99": svc["service_latency_ms_p99"],
             "setpoints_accepted": vr.sitl.counters.get("setpoints_accepted"),
             "lockstep_timeouts": vr.sitl.counters.get("lockstep_timeouts"),
             "lockstep_guard_fired": vr.sitl.counters.get("lockstep_guard_fired"),
-            "link_lost": sum(1 for t in svc["transitions"] if t.endswith("->link_lost")),
+            "link_lost": svc["link_lost"],
             "log_dropped": svc["log_dropped"],  # telemetry items not in the recording (0 in lockstep)
             "controller_resets": svc["controller_resets"],
             "final_state": svc["state"],

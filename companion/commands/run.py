@@ -20,7 +20,6 @@ import time
 import numpy as np
 
 from companion.mavlink import profiles
-from companion.mavlink.engagement import State
 from companion.mavlink.link import LinkConfig, Transport
 from companion.mavlink.service import (
     LOCKSTEP_PAIR_WAIT_S,
@@ -320,7 +319,6 @@ def run(args) -> int:
             {
                 "log_path": str(log.path) if log is not None and log.path else None,
                 "log_close_s": close_s,
-                "link_lost": sum(1 for t in svc.engagement.history if t.new is State.LINK_LOST),
             }
         )
         print(json.dumps(jsonable_deep(s)))

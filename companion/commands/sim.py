@@ -209,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
     def tap(sitl) -> None:  # --json: reading -> setpoint latency at the socket (sim.wiretap.WireTap)
         from sim.wiretap import WireTap
 
-        taps.append(WireTap(sitl.transport))
+        taps.append(WireTap(sitl.transport, period_s=sitl.period_s))
         sitl.transport = taps[-1]
 
     # lockstep without faults: a client that answers every reading is waited for (up to a guard),
@@ -248,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
         if sitl.link.signing is not None:
             out["signing"] = sitl.link.signing.counters.as_dict()
         if taps:  # the span the client commanded: answered within a period, late, never
-            out["answers"] = taps[0].answer_stats(sitl.period_s)
+            out["answers"] = taps[0].answer_stats()
         from companion.commands.run import jsonable_deep
 
         print(json.dumps(jsonable_deep(out)))  # NaN (nothing measured) as null: strict JSON

@@ -35,6 +35,7 @@ controller starts over (fresh estimator).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 
@@ -97,6 +98,9 @@ ENGAGED_STATES = frozenset({S.COMMANDING, S.SENSOR_STALE})
 FAILSAFE = {S.SENSOR_STALE: "sensor_stale", S.LINK_LOST: "link_lost", S.OVERRIDE: "override"}
 
 
+HISTORY = 1024  # transitions kept in Engagement.history
+
+
 @dataclass(frozen=True)
 class Transition:
     old: State
@@ -112,7 +116,11 @@ class Engagement:
         self.engage = bool(engage)
         self.state = S.WAITING_FOR_VEHICLE
         self.before_loss = S.WAITING_FOR_VEHICLE
-        self.history: list[Transition] = []
+        # the latest HISTORY transitions (a service that runs for a day through faults keeps the
+        # same size); every one is counted in transitions and entered
+        self.history: deque[Transition] = deque(maxlen=HISTORY)
+        self.transitions = 0
+        self.entered: dict[State, int] = {}  # state -> transitions into it
 
     def handle(self, event: Event) -> Transition | None:
         """Apply one event; returns the transition, or None when the state stays."""
@@ -128,6 +136,8 @@ class Engagement:
             self.before_loss = self.state
         self.state = new
         self.history.append(tr)
+        self.transitions += 1
+        self.entered[new] = self.entered.get(new, 0) + 1
         return tr
 
     @property

@@ -50,7 +50,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.core.types import Measurement, Pose
@@ -70,6 +69,7 @@ from companion.mavlink.link import (
     VehicleHeartbeat,
     VehicleRebooted,
 )
+from companion.telemetry.stats import LogHistogram, rss_mb
 from protocols import mavlink_contract as mc
 
 
@@ -105,14 +105,19 @@ LOCKSTEP_PAIR_WAIT_S = 10.0
 
 @dataclass
 class ServiceStats:
+    """Counters and fixed-size timing histograms (companion.telemetry.stats): the same size after
+    a minute as after a day."""
+
     updates: int = 0
     zero_setpoints: int = 0
     setpoints: int = 0
     controller_resets: int = 0
-    update_ms: list = field(default_factory=list)  # controller step wall time
-    service_latency_ms: list = field(default_factory=list)  # reading arrival -> setpoint written
+    update_ms: LogHistogram = field(default_factory=LogHistogram)  # controller step wall time
+    service_latency_ms: LogHistogram = field(default_factory=LogHistogram)  # reading arrival -> setpoint written
     odometer_m: float = 0.0
     first_setpoint_process_age_s: float | None = None  # process start -> first computed setpoint
+    rss_mb_commanding_start: float | None = None  # resident memory at the first controller setpoint
+    rss_mb_end: float | None = None  # ... when the service stopped
 
 
 def bound_omp_spinning() -> None:
@@ -624,14 +629,15 @@ class CompanionService:
         self._last_fresh_wall = max(self._last_fresh_wall, done)  # our own compute time is not staleness
         self._last_setpoint = (v, w)
         st = self.stats
-        if st.first_setpoint_process_age_s is None:
-            st.first_setpoint_process_age_s = process_age_s()
         st.updates += 1
         st.setpoints += 1
-        st.service_latency_ms.append((done - r.received_s) * 1e3)
+        st.service_latency_ms.add((done - r.received_s) * 1e3)
         upd = result.timings_ms.get("update") if result.timings_ms else None
         if upd is not None:
-            st.update_ms.append(float(upd))
+            st.update_ms.add(float(upd))
+        if st.first_setpoint_process_age_s is None:
+            st.first_setpoint_process_age_s = process_age_s()
+            st.rss_mb_commanding_start = rss_mb()
         state = self._state()
         if self.log is not None:
             self.log.on_step(meas, pose, result, truth, state)
@@ -762,6 +768,7 @@ class CompanionService:
         """One last zero setpoint (the vehicle stops rather than waiting for its GUIDED timeout)."""
         if self.engagement.state is State.STOPPED:
             return
+        self.stats.rss_mb_end = rss_mb()
         was = self.engagement.state
         self.engagement.handle(Event.SHUTDOWN)
         if self.link.vehicle_seen:
@@ -775,12 +782,10 @@ class CompanionService:
             self._say("--land-on-exit: landing requested")
 
     def summary(self) -> dict[str, Any]:
-        lat = np.asarray(self.stats.service_latency_ms, dtype=float)
-        upd = np.asarray(self.stats.update_ms, dtype=float)
-
-        def pct(a, q):
-            return float(np.percentile(a, q)) if a.size else math.nan
-
+        """Counts, timing percentiles (from the fixed-size histograms: within 0.5 % of the exact
+        ones, companion.telemetry.stats) and resident memory."""
+        st = self.stats
+        rss_end = st.rss_mb_end if st.rss_mb_end is not None else rss_mb()  # (still running: now)
         return {
             "state": self.engagement.state.value,
             "profile": self.link.profile.key if self.link.profile is not None else None,
@@ -789,13 +794,15 @@ class CompanionService:
             "zero_setpoints": self.stats.zero_setpoints,
             "controller_resets": self.stats.controller_resets,
             "startup_s": self.stats.first_setpoint_process_age_s,
-            "update_ms_p50": pct(upd, 50),
-            "update_ms_p99": pct(upd, 99),
-            "service_latency_ms_p50": pct(lat, 50),
-            "service_latency_ms_p99": pct(lat, 99),
+            **st.update_ms.summary("update_ms"),
+            **st.service_latency_ms.summary("service_latency_ms"),
+            "rss_mb_commanding_start": st.rss_mb_commanding_start,
+            "rss_mb_end": rss_end,
             "depletions": int(getattr(self.controller, "depletions", 0)),
             "odometer_m": self.stats.odometer_m,
-            "transitions": [f"{t.old.value}->{t.new.value}" for t in self.engagement.history],
+            "transitions": [f"{t.old.value}->{t.new.value}" for t in self.engagement.history],  # the latest
+            "transitions_total": self.engagement.transitions,
+            "link_lost": self.engagement.entered.get(State.LINK_LOST, 0),
             "link_counters": self.link.counters.as_dict(),
             "logging": self.logging_status(),
             "log_dropped": self.log_dropped(),
