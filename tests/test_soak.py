@@ -24,7 +24,7 @@ def test_soak_reports_rss_at_the_mark_and_the_end(monkeypatch):
     assert r["rss_mb_peak"] >= max(r["rss_mb_1min"], r["rss_mb_before_start"])
     assert r["timing_samples"] == r["updates"] and r["update_first"]["n"] == 5 and r["update_last"]["n"] == 5
     assert r["update_all"]["update_ms_p50"] > 0 and r["latency_all"]["service_latency_ms_max"] > 0
-    assert r["transitions"] >= 1
+    assert r["gc"]["during_steps"] == 0 and r["transitions"] >= 1
 
 
 def test_soak_json_short_run_has_no_ratio():

@@ -275,6 +275,7 @@ def vehicle_summary(vr: VehicleRun, args) -> dict[str, Any]:
             "latency_samples": vr.tap.latencies_ms.count,
             "service_latency_ms_p50": svc["service_latency_ms_p50"],
             "service_latency_ms_p99": svc["service_latency_ms_p99"],
+            "gc": svc["gc"],  # the service's idle-time collections, and any during a control step
             "setpoints_accepted": vr.sitl.counters.get("setpoints_accepted"),
             "lockstep_timeouts": vr.sitl.counters.get("lockstep_timeouts"),
             "lockstep_guard_fired": vr.sitl.counters.get("lockstep_guard_fired"),

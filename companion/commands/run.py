@@ -15,6 +15,7 @@ import json
 import math
 import signal
 import sys
+import threading
 import time
 
 import numpy as np
@@ -156,7 +157,37 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the vehicle is a lockstep simulator (companion sim --lockstep): link and sensor timeouts "
         "count on its clock, so the run does not depend on this machine's speed",
     )
+    add_scheduling_arguments(p)
     add_service_arguments(p)
+
+
+def add_scheduling_arguments(p: argparse.ArgumentParser) -> None:
+    """Real-time scheduling and core affinity of the service loop (companion.mavlink.realtime)."""
+    from companion.mavlink.realtime import DEFAULT_PRIORITY, MAX_PRIORITY
+
+    p.add_argument(
+        "--no-realtime",
+        dest="realtime",
+        action="store_false",
+        help="do not ask for real-time scheduling (default: the loop thread and numba's workers ask for "
+        f"SCHED_FIFO priority {DEFAULT_PRIORITY}, falling back to the normal policy when not permitted; one "
+        "line says what it got)",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=DEFAULT_PRIORITY,
+        metavar="N",
+        help=f"SCHED_FIFO priority, 1..{MAX_PRIORITY} (default {DEFAULT_PRIORITY}: above every normal task, "
+        "below the kernel's interrupt threads)",
+    )
+    p.add_argument(
+        "--cpu-affinity",
+        default=None,
+        metavar="LIST",
+        help="run the whole process on these cores, e.g. 0 or 0,2 or 0-1 (threads and child processes "
+        "inherit it; numba's thread count follows it unless NUMBA_NUM_THREADS is set)",
+    )
 
 
 def _check(args) -> None:
@@ -256,8 +287,21 @@ def run(args) -> int:
 
     from companion.commands.closed_loop import make_controller
     from companion.commands.simulate import controller_kwargs, load_params
+    from companion.mavlink import realtime as rt
 
     _check(args)
+    cpus = rt.parse_cpu_list(args.cpu_affinity) if getattr(args, "cpu_affinity", None) else None  # FieldError
+    if getattr(args, "realtime", True):
+        rt.check_priority(args.rt_priority)  # FieldError -> exit 2, before anything starts
+    saved_affinity = rt.current_affinity()
+    if cpus is not None:
+        try:
+            rt.apply_affinity(cpus)  # first: every thread and child process started from here inherits it
+        except OSError as exc:
+            print(
+                f"companion run: --cpu-affinity {args.cpu_affinity}: refused ({exc}); running unpinned", file=sys.stderr
+            )
+    numba_threads, _ = rt.numba_threads_follow_affinity()
     bound_omp_spinning()
     params = load_params(args)
     if args.direction:
@@ -265,11 +309,14 @@ def run(args) -> int:
     cfg = service_config(args, target_system=args.target_system, vehicle=args.name, engage=args.engage)
     if getattr(args, "lockstep", False):
         cfg = replace(cfg, lockstep=True, pair_wait_s=LOCKSTEP_PAIR_WAIT_S)
+    threads_before = rt.native_threads()
     controller = make_controller(args.controller, params, args.seed, **controller_kwargs(args))
     if args.controller == "pf":
         from companion.core.controller import warm_up
 
         warm_up(params)  # kernels loaded before the first reading arrives
+    # the threads numba's first parallel kernels started: its workers (they share the update)
+    numba_workers = rt.native_threads() - threads_before - {t.native_id for t in threading.enumerate()}
     from companion.telemetry.foxglove import start_relay
 
     relay = start_relay(args, None if args.quiet else (lambda line: print(line, flush=True)))  # a taken port: exit 2
@@ -291,6 +338,17 @@ def run(args) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, svc.request_stop)
     freeze_start_up_objects()
+    # last: the telemetry and Foxglove children and the feeder threads started above at the normal
+    # policy; whatever starts later does too (SCHED_RESET_ON_FORK)
+    got = rt.request_realtime(
+        getattr(args, "realtime", True), args.rt_priority, workers=numba_workers, numba_threads=numba_threads
+    )
+    if not args.quiet:
+        line = f"companion run: {got.line()}"
+        if console:
+            console(line)
+        else:
+            print(line, file=sys.stderr, flush=True)
     if console:
         console(
             f"companion run: {args.connect} as {cfg.link.sysid}/{cfg.link.compid}, vehicle "
@@ -305,6 +363,12 @@ def run(args) -> int:
     try:
         svc.run(max_wall_s=args.duration)
     finally:
+        got.restore()  # closing and reporting at the normal policy (and a caller in-process goes on as before)
+        if cpus is not None and saved_affinity is not None:
+            try:
+                rt.apply_affinity(saved_affinity)
+            except OSError:
+                pass
         t_close = time.perf_counter()
         if log is not None:
             log.close()
@@ -319,6 +383,7 @@ def run(args) -> int:
             {
                 "log_path": str(log.path) if log is not None and log.path else None,
                 "log_close_s": close_s,
+                "realtime": got.as_dict(),
             }
         )
         print(json.dumps(jsonable_deep(s)))

@@ -18,8 +18,9 @@ Reported (``--json``: one object): RSS of this process (both endpoints live in i
 ``rss_end_over_1min`` (the end over the one-minute value: 1.0 is flat; null for runs shorter than
 a minute); controller update time (median, p99) over the first and the last window and over the
 whole run (the service's fixed-size histograms, companion.telemetry.stats); service latency
-(reading in -> setpoint out) likewise; faults injected by kind, collisions and the minimum
-clearance from the SITL's truth, engagement transitions and controller resets, wall time.
+(reading in -> setpoint out) likewise; the service's garbage collections; faults injected by
+kind, collisions and the minimum clearance from the SITL's truth, engagement transitions and
+controller resets, wall time.
 """
 
 from __future__ import annotations
@@ -188,6 +189,7 @@ def soak(
             k: svc_summary[k] for k in ("service_latency_ms_p50", "service_latency_ms_p99", "service_latency_ms_max")
         },
         "timing_samples": svc.stats.update_ms.count,
+        "gc": svc_summary["gc"],
         "faults_horizon_s": horizon_s,
         "faults": {"plan": plan.describe(), **fc},
         "collisions": int(truth.collisions),
@@ -215,6 +217,8 @@ def format_report(r: dict[str, Any]) -> str:
             f"  update first {r['window']}: {uf['median_ms']:.2f} ms median, {uf['p99_ms']:.2f} ms p99; "
             f"last {r['window']}: {ul['median_ms']:.2f} / {ul['p99_ms']:.2f} ms; all {r['timing_samples']}: "
             f"{r['update_all']['update_ms_p50']:.2f} / {r['update_all']['update_ms_p99']:.2f} ms",
+            f"  garbage collections in idle time {sum(r['gc']['collections'])} "
+            f"({r['gc']['ms_total']:.0f} ms), during control steps {r['gc']['during_steps']}",
             f"  faults: {r['faults']['plan']}; injected {r['faults']['faults_injected']}",
             f"  collisions {r['collisions']}  min clearance {r['min_clearance_m']:.3f} m  transitions "
             f"{r['transitions']}  "

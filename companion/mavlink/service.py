@@ -35,6 +35,12 @@ not commanded (its OFFBOARD proof of life), and OFFBOARD is requested after ``pr
 Sector sensors (``--sensor proximity|obstacle-distance``, ``companion.mavlink.sectors``): a reading whose
 nearest sector has no side is given the side of the filter's mean bearing.
 
+Hot path: between a reading's arrival and its setpoint the cyclic garbage collector does not run;
+the collection that is due runs when the loop is idle (``ServiceConfig.manage_gc``,
+:class:`companion.mavlink.realtime.HotPathGC`), and the timing statistics are fixed-size histograms
+(:class:`companion.telemetry.stats.LogHistogram`). ``companion run`` also asks for real-time
+scheduling for this loop (companion.mavlink.realtime).
+
 The state given to ``SessionLog.on_step`` carries ``extra.controller_resets``: the number of times
 the controller was started over (after a link loss or an override); replay resets its controller
 whenever that count grows.
@@ -69,6 +75,7 @@ from companion.mavlink.link import (
     VehicleHeartbeat,
     VehicleRebooted,
 )
+from companion.mavlink.realtime import HotPathGC
 from companion.telemetry.stats import LogHistogram, rss_mb
 from protocols import mavlink_contract as mc
 
@@ -96,6 +103,9 @@ class ServiceConfig:
     proof_of_life_s: float = 1.5  # PX4: hold setpoints stream this long (vehicle clock) before OFFBOARD (> 1 s)
     lockstep: bool = False  # the vehicle is a lockstep simulator: timeouts count on its clock only
     lockstep_guard_s: float = 30.0  # lockstep: wall s without heartbeat or fresh reading -> the vehicle is gone
+    # no automatic cyclic GC while the loop runs: the due collection runs in its idle time, after a
+    # setpoint is written (companion.mavlink.realtime.HotPathGC)
+    manage_gc: bool = True
 
 
 # lockstep: the longest wait for the pose of a reading's time_boot_ms (a lockstep SITL sends both in one
@@ -196,6 +206,7 @@ class CompanionService:
         self.link = CompanionLink(config.link)
         self.engagement = Engagement(config.engage)
         self.stats = ServiceStats()
+        self.gc = HotPathGC(config.manage_gc)
         self.stop_event = threading.Event()
         self.sensor = "unknown"  # ok | stale | invalid | no_pose | unknown
         self._pending: DistanceReading | None = None
@@ -248,6 +259,7 @@ class CompanionService:
     def run(self, max_wall_s: float | None = None) -> int:
         """Run until :meth:`request_stop` (or ``max_wall_s``); then one last zero setpoint."""
         end = None if max_wall_s is None else self.clock() + max_wall_s
+        self.gc.start()
         try:
             while not self.stop_event.is_set():
                 now = self.clock()
@@ -256,7 +268,10 @@ class CompanionService:
                     break
                 self.poll(max(0.0, self._next_deadline(now) - now))
         finally:
-            self.shutdown()
+            try:
+                self.shutdown()
+            finally:
+                self.gc.stop()
         return 0
 
     def _next_deadline(self, now: float) -> float:
@@ -288,6 +303,10 @@ class CompanionService:
             chunks = self.transport.read(0.0)
         self._maybe_use_pending(self.clock())
         self._tick(self.clock())
+        if self._pending is None:
+            # idle until the next reading: the garbage collection that is due runs here, never
+            # during a control step (companion.mavlink.realtime.HotPathGC)
+            self.gc.idle()
 
     # --- events -----------------------------------------------------------------------------------
 
@@ -615,6 +634,14 @@ class CompanionService:
             side = self._believed_side
         meas = Measurement(r.time_boot_ms / 1000.0, r.d, side, True)
         truth = self.truth() if self.truth is not None else None
+        self.gc.step_begin()
+        try:
+            self._compute_and_send(r, meas, pose, truth)
+        finally:
+            self.gc.step_end()
+
+    def _compute_and_send(self, r: DistanceReading, meas: Measurement, pose: Any, truth: Any) -> None:
+        """The hot path: the control step and its setpoint, then the log and the step callback."""
         result = self.controller.step(meas, pose)
         est = getattr(result, "estimate", None)
         alpha = getattr(est, "alpha_mean", math.nan) if est is not None else math.nan
@@ -635,6 +662,7 @@ class CompanionService:
         upd = result.timings_ms.get("update") if result.timings_ms else None
         if upd is not None:
             st.update_ms.add(float(upd))
+        self.gc.step_end()  # the setpoint is out: what follows is bookkeeping
         if st.first_setpoint_process_age_s is None:
             st.first_setpoint_process_age_s = process_age_s()
             st.rss_mb_commanding_start = rss_mb()
@@ -783,7 +811,7 @@ class CompanionService:
 
     def summary(self) -> dict[str, Any]:
         """Counts, timing percentiles (from the fixed-size histograms: within 0.5 % of the exact
-        ones, companion.telemetry.stats) and resident memory."""
+        ones, companion.telemetry.stats), GC and resident memory."""
         st = self.stats
         rss_end = st.rss_mb_end if st.rss_mb_end is not None else rss_mb()  # (still running: now)
         return {
@@ -796,6 +824,7 @@ class CompanionService:
             "startup_s": self.stats.first_setpoint_process_age_s,
             **st.update_ms.summary("update_ms"),
             **st.service_latency_ms.summary("service_latency_ms"),
+            "gc": self.gc.as_dict(),
             "rss_mb_commanding_start": st.rss_mb_commanding_start,
             "rss_mb_end": rss_end,
             "depletions": int(getattr(self.controller, "depletions", 0)),
