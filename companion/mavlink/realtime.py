@@ -235,7 +235,8 @@ class Realtime:
     def line(self) -> str:
         """One line: what the loop got."""
         where = f"cores {format_cpus(self.affinity)}" + (" (pinned)" if self.pinned else "")
-        threads = f"numba {self.numba_threads} threads" if self.numba_threads else "numba threads unknown"
+        n = self.numba_threads
+        threads = f"numba {n} thread{'s' if n != 1 else ''}" if n else "numba threads unknown"
         if self.policy == "SCHED_FIFO":
             who = "control thread" + (
                 f" and {self.workers} numba worker{'s' * (self.workers != 1)}" if self.workers else ""
