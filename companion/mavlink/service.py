@@ -35,6 +35,12 @@ not commanded (its OFFBOARD proof of life), and OFFBOARD is requested after ``pr
 Sector sensors (``--sensor proximity|obstacle-distance``, ``companion.mavlink.sectors``): a reading whose
 nearest sector has no side is given the side of the filter's mean bearing.
 
+Hot path: between a reading's arrival and its setpoint the cyclic garbage collector does not run;
+the collection that is due runs when the loop is idle (``ServiceConfig.manage_gc``,
+:class:`companion.mavlink.realtime.HotPathGC`), and the timing statistics are fixed-size histograms
+(:class:`companion.telemetry.stats.LogHistogram`). ``companion run`` also asks for real-time
+scheduling for this loop (companion.mavlink.realtime).
+
 The state given to ``SessionLog.on_step`` carries ``extra.controller_resets``: the number of times
 the controller was started over (after a link loss or an override); replay resets its controller
 whenever that count grows.
@@ -50,7 +56,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.core.types import Measurement, Pose
@@ -70,6 +75,8 @@ from companion.mavlink.link import (
     VehicleHeartbeat,
     VehicleRebooted,
 )
+from companion.mavlink.realtime import HotPathGC
+from companion.telemetry.stats import LogHistogram, rss_mb
 from protocols import mavlink_contract as mc
 
 
@@ -96,6 +103,9 @@ class ServiceConfig:
     proof_of_life_s: float = 1.5  # PX4: hold setpoints stream this long (vehicle clock) before OFFBOARD (> 1 s)
     lockstep: bool = False  # the vehicle is a lockstep simulator: timeouts count on its clock only
     lockstep_guard_s: float = 30.0  # lockstep: wall s without heartbeat or fresh reading -> the vehicle is gone
+    # no automatic cyclic GC while the loop runs: the due collection runs in its idle time, after a
+    # setpoint is written (companion.mavlink.realtime.HotPathGC)
+    manage_gc: bool = True
 
 
 # lockstep: the longest wait for the pose of a reading's time_boot_ms (a lockstep SITL sends both in one
@@ -105,14 +115,19 @@ LOCKSTEP_PAIR_WAIT_S = 10.0
 
 @dataclass
 class ServiceStats:
+    """Counters and fixed-size timing histograms (companion.telemetry.stats): the same size after
+    a minute as after a day."""
+
     updates: int = 0
     zero_setpoints: int = 0
     setpoints: int = 0
     controller_resets: int = 0
-    update_ms: list = field(default_factory=list)  # controller step wall time
-    service_latency_ms: list = field(default_factory=list)  # reading arrival -> setpoint written
+    update_ms: LogHistogram = field(default_factory=LogHistogram)  # controller step wall time
+    service_latency_ms: LogHistogram = field(default_factory=LogHistogram)  # reading arrival -> setpoint written
     odometer_m: float = 0.0
     first_setpoint_process_age_s: float | None = None  # process start -> first computed setpoint
+    rss_mb_commanding_start: float | None = None  # resident memory at the first controller setpoint
+    rss_mb_end: float | None = None  # ... when the service stopped
 
 
 def bound_omp_spinning() -> None:
@@ -191,6 +206,7 @@ class CompanionService:
         self.link = CompanionLink(config.link)
         self.engagement = Engagement(config.engage)
         self.stats = ServiceStats()
+        self.gc = HotPathGC(config.manage_gc)
         self.stop_event = threading.Event()
         self.sensor = "unknown"  # ok | stale | invalid | no_pose | unknown
         self._pending: DistanceReading | None = None
@@ -243,6 +259,7 @@ class CompanionService:
     def run(self, max_wall_s: float | None = None) -> int:
         """Run until :meth:`request_stop` (or ``max_wall_s``); then one last zero setpoint."""
         end = None if max_wall_s is None else self.clock() + max_wall_s
+        self.gc.start()
         try:
             while not self.stop_event.is_set():
                 now = self.clock()
@@ -251,7 +268,10 @@ class CompanionService:
                     break
                 self.poll(max(0.0, self._next_deadline(now) - now))
         finally:
-            self.shutdown()
+            try:
+                self.shutdown()
+            finally:
+                self.gc.stop()
         return 0
 
     def _next_deadline(self, now: float) -> float:
@@ -283,6 +303,10 @@ class CompanionService:
             chunks = self.transport.read(0.0)
         self._maybe_use_pending(self.clock())
         self._tick(self.clock())
+        if self._pending is None:
+            # idle until the next reading: the garbage collection that is due runs here, never
+            # during a control step (companion.mavlink.realtime.HotPathGC)
+            self.gc.idle()
 
     # --- events -----------------------------------------------------------------------------------
 
@@ -610,6 +634,14 @@ class CompanionService:
             side = self._believed_side
         meas = Measurement(r.time_boot_ms / 1000.0, r.d, side, True)
         truth = self.truth() if self.truth is not None else None
+        self.gc.step_begin()
+        try:
+            self._compute_and_send(r, meas, pose, truth)
+        finally:
+            self.gc.step_end()
+
+    def _compute_and_send(self, r: DistanceReading, meas: Measurement, pose: Any, truth: Any) -> None:
+        """The hot path: the control step and its setpoint, then the log and the step callback."""
         result = self.controller.step(meas, pose)
         est = getattr(result, "estimate", None)
         alpha = getattr(est, "alpha_mean", math.nan) if est is not None else math.nan
@@ -624,14 +656,16 @@ class CompanionService:
         self._last_fresh_wall = max(self._last_fresh_wall, done)  # our own compute time is not staleness
         self._last_setpoint = (v, w)
         st = self.stats
-        if st.first_setpoint_process_age_s is None:
-            st.first_setpoint_process_age_s = process_age_s()
         st.updates += 1
         st.setpoints += 1
-        st.service_latency_ms.append((done - r.received_s) * 1e3)
+        st.service_latency_ms.add((done - r.received_s) * 1e3)
         upd = result.timings_ms.get("update") if result.timings_ms else None
         if upd is not None:
-            st.update_ms.append(float(upd))
+            st.update_ms.add(float(upd))
+        self.gc.step_end()  # the setpoint is out: what follows is bookkeeping
+        if st.first_setpoint_process_age_s is None:
+            st.first_setpoint_process_age_s = process_age_s()
+            st.rss_mb_commanding_start = rss_mb()
         state = self._state()
         if self.log is not None:
             self.log.on_step(meas, pose, result, truth, state)
@@ -762,6 +796,7 @@ class CompanionService:
         """One last zero setpoint (the vehicle stops rather than waiting for its GUIDED timeout)."""
         if self.engagement.state is State.STOPPED:
             return
+        self.stats.rss_mb_end = rss_mb()
         was = self.engagement.state
         self.engagement.handle(Event.SHUTDOWN)
         if self.link.vehicle_seen:
@@ -775,12 +810,10 @@ class CompanionService:
             self._say("--land-on-exit: landing requested")
 
     def summary(self) -> dict[str, Any]:
-        lat = np.asarray(self.stats.service_latency_ms, dtype=float)
-        upd = np.asarray(self.stats.update_ms, dtype=float)
-
-        def pct(a, q):
-            return float(np.percentile(a, q)) if a.size else math.nan
-
+        """Counts, timing percentiles (from the fixed-size histograms: within 0.5 % of the exact
+        ones, companion.telemetry.stats), GC and resident memory."""
+        st = self.stats
+        rss_end = st.rss_mb_end if st.rss_mb_end is not None else rss_mb()  # (still running: now)
         return {
             "state": self.engagement.state.value,
             "profile": self.link.profile.key if self.link.profile is not None else None,
@@ -789,13 +822,16 @@ class CompanionService:
             "zero_setpoints": self.stats.zero_setpoints,
             "controller_resets": self.stats.controller_resets,
             "startup_s": self.stats.first_setpoint_process_age_s,
-            "update_ms_p50": pct(upd, 50),
-            "update_ms_p99": pct(upd, 99),
-            "service_latency_ms_p50": pct(lat, 50),
-            "service_latency_ms_p99": pct(lat, 99),
+            **st.update_ms.summary("update_ms"),
+            **st.service_latency_ms.summary("service_latency_ms"),
+            "gc": self.gc.as_dict(),
+            "rss_mb_commanding_start": st.rss_mb_commanding_start,
+            "rss_mb_end": rss_end,
             "depletions": int(getattr(self.controller, "depletions", 0)),
             "odometer_m": self.stats.odometer_m,
-            "transitions": [f"{t.old.value}->{t.new.value}" for t in self.engagement.history],
+            "transitions": [f"{t.old.value}->{t.new.value}" for t in self.engagement.history],  # the latest
+            "transitions_total": self.engagement.transitions,
+            "link_lost": self.engagement.entered.get(State.LINK_LOST, 0),
             "link_counters": self.link.counters.as_dict(),
             "logging": self.logging_status(),
             "log_dropped": self.log_dropped(),
