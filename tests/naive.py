@@ -97,3 +97,55 @@ def eq4_cost(c, e_sum_per_point, n, first_dv, dt_plan, gamma1, gamma2, d_des, mo
             dist = -gamma1 * min(cq, d_des) if mode == "paper" else gamma1 * abs(cq - d_des)
         total += -prog + dist
     return total - gamma2 * first_dv / dt_plan
+
+
+# --- the geofence (companion.core.fence) -----------------------------------------------------
+
+
+def segment_distance(ax, ay, bx, by, px, py):
+    """Distance from p to the segment a-b: project, clip the projection to the segment."""
+    ex, ey = bx - ax, by - ay
+    ee = ex * ex + ey * ey
+    t = 0.0
+    if ee > 0.0:
+        t = min(max(((px - ax) * ex + (py - ay) * ey) / ee, 0.0), 1.0)
+    dx, dy = px - (ax + t * ex), py - (ay + t * ey)
+    return math.sqrt(dx * dx + dy * dy)
+
+
+def inside_polygon(poly, px, py):
+    """Even-odd rule: count the edges a horizontal ray from p to +x crosses."""
+    inside = False
+    n = len(poly)
+    for i in range(n):
+        ax, ay = float(poly[i - 1][0]), float(poly[i - 1][1])
+        bx, by = float(poly[i][0]), float(poly[i][1])
+        if (ay > py) != (by > py) and px < ax + (py - ay) * (bx - ax) / (by - ay):
+            inside = not inside
+    return inside
+
+
+def fence_clearance(polygons, circles, px, py):
+    """Signed clearance of p: the smallest zone term (inside an inclusion zone or outside an
+    exclusion zone: + the distance to its edge; otherwise -), +inf without zones.
+    polygons: [(inclusion, [(x, y), ...])]; circles: [(inclusion, cx, cy, r)]."""
+    terms = []
+    for inclusion, poly in polygons:
+        n = len(poly)
+        d = min(
+            segment_distance(float(poly[i - 1][0]), float(poly[i - 1][1]), float(poly[i][0]), float(poly[i][1]), px, py)
+            for i in range(n)
+        )
+        terms.append(d if inside_polygon(poly, px, py) == inclusion else -d)
+    for inclusion, cx, cy, r in circles:
+        dx, dy = px - cx, py - cy
+        d = math.sqrt(dx * dx + dy * dy)
+        terms.append(r - d if inclusion else d - r)
+    return min(terms, default=math.inf)
+
+
+def path_inside_fence(polygons, circles, path, seg_len, margin):
+    """Every sub-step a-b (length L) of ``path`` (S + 1, 2) has (clearance(a) + clearance(b) - L) / 2
+    >= margin."""
+    c = [fence_clearance(polygons, circles, float(p[0]), float(p[1])) for p in path]
+    return all(0.5 * (c[k] + c[k + 1] - seg_len[k]) >= margin for k in range(len(path) - 1))

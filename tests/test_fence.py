@@ -1,0 +1,149 @@
+"""The geofence kernels (companion.core.fence) against their slow twins in tests/naive.py, bit for
+bit, and the continuous-path bound against finely integrated paths."""
+
+from __future__ import annotations
+
+import math
+
+import naive
+import numpy as np
+import pytest
+
+from companion.core import fence, kernels
+from companion.core.fence import FenceError, FenceZones
+
+SQUARE = [(-10.0, -10.0), (10.0, -10.0), (10.0, 10.0), (-10.0, 10.0)]
+# a concave "U" (its notch from y = 0 up), clockwise, to exercise the even-odd rule on concave edges
+U = [(-6.0, -6.0), (-6.0, 6.0), (-2.0, 6.0), (-2.0, 0.0), (2.0, 0.0), (2.0, 6.0), (6.0, 6.0), (6.0, -6.0)]
+
+
+def _zones(rng: np.random.Generator):
+    """A random fence: an inclusion polygon, an exclusion polygon, circles of both kinds."""
+    k = int(rng.integers(3, 9))
+    ang = np.sort(rng.uniform(0, 2 * math.pi, size=k))
+    rad = rng.uniform(6.0, 12.0, size=k)
+    incl = [(float(r * math.cos(a)), float(r * math.sin(a))) for r, a in zip(rad, ang)]
+    cx, cy = rng.uniform(-3, 3, size=2)
+    excl = [(float(cx + x), float(cy + y)) for x, y in [(-1, -1), (1.5, -0.5), (0.5, 1.2)]]
+    polygons = [(True, incl), (False, excl)]
+    circles = [(True, 0.0, 0.0, float(rng.uniform(8, 14))), (False, float(rng.uniform(-4, 4)), 2.0, 1.0)]
+    return polygons, circles
+
+
+def test_clearance_equals_the_naive_twin_bit_for_bit():
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        polygons, circles = _zones(rng)
+        fz = FenceZones.from_shapes(polygons, circles)
+        pts = rng.uniform(-15, 15, size=(300, 2))
+        got = fz.clearances(pts)
+        want = np.array([naive.fence_clearance(polygons, circles, float(x), float(y)) for x, y in pts])
+        np.testing.assert_array_equal(got, want)
+        assert (got > 0).any() and (got < 0).any()  # points on both sides
+
+
+def test_clearance_of_shapes_with_known_answers():
+    sq = FenceZones.from_shapes([(True, SQUARE)])
+    assert sq.clearance(0.0, 0.0) == 10.0
+    assert sq.clearance(9.0, 0.0) == 1.0
+    assert sq.clearance(12.0, 0.0) == -2.0
+    assert sq.clearance(13.0, 14.0) == -5.0  # nearest: the corner (10, 10)
+    hole = FenceZones.from_shapes([(True, SQUARE), (False, [(-1, -1), (1, -1), (1, 1), (-1, 1)])])
+    assert hole.clearance(0.0, 0.0) == -1.0  # inside the exclusion
+    assert hole.clearance(3.0, 0.0) == 2.0
+    u = FenceZones.from_shapes([(True, U)])
+    assert u.clearance(0.0, 3.0) == -2.0  # in the notch: outside, 2 m from its walls
+    assert u.clearance(0.0, -3.0) == 3.0
+    circ = FenceZones.from_shapes(circles=[(True, 1.0, 2.0, 5.0), (False, 1.0, 2.0, 1.0)])
+    assert circ.clearance(4.0, 2.0) == 2.0
+    assert circ.clearance(1.5, 2.0) == -0.5
+    # every inclusion zone must hold the point (ArduPilot's default, the intersection)
+    two = FenceZones.from_shapes([(True, SQUARE)], [(True, 20.0, 0.0, 12.0)])
+    assert two.clearance(9.0, 0.0) == 1.0 and two.clearance(0.0, 0.0) == -8.0
+    assert fence.EMPTY.empty and fence.EMPTY.clearance(1e9, -1e9) == math.inf
+
+
+def test_path_test_equals_the_naive_twin_bit_for_bit():
+    rng = np.random.default_rng(5)
+    c, s = 64, 30
+    outcomes = set()
+    for _ in range(8):
+        polygons, circles = _zones(rng)
+        fz = FenceZones.from_shapes(polygons, circles)
+        acc = np.repeat(rng.uniform(-0.4, 0.4, size=(c, 3)), 10, axis=1)
+        yaw = np.repeat(rng.uniform(-0.8, 0.8, size=(c, 3)), 10, axis=1)
+        xy, ln = np.empty((c, s + 1, 2)), np.empty((c, s))
+        vv, th = np.empty((c, s + 1)), np.empty((c, s + 1))
+        x0, y0 = rng.uniform(-6, 6, size=2)
+        kernels.rollout(float(x0), float(y0), float(rng.uniform(-3, 3)), 0.8, acc, yaw, 0.1, 0.8, xy, ln, vv, th)
+        for margin in (0.0, 0.5, 2.0):
+            got = fz.paths_inside(xy, ln, margin)
+            want = np.array([naive.path_inside_fence(polygons, circles, xy[i], ln[i], margin) for i in range(c)])
+            np.testing.assert_array_equal(got, want)
+            outcomes.update(got.tolist())
+    assert outcomes == {True, False}
+    assert fence.EMPTY.paths_inside(xy, ln, 1.0).all()
+
+
+def test_a_path_that_passes_stays_inside_by_the_margin_everywhere():
+    """The bound covers the continuous path: finely integrated points of every passing path have
+    clearance >= margin (and the check is neither vacuous nor all-failing)."""
+    rng = np.random.default_rng(3)
+    fz = FenceZones.from_shapes([(True, U)], [(False, 3.5, -2.0, 0.8)])
+    h, s, margin = 0.1, 30, 0.4
+    passed = failed = 0
+    for _ in range(80):
+        acc = np.repeat(rng.uniform(-0.4, 0.4, size=(1, 3)), 10, axis=1)
+        yaw = np.repeat(rng.uniform(-0.8, 0.8, size=(1, 3)), 10, axis=1)
+        x0, y0, th0, v0 = rng.uniform(-5, 5), rng.uniform(-5, -1), rng.uniform(-3, 3), rng.uniform(0, 0.8)
+        xy, ln = np.empty((1, s + 1, 2)), np.empty((1, s))
+        vv, th = np.empty((1, s + 1)), np.empty((1, s + 1))
+        kernels.rollout(x0, y0, th0, v0, acc, yaw, h, 0.8, xy, ln, vv, th)
+        if not fz.paths_inside(xy, ln, margin)[0]:
+            failed += 1
+            continue
+        passed += 1
+        fine = np.repeat(acc, 8, axis=1), np.repeat(yaw, 8, axis=1)  # not the kernel's integration
+        pts = naive.rollout(x0, y0, th0, v0, fine[0], fine[1], h / 8, 0.8, steps=40)[0]
+        worst = min(naive.fence_clearance([(True, U)], [(False, 3.5, -2.0, 0.8)], float(x), float(y)) for x, y in pts)
+        assert worst >= margin - 1e-9, (worst, x0, y0, th0, v0)
+    assert passed > 10 and failed > 10, (passed, failed)
+
+
+def test_clearance_against_an_independent_geometry():
+    """Inside by the winding number, distance by dense sampling of the edges (not the projection)."""
+    rng = np.random.default_rng(9)
+    fz = FenceZones.from_shapes([(True, U)])
+    poly = np.array(U + [U[0]])
+    for x, y in rng.uniform(-8, 8, size=(200, 2)):
+        d = naive.nearest_dense(poly[:, 0], poly[:, 1], x, y, per_segment=4000)
+        ang = np.arctan2(poly[:, 1] - y, poly[:, 0] - x)
+        winding = np.sum((np.diff(ang) + math.pi) % (2 * math.pi) - math.pi) / (2 * math.pi)
+        inside = abs(winding) > 0.5
+        want = d if inside else -d
+        assert abs(fz.clearance(x, y) - want) < 2e-3
+
+
+@pytest.mark.parametrize(
+    "polygons,circles,match",
+    [
+        ([(True, [(0, 0), (1, 0)])], [], "at least 3 vertices"),
+        ([(True, [(0, 0), (1, 0), (math.nan, 1)])], [], "not finite"),
+        ([], [(True, 0.0, 0.0, 0.0)], "radius must be > 0"),
+        ([], [(False, 0.0, math.inf, 1.0)], "not finite"),
+    ],
+)
+def test_zones_that_cannot_be_a_fence_are_refused(polygons, circles, match):
+    with pytest.raises(FenceError, match=match):
+        FenceZones.from_shapes(polygons, circles)
+
+
+def test_outlines_and_identity():
+    fz = FenceZones.from_shapes([(True, SQUARE)], [(False, 1.0, 1.0, 2.0)])
+    out = fz.outlines(circle_points=16)
+    assert [inc for inc, _ in out] == [True, False]
+    assert out[0][1].shape == (4, 2) and out[1][1].shape == (16, 2)
+    np.testing.assert_allclose(np.hypot(out[1][1][:, 0] - 1, out[1][1][:, 1] - 1), 2.0)
+    assert fz.same_as(FenceZones.from_shapes([(True, SQUARE)], [(False, 1.0, 1.0, 2.0)]))
+    assert not fz.same_as(FenceZones.from_shapes([(True, SQUARE)], [(False, 1.0, 1.0, 2.5)]))
+    assert not fz.same_as(None)
