@@ -33,6 +33,8 @@ ROVER_MODE_NAMES = {v: k for k, v in ROVER_MODES.items()}
 MODE_MANUAL = ROVER_MODES["MANUAL"]
 MODE_HOLD = ROVER_MODES["HOLD"]
 MODE_GUIDED = ROVER_MODES["GUIDED"]
+MODE_AUTO = ROVER_MODES["AUTO"]
+MODE_RTL = ROVER_MODES["RTL"]
 
 # --- ArduPilot Copter custom modes (companion/DESIGN.md §6; 15 is AUTOTUNE, not GUIDED) -----------
 COPTER_MODES = {
@@ -52,6 +54,9 @@ COPTER_MODE_NAMES = {v: k for k, v in COPTER_MODES.items()}
 COPTER_MODE_GUIDED = COPTER_MODES["GUIDED"]
 COPTER_MODE_LAND = COPTER_MODES["LAND"]
 COPTER_MODE_BRAKE = COPTER_MODES["BRAKE"]
+COPTER_MODE_AUTO = COPTER_MODES["AUTO"]
+COPTER_MODE_RTL = COPTER_MODES["RTL"]
+COPTER_MODE_LOITER = COPTER_MODES["LOITER"]
 
 # --- PX4 custom modes: custom_mode = (main_mode << 16) | (sub_mode << 24) (px4_custom_mode.h) ---
 PX4_MAIN_MODES = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
@@ -86,6 +91,8 @@ PX4_MODE_POSCTL = px4_custom_mode(PX4_MAIN_MODES["POSCTL"])
 PX4_MODE_LOITER = px4_custom_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["LOITER"])
 PX4_MODE_TAKEOFF = px4_custom_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["TAKEOFF"])
 PX4_MODE_LAND = px4_custom_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["LAND"])
+PX4_MODE_MISSION = px4_custom_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["MISSION"])
+PX4_MODE_RTL = px4_custom_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["RTL"])
 PX4_OFFBOARD_PROOF_S = 1.0  # setpoints must stream for more than this before OFFBOARD (PX4 v1.16 docs)
 PX4_OFFBOARD_MIN_RATE_HZ = 2.0  # ... above this rate
 PX4_COM_OF_LOSS_T_S = 1.0  # COM_OF_LOSS_T default: offboard signal lost after this long

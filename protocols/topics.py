@@ -21,6 +21,9 @@ Topics (name -> schema):
 ``scene``           foxglove.SceneUpdate      safe disk, convergence half-disk, hypotheses, plan
 ``scene/obstacle``  foxglove.SceneUpdate      the obstacle polyline (SITL truth; at start, then
                                               now and then so a viewer that seeks still sees it)
+``fence``           companion.Fence           the geofence the planner holds to (map frame), at
+                                              each change and now and then; replay applies it
+``scene/fence``     foxglove.SceneUpdate      the fence's zones (inclusion green, exclusion red)
 ``tf``              foxglove.FrameTransform   ``map`` -> ``<vehicle>/base_link``
 ``log``             foxglove.Log              events: depletion, fallback, mode changes, logging stopped
 ``mavlink/in``      companion.MavlinkFrame    raw MAVLink frames received (base64 in JSON)
@@ -91,6 +94,8 @@ TOPICS: dict[str, Topic] = {
         Topic("config", "companion.Config", "configuration and seed"),
         Topic("scene", "foxglove.SceneUpdate", "safe disk, half-disk, hypotheses, plan"),
         Topic("scene/obstacle", "foxglove.SceneUpdate", "obstacle polyline"),
+        Topic("fence", "companion.Fence", "the geofence in the map frame"),
+        Topic("scene/fence", "foxglove.SceneUpdate", "the geofence's zones"),
         Topic("tf", "foxglove.FrameTransform", "map -> vehicle base_link"),
         Topic("log", "foxglove.Log", "events"),
         Topic("mavlink/in", "companion.MavlinkFrame", "raw MAVLink frames received"),

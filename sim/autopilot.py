@@ -23,13 +23,16 @@ HOME_LON_DEG = 149.165230
 HOME_ALT_M = 584.0
 
 # Modes this SITL flies: GUIDED follows setpoints, every other one brakes to a stop (no RC input).
-FLYABLE_MODES = frozenset(mc.ROVER_MODES[n] for n in ("MANUAL", "ACRO", "STEERING", "HOLD", "LOITER", "GUIDED"))
+# AUTO flies the uploaded mission and RTL drives home (sim.vehicle_mission).
+FLYABLE_MODES = frozenset(
+    mc.ROVER_MODES[n] for n in ("MANUAL", "ACRO", "STEERING", "HOLD", "LOITER", "GUIDED", "AUTO", "RTL")
+)
 COPTER_FLYABLE_MODES = frozenset(
-    mc.COPTER_MODES[n] for n in ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "LAND", "BRAKE")
+    mc.COPTER_MODES[n] for n in ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "LAND", "BRAKE", "AUTO", "RTL")
 )
 PX4_FLYABLE_MODES = frozenset(
     [mc.px4_custom_mode(mc.PX4_MAIN_MODES[n]) for n in ("MANUAL", "ALTCTL", "POSCTL", "STABILIZED", "OFFBOARD")]
-    + [mc.PX4_MODE_LOITER]
+    + [mc.PX4_MODE_LOITER, mc.PX4_MODE_MISSION, mc.PX4_MODE_RTL]
 )
 PX4_COPTER_ONLY_MODES = frozenset({mc.PX4_MODE_TAKEOFF, mc.PX4_MODE_LAND})
 ARDUPILOT_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255  # 4.5.0 official, like a Rover-4.5 build
@@ -48,6 +51,8 @@ def default_params(sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict
         "AVOID_ENABLE": 0.0,
         "FENCE_ENABLE": 0.0,
         "RNGFND1_TYPE": 10.0,  # MAVLink rangefinder
+        "WP_SPEED": float(vehicle.v_max),  # m/s, AUTO's speed (sim.vehicle_mission)
+        "WP_RADIUS": 2.0,  # m, a waypoint is reached within this (ArduPilot's default)
     }
 
 
@@ -64,6 +69,7 @@ def copter_params(sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict[
         "AVOID_ENABLE": 0.0,
         "FENCE_ENABLE": 0.0,
         "RNGFND1_TYPE": 10.0,
+        "WPNAV_RADIUS": 200.0,  # cm (ArduCopter's default)
     }
 
 
@@ -78,6 +84,7 @@ def px4_params(sysid: int, vehicle: VehicleParams) -> dict[str, float]:
         "MPC_XY_VEL_MAX": float(vehicle.v_max),
         "MPC_TKO_SPEED": 1.0,
         "MPC_LAND_SPEED": 0.7,
+        "NAV_ACC_RAD": 2.0,  # m, a waypoint is reached within this
     }
 
 
@@ -116,6 +123,15 @@ class Personality:
         if self.profile.px4:
             return mc.PX4_MODE_LOITER
         return mc.COPTER_MODES["LOITER"] if self.profile.multicopter else mc.MODE_HOLD
+
+    @property
+    def auto_mode(self) -> int:
+        """The mode that flies the mission (AUTO, AUTO.MISSION)."""
+        return self.profile.mission_mode
+
+    @property
+    def rtl_mode(self) -> int:
+        return self.profile.rtl_mode
 
     @property
     def land_mode(self) -> int:

@@ -606,6 +606,8 @@ class SitlVehicle:
                     self._pump(remaining)
                 self._pump(0.0)
             with self._lock:
+                st = self.world.state
+                self.link.navigate(st.x, st.y, st.theta, st.v, tbm)  # AUTO and RTL (sim.vehicle_mission)
                 if self.link.profile.multicopter or self.link.profile.px4:
                     self.link.update(tbm, getattr(self.world, "altitude", 0.0), getattr(self.world, "climb", 0.0))
                 v_cmd, w_cmd = self.link.command(tbm)

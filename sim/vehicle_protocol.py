@@ -100,6 +100,7 @@ from protocols import mavlink_contract as mc
 from protocols.mavlink_frames import discard_partial_frame, read_header
 from sim import vehicle_telemetry as tm
 from sim.autopilot import Personality
+from sim.vehicle_mission import MISSION_PROTOCOL_MESSAGES, MissionItemReached, MissionServer, PlanChanged
 from sim.vehicle_state import VehicleState
 from sim.vehicle_telemetry import (
     DEFAULT_INTERVALS_MS,
@@ -108,9 +109,11 @@ from sim.vehicle_telemetry import (
     MSG_DISTANCE_SENSOR,
     MSG_EXTENDED_SYS_STATE,
     MSG_GLOBAL_POSITION_INT,
+    MSG_GPS_GLOBAL_ORIGIN,
     MSG_HEARTBEAT,
     MSG_HOME_POSITION,
     MSG_LOCAL_POSITION_NED,
+    MSG_MISSION_CURRENT,
     MSG_SYS_STATUS,
     RangeReading,
     StreamSchedule,
@@ -219,6 +222,7 @@ class VehicleLink(VehicleState):
 
             self.signing = LinkSigning(config.signing_key, link_id=config.signing_link_id, now_unix=now_unix)
         personality = Personality(VehicleProfile(config.autopilot, config.vehicle_type))
+        self._mav = mavlink2.MAVLink(None, srcSystem=config.sysid, srcComponent=config.compid)
         super().__init__(
             personality,
             vehicle,
@@ -227,9 +231,9 @@ class VehicleLink(VehicleState):
             setpoint_timeout_s=config.setpoint_timeout_s,
             climb_max=config.climb_max,
             land_speed=config.land_speed,
+            missions=MissionServer(self._mav),
         )
         self._param_names = list(self.params)
-        self._mav = mavlink2.MAVLink(None, srcSystem=config.sysid, srcComponent=config.compid)
         if self.signing is not None:
             self.signing.setup_sender(self._mav)
         self._parsers: dict[Any, mavlink2.MAVLink] = {}
@@ -349,6 +353,21 @@ class VehicleLink(VehicleState):
         elif mtype == "TIMESYNC":
             if msg.tc1 == 0:
                 self._queue(peer, self._mav.timesync_encode(now_ms * 1_000_000, msg.ts1))
+        elif mtype in MISSION_PROTOCOL_MESSAGES:
+            if self._targets_me(msg):
+                answers, evs = self.missions.handle(msg, peer, now_ms)
+                for dest, m in answers:
+                    self._queue(dest, m)
+                for ev in evs:
+                    if isinstance(ev, PlanChanged) and ev.mission_type == 0:
+                        self.runner.plan_changed()
+                        if self.in_auto:  # a new mission under way: it starts over
+                            self.runner.enter(self._pos)
+                    events.append(ev)
+        elif mtype == "MISSION_SET_CURRENT":
+            if self._targets_me(msg) and self.set_mission_current(msg.seq) == mavlink2.MAV_RESULT_ACCEPTED:
+                self._queue(None, self.encode(MSG_MISSION_CURRENT, None, None, now_ms))  # type: ignore[arg-type]
+                self.mission_current_sent()
 
     def _route(self, msg: Any, peer: Any) -> None:
         ts = getattr(msg, "target_system", 0)
@@ -391,6 +410,10 @@ class VehicleLink(VehicleState):
             result = self.takeoff(msg.param7, events)
         elif cmd == C.MAV_CMD_NAV_LAND and self.profile.multicopter:
             result = self.land(events)
+        elif cmd == C.MAV_CMD_DO_SET_MISSION_CURRENT:
+            result = self.set_mission_current(p1)
+        elif cmd == C.MAV_CMD_DO_PAUSE_CONTINUE:
+            result = self.pause_continue(p1)
         elif cmd == C.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self.streams.set_interval(p1, p2, self._now_ms, self.config.sensor_form)
         elif cmd == C.MAV_CMD_GET_MESSAGE_INTERVAL:
@@ -460,7 +483,22 @@ class VehicleLink(VehicleState):
             self._queue(None, self.encode(mid, snap, reading, now_ms))
             sent_range |= mid == MSG_DISTANCE_SENSOR
         self.flush_requests(snap, reading, now_ms)
+        for dest, m in self.missions.tick(now_ms):
+            self._queue(dest, m)
+        if self.mission_current_due():
+            # the current item changed: every listener hears it at once (as ArduPilot volunteers
+            # MSG_CURRENT_WAYPOINT), whatever the stream interval
+            self._queue(None, self.encode(MSG_MISSION_CURRENT, snap, reading, now_ms))
+            self.mission_current_sent()
         return sent_range
+
+    def navigate(self, x: float, y: float, theta: float, v: float, now_ms: int) -> list[Any]:
+        """The vehicle state's navigator (AUTO, RTL), and MISSION_ITEM_REACHED for every item reached."""
+        events = super().navigate(x, y, theta, v, now_ms)
+        for ev in events:
+            if isinstance(ev, MissionItemReached):
+                self._queue(None, self._mav.mission_item_reached_encode(ev.seq))
+        return events
 
     def flush_requests(self, snap: VehicleSnapshot, reading: RangeReading | None, now_ms: int) -> None:
         """Answer REQUEST_MESSAGE right away (between periods) with the current state."""
@@ -498,6 +536,11 @@ class VehicleLink(VehicleState):
             return tm.home_position(mav, t)
         if mid == MSG_AUTOPILOT_VERSION:
             return tm.autopilot_version(mav, self.personality, cfg.sysid)
+        if mid == MSG_MISSION_CURRENT:
+            run = self.runner
+            return tm.mission_current(mav, run.current, run.total, run.state if run.present else 0, self.in_auto)
+        if mid == MSG_GPS_GLOBAL_ORIGIN:
+            return tm.gps_global_origin(mav, t)
         raise ValueError(f"cannot encode message id {mid}")
 
 

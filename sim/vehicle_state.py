@@ -16,7 +16,13 @@ behaviour):
 - copters: MAV_CMD_NAV_TAKEOFF (:meth:`~VehicleState.takeoff`) climbs to its altitude, LAND
   descends and disarms at touchdown, and a copter armed on the ground disarms after DISARM_DELAY;
   PX4 in OFFBOARD falls back to AUTO.LOITER after COM_OF_LOSS_T without setpoints
-  (:meth:`~VehicleState.update`, once per simulation period).
+  (:meth:`~VehicleState.update`, once per simulation period);
+- AUTO flies the mission (``sim.vehicle_mission.MissionRunner``, :meth:`~VehicleState.navigate`
+  once per period) and needs one (a copter armed on the ground also needs a take-off first, as
+  ArduCopter's "Auto: Missing Takeoff Cmd"); inside AUTO, ArduPilot's NAV_GUIDED_ENABLE makes the
+  companion's setpoints count as in GUIDED (:attr:`~VehicleState.engaged`); RTL drives home (a
+  copter lands there); DO_PAUSE_CONTINUE (:meth:`~VehicleState.pause_continue`) as ArduPilot
+  answers it.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from companion.core.config import VehicleParams
 from protocols import frames
 from protocols import mavlink_contract as mc
 from sim.autopilot import HOME_ALT_M, Personality
+from sim.vehicle_mission import MissionRunner, MissionServer, NavCommand, steer
 
 # copters' vertical flight phases -> EXTENDED_SYS_STATE.landed_state
 LANDED, TAKING_OFF, FLYING, LANDING = "landed", "taking_off", "flying", "landing"
@@ -82,6 +89,7 @@ class VehicleState:
         setpoint_timeout_s: float,
         climb_max: float,
         land_speed: float,
+        missions: MissionServer | None = None,
     ) -> None:
         self.personality = personality
         self.profile = personality.profile
@@ -109,6 +117,19 @@ class VehicleState:
         # PX4 proof of life: the current unbroken (> 2 Hz) setpoint stream, in sim ms
         self._stream_start_ms: int | None = None
         self._stream_last_ms: int | None = None
+        # missions (sim.vehicle_mission): the plans, the mission AUTO flies, the navigator's command
+        # of this period, where the vehicle is (navigate()), RTL's state, GUIDED's pause
+        self.missions = missions if missions is not None else MissionServer(None)
+        self.runner = MissionRunner(
+            self.missions, self.profile.multicopter, self.params, self._statustext, guided_items=not self.profile.px4
+        )
+        self._nav = NavCommand(0.0, 0.0)
+        self._pos = (0.0, 0.0)
+        self._theta = 0.0
+        self._v = 0.0
+        self._rtl_home = False
+        self.guided_paused = False
+        self._mission_seq_sent: tuple[int, int] | None = None
 
     def _statustext(self, severity: int, text: str) -> None:
         """Tell the operator (the link sends it as a STATUSTEXT)."""
@@ -118,8 +139,25 @@ class VehicleState:
 
     @property
     def engaged(self) -> bool:
-        """Armed and in the identity's control mode (GUIDED, OFFBOARD): setpoints are acted on."""
-        return self.armed and self.profile.in_control_mode(self.mode)
+        """Armed and in the identity's control mode (GUIDED, OFFBOARD), or in AUTO at an ArduPilot
+        NAV_GUIDED_ENABLE (its guided submode): setpoints are acted on."""
+        if not self.armed:
+            return False
+        return self.profile.in_control_mode(self.mode) or (self.in_auto and self.runner.guided)
+
+    @property
+    def in_auto(self) -> bool:
+        """In the mode that flies the mission (AUTO, AUTO.MISSION)."""
+        return self.mode == self.personality.auto_mode
+
+    @property
+    def in_rtl(self) -> bool:
+        return self.mode == self.personality.rtl_mode
+
+    @property
+    def navigating(self) -> bool:
+        """The navigator drives (AUTO outside the guided submode, RTL)."""
+        return (self.in_auto and not self.runner.guided) or self.in_rtl
 
     @property
     def expects_setpoints(self) -> bool:
@@ -203,7 +241,87 @@ class VehicleState:
         return events
 
     def _landing_mode(self) -> bool:
-        return self.mode == self.personality.land_mode
+        """LAND, AUTO at a landing (NAV_LAND, RTL item at home), RTL at home (copters)."""
+        if self.mode == self.personality.land_mode:
+            return True
+        if self.in_auto and self.runner.landing:
+            return True
+        return self.profile.multicopter and self.in_rtl and self._rtl_home
+
+    # --- missions (sim.vehicle_mission) ---------------------------------------------------------
+
+    def navigate(self, x: float, y: float, theta: float, v: float, now_ms: int) -> list[Any]:
+        """Once per simulation period, before :meth:`command`: where the vehicle is; in AUTO and
+        RTL the navigator's command for the period. Returns the events (items reached)."""
+        self._pos, self._theta, self._v = (x, y), theta, v
+        self._now_ms = now_ms
+        events: list[Any] = []
+        veh = self.vehicle
+        if self.in_auto and self.armed:
+            r = self.runner
+            if r.submode == "takeoff" and self.profile.multicopter:
+                if self.phase == LANDED and r.target_alt is not None:
+                    self.phase = TAKING_OFF
+                    self.takeoff_target_m = r.target_alt
+                    self.counters.takeoffs += 1
+                elif self.phase == FLYING and r.target_alt is not None and self.altitude >= r.target_alt - 0.1:
+                    r._advance(self._pos)
+            self._nav, events = r.step(x, y, theta, v, veh.v_max, veh.yaw_rate_max, veh.accel_max)
+        elif self.in_rtl and self.armed:
+            if math.hypot(x, y) <= 0.5:
+                self._rtl_home = True
+            self._nav = (
+                NavCommand(0.0, 0.0)
+                if self._rtl_home
+                else steer(
+                    x, y, theta, (0.0, 0.0), self.runner._speed(veh.v_max), veh.yaw_rate_max, veh.accel_max, True
+                )
+            )
+        else:
+            self._nav = NavCommand(0.0, 0.0)
+        return events
+
+    def mission_current_due(self) -> bool:
+        """The current item changed since the last MISSION_CURRENT sent (the link sends one)."""
+        return self.runner.present and self._mission_seq_sent != (self.runner.current, self.runner.state)
+
+    def mission_current_sent(self) -> None:
+        self._mission_seq_sent = (self.runner.current, self.runner.state)
+
+    def set_mission_current(self, seq: float) -> int:
+        """MAV_CMD_DO_SET_MISSION_CURRENT / MISSION_SET_CURRENT. Returns the MAV_RESULT."""
+        if not math.isfinite(seq) or not self.runner.set_current(int(seq), self._pos, self.in_auto):
+            return mavlink2.MAV_RESULT_FAILED
+        self._clear_setpoint()  # out of the guided submode (a new item)
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def pause_continue(self, param1: float) -> int:
+        """MAV_CMD_DO_PAUSE_CONTINUE as ArduPilot answers it (``sim.vehicle_mission``'s docstring).
+        Returns the MAV_RESULT."""
+        C = mavlink2
+        if not self.profile.multicopter or self.profile.px4:
+            self.counters.commands_unsupported += 1
+            return C.MAV_RESULT_UNSUPPORTED  # ArduPilot Rover (and PX4) have no handler
+        p = int(param1) if math.isfinite(param1) else -1
+        guided = self.profile.in_control_mode(self.mode)
+        if p == 0:
+            if self.in_auto and self.runner.pause(self._pos):
+                return C.MAV_RESULT_ACCEPTED
+            if guided:
+                self.guided_paused = True
+                return C.MAV_RESULT_ACCEPTED
+            self._statustext(C.MAV_SEVERITY_INFO, "Failed to pause")
+            return C.MAV_RESULT_FAILED
+        if p == 1:
+            if self.in_auto:
+                self.runner.resume()
+                return C.MAV_RESULT_ACCEPTED
+            if guided:
+                self.guided_paused = False
+                return C.MAV_RESULT_ACCEPTED
+            self._statustext(C.MAV_SEVERITY_INFO, "Failed to resume")
+            return C.MAV_RESULT_FAILED
+        return C.MAV_RESULT_DENIED
 
     def climb_command(self, now_ms: int, dt_s: float) -> float:
         """Copters: climb rate (m/s, up positive) to hold over the next ``dt_s``; 0 for rovers.
@@ -217,6 +335,11 @@ class VehicleState:
             return -self._land_speed
         if self.phase != FLYING:
             return 0.0
+        if self.navigating:
+            target = self.runner.climb_target() if self.in_auto else None
+            if target is None:
+                return 0.0
+            return min(max((target - self.altitude) / dt_s, -cmax), cmax)
         v, _ = self.command(now_ms)  # applies the setpoint timeout and the engagement
         if not self.engaged or self._last_setpoint_ms is None or self._timed_out:
             return 0.0
@@ -224,8 +347,14 @@ class VehicleState:
 
     def command(self, now_ms: int) -> tuple[float, float]:
         """(forward speed m/s, map yaw rate rad/s) to hold over the next period."""
+        if self.armed and self.navigating:
+            if self.profile.multicopter and self.phase != FLYING:
+                return 0.0, 0.0
+            return self._nav.v, self._nav.yaw_rate
         if not self.engaged or self._last_setpoint_ms is None:
             return 0.0, 0.0
+        if self.guided_paused and self.profile.in_control_mode(self.mode):
+            return 0.0, 0.0  # ArduCopter's paused GUIDED holds, whatever the targets say
         if self.profile.multicopter and self.phase != FLYING:
             return 0.0, 0.0  # on the ground, climbing out or landing: no horizontal motion
         if now_ms - self._last_setpoint_ms > self._setpoint_timeout_s * 1000.0:
@@ -241,6 +370,15 @@ class VehicleState:
         if not self.flyable(mode):
             return False
         if mode != self.mode:
+            if mode == self.personality.auto_mode:
+                if not self.runner.enter(self._pos):
+                    return False
+            elif self.in_auto:
+                self.runner.leave()
+            if mode == self.personality.rtl_mode:
+                self._rtl_home = False
+            if self.profile.in_control_mode(mode):
+                self.guided_paused = False  # ArduCopter's ModeGuided::init
             self.mode = mode
             self._clear_setpoint()
             if (
@@ -305,6 +443,19 @@ class VehicleState:
             self.counters.offboard_refused += 1
             self._statustext(C.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
             return C.MAV_RESULT_TEMPORARILY_REJECTED
+        if custom_mode == self.personality.auto_mode and custom_mode != old:
+            if not self.runner.present:
+                self._statustext(C.MAV_SEVERITY_NOTICE, "No Mission. Can't set AUTO.")
+                return C.MAV_RESULT_FAILED
+            items = self.runner.items
+            if (
+                self.profile.multicopter
+                and self.armed
+                and self.phase == LANDED
+                and not (len(items) > 1 and items[1].command == mavlink2.MAV_CMD_NAV_TAKEOFF)
+            ):
+                self._statustext(C.MAV_SEVERITY_CRITICAL, "Auto: Missing Takeoff Cmd")
+                return C.MAV_RESULT_FAILED
         if not self.set_mode(custom_mode):
             return C.MAV_RESULT_FAILED
         if self.mode != old:

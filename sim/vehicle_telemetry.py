@@ -19,8 +19,6 @@ from protocols import frames
 from protocols import mavlink_contract as mc
 from sim.autopilot import HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG, Personality
 
-_EARTH_RADIUS_M = 6378137.0
-
 MSG_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
 MSG_SYS_STATUS = mavlink2.MAVLINK_MSG_ID_SYS_STATUS
 MSG_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
@@ -31,12 +29,16 @@ MSG_AUTOPILOT_VERSION = mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 MSG_HOME_POSITION = mavlink2.MAVLINK_MSG_ID_HOME_POSITION
 MSG_EXTENDED_SYS_STATE = mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 MSG_OBSTACLE_DISTANCE = mavlink2.MAVLINK_MSG_ID_OBSTACLE_DISTANCE
+MSG_MISSION_CURRENT = mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT
+MSG_GPS_GLOBAL_ORIGIN = mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 PROXIMITY_SENSOR_ID = 10  # ArduPilot streams proximity sector k as DISTANCE_SENSOR id 10 + k
 OBSTACLE_DISTANCE_OFFSET_DEG = 2.5  # angle_offset of the SITL's OBSTACLE_DISTANCE (sim.sensor.SECTOR_LAYOUTS)
 
 # Default stream intervals in ms of simulated time. HEARTBEAT and SYS_STATUS at 1 Hz; the pose and
 # the rangefinder at the 10 Hz sensor rate (one per simulation period, companion/DESIGN.md §6);
 # GLOBAL_POSITION_INT at 4 Hz like ArduPilot SITL after MAVProxy's default stream request.
+# MISSION_CURRENT streams once asked for (SET_MESSAGE_INTERVAL), and goes out whenever the current
+# item changes (sim.vehicle_mission).
 DEFAULT_INTERVALS_MS: dict[int, int] = {
     MSG_HEARTBEAT: 1000,
     MSG_SYS_STATUS: 1000,
@@ -44,6 +46,7 @@ DEFAULT_INTERVALS_MS: dict[int, int] = {
     MSG_LOCAL_POSITION_NED: 100,
     MSG_DISTANCE_SENSOR: 100,
     MSG_GLOBAL_POSITION_INT: 250,
+    MSG_MISSION_CURRENT: -1,
 }
 # the order in which the messages due at one time go out
 STREAM_ORDER = (
@@ -54,6 +57,7 @@ STREAM_ORDER = (
     MSG_ATTITUDE,
     MSG_GLOBAL_POSITION_INT,
     MSG_EXTENDED_SYS_STATE,
+    MSG_MISSION_CURRENT,
 )
 
 
@@ -131,8 +135,9 @@ class StreamSchedule:
         return mavlink2.MAV_RESULT_ACCEPTED
 
     def requestable(self) -> set[int]:
-        """What MAV_CMD_REQUEST_MESSAGE may ask for: every stream, HOME_POSITION, AUTOPILOT_VERSION."""
-        return {MSG_AUTOPILOT_VERSION, MSG_HOME_POSITION, *self.defaults}
+        """What MAV_CMD_REQUEST_MESSAGE may ask for: every stream, HOME_POSITION, AUTOPILOT_VERSION,
+        GPS_GLOBAL_ORIGIN."""
+        return {MSG_AUTOPILOT_VERSION, MSG_HOME_POSITION, MSG_GPS_GLOBAL_ORIGIN, *self.defaults}
 
 
 # --- encoders -----------------------------------------------------------------------------------
@@ -181,16 +186,16 @@ def local_position_ned(mav: Any, t: int, s: VehicleSnapshot) -> Any:
 
 
 def global_position_int(mav: Any, t: int, s: VehicleSnapshot) -> Any:
-    """The map position as latitude and longitude around ArduPilot SITL's home."""
+    """The map position as latitude and longitude around ArduPilot SITL's home (the local origin),
+    converted as ``protocols.frames`` converts the fence's and the mission's items."""
     n, e, vn, ve = _ned_position_velocity(s)
-    lat = HOME_LAT_DEG + math.degrees(n / _EARTH_RADIUS_M)
-    lon = HOME_LON_DEG + math.degrees(e / (_EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+    lat_e7, lon_e7 = frames.map_to_latlon(s.x, s.y, HOME_LAT_DEG * 1e7, HOME_LON_DEG * 1e7)
     hdg = int(round(frames.heading_to_compass_deg(s.theta) * 100)) % 36000
     alt_mm = int(round(float(s.altitude) * 1000))
     return mav.global_position_int_encode(
         t,
-        int(round(lat * 1e7)),
-        int(round(lon * 1e7)),
+        lat_e7,
+        lon_e7,
         int(HOME_ALT_M * 1000) + alt_mm,
         alt_mm,
         int(round(vn * 100)),
@@ -214,6 +219,17 @@ def home_position(mav: Any, t: int) -> Any:
         0.0,
         t * 1000,
     )
+
+
+def gps_global_origin(mav: Any, t: int) -> Any:
+    """The local NED origin: home (ArduPilot's EKF origin is where it got its first fix)."""
+    return mav.gps_global_origin_encode(
+        int(round(HOME_LAT_DEG * 1e7)), int(round(HOME_LON_DEG * 1e7)), int(HOME_ALT_M * 1000), t * 1000
+    )
+
+
+def mission_current(mav: Any, seq: int, total: int, state: int, in_mission_mode: bool) -> Any:
+    return mav.mission_current_encode(int(seq), int(total), int(state), 1 if in_mission_mode else 0)
 
 
 def autopilot_version(mav: Any, personality: Personality, sysid: int) -> Any:

@@ -109,7 +109,7 @@ def test_modes_and_arming_answer_like_ardupilot():
     assert CommandAnswered(400, m2.MAV_RESULT_UNSUPPORTED) in p.cmd(400, 2)
     ev = p.cmd(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15)
     assert ModeChanged(15, "GUIDED") in ev and p.link.engaged
-    assert CommandAnswered(176, m2.MAV_RESULT_FAILED) in p.cmd(176, 1, 10)  # AUTO: cannot fly it
+    assert CommandAnswered(176, m2.MAV_RESULT_FAILED) in p.cmd(176, 1, 10)  # AUTO without a mission
     assert CommandAnswered(176, m2.MAV_RESULT_FAILED) in p.cmd(176, 1, 99)
     assert CommandAnswered(176, m2.MAV_RESULT_UNSUPPORTED) in p.cmd(176, 0, 4)
     assert p.link.mode_name == "GUIDED"

@@ -42,6 +42,8 @@ class BoundaryFollower:
         self.seed = int(seed)
         self.timing = timing
         self.hypotheses_sample = int(hypotheses_sample)
+        self.fence = None  # companion.core.fence.FenceZones (set_fence), kept over reset()
+        self.fence_margin = 0.0
         self.reset()
 
     def reset(self) -> None:
@@ -49,7 +51,16 @@ class BoundaryFollower:
         self.rng = np.random.default_rng(self.seed)
         self.estimator = BoundaryEstimator(self.params.estimator, self.params.gamma_trans, self.rng, self.kern)
         self.planner = Planner(self.params, self.kern)
+        self.planner.set_fence(self.fence, self.fence_margin)
         self.steps = 0
+
+    def set_fence(self, zones, margin_m: float = 0.0) -> None:
+        """Keep every plan inside the geofence ``zones`` (a ``companion.core.fence.FenceZones`` in
+        the map frame, or None for none) by ``margin_m`` m (``Planner.set_fence``); kept over
+        :meth:`reset`. Call between steps."""
+        self.fence = zones
+        self.fence_margin = float(margin_m)
+        self.planner.set_fence(zones, margin_m)
 
     @property
     def depletions(self) -> int:

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.core import fence as fence_kernels
 from companion.core import kernels
 from companion.core.config import Params
 from companion.core.types import Estimate, PlanDiagnostics, Setpoint
@@ -107,6 +108,18 @@ class Planner:
         # work counters for the benchmark: point-to-boundary queries and the time spent on them
         self.queries = 0
         self.query_seconds = 0.0
+        # the geofence (set_fence): every backup must stay inside it by fence_margin
+        self.fence: fence_kernels.FenceZones | None = None
+        self.fence_margin = 0.0
+        self.fence_stops = 0  # periods in which the fence alone left no feasible candidate
+
+    def set_fence(self, zones: fence_kernels.FenceZones | None, margin_m: float = 0.0) -> None:
+        """Constrain every plan to the fence ``zones`` (map frame; None or empty: no fence): the
+        path that certifies a candidate (its backup with ``planner.short_commit``, else the
+        candidate itself) must stay inside the fence by ``margin_m`` m along its whole continuous
+        path (companion.core.fence), as it must stay inside the safe disks. Kept over reset()."""
+        self.fence = None if zones is None or zones.empty else zones
+        self.fence_margin = float(margin_m)
 
     def reset(self) -> None:
         self._prev_v = self._prev_yaw = self._prev_xy = None
@@ -422,6 +435,35 @@ class Planner:
                 conv,
                 maxd,
             )
+        fence_limited = False
+        if self.fence is not None:
+            # the geofence certifies as the safe disks do: on the path that certifies the candidate
+            inside = np.empty(C, dtype=np.bool_)
+            cert_xy, cert_len = (xy_b, len_b) if pl.short_commit else (xy, seg_len)
+            if pl.short_commit and not memory:
+                # the backup was checked straight against the disk (a turn stays within its
+                # length of the start), but it is flown turning (its first period's yaw rate
+                # held), and the fence is no disk: check the backup as flown
+                cert_xy, cert_len = np.empty_like(xy), np.empty_like(seg_len)
+                yaw_f = np.repeat(cand.yaw[:, :1], self.S, axis=1)
+                self.kern.rollout(
+                    x,
+                    y,
+                    theta,
+                    v,
+                    acc_b,
+                    yaw_f,
+                    self.h,
+                    veh.v_max,
+                    cert_xy,
+                    cert_len,
+                    np.empty_like(vv),
+                    np.empty_like(th),
+                )
+            fence_kernels.check_inside_fence(cert_xy, cert_len, *self.fence.arrays(), self.fence_margin, inside)
+            without = (safe & conv & maxd).any()
+            safe &= inside
+            fence_limited = bool(without and not (safe & conv & maxd).any())
         feasible = safe & conv & maxd
         if pl.short_commit and pl.reverse_in_motion and v >= _REST_SPEED and safe.any() and not (conv & maxd).any():
             # the travel direction reversed (a side flip between two walls about equally near):
@@ -550,7 +592,10 @@ class Planner:
             chosen_path=chosen_path,
             fallback=fallback,
             recovery=recovery,
+            fence_limited=fence_limited,
         )
+        if fence_limited:
+            self.fence_stops += 1
         return setpoint, diag
 
     def _score(

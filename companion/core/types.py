@@ -79,6 +79,9 @@ class PlanDiagnostics:
     chosen_path: np.ndarray  # (S', 2) m, the trajectory being executed
     fallback: bool  # no candidate feasible: previous trajectory shifted by one period
     recovery: bool  # the recovery move was used
+    # the geofence (companion.core.fence, Planner.set_fence) removed every candidate that was
+    # otherwise feasible: the vehicle is stopping (or stopped) at the fence
+    fence_limited: bool = False
 
 
 @dataclass

@@ -1,16 +1,24 @@
 """Engagement and failsafe states of the service: one explicit transition table (companion/DESIGN.md §6 and §9).
 
 The service commands the vehicle only while it is armed and in GUIDED (here and below: the vehicle
-profile's companion-control mode, ``companion.mavlink.profiles``: GUIDED on ArduPilot, OFFBOARD on PX4; a
-copter must also have taken off before VEHICLE_READY is derived). The table below is the
-whole policy; :class:`Engagement` only looks it up. Inputs are events the service derives from
-the link (each may be fed repeatedly: a missing table entry means "stay")::
+profile's companion-control mode, ``companion.mavlink.profiles``: GUIDED on ArduPilot, OFFBOARD on PX4;
+or, inside a mission, in AUTO at an ArduPilot NAV_GUIDED_ENABLE item, which hands control to the
+companion; a copter must also have taken off before VEHICLE_READY is derived). The table below is
+the whole policy; :class:`Engagement` only looks it up. Inputs are events the service derives from
+the link and from its ground station (each may be fed repeatedly: a missing table entry means
+"stay")::
 
-    VEHICLE_READY      a vehicle HEARTBEAT: armed and in GUIDED
-    VEHICLE_NOT_READY  a vehicle HEARTBEAT: disarmed or another mode
+    VEHICLE_READY      a vehicle HEARTBEAT (or MISSION_CURRENT): armed and in GUIDED or at a hand-over
+    VEHICLE_NOT_READY  a vehicle HEARTBEAT (or MISSION_CURRENT): disarmed or another mode or item
     LINK_TIMEOUT       no vehicle HEARTBEAT for the link timeout (3 s)
     SENSOR_FRESH       a fresh valid rangefinder reading with a pose
     SENSOR_STALE       no fresh valid reading for the sensor timeout, or an invalid one
+    PAUSE              MAV_CMD_DO_PAUSE_CONTINUE param1 0 from the ground station
+    CONTINUE           MAV_CMD_DO_PAUSE_CONTINUE param1 1
+    HOLD               the follow is complete (laps, duration) or stopped at the fence, --on-complete hold
+    HAND_BACK          the same with --on-complete continue, rtl or land: the hand-back command went out
+    TAKE_OVER          --handover-at-loiter: the mission reached its NAV_LOITER_UNLIM hand-over item
+    FENCE_CHANGED      a new fence was read (a fence stop may be lifted)
     SHUTDOWN           Ctrl-C / SIGTERM / end of a demo
 
 States, and what the service does in each:
@@ -23,6 +31,13 @@ States, and what the service does in each:
     override             the mode (or arming) changed away while engaged: stop commanding, report,
                          wait; the pilot handing back (GUIDED + armed) resumes with a fresh estimator.
                          Never re-engages by itself, even with --engage.
+    paused               the ground station paused: zero setpoints (hold in place) until CONTINUE
+    holding              the follow ended with --on-complete hold (or stopped at the fence): zero
+                         setpoints; a new fence or CONTINUE resumes, a mode change ends it
+    handing_back         the hand-back (next mission item, RTL, LAND) was sent: zero setpoints until
+                         the vehicle leaves the control mode or the hand-over item
+    completed            control handed back (or taken back after a hold): not an override; the next
+                         hand-over (or GUIDED + armed) starts again with a fresh estimator
     link_lost            no heartbeat for 3 s: stop commanding (one zero setpoint), keep listening;
                          the vehicle back armed in GUIDED resumes with a fresh estimator; back in
                          another mode after we had been engaged counts as an override
@@ -47,6 +62,10 @@ class State(str, Enum):
     COMMANDING = "commanding"
     SENSOR_STALE = "sensor_stale"
     OVERRIDE = "override"
+    PAUSED = "paused"
+    HOLDING = "holding"
+    HANDING_BACK = "handing_back"
+    COMPLETED = "completed"
     LINK_LOST = "link_lost"
     STOPPED = "stopped"
 
@@ -60,6 +79,12 @@ class Event(str, Enum):
     LINK_TIMEOUT = "link_timeout"
     SENSOR_FRESH = "sensor_fresh"
     SENSOR_STALE = "sensor_stale"
+    PAUSE = "pause"
+    CONTINUE = "continue"
+    HOLD = "hold"
+    HAND_BACK = "hand_back"
+    TAKE_OVER = "take_over"
+    FENCE_CHANGED = "fence_changed"
     SHUTDOWN = "shutdown"
 
     def __str__(self) -> str:
@@ -88,12 +113,39 @@ TABLE: dict[tuple[State, Event], tuple[State | str, bool]] = {
     (S.OVERRIDE, E.LINK_TIMEOUT): (S.LINK_LOST, False),
     (S.LINK_LOST, E.VEHICLE_READY): (S.COMMANDING, True),
     (S.LINK_LOST, E.VEHICLE_NOT_READY): (RESUME, False),
+    # the ground station's pause and continue
+    (S.COMMANDING, E.PAUSE): (S.PAUSED, False),
+    (S.SENSOR_STALE, E.PAUSE): (S.PAUSED, False),
+    (S.HOLDING, E.PAUSE): (S.PAUSED, False),
+    (S.PAUSED, E.CONTINUE): (S.COMMANDING, False),
+    (S.PAUSED, E.VEHICLE_NOT_READY): (S.OVERRIDE, False),
+    (S.PAUSED, E.LINK_TIMEOUT): (S.LINK_LOST, False),
+    # the end of a follow (companion.mavlink.follow): hold, or hand back
+    (S.COMMANDING, E.HOLD): (S.HOLDING, False),
+    (S.SENSOR_STALE, E.HOLD): (S.HOLDING, False),
+    (S.HOLDING, E.CONTINUE): (S.COMMANDING, False),
+    (S.HOLDING, E.FENCE_CHANGED): (S.COMMANDING, False),
+    (S.HOLDING, E.VEHICLE_NOT_READY): (S.COMPLETED, False),
+    (S.HOLDING, E.LINK_TIMEOUT): (S.LINK_LOST, False),
+    (S.COMMANDING, E.HAND_BACK): (S.HANDING_BACK, False),
+    (S.SENSOR_STALE, E.HAND_BACK): (S.HANDING_BACK, False),
+    (S.HOLDING, E.HAND_BACK): (S.HANDING_BACK, False),
+    (S.PAUSED, E.HAND_BACK): (S.HANDING_BACK, False),
+    (S.HANDING_BACK, E.VEHICLE_NOT_READY): (S.COMPLETED, False),
+    (S.HANDING_BACK, E.LINK_TIMEOUT): (S.LINK_LOST, False),
+    (S.COMPLETED, E.VEHICLE_READY): (S.COMMANDING, True),
+    (S.COMPLETED, E.LINK_TIMEOUT): (S.LINK_LOST, False),
+    # --handover-at-loiter: the service asks for the control mode itself
+    (S.WAITING_FOR_PILOT, E.TAKE_OVER): (S.ENGAGING, False),
+    (S.COMPLETED, E.TAKE_OVER): (S.ENGAGING, False),
 }
 for _s in State:
     if _s is not S.STOPPED:
         TABLE[(_s, E.SHUTDOWN)] = (S.STOPPED, False)
 
 ENGAGED_STATES = frozenset({S.COMMANDING, S.SENSOR_STALE})
+# the service has the vehicle: setpoints go out (the controller's, or zeros)
+CONTROL_STATES = frozenset({S.COMMANDING, S.SENSOR_STALE, S.PAUSED, S.HOLDING, S.HANDING_BACK})
 # what the status topic and console call the failsafe in force
 FAILSAFE = {S.SENSOR_STALE: "sensor_stale", S.LINK_LOST: "link_lost", S.OVERRIDE: "override"}
 
@@ -147,8 +199,13 @@ class Engagement:
 
     @property
     def holding(self) -> bool:
-        """Zero setpoints go out (sensor failsafe)."""
-        return self.state is S.SENSOR_STALE
+        """Zero setpoints go out (sensor failsafe, paused, holding, handing back)."""
+        return self.state in (S.SENSOR_STALE, S.PAUSED, S.HOLDING, S.HANDING_BACK)
+
+    @property
+    def in_control(self) -> bool:
+        """The service has the vehicle (controller or zero setpoints go out)."""
+        return self.state in CONTROL_STATES
 
     @property
     def requesting(self) -> bool:
@@ -167,7 +224,7 @@ def _resolve(target: State | str, m: Engagement) -> State:
         return S.ENGAGING if m.engage else S.WAITING_FOR_PILOT
     if target == RESUME:
         before = m.before_loss
-        if before in ENGAGED_STATES or before is S.OVERRIDE:
+        if before in CONTROL_STATES or before is S.OVERRIDE:
             return S.OVERRIDE
         if before is S.WAITING_FOR_VEHICLE:
             return S.ENGAGING if m.engage else S.WAITING_FOR_PILOT

@@ -17,8 +17,11 @@ never for its parser or its state).
 
 What is accepted (companion/DESIGN.md §6; everything else is ignored and counted in ``counters``):
 
+- COMMAND_LONG / COMMAND_INT addressed to this companion (our system id, our component id or 0)
+  from any system (a ground station): :class:`CommandRequest` events, which the service answers.
 - from the configured ``target_system`` only; from its ``target_component`` (the autopilot) for
-  HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE, ODOMETRY, COMMAND_ACK, STATUSTEXT; DISTANCE_SENSOR also
+  HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE, ODOMETRY, COMMAND_ACK, STATUSTEXT and the mission
+  protocol (:class:`MissionMessage`: MISSION_*, GPS_GLOBAL_ORIGIN); DISTANCE_SENSOR also
   from ``sensor_components`` (e.g. 158, a rangefinder component of its own). Frames addressed to
   another system or component (``target_system``/``target_component`` set and not ours) are
   ignored. Our own frames routed back to us are ignored.
@@ -150,6 +153,43 @@ class StatusText:
 
 
 @dataclass(frozen=True)
+class MissionMessage:
+    """A mission-protocol frame for us (MISSION_COUNT, MISSION_ITEM_INT, MISSION_REQUEST_INT,
+    MISSION_ACK ...), MISSION_CURRENT, MISSION_ITEM_REACHED or GPS_GLOBAL_ORIGIN from the vehicle:
+    the decoded pymavlink message, for :class:`companion.mavlink.mission.MissionWatch`."""
+
+    msg: Any
+
+
+@dataclass(frozen=True)
+class CommandRequest:
+    """COMMAND_LONG / COMMAND_INT addressed to this companion (our system and component, or our
+    system and component 0), from any system (a ground station is usually 255/190)."""
+
+    command: int
+    params: tuple[float, ...]  # param1..param7 (COMMAND_INT: param1..4, x, y, z)
+    src_system: int
+    src_component: int
+    confirmation: int
+    broadcast: bool  # target_component was 0 (every component of our system)
+
+
+MISSION_FRAMES = frozenset(
+    {
+        "MISSION_COUNT",
+        "MISSION_ITEM_INT",
+        "MISSION_ITEM",
+        "MISSION_REQUEST_INT",
+        "MISSION_REQUEST",
+        "MISSION_ACK",
+        "MISSION_CURRENT",
+        "MISSION_ITEM_REACHED",
+        "GPS_GLOBAL_ORIGIN",
+    }
+)
+
+
+@dataclass(frozen=True)
 class VehicleRebooted:
     """time_boot_ms went back: the pose history was cleared."""
 
@@ -177,6 +217,7 @@ class LinkCounters:
     side_guessed: int = 0  # sector readings whose nearest sector had no side (neighbour rule)
     heartbeats: int = 0
     reboots: int = 0
+    commands_for_us: int = 0  # COMMAND_LONG / COMMAND_INT addressed to this companion
     signature_refused: int = 0  # unsigned, wrongly signed or replayed frames (with a signing key)
     frames_out: int = 0
     bytes_out: int = 0
@@ -306,6 +347,21 @@ class CompanionLink(OutgoingFrames):
         if src_sys == cfg.sysid and src_comp == cfg.compid:
             c.own_frames += 1
             return
+        mtype = msg.get_type()
+        if mtype in ("COMMAND_LONG", "COMMAND_INT") and msg.target_system == cfg.sysid:
+            if msg.target_component in (cfg.compid, 0):
+                # a command for this companion, from whoever sends it (a ground station)
+                c.commands_for_us += 1
+                if mtype == "COMMAND_LONG":
+                    params = tuple(float(getattr(msg, f"param{i}")) for i in range(1, 8))
+                    conf = int(msg.confirmation)
+                else:
+                    params = (*(float(getattr(msg, f"param{i}")) for i in range(1, 5)), msg.x, msg.y, float(msg.z))
+                    conf = 0
+                events.append(
+                    CommandRequest(int(msg.command), params, src_sys, src_comp, conf, msg.target_component == 0)
+                )
+                return
         if src_sys != cfg.target_system:
             c.other_system += 1
             return
@@ -314,7 +370,6 @@ class CompanionLink(OutgoingFrames):
         if ts not in (0, cfg.sysid) or tc not in (0, cfg.compid):
             c.other_target += 1
             return
-        mtype = msg.get_type()
         if mtype in ("DISTANCE_SENSOR", "OBSTACLE_DISTANCE"):
             if src_comp != cfg.target_component and src_comp not in cfg.sensor_components:
                 c.other_component += 1
@@ -382,6 +437,8 @@ class CompanionLink(OutgoingFrames):
             ack = CommandAck(int(msg.command), int(msg.result))
             self.last_ack = ack
             events.append(ack)
+        elif mtype in MISSION_FRAMES:
+            events.append(MissionMessage(msg))
         elif mtype == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
             events.append(StatusText(int(msg.severity), text.rstrip("\x00")))

@@ -142,3 +142,48 @@ class OutgoingFrames:
             C.MAV_PARAM_TYPE_REAL32,
         )
         return self._take()
+
+    # --- the mission protocol (companion.mavlink.mission) ---------------------------------------
+
+    def mission_request_list(self, mission_type: int) -> bytes:
+        self._mav.mission_request_list_send(self._target_system, self._target_component, mission_type)
+        return self._take()
+
+    def mission_request_int(self, seq: int, mission_type: int) -> bytes:
+        self._mav.mission_request_int_send(self._target_system, self._target_component, int(seq), mission_type)
+        return self._take()
+
+    def mission_ack(self, mission_type: int, result: int) -> bytes:
+        self._mav.mission_ack_send(self._target_system, self._target_component, int(result), mission_type)
+        return self._take()
+
+    def mission_count(self, count: int, mission_type: int) -> bytes:
+        self._mav.mission_count_send(self._target_system, self._target_component, int(count), mission_type)
+        return self._take()
+
+    def mission_item(self, item: Any) -> bytes:
+        """MISSION_ITEM_INT of a ``protocols.mission.MissionItem``."""
+        self._mav.send(item.encode(self._mav, self._target_system, self._target_component))
+        return self._take()
+
+    def set_mission_current(self, seq: int) -> bytes:
+        """MAV_CMD_DO_SET_MISSION_CURRENT (param1 = seq, param2 0: no reset): the mission goes on
+        at ``seq`` (ArduPilot's AP_Mission::set_current_cmd; acknowledged, unlike the
+        MISSION_SET_CURRENT message)."""
+        return self.command_long(C.MAV_CMD_DO_SET_MISSION_CURRENT, float(seq), 0.0)
+
+    def request_message(self, msgid: int) -> bytes:
+        """MAV_CMD_REQUEST_MESSAGE: send ``msgid`` once (e.g. GPS_GLOBAL_ORIGIN)."""
+        return self.command_long(C.MAV_CMD_REQUEST_MESSAGE, float(msgid))
+
+    def command_ack(self, command: int, result: int, target_system: int, target_component: int) -> bytes:
+        """COMMAND_ACK for a command addressed to us, to its sender."""
+        self._mav.command_ack_send(int(command), int(result), 0, 0, int(target_system), int(target_component))
+        return self._take()
+
+    def statustext(self, severity: int, text: str) -> bytes:
+        """STATUSTEXT (MAV_SEVERITY_*) to every listener, cut to the field's 50 bytes (the autopilot
+        routes it to its ground stations and logs it as "SRC=<sys>/<comp>:")."""
+        raw = text.encode("utf-8", "replace")[:50]
+        self._mav.statustext_send(int(severity), raw)
+        return self._take()

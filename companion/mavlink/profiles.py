@@ -82,6 +82,30 @@ class VehicleProfile:
         return self.mode_name(self.control_mode)
 
     @property
+    def mission_mode(self) -> int:
+        """The mode that flies the mission: AUTO (Rover 10, Copter 3), PX4 AUTO.MISSION."""
+        if self.px4:
+            return mc.PX4_MODE_MISSION
+        return mc.COPTER_MODE_AUTO if self.multicopter else mc.MODE_AUTO
+
+    @property
+    def rtl_mode(self) -> int:
+        """Return to launch: RTL (Rover 11, Copter 6), PX4 AUTO.RTL."""
+        if self.px4:
+            return mc.PX4_MODE_RTL
+        return mc.COPTER_MODE_RTL if self.multicopter else mc.MODE_RTL
+
+    @property
+    def hold_mode(self) -> int:
+        """Stop and hold where it is: Rover HOLD 4, Copter LOITER 5, PX4 AUTO.LOITER."""
+        if self.px4:
+            return mc.PX4_MODE_LOITER
+        return mc.COPTER_MODE_LOITER if self.multicopter else mc.MODE_HOLD
+
+    def in_mission_mode(self, custom_mode: int) -> bool:
+        return int(custom_mode) == self.mission_mode
+
+    @property
     def needs_proof_of_life(self) -> bool:
         """PX4: setpoints must already stream before the switch to OFFBOARD."""
         return self.px4

@@ -61,6 +61,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from companion.core.types import Measurement, Pose
 from companion.mavlink import profiles
 from companion.mavlink.engagement import ENGAGED_STATES, Engagement, Event, State
+from companion.mavlink.follow import ON_COMPLETE, FenceStop, Follow
 from companion.mavlink.link import (
     MSG_ATTITUDE,
     MSG_DISTANCE_SENSOR,
@@ -68,16 +69,20 @@ from companion.mavlink.link import (
     MSG_HEARTBEAT,
     MSG_LOCAL_POSITION_NED,
     CommandAck,
+    CommandRequest,
     CompanionLink,
     DistanceReading,
     LinkConfig,
+    MissionMessage,
     StatusText,
     VehicleHeartbeat,
     VehicleRebooted,
 )
+from companion.mavlink.mission import FenceChanged, MissionLoaded, MissionNote, MissionWatch
 from companion.mavlink.realtime import HotPathGC
 from companion.telemetry.stats import LogHistogram, rss_mb
 from protocols import mavlink_contract as mc
+from protocols import mission as pm
 
 
 @dataclass(frozen=True)
@@ -106,6 +111,22 @@ class ServiceConfig:
     # no automatic cyclic GC while the loop runs: the due collection runs in its idle time, after a
     # setpoint is written (companion.mavlink.realtime.HotPathGC)
     manage_gc: bool = True
+    # the operation (companion.mavlink.follow): follow for ``laps`` laps or ``follow_duration_s`` s of
+    # the vehicle's clock per engagement (None: no end), then ``on_complete``: hold (zero setpoints,
+    # the vehicle holds in place), rtl, land (copters; a rover holds), or continue (the mission goes
+    # on at the item after the hand-over; outside a mission: keep following)
+    laps: float | None = None
+    follow_duration_s: float | None = None
+    on_complete: str = "continue"
+    mission: bool = True  # watch MISSION_CURRENT and the mission: AUTO's NAV_GUIDED_ENABLE hands over
+    handover_at_loiter: bool = False  # take control (ask for the control mode) at a reached NAV_LOITER_UNLIM
+    handback_retry_s: float = 2.0  # between hand-back commands until the vehicle leaves the hand-over
+    # the geofence (companion.core.fence): read from the vehicle and held to by the planner
+    fence: bool = True
+    fence_margin_m: float = 1.0  # m the certified backups stay inside it
+    fence_check_s: float = 5.0  # between fence downloads where MISSION_CURRENT has no fence_id (ArduPilot)
+    fence_stop_s: float = 2.0  # at rest, held by the fence this long (vehicle clock) -> a fence stop
+    statustext: bool = True  # tell the ground station (STATUSTEXT) of every engagement change and event
 
 
 # lockstep: the longest wait for the pose of a reading's time_boot_ms (a lockstep SITL sends both in one
@@ -128,6 +149,12 @@ class ServiceStats:
     first_setpoint_process_age_s: float | None = None  # process start -> first computed setpoint
     rss_mb_commanding_start: float | None = None  # resident memory at the first controller setpoint
     rss_mb_end: float | None = None  # ... when the service stopped
+    pauses: int = 0
+    fence_stops: int = 0
+    laps_done: int = 0  # whole laps counted (companion.mavlink.follow.LapCounter), every engagement
+    handbacks: int = 0
+    statustexts: int = 0
+    commands_answered: int = 0  # COMMAND_ACKs sent for commands addressed to us
 
 
 def bound_omp_spinning() -> None:
@@ -233,6 +260,26 @@ class CompanionService:
         self._last_stream_wall = -math.inf
         self._t0 = clock()
         self.exit_reason = ""
+        # missions, the follow, the fence, the ground station (companion.mavlink.mission, .follow)
+        if config.on_complete not in ON_COMPLETE:
+            raise ValueError(f"on_complete must be one of {ON_COMPLETE}, got {config.on_complete!r}")
+        self.mission = MissionWatch(self.link, fence_check_s=config.fence_check_s)
+        self.follow = Follow(config.laps, config.follow_duration_s)
+        self.fence_stop = FenceStop(config.fence_stop_s)
+        self.fence_zones: Any = None  # companion.core.fence.FenceZones in the map frame, or None
+        self.fence_version = 0
+        self.fence_state = "reading" if config.fence else "off"
+        self._fence_latlon: pm.LatLonZones | None = None  # read, waiting for the local origin
+        self._hold_reason = ""  # "complete" | "fence": why HOLDING
+        self._handover_seq: int | None = None  # the mission item at which control was handed over
+        self._takeover_seq: int | None = None  # --handover-at-loiter: the loiter item taken over at
+        self._reached_seq: int | None = None  # MISSION_ITEM_REACHED's last seq
+        self._handback: str = ""  # what the hand-back asked for ("mission #4", "RTL", "LAND", "HOLD")
+        self._handback_next = math.inf
+        self._handback_tries = 0
+        self._hold_alt = config.altitude_m  # copters' altitude hold (the hand-over altitude in a mission)
+        self._said: dict[str, float] = {}  # STATUSTEXT text -> when last sent (no repeats within 5 s)
+        self._acks: dict[tuple[int, int, int], int] = {}  # (sys, comp, command) -> last result (retransmissions)
 
     # --- I/O helpers ------------------------------------------------------------------------------
 
@@ -339,8 +386,14 @@ class CompanionService:
             self._request_streams(now)  # the vehicle may have rebooted: ask again
         if tr.new is State.ENGAGING:
             self._next_engage = now
-        if tr.new is State.SENSOR_STALE:
+        if tr.new in (State.SENSOR_STALE, State.PAUSED, State.HOLDING, State.HANDING_BACK):
             self._last_zero_wall = -math.inf
+            self.follow.interrupt()
+        if tr.new is State.COMMANDING and tr.old not in (State.SENSOR_STALE, State.PAUSED, State.HOLDING):
+            self._start_follow()
+        if tr.new is not State.HOLDING:
+            self._hold_reason = "" if tr.new is not State.PAUSED else self._hold_reason
+        self._announce_transition(tr)
         self._emit_status(now)
 
     def _on_event(self, ev: Any, now: float) -> None:
@@ -354,6 +407,8 @@ class CompanionService:
                 if prof is not None:
                     self._say(f"vehicle profile {prof.key} (companion control in {prof.control_mode_name})")
                 self._request_streams(now)
+                if self.config.mission or self.config.fence:
+                    self._write(self.mission.start(now))
             if not ev.armed:
                 self._takeoff_acked = False
             self._transition(Event.VEHICLE_READY if self._vehicle_ready(ev) else Event.VEHICLE_NOT_READY, now)
@@ -364,6 +419,10 @@ class CompanionService:
             self._pending_deadline = now + self.config.pair_wait_s
         elif isinstance(ev, CommandAck):
             self._on_ack(ev, now)
+        elif isinstance(ev, MissionMessage):
+            self._on_mission_message(ev.msg, now)
+        elif isinstance(ev, CommandRequest):
+            self._on_command(ev, now)
         elif isinstance(ev, StatusText):
             self._last_statustext = ev.text
             if ev.severity <= mavlink2.MAV_SEVERITY_WARNING:
@@ -381,11 +440,19 @@ class CompanionService:
         """Armed in the profile's control mode; a copter not yet engaged must also have reached its
         altitude (taken off). Once engaged, only the mode and arming matter (an altitude dip is
         not an override)."""
-        if not (hb.armed and hb.guided):
+        if not hb.armed:
             return False
+        handover = self._at_handover(hb)
+        if not (hb.guided or handover):
+            return False
+        if self.config.fence and self.fence_state in ("reading", "error"):
+            return False  # not before the fence is known (or known to be unavailable)
         prof = self.link.profile
         if prof is None or not prof.multicopter or self.engagement.state in ENGAGED_STATES:
             return True
+        if handover:  # handed over in the air by the mission, at the mission's altitude
+            alt = self.link.altitude_m
+            return self.link.landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR or (alt is not None and alt >= 0.5)
         if self.engagement.state in (State.OVERRIDE, State.LINK_LOST):  # handed back in the air
             alt = self.link.altitude_m
             return self.link.landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR or (
@@ -398,7 +465,7 @@ class CompanionService:
         prof = self.link.profile
         if prof is None or not prof.multicopter:
             return 0.0
-        return profiles.altitude_hold_vz(self.link.altitude_m, self.config.altitude_m, self.config.altitude_hold_gain)
+        return profiles.altitude_hold_vz(self.link.altitude_m, self._hold_alt, self.config.altitude_hold_gain)
 
     def _airborne(self) -> bool:
         """A copter at its take-off altitude (rovers: True); for the engagement sequence."""
@@ -410,6 +477,22 @@ class CompanionService:
     def _on_ack(self, ack: CommandAck, now: float) -> None:
         name = mavlink2.enums["MAV_RESULT"].get(ack.result)
         result = name.name.replace("MAV_RESULT_", "") if name is not None else str(ack.result)
+        if self.engagement.state is State.HANDING_BACK and ack.command in (
+            mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
+            mavlink2.MAV_CMD_DO_SET_MODE,
+            mavlink2.MAV_CMD_NAV_LAND,
+        ):
+            if not ack.accepted and ack.result != mavlink2.MAV_RESULT_IN_PROGRESS:
+                prof = self.link.profile
+                why = f" ({self._last_statustext})" if self._last_statustext else ""
+                self._say(f"hand-back ({self._handback}) refused: {result}{why}")
+                if prof is not None and self._handback != "HOLD":
+                    # the vehicle would not take the mission back (at its end?): hold instead
+                    self._announce(mavlink2.MAV_SEVERITY_WARNING, f"{self._handback} refused: holding")
+                    self._handback = "HOLD"
+                    self._write(self.link.set_mode(prof.hold_mode))
+                    self._handback_next = now + self.config.handback_retry_s
+            return
         if ack.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL and self._intervals_inflight:
             msgid, us = self._intervals_inflight.pop(0)
             if not ack.accepted:
@@ -441,6 +524,349 @@ class CompanionService:
                 why = f" ({self._last_statustext})" if self._last_statustext else ""
                 self._say(f"take-off refused: {result}{why}; retrying")
 
+    # --- the ground station: STATUSTEXT out, commands in ------------------------------------------
+
+    def _announce(self, severity: int, text: str, now: float | None = None) -> None:
+        """Tell the ground station (STATUSTEXT, "Companion: <text>", cut to 50 bytes), the console
+        and the log (foxglove.Log). The same text is not repeated within 5 s (a flapping sensor)."""
+        self._say(text)
+        line = f"Companion: {text}"
+        if self.log is not None:
+            try:
+                from companion.telemetry.messages import log_message
+
+                level = 4 if severity <= mavlink2.MAV_SEVERITY_ERROR else (3 if severity <= 4 else 2)
+                t_ns = int(round(self._t_log() * 1e9))
+                self.log.hub.emit("log", t_ns, log_message(t_ns, level, line))
+            except Exception:
+                pass
+        if not self.config.statustext or not self.link.vehicle_seen:
+            return
+        t = self.clock() if now is None else now
+        if t - self._said.get(line, -math.inf) < 5.0:
+            return
+        self._said[line] = t
+        if len(self._said) > 64:
+            self._said = {k: v for k, v in self._said.items() if t - v < 5.0}
+        self._write(self.link.statustext(severity, line))
+        self.stats.statustexts += 1
+
+    def _announce_transition(self, tr: Any) -> None:
+        S, sev = State, mavlink2
+        new, old = tr.new, tr.old
+        where = f" (mission #{self._handover_seq})" if self._handover_seq is not None else ""
+        if new is S.COMMANDING:
+            if old is S.SENSOR_STALE:
+                self._announce(sev.MAV_SEVERITY_INFO, "sensor back: following")
+            elif old is S.PAUSED:
+                self._announce(sev.MAV_SEVERITY_NOTICE, "continuing")
+            elif old is S.HOLDING:
+                self._announce(sev.MAV_SEVERITY_NOTICE, "resuming the follow")
+            else:
+                self._announce(sev.MAV_SEVERITY_NOTICE, f"following the boundary{where}")
+        elif new is S.SENSOR_STALE:
+            self._announce(sev.MAV_SEVERITY_WARNING, "sensor stale: holding")
+        elif new is S.OVERRIDE:
+            self._announce(sev.MAV_SEVERITY_WARNING, f"override: mode {self.link.mode_name}, stopped")
+        elif new is S.LINK_LOST:
+            self._announce(sev.MAV_SEVERITY_CRITICAL, "link lost: stopped commanding")
+        elif new is S.PAUSED:
+            self._announce(sev.MAV_SEVERITY_NOTICE, "paused: holding in place")
+        elif new is S.HOLDING:
+            if self._hold_reason == "fence":
+                self._announce(sev.MAV_SEVERITY_WARNING, "holding at the fence")
+            else:
+                self._announce(sev.MAV_SEVERITY_NOTICE, "done: holding in place")
+        elif new is S.HANDING_BACK:
+            self._announce(sev.MAV_SEVERITY_NOTICE, f"handing back: {self._handback}")
+        elif new is S.COMPLETED:
+            self._announce(sev.MAV_SEVERITY_INFO, f"control handed back ({self.link.mode_name})")
+        elif new is S.ENGAGING and tr.event is Event.TAKE_OVER:
+            self._announce(sev.MAV_SEVERITY_NOTICE, f"taking control at mission #{self._takeover_seq}")
+
+    def _on_command(self, ev: CommandRequest, now: float) -> None:
+        """Every COMMAND_LONG / COMMAND_INT addressed to us gets a COMMAND_ACK (MAV_RESULT_UNSUPPORTED
+        for those we do not handle); one broadcast to every component only when we handle it."""
+        C = mavlink2
+        key = (ev.src_system, ev.src_component, ev.command)
+        if ev.confirmation > 0 and key in self._acks:
+            result = self._acks[key]  # a retransmission of a command just handled: the same answer
+        elif ev.command == C.MAV_CMD_DO_PAUSE_CONTINUE:
+            result = self._pause_continue(ev.params[0], ev, now)
+        elif ev.broadcast:
+            return  # meant for the autopilot too: not ours to refuse
+        else:
+            result = C.MAV_RESULT_UNSUPPORTED
+        self._acks[key] = result
+        if len(self._acks) > 64:
+            self._acks.pop(next(iter(self._acks)))
+        self._write(self.link.command_ack(ev.command, result, ev.src_system, ev.src_component))
+        self.stats.commands_answered += 1
+
+    def _pause_continue(self, param1: float, ev: CommandRequest, now: float) -> int:
+        """MAV_CMD_DO_PAUSE_CONTINUE: param1 0 pauses (zero setpoints: the vehicle stops and holds
+        in place), 1 continues; as ArduPilot answers it (DENIED for another value, FAILED when
+        there is nothing to pause or continue)."""
+        C, S, st = mavlink2, State, self.engagement.state
+        p = int(param1) if math.isfinite(param1) else -1
+        who = f"{ev.src_system}/{ev.src_component}"
+        if p == 0:
+            if st is S.PAUSED:
+                return C.MAV_RESULT_ACCEPTED
+            if st in (S.COMMANDING, S.SENSOR_STALE, S.HOLDING):
+                pose = self._last_pose
+                at = f" at ({pose.x:.2f}, {pose.y:.2f}) m, {pose.v:.2f} m/s" if pose is not None else ""
+                self._say(f"pause from {who}{at}")
+                self.stats.pauses += 1
+                self._transition(Event.PAUSE, now)
+                return C.MAV_RESULT_ACCEPTED
+            self._announce(C.MAV_SEVERITY_INFO, "not in control: nothing to pause", now)
+            return C.MAV_RESULT_FAILED
+        if p == 1:
+            if st in (S.COMMANDING, S.SENSOR_STALE):
+                return C.MAV_RESULT_ACCEPTED
+            if st in (S.PAUSED, S.HOLDING):
+                self._say(f"continue from {who}")
+                self._transition(Event.CONTINUE, now)
+                return C.MAV_RESULT_ACCEPTED
+            self._announce(C.MAV_SEVERITY_INFO, "not in control: nothing to continue", now)
+            return C.MAV_RESULT_FAILED
+        return C.MAV_RESULT_DENIED
+
+    # --- missions and the fence --------------------------------------------------------------------
+
+    def _at_handover(self, hb: VehicleHeartbeat) -> bool:
+        """Inside a mission at an item that hands control to the companion: ArduPilot's AUTO at a
+        NAV_GUIDED_ENABLE (param1 > 0)."""
+        prof = self.link.profile
+        if not self.config.mission or prof is None or prof.px4 or not prof.in_mission_mode(hb.mode):
+            return False
+        item = self.mission.current_item
+        return item is not None and item.hands_over
+
+    def _on_mission_message(self, msg: Any, now: float) -> None:
+        t = msg.get_type()
+        if t == "MISSION_ITEM_REACHED":
+            self._reached_seq = int(msg.seq)
+        elif t == "MISSION_CURRENT" and self.mission.current is not None:
+            old = self.mission.current.seq
+            if int(msg.seq) != old:
+                self._reached_seq = None if self._reached_seq != int(msg.seq) else self._reached_seq
+        self._write(self.mission.on_message(msg, now))
+        self._mission_notes(now)
+        if t in ("MISSION_CURRENT", "MISSION_ITEM_REACHED"):
+            self._readiness(now)
+
+    def _readiness(self, now: float) -> None:
+        """Re-derive VEHICLE_READY / NOT_READY between heartbeats (the mission moved on), and the
+        take-over at a loiter item."""
+        hb = self.link.heartbeat
+        if hb is None or self.engagement.state in (State.LINK_LOST, State.WAITING_FOR_VEHICLE, State.STOPPED):
+            return  # only a fresh heartbeat says the link is back
+        self._transition(Event.VEHICLE_READY if self._vehicle_ready(hb) else Event.VEHICLE_NOT_READY, now)
+        self._maybe_take_over(hb, now)
+
+    def _maybe_take_over(self, hb: VehicleHeartbeat, now: float) -> None:
+        """--handover-at-loiter: at a reached NAV_LOITER_UNLIM of the mission, ask for the control mode."""
+        prof = self.link.profile
+        if not (self.config.handover_at_loiter and self.config.mission) or prof is None or not hb.armed:
+            return
+        if self.engagement.state not in (State.WAITING_FOR_PILOT, State.COMPLETED):
+            return
+        cur, item = self.mission.current, self.mission.current_item
+        if cur is None or item is None or item.command != pm.NAV_LOITER_UNLIM or not prof.in_mission_mode(hb.mode):
+            return
+        if self._reached_seq != cur.seq or self._takeover_seq == cur.seq:
+            return  # not there yet, or taken over at this item already
+        self._takeover_seq = cur.seq
+        self._transition(Event.TAKE_OVER, now)
+
+    def _mission_notes(self, now: float) -> None:
+        for note in self.mission.take_notes():
+            if isinstance(note, MissionLoaded):
+                n = max(len(note.items) - 1, 0)
+                self._say(f"mission read: {n} item{'s' if n != 1 else ''}")
+                self._readiness(now)
+            elif isinstance(note, FenceChanged):
+                self._fence_latlon = note.zones
+                if note.error:
+                    self.fence_state = "error"
+                    self._fence_latlon = None
+                    self._announce(mavlink2.MAV_SEVERITY_ERROR, "fence unreadable: not engaging", now)
+                    self._say(f"fence: {note.error}")
+                self._apply_fence(now)
+            elif isinstance(note, MissionNote):
+                self._say(note.text)
+                if note.text.startswith("fence") and self.fence_state == "reading":
+                    self.fence_state = "unavailable"
+                    self._announce(mavlink2.MAV_SEVERITY_WARNING, "fence not readable: none held", now)
+                    self._readiness(now)
+
+    def _apply_fence(self, now: float) -> None:
+        """The fence read, in the map frame once the local origin is known, to the controller."""
+        z = self._fence_latlon
+        if z is None:
+            return
+        if not z.empty and self.mission.origin is None:
+            return  # waiting for GPS_GLOBAL_ORIGIN (asked for by the mission watch)
+        from companion.core.fence import FenceError, FenceZones
+
+        try:
+            zones = None
+            if not z.empty:
+                assert self.mission.origin is not None
+                polys, circs = z.to_map(*self.mission.origin)
+                zones = FenceZones.from_shapes(polys, circs)
+        except FenceError as exc:
+            self.fence_state = "error"
+            self._fence_latlon = None
+            self._announce(mavlink2.MAV_SEVERITY_ERROR, "fence unusable: not engaging", now)
+            self._say(f"fence: {exc}")
+            return
+        self._fence_latlon = None
+        set_fence = getattr(self.controller, "set_fence", None)
+        if set_fence is None and zones is not None:
+            self._announce(mavlink2.MAV_SEVERITY_WARNING, "this controller ignores the fence", now)
+        elif set_fence is not None:
+            set_fence(zones, self.config.fence_margin_m)  # between steps: the next plan holds to it
+        self.fence_zones = zones
+        self.fence_version += 1
+        self.fence_state = "loaded" if zones is not None else "none"
+        self.fence_stop.reset()
+        if self.log is not None:
+            try:
+                from companion.telemetry.messages import fence_messages
+
+                t_ns = int(round(self._t_log() * 1e9))
+                for topic, msg in fence_messages(t_ns, zones, self.config.fence_margin_m, self.fence_version):
+                    self.log.hub.emit(topic, t_ns, msg)
+            except Exception:
+                pass
+        self._announce(mavlink2.MAV_SEVERITY_INFO, f"fence: {z.describe()}" if zones is not None else "no fence", now)
+        self._transition(Event.FENCE_CHANGED, now)
+        self._readiness(now)
+
+    def _start_follow(self) -> None:
+        """A new engagement: where it was handed over, the altitude to hold, the follow's count."""
+        hb = self.link.heartbeat
+        cur = self.mission.current
+        if hb is not None and self._at_handover(hb) and cur is not None:
+            self._handover_seq = cur.seq
+        elif self._takeover_seq is not None and self.engagement.state is State.COMMANDING:
+            self._handover_seq = self._takeover_seq
+        else:
+            self._handover_seq = None
+        prof = self.link.profile
+        if self._handover_seq is not None and prof is not None and prof.multicopter and self.link.altitude_m:
+            self._hold_alt = float(self.link.altitude_m)  # the mission's altitude, not --altitude
+        else:
+            self._hold_alt = self.config.altitude_m
+        self.follow.start()
+        self.fence_stop.reset()
+
+    def _after_step(self, meas: Measurement, pose: Any, result: Any, now: float) -> None:
+        """A control step's bookkeeping: laps, completion, the stop at the fence."""
+        if self.engagement.state is not State.COMMANDING:
+            return
+        rep = self.follow.step(meas.t, pose.theta)
+        if rep.lap_done:
+            self.stats.laps_done += 1
+            target = self.follow.laps_target
+            of = f" of {target:g}" if target is not None else ""
+            self._announce(mavlink2.MAV_SEVERITY_INFO, f"lap {rep.lap_done}{of} done", now)
+        plan = getattr(result, "plan", None)
+        limited = bool(getattr(plan, "fence_limited", False)) if plan is not None else False
+        if self.fence_zones is not None and self.fence_stop.step(meas.t, pose.v, limited):
+            self.stats.fence_stops += 1
+            self._announce(mavlink2.MAV_SEVERITY_WARNING, "fence stop: the boundary leaves the fence", now)
+            self._finish("fence", now)
+        elif rep.complete:
+            self._announce(mavlink2.MAV_SEVERITY_NOTICE, f"follow complete: {rep.complete}", now)
+            self._finish("complete", now)
+
+    def _finish(self, why: str, now: float) -> None:
+        """The follow is over (``why``: "complete" or "fence"): --on-complete decides what next."""
+        what = self.config.on_complete
+        prof = self.link.profile
+        if what == "continue" and self._handover_seq is None:
+            if why == "complete":
+                return  # no mission to go on with: keep following (the laps are reported)
+            what = "hold"  # stopped at the fence outside a mission: hold there
+        if what == "hold" or prof is None:
+            self._hold_reason = why
+            self._transition(Event.HOLD, now)
+            return
+        if what == "continue":
+            nxt = self._handover_seq + 1 if self._handover_seq is not None else None
+            if nxt is None or self.mission.item(nxt) is None:
+                self._handback = "HOLD (the mission ends here)"
+            else:
+                self._handback = f"mission #{nxt}"
+        elif what == "rtl":
+            self._handback = "RTL"
+        else:
+            self._handback = "LAND" if prof.multicopter else "HOLD (a rover does not land)"
+        self.stats.handbacks += 1
+        self._handback_tries = 0
+        self._transition(Event.HAND_BACK, now)
+        self._send_handback(now)
+
+    def _send_handback(self, now: float, retry: bool = False) -> None:
+        prof = self.link.profile
+        if prof is None:
+            return
+        if retry:
+            if self._handback_tries >= 5:
+                self._announce(mavlink2.MAV_SEVERITY_WARNING, "hand-back not confirmed", now)
+                self._handback_next = math.inf
+                return
+        self._handback_tries += 1
+        hb = self.link.heartbeat
+        what = self._handback
+        if what.startswith("mission #"):
+            nxt = int(what.split("#", 1)[1])
+            out = self.link.set_mission_current(nxt)
+            if hb is not None and not prof.in_mission_mode(hb.mode):
+                out += self.link.set_mode(prof.mission_mode)  # PX4: back from OFFBOARD to AUTO.MISSION
+            self._write(out)
+        elif what == "RTL":
+            self._write(self.link.set_mode(prof.rtl_mode))
+        elif what == "LAND":
+            self._write(self.link.land())
+        else:
+            self._write(self.link.set_mode(prof.hold_mode))
+        self._handback_next = now + self.config.handback_retry_s
+
+    def mission_state(self) -> dict[str, Any]:
+        cur = self.mission.current
+        item = self.mission.current_item
+        return {
+            "seq": cur.seq if cur is not None else None,
+            "total": cur.total if cur is not None else None,
+            "item": item.command if item is not None else None,
+            "handover": self._handover_seq is not None and self.engagement.in_control,
+            "handover_seq": self._handover_seq,
+            "on_complete": self.config.on_complete,
+            **self.follow.as_dict(),
+        }
+
+    def fence_status(self) -> dict[str, Any]:
+        pose = self._last_pose
+        clr = None
+        if self.fence_zones is not None and pose is not None:
+            c = self.fence_zones.clearance(pose.x, pose.y)
+            clr = float(c) if math.isfinite(c) else None
+        z = self.fence_zones
+        return {
+            "state": self.fence_state,
+            "zones": 0 if z is None else z.n_polygons + z.n_circles,
+            "version": self.fence_version,
+            "margin_m": self.config.fence_margin_m,
+            "clearance_m": clr,
+            "limited": self.fence_stop.limited,
+            "stopped": self.engagement.state is State.HOLDING and self._hold_reason == "fence",
+        }
+
     # --- streams and engagement ------------------------------------------------------------------
 
     def _request_streams(self, now: float) -> None:
@@ -453,6 +879,9 @@ class CompanionService:
         self._intervals_todo = [(rng_msg, us), (MSG_LOCAL_POSITION_NED, us), (MSG_ATTITUDE, us), (MSG_HEARTBEAT, 1e6)]
         if self.link.profile is not None and self.link.profile.multicopter:
             self._intervals_todo.append((MSG_EXTENDED_SYS_STATE, 1e6))  # landed state
+        if self.config.mission or self.config.fence:
+            # the current mission item (hand-overs), 2 Hz; ArduPilot also volunteers it on changes
+            self._intervals_todo.append((mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT, 5e5))
         self._intervals_inflight = []
         self._interval_tries = 0
         self._next_interval = now
@@ -520,7 +949,7 @@ class CompanionService:
             and prof.needs_proof_of_life
             and hb is not None
             and hb.armed
-            and self.engagement.state in (State.WAITING_FOR_PILOT, State.ENGAGING, State.OVERRIDE)
+            and self.engagement.state in (State.WAITING_FOR_PILOT, State.ENGAGING, State.OVERRIDE, State.COMPLETED)
             and self._airborne()
         )
         if not streaming:
@@ -595,13 +1024,17 @@ class CompanionService:
 
     def _state(self) -> dict[str, Any]:
         e = self.engagement
+        fence_stop = e.state is State.HOLDING and self._hold_reason == "fence"
         return {
             "mode": self.link.mode_name,
             "armed": self.link.armed,
             "commanding": e.state in ENGAGED_STATES,
             "link": "lost" if e.state is State.LINK_LOST else ("ok" if self.link.vehicle_seen else "unknown"),
             "sensor": {"no_pose": "stale"}.get(self.sensor, self.sensor),
-            "failsafe": e.failsafe,
+            "failsafe": "fence_stop" if fence_stop else e.failsafe,
+            "mission": self.mission_state(),
+            "fence": self.fence_status(),
+            "paused": e.state is State.PAUSED,
             "extra": {
                 "state": e.state.value,
                 "controller_resets": self.stats.controller_resets,
@@ -671,6 +1104,7 @@ class CompanionService:
             self.log.on_step(meas, pose, result, truth, state)
         if self.on_step_cb is not None:
             self.on_step_cb(meas, pose, result, state, truth)
+        self._after_step(meas, pose, result, self.clock())
 
     def _send_zero(self, tbm: int | None, now: float) -> None:
         if tbm is None or not self.link.vehicle_seen:
@@ -723,6 +1157,11 @@ class CompanionService:
                 self._send_zero(tbm, now)
         if self.engagement.requesting:
             self._tick_engage(now)
+        if self.mission.started:
+            self._write(self.mission.tick(now))
+            self._mission_notes(now)
+        if self.engagement.state is State.HANDING_BACK and now >= self._handback_next:
+            self._send_handback(now, retry=True)
         self._tick_stream(now)
         if self.link.vehicle_seen:
             self._tick_intervals(now)
@@ -786,6 +1225,9 @@ class CompanionService:
             "laps": None,
             "timings_ms": {},
             "extra": st["extra"],
+            "mission": st["mission"],
+            "fence": st["fence"],
+            "paused": st["paused"],
         }
         try:
             self.log.hub.emit("status", msg["t_ns"], msg)
@@ -835,6 +1277,14 @@ class CompanionService:
             "link_counters": self.link.counters.as_dict(),
             "logging": self.logging_status(),
             "log_dropped": self.log_dropped(),
+            "pauses": st.pauses,
+            "fence_stops": st.fence_stops,
+            "laps_done": st.laps_done,
+            "handbacks": st.handbacks,
+            "statustexts": st.statustexts,
+            "commands_answered": st.commands_answered,
+            "mission": self.mission_state(),
+            "fence": self.fence_status(),
         }
 
 

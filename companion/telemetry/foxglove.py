@@ -62,7 +62,7 @@ VIEWER_BACKLOG = 16384
 # lockstep speed); beyond it the oldest message is dropped and counted.
 FORWARD_QUEUE_BYTES = 64 << 20
 FORWARD_BATCH = 512
-LATCHED_TOPICS = ("config", "scene/obstacle")  # re-sent to a viewer that subscribes late
+LATCHED_TOPICS = ("config", "scene/obstacle", "fence", "scene/fence")  # re-sent to a viewer that subscribes late
 CLOSE_LINGER_S = 0.5  # s the server stays up after the last message while a viewer is subscribed
 RELAY_START_S = 30.0  # s to wait for the relay process to open its server (a busy machine)
 

@@ -20,6 +20,7 @@ from companion.telemetry.scene import (
     MAX_CANDIDATES,
     chosen_path_rows,
     evenly,
+    fence_scene_message,
     finite,
     obstacle_message,
     quat_yaw,
@@ -305,7 +306,45 @@ def messages_from_step(
                 "laps": float(truth.laps) if truth is not None else state.get("laps"),
                 "timings_ms": {str(k): float(v) for k, v in (result.timings_ms or {}).items()},
                 "extra": dict(state.get("extra", {})),
+                **{k: state[k] for k in ("mission", "fence", "paused") if k in state},
             },
         )
     )
     return out
+
+
+def fence_messages(t_ns: int, zones: Any, margin_m: float, version: int, source: str = "vehicle") -> list:
+    """``fence`` (companion.Fence) and ``scene/fence`` for a fence in the map frame (a
+    ``companion.core.fence.FenceZones``, or None for none): what the planner holds to. The
+    ``fence`` message carries the vertices exactly (JSON floats round-trip), so a replay rebuilds
+    the same fence bit for bit."""
+    polygons, circles, outlines = [], [], []
+    if zones is not None:
+        for p in range(zones.n_polygons):
+            pts = zones.polygon(p)
+            polygons.append(
+                {"inclusion": bool(zones.poly_inclusion[p]), "points": [[float(x), float(y)] for x, y in pts]}
+            )
+        for k in range(zones.n_circles):
+            cx, cy, r = (float(v) for v in zones.circles[k])
+            circles.append({"inclusion": bool(zones.circle_inclusion[k]), "x": cx, "y": cy, "r": r})
+        outlines = zones.outlines()
+    msg = {
+        "t_ns": int(t_ns),
+        "version": int(version),
+        "margin_m": float(margin_m),
+        "polygons": polygons,
+        "circles": circles,
+        "source": source,
+    }
+    return [("fence", msg), ("scene/fence", fence_scene_message(t_ns, outlines))]
+
+
+def fence_from_message(msg: Mapping[str, Any]):
+    """(FenceZones or None, margin_m) of a ``fence`` message (the inverse of :func:`fence_messages`)."""
+    from companion.core.fence import FenceZones
+
+    polys = [(bool(p["inclusion"]), [(float(x), float(y)) for x, y in p["points"]]) for p in msg.get("polygons", [])]
+    circs = [(bool(c["inclusion"]), float(c["x"]), float(c["y"]), float(c["r"])) for c in msg.get("circles", [])]
+    zones = FenceZones.from_shapes(polys, circs)
+    return (None if zones.empty else zones), float(msg.get("margin_m", 0.0))

@@ -329,3 +329,16 @@ def obstacle_message(t_ns: int, polyline: Any, closed: bool = True) -> dict:
             _entity(stamp, "obstacle", lines=[_line(polyline, _rgba(0.35, 0.35, 0.35, 1.0), 0.05, loop=closed)])
         ],
     }
+
+
+def fence_scene_message(t_ns: int, outlines: list[tuple[bool, Any]]) -> dict:
+    """``scene/fence``: the fence's zones, [(inclusion, (n, 2) closed outline m)], as closed lines,
+    inclusion zones green and exclusion zones red; no zone: the ``fence`` entity deleted."""
+    stamp = T.foxglove_time(t_ns)
+    if not outlines:
+        return {"deletions": [{"timestamp": stamp, "type": 0, "id": "fence"}], "entities": []}
+    lines = [
+        _line(pts, _rgba(0.2, 0.8, 0.3, 0.9) if inclusion else _rgba(0.9, 0.2, 0.2, 0.9), 0.08, loop=True)
+        for inclusion, pts in outlines
+    ]
+    return {"deletions": [], "entities": [_entity(stamp, "fence", lines=lines)]}

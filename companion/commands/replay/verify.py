@@ -17,8 +17,9 @@ from companion.telemetry import logreader
 from protocols import topics as T
 from protocols.errors import FieldError
 
-#: Inputs that ``--verify`` needs from the recording.
-VERIFY_TOPICS = ("sensor", "pose", "estimate", "plan", "setpoint")
+#: Inputs that ``--verify`` needs from the recording (``fence``: the geofence the planner held to,
+#: applied where it was recorded, between the steps it came between).
+VERIFY_TOPICS = ("sensor", "pose", "estimate", "plan", "setpoint", "fence")
 
 
 def _recorded_run(path: Path, vehicle: str | None) -> tuple[dict[str, Any], str]:
@@ -139,10 +140,20 @@ def verify(
     compared = {"setpoint": 0, "estimate": 0, "plan": 0}
     first: dict[str, Any] | None = None
     first_sp: int | None = None
+    fences = 0
     wall0 = time.perf_counter()
     try:
         for m in logreader.iter_messages(path, VERIFY_TOPICS, rec):
             if m.vehicle != vehicle:
+                continue
+            if m.topic == "fence":
+                from companion.telemetry.messages import fence_from_message
+
+                zones, margin = fence_from_message(T.decode(m.data))
+                set_fence = getattr(ctrl, "set_fence", None)
+                if set_fence is not None:
+                    set_fence(zones, margin)
+                fences += 1
                 continue
             if m.topic != "setpoint":
                 pending[m.topic][int(T.decode(m.data)["t_ns"])] = m
@@ -244,6 +255,7 @@ def verify(
         "mismatches": mismatches if (keep_going or first is None) else None,
         "compared": compared,
         "resets": resets,
+        "fences": fences,
         "unpaired": unpaired,
         "complete": complete,
         "error": error,
