@@ -28,6 +28,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "companion.commands.campaign",
         "many seeded episodes in parallel, on local cores or a Dask cluster; parameter sweeps",
     ),
+    "service-unit": (
+        "companion.commands.service_unit",
+        "a systemd unit that starts the service on boot from its configuration file",
+    ),
     "watch": ("companion.telemetry.watch", "live table of every vehicle on the Zenoh network"),
     "router": ("companion.telemetry.router", "a Zenoh router for telemetry across machines"),
 }
@@ -52,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
             mod.add_arguments(p)
             p.set_defaults(_run=mod.run)
     args = parser.parse_args(argv)
+    args._argv = argv[1:]  # the subcommand's own arguments (``run --config``: which options were given)
     if not getattr(args, "_run", None):
         parser.print_help()
         return 0 if wanted is None and not argv else 2

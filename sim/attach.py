@@ -191,6 +191,7 @@ class VirtualRangefinder:
         laps: float | None = None,
         d0: float | None = None,
         place_start: tuple[float, float, float] | None = None,
+        track: str | None = None,
     ):
         from sim.sensor import RangeSensor, SensorParams
 
@@ -249,6 +250,8 @@ class VirtualRangefinder:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._link: _Link | None = None
+        # track: the truth at every reading as JSON lines (t s, x, y, theta, distance, d_meas, side)
+        self._track = open(track, "w", encoding="utf-8") if track else None  # closed when run() ends
 
     def truth(self) -> AttachTruth:
         with self._lock:
@@ -344,6 +347,8 @@ class VirtualRangefinder:
                     break
         finally:
             self._link.close()
+            if self._track is not None:
+                self._track.close()
 
     def _feed(self, data: bytes) -> None:
         c = self.counters
@@ -431,6 +436,11 @@ class VirtualRangefinder:
                 tr.moving_ms = t_ms
             if self.laps_target is not None and tr.lap_done_ms < 0 and tr.laps >= self.laps_target:
                 tr.lap_done_ms = t_ms
+        if self._track is not None:
+            self._track.write(
+                f'{{"t": {t_ms / 1000.0}, "x": {x!r}, "y": {y!r}, "theta": {theta!r}, '
+                f'"distance": {float(r.true_distance)!r}, "d_meas": {float(r.d_meas)!r}, "side": {int(r.side)}}}\n'
+            )
 
     def summary(self) -> dict[str, Any]:
         """The truth as a JSON-ready dict, with the lap time (vehicle time from the first movement to

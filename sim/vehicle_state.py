@@ -224,6 +224,8 @@ class VehicleState:
                 self._clear_setpoint()
                 events.append(ArmedChanged(False))
                 self._statustext(mavlink2.MAV_SEVERITY_INFO, "Landed: disarmed")
+                if self.in_auto and self.runner.landing:
+                    self.runner._complete()  # the mission's landing (NAV_LAND, RTL) was its end
         elif self.phase == FLYING and self._landing_mode():
             self.phase = LANDING
         if self.phase == LANDED and self.armed:

@@ -111,6 +111,10 @@ def all_topic_messages(vehicle: str = "v1", i: int = 3) -> list[tuple[str, dict]
     msgs.append(
         ("mavlink/out", tel.mavlink_frame_message("out", t_ns, bytes.fromhex("fe0900010101000000000000000000000000")))
     )
+    from companion.core.fence import FenceZones
+
+    zones = FenceZones.from_shapes([(True, [(-5.0, -5.0), (5.0, -5.0), (5.0, 5.0)])], [(False, 1.0, 0.5, 0.75)])
+    msgs.extend(tel.fence_messages(t_ns, zones, 1.0, 1))
     return msgs
 
 

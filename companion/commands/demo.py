@@ -79,6 +79,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--plot", metavar="FILE.png", help="plot file (default logs/<log name>.png)")
     p.add_argument(
+        "--fence",
+        metavar="FILE",
+        default=None,
+        help="load this geofence into the SITL (QGC WPL 110 fence items, as MAVProxy's fence save writes); "
+        "the service reads it and the planner holds to it",
+    )
+    p.add_argument(
         "--vehicles", type=int, default=1, help="number of vehicles, each with its SITL and service (default 1)"
     )
     p.add_argument(
@@ -175,6 +182,11 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
     if cfg.link.sensor_form != "distance" and getattr(args, "sector_side_margin", None) is None:
         # the demo knows its sensor's noise bound: side hysteresis of 2 b + 1 cm (companion.mavlink.sectors)
         cfg = replace(cfg, link=replace(cfg.link, sector_side_margin_m=2.0 * args.noise + 0.01))
+    if getattr(args, "fence", None):
+        from companion.commands.sim import _plans
+
+        for kind, items in _plans(argparse.Namespace(mission=None, fence=args.fence)):
+            sitl.link.missions.set_plan(kind, items)
     tap = WireTap(sitl.transport, period_s=sitl.period_s)
     sitl.transport = tap
     controller = make_controller(args.controller, params, args.seed + i, **controller_kwargs(args))
@@ -345,6 +357,7 @@ def _plot(vr: VehicleRun, s: dict, path: str) -> str:
         [q.yaw_rate for q in r],
         title=f"demo {vr.spec.name} {vr.name} ({s['controller']}, seed {s['seed']}, {s['clock']})",
         d0=vr.params.vehicle.d0,
+        fence=vr.service.fence_zones.outlines() if vr.service.fence_zones is not None else None,
     )
     return path
 

@@ -130,7 +130,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--engage", action="store_true", help="request GUIDED and arming (otherwise wait for the pilot)")
     p.add_argument("--target-system", type=int, default=mc.DEFAULT_SYSTEM_ID, help="vehicle system id (default 1)")
-    p.add_argument("--config", metavar="FILE", help="TOML parameters file (sections vehicle, estimator, planner)")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML file: the parameters (sections vehicle, estimator, planner) and the service's options "
+        "(section service: connect, laps, on_complete, ...; the command line wins)",
+    )
     p.add_argument("--particles", type=int, help="number of particles (default: Fig. 5's 5000)")
     p.add_argument("--paper-literal", action="store_true", help="switch every departure from the paper off")
     p.add_argument("--seed", type=int, default=0, help="seed of the filter (default 0)")
@@ -147,7 +152,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="travel direction around the obstacle (default: config)",
     )
     p.add_argument("--name", default="v1", help="vehicle name in telemetry and logs (default v1)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s wall time")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop the service after S s wall time")
+    add_operation_arguments(p)
     p.add_argument("--quiet", action="store_true", help="no status lines")
     p.add_argument(
         "--json", action="store_true", help="no status lines; at the end print the summary as one JSON object"
@@ -160,6 +166,81 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     add_scheduling_arguments(p)
     add_service_arguments(p)
+
+
+def add_operation_arguments(p: argparse.ArgumentParser) -> None:
+    """The operation inside a flight (companion.mavlink.follow, companion.mavlink.mission): how long to
+    follow, what then, the fence, the ground station's messages."""
+    from companion.mavlink.follow import ON_COMPLETE
+
+    p.add_argument(
+        "--laps",
+        dest="follow_laps",
+        type=float,
+        default=None,
+        metavar="N",
+        help="follow the boundary for N laps per engagement (counted from the heading's turns), then --on-complete",
+    )
+    p.add_argument(
+        "--follow-duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="follow the boundary for S s of the vehicle's clock per engagement, then --on-complete "
+        "(with --laps: whichever comes first)",
+    )
+    p.add_argument(
+        "--on-complete",
+        choices=ON_COMPLETE,
+        default="continue",
+        help="after --laps / --follow-duration or a stop at the fence: hold (stop and hold in place), rtl, "
+        "land (copters; a rover holds), or continue (default: the mission goes on at the item after the "
+        "hand-over; outside a mission: keep following)",
+    )
+    p.add_argument(
+        "--handover-at-loiter",
+        action="store_true",
+        help="take control when the mission reaches a NAV_LOITER_UNLIM item (PX4: OFFBOARD inside a mission; "
+        "the service asks for the control mode) and hand back per --on-complete",
+    )
+    p.add_argument(
+        "--handover-only",
+        action="store_true",
+        help="command only when a mission hands over (NAV_GUIDED_ENABLE, or --handover-at-loiter), never in "
+        "a GUIDED / OFFBOARD the pilot chose (e.g. a copter taking off in GUIDED before its mission)",
+    )
+    p.add_argument(
+        "--no-mission",
+        dest="mission",
+        action="store_false",
+        help="ignore missions (AUTO's NAV_GUIDED_ENABLE hand-overs): command in GUIDED / OFFBOARD only",
+    )
+    p.add_argument(
+        "--no-fence",
+        dest="fence",
+        action="store_false",
+        help="do not read the vehicle's fence (the planner then holds to none)",
+    )
+    p.add_argument(
+        "--fence-margin",
+        type=float,
+        default=1.0,
+        metavar="M",
+        help="every planned backup stays M m inside the fence (default 1)",
+    )
+    p.add_argument(
+        "--fence-check",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="read the fence again every S s where MISSION_CURRENT carries no fence_id (ArduPilot; default 5)",
+    )
+    p.add_argument(
+        "--no-statustext",
+        dest="statustext",
+        action="store_false",
+        help="do not send STATUSTEXT to the ground station",
+    )
 
 
 def add_scheduling_arguments(p: argparse.ArgumentParser) -> None:
@@ -204,6 +285,13 @@ def _check(args) -> None:
         v = getattr(args, name)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise FieldError(name.replace("_", "-"), f"must be a number > 0, got {v}")
+    for name, opt in (("follow_laps", "laps"), ("follow_duration", "follow-duration"), ("fence_check", "fence-check")):
+        v = getattr(args, name, None)
+        if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise FieldError(opt, f"must be a number > 0, got {v}")
+    fm = getattr(args, "fence_margin", 1.0)
+    if not (isinstance(fm, (int, float)) and math.isfinite(fm) and 0 <= fm <= 100):
+        raise FieldError("fence-margin", f"must be a number of metres in [0, 100], got {fm}")
     for name in ("sysid", "compid", "target_system", "target_component"):
         v = getattr(args, name, None)
         if v is not None and not 1 <= v <= 255:
@@ -240,6 +328,16 @@ def service_config(args, *, target_system: int, vehicle: str, engage: bool) -> S
         vehicle=vehicle,
         altitude_m=getattr(args, "altitude", 3.0),
         land_on_exit=bool(getattr(args, "land_on_exit", False)),
+        laps=getattr(args, "follow_laps", None),
+        follow_duration_s=getattr(args, "follow_duration", None),
+        on_complete=getattr(args, "on_complete", "continue"),
+        mission=bool(getattr(args, "mission", True)),
+        handover_at_loiter=bool(getattr(args, "handover_at_loiter", False)),
+        handover_only=bool(getattr(args, "handover_only", False)),
+        fence=bool(getattr(args, "fence", True)),
+        fence_margin_m=float(getattr(args, "fence_margin", 1.0)),
+        fence_check_s=float(getattr(args, "fence_check", 5.0)),
+        statustext=bool(getattr(args, "statustext", True)),
     )
 
 
@@ -290,6 +388,13 @@ def run(args) -> int:
     from companion.commands.simulate import controller_kwargs, load_params
     from companion.mavlink import realtime as rt
 
+    if getattr(args, "config", None):
+        # the [service] section: the connection and the options, so the service runs from its file
+        # (a systemd unit: companion service-unit); the command line wins
+        from companion.commands import service_config as service_file
+
+        _, service = service_file.split(service_file.read_file(args.config))
+        service_file.apply(args, service, add_arguments, getattr(args, "_argv", []))
     _check(args)
     cpus = rt.parse_cpu_list(args.cpu_affinity) if getattr(args, "cpu_affinity", None) else None  # FieldError
     if getattr(args, "realtime", True):
@@ -335,7 +440,10 @@ def run(args) -> int:
     )
     as_json = bool(getattr(args, "json", False))
     console = None if (args.quiet or as_json) else (lambda line: print(line, flush=True))
-    svc = CompanionService(cfg, controller, transport, log=log, console=console)
+    from companion.mavlink.sdnotify import Notifier
+
+    notifier = Notifier()  # systemd (Type=notify, WatchdogSec); nothing without $NOTIFY_SOCKET
+    svc = CompanionService(cfg, controller, transport, log=log, console=console, notifier=notifier)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, svc.request_stop)
     freeze_start_up_objects()
@@ -377,6 +485,7 @@ def run(args) -> int:
         if relay is not None:
             relay.close()
         transport.close()
+        notifier.close()
     if as_json:
         s = svc.summary()
         s.pop("transitions", None)

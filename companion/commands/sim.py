@@ -123,6 +123,45 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="rangefinder messages: distance (one DISTANCE_SENSOR, default), proximity (8 sector "
         "DISTANCE_SENSOR) or obstacle-distance (OBSTACLE_DISTANCE, 72 x 5 deg)",
     )
+    p.add_argument(
+        "--mission",
+        metavar="FILE",
+        default=None,
+        help="start with this mission loaded (QGC WPL 110, as MAVProxy's wp save writes; item 0 is home)",
+    )
+    p.add_argument(
+        "--fence",
+        metavar="FILE",
+        default=None,
+        help="start with this fence loaded (QGC WPL 110 of fence items, as MAVProxy's fence save writes)",
+    )
+    p.add_argument(
+        "--track",
+        metavar="FILE",
+        default=None,
+        help="--attach: write the truth at every reading as JSON lines (t, x, y, distance, ...) to FILE",
+    )
+
+
+def _plans(args: argparse.Namespace) -> list:
+    """[(mission type, items)] of --mission and --fence (FieldError naming the file and line)."""
+    from protocols import mission as pm
+
+    out = []
+    for path, kind in ((args.mission, pm.MISSION_TYPE_MISSION), (args.fence, pm.MISSION_TYPE_FENCE)):
+        if not path:
+            continue
+        try:
+            text = open(path, encoding="utf-8").read()
+            items = pm.read_plan(text, kind)
+            if kind == pm.MISSION_TYPE_FENCE:
+                pm.fence_zones(items)
+        except OSError as exc:
+            raise FieldError(path, f"cannot read file: {exc.strerror or exc}") from None
+        except ValueError as exc:
+            raise FieldError(path, str(exc)) from None
+        out.append((kind, items))
+    return out
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -176,6 +215,7 @@ def run(args: argparse.Namespace) -> int:
             duration=args.duration,
             laps=args.laps,
             place_start=args.place_start,
+            track=args.track,
         )
         s = vr.summary()
         if args.json:
@@ -205,12 +245,16 @@ def run(args: argparse.Namespace) -> int:
 
         key = load_key(args.signing_key)  # FieldError -> exit 2
     taps = []
+    plans = _plans(args)
 
     def tap(sitl) -> None:  # --json: reading -> setpoint latency at the socket (sim.wiretap.WireTap)
         from sim.wiretap import WireTap
 
-        taps.append(WireTap(sitl.transport, period_s=sitl.period_s))
-        sitl.transport = taps[-1]
+        for kind, items in plans:
+            sitl.link.missions.set_plan(kind, items)
+        if args.json:
+            taps.append(WireTap(sitl.transport, period_s=sitl.period_s))
+            sitl.transport = taps[-1]
 
     # lockstep without faults: a client that answers every reading is waited for (up to a guard),
     # so its run does not depend on this machine's speed (sim.sitl, lockstep_guard_s)
@@ -218,7 +262,7 @@ def run(args: argparse.Namespace) -> int:
     sitl = run_sitl(
         faults=faults,
         signing_key=key,
-        before_run=tap if args.json else None,
+        before_run=tap,
         spec=spec,
         seed=args.seed,
         sysid=args.sysid,

@@ -52,7 +52,14 @@ def load_params(args) -> config_mod.Params:
         base = config_mod.Params.unfiltered()
     else:
         base = config_mod.Params()
-    p = config_mod.load(args.config, base) if getattr(args, "config", None) else base
+    if getattr(args, "config", None):
+        from companion.commands import service_config
+
+        # the parameter sections; [service] is companion run's (companion.commands.service_config)
+        params_part, _ = service_config.split(service_config.read_file(args.config))
+        p = config_mod.from_dict(params_part, base)
+    else:
+        p = base
     if getattr(args, "particles", None) is not None:
         p = config_mod.with_overrides(p, {"estimator.n_particles": args.particles})
     return p

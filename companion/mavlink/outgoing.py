@@ -114,6 +114,14 @@ class OutgoingFrames:
             return self.set_mode(mc.MODE_GUIDED, retry=retry)
         return self.command_long(C.MAV_CMD_DO_SET_MODE, *prof.set_mode_params(), retry=retry)
 
+    def set_profile_mode(self, custom_mode: int, retry: bool = False) -> bytes:
+        """DO_SET_MODE to ``custom_mode`` in the profile's form (PX4: main and sub mode in param2 and
+        param3; ArduPilot: the mode number in param2)."""
+        prof = self.profile
+        if prof is None:
+            return self.set_mode(custom_mode, retry=retry)
+        return self.command_long(C.MAV_CMD_DO_SET_MODE, *prof.set_mode_params(custom_mode), retry=retry)
+
     def takeoff(self, altitude_m: float, retry: bool = False) -> bytes:
         """MAV_CMD_NAV_TAKEOFF. ArduPilot: param7 = altitude above home in m. PX4: param7 is an
         AMSL altitude there, so it is sent as NaN after ``PARAM_SET MIS_TAKEOFF_ALT`` (what

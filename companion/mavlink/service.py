@@ -119,6 +119,7 @@ class ServiceConfig:
     follow_duration_s: float | None = None
     on_complete: str = "continue"
     mission: bool = True  # watch MISSION_CURRENT and the mission: AUTO's NAV_GUIDED_ENABLE hands over
+    handover_only: bool = False  # command only when a mission hands over, never in a GUIDED the pilot chose
     handover_at_loiter: bool = False  # take control (ask for the control mode) at a reached NAV_LOITER_UNLIM
     handback_retry_s: float = 2.0  # between hand-back commands until the vehicle leaves the hand-over
     # the geofence (companion.core.fence): read from the vehicle and held to by the planner
@@ -221,6 +222,7 @@ class CompanionService:
         on_step: Callable[..., None] | None = None,
         console: Callable[[str], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        notifier: Any = None,
     ):
         self.config = config
         self.controller = controller
@@ -230,6 +232,7 @@ class CompanionService:
         self.on_step_cb = on_step
         self.console = console
         self.clock = clock
+        self.notifier = notifier  # companion.mavlink.sdnotify.Notifier (systemd), or None
         self.link = CompanionLink(config.link)
         self.engagement = Engagement(config.engage)
         self.stats = ServiceStats()
@@ -273,6 +276,7 @@ class CompanionService:
         self._hold_reason = ""  # "complete" | "fence": why HOLDING
         self._handover_seq: int | None = None  # the mission item at which control was handed over
         self._takeover_seq: int | None = None  # --handover-at-loiter: the loiter item taken over at
+        self._taking_over = False  # the control mode was asked for at a hand-over item (TAKE_OVER)
         self._reached_seq: int | None = None  # MISSION_ITEM_REACHED's last seq
         self._handback: str = ""  # what the hand-back asked for ("mission #4", "RTL", "LAND", "HOLD")
         self._handback_next = math.inf
@@ -307,6 +311,8 @@ class CompanionService:
         """Run until :meth:`request_stop` (or ``max_wall_s``); then one last zero setpoint."""
         end = None if max_wall_s is None else self.clock() + max_wall_s
         self.gc.start()
+        if self.notifier is not None:
+            self.notifier.ready(self.engagement.state.value)  # the loop runs: systemd's Type=notify
         try:
             while not self.stop_event.is_set():
                 now = self.clock()
@@ -393,6 +399,10 @@ class CompanionService:
             self._start_follow()
         if tr.new is not State.HOLDING:
             self._hold_reason = "" if tr.new is not State.PAUSED else self._hold_reason
+        if tr.event is Event.TAKE_OVER:
+            self._taking_over = True
+        elif tr.new in (State.COMPLETED, State.OVERRIDE, State.WAITING_FOR_PILOT):
+            self._taking_over = False
         self._announce_transition(tr)
         self._emit_status(now)
 
@@ -443,7 +453,9 @@ class CompanionService:
         if not hb.armed:
             return False
         handover = self._at_handover(hb)
-        if not (hb.guided or handover):
+        # --handover-only: GUIDED / OFFBOARD counts only when the service took it at a hand-over item
+        guided = hb.guided and (not self.config.handover_only or self._taking_over)
+        if not (guided or handover):
             return False
         if self.config.fence and self.fence_state in ("reading", "error"):
             return False  # not before the fence is known (or known to be unavailable)
@@ -490,7 +502,7 @@ class CompanionService:
                     # the vehicle would not take the mission back (at its end?): hold instead
                     self._announce(mavlink2.MAV_SEVERITY_WARNING, f"{self._handback} refused: holding")
                     self._handback = "HOLD"
-                    self._write(self.link.set_mode(prof.hold_mode))
+                    self._write(self.link.set_profile_mode(prof.hold_mode))
                     self._handback_next = now + self.config.handback_retry_s
             return
         if ack.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL and self._intervals_inflight:
@@ -827,14 +839,14 @@ class CompanionService:
             nxt = int(what.split("#", 1)[1])
             out = self.link.set_mission_current(nxt)
             if hb is not None and not prof.in_mission_mode(hb.mode):
-                out += self.link.set_mode(prof.mission_mode)  # PX4: back from OFFBOARD to AUTO.MISSION
+                out += self.link.set_profile_mode(prof.mission_mode)  # PX4: back from OFFBOARD to AUTO.MISSION
             self._write(out)
         elif what == "RTL":
-            self._write(self.link.set_mode(prof.rtl_mode))
+            self._write(self.link.set_profile_mode(prof.rtl_mode))
         elif what == "LAND":
             self._write(self.link.land())
         else:
-            self._write(self.link.set_mode(prof.hold_mode))
+            self._write(self.link.set_profile_mode(prof.hold_mode))
         self._handback_next = now + self.config.handback_retry_s
 
     def mission_state(self) -> dict[str, Any]:
@@ -1165,6 +1177,8 @@ class CompanionService:
         self._tick_stream(now)
         if self.link.vehicle_seen:
             self._tick_intervals(now)
+        if self.notifier is not None:
+            self.notifier.tick(now, f"{self.engagement.state.value}, mode {self.link.mode_name}")
         if now >= self._next_status and math.isfinite(cfg.status_s):
             self._next_status = now + cfg.status_s
             if self.console is not None:
@@ -1238,6 +1252,8 @@ class CompanionService:
         """One last zero setpoint (the vehicle stops rather than waiting for its GUIDED timeout)."""
         if self.engagement.state is State.STOPPED:
             return
+        if self.notifier is not None:
+            self.notifier.stopping()
         self.stats.rss_mb_end = rss_mb()
         was = self.engagement.state
         self.engagement.handle(Event.SHUTDOWN)

@@ -8,9 +8,20 @@ import numpy as np
 
 
 def plot_run(
-    path: str | Path, obstacle_xy: np.ndarray, t, x, y, v, yaw_rate, title: str = "", d0: float | None = None
+    path: str | Path,
+    obstacle_xy: np.ndarray,
+    t,
+    x,
+    y,
+    v,
+    yaw_rate,
+    title: str = "",
+    d0: float | None = None,
+    fence: list[tuple[bool, np.ndarray]] | None = None,
 ) -> Path:
-    """Write a three-panel PNG: top-down map (path coloured by speed), speed and turn rate vs time."""
+    """Write a three-panel PNG: top-down map (path coloured by speed), speed and turn rate vs time.
+    ``fence``: the geofence's zones, [(inclusion, (n, 2) closed outline m)]
+    (``companion.core.fence.FenceZones.outlines``), drawn green (inclusion) and red (exclusion)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -23,6 +34,12 @@ def plot_run(
     ring = np.vstack([obstacle_xy, obstacle_xy[:1]])
     ax.fill(ring[:, 0], ring[:, 1], color="0.75", zorder=1, label="obstacle")
     ax.plot(ring[:, 0], ring[:, 1], color="0.3", lw=1, zorder=2)
+    for k, (inclusion, pts) in enumerate(fence or []):
+        loop = np.vstack([pts, pts[:1]])
+        label = ("fence (inclusion)" if inclusion else "fence (exclusion)") if k < 2 else None
+        ax.plot(
+            loop[:, 0], loop[:, 1], "--", color="tab:green" if inclusion else "tab:red", lw=1.5, zorder=2, label=label
+        )
     sc = ax.scatter(x, y, c=v, s=4, cmap="viridis", vmin=0, vmax=max(float(v.max(initial=0.0)), 1e-3), zorder=3)
     if len(x):
         ax.plot(x[0], y[0], "o", color="tab:green", ms=7, zorder=4, label="start")

@@ -1,5 +1,6 @@
 """``replay --plot FILE.png``: the figure ``simulate --plot`` draws, from a recording: the obstacle,
-the path coloured by speed, the speed and the commanded turn rate against time."""
+the geofence (the last ``fence`` recorded), the path coloured by speed, the speed and the
+commanded turn rate against time."""
 
 from __future__ import annotations
 
@@ -49,12 +50,18 @@ def plot_log(path: str | Path, out_png: str | Path, *, vehicle: str | None = Non
     rows: dict[int, dict[str, float]] = {}
     truth: dict[int, tuple[float, float]] = {}
     yaw: dict[int, float] = {}
-    for m in logreader.iter_messages(path, ["pose", "truth", "setpoint"]):
+    fence = None
+    for m in logreader.iter_messages(path, ["pose", "truth", "setpoint", "fence"]):
         if vehicle is not None and m.vehicle != vehicle:
             continue
         d = m.decode()
         t_ns = int(d["t_ns"])
-        if m.topic == "pose":
+        if m.topic == "fence":
+            from companion.telemetry.messages import fence_from_message
+
+            zones, _ = fence_from_message(d)
+            fence = zones.outlines() if zones is not None else None  # the last one recorded
+        elif m.topic == "pose":
             rows[t_ns] = {"t": float(d["t"]), "x": float(d["x"]), "y": float(d["y"]), "v": float(d["v"])}
         elif m.topic == "truth":
             truth[t_ns] = (float(d["x"]), float(d["y"]))
@@ -76,5 +83,10 @@ def plot_log(path: str | Path, out_png: str | Path, *, vehicle: str | None = Non
     title = (
         f"{obstacle.get('name', Path(path).stem)} ({meta.get('controller', '?')}, seed {meta.get('seed', '?')}) replay"
     )
-    plot_run(out_png, np.asarray(poly), t, x, y, v, w, title=title)
-    return {"plot_path": str(out_png), "steps": len(keys), "path_from": "truth" if use_truth else "pose"}
+    plot_run(out_png, np.asarray(poly), t, x, y, v, w, title=title, fence=fence)
+    return {
+        "plot_path": str(out_png),
+        "steps": len(keys),
+        "path_from": "truth" if use_truth else "pose",
+        "fence_zones": len(fence or []),
+    }
