@@ -18,7 +18,6 @@ from pathlib import Path
 import pytest
 
 from companion import cli
-from companion.commands import service_unit
 from companion.mavlink.sdnotify import Notifier
 from sim.ground_station import GroundStation
 from sim.sensor import SensorParams
@@ -97,10 +96,10 @@ def test_a_bad_service_section_is_one_error_naming_the_key(tmp_path, capsys, ser
 
 
 def test_the_command_line_wins_over_the_file(tmp_path):
+    import argparse
+
     from companion.commands import run as run_cmd
     from companion.commands import service_config
-
-    import argparse
 
     p = argparse.ArgumentParser()
     run_cmd.add_arguments(p)
