@@ -25,7 +25,8 @@ def test_a_fence_across_the_path_stops_the_vehicle_inside_it_and_moved_clear_the
         origin = gs.request_origin()
         gs.upload(pm.MISSION_TYPE_MISSION, mission_items(origin))
         gs.upload(pm.MISSION_TYPE_FENCE, pm.fence_items(fence_zones(origin, FENCE_CUT)))
-        rig.wait(lambda: rig.service.fence_version >= 2, 30, "the fence read")  # none at start, then this one
+        rig.wait(lambda: rig.service.fence_state == "loaded", 30, "the fence read")
+        v_cut = rig.service.fence_version
         assert gs.set_mode(mc.MODE_AUTO) == 0 and gs.arm() == 0
         rig.wait(lambda: rig.state == "commanding", 120, "the hand-over")
         rig.wait(lambda: rig.state == "holding", 240, "the stop at the fence")
@@ -45,7 +46,7 @@ def test_a_fence_across_the_path_stops_the_vehicle_inside_it_and_moved_clear_the
         assert worst >= MARGIN - 0.01
         # the ground station moves the fence clear: the service reads it and the follow resumes
         gs.upload(pm.MISSION_TYPE_FENCE, pm.fence_items(fence_zones(origin, FENCE_CLEAR)))
-        rig.wait(lambda: rig.service.fence_version >= 3, 30, "the new fence read")
+        rig.wait(lambda: rig.service.fence_version > v_cut, 30, "the new fence read")
         rig.wait(lambda: rig.companion_said("lap 1 of 1 done"), 240, "the lap")
         rig.wait(lambda: rig.state == "holding" and rig.service._hold_reason == "complete", 60, "done: holding")
         truth = rig.sitl.truth()
@@ -57,14 +58,17 @@ def test_a_fence_across_the_path_stops_the_vehicle_inside_it_and_moved_clear_the
     statuses = [m.decode() for m in logreader.iter_messages(log, ["status"])]
     assert any(s.get("fence", {}).get("stopped") and s["failsafe"] == "fence_stop" for s in statuses)
     fences = [m.decode() for m in logreader.iter_messages(log, ["fence"])]
-    assert [f["version"] for f in fences] == [1, 2, 3] and fences[0]["polygons"] == []
-    assert len(fences[1]["polygons"]) == 1 and fences[1]["margin_m"] == MARGIN
-    assert len(list(logreader.iter_messages(log, ["scene/fence"]))) == 3
+    versions = [f["version"] for f in fences]
+    assert versions == sorted(set(versions)) and len(fences) >= 2
+    cut, clear = fences[-2], fences[-1]
+    assert [tuple(p) for p in cut["polygons"][0]["points"]] != [tuple(p) for p in clear["polygons"][0]["points"]]
+    assert max(p[0] for p in cut["polygons"][0]["points"]) < 8.1 and cut["margin_m"] == MARGIN
+    assert len(list(logreader.iter_messages(log, ["scene/fence"]))) == len(fences)
     # the recorded run reproduces bit for bit, the fences applied where they were recorded
     from companion.commands.replay.verify import verify
 
     rep = verify(log)
-    assert rep["verified"] and rep["fences"] == 3, rep
+    assert rep["verified"] and rep["fences"] == len(fences), rep
     # and the PNG plot draws the fence
     from companion.commands.replay.plot import plot_log
 

@@ -19,7 +19,8 @@ autopilot fills them, read from the frame's bytes since pymavlink's dialect pred
 mission's items (downloaded when the vehicle enters its mission mode, when MISSION_CURRENT's total
 or mission_id changes, and again after an upload), the fence (downloaded at start, then again when
 ``fence_id`` changes or, where the autopilot leaves it 0 as ArduPilot does, every
-``fence_check_s``, and taken as changed when its items' checksum changes) and the local origin
+``fence_check_s``, and taken as changed when its items' checksum changes in two downloads in a row,
+so that a change made during a download is not taken half old, half new) and the local origin
 (GPS_GLOBAL_ORIGIN, asked for with MAV_CMD_REQUEST_MESSAGE) that turns the fence's latitudes and
 longitudes into the map frame.
 """
@@ -294,6 +295,8 @@ class MissionWatch:
         self._notes: list[Any] = []
         self._mission_id: int | None = None
         self._fence_id: int | None = None
+        self._mission_crc: int | None = None
+        self._candidate: dict[int, int] = {}  # mission type -> checksum seen once, to be confirmed
         self.started = False
 
     # --- what is known ---------------------------------------------------------------------
@@ -394,11 +397,23 @@ class MissionWatch:
         kind = pm.MISSION_TYPE_NAMES.get(tr.mission_type, str(tr.mission_type))
         if isinstance(res, TransferFailed):
             self._notes.append(MissionNote(f"{kind} download failed: {res.reason}"))
-        elif tr.mission_type == pm.MISSION_TYPE_MISSION:
-            self.items = res.items
-            self._notes.append(MissionLoaded(res.items))
-        elif tr.mission_type == pm.MISSION_TYPE_FENCE:
+            return self.tick(now) if self._want else b""
+        if tr.mission_type == pm.MISSION_TYPE_FENCE:
             self.fence_downloads += 1
+        known = self.fence_crc if tr.mission_type == pm.MISSION_TYPE_FENCE else self._mission_crc
+        if res.crc != known and self._candidate.get(tr.mission_type) != res.crc:
+            # a new content: taken only once a second download gives the same (a change made
+            # while one was under way would mix the old items with the new ones)
+            self._candidate[tr.mission_type] = res.crc
+            self._want.insert(0, tr.mission_type)
+            return self.tick(now)
+        self._candidate.pop(tr.mission_type, None)
+        if tr.mission_type == pm.MISSION_TYPE_MISSION:
+            if res.crc != self._mission_crc or self.items is None:
+                self._mission_crc = res.crc
+                self.items = res.items
+                self._notes.append(MissionLoaded(res.items))
+        elif tr.mission_type == pm.MISSION_TYPE_FENCE:
             if res.crc != self.fence_crc:
                 self.fence_crc = res.crc
                 try:
