@@ -170,7 +170,8 @@ class GroundStation:
         return self._transfer(Download(self.out, mission_type), timeout).items
 
     def request_origin(self, timeout: float = 10.0) -> tuple[int, int]:
-        """GPS_GLOBAL_ORIGIN (lat_e7, lon_e7): the local NED origin the positions are relative to."""
+        """GPS_GLOBAL_ORIGIN (lat_e7, lon_e7): the local NED origin the positions are relative to
+        (asked for every second: an autopilot has none until its first position fix)."""
         end = time.monotonic() + timeout
         while self.origin is None and time.monotonic() < end:
             self.send(self.out.request_message(C.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN))
@@ -203,6 +204,11 @@ class GroundStation:
                     if cmd == command and sys_ == self.target_system and comp == src_comp:
                         return res
         raise GroundStationError(f"no COMMAND_ACK for command {command} from component {src_comp}")
+
+    def stream(self, msgid: int, rate_hz: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for ``msgid`` at ``rate_hz`` (ArduPilot streams little to a
+        new link until asked)."""
+        return self.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, float(msgid), 1e6 / rate_hz)
 
     def set_mode(self, custom_mode: int, px4: bool = False) -> int:
         if px4:
