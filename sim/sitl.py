@@ -1,7 +1,8 @@
 """The built-in SITL vehicle: the simulated world behind a MAVLink 2 endpoint over UDP.
 
 It behaves like an ArduPilot Rover SITL (identity, modes, commands: see ``sim.vehicle_protocol``,
-which holds all the MAVLink handling; this module is only the clock and the sockets around it).
+which holds all the MAVLink handling, and ``sim.vehicle_mission`` for missions, fences, AUTO and
+RTL; this module is only the clock and the sockets around it).
 
 Connection conventions (pymavlink connection-string form; "which side listens")
 ------------------------------------------------------------------------------

@@ -26,12 +26,17 @@ Behaviour, as ArduPilot Rover answers (GCS_Common.cpp, Rover mode numbers):
   allowed in every supported mode (ArduPilot Rover allows arming in MANUAL, HOLD and GUIDED).
   MAV_CMD_DO_SET_MODE (176) and the SET_MODE message (acked with command = 11, as ArduPilot does):
   base_mode without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED -> UNSUPPORTED; a mode this SITL cannot fly
-  (AUTO, RTL, SMART_RTL, INITIALISING or an unknown number) -> FAILED; otherwise ACCEPTED.
+  (SMART_RTL, INITIALISING or an unknown number), or AUTO without a mission ("No Mission. Can't set
+  AUTO.") -> FAILED; otherwise ACCEPTED.
   MAV_CMD_SET_MESSAGE_INTERVAL (511): param2 interval in us, -1 stops, 0 restores the default ->
   ACCEPTED for a message this SITL streams, FAILED otherwise. MAV_CMD_GET_MESSAGE_INTERVAL (510) ->
   MESSAGE_INTERVAL. MAV_CMD_REQUEST_MESSAGE (512) and MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (520)
-  -> ACCEPTED and the message once (AUTOPILOT_VERSION, HOME_POSITION and every streamed message),
-  FAILED for others. Any other command -> UNSUPPORTED.
+  -> ACCEPTED and the message once (AUTOPILOT_VERSION, HOME_POSITION, GPS_GLOBAL_ORIGIN and every
+  streamed message), FAILED for others. MAV_CMD_DO_SET_MISSION_CURRENT (224) and
+  MAV_CMD_DO_PAUSE_CONTINUE (193): ``sim.vehicle_mission``. Any other command -> UNSUPPORTED.
+- The mission protocol (missions, fences, rally points; MISSION_SET_CURRENT; MISSION_CURRENT when
+  the item changes and at its stream interval once asked for; MISSION_ITEM_REACHED), AUTO and RTL:
+  ``sim.vehicle_mission``.
 - PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET over a short parameter set (so MAVProxy and
   MAVSDK do not wait for parameters forever); unknown names get no reply, like ArduPilot.
 - TIMESYNC requests are answered with the simulated time in ns.
