@@ -41,22 +41,20 @@ def test_paper_literal_switches_every_departure_off():
     assert p.planner.extra_first_dv == () and p.planner.distance_cost == "paper"
     assert p.planner.distance_quantile is None and p.planner.recovery is False and p.planner.fit_perturbation is False
     assert p.estimator.fresh_ahead is False and p.estimator.likelihood_sigma == 0.0
-    assert p.planner.short_commit is False and p.planner.arc_yaw_rates == ()
-    assert p.planner.gamma_yaw == 0.0 and p.planner.yaw_smoothing_s == 0.0
-    assert p.planner.memory_m == 0.0 and p.planner.lateral_jerk_max == 0.0 and p.planner.heading_targets == ()
-    assert p.planner.hold_speed is False and p.planner.cost_spacing_m == 0.0 and p.planner.heading_ff_s == 0.0
+    assert p.planner.short_commit is False and p.planner.yaw_smoothing_s == 0.0
+    assert p.planner.memory_m == 0.0 and not p.planner.memory_inward and not p.planner.reverse_in_motion
 
 
 def test_defaults_certify_by_the_short_commitment_and_the_past_disks():
     p = Params()
-    assert p.planner.short_commit is True and p.planner.memory_m > 0 and p.planner.arc_yaw_rates == ()
+    assert p.planner.short_commit is True and p.planner.memory_m > 0
 
 
 def test_defaults_filter_the_turns_and_the_unfiltered_preset_does_not():
     p = Params()
     pl = p.planner
     assert pl.short_commit and pl.memory_m > 0 and pl.yaw_smoothing_s > 0
-    assert pl.yaw_smoothing_profile and pl.yaw_smoothing_fallback and not pl.heading_targets and not pl.hold_speed
+    assert pl.yaw_smoothing_profile and pl.yaw_smoothing_fallback
     assert pl.steer_at_hold and pl.yaw_smoothing_room_m > 0 and 0.0 in pl.extra_first_dv
     assert p.estimator.kappa_sd < Params.unfiltered().estimator.kappa_sd == 5.0  # Fig. 5
     u = Params.unfiltered().planner
@@ -73,53 +71,40 @@ def test_defaults_filter_the_turns_and_the_unfiltered_preset_does_not():
         )
         == pl
     )  # nothing else differs
-    with pytest.raises(ConfigError, match=r"planner\.steer_at_hold"):
-        with_overrides(Params(), {"planner.arc_yaw_rates": (0.1,)})  # the arcs need the unfiltered preset
-    assert with_overrides(Params.unfiltered(), {"planner.arc_yaw_rates": (0.1,)}).planner.arc_yaw_rates == (0.1,)
 
 
 def test_steer_at_hold_needs_eq8_turns_and_a_held_speed():
     with pytest.raises(ConfigError, match=r"planner\.steer_at_hold"):
         Params(planner=PlannerParams(steer_at_hold=True, extra_first_dv=(0.2, -0.2)))
     with pytest.raises(ConfigError, match=r"planner\.steer_at_hold"):
-        Params(planner=PlannerParams(steer_at_hold=True, arc_yaw_rates=(0.1,)))
-    with pytest.raises(ConfigError, match=r"planner\.steer_at_hold"):
         Params(planner=PlannerParams(steer_at_hold=1))
     with pytest.raises(ConfigError, match=r"planner\.yaw_smoothing_room_m"):
         Params(planner=PlannerParams(yaw_smoothing_room_m=-0.5))
 
 
-def test_heading_family_preset():
-    pl = Params.heading_family().planner
-    assert pl.short_commit and pl.hold_speed and pl.memory_m > 0 and pl.heading_targets and pl.lateral_jerk_max > 0
-    assert pl.cost_spacing_m > 0 and pl.heading_ff_s > 0 and pl.arc_yaw_rates == ()
-
-
 def test_paper_literal_has_no_yaw_filter():
     pl = Params.paper_literal().planner
     assert not pl.yaw_smoothing_profile and not pl.yaw_smoothing_fallback
-    assert pl.gamma_heading == 0.0 and not pl.steer_at_hold and pl.yaw_smoothing_room_m == 0.0
+    assert not pl.steer_at_hold and pl.yaw_smoothing_room_m == 0.0
     assert Params.paper_literal().estimator.kappa_sd == 5.0  # Fig. 5
     with pytest.raises(ConfigError, match=r"planner\.yaw_smoothing_fallback"):
         Params(planner=PlannerParams(yaw_smoothing_fallback="yes"))
-    with pytest.raises(ConfigError, match=r"planner\.gamma_heading"):
-        Params(planner=PlannerParams(gamma_heading=-1.0))
+    with pytest.raises(ConfigError, match=r"planner\.yaw_smoothing_s"):
+        Params(planner=PlannerParams(yaw_smoothing_s=-1.0))
 
 
-def test_held_speed_needs_the_short_commitment():
-    with pytest.raises(ConfigError, match=r"planner\.hold_speed"):
-        Params(planner=PlannerParams(short_commit=False, hold_speed=True))
-    assert Params(planner=PlannerParams(short_commit=False)).planner.memory_m > 0  # ignored without it, no error
+def test_past_disks_without_the_short_commitment_are_ignored_not_refused():
+    assert Params(planner=PlannerParams(short_commit=False)).planner.memory_m > 0
 
 
 @pytest.mark.parametrize(
     "key,value",
     [
-        ("planner.heading_targets", (4.0,)),
-        ("planner.heading_gain", 0.0),
         ("planner.memory_drift", -0.1),
-        ("planner.lateral_jerk_max", -1.0),
-        ("planner.cost_spacing_m", float("nan")),
+        ("planner.memory_drift", 0.5),
+        ("planner.memory_margin_m", float("nan")),
+        ("planner.rest_speed", -0.01),
+        ("planner.yaw_smoothing_room_m", float("inf")),
     ],
 )
 def test_new_planner_fields_are_validated(key, value):
@@ -148,6 +133,11 @@ def test_toml_round_trip(tmp_path):
         ("[estimator]\nn_particles = 10.5\n", "estimator.n_particles", "must be an integer"),
         ("[estimator]\nn_particles = 0\n", "estimator.n_particles", "must be > 0"),
         ("[estimator]\nbogus = 1\n", "estimator.bogus", "unknown field"),
+        # switches that no path turned on were removed: a file that names one is refused
+        ("[planner]\narc_yaw_rates = [0.1]\n", "planner.arc_yaw_rates", "unknown field"),
+        ("[planner]\nheading_targets = []\n", "planner.heading_targets", "unknown field"),
+        ("[planner]\nhold_speed = false\n", "planner.hold_speed", "unknown field"),
+        ("[planner]\nsamples_per_step = 10\n", "planner.samples_per_step", "unknown field"),
         ("[nonsense]\nx = 1\n", "nonsense", "unknown section"),
         ('direction = "up"\n', "direction", "must be 'ccw' or 'cw'"),
         ('[planner]\ndistance_cost = "other"\n', "planner.distance_cost", "must be 'paper' or 'symmetric'"),
@@ -192,3 +182,43 @@ def test_cli_bad_config_exits_2_with_one_line(tmp_path):
 def test_overrides():
     p = with_overrides(Params(), {"estimator.n_particles": 123, "direction": "cw"})
     assert p.estimator.n_particles == 123 and p.direction == "cw"
+
+
+def test_the_departures_registry_matches_the_presets_field_by_field():
+    """Every field where Params() and Params.paper_literal() differ is in the registry, and each
+    entry's paper and default values are the presets' own; "default" entries depart by default,
+    "ablation" entries do not."""
+    from companion.core.config import departures
+
+    def flat(p):
+        return {f"{sec}.{k}": v for sec, sub in p.to_dict().items() if isinstance(sub, dict) for k, v in sub.items()}
+
+    default, paper = flat(Params()), flat(Params.paper_literal())
+    entries = {d.field: d for d in departures()}
+    assert len(entries) == len(departures())  # no field twice
+    differ = {k for k in default if default[k] != paper[k]}
+    assert differ <= set(entries), differ - set(entries)
+    for name, d in entries.items():
+        assert name in default, name
+        assert d.default == default[name] and d.paper == paper[name], name
+        assert d.kind == ("default" if d.default != d.paper else "ablation"), name
+        assert d.why.endswith(".") and len(d.why) < 160, name
+    assert entries["planner.rest_speed"].kind == "ablation"
+    # the --unfiltered preset changes only fields of the registry
+    unfiltered = flat(Params.unfiltered())
+    assert {k for k in default if default[k] != unfiltered[k]} <= set(entries)
+
+
+def test_a_recorded_run_with_a_retired_field_replays_only_if_it_was_inert():
+    from companion.core.config import RETIRED, from_dict, without_retired
+
+    recorded = Params.paper_literal().to_dict()
+    recorded["planner"].update({"arc_yaw_rates": [], "gamma_yaw": 0.0, "heading_gain": 1.0, "samples_per_step": 10})
+    assert from_dict(without_retired(recorded), Params.paper_literal()) == Params.paper_literal()
+    with pytest.raises(ConfigError, match="unknown field"):
+        from_dict(recorded, Params.paper_literal())  # a file that names it is still refused
+    recorded["planner"]["arc_yaw_rates"] = [0.1, -0.1]
+    with pytest.raises(ConfigError) as exc:
+        without_retired(recorded)
+    assert exc.value.field == "planner.arc_yaw_rates" and "removed" in exc.value.rule
+    assert all(k.split(".", 1)[1] not in {f for f in PlannerParams.__dataclass_fields__} for k in RETIRED)

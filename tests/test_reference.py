@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from companion.commands.closed_loop import run_episode
-from companion.core.config import ARC_YAW_RATES, Params, with_overrides
+from companion.core.config import Params, with_overrides
 from companion.core.controller import BoundaryFollower
 from sim.scenarios import get_scenario
 
@@ -25,32 +25,21 @@ def _inputs(params, scenario, seconds):
 @pytest.mark.parametrize(
     "scenario,overrides",
     [
-        ("complex", {}),
+        ("complex", {}),  # the defaults: filtered turns, steer at hold, short commitment, past disks
         ("small-circle", {"direction": "cw"}),  # clockwise, tight curvature
         ("rounded-l", {"planner.distance_quantile": "mean"}),  # symmetric mean distance term
         ("rounded-l", "paper"),  # every departure off: the paper's min(c, d_des) term, hard filter
-        ("rounded-l", "arcs"),  # short commitment, past disks, arcs, yaw smoothing, its cost, the jerk limit
-        ("complex", "heading"),  # heading-tracking candidates, held speed, spaced cost points, past disks
-        ("complex", "smooth"),  # the yaw filter along whole profiles, the unfiltered turns beside, the heading term
+        ("rounded-l", "unfiltered"),  # eq. (8)'s turns chosen jointly, Fig. 5's kappa_sd
+        ("complex", {"planner.memory_m": 0.0}),  # the short commitment against the current disk alone
     ],
 )
 def test_reference_backend_gives_identical_setpoints(scenario, overrides):
-    if overrides == "arcs":
-        base = with_overrides(
-            Params.unfiltered(),
-            {
-                "planner.arc_yaw_rates": ARC_YAW_RATES,
-                "planner.yaw_smoothing_s": 0.6,
-                "planner.gamma_yaw": 20.0,
-                "planner.lateral_jerk_max": 0.3,
-            },
-        )
-    elif overrides == "heading":
-        base = Params.heading_family()
-    elif overrides == "smooth":
-        base = with_overrides(Params(), {"planner.gamma_heading": 100.0})
+    if overrides == "paper":
+        base = Params.paper_literal()
+    elif overrides == "unfiltered":
+        base = Params.unfiltered()
     else:
-        base = Params.paper_literal() if overrides == "paper" else with_overrides(Params(), overrides)
+        base = with_overrides(Params(), overrides)
     params = with_overrides(base, {"estimator.n_particles": 150})
     inputs = _inputs(params, scenario, 8.0)
     fast = BoundaryFollower(params, seed=3)

@@ -17,7 +17,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.core.config import ARC_YAW_RATES, FIG5_KAPPA_SD, Params, with_overrides
+from companion.core.config import FIG5_KAPPA_SD, Params, with_overrides
 from companion.core.controller import BoundaryFollower
 from companion.core.kinematics import advance_py
 from companion.core.types import Measurement, Pose
@@ -35,7 +35,6 @@ UNFILTERED = {
     "planner.yaw_smoothing_room_m": 0.0,
     "estimator.kappa_sd": FIG5_KAPPA_SD,
 }
-ARCS = {**UNFILTERED, "planner.arc_yaw_rates": ARC_YAW_RATES}
 
 
 def _fly(
@@ -85,7 +84,7 @@ def _fly(
     return min_d, max_v, burst_v, ctrl.fallbacks
 
 
-NO_MEMORY = {**ARCS, "planner.memory_m": 0.0}
+NO_MEMORY = {**UNFILTERED, "planner.memory_m": 0.0}
 
 
 def test_unfiltered_overrides_are_the_preset():
@@ -94,8 +93,8 @@ def test_unfiltered_overrides_are_the_preset():
 
 @pytest.mark.parametrize(
     "overrides",
-    [ARCS, NO_MEMORY, UNFILTERED, FAST],
-    ids=["past-disks+arcs", "current-disk-only+arcs", "unfiltered", "defaults"],
+    [UNFILTERED, NO_MEMORY, FAST],
+    ids=["unfiltered", "current-disk-only", "defaults"],
 )
 @pytest.mark.parametrize("heading_deg", [0.0, -60.0, -90.0, 180.0 + 45.0])
 def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, overrides):
@@ -105,7 +104,7 @@ def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, ov
     assert fallbacks > 0  # the dropped readings were answered by the previous backup
 
 
-@pytest.mark.parametrize("overrides", [ARCS, FAST], ids=["arcs", "defaults"])
+@pytest.mark.parametrize("overrides", [UNFILTERED, FAST], ids=["unfiltered", "defaults"])
 @pytest.mark.parametrize("heading_deg", [0.0, -45.0])
 def test_fallback_taken_at_full_speed(heading_deg, overrides):
     """Eight readings dropped in a row the first time the speed exceeds 0.6 m/s (faster than the
@@ -149,7 +148,7 @@ def test_backup_fits_the_safe_disk_at_its_bound():
 
 
 @pytest.mark.parametrize(
-    "overrides", [ARCS, NO_MEMORY, FAST], ids=["past-disks+arcs", "current-disk-only+arcs", "defaults"]
+    "overrides", [UNFILTERED, NO_MEMORY, FAST], ids=["unfiltered", "current-disk-only", "defaults"]
 )
 @pytest.mark.parametrize("heading_deg", [-90.0, -60.0])
 def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
@@ -192,7 +191,7 @@ def test_past_disks_with_odometry_drift_at_its_bound(heading_deg):
     makes the past disks look nearer the wall than they are; readings at the range-error bound,
     every 7th dropped. The margin each past disk loses (memory_drift per metre since its reading)
     must cover the drift: the true distance stays >= d0."""
-    params = with_overrides(Params(), ARCS)
+    params = with_overrides(Params(), UNFILTERED)
     min_d, _, _, _ = _fly(params, heading_deg, drop_every=7, steps=200, odometry_drift=params.planner.memory_drift)
     assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
 
@@ -220,7 +219,7 @@ def test_past_disks_let_a_vehicle_move_where_the_current_reading_proves_nothing(
     certified moves, and the chosen backup keeps the true distance above d0."""
     alone = _approach_then_stop(with_overrides(Params(), NO_MEMORY))
     assert alone.plan.safe_radius < 0 and not alone.plan.candidate_feasible.any() and alone.plan.fallback
-    res = _approach_then_stop(with_overrides(Params(), ARCS))
+    res = _approach_then_stop(with_overrides(Params(), UNFILTERED))
     plan = res.plan
     assert plan.safe_radius < 0 and plan.candidate_feasible.any() and not plan.fallback
     assert plan.chosen_path[:, 1].min() >= Params().vehicle.d0

@@ -415,8 +415,9 @@ def controller_from_metadata(meta: Mapping[str, Any]):
     if not isinstance(cfg, Mapping):
         raise FieldError("metadata.run.config", "must be a JSON object (Params.to_dict())")
     # a field the recording lacks did not exist when it was made, and every departure from the
-    # paper came in as a new field: such a run flew the paper's value, not today's default
-    params = config_mod.from_dict(cfg, config_mod.Params.paper_literal())
+    # paper came in as a new field: such a run flew the paper's value, not today's default; a
+    # field that was removed since is dropped if it held its inert value (config.RETIRED)
+    params = config_mod.from_dict(config_mod.without_retired(cfg), config_mod.Params.paper_literal())
     notes: list[str] = []
     # closed_loop.run_episode flies the obstacle's travel direction whatever the parameters say
     # (replace(params, direction=spec.direction)), and the session log records the parameters

@@ -1,11 +1,12 @@
 """Parameters of the boundary follower: one frozen object, loaded once at the edge.
 
-Defaults are the paper's Fig. 5 (Hoy & Ahmad, ICCA 2014) unless a comment says otherwise; every
+Defaults are the paper's Fig. 5 (Hoy & Ahmad, ICCA 2014) unless a comment says otherwise. Every
 departure from the paper's literal algorithm is a named switch whose paper value is documented
-next to it (see ``Params.paper_literal()``).
+next to it: ``Params.paper_literal()`` turns them all off, and :func:`departures` lists them,
+with their paper and default values, for the results document and companion/DESIGN.md §4.
 
 Frames and units: metres, seconds, radians; map frame x east, y north, heading counter-clockwise
-from east (DESIGN section 2).
+from east (companion/DESIGN.md §2).
 
 A TOML file mirrors the sections below::
 
@@ -62,8 +63,8 @@ class EstimatorParams:
     d_hor: float = 2.0  # m, half-length of each boundary hypothesis (Fig. 5)
     kappa_max: float = 5.0  # rad/m, bound on |curvature| (Fig. 5)
     # rad/m^2, std of d kappa / dr. Fig. 5: 5 (``Params.paper_literal()``, ``Params.unfiltered()``).
-    # Default (a departure): 1.5, straighter boundary hypotheses; with 5 the estimated bearing on
-    # `wall` was 14.2 deg off (p50), with 1.5 8.3 deg (README "Smoothness").
+    # Default (a departure): 1.5, straighter boundary hypotheses, whose bearing estimate lags less
+    # on straight walls (the results document measures both).
     kappa_sd: float = 1.5
     # Departure (not in the paper): resampled copies get fresh random boundary ahead of their
     # nearest point, so the copies of one survivor explore different futures. Without it the
@@ -76,8 +77,7 @@ class EstimatorParams:
     # with the minimum distance for a while, so the estimate lags and reads too far (exact
     # readings, straight wall, 0.06 m per update: +0.074 m and 24 deg at sigma 0.2, +0.041 m
     # and 17 deg at 0.1); a weight closer to the sensor's noise pulls them in. 0.1 m =
-    # Delta_d_meas / 4, 1.7 times the built-in sensor's noise std (uniform +-0.1 m: 0.058 m);
-    # measured also at three times that noise (README "Departures").
+    # Delta_d_meas / 4, 1.7 times the built-in sensor's noise std (uniform +-0.1 m: 0.058 m).
     likelihood_sigma: float = 0.1  # m
 
 
@@ -95,8 +95,7 @@ class PlannerParams:
     gamma1: float = 100.0  # distance weight (Fig. 5)
     gamma2: float = 200.0  # speed weight (Fig. 5)
     d_dec: float = 0.1  # m, strip removed along the convergence line; Assumption 3.1: < u_v,max dt^2
-    samples_per_step: int = 10  # path samples per planning step checked against the constraints
-    # Departures from the paper (each documented in README "Departures from the paper"):
+    # Departures from the paper (companion/DESIGN.md §4; why each keeps Prop. 4.1: §5):
     # extra first-step speed changes in m/s over the first planning step, on top of eq. (7)'s two.
     # Paper: ().
     extra_first_dv: tuple[float, ...] = (0.2, 0.0, -0.2)
@@ -113,28 +112,19 @@ class PlannerParams:
     # half of it and one sized to fit the safe disk, so the vehicle can still move near a wall.
     # Paper: False.
     fit_perturbation: bool = True
-    # Short commitment (README "Departures"): a candidate is certified safe by its backup, the
-    # first control period of its controls followed at once by braking at u_sp (same yaw
-    # profile), instead of by the candidate itself, whose first planning step is held for
-    # dt_plan before it brakes. The candidate (the nominal plan) is still what eq. (4), the
-    # convergence and the maximum-distance constraints judge; the backup alone must stay in the
-    # safe disk, so keeping speed v needs h v + v^2 / (2 u_sp) <= R instead of
-    # dt_plan v + v^2 / (2 u_sp) <= R. The fallback executes the previous backup. Paper:
-    # False.
+    # Short commitment: a candidate is certified safe by its backup, the first control period of
+    # its controls followed at once by braking at u_sp (same yaw profile), instead of by the
+    # candidate itself, whose first planning step is held for dt_plan before it brakes. The
+    # candidate (the nominal plan) is still what eq. (4), the convergence and the
+    # maximum-distance constraints judge; the backup alone must stay in the safe disk, so keeping
+    # speed v needs h v + v^2 / (2 u_sp) <= R instead of dt_plan v + v^2 / (2 u_sp) <= R. The
+    # fallback executes the previous backup. Paper: False.
     short_commit: bool = True
-    # Constant-yaw-rate candidates (rad/s, held over the whole horizon) besides eq. (8)'s turns,
-    # so the first-period yaw rate can take finer values than 0, +-0.4, +-0.8; with any of them,
-    # the previous period's yaw-rate command is offered as one more arc. Paper and default: ()
-    # (measured with ARC_YAW_RATES: README).
-    arc_yaw_rates: tuple[float, ...] = ()
-    # Cost per rad/s of change of the first-period yaw rate from the previous command (added to
-    # eq. 4). Paper and default: 0 (measured: it trades tracking for smoothness, README).
-    gamma_yaw: float = 0.0
     # Time constant (s) at v_max of a first-order filter on the yaw-rate command: every moving
     # candidate's first control period turns at last + (its own rate - last) * h / tau, tau
     # scaled by v / v_max, so what the cost, the constraints and the backup see is what is
-    # flown. 0 disables it. Paper: 0. Default: 2.5 s, with the next four switches (README
-    # "Smoothness"; alone it stalled on complex).
+    # flown. 0 disables it. Paper: 0. Default: 2.5 s, with the next four switches (alone it
+    # stalled on `complex`); ``Params.unfiltered()`` turns the five off.
     yaw_smoothing_s: float = 2.5
     # With yaw_smoothing_s: the filter runs along each moving candidate's whole yaw-rate
     # profile, starting from the last command, not only over its first control period, so the
@@ -147,67 +137,32 @@ class PlannerParams:
     # at speed is turned at once instead of braked for; both sets are certified by their
     # backups alike. Paper: False. Default: True.
     yaw_smoothing_fallback: bool = True
-    # Cost per rad of each candidate's final heading off the estimated tangent heading (added to
-    # eq. 4): a damping term for the weave of the filtered turns, which the distance terms at the
-    # stop do not see. Paper and default: 0 (measured with the filtered turns: README "Smoothness").
-    gamma_heading: float = 0.0
     # The turn is chosen among the feasible candidates that hold their speed (first-step change
     # 0), by eq. (4); the first-step change is then the best feasible one with that turn (eq. 8's
     # Lambda fixed). Why: the first-step changes that the safe disk allows follow the noisy
     # reading, and each one prefers its own turn (the braking ones turn away, the accelerating
     # ones in), so the joint choice swung the turn with the noise. When no candidate that holds
-    # its speed is feasible, the joint choice of eq. (4) is kept. Only eq. (8)'s turns (not with
-    # arc_yaw_rates or heading_targets); extra_first_dv must hold 0. Paper: False. Default: True.
+    # its speed is feasible, the joint choice of eq. (4) is kept. extra_first_dv must hold 0.
+    # Paper: False. Default: True.
     steer_at_hold: bool = True
     # With yaw_smoothing_s: the filter's time constant is scaled by min(R / room, 1) as well,
     # R the current reading's safe radius, so near a wall (a concave corner) the turn is hardly
     # delayed. 0 disables it. Paper: 0. Default: 1.0 m.
     yaw_smoothing_room_m: float = 1.0
-    # Lateral-jerk limit (m/s^3) on every moving candidate's whole yaw-rate profile: sub-step k
-    # turns at most jerk * h / v_k faster or slower than sub-step k - 1, starting from the
-    # previous command, so the change of lateral acceleration v * yaw_rate is bounded and at
-    # rest the rate is free. The cost, the constraints and the backup see the limited profile,
-    # which is what is flown. 0 disables it. Paper and default: 0 (``Params.heading_family()``:
-    # SMOOTH_LATERAL_JERK; measured: smooth, but slow at concave corners, README).
-    lateral_jerk_max: float = 0.0
-    # Heading-tracking candidates (README "Departures"): offsets (rad) from the estimated
-    # tangent heading; each moving candidate steers toward tangent + offset with yaw rate
-    # heading_gain * (heading error), saturated at yaw_rate_max (and jerk-limited with
-    # lateral_jerk_max), instead of eq. (8)'s turn-then-straight profiles and the arcs. Every
-    # candidate then converges to a heading instead of holding a turn, so the family holds the
-    # smooth plans a boundary follower flies. Paper and default: () (``Params.heading_family()``:
-    # SMOOTH_HEADING_TARGETS).
-    heading_targets: tuple[float, ...] = ()
-    heading_gain: float = 1.0  # 1/s, used only with heading_targets
-    # Time constant (s) of the moving average of the yaw-rate command that the heading targets
-    # turn at (a feed-forward: on a curved boundary the targets follow the curve the vehicle has
-    # been turning along; bounded by 0.3 rad/s). 0: the targets are fixed headings.
-    heading_ff_s: float = 0.0
     # With short_commit (without it, ignored): when the travel direction reverses while moving
     # (the reading's side flips between two walls about equally near, e.g. at the mouth of a
     # notch about 2 d_des wide), no candidate that brakes after its first planning step can
     # satisfy the convergence half-disk, so the paper's planner falls back, brakes to rest and
     # turns in place. Then the same candidates are judged as holding their speed after the
-    # first step (as hold_speed does), so the vehicle turns around in motion; the backups,
-    # which alone certify safety, are unchanged. Paper: False.
+    # first step, so the vehicle turns around in motion; the backups, which alone certify
+    # safety, are unchanged. Paper: False.
     reverse_in_motion: bool = True
-    # With short_commit: the candidate (what eq. 4 scores) holds its speed after the first
-    # planning step instead of braking at u_sp, so the cost's points lie along the path the
-    # vehicle keeps flying, not around a stop it never makes; the backup still brakes at once
-    # and alone certifies safety. Paper and default: False (``Params.heading_family()``: True).
-    hold_speed: bool = False
-    # Where eq. (4) is evaluated: 0 = at the ends of the planning steps (paper); > 0 = at the
-    # points j * cost_spacing_m (m) along each candidate's path, j = 1..j_max, so the distance
-    # and progress terms compare paths over the same stretch whatever their speed, and within
-    # the reach of the boundary hypotheses (d_hor); the speed term alone then rewards speed.
-    # Paper and default: 0 (``Params.heading_family()``: SMOOTH_COST_SPACING).
-    cost_spacing_m: float = 0.0
-    # Free space certified by past readings (README "Departures"), with short_commit (without
-    # it, ignored): each reading of the last memory_m metres of path proves its own disk of
-    # radius d_meas - delta_d_meas - d0 around the pose it was taken at, shrunk by memory_drift
-    # per metre travelled since (the odometry's error); a backup may use any of these disks.
-    # Near a wall the vehicle can then still move back through the space it came from.
-    # 0 disables it. Paper: 0.
+    # Free space certified by past readings, with short_commit (without it, ignored): each
+    # reading of the last memory_m metres of path proves its own disk of radius
+    # d_meas - delta_d_meas - d0 around the pose it was taken at, shrunk by memory_drift per
+    # metre travelled since (the odometry's error); a backup may use any of these disks. Near a
+    # wall the vehicle can then still move back through the space it came from. 0 disables it.
+    # Paper: 0.
     memory_m: float = 3.0
     memory_drift: float = 0.05  # m of odometry error per m travelled, used only with memory_m
     # With memory_m: backups must end this far inside the disks (all of them, the current one
@@ -228,37 +183,16 @@ class PlannerParams:
     # through a turn in place). A real autopilot's speed estimate is never exactly 0 (ArduPilot
     # SITL's Rover, parked and commanded 0: 0.01-0.03 m/s), and with the exact test alone a
     # vehicle that braked to rest near a wall never planned from rest again: it sat in the
-    # fallback for good (README "ArduPilot SITL and PX4"). What it moves meanwhile is the
-    # autopilot's settling from that speed under a zero command, about v^2 / (2 u_sp), a few mm;
-    # the backups' 0.05 m margin (memory_margin_m) holds it. 0: at rest only below 1 mm/s.
-    # Paper and default: 0. Measured against ArduPilot SITL (README "ArduPilot SITL and PX4"):
-    # 0.05 lets a skid-steering Rover and a Copter go on round `complex` where they stalled,
-    # and lets a car-like (Ackermann) Rover, which cannot make the planner's turns, reach the
-    # notch at speed and come below d0: set it for vehicles that turn on the spot.
+    # fallback for good. What it moves meanwhile is the autopilot's settling from that speed
+    # under a zero command, about v^2 / (2 u_sp), a few mm; the backups' 0.05 m margin
+    # (memory_margin_m) holds it. 0: at rest only below 1 mm/s. Paper and default: 0. Against
+    # ArduPilot SITL, 0.05 let a skid-steering Rover and a Copter go on round `complex` where
+    # they stalled, and let a car-like (Ackermann) Rover, which cannot make the planner's turns,
+    # reach the notch at speed and come below d0: set it for vehicles that turn on the spot.
     rest_speed: float = 0.0
 
 
-ARC_YAW_RATES = (
-    -0.4,
-    -0.3,
-    -0.2,
-    -0.15,
-    -0.1,
-    -0.05,
-    0.05,
-    0.1,
-    0.15,
-    0.2,
-    0.3,
-    0.4,
-)  # rad/s, the set measured in the README
 FIG5_KAPPA_SD = 5.0  # rad/m^2, Fig. 5's estimator.kappa_sd (Params.paper_literal(), Params.unfiltered())
-SMOOTH_HEADING_TARGETS = tuple(
-    math.radians(a) for a in (-90, -60, -40, -25, -15, -8, -3, 0, 3, 8, 15, 25, 40, 60, 90)
-)  # rad
-SMOOTH_HEADING_FF = 4.0  # s, Params.heading_family()
-SMOOTH_COST_SPACING = 0.3  # m, Params.heading_family(): 7 points over 2.1 m, about d_hor
-SMOOTH_LATERAL_JERK = 0.15  # m/s^3, Params.heading_family(): 0.21 rad/s^2 of yaw-rate change at 0.7 m/s
 
 
 @dataclass(frozen=True)
@@ -280,10 +214,9 @@ class Params:
 
     @staticmethod
     def unfiltered(**overrides: Any) -> Params:
-        """The defaults without the filtered turns (``--unfiltered``): eq. (8)'s turns chosen
-        jointly with the first-step change, as the paper does, and Fig. 5's kappa_sd. Fast, but
-        the yaw-rate command chatters (README "Smoothness"); the base of the arc and
-        heading-tracking families."""
+        """The defaults without the filtered turns (``--unfiltered``, an ablation): eq. (8)'s
+        turns chosen jointly with the first-step change, as the paper does, and Fig. 5's
+        kappa_sd. Fast, but the yaw-rate command chatters."""
         p = Params()
         p = replace(
             p,
@@ -296,26 +229,6 @@ class Params:
                 yaw_smoothing_room_m=0.0,
             ),
             estimator=replace(p.estimator, kappa_sd=FIG5_KAPPA_SD),
-        )
-        return with_overrides(p, overrides) if overrides else p
-
-    @staticmethod
-    def heading_family(**overrides: Any) -> Params:
-        """The defaults with the heading-tracking family: jerk-limited candidates that steer
-        toward the tangent plus an offset and hold their speed, scored at fixed spacing along
-        the path (measured in the README: smooth and fast on convex shapes, stalls at concave
-        corners)."""
-        p = Params.unfiltered()
-        p = replace(
-            p,
-            planner=replace(
-                p.planner,
-                hold_speed=True,
-                heading_targets=SMOOTH_HEADING_TARGETS,
-                heading_ff_s=SMOOTH_HEADING_FF,
-                cost_spacing_m=SMOOTH_COST_SPACING,
-                lateral_jerk_max=SMOOTH_LATERAL_JERK,
-            ),
         )
         return with_overrides(p, overrides) if overrides else p
 
@@ -334,19 +247,11 @@ class Params:
                 recovery=False,
                 fit_perturbation=False,
                 short_commit=False,
-                arc_yaw_rates=(),
-                gamma_yaw=0.0,
                 yaw_smoothing_s=0.0,
                 yaw_smoothing_profile=False,
                 yaw_smoothing_fallback=False,
                 steer_at_hold=False,
                 yaw_smoothing_room_m=0.0,
-                gamma_heading=0.0,
-                lateral_jerk_max=0.0,
-                heading_targets=(),
-                hold_speed=False,
-                heading_ff_s=0.0,
-                cost_spacing_m=0.0,
                 memory_m=0.0,
                 memory_inward=False,
                 reverse_in_motion=False,
@@ -357,6 +262,203 @@ class Params:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# the departures from the paper, machine-readable
+
+
+@dataclass(frozen=True)
+class Departure:
+    """One switch that departs from the paper.
+
+    ``field`` is dotted (``planner.short_commit``); ``paper`` is its value in
+    ``Params.paper_literal()``, ``default`` its value in ``Params()``. ``kind`` is "default" when
+    the default departs from the paper, "ablation" when the default is the paper's value and the
+    switch is an option that the results document measures. ``why`` is one sentence.
+    """
+
+    field: str
+    paper: Any
+    default: Any
+    kind: str
+    why: str
+
+
+_DEPARTURES = (
+    Departure(
+        "estimator.kappa_sd",
+        FIG5_KAPPA_SD,
+        1.5,
+        "default",
+        "Straighter boundary hypotheses: the bearing estimate lags less on straight walls.",
+    ),
+    Departure(
+        "estimator.fresh_ahead",
+        False,
+        True,
+        "default",
+        "Resampled copies get fresh boundary ahead, so the population does not collapse onto a few hypotheses.",
+    ),
+    Departure(
+        "estimator.likelihood_sigma",
+        0.0,
+        0.1,
+        "default",
+        "A soft Gaussian weight inside the hard bound pulls the estimate toward the reading instead of lagging.",
+    ),
+    Departure(
+        "planner.extra_first_dv",
+        (),
+        (0.2, 0.0, -0.2),
+        "default",
+        "More first-step speed changes than eq. (7)'s two, so some candidate fits a small safe disk.",
+    ),
+    Departure(
+        "planner.distance_cost",
+        "paper",
+        "symmetric",
+        "default",
+        "Eq. (4)'s distance term penalises being too far as well as too near, so the vehicle does not drift out.",
+    ),
+    Departure(
+        "planner.distance_quantile",
+        None,
+        0.1,
+        "default",
+        "A low quantile of the particles' distances instead of their mean, which hypotheses curving away inflate.",
+    ),
+    Departure(
+        "planner.recovery",
+        False,
+        True,
+        "default",
+        "At rest with nothing convergent feasible, a safe move away from the wall instead of waiting.",
+    ),
+    Departure(
+        "planner.fit_perturbation",
+        False,
+        True,
+        "default",
+        "At rest, smaller forward perturbations sized to the safe disk, so the vehicle can move near a wall.",
+    ),
+    Departure(
+        "planner.short_commit",
+        False,
+        True,
+        "default",
+        "Each candidate is certified by its backup (one control period, then braking), not by its whole first step.",
+    ),
+    Departure(
+        "planner.yaw_smoothing_s",
+        0.0,
+        2.5,
+        "default",
+        "A first-order filter on the moving candidates' yaw rates, so the command does not chatter.",
+    ),
+    Departure(
+        "planner.yaw_smoothing_profile",
+        False,
+        True,
+        "default",
+        "The yaw filter runs along each whole profile, so eq. (4) scores the plan the filter flies.",
+    ),
+    Departure(
+        "planner.yaw_smoothing_fallback",
+        False,
+        True,
+        "default",
+        "Eq. (8)'s unfiltered turns stay candidates for when no filtered one is feasible (a concave corner).",
+    ),
+    Departure(
+        "planner.steer_at_hold",
+        False,
+        True,
+        "default",
+        "The turn is chosen among the candidates that hold their speed, so the noisy disk does not swing it.",
+    ),
+    Departure(
+        "planner.yaw_smoothing_room_m",
+        0.0,
+        1.0,
+        "default",
+        "The yaw filter opens in a small safe disk, where a delayed turn costs room.",
+    ),
+    Departure(
+        "planner.reverse_in_motion",
+        False,
+        True,
+        "default",
+        "When a side flip reverses the travel direction at speed, the vehicle turns around without stopping.",
+    ),
+    Departure(
+        "planner.memory_m",
+        0.0,
+        3.0,
+        "default",
+        "Backups may use the free disks that the readings of the last metres of path proved.",
+    ),
+    Departure(
+        "planner.memory_inward",
+        False,
+        True,
+        "default",
+        "A backup inside one past disk that ends no farther from its centre is certified without the margin.",
+    ),
+    Departure(
+        "planner.rest_speed",
+        0.0,
+        0.0,
+        "ablation",
+        "A speed estimate this low after a stop command counts as at rest (an autopilot never reads exactly 0).",
+    ),
+)
+
+
+def departures() -> list[Departure]:
+    """Every switch that departs from the paper, in the order of the parameters."""
+    return list(_DEPARTURES)
+
+
+# ---------------------------------------------------------------------------------------------
+# fields that earlier versions had and this one removed
+
+# The value of each with which it changed nothing (None: inert whatever its value). A recorded run
+# (its ``Params.to_dict()``) that holds that value flew what this version flies, so replay drops
+# the field; with any other value the behaviour is gone and replay refuses it.
+RETIRED: dict[str, Any] = {
+    "planner.samples_per_step": None,  # never read
+    "planner.arc_yaw_rates": (),
+    "planner.gamma_yaw": 0.0,
+    "planner.gamma_heading": 0.0,
+    "planner.lateral_jerk_max": 0.0,
+    "planner.heading_targets": (),
+    "planner.heading_gain": None,  # read only with heading_targets
+    "planner.heading_ff_s": 0.0,
+    "planner.hold_speed": False,
+    "planner.cost_spacing_m": 0.0,
+}
+
+
+def without_retired(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A copy of a recorded configuration (shaped like the TOML file) without the retired fields
+    that hold their inert value. A retired field with another value raises ConfigError: the run
+    used a behaviour that this version no longer has."""
+    if not isinstance(data, Mapping):
+        raise ConfigError("config", "must be a table")
+    out: dict[str, Any] = dict(data)
+    for dotted, inert in RETIRED.items():
+        section, name = dotted.split(".", 1)
+        table = out.get(section)
+        if not isinstance(table, Mapping) or name not in table:
+            continue
+        value = table[name]
+        if isinstance(value, list):
+            value = tuple(value)
+        if inert is not None and value != inert:
+            raise ConfigError(dotted, f"was removed; the run used {value!r}, which this version cannot reproduce")
+        out[section] = {k: v for k, v in table.items() if k != name}
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -380,9 +482,19 @@ def _positive(name: str, value: Any, *, integer: bool = False) -> None:
 
 def validate(p: Params) -> None:
     """Raise ConfigError for the first rule ``p`` breaks."""
-    v, e, pl = p.vehicle, p.estimator, p.planner
-    for f in fields(v):
-        _positive(f"vehicle.{f.name}", getattr(v, f.name))
+    for f in fields(p.vehicle):
+        _positive(f"vehicle.{f.name}", getattr(p.vehicle, f.name))
+    _validate_estimator(p.estimator)
+    _validate_planner_numbers(p.planner, p.vehicle)
+    _validate_planner_lists(p.planner, p.vehicle)
+    _validate_planner_switches(p.planner)
+    if p.direction not in ("ccw", "cw"):
+        raise ConfigError("direction", f"must be 'ccw' or 'cw', got {p.direction!r}")
+    if p.planner.d_des <= p.vehicle.d0:
+        raise ConfigError("planner.d_des", f"must be > vehicle.d0 ({p.vehicle.d0})")
+
+
+def _validate_estimator(e: EstimatorParams) -> None:
     _positive("estimator.n_particles", e.n_particles, integer=True)
     if e.n_particles > 2_000_000:
         raise ConfigError("estimator.n_particles", f"must be <= 2000000, got {e.n_particles}")
@@ -401,28 +513,27 @@ def validate(p: Params) -> None:
     if e.likelihood_sigma < 0:
         raise ConfigError("estimator.likelihood_sigma", "must be >= 0 (0 disables it)")
 
+
+_NON_NEGATIVE = (
+    "gamma1",
+    "gamma2",
+    "yaw_smoothing_s",
+    "memory_m",
+    "memory_drift",
+    "memory_margin_m",
+    "yaw_smoothing_room_m",
+    "rest_speed",
+)
+
+
+def _validate_planner_numbers(pl: PlannerParams, v: VehicleParams) -> None:
     for name in ("dt_plan", "control_period", "u_sp", "d_des", "d_max", "d_dec"):
         _positive(f"planner.{name}", getattr(pl, name))
-    for name in (
-        "gamma1",
-        "gamma2",
-        "gamma_yaw",
-        "yaw_smoothing_s",
-        "lateral_jerk_max",
-        "heading_ff_s",
-        "cost_spacing_m",
-        "memory_m",
-        "memory_drift",
-        "memory_margin_m",
-        "gamma_heading",
-        "yaw_smoothing_room_m",
-        "rest_speed",
-    ):
+    for name in _NON_NEGATIVE:
         _check_number(f"planner.{name}", getattr(pl, name))
         if getattr(pl, name) < 0:
             raise ConfigError(f"planner.{name}", "must be >= 0")
     _positive("planner.j_max", pl.j_max, integer=True)
-    _positive("planner.samples_per_step", pl.samples_per_step, integer=True)
     if pl.control_period > pl.dt_plan:
         raise ConfigError("planner.control_period", "must be <= planner.dt_plan")
     ratio = pl.dt_plan / pl.control_period
@@ -443,6 +554,11 @@ def validate(p: Params) -> None:
             "Assumption 3.1 (eq. 6) needs d_dec < u_v,max * dt_plan^2 = "
             f"{v.accel_max * pl.dt_plan**2:.3f}, got {pl.d_dec}",
         )
+    if pl.memory_drift >= 0.5:
+        raise ConfigError("planner.memory_drift", f"must be < 0.5 m per m travelled, got {pl.memory_drift}")
+
+
+def _validate_planner_lists(pl: PlannerParams, v: VehicleParams) -> None:
     if not isinstance(pl.lambdas, tuple) or len(pl.lambdas) == 0:
         raise ConfigError("planner.lambdas", "must be a non-empty list of numbers")
     for lam in pl.lambdas:
@@ -459,60 +575,35 @@ def validate(p: Params) -> None:
         _check_number("planner.distance_quantile", pl.distance_quantile)
         if not 0 < pl.distance_quantile <= 1:
             raise ConfigError("planner.distance_quantile", "must be in (0, 1] or absent")
-    if not isinstance(pl.arc_yaw_rates, tuple):
-        raise ConfigError("planner.arc_yaw_rates", "must be a list of numbers")
-    for w in pl.arc_yaw_rates:
-        _check_number("planner.arc_yaw_rates", w)
-        if abs(w) > v.yaw_rate_max + 1e-12:
-            raise ConfigError(
-                "planner.arc_yaw_rates", f"|rate| must be <= vehicle.yaw_rate_max ({v.yaw_rate_max}), got {w}"
-            )
-    if not isinstance(pl.heading_targets, tuple):
-        raise ConfigError("planner.heading_targets", "must be a list of numbers")
-    for a in pl.heading_targets:
-        _check_number("planner.heading_targets", a)
-        if abs(a) > math.pi:
-            raise ConfigError("planner.heading_targets", f"|offset| must be <= pi rad, got {a}")
-    _positive("planner.heading_gain", pl.heading_gain)
-    for name in (
-        "recovery",
-        "fit_perturbation",
-        "short_commit",
-        "hold_speed",
-        "memory_inward",
-        "reverse_in_motion",
-        "yaw_smoothing_profile",
-        "yaw_smoothing_fallback",
-        "steer_at_hold",
-    ):
+
+
+_SWITCHES = (
+    "recovery",
+    "fit_perturbation",
+    "short_commit",
+    "memory_inward",
+    "reverse_in_motion",
+    "yaw_smoothing_profile",
+    "yaw_smoothing_fallback",
+    "steer_at_hold",
+)
+
+
+def _validate_planner_switches(pl: PlannerParams) -> None:
+    for name in _SWITCHES:
         if not isinstance(getattr(pl, name), bool):
             raise ConfigError(f"planner.{name}", "must be true or false")
-    if pl.hold_speed and not pl.short_commit:
-        raise ConfigError(
-            "planner.hold_speed",
-            "needs planner.short_commit (without it the candidate itself must stop in the safe disk)",
-        )
-    if pl.steer_at_hold and (pl.arc_yaw_rates or pl.heading_targets):
-        raise ConfigError(
-            "planner.steer_at_hold", "chooses among eq. (8)'s turns: not with arc_yaw_rates or heading_targets"
-        )
     if pl.steer_at_hold and all(abs(dv) > 1e-12 for dv in pl.extra_first_dv):
         raise ConfigError(
             "planner.steer_at_hold", "needs 0 in planner.extra_first_dv (the candidates that hold their speed)"
         )
-    if pl.memory_drift >= 0.5:
-        raise ConfigError("planner.memory_drift", f"must be < 0.5 m per m travelled, got {pl.memory_drift}")
-    if p.direction not in ("ccw", "cw"):
-        raise ConfigError("direction", f"must be 'ccw' or 'cw', got {p.direction!r}")
-    if pl.d_des <= v.d0:
-        raise ConfigError("planner.d_des", f"must be > vehicle.d0 ({v.d0})")
 
 
 # ---------------------------------------------------------------------------------------------
 # loading
 
 _SECTIONS = {"vehicle": VehicleParams, "estimator": EstimatorParams, "planner": PlannerParams}
-_TUPLE_FIELDS = {"lambdas", "extra_first_dv", "arc_yaw_rates", "heading_targets"}
+_TUPLE_FIELDS = {"lambdas", "extra_first_dv"}
 
 
 def _coerce(section: str, cls: type, values: Mapping[str, Any]) -> dict[str, Any]:

@@ -695,54 +695,6 @@ def filter_profiles(raw, last, k, out):
             out[r, j] = w
 
 
-@njit(cache=True, inline="always")
-def _slew_limit(w, w_prev, pv, a, h, v_max, jerk):
-    """``w`` clipped to within jerk * h / v_k of ``w_prev``, v_k the larger of the sub-step's end
-    speeds (from pv at acceleration a); at rest it is free."""
-    vk = max(pv, min(max(pv + a * h, 0.0), v_max))
-    if vk > 0.0:
-        step = jerk * h / vk
-        if w > w_prev + step:
-            return w_prev + step
-        if w < w_prev - step:
-            return w_prev - step
-    return w
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def rollout_track(
-    x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h, v_max, out_xy, out_len, out_v, out_th, out_yaw
-):
-    """Roll out heading-tracking candidates: candidate c steers toward the heading
-    target[c] + ff * t, which turns at the feed-forward rate ``ff``, with yaw rate
-    ff + gain * wrap(target - heading), saturated at ``yaw_max`` and, with
-    ``jerk`` > 0, changed by at most jerk * h / v_k per sub-step as :func:`slew_yaw` does
-    (starting from ``last``). Writes what :func:`rollout` writes and the yaw rates (C, S)."""
-    c, s = acc.shape
-    for ci in prange(c):
-        px_, py_, pt, pv = x, y, theta, v
-        out_xy[ci, 0, 0] = px_
-        out_xy[ci, 0, 1] = py_
-        out_v[ci, 0] = pv
-        out_th[ci, 0] = pt
-        w_prev = last
-        for k in range(s):
-            a = acc[ci, k]
-            w = min(max(ff + gain * wrap(target[ci] + ff * (k * h) - pt), -yaw_max), yaw_max)
-            if jerk > 0.0:
-                w = _slew_limit(w, w_prev, pv, a, h, v_max, jerk)
-            out_yaw[ci, k] = w
-            w_prev = w
-            e1, e2 = series(w, h)
-            nx, ny, nt, nv = advance_series(px_, py_, pt, pv, a, w, h, v_max, e1, e2)
-            out_len[ci, k] = _substep_length(pv, nv, a, h, v_max)
-            px_, py_, pt, pv = nx, ny, nt, nv
-            out_xy[ci, k + 1, 0] = px_
-            out_xy[ci, k + 1, 1] = py_
-            out_v[ci, k + 1] = pv
-            out_th[ci, k + 1] = pt
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _substep_in_disk(xy, seg_len, ci, k, dx, dy, dr, i) -> bool:
     ra = math.hypot(xy[ci, k, 0] - dx[i], xy[ci, k, 1] - dy[i])
@@ -802,26 +754,6 @@ def check_safe_inward(xy, seg_len, dx, dy, dr, out_safe):
             if inside:
                 out_safe[ci] = True
                 break
-
-
-@njit(cache=True, nogil=True)
-def slew_yaw(yaw, acc, v, h, v_max, last, jerk, out):
-    """Limit each candidate's yaw-rate profile to a lateral jerk of ``jerk`` m/s^3.
-
-    Sub-step k may change the yaw rate by at most ``jerk * h / v_k`` from sub-step k - 1 (the
-    previous period's command ``last`` before the first), with v_k the larger of the speeds at
-    the sub-step's two ends, which follow from ``acc`` alone: the change of lateral
-    acceleration v * yaw_rate is then at most ``jerk * h`` per sub-step at any speed, and at rest
-    the rate may change freely. yaw, acc: (C, S); out: (C, S).
-    """
-    c, s = yaw.shape
-    for ci in range(c):
-        pv = v
-        w = last
-        for k in range(s):
-            w = _slew_limit(yaw[ci, k], w, pv, acc[ci, k], h, v_max, jerk)
-            out[ci, k] = w
-            pv = min(max(pv + acc[ci, k] * h, 0.0), v_max)
 
 
 @njit(cache=True, nogil=True, parallel=True)

@@ -34,9 +34,6 @@ from companion.core.types import Estimate, PlanDiagnostics, Setpoint
 
 _REST_SPEED = 1e-3  # m/s: below this the vehicle is "at rest" and rotate-in-place candidates are added
 _REST_OFFSETS = np.radians([-60.0, -30.0, 0.0, 30.0, 60.0])
-# bound on the heading targets' feed-forward turn rate (rad/s): it follows the commands, so
-# unbounded it could hold a turn by itself (a vehicle circling in a notch turns ever harder)
-_FF_MAX = 0.3
 _ESCAPE_OFFSETS = np.radians([-30.0, 0.0, 30.0])  # at rest, around the heading to the roomiest past disk
 _MEMORY_SPACING = 0.1  # m of path between the past disks kept (planner.memory_m)
 
@@ -54,11 +51,6 @@ class CandidateSet:
     yaw: np.ndarray
     first_dv: np.ndarray
     lam: np.ndarray
-    # heading-tracking candidates (planner.heading_targets): the first n_track rows steer
-    # toward these headings (rad) and their yaw rates are written by the rollout
-    target: np.ndarray | None = None
-    n_track: int = 0
-    arc: np.ndarray | None = None  # (C,) True for the constant-yaw arcs (planner.arc_yaw_rates)
     unfiltered: np.ndarray | None = None  # (C,) True for eq. (8)'s unfiltered turns (planner.yaw_smoothing_fallback)
     # the distinct yaw-rate profiles (P, S) and each candidate's row in them (C,): yaw = profiles[row]
     profiles: np.ndarray | None = None
@@ -82,12 +74,9 @@ class Planner:
             * np.clip(np.abs(self._lams)[:, None] - steps[None, :], 0.0, 1.0)
         )
         self._yaw_moving = np.repeat(turn, self.n_sub, axis=1)  # (L, S), the same every period
-        # constant-yaw-rate arcs (planner.arc_yaw_rates), Lambda NaN in the diagnostics
-        self._arc_rates = np.asarray(pl.arc_yaw_rates, dtype=np.float64)
-        self._last_yaw = 0.0  # the yaw rate commanded last period (gamma_yaw, the kept arc)
+        self._last_yaw = 0.0  # the yaw rate commanded last period (the yaw filter starts from it)
         self._last_speed = 0.0  # the speed commanded last period (planner.rest_speed)
         self._last_lam = math.nan  # the turn planner.steer_at_hold chose last (a guess for this period's)
-        self._yaw_ff = 0.0  # feed-forward turn rate of the heading targets: the commands' moving average
         # certified disks of past readings (planner.memory_m)
         # (centre x, y, radius, odometer and unexplained displacement at the reading)
         self._memory: list[tuple[float, float, float, float, float]] = []
@@ -114,23 +103,14 @@ class Planner:
         self._last_yaw = 0.0
         self._last_speed = 0.0
         self._last_lam = math.nan
-        self._yaw_ff = 0.0
         self._memory.clear()
         self._recent = None
         self._last_pose = None
         self._periods = 1
 
     def yaw_profiles(self) -> tuple[np.ndarray, np.ndarray]:
-        """Yaw-rate sequences of the moving candidates (P, S) and their Lambda (P,): eq. (8)'s
-        turns, then the constant arcs of ``arc_yaw_rates`` and, with any of them, the arc of the
-        previous command (NaN Lambda)."""
-        if self._arc_rates.size == 0:
-            return self._yaw_moving, self._lams
-        rates = self._arc_rates
-        if np.all(np.abs(rates - self._last_yaw) > 1e-9) and abs(self._last_yaw) > 1e-9:
-            rates = np.append(rates, self._last_yaw)
-        arcs = np.repeat(rates[:, None], self.S, axis=1)
-        return np.concatenate([self._yaw_moving, arcs]), np.concatenate([self._lams, np.full(rates.size, np.nan)])
+        """Yaw-rate sequences of eq. (8)'s turns (L, S) and their Lambda (L,), the same every period."""
+        return self._yaw_moving, self._lams
 
     # -----------------------------------------------------------------------------------------
     # candidates
@@ -162,61 +142,39 @@ class Planner:
         n, S = self.n_sub, self.S
         dvs = self.first_step_changes(v)
         # every (first-step change, profile) pair, first-step change major: acc (D, S) x yaw (L, S)
-        acc = np.full((dvs.size, S), 0.0 if pl.hold_speed else -pl.u_sp)
+        acc = np.full((dvs.size, S), -pl.u_sp)
         acc[:, :n] = (dvs / pl.dt_plan)[:, None]
-        if pl.heading_targets:
-            # heading-tracking candidates: their yaw rates come out of the rollout (_rollout)
-            targets = tangent_heading + np.asarray(pl.heading_targets, dtype=np.float64)
-            k = targets.size
-            moving = CandidateSet(
-                np.repeat(acc, k, axis=0),
-                np.zeros((dvs.size * k, S)),
-                np.repeat(dvs, k),
-                np.full(dvs.size * k, np.nan),
-                _tile(targets, dvs.size),
-                dvs.size * k,
-            )
-        else:
-            raw, lams = self.yaw_profiles()  # read only: eq. (8)'s profiles are shared between periods
-            yaw_moving = raw.copy()
-            unfiltered = None
-            if pl.yaw_smoothing_s > 0.0:
-                # the first control period turns toward the profile's rate by h / tau of the way,
-                # tau scaled by v / v_max: what a lag costs is the distance flown meanwhile, so at
-                # low speed (a corner, near a wall) the turn is hardly delayed
-                tau = pl.yaw_smoothing_s * v / veh.v_max
-                if pl.yaw_smoothing_room_m > 0.0:
-                    # near a wall (a small safe disk) the filter opens: a turn that waits costs room
-                    tau *= min(max(safe_radius, 0.0) / pl.yaw_smoothing_room_m, 1.0)
-                k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
-                if pl.yaw_smoothing_profile:
-                    # the same filter along the whole profile (planner.yaw_smoothing_profile)
-                    self.kern.filter_profiles(raw, self._last_yaw, k, yaw_moving)
-                else:
-                    yaw_moving[:, 0] = self._last_yaw + (yaw_moving[:, 0] - self._last_yaw) * k
-                if pl.yaw_smoothing_fallback and k < 1.0:
-                    # eq. (8)'s unfiltered turns besides (planner.yaw_smoothing_fallback)
-                    yaw_moving = np.concatenate([yaw_moving, raw])
-                    unfiltered = np.repeat([False, True], lams.size)
-                    lams = np.concatenate([lams, lams])
-            moving = CandidateSet(
-                np.repeat(acc, lams.size, axis=0),
-                _tile(yaw_moving, dvs.size),
-                np.repeat(dvs, lams.size),
-                _tile(lams, dvs.size),
-            )
-            moving.profiles, moving.row = yaw_moving, _tile(np.arange(lams.size), dvs.size)
-            if unfiltered is not None:
-                moving.unfiltered = _tile(unfiltered, dvs.size)
-            if self._arc_rates.size:
-                moving.arc = _tile(np.isnan(lams), dvs.size)
-            if pl.lateral_jerk_max > 0.0:
-                limited = np.empty_like(moving.yaw)
-                self.kern.slew_yaw(
-                    moving.yaw, moving.acc, v, self.h, veh.v_max, self._last_yaw, pl.lateral_jerk_max, limited
-                )
-                moving.yaw = limited
-                moving.profiles = moving.row = None  # limited by each candidate's own speeds
+        raw, lams = self.yaw_profiles()  # read only: eq. (8)'s profiles are shared between periods
+        yaw_moving = raw.copy()
+        unfiltered = None
+        if pl.yaw_smoothing_s > 0.0:
+            # the first control period turns toward the profile's rate by h / tau of the way,
+            # tau scaled by v / v_max: what a lag costs is the distance flown meanwhile, so at
+            # low speed (a corner, near a wall) the turn is hardly delayed
+            tau = pl.yaw_smoothing_s * v / veh.v_max
+            if pl.yaw_smoothing_room_m > 0.0:
+                # near a wall (a small safe disk) the filter opens: a turn that waits costs room
+                tau *= min(max(safe_radius, 0.0) / pl.yaw_smoothing_room_m, 1.0)
+            k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
+            if pl.yaw_smoothing_profile:
+                # the same filter along the whole profile (planner.yaw_smoothing_profile)
+                self.kern.filter_profiles(raw, self._last_yaw, k, yaw_moving)
+            else:
+                yaw_moving[:, 0] = self._last_yaw + (yaw_moving[:, 0] - self._last_yaw) * k
+            if pl.yaw_smoothing_fallback and k < 1.0:
+                # eq. (8)'s unfiltered turns besides (planner.yaw_smoothing_fallback)
+                yaw_moving = np.concatenate([yaw_moving, raw])
+                unfiltered = np.repeat([False, True], lams.size)
+                lams = np.concatenate([lams, lams])
+        moving = CandidateSet(
+            np.repeat(acc, lams.size, axis=0),
+            _tile(yaw_moving, dvs.size),
+            np.repeat(dvs, lams.size),
+            _tile(lams, dvs.size),
+        )
+        moving.profiles, moving.row = yaw_moving, _tile(np.arange(lams.size), dvs.size)
+        if unfiltered is not None:
+            moving.unfiltered = _tile(unfiltered, dvs.size)
         if v >= _REST_SPEED:
             return moving
         acc_list, yaw_list, dv_list, lam_list = [], [], [], []
@@ -243,7 +201,6 @@ class Planner:
                     dv_list.append(0.0)
                     lam_list.append(np.nan)
         none = np.zeros(len(acc_list), dtype=np.bool_)
-        arc = None if moving.arc is None else np.concatenate([moving.arc, none])
         unfiltered = None if moving.unfiltered is None else np.concatenate([moving.unfiltered, none])
         profiles = row = None
         if moving.row is not None:
@@ -254,64 +211,17 @@ class Planner:
             np.concatenate([moving.yaw, yaw_list]),
             np.concatenate([moving.first_dv, dv_list]),
             np.concatenate([moving.lam, lam_list]),
-            moving.target,
-            moving.n_track,
-            arc,
             unfiltered,
             profiles,
             row,
         )
 
-    def _rollout(self, x, y, theta, v, cand: CandidateSet, xy, seg_len, vv, th) -> None:
-        """Roll out every candidate; the heading-tracking ones also write their yaw rates."""
-        pl, veh = self.params.planner, self.params.vehicle
-        m = cand.n_track
-        if m:
-            self.kern.rollout_track(
-                x,
-                y,
-                theta,
-                v,
-                cand.acc[:m],
-                cand.target,
-                self._yaw_ff,
-                pl.heading_gain,
-                veh.yaw_rate_max,
-                self._last_yaw,
-                pl.lateral_jerk_max,
-                self.h,
-                veh.v_max,
-                xy[:m],
-                seg_len[:m],
-                vv[:m],
-                th[:m],
-                cand.yaw[:m],
-            )
-        if m < cand.acc.shape[0]:
-            self._rollout_yaw(x, y, theta, v, cand.acc, cand, xy, seg_len, vv, th, start=m)
-
-    def _rollout_yaw(self, x, y, theta, v, acc, cand: CandidateSet, xy, seg_len, vv, th, start: int = 0) -> None:
-        """Roll out candidates ``start`` on with the controls ``acc`` and their yaw rates: by shared
-        profile when the set has them (eq. 8's turns, no heading-tracking ones), else row by row."""
-        if cand.row is not None:
-            self.kern.rollout_rows(
-                x, y, theta, v, acc, cand.profiles, cand.row, self.h, self.params.vehicle.v_max, xy, seg_len, vv, th
-            )
-        else:
-            self.kern.rollout(
-                x,
-                y,
-                theta,
-                v,
-                acc[start:],
-                cand.yaw[start:],
-                self.h,
-                self.params.vehicle.v_max,
-                xy[start:],
-                seg_len[start:],
-                vv[start:],
-                th[start:],
-            )
+    def _rollout_yaw(self, x, y, theta, v, acc, cand: CandidateSet, xy, seg_len, vv, th) -> None:
+        """Roll out the candidates with the controls ``acc`` and their yaw rates, each profile's
+        series computed once (eq. 8's turns are shared by every first-step change)."""
+        self.kern.rollout_rows(
+            x, y, theta, v, acc, cand.profiles, cand.row, self.h, self.params.vehicle.v_max, xy, seg_len, vv, th
+        )
 
     # -----------------------------------------------------------------------------------------
 
@@ -344,7 +254,7 @@ class Planner:
         seg_len = np.empty((C, self.S))
         vv = np.empty((C, self.S + 1))
         th = np.empty((C, self.S + 1))
-        self._rollout(x, y, theta, v, cand, xy, seg_len, vv, th)
+        self._rollout_yaw(x, y, theta, v, cand.acc, cand, xy, seg_len, vv, th)
         safe = np.empty(C, dtype=np.bool_)
         conv = np.empty(C, dtype=np.bool_)
         maxd = np.empty(C, dtype=np.bool_)
@@ -463,21 +373,7 @@ class Planner:
             pool = safe & maxd & (np.abs(xy[:, -1] - [x, y]).sum(axis=1) > 1e-6)
             recovery = bool(pool.any())
         if pool.any():
-            if cand.arc is not None and cand.arc.any():
-                # two stages: eq. (8)'s turns (and the moves at rest) choose the first-step
-                # change, then the arcs compete at that change only (planner.arc_yaw_rates)
-                first = pool & ~cand.arc
-                if first.any():
-                    cost[first] = self.costs(xy[first], cand.first_dv[first], hyp, seg_len[first])
-                turns = first & ~np.isnan(cand.lam)
-                second = pool & cand.arc
-                if turns.any():
-                    best_dv = cand.first_dv[np.flatnonzero(turns)[np.argmin(cost[turns])]]
-                    second &= np.abs(cand.first_dv - best_dv) < 1e-9
-                if second.any():
-                    cost[second] = self.costs(xy[second], cand.first_dv[second], hyp, seg_len[second])
-                self._add_cost_terms(cost, pool, cand, th, tangent_heading)
-            elif (
+            if (
                 pl.steer_at_hold
                 and v >= _REST_SPEED
                 and (hold := pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)).any()
@@ -490,15 +386,15 @@ class Planner:
                 # The other changes of the last period's turn are scored with them (usually the
                 # turn is kept, and one call of the cost kernel costs less than two)
                 guess = pool & ~hold & (cand.lam == self._last_lam)
-                self._score(cost, hold | guess, cand, xy, seg_len, th, hyp, tangent_heading)
+                self._score(cost, hold | guess, cand, xy, hyp)
                 lam = cand.lam[hold][np.argmin(cost[hold])]
                 cost[(hold | guess) & (cand.lam != lam)] = np.inf
                 rest = pool & ~hold & ~guess & (cand.lam == lam)
                 if rest.any():
-                    self._score(cost, rest, cand, xy, seg_len, th, hyp, tangent_heading)
+                    self._score(cost, rest, cand, xy, hyp)
                 self._last_lam = lam
             else:
-                self._score(cost, pool, cand, xy, seg_len, th, hyp, tangent_heading)
+                self._score(cost, pool, cand, xy, hyp)
         chosen = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
         fallback = chosen < 0
         if not fallback:
@@ -535,9 +431,6 @@ class Planner:
             setpoint, chosen_path = self._fallback_step()
         self._last_yaw = setpoint.yaw_rate
         self._last_speed = setpoint.v
-        if pl.heading_ff_s > 0.0:
-            self._yaw_ff += (setpoint.yaw_rate - self._yaw_ff) * min(self.h / pl.heading_ff_s, 1.0)
-            self._yaw_ff = min(max(self._yaw_ff, -_FF_MAX), _FF_MAX)
         diag = PlanDiagnostics(
             safe_radius=safe_radius,
             line_angle=line,
@@ -554,32 +447,10 @@ class Planner:
         return setpoint, diag
 
     def _score(
-        self,
-        cost: np.ndarray,
-        mask: np.ndarray,
-        cand: CandidateSet,
-        xy: np.ndarray,
-        seg_len: np.ndarray,
-        th: np.ndarray,
-        hyp: HypothesisArrays,
-        tangent_heading: float,
+        self, cost: np.ndarray, mask: np.ndarray, cand: CandidateSet, xy: np.ndarray, hyp: HypothesisArrays
     ) -> None:
-        """cost[mask] = eq. (4) of those candidates, plus the terms added to it (_add_cost_terms)."""
-        cost[mask] = self.costs(xy[mask], cand.first_dv[mask], hyp, seg_len[mask])
-        self._add_cost_terms(cost, mask, cand, th, tangent_heading)
-
-    def _add_cost_terms(
-        self, cost: np.ndarray, mask: np.ndarray, cand: CandidateSet, th: np.ndarray, tangent_heading: float
-    ) -> None:
-        """Add the planner.gamma_yaw and planner.gamma_heading terms to cost[mask]."""
-        pl = self.params.planner
-        if pl.gamma_yaw > 0.0:
-            cost[mask] += pl.gamma_yaw * np.abs(cand.yaw[mask, 0] - self._last_yaw)
-        if pl.gamma_heading > 0.0:
-            # the candidate's final heading off the estimated tangent: damps the weave of filtered turns
-            cost[mask] += pl.gamma_heading * np.abs(
-                (th[mask, -1] - tangent_heading + math.pi) % (2 * math.pi) - math.pi
-            )
+        """cost[mask] = eq. (4) of those candidates."""
+        cost[mask] = self.costs(xy[mask], cand.first_dv[mask], hyp)
 
     def _through_turn_in_place(self, cand: CandidateSet, acc_b: np.ndarray, yaw_b: np.ndarray) -> None:
         """At rest: each backup (acc_b, yaw_b: (C, S), braking after the first sub-step) made to
@@ -666,33 +537,10 @@ class Planner:
 
     # -----------------------------------------------------------------------------------------
 
-    def cost_points(self, xy: np.ndarray, seg_len: np.ndarray | None) -> np.ndarray:
-        """Where eq. (4) is evaluated on each path (C, j_max, 2): the ends of the planning steps
-        or, with ``planner.cost_spacing_m``, the points j * spacing along the path (its end if it
-        is shorter)."""
-        pl = self.params.planner
-        if pl.cost_spacing_m <= 0.0 or seg_len is None:
-            return xy[:, self.n_sub :: self.n_sub][:, : pl.j_max]
-        cum = np.zeros((xy.shape[0], xy.shape[1]))
-        np.cumsum(seg_len, axis=1, out=cum[:, 1:])
-        want = pl.cost_spacing_m * np.arange(1, pl.j_max + 1)
-        pts = np.empty((xy.shape[0], pl.j_max, 2))
-        rows = np.arange(xy.shape[0])
-        last = xy.shape[1] - 1
-        for j, s_j in enumerate(want):
-            k = np.minimum((cum < s_j).sum(axis=1), last)  # first sample at or beyond s_j
-            k0 = np.maximum(k - 1, 0)
-            span = cum[rows, k] - cum[rows, k0]
-            f = np.where(span > 0.0, np.clip((s_j - cum[rows, k0]) / np.where(span > 0.0, span, 1.0), 0.0, 1.0), 1.0)
-            pts[:, j] = xy[rows, k0] + f[:, None] * (xy[rows, k] - xy[rows, k0])
-        return pts
-
-    def costs(
-        self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays, seg_len: np.ndarray | None = None
-    ) -> np.ndarray:
+    def costs(self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays) -> np.ndarray:
         """Eq. (4) for candidate paths xy (C, S+1, 2) with first-step speed changes (C,)."""
         pl = self.params.planner
-        pts = self.cost_points(xy, seg_len)  # (C, j_max, 2)
+        pts = xy[:, self.n_sub :: self.n_sub][:, : pl.j_max]  # (C, j_max, 2): the ends of the planning steps
         # distinct positions (a trajectory at rest repeats its last one); as complex numbers the
         # sort is the same lexicographic (x, y) order as np.unique(axis=0), several times faster
         flat = np.ascontiguousarray(pts).reshape(-1, 2).view(np.complex128).reshape(-1)

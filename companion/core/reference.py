@@ -326,33 +326,6 @@ def filter_profiles(raw, last, k, out):
         out[:, j] = w
 
 
-def rollout_track(
-    x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h, v_max, out_xy, out_len, out_v, out_th, out_yaw
-):
-    """Heading-tracking rollout, candidate by candidate, with the scalar closed form."""
-    c, s = acc.shape
-    for ci in range(c):
-        px_, py_, pt, pv = x, y, theta, v
-        out_xy[ci, 0] = px_, py_
-        out_v[ci, 0], out_th[ci, 0] = pv, pt
-        w_prev = last
-        for k in range(s):
-            a = acc[ci, k]
-            w = min(max(ff + gain * wrap(target[ci] + ff * (k * h) - pt), -yaw_max), yaw_max)
-            if jerk > 0.0:
-                vk = max(pv, min(max(pv + a * h, 0.0), v_max))
-                if vk > 0.0:
-                    step = jerk * h / vk
-                    w = min(max(w, w_prev - step), w_prev + step)
-            out_yaw[ci, k] = w
-            w_prev = w
-            nx, ny, nt, nv = advance(px_, py_, pt, pv, a, w, h, v_max)
-            out_len[ci, k] = _substep_length(pv, nv, a, h, v_max)
-            px_, py_, pt, pv = nx, ny, nt, nv
-            out_xy[ci, k + 1] = px_, py_
-            out_v[ci, k + 1], out_th[ci, k + 1] = pv, pt
-
-
 def check_safe_union(xy, seg_len, dx, dy, dr, out_safe):
     """Every sub-step inside at least one disk (the sub-step bound of check_constraints)."""
     ra = np.hypot(xy[:, :-1, 0, None] - dx, xy[:, :-1, 1, None] - dy)  # (C, S, M)
@@ -368,22 +341,6 @@ def check_safe_inward(xy, seg_len, dx, dy, dr, out_safe):
     within = np.all(0.5 * (ra + rb + seg_len[:, :, None]) <= dr, axis=1)  # (C, M)
     inward = rb[:, -1] <= ra[:, 0]
     out_safe[:] = out_safe | np.any(within & inward, axis=1)
-
-
-def slew_yaw(yaw, acc, v, h, v_max, last, jerk, out):
-    """Each sub-step's yaw rate clipped to within jerk * h / v_k of the one before (v_k: the
-    larger speed at the sub-step's ends)."""
-    c, s = yaw.shape
-    pv = np.full(c, float(v))
-    w = np.full(c, float(last))
-    for k in range(s):
-        nv = np.clip(pv + acc[:, k] * h, 0.0, v_max)
-        vk = np.maximum(pv, nv)
-        with np.errstate(divide="ignore"):
-            step = np.where(vk > 0.0, jerk * h / np.where(vk > 0.0, vk, 1.0), np.inf)
-        w = np.clip(yaw[:, k], w - step, w + step)
-        out[:, k] = w
-        pv = nv
 
 
 def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d_max, out_safe, out_conv, out_maxd):
