@@ -441,7 +441,7 @@ def test_the_yaw_filter_runs_along_whole_profiles_and_the_unfiltered_turns_come_
     assert np.abs(np.diff(cand.yaw[:L], axis=1)).max() <= k * 2 * veh.yaw_rate_max + 1e-12
     # at rest the filter is open (tau scales with v): no second set
     rest = planner.candidates(0.0, 0.0, math.pi / 2, 0.0)
-    assert rest.unfiltered is None
+    assert not rest.unfiltered.any()
     # planner.yaw_smoothing_room_m: with a safe radius below it, tau shrinks in proportion
     near = planner.candidates(v, 0.0, math.pi / 2, 0.0, safe_radius=0.4 * pl.yaw_smoothing_room_m)
     k_near = min(k / 0.4, 1.0)

@@ -1,19 +1,26 @@
 """Receding-horizon planner (paper sections III-B to III-D).
 
-Each control period it builds the candidate trajectories (eq. 7, 8, and rotate-in-place
-candidates at rest), rolls them out exactly (eq. 1), keeps those that satisfy the three
-constraints (safe disk, convergence half-disk, maximum distance), scores them with eq. (4) over
-the particles' boundary hypotheses and commands the first control period of the best. When none
-is feasible it keeps executing the previous probational trajectory, shifted by one period; that
-trajectory stays inside the previous safe disk and ends at rest, so it is safe (Prop. 4.1).
+Each control period :meth:`Planner.plan` runs six stages, each named by the paper's word:
 
-By default (planner.short_commit, planner.memory_m; README "The short commitment and the past
-readings' disks") a candidate is certified by its backup, its first control period followed by
-braking, which must stay inside the union of the current reading's disk and those of the
-readings of the last metres of path (or, planner.memory_inward, inside one of them without the
-margin and ending no farther from its centre); the fallback flies the stored backup. When a
-side flip reverses the travel direction at speed (planner.reverse_in_motion), the candidates are
-judged as holding their speed, so the vehicle turns around without stopping; backups unchanged.
+1. ``candidates``: the control sequences of eq. (7) and (8), plus rotate-in-place candidates at
+   rest (Assumption 3.1);
+2. ``rollout``: each rolled out exactly (eq. 1);
+3. ``certify``: the three constraints, the safe disk (on each candidate's backup), the
+   convergence half-disk and the maximum distance d_max;
+4. ``score``: eq. (4) over the particles' boundary hypotheses, for the feasible candidates;
+5. ``select``: the cheapest;
+6. ``commit``: its first control period is commanded and its backup stored. When none is
+   feasible the planner keeps executing the previous backup, shifted by one period; it stays
+   inside the free space that certified it and ends at rest, so it is safe (Prop. 4.1).
+
+The backup (companion/DESIGN.md §4 and §5). In the paper a candidate is its own backup: the
+whole candidate must stay in the current reading's safe disk. By default (planner.short_commit)
+the backup is the candidate's first control period followed by braking at u_sp, and it may use
+the disks that the readings of the last metres of path proved free as well (planner.memory_m;
+planner.memory_inward certifies, besides, a backup inside one of them without the margin that
+ends no farther from its centre). When a side flip reverses the travel direction at speed
+(planner.reverse_in_motion), the candidates are judged as holding their speed, so the vehicle
+turns around without stopping; the backups are unchanged.
 
 Time grid: candidates are control sequences over S = j_max * n sub-steps of h = control_period
 seconds (n = dt_plan / control_period), so the first sub-step is exactly what is executed and
@@ -25,6 +32,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -45,20 +53,94 @@ def _tile(a: np.ndarray, n: int) -> np.ndarray:
 
 @dataclass
 class CandidateSet:
-    """Control sequences of all candidates. acc, yaw: (C, S); first_dv, lam: (C,)."""
+    """Control sequences of all candidates. acc, yaw: (C, S); first_dv, lam, unfiltered: (C,);
+    the distinct yaw-rate profiles (P, S) and each candidate's row in them (C,):
+    yaw = profiles[row]."""
 
     acc: np.ndarray
     yaw: np.ndarray
     first_dv: np.ndarray
-    lam: np.ndarray
-    unfiltered: np.ndarray | None = None  # (C,) True for eq. (8)'s unfiltered turns (planner.yaw_smoothing_fallback)
-    # the distinct yaw-rate profiles (P, S) and each candidate's row in them (C,): yaw = profiles[row]
-    profiles: np.ndarray | None = None
-    row: np.ndarray | None = None
+    lam: np.ndarray  # eq. (8)'s Lambda, NaN for the moves at rest
+    unfiltered: np.ndarray  # True for eq. (8)'s unfiltered turns (planner.yaw_smoothing_fallback)
+    profiles: np.ndarray
+    row: np.ndarray
+
+
+@dataclass
+class Paths:
+    """Rolled-out candidates: positions xy (C, S+1, 2), path length per sub-step seg_len (C, S),
+    speed v and heading theta (C, S+1)."""
+
+    xy: np.ndarray
+    seg_len: np.ndarray
+    v: np.ndarray
+    theta: np.ndarray
+
+    @staticmethod
+    def empty(c: int, s: int) -> Paths:
+        return Paths(np.empty((c, s + 1, 2)), np.empty((c, s)), np.empty((c, s + 1)), np.empty((c, s + 1)))
+
+
+@dataclass
+class Situation:
+    """What this period's plan starts from: the pose (v clipped to [0, v_max], 0 when planned
+    from rest), the reading's safe radius, the convergence line at ``line`` through the vehicle
+    with the travel direction (tx, ty) along it, and the disks a backup may use (centres dx, dy,
+    radii dr; the current reading's first)."""
+
+    x: float
+    y: float
+    theta: float
+    v: float
+    safe_radius: float
+    line: float
+    tx: float
+    ty: float
+    disks: tuple[np.ndarray, np.ndarray, np.ndarray]
+    escape: tuple[float, float] | None  # (heading, room in m) toward the roomiest past disk, at rest
+    nearest: tuple[float, float]  # c of the d_max constraint: the mean of the particles' nearest points
+
+    @property
+    def at_rest(self) -> bool:
+        return self.v < _REST_SPEED
+
+    @property
+    def tangent_heading(self) -> float:
+        return math.atan2(self.ty, self.tx)
+
+    @property
+    def away_heading(self) -> float:
+        return math.atan2(-math.sin(self.line), -math.cos(self.line))
+
+
+@dataclass
+class Backups:
+    """Each candidate's backup, the trajectory that certifies it: its controls acc, yaw (C, S)
+    and paths. ``flown``: these are what the fallback flies (False: checked straight, see
+    :meth:`Planner.backups`)."""
+
+    acc: np.ndarray
+    yaw: np.ndarray
+    paths: Paths
+    flown: bool
+
+
+@dataclass
+class Certificate:
+    """The constraints' verdict on every candidate (C,), the backups that certified them, and
+    the paths eq. (4) scores (the candidates, or after a reversal the candidates holding their
+    speed)."""
+
+    safe: np.ndarray
+    feasible: np.ndarray
+    pool: np.ndarray  # the candidates scored: the feasible ones, or the recovery moves
+    recovery: bool
+    backups: Backups
+    scored: Paths
 
 
 class Planner:
-    def __init__(self, params: Params, kern=kernels):
+    def __init__(self, params: Params, kern: Any = kernels):
         self.kern = kern  # companion.core.kernels (compiled) or companion.core.reference (plain numpy)
         self.params = params
         pl = params.planner
@@ -108,12 +190,50 @@ class Planner:
         self._last_pose = None
         self._periods = 1
 
-    def yaw_profiles(self) -> tuple[np.ndarray, np.ndarray]:
-        """Yaw-rate sequences of eq. (8)'s turns (L, S) and their Lambda (L,), the same every period."""
-        return self._yaw_moving, self._lams
+    # -----------------------------------------------------------------------------------------
+    # the plan
+
+    def plan(
+        self, x: float, y: float, theta: float, v: float, d_meas: float, est: Estimate, hyp: HypothesisArrays
+    ) -> tuple[Setpoint, PlanDiagnostics]:
+        """Choose the next setpoint. ``hyp`` gives the polylines and the nearest-point views."""
+        s = self.situation(x, y, theta, v, d_meas, est)
+        cand = self.candidates(s.v, s.tangent_heading, s.away_heading, theta, s.safe_radius, s.escape)
+        paths = self.rollout(s, cand.acc, cand)
+        cert = self.certify(s, cand, paths)
+        cost = self.score(s, cand, cert, hyp)
+        chosen = self.select(cost)
+        return self.commit(s, cand, cert, cost, chosen)
+
+    def situation(self, x: float, y: float, theta: float, v: float, d_meas: float, est: Estimate) -> Situation:
+        """The pose, the reading's safe disk (d_meas - Delta_d_meas - d0), the convergence line
+        (theta + mean alpha) and the disks a backup may use (recorded for the next periods)."""
+        params = self.params
+        pl, veh = params.planner, params.vehicle
+        v = min(max(v, 0.0), veh.v_max)
+        safe_radius = d_meas - params.estimator.delta_d_meas - veh.d0
+        line = theta + est.alpha_mean
+        g = params.gamma_trans
+        tx, ty = g * math.sin(line), -g * math.cos(line)  # travel direction along the boundary
+        if v < pl.rest_speed and self._last_speed == 0.0:
+            # asked to stop and about stopped: at rest (planner.rest_speed), also for the past
+            # disks, which then count any movement of the pose as unexplained
+            v = 0.0
+        escape = None
+        if pl.short_commit and pl.memory_m > 0.0:
+            disks = self._memory_disks(x, y, theta, v, safe_radius)
+            escape = self._escape(x, y, *disks)
+        else:
+            disks = (np.array([x]), np.array([y]), np.array([safe_radius]))
+        nearest = (est.nearest_mean_x, est.nearest_mean_y)
+        return Situation(x, y, theta, v, safe_radius, line, tx, ty, disks, escape, nearest)
 
     # -----------------------------------------------------------------------------------------
     # candidates
+
+    def yaw_profiles(self) -> tuple[np.ndarray, np.ndarray]:
+        """Yaw-rate sequences of eq. (8)'s turns (L, S) and their Lambda (L,), the same every period."""
+        return self._yaw_moving, self._lams
 
     def first_step_changes(self, v: float) -> np.ndarray:
         """Speed changes over the first planning step: eq. (7) plus the configured extras."""
@@ -136,49 +256,78 @@ class Planner:
         safe_radius: float = math.inf,
         escape: tuple[float, float] | None = None,
     ) -> CandidateSet:
-        """Every candidate of this period; ``escape`` = (heading, room in m) adds, at rest, the
-        rotate-then-perturb moves toward the past disk with the most room (planner.memory_m)."""
-        pl, veh = self.params.planner, self.params.vehicle
+        """Every candidate of this period: every (first-step change, turn) pair (eq. 7, 8), and
+        at rest the rotate-then-perturb moves; ``escape`` = (heading, room in m) adds, at rest,
+        those toward the past disk with the most room (planner.memory_m)."""
+        pl = self.params.planner
         n, S = self.n_sub, self.S
         dvs = self.first_step_changes(v)
-        # every (first-step change, profile) pair, first-step change major: acc (D, S) x yaw (L, S)
+        yaw, lams, unfiltered = self._turn_profiles(v, safe_radius)
+        # first-step change major: acc (D, S) x yaw (L, S)
         acc = np.full((dvs.size, S), -pl.u_sp)
         acc[:, :n] = (dvs / pl.dt_plan)[:, None]
-        raw, lams = self.yaw_profiles()  # read only: eq. (8)'s profiles are shared between periods
-        yaw_moving = raw.copy()
-        unfiltered = None
-        if pl.yaw_smoothing_s > 0.0:
-            # the first control period turns toward the profile's rate by h / tau of the way,
-            # tau scaled by v / v_max: what a lag costs is the distance flown meanwhile, so at
-            # low speed (a corner, near a wall) the turn is hardly delayed
-            tau = pl.yaw_smoothing_s * v / veh.v_max
-            if pl.yaw_smoothing_room_m > 0.0:
-                # near a wall (a small safe disk) the filter opens: a turn that waits costs room
-                tau *= min(max(safe_radius, 0.0) / pl.yaw_smoothing_room_m, 1.0)
-            k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
-            if pl.yaw_smoothing_profile:
-                # the same filter along the whole profile (planner.yaw_smoothing_profile)
-                self.kern.filter_profiles(raw, self._last_yaw, k, yaw_moving)
-            else:
-                yaw_moving[:, 0] = self._last_yaw + (yaw_moving[:, 0] - self._last_yaw) * k
-            if pl.yaw_smoothing_fallback and k < 1.0:
-                # eq. (8)'s unfiltered turns besides (planner.yaw_smoothing_fallback)
-                yaw_moving = np.concatenate([yaw_moving, raw])
-                unfiltered = np.repeat([False, True], lams.size)
-                lams = np.concatenate([lams, lams])
+        L = lams.size
         moving = CandidateSet(
-            np.repeat(acc, lams.size, axis=0),
-            _tile(yaw_moving, dvs.size),
-            np.repeat(dvs, lams.size),
+            np.repeat(acc, L, axis=0),
+            _tile(yaw, dvs.size),
+            np.repeat(dvs, L),
             _tile(lams, dvs.size),
+            _tile(unfiltered, dvs.size),
+            yaw,
+            _tile(np.arange(L), dvs.size),
         )
-        moving.profiles, moving.row = yaw_moving, _tile(np.arange(lams.size), dvs.size)
-        if unfiltered is not None:
-            moving.unfiltered = _tile(unfiltered, dvs.size)
         if v >= _REST_SPEED:
             return moving
-        acc_list, yaw_list, dv_list, lam_list = [], [], [], []
-        # Assumption 3.1: rotate in place, then equal and opposite accelerations (a forward perturbation)
+        rest_acc, rest_yaw = self._rest_moves(tangent_heading, away_heading, theta, safe_radius, escape)
+        k = len(rest_acc)
+        return CandidateSet(
+            np.concatenate([moving.acc, rest_acc]),
+            np.concatenate([moving.yaw, rest_yaw]),
+            np.concatenate([moving.first_dv, np.zeros(k)]),
+            np.concatenate([moving.lam, np.full(k, np.nan)]),
+            np.concatenate([moving.unfiltered, np.zeros(k, dtype=np.bool_)]),
+            np.concatenate([yaw, rest_yaw]),
+            np.concatenate([moving.row, L + np.arange(k)]),
+        )
+
+    def _turn_profiles(self, v: float, safe_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The moving candidates' yaw-rate profiles (P, S), their Lambda and whether each is one
+        of eq. (8)'s unfiltered turns (P,): eq. (8)'s turns, or with planner.yaw_smoothing_s
+        their filtered form, then (planner.yaw_smoothing_fallback) eq. (8)'s own besides."""
+        pl, veh = self.params.planner, self.params.vehicle
+        raw, lams = self.yaw_profiles()  # read only: eq. (8)'s profiles are shared between periods
+        yaw = raw.copy()
+        if pl.yaw_smoothing_s <= 0.0:
+            return yaw, lams, np.zeros(lams.size, dtype=np.bool_)
+        # the first control period turns toward the profile's rate by h / tau of the way, tau
+        # scaled by v / v_max: what a lag costs is the distance flown meanwhile, so at low speed
+        # (a corner, near a wall) the turn is hardly delayed
+        tau = pl.yaw_smoothing_s * v / veh.v_max
+        if pl.yaw_smoothing_room_m > 0.0:
+            # near a wall (a small safe disk) the filter opens: a turn that waits costs room
+            tau *= min(max(safe_radius, 0.0) / pl.yaw_smoothing_room_m, 1.0)
+        k = min(self.h / tau, 1.0) if tau > 0.0 else 1.0
+        if pl.yaw_smoothing_profile:
+            self.kern.filter_profiles(raw, self._last_yaw, k, yaw)  # along the whole profile
+        else:
+            yaw[:, 0] = self._last_yaw + (yaw[:, 0] - self._last_yaw) * k
+        if pl.yaw_smoothing_fallback and k < 1.0:
+            return np.concatenate([yaw, raw]), np.concatenate([lams, lams]), np.repeat([False, True], lams.size)
+        return yaw, lams, np.zeros(lams.size, dtype=np.bool_)
+
+    def _rest_moves(
+        self,
+        tangent_heading: float,
+        away_heading: float,
+        theta: float,
+        safe_radius: float,
+        escape: tuple[float, float] | None,
+    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """At rest (Assumption 3.1): rotate in place toward a heading, then equal and opposite
+        accelerations (a forward perturbation). Returns the controls acc, yaw (S,) of each."""
+        pl, veh = self.params.planner, self.params.vehicle
+        n, S = self.n_sub, self.S
+        acc_list, yaw_list = [], []
         bases = [(tangent_heading, _REST_OFFSETS, safe_radius), (away_heading, _REST_OFFSETS, safe_radius)]
         if escape is not None:
             bases.append((escape[0], _ESCAPE_OFFSETS, escape[1]))
@@ -187,7 +336,7 @@ class Planner:
                 dpsi = kernels.wrap(base + off - theta)
                 n_rot = int(math.ceil(abs(dpsi) / (veh.yaw_rate_max * self.h) - 1e-9))
                 # the paper's perturbation (u_sp), half of it, and one sized to fit the safe disk
-                # (it travels u dt^2, so near a wall it can still move; see README "Departures")
+                # (it travels u dt^2, so near a wall it can still move; planner.fit_perturbation)
                 fit = min(max(0.8 * room / pl.dt_plan**2, 0.01 * pl.u_sp), pl.u_sp)
                 for u in (pl.u_sp, 0.5 * pl.u_sp, fit) if pl.fit_perturbation else (pl.u_sp,):
                     acc = np.full(S, -u)
@@ -198,259 +347,136 @@ class Planner:
                     acc[n_rot : n_rot + n] = u
                     acc_list.append(acc)
                     yaw_list.append(yaw)
-                    dv_list.append(0.0)
-                    lam_list.append(np.nan)
-        none = np.zeros(len(acc_list), dtype=np.bool_)
-        unfiltered = None if moving.unfiltered is None else np.concatenate([moving.unfiltered, none])
-        profiles = row = None
-        if moving.row is not None:
-            profiles = np.concatenate([moving.profiles, yaw_list])
-            row = np.concatenate([moving.row, moving.profiles.shape[0] + np.arange(len(yaw_list))])
-        return CandidateSet(
-            np.concatenate([moving.acc, acc_list]),
-            np.concatenate([moving.yaw, yaw_list]),
-            np.concatenate([moving.first_dv, dv_list]),
-            np.concatenate([moving.lam, lam_list]),
-            unfiltered,
-            profiles,
-            row,
-        )
-
-    def _rollout_yaw(self, x, y, theta, v, acc, cand: CandidateSet, xy, seg_len, vv, th) -> None:
-        """Roll out the candidates with the controls ``acc`` and their yaw rates, each profile's
-        series computed once (eq. 8's turns are shared by every first-step change)."""
-        self.kern.rollout_rows(
-            x, y, theta, v, acc, cand.profiles, cand.row, self.h, self.params.vehicle.v_max, xy, seg_len, vv, th
-        )
+        return acc_list, yaw_list
 
     # -----------------------------------------------------------------------------------------
+    # rollout
 
-    def plan(
-        self, x: float, y: float, theta: float, v: float, d_meas: float, est: Estimate, hyp: HypothesisArrays
-    ) -> tuple[Setpoint, PlanDiagnostics]:
-        """Choose the next setpoint. ``hyp`` gives the polylines and the nearest-point views."""
-        params = self.params
-        pl, veh = params.planner, params.vehicle
-        g = params.gamma_trans
-        v = min(max(v, 0.0), veh.v_max)
-        safe_radius = d_meas - params.estimator.delta_d_meas - veh.d0
-        line = theta + est.alpha_mean
-        ux, uy = math.cos(line), math.sin(line)
-        tx, ty = g * uy, -g * ux  # travel direction along the boundary
-        tangent_heading = math.atan2(ty, tx)
-        away_heading = math.atan2(-uy, -ux)
-        memory = pl.short_commit and pl.memory_m > 0.0
-        escape = None
-        if v < pl.rest_speed and self._last_speed == 0.0:
-            # asked to stop and about stopped: at rest (planner.rest_speed), also for the past
-            # disks, which then count any movement of the pose as unexplained
-            v = 0.0
-        if memory:
-            dx, dy, dr = self._memory_disks(x, y, theta, v, safe_radius)
-            escape = self._escape(x, y, dx, dy, dr)
-        cand = self.candidates(v, tangent_heading, away_heading, theta, safe_radius, escape)
-        C = cand.acc.shape[0]
-        xy = np.empty((C, self.S + 1, 2))
-        seg_len = np.empty((C, self.S))
-        vv = np.empty((C, self.S + 1))
-        th = np.empty((C, self.S + 1))
-        self._rollout_yaw(x, y, theta, v, cand.acc, cand, xy, seg_len, vv, th)
-        safe = np.empty(C, dtype=np.bool_)
-        conv = np.empty(C, dtype=np.bool_)
-        maxd = np.empty(C, dtype=np.bool_)
-        if pl.short_commit:
-            # the backup: the candidate's first control period, then braking at u_sp at once;
-            # it alone must stay in certified free space, the candidate itself is judged by
-            # convergence, d_max and eq. (4). With the past disks it is checked as flown (the
-            # first period's yaw rate held while braking) against the union of the current
-            # disk and the past ones (_memory_disks). Without, it is checked straight: a
-            # straight path from the vehicle passes the disk check iff its length fits, and any
-            # turn at the same speeds stays within that length of the start, so the backup
-            # flown (which keeps turning) is inside the safe disk too.
-            acc_b = np.full_like(cand.acc, -pl.u_sp)
-            acc_b[:, 0] = cand.acc[:, 0]
-            yaw_b = np.repeat(cand.yaw[:, :1], self.S, axis=1) if memory else np.zeros_like(cand.yaw)
-            if memory and pl.memory_inward and v < _REST_SPEED:
-                # at rest a turn in place moves nothing, so a backup that only turns would
-                # certify a plan that cannot go on: the backup follows the candidate through
-                # its turn in place and its first moving period, then brakes
-                self._through_turn_in_place(cand, acc_b, yaw_b)
-            xy_b, len_b, vv_b, th_b = np.empty_like(xy), np.empty_like(seg_len), np.empty_like(vv), np.empty_like(th)
-            self.kern.rollout(x, y, theta, v, acc_b, yaw_b, self.h, veh.v_max, xy_b, len_b, vv_b, th_b)
-            unused = np.empty(C, dtype=np.bool_)
-            if memory:
-                self.kern.check_safe_union(xy_b, len_b, dx, dy, dr - pl.memory_margin_m, safe)
-                if pl.memory_inward:
-                    self.kern.check_safe_inward(xy_b, len_b, dx, dy, dr, safe)
-            else:
-                self.kern.check_constraints(
-                    xy_b,
-                    len_b,
-                    x,
-                    y,
-                    safe_radius,
-                    tx,
-                    ty,
-                    pl.d_dec,
-                    est.nearest_mean_x,
-                    est.nearest_mean_y,
-                    math.inf,
-                    safe,
-                    unused,
-                    unused,
-                )
-            self.kern.check_constraints(
-                xy,
-                seg_len,
-                x,
-                y,
-                math.inf,
-                tx,
-                ty,
-                pl.d_dec,
-                est.nearest_mean_x,
-                est.nearest_mean_y,
-                pl.d_max,
-                unused,
-                conv,
-                maxd,
-            )
-        else:
-            self.kern.check_constraints(
-                xy,
-                seg_len,
-                x,
-                y,
-                safe_radius,
-                tx,
-                ty,
-                pl.d_dec,
-                est.nearest_mean_x,
-                est.nearest_mean_y,
-                pl.d_max,
-                safe,
-                conv,
-                maxd,
-            )
-        feasible = safe & conv & maxd
-        if pl.short_commit and pl.reverse_in_motion and v >= _REST_SPEED and safe.any() and not (conv & maxd).any():
+    def rollout(self, s: Situation, acc: np.ndarray, cand: CandidateSet) -> Paths:
+        """The candidates flown with the controls ``acc`` and their yaw rates (eq. 1), each
+        profile's series computed once (eq. 8's turns are shared by every first-step change)."""
+        out = Paths.empty(acc.shape[0], self.S)
+        self.kern.rollout_rows(
+            s.x,
+            s.y,
+            s.theta,
+            s.v,
+            acc,
+            cand.profiles,
+            cand.row,
+            self.h,
+            self.params.vehicle.v_max,
+            out.xy,
+            out.seg_len,
+            out.v,
+            out.theta,
+        )
+        return out
+
+    # -----------------------------------------------------------------------------------------
+    # certify
+
+    def certify(self, s: Situation, cand: CandidateSet, paths: Paths) -> Certificate:
+        """The three constraints: each candidate's backup in certified free space (safety), the
+        candidate itself in the convergence half-disk and within d_max of the estimated nearest
+        point. Then which candidates eq. (4) scores: the feasible ones (the unfiltered turns
+        only when no filtered one is), or at rest with none feasible the recovery moves."""
+        pl = self.params.planner
+        backups = self.backups(s, cand, paths)
+        safe = self.safe(s, backups.paths)
+        conv, maxd = self.converges(s, paths)
+        scored = paths
+        if pl.short_commit and pl.reverse_in_motion and not s.at_rest and safe.any() and not (conv & maxd).any():
             # the travel direction reversed (a side flip between two walls about equally near):
             # no candidate that brakes after its first planning step can come back past the
             # vehicle, so judge the same candidates as holding their speed after it; the
             # backups, which alone certify safety, are unchanged
-            acc_h = cand.acc.copy()
-            acc_h[:, self.n_sub :] = 0.0
-            xy_h, len_h, vv_h, th_h = np.empty_like(xy), np.empty_like(seg_len), np.empty_like(vv), np.empty_like(th)
-            self._rollout_yaw(x, y, theta, v, acc_h, cand, xy_h, len_h, vv_h, th_h)
-            self.kern.check_constraints(
-                xy_h,
-                len_h,
-                x,
-                y,
-                math.inf,
-                tx,
-                ty,
-                pl.d_dec,
-                est.nearest_mean_x,
-                est.nearest_mean_y,
-                pl.d_max,
-                unused,
-                conv,
-                maxd,
-            )
-            if (safe & conv & maxd).any():
-                xy, seg_len = xy_h, len_h
-                feasible = safe & conv & maxd
+            held_acc = cand.acc.copy()
+            held_acc[:, self.n_sub :] = 0.0
+            held = self.rollout(s, held_acc, cand)
+            conv_h, maxd_h = self.converges(s, held)
+            if (safe & conv_h & maxd_h).any():
+                scored, conv, maxd = held, conv_h, maxd_h
                 self.reversals += 1
-        if cand.unfiltered is not None and (feasible & ~cand.unfiltered).any():
-            # the unfiltered turns only when no filtered candidate is feasible
-            feasible &= ~cand.unfiltered
-        cost = np.full(C, np.inf)
-        recovery = False
-        pool = feasible
-        if not feasible.any() and pl.recovery and v < _REST_SPEED:
+        feasible = safe & conv & maxd
+        if (feasible & ~cand.unfiltered).any():
+            feasible &= ~cand.unfiltered  # the unfiltered turns only when no filtered candidate is feasible
+        pool, recovery = feasible, False
+        if not feasible.any() and pl.recovery and s.at_rest:
             # at rest with no convergent move: allow a safe move that ignores convergence (recovery)
-            pool = safe & maxd & (np.abs(xy[:, -1] - [x, y]).sum(axis=1) > 1e-6)
+            pool = safe & maxd & (np.abs(scored.xy[:, -1] - [s.x, s.y]).sum(axis=1) > 1e-6)
             recovery = bool(pool.any())
-        if pool.any():
-            if (
-                pl.steer_at_hold
-                and v >= _REST_SPEED
-                and (hold := pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)).any()
-            ):
-                # the turn is the one eq. (4) prefers among the feasible candidates that hold the
-                # speed, the first-step change then the best feasible one with that turn: which
-                # changes of speed the noisy reading's disk allows no longer swings the turn. Only
-                # those candidates are scored (each candidate's cost is its own, whatever else is
-                # scored with it); the feasible ones with other turns keep an infinite cost.
-                # The other changes of the last period's turn are scored with them (usually the
-                # turn is kept, and one call of the cost kernel costs less than two)
-                guess = pool & ~hold & (cand.lam == self._last_lam)
-                self._score(cost, hold | guess, cand, xy, hyp)
-                lam = cand.lam[hold][np.argmin(cost[hold])]
-                cost[(hold | guess) & (cand.lam != lam)] = np.inf
-                rest = pool & ~hold & ~guess & (cand.lam == lam)
-                if rest.any():
-                    self._score(cost, rest, cand, xy, hyp)
-                self._last_lam = lam
-            else:
-                self._score(cost, pool, cand, xy, hyp)
-        chosen = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
-        fallback = chosen < 0
-        if not fallback:
-            # the trajectory executed from now on if nothing else is feasible: the backup
-            if memory:
-                self._prev_v, self._prev_yaw, self._prev_xy = (
-                    vv_b[chosen].copy(),
-                    yaw_b[chosen].copy(),
-                    xy_b[chosen].copy(),
-                )
-            elif pl.short_commit:
-                yaw_b = np.full((1, self.S), cand.yaw[chosen, 0])
-                xy_b, len_b, vv_b, th_b = (
-                    np.empty((1, self.S + 1, 2)),
-                    np.empty((1, self.S)),
-                    np.empty((1, self.S + 1)),
-                    np.empty((1, self.S + 1)),
-                )
-                self.kern.rollout(
-                    x, y, theta, v, acc_b[chosen : chosen + 1], yaw_b, self.h, veh.v_max, xy_b, len_b, vv_b, th_b
-                )
-                self._prev_v, self._prev_yaw, self._prev_xy = vv_b[0].copy(), yaw_b[0].copy(), xy_b[0].copy()
-            else:
-                self._prev_v = vv[chosen].copy()
-                self._prev_yaw = cand.yaw[chosen].copy()
-                self._prev_xy = xy[chosen].copy()
-            self._prev_k = 1  # next period starts at sample 1 of this trajectory
-            if recovery:
-                self.recoveries += 1
-            setpoint = Setpoint(float(self._prev_v[1]), float(cand.yaw[chosen, 0]))
-            chosen_path = self._prev_xy
-        else:
-            self.fallbacks += 1
-            setpoint, chosen_path = self._fallback_step()
-        self._last_yaw = setpoint.yaw_rate
-        self._last_speed = setpoint.v
-        diag = PlanDiagnostics(
-            safe_radius=safe_radius,
-            line_angle=line,
-            candidate_first_dv=cand.first_dv,
-            candidate_lambda=cand.lam,
-            candidate_cost=cost,
-            candidate_feasible=feasible,
-            candidate_paths=xy,
-            chosen=chosen,
-            chosen_path=chosen_path,
-            fallback=fallback,
-            recovery=recovery,
-        )
-        return setpoint, diag
+        return Certificate(safe, feasible, pool, recovery, backups, scored)
 
-    def _score(
-        self, cost: np.ndarray, mask: np.ndarray, cand: CandidateSet, xy: np.ndarray, hyp: HypothesisArrays
-    ) -> None:
-        """cost[mask] = eq. (4) of those candidates."""
-        cost[mask] = self.costs(xy[mask], cand.first_dv[mask], hyp)
+    def backups(self, s: Situation, cand: CandidateSet, paths: Paths) -> Backups:
+        """Each candidate's backup. In the paper the candidate is its own backup. With
+        planner.short_commit it is the candidate's first control period, then braking at u_sp
+        at once: with the past disks checked as flown (the first period's yaw rate held while
+        braking); without them checked straight, since a straight path from the vehicle passes
+        the disk check iff its length fits and any turn at the same speeds stays within that
+        length of the start, so the backup flown (which keeps turning) is inside the safe disk
+        too."""
+        pl = self.params.planner
+        if not pl.short_commit:
+            return Backups(cand.acc, cand.yaw, paths, True)
+        acc = np.full_like(cand.acc, -pl.u_sp)
+        acc[:, 0] = cand.acc[:, 0]
+        if pl.memory_m <= 0.0:
+            yaw = np.zeros_like(cand.yaw)
+            return Backups(acc, yaw, self.rollout_controls(s, acc, yaw), False)
+        yaw = np.repeat(cand.yaw[:, :1], self.S, axis=1)
+        if pl.memory_inward and s.at_rest:
+            # at rest a turn in place moves nothing, so a backup that only turns would certify a
+            # plan that cannot go on: the backup follows the candidate through its turn in place
+            # and its first moving period, then brakes
+            self._through_turn_in_place(cand, acc, yaw)
+        return Backups(acc, yaw, self.rollout_controls(s, acc, yaw), True)
+
+    def rollout_controls(self, s: Situation, acc: np.ndarray, yaw: np.ndarray) -> Paths:
+        """Trajectories flown with their own controls acc, yaw (C, S), row by row (the backups)."""
+        out = Paths.empty(acc.shape[0], self.S)
+        self.kern.rollout(
+            s.x, s.y, s.theta, s.v, acc, yaw, self.h, self.params.vehicle.v_max, out.xy, out.seg_len, out.v, out.theta
+        )
+        return out
+
+    def safe(self, s: Situation, backups: Paths) -> np.ndarray:
+        """Safety: each backup inside the union of the disks proved free (the current reading's,
+        and with planner.memory_m the past readings'), memory_margin_m inside them; with
+        planner.memory_inward also inside one of them without the margin and ending no farther
+        from its centre than it starts."""
+        pl = self.params.planner
+        dx, dy, dr = s.disks
+        memory = pl.short_commit and pl.memory_m > 0.0
+        safe = np.empty(backups.xy.shape[0], dtype=np.bool_)
+        self.kern.check_safe_union(backups.xy, backups.seg_len, dx, dy, dr - pl.memory_margin_m if memory else dr, safe)
+        if memory and pl.memory_inward:
+            self.kern.check_safe_inward(backups.xy, backups.seg_len, dx, dy, dr, safe)
+        return safe
+
+    def converges(self, s: Situation, paths: Paths) -> tuple[np.ndarray, np.ndarray]:
+        """Convergence (the half-disk toward the travel direction, less the d_dec strip) and the
+        maximum distance d_max from the estimated nearest point, of every path."""
+        pl = self.params.planner
+        c = paths.xy.shape[0]
+        conv, maxd, unused = np.empty(c, dtype=np.bool_), np.empty(c, dtype=np.bool_), np.empty(c, dtype=np.bool_)
+        self.kern.check_constraints(
+            paths.xy,
+            paths.seg_len,
+            s.x,
+            s.y,
+            math.inf,
+            s.tx,
+            s.ty,
+            pl.d_dec,
+            s.nearest[0],
+            s.nearest[1],
+            pl.d_max,
+            unused,
+            conv,
+            maxd,
+        )
+        return conv, maxd
 
     def _through_turn_in_place(self, cand: CandidateSet, acc_b: np.ndarray, yaw_b: np.ndarray) -> None:
         """At rest: each backup (acc_b, yaw_b: (C, S), braking after the first sub-step) made to
@@ -463,6 +489,122 @@ class Planner:
             acc_b[c, : r + 1] = cand.acc[c, : r + 1]
             yaw_b[c, : r + 1] = cand.yaw[c, : r + 1]
             yaw_b[c, r + 1 :] = cand.yaw[c, r]
+
+    # -----------------------------------------------------------------------------------------
+    # score, select
+
+    def score(self, s: Situation, cand: CandidateSet, cert: Certificate, hyp: HypothesisArrays) -> np.ndarray:
+        """Eq. (4) of the candidates in the pool, +inf elsewhere (C,). With planner.steer_at_hold
+        (moving, some candidate that holds its speed feasible) only those that can be chosen."""
+        cost = np.full(cand.acc.shape[0], np.inf)
+        pool = cert.pool
+        if not pool.any():
+            return cost
+        hold = pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)
+        if self.params.planner.steer_at_hold and not s.at_rest and hold.any():
+            self._steer_at_hold(cost, pool, hold, cand, cert.scored, hyp)
+        else:
+            cost[pool] = self.costs(cert.scored.xy[pool], cand.first_dv[pool], hyp)
+        return cost
+
+    def _steer_at_hold(
+        self,
+        cost: np.ndarray,
+        pool: np.ndarray,
+        hold: np.ndarray,
+        cand: CandidateSet,
+        paths: Paths,
+        hyp: HypothesisArrays,
+    ) -> None:
+        """planner.steer_at_hold: the turn is the one eq. (4) prefers among the feasible
+        candidates that hold the speed (``hold``), the first-step change then the best feasible
+        one with that turn, so which changes of speed the noisy reading's disk allows no longer
+        swings the turn. Only those candidates are scored (each candidate's cost is its own,
+        whatever else is scored with it); the feasible ones with other turns keep an infinite
+        cost. The other changes of the last period's turn are scored with the held ones (usually
+        the turn is kept, and one call of the cost kernel costs less than two)."""
+        guess = pool & ~hold & (cand.lam == self._last_lam)
+        first = hold | guess
+        cost[first] = self.costs(paths.xy[first], cand.first_dv[first], hyp)
+        lam = cand.lam[hold][np.argmin(cost[hold])]
+        cost[first & (cand.lam != lam)] = np.inf
+        rest = pool & ~first & (cand.lam == lam)
+        if rest.any():
+            cost[rest] = self.costs(paths.xy[rest], cand.first_dv[rest], hyp)
+        self._last_lam = lam
+
+    @staticmethod
+    def select(cost: np.ndarray) -> int:
+        """The cheapest candidate, -1 when none is feasible."""
+        return int(np.argmin(cost)) if np.isfinite(cost).any() else -1
+
+    # -----------------------------------------------------------------------------------------
+    # commit
+
+    def commit(
+        self, s: Situation, cand: CandidateSet, cert: Certificate, cost: np.ndarray, chosen: int
+    ) -> tuple[Setpoint, PlanDiagnostics]:
+        """Command the chosen candidate's first control period and store its backup, the
+        trajectory executed from now on if nothing else is feasible; or, with none chosen, fly
+        the next period of the stored one (the fallback)."""
+        if chosen >= 0:
+            v_b, yaw_b, xy_b = self._backup_flown(s, cand, cert.backups, chosen)
+            self._prev_v, self._prev_yaw, self._prev_xy = v_b, yaw_b, xy_b
+            self._prev_k = 1  # next period starts at sample 1 of this trajectory
+            if cert.recovery:
+                self.recoveries += 1
+            setpoint = Setpoint(float(v_b[1]), float(cand.yaw[chosen, 0]))
+            chosen_path = xy_b
+        else:
+            self.fallbacks += 1
+            setpoint, chosen_path = self._fallback_step()
+        self._last_yaw = setpoint.yaw_rate
+        self._last_speed = setpoint.v
+        diag = PlanDiagnostics(
+            safe_radius=s.safe_radius,
+            line_angle=s.line,
+            candidate_first_dv=cand.first_dv,
+            candidate_lambda=cand.lam,
+            candidate_cost=cost,
+            candidate_feasible=cert.feasible,
+            candidate_paths=cert.scored.xy,
+            chosen=chosen,
+            chosen_path=chosen_path,
+            fallback=chosen < 0,
+            recovery=cert.recovery,
+        )
+        return setpoint, diag
+
+    def _backup_flown(
+        self, s: Situation, cand: CandidateSet, b: Backups, chosen: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The chosen candidate's backup as flown, speeds (S+1,), yaw rates (S,), path (S+1, 2):
+        the one certified, or, when that was checked straight, the same controls with the first
+        period's yaw rate held."""
+        if b.flown:
+            return b.paths.v[chosen].copy(), b.yaw[chosen].copy(), b.paths.xy[chosen].copy()
+        yaw = np.full((1, self.S), cand.yaw[chosen, 0])
+        flown = self.rollout_controls(s, b.acc[chosen : chosen + 1], yaw)
+        return flown.v[0].copy(), yaw[0].copy(), flown.xy[0].copy()
+
+    def _fallback_step(self) -> tuple[Setpoint, np.ndarray]:
+        if self._prev_v is None or self._prev_yaw is None or self._prev_xy is None or self._prev_k >= self.S:
+            return Setpoint.stop(), np.zeros((1, 2))
+        k = self._prev_k
+        self._prev_k += 1
+        return Setpoint(float(self._prev_v[k + 1]), float(self._prev_yaw[k])), self._prev_xy[k:]
+
+    def fallback_setpoint(self) -> tuple[Setpoint, np.ndarray]:
+        """Next setpoint of the previous trajectory (used also while measurements are invalid)."""
+        self.fallbacks += 1
+        self._periods += 1
+        sp, path = self._fallback_step()
+        self._last_yaw = sp.yaw_rate
+        self._last_speed = sp.v
+        return sp, path
+
+    # -----------------------------------------------------------------------------------------
+    # the past readings' disks (planner.memory_m)
 
     def _memory_disks(
         self, x: float, y: float, theta: float, v: float, safe_radius: float
@@ -519,23 +661,8 @@ class Planner:
                 best = (math.atan2(cy - y, cx - x), r + dist)
         return best
 
-    def _fallback_step(self) -> tuple[Setpoint, np.ndarray]:
-        if self._prev_v is None or self._prev_k >= self.S:
-            return Setpoint.stop(), np.zeros((1, 2))
-        k = self._prev_k
-        self._prev_k += 1
-        return Setpoint(float(self._prev_v[k + 1]), float(self._prev_yaw[k])), self._prev_xy[k:]
-
-    def fallback_setpoint(self) -> tuple[Setpoint, np.ndarray]:
-        """Next setpoint of the previous trajectory (used also while measurements are invalid)."""
-        self.fallbacks += 1
-        self._periods += 1
-        sp, path = self._fallback_step()
-        self._last_yaw = sp.yaw_rate
-        self._last_speed = sp.v
-        return sp, path
-
     # -----------------------------------------------------------------------------------------
+    # eq. (4)
 
     def costs(self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays) -> np.ndarray:
         """Eq. (4) for candidate paths xy (C, S+1, 2) with first-step speed changes (C,)."""
