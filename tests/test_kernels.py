@@ -115,7 +115,7 @@ def test_rollout_matches_naive():
     ln = np.empty((c, s))
     vv = np.empty((c, s + 1))
     th = np.empty((c, s + 1))
-    kernels.rollout(0.5, 0.2, 1.0, 0.3, acc, yaw, h, 0.8, xy, ln, vv, th)
+    kernels.rollout(kernels.Start(0.5, 0.2, 1.0, 0.3), acc, yaw, h, 0.8, kernels.Paths(xy, ln, vv, th))
     ref = naive.rollout(0.5, 0.2, 1.0, 0.3, acc, yaw, h, 0.8)
     np.testing.assert_allclose(xy, ref, atol=1e-6)
     # sub-step lengths: the chord never exceeds the reported path length
@@ -148,7 +148,7 @@ def test_rollout_of_shared_profiles_equals_the_rollout_of_each_candidate():
             np.empty((row.size, s + 1)),
             np.empty((row.size, s + 1)),
         )
-        getattr(kern, fn)(0.5, 0.2, 1.0, 0.3, *args, h, 0.8, *out)
+        getattr(kern, fn)(kernels.Start(0.5, 0.2, 1.0, 0.3), *args, h, 0.8, kernels.Paths(*out))
         outs.append(out)
     for other in outs[1:]:
         for a, b in zip(outs[0], other):
@@ -168,8 +168,8 @@ def test_union_safety_check_equals_the_reference():
         dx, dy = rng.normal(scale=0.3, size=m), rng.normal(scale=0.3, size=m)
         dr = rng.uniform(0.2, 0.8, size=m)
         got, want = np.empty(c, dtype=np.bool_), np.empty(c, dtype=np.bool_)
-        kernels.check_safe_union(xy, ln, dx, dy, dr, got)
-        reference.check_safe_union(xy, ln, dx, dy, dr, want)
+        kernels.check_safe_union(xy, ln, kernels.Disks(dx, dy, dr), got)
+        reference.check_safe_union(xy, ln, kernels.Disks(dx, dy, dr), want)
         np.testing.assert_array_equal(got, want)
         if m == 6:
             assert 0 < got.sum() < c  # neither vacuous nor all-failing
@@ -199,12 +199,10 @@ def test_safety_check_covers_the_continuous_path():
         ln = np.empty((1, s))
         vv = np.empty((1, s + 1))
         th = np.empty((1, s + 1))
-        kernels.rollout(0.0, 0.0, 0.0, v0, acc, yaw, h, 0.8, xy, ln, vv, th)
+        kernels.rollout(kernels.Start(0.0, 0.0, 0.0, v0), acc, yaw, h, 0.8, kernels.Paths(xy, ln, vv, th))
         radius = rng.uniform(0.3, 2.5)
         safe = np.empty(1, dtype=np.bool_)
-        conv = np.empty(1, dtype=np.bool_)
-        maxd = np.empty(1, dtype=np.bool_)
-        kernels.check_constraints(xy, ln, 0.0, 0.0, radius, 1.0, 0.0, 0.1, 0.0, 1.0, 10.0, safe, conv, maxd)
+        kernels.check_safe_union(xy, ln, kernels.Disks(np.zeros(1), np.zeros(1), np.array([radius])), safe)
         fine = naive.rollout(
             0.0, 0.0, 0.0, v0, np.repeat(acc, 10, axis=1), np.repeat(yaw, 10, axis=1), h / 10, 0.8, steps=20
         )
@@ -221,13 +219,12 @@ def test_convergence_constraint_semantics():
     xy[0, :, 0] = [0.0, 0.2, 0.4, 0.5]  # enters and stays: ok
     xy[1, :, 0] = [0.0, 0.2, 0.0, 0.0]  # enters then leaves: refused
     xy[2, :, 0] = [0.0, 0.05, 0.08, 0.09]  # never enters: refused
-    ln = np.full((3, 3), 0.2)
-    out = [np.empty(3, dtype=np.bool_) for _ in range(3)]
-    kernels.check_constraints(xy, ln, 0.0, 0.0, 5.0, 1.0, 0.0, 0.1, 0.0, 0.0, 10.0, *out)
-    assert list(out[1]) == [True, False, False]
+    conv, maxd = np.empty(3, dtype=np.bool_), np.empty(3, dtype=np.bool_)
+    kernels.check_convergence(xy, kernels.Convergence(0.0, 0.0, 1.0, 0.0, 0.1, 0.0, 0.0, 10.0), conv, maxd)
+    assert list(conv) == [True, False, False] and maxd.all()
     # max distance: c far away refuses all
-    kernels.check_constraints(xy, ln, 0.0, 0.0, 5.0, 1.0, 0.0, 0.1, 100.0, 0.0, 10.0, *out)
-    assert not out[2].any()
+    kernels.check_convergence(xy, kernels.Convergence(0.0, 0.0, 1.0, 0.0, 0.1, 100.0, 0.0, 10.0), conv, maxd)
+    assert not maxd.any()
 
 
 def _query_case(rng, n=30, m=11, k=7, offset=(0.0, 0.0)):
@@ -248,16 +245,9 @@ def test_boundary_queries_match_naive_to_float32_accuracy(offset):
     c = np.empty((7, 30), dtype=np.float32)
     e_mean = np.empty(7)
     kernels.boundary_queries(
-        px,
-        py,
-        seg0,
-        frac0,
-        np.ones(30, dtype=np.int64),
+        kernels.Distinct(px, py, seg0, frac0, np.ones(30, dtype=np.int64)),
         0.2,
-        q[:, 0].copy(),
-        q[:, 1].copy(),
-        offset[0],
-        offset[1],
+        kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), offset[0], offset[1]),
         c,
         e_mean,
     )
@@ -273,24 +263,13 @@ def test_boundary_queries_weight_the_mean_progress_by_multiplicity():
     w = rng.integers(1, 4, size=700).astype(np.int64)
     c = np.empty((5, 700), dtype=np.float32)
     e_mean = np.empty(5)
-    kernels.boundary_queries(px, py, seg0, frac0, w, 0.2, q[:, 0].copy(), q[:, 1].copy(), 1.0, 0.0, c, e_mean)
+    queries = kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), 1.0, 0.0)
+    kernels.boundary_queries(kernels.Distinct(px, py, seg0, frac0, w), 0.2, queries, c, e_mean)
     rep = np.repeat(np.arange(700), w)
     c_full = np.empty((5, rep.size), dtype=np.float32)
     e_full = np.empty(5)
-    kernels.boundary_queries(
-        px[rep],
-        py[rep],
-        seg0[rep],
-        frac0[rep],
-        np.ones(rep.size, dtype=np.int64),
-        0.2,
-        q[:, 0].copy(),
-        q[:, 1].copy(),
-        1.0,
-        0.0,
-        c_full,
-        e_full,
-    )
+    full = kernels.Distinct(px[rep], py[rep], seg0[rep], frac0[rep], np.ones(rep.size, dtype=np.int64))
+    kernels.boundary_queries(full, 0.2, queries, c_full, e_full)
     np.testing.assert_array_equal(c_full, c[:, rep])
     np.testing.assert_allclose(e_mean, e_full, rtol=1e-12, atol=1e-12)
 
@@ -313,7 +292,11 @@ def test_boundary_queries_equal_the_reference_bit_for_bit():
         c = np.empty((k, n), dtype=np.float32)
         e_mean = np.empty(k)
         kern.boundary_queries(
-            px, py, seg0, frac0, np.ones(n, dtype=np.int64), 0.2, q[:, 0].copy(), q[:, 1].copy(), 3.1, -0.9, c, e_mean
+            kernels.Distinct(px, py, seg0, frac0, np.ones(n, dtype=np.int64)),
+            0.2,
+            kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), 3.1, -0.9),
+            c,
+            e_mean,
         )
         out.append((c, e_mean))
     np.testing.assert_array_equal(out[0][0], out[1][0])
@@ -328,15 +311,16 @@ def test_query_statistics_matches_numpy_with_multiplicities():
         full_c = np.repeat(c, w, axis=1)  # the particle set the distinct hypotheses stand for
         dist = np.empty(5)
         for kq in (0, 10, int(w.sum()) - 1):
-            kernels.query_statistics(c, w, kernels.DIST_QUANTILE, kq, 1.4, dist)
+            kernels.query_statistics(c, w, kernels.DistanceStatistic(kernels.DIST_QUANTILE, kq, 1.4), dist)
             np.testing.assert_array_equal(dist, np.sort(full_c, axis=1)[:, kq])
-        kernels.query_statistics(c, w, kernels.DIST_MIN_MEAN, -1, 1.4, dist)
+        kernels.query_statistics(c, w, kernels.DistanceStatistic(kernels.DIST_MIN_MEAN, -1, 1.4), dist)
         np.testing.assert_allclose(dist, np.minimum(full_c, 1.4).mean(axis=1))
-        kernels.query_statistics(c, w, kernels.DIST_ABS_MEAN, -1, 1.4, dist)
+        kernels.query_statistics(c, w, kernels.DistanceStatistic(kernels.DIST_ABS_MEAN, -1, 1.4), dist)
         np.testing.assert_allclose(dist, np.abs(full_c - 1.4).mean(axis=1))
     # degenerate: one particle
     dist = np.empty(1)
-    kernels.query_statistics(np.full((1, 1), 2.0), np.ones(1, dtype=np.int64), kernels.DIST_QUANTILE, 0, 1.4, dist)
+    one = kernels.DistanceStatistic(kernels.DIST_QUANTILE, 0, 1.4)
+    kernels.query_statistics(np.full((1, 1), 2.0), np.ones(1, dtype=np.int64), one, dist)
     assert dist[0] == 2.0
 
 
@@ -438,7 +422,10 @@ def test_estimator_moments_and_resampling_kernels_equal_the_reference():
         got = []
         for kern in (kernels, reference):
             m = np.empty(10)
-            kern.particle_summary(d, kappa, qx, qy, sx, sy, theta, m)
+            states = kernels.ParticleStates(
+                d, kappa, qx, qy, *np.zeros((2, n), dtype=np.int64), *np.zeros((2, n), np.uint8)
+            )
+            kern.particle_summary(states, sx, sy, theta, m)
             cdf = np.empty(n)
             total = kern.likelihood_cdf(valid, d, 1.4, 0.2, cdf)
             src = np.empty(n, dtype=np.int64)

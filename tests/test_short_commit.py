@@ -233,17 +233,18 @@ def test_union_of_disks_kernel_against_its_twin():
     seg = np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1))
     dx, dy, dr = rng.normal(0, 0.3, 6), rng.normal(0, 0.3, 6), rng.uniform(0.1, 0.8, 6)
     a, b = np.empty(40, np.bool_), np.empty(40, np.bool_)
-    kernels.check_safe_union(xy, seg, dx, dy, dr, a)
-    reference.check_safe_union(xy, seg, dx, dy, dr, b)
+    kernels.check_safe_union(xy, seg, kernels.Disks(dx, dy, dr), a)
+    reference.check_safe_union(xy, seg, kernels.Disks(dx, dy, dr), b)
     np.testing.assert_array_equal(a, b)
     assert a.any() and not a.all()  # the draw tests both outcomes
     # a path inside no single disk but across two overlapping ones is inside their union
     path = np.array([[[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]]])
     seg1 = np.array([[0.5, 0.5]])
     one = np.empty(1, np.bool_)
-    kernels.check_safe_union(path, seg1, np.array([0.0]), np.array([0.0]), np.array([0.6]), one)
+    kernels.check_safe_union(path, seg1, kernels.Disks(np.array([0.0]), np.array([0.0]), np.array([0.6])), one)
     assert not one[0]
-    kernels.check_safe_union(path, seg1, np.array([0.0, 1.0]), np.array([0.0, 0.0]), np.array([0.6, 0.6]), one)
+    two = kernels.Disks(np.array([0.0, 1.0]), np.array([0.0, 0.0]), np.array([0.6, 0.6]))
+    kernels.check_safe_union(path, seg1, two, one)
     assert one[0]
 
 
@@ -259,8 +260,8 @@ def test_inward_kernel_against_its_twin():
     dx, dy, dr = rng.normal(0, 0.3, 5), rng.normal(0, 0.3, 5), rng.uniform(0.2, 0.9, 5)
     start = rng.random(60) < 0.2
     a, b = start.copy(), start.copy()
-    kernels.check_safe_inward(xy, seg, dx, dy, dr, a)
-    reference.check_safe_inward(xy, seg, dx, dy, dr, b)
+    kernels.check_safe_inward(xy, seg, kernels.Disks(dx, dy, dr), a)
+    reference.check_safe_inward(xy, seg, kernels.Disks(dx, dy, dr), b)
     np.testing.assert_array_equal(a, b)
     assert np.all(a[start]) and (a & ~start).any() and not a.all()  # the draw tests every outcome
     # at 0.55 m from the centre of a 0.6 m disk: moving 0.1 m inward passes, outward or past the edge does not
@@ -268,9 +269,8 @@ def test_inward_kernel_against_its_twin():
     for end, want in (((0.45, 0.0), True), ((0.59, 0.0), False), ((0.55, 0.0), True), ((0.5, 0.3), False)):
         path = np.array([[[0.55, 0.0], end]])
         one[0] = False
-        kernels.check_safe_inward(
-            path, np.hypot(*(path[0, 1] - path[0, 0]))[None, None], np.zeros(1), np.zeros(1), np.array([0.6]), one
-        )
+        disk = kernels.Disks(np.zeros(1), np.zeros(1), np.array([0.6]))
+        kernels.check_safe_inward(path, np.hypot(*(path[0, 1] - path[0, 0]))[None, None], disk, one)
         assert one[0] == want, (end, want)
 
 

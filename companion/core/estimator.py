@@ -62,6 +62,18 @@ class BoundaryEstimator:
         self.frac = np.zeros(n)
         self.valid = np.zeros(n, dtype=np.uint8)
         self.shifted = np.zeros(n, dtype=np.uint8)
+        # the kernels' bundles: views of the arrays above, written in place
+        self.hypotheses = kernels.Hypotheses(self.px, self.py, self.ph, self.pk)
+        self.states = kernels.ParticleStates(
+            self.d, self.kappa, self.qx, self.qy, self.seg, self.frac, self.valid, self.shifted
+        )
+        self.filter_params = kernels.FilterParams(
+            float(params.delta_d_meas),
+            float(params.kappa_max),
+            float(params.kappa_sd),
+            float(params.d_step),
+            self.gamma_trans,
+        )
         # identity of each hypothesis: copies share it until they are extended, so the planner can
         # evaluate every distinct hypothesis once, weighted by its count (exactly the same cost).
         # Kept only without fresh_ahead: with it every copy is extended at once, all are distinct.
@@ -84,26 +96,8 @@ class BoundaryEstimator:
 
     def initialize(self, x: float, y: float, theta: float, d_meas: float, side: int) -> None:
         """Draw all hypotheses from one measurement (the first, or after depletion)."""
-        p = self.params
-        self.kern.init_hypotheses(
-            self.px,
-            self.py,
-            self.ph,
-            self.pk,
-            float(x),
-            float(y),
-            float(theta),
-            float(d_meas),
-            int(side),
-            float(p.delta_d_meas),
-            self.gamma_trans,
-            float(p.kappa_max),
-            float(p.kappa_sd),
-            float(p.d_step),
-            self._key(),
-            50,
-            self._tried,
-        )
+        at = kernels.Reading(float(x), float(y), float(theta), float(d_meas), int(side))
+        self.kern.init_hypotheses(self.hypotheses, at, self.filter_params, self._key(), 50, self._tried)
         self._fresh_idents(np.ones(self.n, dtype=bool))
         self.initialized = True
 
@@ -127,25 +121,11 @@ class BoundaryEstimator:
         src = self._resample_map(d_meas, n_valid)
         if src is not None:
             self.kern.resample_hypotheses(
-                self.px,
-                self.py,
-                self.ph,
-                self.pk,
-                self.seg,
-                self.frac,
-                src,
-                bool(p.fresh_ahead),
-                float(p.kappa_max),
-                float(p.kappa_sd),
-                float(p.d_step),
-                self._key(),
+                self.hypotheses, self.states, src, bool(p.fresh_ahead), self.filter_params, self._key()
             )
-            moved = np.flatnonzero(src != np.arange(self.n))
-            from_ = src[moved]
-            for arr in (self.d, self.kappa, self.qx, self.qy):
-                arr[moved] = arr[from_]
             if not p.fresh_ahead:
-                self.ident[moved] = self.ident[from_]
+                moved = np.flatnonzero(src != np.arange(self.n))
+                self.ident[moved] = self.ident[src[moved]]
         self.updates += 1
         self.pose = (float(x), float(y), float(theta))
         return self.summary(valid_before, depleted)
@@ -174,33 +154,10 @@ class BoundaryEstimator:
         moved = self.kern.systematic_sources(cdf, self.rng.random(), src)
         return src if moved else None
 
-    def _measure(self, x, y, theta, d_meas, side) -> int:
-        p = self.params
-        self.kern.update_hypotheses(
-            self.px,
-            self.py,
-            self.ph,
-            self.pk,
-            float(x),
-            float(y),
-            float(theta),
-            float(d_meas),
-            int(side),
-            float(p.delta_d_meas),
-            float(p.kappa_max),
-            float(p.kappa_sd),
-            float(p.d_step),
-            self._key(),
-            self.d,
-            self.kappa,
-            self.qx,
-            self.qy,
-            self.seg,
-            self.frac,
-            self.valid,
-            self.shifted,
-        )
-        if not p.fresh_ahead:
+    def _measure(self, x: float, y: float, theta: float, d_meas: float, side: int) -> int:
+        at = kernels.Reading(float(x), float(y), float(theta), float(d_meas), int(side))
+        self.kern.update_hypotheses(self.hypotheses, at, self.filter_params, self._key(), self.states)
+        if not self.params.fresh_ahead:
             self._fresh_idents(self.shifted != 0)
         return int(np.count_nonzero(self.valid))
 
@@ -222,7 +179,7 @@ class BoundaryEstimator:
     def summary(self, valid_particles: int, depleted: bool) -> Estimate:
         """Moments at the pose of the last update (``self.pose``)."""
         m = np.empty(10)
-        self.kern.particle_summary(self.d, self.kappa, self.qx, self.qy, *self.pose, m)
+        self.kern.particle_summary(self.states, *self.pose, m)
         mean, r = float(m[0]), min(float(m[1]), 1.0)
         return Estimate(
             alpha_mean=mean,

@@ -1,8 +1,17 @@
 """Compiled kernels of the estimator and planner, over plain C-contiguous arrays.
 
-Calling convention (pynndescent style): every kernel takes typed arrays and scalars and writes
-into preallocated outputs; nothing here allocates per particle, reads a clock, or touches global
-random state. Randomness comes from a counter-based generator (SplitMix64) keyed by a 64-bit key
+Calling convention (pynndescent style): every kernel takes typed arrays and scalars, grouped in
+a few named bundles (the ``NamedTuple`` classes below: the hypotheses, the reading, the
+filter's parameters, the particles' states, a rollout's paths, the constraint geometry...), and
+writes into preallocated outputs; nothing here allocates per particle, reads a clock, or
+touches global random state. ``companion.core.reference`` is the plain-numpy twin of every
+kernel, with the same signatures, which the tests compare bit for bit.
+
+A parallel kernel binds the arrays it writes to local names before its ``prange`` loop: numba
+drops writes made through a named tuple's attribute inside a parallel loop (numba issues 5872,
+7135), also in a helper inlined there; helpers that write through a bundle are never inlined.
+
+Randomness comes from a counter-based generator (SplitMix64) keyed by a 64-bit key
 that the caller draws from its injected ``numpy.random.Generator``: the draw for particle ``i``,
 number ``k`` is a pure function of ``(key, i, k)``, so results do not depend on thread scheduling.
 
@@ -22,6 +31,7 @@ distance queries use the chords between them.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
@@ -35,6 +45,136 @@ _MIX2 = np.uint64(0x94D049BB133111EB)
 _TWO_PI = 2.0 * math.pi
 _NORMAL_STREAM = 1 << 40  # counter offset of the normal draws
 _BLOCK = 256  # particles per block of the transposed loops: their scratch stays in L1/L2
+
+
+# ---------------------------------------------------------------------------------------------
+# the bundles the kernels take
+
+
+class Hypotheses(NamedTuple):
+    """The boundary hypotheses: px, py, ph, pk (N, M) float64 (see the module docstring)."""
+
+    px: np.ndarray
+    py: np.ndarray
+    ph: np.ndarray
+    pk: np.ndarray
+
+
+class Reading(NamedTuple):
+    """Where a filter step is taken: the vehicle at (sx, sy) m heading theta rad, the reading
+    d_meas m with the side of its nearest point (+1 right, -1 left: Gamma_meas)."""
+
+    sx: float
+    sy: float
+    theta: float
+    d_meas: float
+    side: int
+
+
+class FilterParams(NamedTuple):
+    """The particle filter's scalar parameters: the bound delta (m) on the range error, the
+    obstacle prior's curvature walk (kappa_max rad/m, kappa_sd rad/m^2 per sqrt(m), d_step m)
+    and the travel direction gamma_trans (+1 ccw, -1 cw)."""
+
+    delta: float
+    kappa_max: float
+    kappa_sd: float
+    d_step: float
+    gamma_trans: int
+
+
+class ParticleStates(NamedTuple):
+    """What an update derives from each hypothesis at the vehicle, all (N,): the distance d and
+    curvature kappa at its nearest point (qx, qy), that point's segment seg (int64) and
+    fraction frac, valid (uint8: 1 consistent with the reading) and shifted (uint8: 1 when the
+    polyline was recentred and extended, so it differs from any copy it had)."""
+
+    d: np.ndarray
+    kappa: np.ndarray
+    qx: np.ndarray
+    qy: np.ndarray
+    seg: np.ndarray
+    frac: np.ndarray
+    valid: np.ndarray
+    shifted: np.ndarray
+
+
+class Start(NamedTuple):
+    """Where the rollouts start: position x, y (m), heading theta (rad), speed v (m/s)."""
+
+    x: float
+    y: float
+    theta: float
+    v: float
+
+
+class Paths(NamedTuple):
+    """Rolled-out trajectories (C candidates, S sub-steps): positions xy (C, S+1, 2), the path
+    length of each sub-step seg_len (C, S), speed v and heading theta (C, S+1)."""
+
+    xy: np.ndarray
+    seg_len: np.ndarray
+    v: np.ndarray
+    theta: np.ndarray
+
+
+def empty_paths(c: int, s: int) -> Paths:
+    """Output buffers for ``c`` rollouts of ``s`` sub-steps."""
+    return Paths(np.empty((c, s + 1, 2)), np.empty((c, s)), np.empty((c, s + 1)), np.empty((c, s + 1)))
+
+
+class Disks(NamedTuple):
+    """Disks known to be free of obstacles: centres x, y and radii r (D,), m."""
+
+    x: np.ndarray
+    y: np.ndarray
+    r: np.ndarray
+
+
+class Convergence(NamedTuple):
+    """The geometry of the convergence and maximum-distance constraints: the vehicle at
+    (sx, sy), the travel direction (tx, ty) along the dividing line, the strip d_dec, the
+    estimated nearest point (cx, cy) and d_max (m)."""
+
+    sx: float
+    sy: float
+    tx: float
+    ty: float
+    d_dec: float
+    cx: float
+    cy: float
+    d_max: float
+
+
+class Distinct(NamedTuple):
+    """The distinct hypotheses the cost queries: polylines px, py (U, M), the nearest segment
+    seg (int64) and fraction frac at the vehicle, and how many particles each stands for,
+    weight (int64), all (U,)."""
+
+    px: np.ndarray
+    py: np.ndarray
+    seg: np.ndarray
+    frac: np.ndarray
+    weight: np.ndarray
+
+
+class Queries(NamedTuple):
+    """Query points qx, qy (K,) m and the local origin (ox, oy) of their float32 arithmetic."""
+
+    qx: np.ndarray
+    qy: np.ndarray
+    ox: float
+    oy: float
+
+
+class DistanceStatistic(NamedTuple):
+    """Which distance statistic eq. (4) takes over the particles: mode (DIST_QUANTILE,
+    DIST_MIN_MEAN or DIST_ABS_MEAN), kq the quantile's rank (0-based; unused by the means),
+    d_des (m)."""
+
+    mode: int
+    kq: int
+    d_des: float
 
 
 # ---------------------------------------------------------------------------------------------
@@ -221,11 +361,12 @@ def _transpose_block(px, py, i0, ox, oy, out_x, out_y):
 
 
 @njit(cache=True, nogil=True)
-def _walk_forward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_step):
-    """Regenerate points start+1 .. M-1 of particle i from point ``start`` by the curvature random walk.
-
-    Returns the updated draw counter.
-    """
+def _walk_forward(hyp, i, start, key, ctr, fp):
+    """Regenerate points start+1 .. M-1 of hypothesis i from point ``start`` by the curvature
+    random walk of the prior ``fp`` (FilterParams). Returns the updated draw counter."""
+    px, py, ph, pk = hyp.px, hyp.py, hyp.ph, hyp.pk
+    kappa_step = fp.kappa_sd * math.sqrt(fp.d_step)
+    kappa_max, d_step = fp.kappa_max, fp.d_step
     m = px.shape[1]
     for k in range(start, m - 1):
         dx, dy = _arc_chord(pk[i, k], ph[i, k], d_step)
@@ -239,8 +380,11 @@ def _walk_forward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_s
 
 
 @njit(cache=True, nogil=True)
-def _walk_backward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_step):
-    """Regenerate points start-1 .. 0 of particle i walking backward from point ``start``."""
+def _walk_backward(hyp, i, start, key, ctr, fp):
+    """Regenerate points start-1 .. 0 of hypothesis i walking backward from point ``start``."""
+    px, py, ph, pk = hyp.px, hyp.py, hyp.ph, hyp.pk
+    kappa_step = fp.kappa_sd * math.sqrt(fp.d_step)
+    kappa_max, d_step = fp.kappa_max, fp.d_step
     for k in range(start, 0, -1):
         kap = pk[i, k] + kappa_step * rand_normal(key, i, ctr)
         ctr += 1
@@ -254,10 +398,9 @@ def _walk_backward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def init_hypotheses(
-    px, py, ph, pk, sx, sy, theta, d_meas, side, delta, gamma_trans, kappa_max, kappa_sd, d_step, key, max_tries, tried
-):
-    """Draw every hypothesis from the first measurement (section III-A, initialisation).
+def init_hypotheses(hyp, at, fp, key, max_tries, tried):
+    """Draw every hypothesis (Hypotheses) from one reading ``at`` (Reading), section III-A's
+    initialisation, with the filter's parameters ``fp`` (FilterParams).
 
     d_est ~ U[d_meas - delta, d_meas + delta] (kept > 1e-3), alpha ~ U on the measured side
     (right: (-pi, 0), left: (0, pi)), curvature at the nearest point ~ U on the values for which
@@ -265,9 +408,11 @@ def init_hypotheses(
     whose polyline comes nearer to the vehicle than d_est elsewhere is redrawn, up to
     ``max_tries`` times. ``tried`` (N,) int64 receives the number of draws used.
     """
+    px, py, ph, pk = hyp.px, hyp.py, hyp.ph, hyp.pk
+    sx, sy, theta, d_meas, side = at.sx, at.sy, at.theta, at.d_meas, at.side
+    delta, kappa_max, gamma_trans = fp.delta, fp.kappa_max, fp.gamma_trans
     n, m = px.shape
     h = m // 2
-    kappa_step = kappa_sd * math.sqrt(d_step)
     for i in prange(n):
         ctr = 0
         for attempt in range(max_tries):
@@ -289,8 +434,8 @@ def init_hypotheses(
             py[i, h] = qy
             ph[i, h] = math.atan2(-gamma_trans * ux, gamma_trans * uy)  # t = gamma (u_y, -u_x)
             pk[i, h] = gamma_trans * kc
-            ctr = _walk_forward(px, py, ph, pk, i, h, key, ctr, kappa_step, kappa_max, d_step)
-            ctr = _walk_backward(px, py, ph, pk, i, h, key, ctr, kappa_step, kappa_max, d_step)
+            ctr = _walk_forward(hyp, i, h, key, ctr, fp)
+            ctr = _walk_backward(hyp, i, h, key, ctr, fp)
             d2, _, _ = nearest_on_polyline(px[i], py[i], sx, sy)
             tried[i] = attempt + 1
             if d2 >= (d * (1.0 - 1e-9)) ** 2:
@@ -298,10 +443,11 @@ def init_hypotheses(
 
 
 @njit(cache=True, nogil=True)
-def _nearest_block(px, py, i0, w, qx, qy, out_d2, out_j, out_t):
+def _nearest_block(px, py, i0, w, qx, qy):
     """:func:`nearest_on_polyline` of particles i0 .. i0+w-1 to one point, the particles along the
     vector lanes: the block's points are transposed once, then each segment is one branch-free
-    pass over the block. The same arithmetic and tie rule (first minimum) per particle."""
+    pass over the block. The same arithmetic and tie rule (first minimum) per particle. Returns
+    the squared distances, segments and fractions (w,)."""
     m = px.shape[1]
     vx = np.empty((m, w))
     vy = np.empty((m, w))
@@ -334,16 +480,15 @@ def _nearest_block(px, py, i0, w, qx, qy, out_d2, out_j, out_t):
             new_j[b] = n_j
             new_t[b] = n_t
     last = (m - 1) & 1
-    out_d2[:] = d2s[last]
-    out_j[:] = js[last]
-    out_t[:] = ts[last]
+    return d2s[last], js[last], ts[last]
 
 
 @njit(cache=True, nogil=True)
-def _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step) -> int:
-    """Shift particle i's polyline so that its nearest segment j becomes one of the two around
+def _recentre(hyp, i, j, key, fp) -> int:
+    """Shift hypothesis i's polyline so that its nearest segment j becomes one of the two around
     the centre point, extending it with fresh random curvature on the side it moved toward.
     Returns the nearest segment's new index."""
+    px, py, ph, pk = hyp.px, hyp.py, hyp.ph, hyp.pk
     m = px.shape[1]
     h = m // 2
     if j > h:
@@ -353,7 +498,7 @@ def _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step) -> int:
             py[i, q] = py[i, q + k]
             ph[i, q] = ph[i, q + k]
             pk[i, q] = pk[i, q + k]
-        _walk_forward(px, py, ph, pk, i, m - k - 1, key, 0, kappa_step, kappa_max, d_step)
+        _walk_forward(hyp, i, m - k - 1, key, 0, fp)
         return j - k
     if j < h - 1:
         k = h - 1 - j
@@ -362,67 +507,43 @@ def _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step) -> int:
             py[i, q] = py[i, q - k]
             ph[i, q] = ph[i, q - k]
             pk[i, q] = pk[i, q - k]
-        _walk_backward(px, py, ph, pk, i, k, key, 0, kappa_step, kappa_max, d_step)
+        _walk_backward(hyp, i, k, key, 0, fp)
         return j + k
     return j
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def update_hypotheses(
-    px,
-    py,
-    ph,
-    pk,
-    sx,
-    sy,
-    theta,
-    d_meas,
-    side,
-    delta,
-    kappa_max,
-    kappa_sd,
-    d_step,
-    key,
-    out_d,
-    out_kappa,
-    out_qx,
-    out_qy,
-    out_seg,
-    out_frac,
-    out_valid,
-    out_shifted,
-):
-    """Measurement update of every hypothesis at the new vehicle position (section III-A).
+def update_hypotheses(hyp, at, fp, key, out):
+    """Measurement update of every hypothesis (Hypotheses) at the new vehicle position and reading
+    ``at`` (Reading), section III-A; ``out`` (ParticleStates) receives each particle's state.
 
     For each particle: nearest point of its polyline to (sx, sy); shift the polyline so that the
     nearest segment is one of the two around the centre point, extending with fresh random
     curvature on the side it moved toward (it always covers +-d_hor); then derive
-    x_s = [alpha, d, kappa] and check it against (d_meas, side). Writes the per-particle outputs:
-    distance, curvature, nearest point, segment index, fraction, validity (1 valid, 0 rejected)
-    and whether the polyline was shifted and extended (1), which makes it differ from any copy it
-    had. The bearing alpha is the angle of the nearest point seen from the vehicle; only its side
-    is needed here, so no angle is computed (``particle_summary`` and the estimator derive it).
+    x_s = [alpha, d, kappa] and check it against (d_meas, side) within fp.delta. The bearing
+    alpha is the angle of the nearest point seen from the vehicle; only its side is needed here,
+    so no angle is computed (``particle_summary`` and the estimator derive it).
     """
+    px, py, pk = hyp.px, hyp.py, hyp.pk
+    sx, sy, d_meas, side, delta = at.sx, at.sy, at.d_meas, at.side, fp.delta
+    out_d, out_kappa, out_qx, out_qy = out.d, out.kappa, out.qx, out.qy
+    out_seg, out_frac, out_valid, out_shifted = out.seg, out.frac, out.valid, out.shifted
     n, m = px.shape
     h = m // 2
-    kappa_step = kappa_sd * math.sqrt(d_step)
-    hx = math.cos(theta)
-    hy = math.sin(theta)
+    hx = math.cos(at.theta)
+    hy = math.sin(at.theta)
     blocks = (n + _BLOCK - 1) // _BLOCK
     for blk in prange(blocks):
         i0 = blk * _BLOCK
         w = min(n, i0 + _BLOCK) - i0
-        b_d2 = np.empty(w)
-        b_j = np.empty(w, dtype=np.int64)
-        b_t = np.empty(w)
-        _nearest_block(px, py, i0, w, sx, sy, b_d2, b_j, b_t)
+        b_d2, b_j, b_t = _nearest_block(px, py, i0, w, sx, sy)
         for b in range(w):
             i = i0 + b
             d2, j, t = b_d2[b], b_j[b], b_t[b]
             shifted = j > h or j < h - 1
             out_shifted[i] = 1 if shifted else 0
             if shifted:  # about one particle in ten per update: kept out of line
-                j = _recentre(px, py, ph, pk, i, j, key, kappa_step, kappa_max, d_step)
+                j = _recentre(hyp, i, j, key, fp)
             qx = px[i, j] + t * (px[i, j + 1] - px[i, j])
             qy = py[i, j] + t * (py[i, j + 1] - py[i, j])
             rx = qx - sx
@@ -440,15 +561,19 @@ def update_hypotheses(
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def resample_hypotheses(px, py, ph, pk, seg, frac, src, fresh_ahead, kappa_max, kappa_sd, d_step, key):
-    """Replace particle i by a copy of particle src[i] wherever src[i] != i.
+def resample_hypotheses(hyp, states, src, fresh_ahead, fp, key):
+    """Replace particle i (its hypothesis and its state d, kappa, qx, qy, seg, frac) by a copy of
+    particle src[i] wherever src[i] != i.
 
     ``src`` must map every rejected particle to a surviving one (survivors map to themselves), so
     copies read rows that are never written in this call. With ``fresh_ahead`` the copy gets
     fresh random boundary beyond the end of its nearest segment.
     """
+    px, py, ph, pk = hyp.px, hyp.py, hyp.ph, hyp.pk
+    d, kappa, qx, qy, seg, frac = states.d, states.kappa, states.qx, states.qy, states.seg, states.frac
     n, m = px.shape
-    kappa_step = kappa_sd * math.sqrt(d_step)
+    kappa_step = fp.kappa_sd * math.sqrt(fp.d_step)
+    kappa_max = fp.kappa_max
     for i in prange(n):
         s = src[i]
         if s == i:
@@ -458,6 +583,7 @@ def resample_hypotheses(px, py, ph, pk, seg, frac, src, fresh_ahead, kappa_max, 
             py[i, q] = py[s, q]
             ph[i, q] = ph[s, q]
             pk[i, q] = pk[s, q]
+        d[i], kappa[i], qx[i], qy[i] = d[s], kappa[s], qx[s], qy[s]
         seg[i] = seg[s]
         frac[i] = frac[s]
         if fresh_ahead:
@@ -465,7 +591,7 @@ def resample_hypotheses(px, py, ph, pk, seg, frac, src, fresh_ahead, kappa_max, 
             if start < m - 1:
                 kap = pk[i, start] + kappa_step * rand_normal(key, i, 0)
                 pk[i, start] = min(max(kap, -kappa_max), kappa_max)
-                _walk_forward(px, py, ph, pk, i, start, key, 1, kappa_step, kappa_max, d_step)
+                _walk_forward(hyp, i, start, key, 1, fp)
 
 
 @njit(cache=True, nogil=True)
@@ -529,8 +655,9 @@ def systematic_sources(cdf, u, out_src) -> int:
 
 
 @njit(cache=True, nogil=True)
-def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
-    """Moments of the particle set for the estimate, sums in index order. ``out`` (10,):
+def particle_summary(states, sx, sy, theta, out):
+    """Moments of the particle states (ParticleStates) for the estimate, sums in index order,
+    seen from the vehicle at (sx, sy) heading theta. ``out`` (10,):
     circular mean bearing, mean resultant length, smallest and largest bearing deviation from
     the mean (in (-pi, pi]), mean and standard deviation of d, of kappa, mean nearest point x, y.
 
@@ -540,6 +667,7 @@ def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
     found by comparing a pseudo-angle (monotone in the angle, no trigonometric call), then one
     atan2 each.
     """
+    d, kappa, qx, qy = states.d, states.kappa, states.qx, states.qy
     n = d.shape[0]
     hx = math.cos(theta)
     hy = math.sin(theta)
@@ -636,24 +764,26 @@ def _substep_length(pv, nv, a, h, v_max):
 
 
 @njit(cache=True, nogil=True)
-def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
-    """Roll out every candidate's control sequence exactly (eq. 1), with the arithmetic of
-    ``kinematics.advance`` sub-step by sub-step (its series computed once per held yaw rate).
+def rollout(start, acc, yaw, h, v_max, out):
+    """Roll out every candidate's control sequence exactly (eq. 1) from ``start`` (Start), with the
+    arithmetic of ``kinematics.advance`` sub-step by sub-step (its series computed once per held
+    yaw rate).
 
     acc, yaw : (C, S) controls held over sub-steps of ``h`` seconds.
-    out_xy   : (C, S+1, 2) positions, out_xy[:, 0] = start.
-    out_len  : (C, S) path length travelled in each sub-step (speed is monotone within it).
-    out_v, out_th : (C, S+1) speed and heading.
+    out      : Paths: positions (C, S+1, 2), out.xy[:, 0] = start; the path length travelled in
+               each sub-step (C, S) (speed is monotone within it); speed and heading (C, S+1).
     """
-    rollout_rows(x, y, theta, v, acc, yaw, np.arange(acc.shape[0]), h, v_max, out_xy, out_len, out_v, out_th)
+    rollout_rows(start, acc, yaw, np.arange(acc.shape[0]), h, v_max, out)
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def rollout_rows(x, y, theta, v, acc, yaw, row, h, v_max, out_xy, out_len, out_v, out_th):
+def rollout_rows(start, acc, yaw, row, h, v_max, out):
     """:func:`rollout` of candidate ci with the yaw rates yaw[row[ci]] (yaw: (P, S) profiles,
     row: (C,) indices): the series of each profile are computed once, per held yaw rate, and
     shared by the candidates that fly it (eq. 8's turns at every first-step change). The same
     arithmetic as :func:`rollout`, so the same paths bit for bit."""
+    out_xy, out_len, out_v, out_th = out.xy, out.seg_len, out.v, out.theta
+    x, y, theta, v = start.x, start.y, start.theta, start.v
     p, s = yaw.shape
     e1 = np.empty((p, s), np.complex128)
     e2 = np.empty((p, s), np.complex128)
@@ -696,29 +826,31 @@ def filter_profiles(raw, last, k, out):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _substep_in_disk(xy, seg_len, ci, k, dx, dy, dr, i) -> bool:
-    ra = math.hypot(xy[ci, k, 0] - dx[i], xy[ci, k, 1] - dy[i])
-    rb = math.hypot(xy[ci, k + 1, 0] - dx[i], xy[ci, k + 1, 1] - dy[i])
-    return 0.5 * (ra + rb + seg_len[ci, k]) <= dr[i]
+def _substep_in_disk(xy, seg_len, ci, k, disks, i) -> bool:
+    ra = math.hypot(xy[ci, k, 0] - disks.x[i], xy[ci, k, 1] - disks.y[i])
+    rb = math.hypot(xy[ci, k + 1, 0] - disks.x[i], xy[ci, k + 1, 1] - disks.y[i])
+    return 0.5 * (ra + rb + seg_len[ci, k]) <= disks.r[i]
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def check_safe_union(xy, seg_len, dx, dy, dr, out_safe):
-    """Safety against a union of certified disks (centres dx, dy, radii dr): every sub-step of
-    the path lies inside at least one of them, bounded as :func:`check_constraints` bounds it
-    ((|a - c| + |b - c| + L) / 2 <= r for the sub-step from a to b of length L). The union of
-    disks each proved free is free, so such a path keeps the distance the radii keep. The disk
-    that held the last sub-step is tried first (the answer is the same in any order)."""
+def check_safe_union(xy, seg_len, disks, out_safe):
+    """Safety against a union of certified disks (Disks): every sub-step of each path (xy
+    (C, S+1, 2), seg_len (C, S)) lies inside at least one of them. Between samples a and b the
+    path (length L) stays within (|a - c| + |b - c| + L) / 2 of any point c, so that bound is
+    checked against each disk's radius per sub-step: the continuous path is covered, not only
+    its samples. The union of disks each proved free is free, so such a path keeps the distance
+    the radii keep. The disk that held the last sub-step is tried first (the answer is the same
+    in any order). Writes one boolean per path."""
     c, s1, _ = xy.shape
-    m = dx.shape[0]
+    m = disks.x.shape[0]
     for ci in prange(c):
         safe = True
         last = 0
         for k in range(s1 - 1):
-            inside = m > 0 and _substep_in_disk(xy, seg_len, ci, k, dx, dy, dr, last)
+            inside = m > 0 and _substep_in_disk(xy, seg_len, ci, k, disks, last)
             if not inside:
                 for i in range(m):
-                    if i != last and _substep_in_disk(xy, seg_len, ci, k, dx, dy, dr, i):
+                    if i != last and _substep_in_disk(xy, seg_len, ci, k, disks, i):
                         inside = True
                         last = i
                         break
@@ -729,11 +861,12 @@ def check_safe_union(xy, seg_len, dx, dy, dr, out_safe):
 
 
 @njit(cache=True, nogil=True)
-def check_safe_inward(xy, seg_len, dx, dy, dr, out_safe):
+def check_safe_inward(xy, seg_len, disks, out_safe):
     """Sets ``out_safe`` also for the paths that lie in one certified disk (every sub-step within
     its radius, bounded as :func:`check_safe_union` bounds it) and end no farther from its centre
     than they start: a vehicle stopped near a disk's edge may still turn in place or move inward
     (planner.memory_inward). Paths already safe are left as they are."""
+    dx, dy, dr = disks.x, disks.y, disks.r
     c, s1, _ = xy.shape
     m = dx.shape[0]
     for ci in range(c):
@@ -757,33 +890,22 @@ def check_safe_inward(xy, seg_len, dx, dy, dr, out_safe):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d_max, out_safe, out_conv, out_maxd):
-    """Constraints of section III-B on every candidate path.
+def check_convergence(xy, geom, out_conv, out_maxd):
+    """The convergence and maximum-distance constraints of section III-B on every path (xy
+    (C, S+1, 2)), with the geometry ``geom`` (Convergence); safety is :func:`check_safe_union`.
 
-    Safety: every point of the continuous path lies in the disk of ``safe_radius`` around
-    (sx, sy). Between samples a and b the path (length L) stays within
-    (|a - s| + |b - s| + L) / 2 of s, so that bound is checked per sub-step.
     Convergence: from the first sample that enters the tightened half-disk
     {(p - s) . t >= d_dec} on, every sample stays in it, and the last (at rest) is in it.
-    Maximum distance: |p - c| <= d_max at every sample (plus half a sub-step length).
-    Writes boolean results per candidate.
+    Maximum distance: |p - c| <= d_max at every sample. Writes one boolean per path for each.
     """
+    sx, sy, tx, ty, d_dec, cx, cy, d_max = geom
     c, s1, _ = xy.shape
     for ci in prange(c):
-        safe = True
         maxd = True
-        r_prev = math.hypot(xy[ci, 0, 0] - sx, xy[ci, 0, 1] - sy)
-        for k in range(s1 - 1 if safe_radius < math.inf else 0):  # an infinite disk holds every path
-            r_next = math.hypot(xy[ci, k + 1, 0] - sx, xy[ci, k + 1, 1] - sy)
-            if 0.5 * (r_prev + r_next + seg_len[ci, k]) > safe_radius:
-                safe = False
+        for k in range(s1):
+            if math.hypot(xy[ci, k, 0] - cx, xy[ci, k, 1] - cy) > d_max:
+                maxd = False
                 break
-            r_prev = r_next
-        if safe:
-            for k in range(s1):
-                if math.hypot(xy[ci, k, 0] - cx, xy[ci, k, 1] - cy) > d_max:
-                    maxd = False
-                    break
         entered = False
         conv = True
         for k in range(s1):
@@ -795,7 +917,6 @@ def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d
                 break
         if not entered:
             conv = False
-        out_safe[ci] = safe
         out_conv[ci] = conv
         out_maxd[ci] = maxd
 
@@ -820,97 +941,116 @@ def _lane_sum(x) -> float:
     return acc
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _block_edges(vx, vy, seg):
+    """Per segment j of a transposed block (vx, vy (M, w) float32) its edge vector and
+    1 / |edge|^2 (0 for a zero-length segment) into seg (3, M-1, w), contiguous passes."""
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    for j in range(seg.shape[1]):
+        ax_, ay_, bx_, by_ = vx[j], vy[j], vx[j + 1], vy[j + 1]
+        sex, sey, sinv = seg[0, j], seg[1, j], seg[2, j]
+        for b in range(vx.shape[1]):
+            ex = bx_[b] - ax_[b]
+            ey = by_[b] - ay_[b]
+            ee = ex * ex + ey * ey
+            sex[b] = ex
+            sey[b] = ey
+            sinv[b] = one / ee if ee > zero else zero
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _block_nearest(vx, vy, seg, lqx, lqy, best, best_r) -> int:
+    """The hot loop: for every query point (lqx, lqy (K,) float32) and particle of a block, the
+    nearest squared distance over its segments and its arc position (segment + fraction), with
+    the arithmetic of ``nearest_on_polyline`` (first minimum wins). best, best_r (2, K, w): two
+    buffers that the segments read and write in turn (with one buffer updated in place the
+    compiler turns the update into masked vector stores, which AMD's Zen 1 and 2 cores
+    microcode: the loop ran 2-3x slower on a Zen 1 host). Returns the buffer written last."""
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    s_count, w = seg.shape[1], vx.shape[1]
+    for j in range(s_count):
+        sax, say, sex, sey, sinv = vx[j], vy[j], seg[0, j], seg[1, j], seg[2, j]
+        jf = np.float32(j)
+        src, dst = j & 1, (j + 1) & 1
+        for k in range(lqx.shape[0]):
+            x = lqx[k]
+            y = lqy[k]
+            bk, nbk = best[src, k], best[dst, k]
+            brk, nbrk = best_r[src, k], best_r[dst, k]
+            for b in range(w):
+                wx = x - sax[b]
+                wy = y - say[b]
+                ex = sex[b]
+                ey = sey[b]
+                t = min(max((wx * ex + wy * ey) * sinv[b], zero), one)
+                dx = wx - t * ex
+                dy = wy - t * ey
+                d2 = dx * dx + dy * dy
+                cur = bk[b]  # both loaded, selected in registers, stored unconditionally
+                cur_r = brk[b]
+                closer = d2 < cur
+                nd = d2 if closer else cur
+                nr = (jf + t) if closer else cur_r
+                nbk[b] = nd
+                nbrk[b] = nr
+    return s_count & 1
+
+
 @njit(cache=True, parallel=True, nogil=True)
-def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c, out_e_mean):
+def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
     """Distance c_i(p) of eq. (4) for every query point and particle, and the progress e_i(p)
     averaged over the particles.
 
-    weight : (N,) int64 multiplicity of each (distinct) hypothesis; they sum to the particle count.
-    qx, qy : (K,) query points (distinct planned positions), map frame, m.
-    ox, oy : local origin, m (the vehicle position): the arithmetic is float32 relative to it.
-    out_c  : (K, N) float32 distance from each query point to each particle's polyline, m.
+    hyp    : Distinct, the distinct hypotheses with their multiplicities (weights sum to the
+             particle count).
+    q      : Queries, the points (K,) (distinct planned positions, map frame, m) and the local
+             origin (the vehicle position): the arithmetic is float32 relative to it.
+    out_c  : (K, U) float32 distance from each query point to each hypothesis' polyline, m.
     out_e_mean : (K,) weighted mean over the particles of the arc advance of the nearest point
-             along each polyline relative to its current nearest point (seg0 + frac0), m. Summed
+             along each polyline relative to its current nearest point (seg + frac), m. Summed
              per block of particles, eight partial sums each, then over the blocks in order: the
              same result whatever the thread count.
 
     Exact brute force over every segment with the arithmetic of ``nearest_on_polyline`` (first
-    minimum wins), in float32 on coordinates relative to (ox, oy): within the 10 m planning disk
-    a distance is within about 1e-6 m of the float64 one. The reference backend repeats the same
-    float32 operations, so both give identical results. Particles are taken in blocks, their
-    segments laid out with the particles along the last axis, so the innermost loop runs over
-    the particles of one segment for one query point: branch-free, contiguous, eight float32
-    lanes per vector instruction. Blocks are split over the threads.
+    minimum wins), in float32 on coordinates relative to the origin: within the 10 m planning
+    disk a distance is within about 1e-6 m of the float64 one. The reference backend repeats
+    the same float32 operations, so both give identical results. Particles are taken in blocks,
+    their segments laid out with the particles along the last axis, so the innermost loop runs
+    over the particles of one segment for one query point: branch-free, contiguous, eight
+    float32 lanes per vector instruction. Blocks are split over the threads.
     """
+    px, py, seg0, frac0, weight = hyp.px, hyp.py, hyp.seg, hyp.frac, hyp.weight
+    ox, oy = q.ox, q.oy
     n, m = px.shape
-    k_count = qx.shape[0]
-    s_count = m - 1
+    k_count = q.qx.shape[0]
     blocks = (n + _BLOCK - 1) // _BLOCK
-    zero = np.float32(0.0)
-    one = np.float32(1.0)
     lqx = np.empty(k_count, np.float32)
     lqy = np.empty(k_count, np.float32)
     for k in range(k_count):
-        lqx[k] = qx[k] - ox
-        lqy[k] = qy[k] - oy
+        lqx[k] = q.qx[k] - ox
+        lqy[k] = q.qy[k] - oy
     e_part = np.empty((blocks, k_count))
     for blk in prange(blocks):
         i0 = blk * _BLOCK
         w = min(n, i0 + _BLOCK) - i0
         # the block's points relative to the origin, transposed (particles along the last axis),
-        # then per segment j its edge vector and 1 / |edge|^2, in contiguous vectorised passes
+        # then per segment its edge vector and 1 / |edge|^2
         vx = np.empty((m, w), np.float32)
         vy = np.empty((m, w), np.float32)
-        seg = np.empty((3, s_count, w), np.float32)
-        # the nearest distance^2 so far and its arc position, in two buffers that the segments
-        # read and write in turn: with one buffer updated in place the compiler turns the update
-        # into masked vector stores, which AMD's Zen 1 and 2 cores microcode (the loop ran 2-3x
-        # slower on this Zen 1 host)
+        seg = np.empty((3, m - 1, w), np.float32)
         best = np.full((2, k_count, w), np.inf, np.float32)
         best_r = np.zeros((2, k_count, w), np.float32)
         _transpose_block(px, py, i0, ox, oy, vx, vy)
-        for j in range(s_count):
-            ax_, ay_, bx_, by_ = vx[j], vy[j], vx[j + 1], vy[j + 1]
-            sex, sey, sinv = seg[0, j], seg[1, j], seg[2, j]
-            for b in range(w):
-                ex = bx_[b] - ax_[b]
-                ey = by_[b] - ay_[b]
-                ee = ex * ex + ey * ey
-                sex[b] = ex
-                sey[b] = ey
-                sinv[b] = one / ee if ee > zero else zero
-        for j in range(s_count):
-            sax, say, sex, sey, sinv = vx[j], vy[j], seg[0, j], seg[1, j], seg[2, j]
-            jf = np.float32(j)
-            src, dst = j & 1, (j + 1) & 1
-            for k in range(k_count):
-                x = lqx[k]
-                y = lqy[k]
-                bk, nbk = best[src, k], best[dst, k]
-                brk, nbrk = best_r[src, k], best_r[dst, k]
-                for b in range(w):
-                    wx = x - sax[b]
-                    wy = y - say[b]
-                    ex = sex[b]
-                    ey = sey[b]
-                    t = min(max((wx * ex + wy * ey) * sinv[b], zero), one)
-                    dx = wx - t * ex
-                    dy = wy - t * ey
-                    d2 = dx * dx + dy * dy
-                    cur = bk[b]  # both loaded, selected in registers, stored unconditionally
-                    cur_r = brk[b]
-                    closer = d2 < cur
-                    nd = d2 if closer else cur
-                    nr = (jf + t) if closer else cur_r
-                    nbk[b] = nd
-                    nbrk[b] = nr
+        _block_edges(vx, vy, seg)
+        last = _block_nearest(vx, vy, seg, lqx, lqy, best, best_r)
         r0 = np.empty(w)
         wf = np.empty(w)
         for b in range(w):
             r0[b] = seg0[i0 + b] + frac0[i0 + b]
             wf[b] = weight[i0 + b]
         e = np.empty(w)
-        last = s_count & 1  # the buffer the last segment wrote
         for k in range(k_count):
             for b in range(w):
                 out_c[k, i0 + b] = np.sqrt(best[last, k, b])
@@ -1030,9 +1170,9 @@ DIST_ABS_MEAN = 2
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def query_statistics(c, weight, mode, kq, d_des, out_dist):
+def query_statistics(c, weight, stat, out_dist):
     """Per query point, over particles given as distinct hypotheses with multiplicities, one
-    distance statistic for eq. (4) or its variants:
+    distance statistic for eq. (4) or its variants (``stat``: DistanceStatistic):
 
     mode DIST_QUANTILE : the kq-th smallest distance, counting multiplicity (0-based);
     mode DIST_MIN_MEAN : mean of min(c, d_des) (the paper's term);
@@ -1041,6 +1181,7 @@ def query_statistics(c, weight, mode, kq, d_des, out_dist):
     c      : (K, U) distance per query point and distinct hypothesis.
     weight : (U,) int64 multiplicities; their sum is the particle count N.
     """
+    mode, kq, d_des = stat.mode, stat.kq, stat.d_des
     k_count, u = c.shape
     n = 0
     for q in range(u):

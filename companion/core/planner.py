@@ -66,47 +66,31 @@ class CandidateSet:
     row: np.ndarray
 
 
-@dataclass
-class Paths:
-    """Rolled-out candidates: positions xy (C, S+1, 2), path length per sub-step seg_len (C, S),
-    speed v and heading theta (C, S+1)."""
-
-    xy: np.ndarray
-    seg_len: np.ndarray
-    v: np.ndarray
-    theta: np.ndarray
-
-    @staticmethod
-    def empty(c: int, s: int) -> Paths:
-        return Paths(np.empty((c, s + 1, 2)), np.empty((c, s)), np.empty((c, s + 1)), np.empty((c, s + 1)))
+Paths = kernels.Paths  # rolled-out candidates: xy (C, S+1, 2), seg_len (C, S), v and theta (C, S+1)
 
 
 @dataclass
 class Situation:
-    """What this period's plan starts from: the pose (v clipped to [0, v_max], 0 when planned
-    from rest), the reading's safe radius, the convergence line at ``line`` through the vehicle
-    with the travel direction (tx, ty) along it, and the disks a backup may use (centres dx, dy,
-    radii dr; the current reading's first)."""
+    """What this period's plan starts from: the pose (``start``: v clipped to [0, v_max], 0 when
+    planned from rest), the reading's safe radius, the convergence line at angle ``line``
+    through the vehicle with the constraints' geometry (the travel direction along the line,
+    d_dec, the estimated nearest point, d_max), and the disks a backup may use (the current
+    reading's first)."""
 
-    x: float
-    y: float
-    theta: float
-    v: float
+    start: kernels.Start
     safe_radius: float
     line: float
-    tx: float
-    ty: float
-    disks: tuple[np.ndarray, np.ndarray, np.ndarray]
+    geometry: kernels.Convergence
+    disks: kernels.Disks
     escape: tuple[float, float] | None  # (heading, room in m) toward the roomiest past disk, at rest
-    nearest: tuple[float, float]  # c of the d_max constraint: the mean of the particles' nearest points
 
     @property
     def at_rest(self) -> bool:
-        return self.v < _REST_SPEED
+        return self.start.v < _REST_SPEED
 
     @property
     def tangent_heading(self) -> float:
-        return math.atan2(self.ty, self.tx)
+        return math.atan2(self.geometry.ty, self.geometry.tx)
 
     @property
     def away_heading(self) -> float:
@@ -198,7 +182,7 @@ class Planner:
     ) -> tuple[Setpoint, PlanDiagnostics]:
         """Choose the next setpoint. ``hyp`` gives the polylines and the nearest-point views."""
         s = self.situation(x, y, theta, v, d_meas, est)
-        cand = self.candidates(s.v, s.tangent_heading, s.away_heading, theta, s.safe_radius, s.escape)
+        cand = self.candidates(s.start.v, s.tangent_heading, s.away_heading, theta, s.safe_radius, s.escape)
         paths = self.rollout(s, cand.acc, cand)
         cert = self.certify(s, cand, paths)
         cost = self.score(s, cand, cert, hyp)
@@ -221,12 +205,12 @@ class Planner:
             v = 0.0
         escape = None
         if pl.short_commit and pl.memory_m > 0.0:
-            disks = self._memory_disks(x, y, theta, v, safe_radius)
+            disks = kernels.Disks(*self._memory_disks(x, y, theta, v, safe_radius))
             escape = self._escape(x, y, *disks)
         else:
-            disks = (np.array([x]), np.array([y]), np.array([safe_radius]))
-        nearest = (est.nearest_mean_x, est.nearest_mean_y)
-        return Situation(x, y, theta, v, safe_radius, line, tx, ty, disks, escape, nearest)
+            disks = kernels.Disks(np.array([x]), np.array([y]), np.array([safe_radius]))
+        geometry = kernels.Convergence(x, y, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max)
+        return Situation(kernels.Start(x, y, theta, v), safe_radius, line, geometry, disks, escape)
 
     # -----------------------------------------------------------------------------------------
     # candidates
@@ -355,22 +339,8 @@ class Planner:
     def rollout(self, s: Situation, acc: np.ndarray, cand: CandidateSet) -> Paths:
         """The candidates flown with the controls ``acc`` and their yaw rates (eq. 1), each
         profile's series computed once (eq. 8's turns are shared by every first-step change)."""
-        out = Paths.empty(acc.shape[0], self.S)
-        self.kern.rollout_rows(
-            s.x,
-            s.y,
-            s.theta,
-            s.v,
-            acc,
-            cand.profiles,
-            cand.row,
-            self.h,
-            self.params.vehicle.v_max,
-            out.xy,
-            out.seg_len,
-            out.v,
-            out.theta,
-        )
+        out = kernels.empty_paths(acc.shape[0], self.S)
+        self.kern.rollout_rows(s.start, acc, cand.profiles, cand.row, self.h, self.params.vehicle.v_max, out)
         return out
 
     # -----------------------------------------------------------------------------------------
@@ -404,7 +374,7 @@ class Planner:
         pool, recovery = feasible, False
         if not feasible.any() and pl.recovery and s.at_rest:
             # at rest with no convergent move: allow a safe move that ignores convergence (recovery)
-            pool = safe & maxd & (np.abs(scored.xy[:, -1] - [s.x, s.y]).sum(axis=1) > 1e-6)
+            pool = safe & maxd & (np.abs(scored.xy[:, -1] - [s.start.x, s.start.y]).sum(axis=1) > 1e-6)
             recovery = bool(pool.any())
         return Certificate(safe, feasible, pool, recovery, backups, scored)
 
@@ -434,10 +404,8 @@ class Planner:
 
     def rollout_controls(self, s: Situation, acc: np.ndarray, yaw: np.ndarray) -> Paths:
         """Trajectories flown with their own controls acc, yaw (C, S), row by row (the backups)."""
-        out = Paths.empty(acc.shape[0], self.S)
-        self.kern.rollout(
-            s.x, s.y, s.theta, s.v, acc, yaw, self.h, self.params.vehicle.v_max, out.xy, out.seg_len, out.v, out.theta
-        )
+        out = kernels.empty_paths(acc.shape[0], self.S)
+        self.kern.rollout(s.start, acc, yaw, self.h, self.params.vehicle.v_max, out)
         return out
 
     def safe(self, s: Situation, backups: Paths) -> np.ndarray:
@@ -446,36 +414,20 @@ class Planner:
         planner.memory_inward also inside one of them without the margin and ending no farther
         from its centre than it starts."""
         pl = self.params.planner
-        dx, dy, dr = s.disks
         memory = pl.short_commit and pl.memory_m > 0.0
         safe = np.empty(backups.xy.shape[0], dtype=np.bool_)
-        self.kern.check_safe_union(backups.xy, backups.seg_len, dx, dy, dr - pl.memory_margin_m if memory else dr, safe)
+        disks = s.disks._replace(r=s.disks.r - pl.memory_margin_m) if memory else s.disks
+        self.kern.check_safe_union(backups.xy, backups.seg_len, disks, safe)
         if memory and pl.memory_inward:
-            self.kern.check_safe_inward(backups.xy, backups.seg_len, dx, dy, dr, safe)
+            self.kern.check_safe_inward(backups.xy, backups.seg_len, s.disks, safe)
         return safe
 
     def converges(self, s: Situation, paths: Paths) -> tuple[np.ndarray, np.ndarray]:
         """Convergence (the half-disk toward the travel direction, less the d_dec strip) and the
         maximum distance d_max from the estimated nearest point, of every path."""
-        pl = self.params.planner
         c = paths.xy.shape[0]
-        conv, maxd, unused = np.empty(c, dtype=np.bool_), np.empty(c, dtype=np.bool_), np.empty(c, dtype=np.bool_)
-        self.kern.check_constraints(
-            paths.xy,
-            paths.seg_len,
-            s.x,
-            s.y,
-            math.inf,
-            s.tx,
-            s.ty,
-            pl.d_dec,
-            s.nearest[0],
-            s.nearest[1],
-            pl.d_max,
-            unused,
-            conv,
-            maxd,
-        )
+        conv, maxd = np.empty(c, dtype=np.bool_), np.empty(c, dtype=np.bool_)
+        self.kern.check_convergence(paths.xy, s.geometry, conv, maxd)
         return conv, maxd
 
     def _through_turn_in_place(self, cand: CandidateSet, acc_b: np.ndarray, yaw_b: np.ndarray) -> None:
@@ -684,20 +636,12 @@ class Planner:
         c = np.empty((k, rep.size), dtype=np.float32)
         progress = np.empty(k)
         ox, oy = xy[0, 0]  # every candidate starts at the vehicle: the queries' local origin
+        queries = kernels.Queries(
+            np.ascontiguousarray(uniq[:, 0]), np.ascontiguousarray(uniq[:, 1]), float(ox), float(oy)
+        )
         t0 = time.perf_counter()
         self.kern.boundary_queries(
-            px,
-            py,
-            seg,
-            frac,
-            weight,
-            self.params.estimator.d_step,
-            np.ascontiguousarray(uniq[:, 0]),
-            np.ascontiguousarray(uniq[:, 1]),
-            float(ox),
-            float(oy),
-            c,
-            progress,
+            kernels.Distinct(px, py, seg, frac, weight), self.params.estimator.d_step, queries, c, progress
         )
         self.query_seconds += time.perf_counter() - t0
         self.queries += k * rep.size
@@ -706,7 +650,7 @@ class Planner:
         else:
             mode, kq = (kernels.DIST_MIN_MEAN if pl.distance_cost == "paper" else kernels.DIST_ABS_MEAN), -1
         dist = np.empty(k)
-        self.kern.query_statistics(c, weight, mode, kq, pl.d_des, dist)
+        self.kern.query_statistics(c, weight, kernels.DistanceStatistic(mode, kq, pl.d_des), dist)
         if mode == kernels.DIST_QUANTILE:
             dist_term = (
                 -pl.gamma1 * np.minimum(dist, pl.d_des)

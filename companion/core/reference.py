@@ -1,4 +1,4 @@
-"""Plain-numpy reference implementation of the compiled kernels, same signatures.
+"""Plain-numpy twin of every compiled kernel, same signatures (the same bundles).
 
 ``BoundaryFollower(params, seed, backend="numpy")`` runs the same estimator and planner drivers
 on these functions instead of :mod:`companion.core.kernels`. They are written for clarity, vectorised
@@ -97,7 +97,10 @@ def nearest_many(px: np.ndarray, py: np.ndarray, qx, qy):
     return d2[rows, j], j, t[rows, j]
 
 
-def _walk_forward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_step):
+def _walk_forward(hyp, i, start, key, ctr, fp):
+    px, py, ph, pk = hyp
+    kappa_step = fp.kappa_sd * math.sqrt(fp.d_step)
+    kappa_max, d_step = fp.kappa_max, fp.d_step
     m = px.shape[1]
     for k in range(start, m - 1):
         dx, dy = _arc_chord(pk[i, k], ph[i, k], d_step)
@@ -110,7 +113,10 @@ def _walk_forward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_s
     return ctr
 
 
-def _walk_backward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_step):
+def _walk_backward(hyp, i, start, key, ctr, fp):
+    px, py, ph, pk = hyp
+    kappa_step = fp.kappa_sd * math.sqrt(fp.d_step)
+    kappa_max, d_step = fp.kappa_max, fp.d_step
     for k in range(start, 0, -1):
         kap = pk[i, k] + kappa_step * rand_normal(key, i, ctr)
         ctr += 1
@@ -123,105 +129,79 @@ def _walk_backward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_
     return ctr
 
 
-def init_hypotheses(
-    px, py, ph, pk, sx, sy, theta, d_meas, side, delta, gamma_trans, kappa_max, kappa_sd, d_step, key, max_tries, tried
-):
+def init_hypotheses(hyp, at, fp, key, max_tries, tried):
     """Same draws as kernels.init_hypotheses, one particle at a time."""
+    px, py, ph, pk = hyp
     n, m = px.shape
     h = m // 2
-    kappa_step = kappa_sd * math.sqrt(d_step)
     for i in range(n):
         ctr = 0
         for attempt in range(max_tries):
-            d_lo = max(d_meas - delta, 1e-3)
-            d = d_lo + (d_meas + delta - d_lo) * rand_uniform(key, i, ctr)
+            d_lo = max(at.d_meas - fp.delta, 1e-3)
+            d = d_lo + (at.d_meas + fp.delta - d_lo) * rand_uniform(key, i, ctr)
             a = math.pi * rand_uniform(key, i, ctr + 1)
-            alpha = -a if side > 0 else a
-            ux, uy = math.cos(theta + alpha), math.sin(theta + alpha)
-            lo = max(-kappa_max, -1.0 / d)
-            kc = lo + (kappa_max - lo) * rand_uniform(key, i, ctr + 2)
+            alpha = -a if at.side > 0 else a
+            ux, uy = math.cos(at.theta + alpha), math.sin(at.theta + alpha)
+            lo = max(-fp.kappa_max, -1.0 / d)
+            kc = lo + (fp.kappa_max - lo) * rand_uniform(key, i, ctr + 2)
             ctr += 3
-            px[i, h], py[i, h] = sx + d * ux, sy + d * uy
-            ph[i, h] = math.atan2(-gamma_trans * ux, gamma_trans * uy)
-            pk[i, h] = gamma_trans * kc
-            ctr = _walk_forward(px, py, ph, pk, i, h, key, ctr, kappa_step, kappa_max, d_step)
-            ctr = _walk_backward(px, py, ph, pk, i, h, key, ctr, kappa_step, kappa_max, d_step)
-            d2, _, _ = nearest_many(px[i : i + 1], py[i : i + 1], sx, sy)
+            px[i, h], py[i, h] = at.sx + d * ux, at.sy + d * uy
+            ph[i, h] = math.atan2(-fp.gamma_trans * ux, fp.gamma_trans * uy)
+            pk[i, h] = fp.gamma_trans * kc
+            ctr = _walk_forward(hyp, i, h, key, ctr, fp)
+            ctr = _walk_backward(hyp, i, h, key, ctr, fp)
+            d2, _, _ = nearest_many(px[i : i + 1], py[i : i + 1], at.sx, at.sy)
             tried[i] = attempt + 1
             if d2[0] >= (d * (1.0 - 1e-9)) ** 2:
                 break
 
 
-def update_hypotheses(
-    px,
-    py,
-    ph,
-    pk,
-    sx,
-    sy,
-    theta,
-    d_meas,
-    side,
-    delta,
-    kappa_max,
-    kappa_sd,
-    d_step,
-    key,
-    out_d,
-    out_kappa,
-    out_qx,
-    out_qy,
-    out_seg,
-    out_frac,
-    out_valid,
-    out_shifted,
-):
+def update_hypotheses(hyp, at, fp, key, out):
+    px, py, ph, pk = hyp
     n, m = px.shape
     h = m // 2
-    kappa_step = kappa_sd * math.sqrt(d_step)
-    d2, j, t = nearest_many(px, py, sx, sy)
+    d2, j, t = nearest_many(px, py, at.sx, at.sy)
     j = j.copy()
-    out_shifted[:] = (j > h) | (j < h - 1)
+    out.shifted[:] = (j > h) | (j < h - 1)
     for i in np.flatnonzero(j > h):  # moved forward: drop behind, extend ahead
         k = int(j[i] - h)
-        for arr in (px, py, ph, pk):
+        for arr in hyp:
             arr[i, : m - k] = arr[i, k:].copy()
-        _walk_forward(px, py, ph, pk, int(i), m - k - 1, key, 0, kappa_step, kappa_max, d_step)
+        _walk_forward(hyp, int(i), m - k - 1, key, 0, fp)
         j[i] -= k
     for i in np.flatnonzero(j < h - 1):  # moved backward
         k = int(h - 1 - j[i])
-        for arr in (px, py, ph, pk):
+        for arr in hyp:
             arr[i, k:] = arr[i, : m - k].copy()
-        _walk_backward(px, py, ph, pk, int(i), k, key, 0, kappa_step, kappa_max, d_step)
+        _walk_backward(hyp, int(i), k, key, 0, fp)
         j[i] += k
     rows = np.arange(n)
     qx = px[rows, j] + t * (px[rows, j + 1] - px[rows, j])
     qy = py[rows, j] + t * (py[rows, j + 1] - py[rows, j])
-    rx, ry = qx - sx, qy - sy
+    rx, ry = qx - at.sx, qy - at.sy
     d = np.sqrt(d2)
-    cross = math.cos(theta) * ry - math.sin(theta) * rx
+    cross = math.cos(at.theta) * ry - math.sin(at.theta) * rx
     est_side = np.where(cross > 0.0, -1, 1)
-    out_d[:] = d
-    out_kappa[:] = pk[rows, j]
-    out_qx[:], out_qy[:] = qx, qy
-    out_seg[:], out_frac[:] = j, t
-    out_valid[:] = (np.abs(d - d_meas) <= delta) & (est_side == side)
+    out.d[:] = d
+    out.kappa[:] = pk[rows, j]
+    out.qx[:], out.qy[:] = qx, qy
+    out.seg[:], out.frac[:] = j, t
+    out.valid[:] = (np.abs(d - at.d_meas) <= fp.delta) & (est_side == at.side)
 
 
-def resample_hypotheses(px, py, ph, pk, seg, frac, src, fresh_ahead, kappa_max, kappa_sd, d_step, key):
-    m = px.shape[1]
-    kappa_step = kappa_sd * math.sqrt(d_step)
+def resample_hypotheses(hyp, states, src, fresh_ahead, fp, key):
+    m = hyp.px.shape[1]
+    kappa_step = fp.kappa_sd * math.sqrt(fp.d_step)
     moved = np.flatnonzero(src != np.arange(src.size))
-    for arr in (px, py, ph, pk):
+    for arr in (*hyp, states.d, states.kappa, states.qx, states.qy, states.seg, states.frac):
         arr[moved] = arr[src[moved]]
-    seg[moved], frac[moved] = seg[src[moved]], frac[src[moved]]
     if fresh_ahead:
         for i in moved:
-            start = int(seg[i]) + 1
+            start = int(states.seg[i]) + 1
             if start < m - 1:
-                kap = pk[i, start] + kappa_step * rand_normal(key, int(i), 0)
-                pk[i, start] = min(max(kap, -kappa_max), kappa_max)
-                _walk_forward(px, py, ph, pk, int(i), start, key, 1, kappa_step, kappa_max, d_step)
+                kap = hyp.pk[i, start] + kappa_step * rand_normal(key, int(i), 0)
+                hyp.pk[i, start] = min(max(kap, -fp.kappa_max), fp.kappa_max)
+                _walk_forward(hyp, int(i), start, key, 1, fp)
 
 
 def systematic_counts(cdf, u, out_counts):
@@ -270,7 +250,8 @@ def _pseudo_angle(x, y):
     return np.where(x >= 0.0, q, np.where(y >= 0.0, (1.0 - q) + 1.0, -(1.0 + q) - 1.0))
 
 
-def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
+def particle_summary(states, sx, sy, theta, out):
+    d, kappa, qx, qy = states.d, states.kappa, states.qx, states.qy
     n = d.shape[0]
     bc, bs = _bearing_vectors(qx, qy, sx, sy, theta)
     c, s = _in_order_sum(bc) / n, _in_order_sum(bs) / n
@@ -297,25 +278,25 @@ def _substep_length(pv, nv, a, h, v_max):
     return 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
 
 
-def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
+def rollout(start, acc, yaw, h, v_max, out):
     """Exact rollout with the scalar closed form of companion.core.kinematics, candidate by candidate."""
     c, s = acc.shape
     for ci in range(c):
-        px_, py_, pt, pv = x, y, theta, v
-        out_xy[ci, 0] = px_, py_
-        out_v[ci, 0], out_th[ci, 0] = pv, pt
+        px_, py_, pt, pv = start
+        out.xy[ci, 0] = px_, py_
+        out.v[ci, 0], out.theta[ci, 0] = pv, pt
         for k in range(s):
             a = acc[ci, k]
             nx, ny, nt, nv = advance(px_, py_, pt, pv, a, yaw[ci, k], h, v_max)
-            out_len[ci, k] = _substep_length(pv, nv, a, h, v_max)
+            out.seg_len[ci, k] = _substep_length(pv, nv, a, h, v_max)
             px_, py_, pt, pv = nx, ny, nt, nv
-            out_xy[ci, k + 1] = px_, py_
-            out_v[ci, k + 1], out_th[ci, k + 1] = pv, pt
+            out.xy[ci, k + 1] = px_, py_
+            out.v[ci, k + 1], out.theta[ci, k + 1] = pv, pt
 
 
-def rollout_rows(x, y, theta, v, acc, yaw, row, h, v_max, out_xy, out_len, out_v, out_th):
+def rollout_rows(start, acc, yaw, row, h, v_max, out):
     """Rollout of candidate ci with the yaw rates yaw[row[ci]]."""
-    rollout(x, y, theta, v, acc, yaw[row], h, v_max, out_xy, out_len, out_v, out_th)
+    rollout(start, acc, yaw[row], h, v_max, out)
 
 
 def filter_profiles(raw, last, k, out):
@@ -326,35 +307,35 @@ def filter_profiles(raw, last, k, out):
         out[:, j] = w
 
 
-def check_safe_union(xy, seg_len, dx, dy, dr, out_safe):
-    """Every sub-step inside at least one disk (the sub-step bound of check_constraints)."""
-    ra = np.hypot(xy[:, :-1, 0, None] - dx, xy[:, :-1, 1, None] - dy)  # (C, S, M)
-    rb = np.hypot(xy[:, 1:, 0, None] - dx, xy[:, 1:, 1, None] - dy)
-    inside = 0.5 * (ra + rb + seg_len[:, :, None]) <= dr
+def check_safe_union(xy, seg_len, disks, out_safe):
+    """Every sub-step inside at least one disk (the bound (|a - c| + |b - c| + L) / 2 <= r)."""
+    ra = np.hypot(xy[:, :-1, 0, None] - disks.x, xy[:, :-1, 1, None] - disks.y)  # (C, S, D)
+    rb = np.hypot(xy[:, 1:, 0, None] - disks.x, xy[:, 1:, 1, None] - disks.y)
+    inside = 0.5 * (ra + rb + seg_len[:, :, None]) <= disks.r
     out_safe[:] = np.all(np.any(inside, axis=2), axis=1)
 
 
-def check_safe_inward(xy, seg_len, dx, dy, dr, out_safe):
+def check_safe_inward(xy, seg_len, disks, out_safe):
     """Also safe: inside one disk at every sub-step and ending no farther from its centre."""
-    ra = np.hypot(xy[:, :-1, 0, None] - dx, xy[:, :-1, 1, None] - dy)  # (C, S, M)
-    rb = np.hypot(xy[:, 1:, 0, None] - dx, xy[:, 1:, 1, None] - dy)
-    within = np.all(0.5 * (ra + rb + seg_len[:, :, None]) <= dr, axis=1)  # (C, M)
+    ra = np.hypot(xy[:, :-1, 0, None] - disks.x, xy[:, :-1, 1, None] - disks.y)  # (C, S, D)
+    rb = np.hypot(xy[:, 1:, 0, None] - disks.x, xy[:, 1:, 1, None] - disks.y)
+    within = np.all(0.5 * (ra + rb + seg_len[:, :, None]) <= disks.r, axis=1)  # (C, D)
     inward = rb[:, -1] <= ra[:, 0]
     out_safe[:] = out_safe | np.any(within & inward, axis=1)
 
 
-def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d_max, out_safe, out_conv, out_maxd):
-    r = np.hypot(xy[:, :, 0] - sx, xy[:, :, 1] - sy)
-    out_safe[:] = np.all(0.5 * (r[:, :-1] + r[:, 1:] + seg_len) <= safe_radius, axis=1)
-    out_maxd[:] = out_safe & np.all(np.hypot(xy[:, :, 0] - cx, xy[:, :, 1] - cy) <= d_max, axis=1)
-    inside = (xy[:, :, 0] - sx) * tx + (xy[:, :, 1] - sy) * ty >= d_dec
+def check_convergence(xy, geom, out_conv, out_maxd):
+    out_maxd[:] = np.all(np.hypot(xy[:, :, 0] - geom.cx, xy[:, :, 1] - geom.cy) <= geom.d_max, axis=1)
+    inside = (xy[:, :, 0] - geom.sx) * geom.tx + (xy[:, :, 1] - geom.sy) * geom.ty >= geom.d_dec
     entered = np.cumsum(inside, axis=1) > 0
     out_conv[:] = inside[:, -1] & ~np.any(entered & ~inside, axis=1)
 
 
-def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c, out_e_mean):
+def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
     """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time (the
     mean progress is added in another order: equal to rounding, not bit for bit)."""
+    px, py, seg0, frac0, weight = hyp
+    qx, qy, ox, oy = q
     f4 = np.float32
     ax, ay = (px[:, :-1] - ox).astype(f4), (py[:, :-1] - oy).astype(f4)
     ex, ey = (px[:, 1:] - ox).astype(f4) - ax, (py[:, 1:] - oy).astype(f4) - ay
@@ -374,7 +355,8 @@ def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c,
         out_e_mean[k] = (e * weight).sum() / weight.sum()
 
 
-def query_statistics(c, weight, mode, kq, d_des, out_dist):
+def query_statistics(c, weight, stat, out_dist):
+    mode, kq, d_des = stat
     c = c.astype(np.float64)  # as the kernel: float32 distances, float64 statistics
     n = int(weight.sum())
     if mode == DIST_QUANTILE:
