@@ -1,30 +1,69 @@
-"""Compiled kernels against the slow references in tests/naive.py, degenerate inputs included."""
+"""Compiled kernels against their plain-numpy twins (companion.core.reference) bit for bit, and
+against the mathematics itself by brute force (the oracles below: fine integration, dense
+sampling), degenerate inputs included."""
 
 import math
 
-import naive
 import numpy as np
 import pytest
 
 from companion.core import kernels, reference
 from companion.core.kinematics import advance
 
+# ---------------------------------------------------------------------------------------------
+# oracles: the mathematics by brute force, independent of the kernels' formulas
 
-def test_nearest_on_polyline_matches_naive_random():
+
+def integrate(x, y, th, v, a, w, t, v_max, steps=20000):
+    """Unicycle of eq. (1) by tiny midpoint steps with the speed clipped to [0, v_max]."""
+    h = t / steps
+    for _ in range(steps):
+        v_mid = min(max(v + 0.5 * a * h, 0.0), v_max)
+        th_mid = th + 0.5 * w * h
+        x += v_mid * math.cos(th_mid) * h
+        y += v_mid * math.sin(th_mid) * h
+        v = min(max(v + a * h, 0.0), v_max)
+        th += w * h
+    return x, y, th, v
+
+
+def integrate_paths(x, y, th, v, acc, yaw, h, v_max, steps=400):
+    """Positions (C, S+1, 2) of each candidate by :func:`integrate` per sub-step."""
+    c, s = acc.shape
+    out = np.zeros((c, s + 1, 2))
+    for ci in range(c):
+        px, py, pt, pv = x, y, th, v
+        out[ci, 0] = px, py
+        for k in range(s):
+            px, py, pt, pv = integrate(px, py, pt, pv, acc[ci, k], yaw[ci, k], h, v_max, steps)
+            out[ci, k + 1] = px, py
+    return out
+
+
+def nearest_dense(xs, ys, qx, qy, per_segment=2000):
+    """Distance from (qx, qy) to a polyline by dense sampling of every segment."""
+    best = math.inf
+    for j in range(len(xs) - 1):
+        s = np.linspace(0.0, 1.0, per_segment)
+        best = min(
+            best, float(np.min(np.hypot(xs[j] + s * (xs[j + 1] - xs[j]) - qx, ys[j] + s * (ys[j + 1] - ys[j]) - qy)))
+        )
+    return best
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def test_nearest_on_polyline_equals_its_twin_and_the_dense_distance():
     rng = np.random.default_rng(0)
     for _ in range(200):
         m = rng.integers(2, 25)
         xs = np.cumsum(rng.normal(size=m))
         ys = np.cumsum(rng.normal(size=m))
         q = rng.normal(scale=3, size=2)
-        d2, j, t = kernels.nearest_on_polyline(xs, ys, q[0], q[1])
-        n2, nj, nt = naive.nearest_on_polyline(xs, ys, q[0], q[1])
-        assert d2 == pytest.approx(n2, rel=1e-12, abs=1e-14)
-        # the same nearest point (a vertex may be reported as the end of one segment or the start of the next)
-        point = (xs[j] + t * (xs[j + 1] - xs[j]), ys[j] + t * (ys[j + 1] - ys[j]))
-        naive_point = (xs[nj] + nt * (xs[nj + 1] - xs[nj]), ys[nj] + nt * (ys[nj + 1] - ys[nj]))
-        assert point == pytest.approx(naive_point, abs=1e-9)
-        assert math.sqrt(d2) == pytest.approx(naive.nearest_dense(xs, ys, q[0], q[1]), abs=2e-3)
+        got = kernels.nearest_on_polyline(xs, ys, q[0], q[1])
+        assert got == reference.nearest_on_polyline(xs, ys, q[0], q[1])
+        assert math.sqrt(got[0]) == pytest.approx(nearest_dense(xs, ys, q[0], q[1]), abs=2e-3)
 
 
 def test_nearest_on_polyline_degenerate():
@@ -59,7 +98,7 @@ def test_nearest_on_polyline_degenerate():
 )
 def test_advance_matches_fine_integration(v, a, w, t):
     got = advance(1.0, -2.0, 0.3, v, a, w, t, 0.8)
-    ref = naive.integrate(1.0, -2.0, 0.3, v, a, w, t, 0.8, steps=40000)
+    ref = integrate(1.0, -2.0, 0.3, v, a, w, t, 0.8, steps=40000)
     assert got == pytest.approx(ref, abs=2e-6)
 
 
@@ -106,7 +145,7 @@ def test_ziggurat_normal_is_standard_normal():
     assert [kernels.rand_normal(key, 5, k_) for k_ in slow] == [reference.rand_normal(key, 5, k_) for k_ in slow]
 
 
-def test_rollout_matches_naive():
+def test_rollout_matches_fine_integration_and_its_twin():
     rng = np.random.default_rng(1)
     c, s, h = 4, 12, 0.1
     acc = rng.uniform(-0.4, 0.4, size=(c, s))
@@ -116,8 +155,12 @@ def test_rollout_matches_naive():
     vv = np.empty((c, s + 1))
     th = np.empty((c, s + 1))
     kernels.rollout(kernels.Start(0.5, 0.2, 1.0, 0.3), acc, yaw, h, 0.8, kernels.Paths(xy, ln, vv, th))
-    ref = naive.rollout(0.5, 0.2, 1.0, 0.3, acc, yaw, h, 0.8)
+    ref = integrate_paths(0.5, 0.2, 1.0, 0.3, acc, yaw, h, 0.8)
     np.testing.assert_allclose(xy, ref, atol=1e-6)
+    twin = kernels.empty_paths(c, s)
+    reference.rollout(kernels.Start(0.5, 0.2, 1.0, 0.3), acc, yaw, h, 0.8, twin)
+    for a, b in zip((xy, ln, vv, th), twin):
+        np.testing.assert_array_equal(a, b)
     # sub-step lengths: the chord never exceeds the reported path length
     chords = np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1))
     assert np.all(chords <= ln + 1e-12)
@@ -203,10 +246,10 @@ def test_safety_check_covers_the_continuous_path():
         radius = rng.uniform(0.3, 2.5)
         safe = np.empty(1, dtype=np.bool_)
         kernels.check_safe_union(xy, ln, kernels.Disks(np.zeros(1), np.zeros(1), np.array([radius])), safe)
-        fine = naive.rollout(
+        fine = integrate_paths(
             0.0, 0.0, 0.0, v0, np.repeat(acc, 10, axis=1), np.repeat(yaw, 10, axis=1), h / 10, 0.8, steps=20
         )
-        inside = naive.path_inside_disk(fine[0], 0.0, 0.0, radius)
+        inside = bool(np.all(np.hypot(fine[0, :, 0], fine[0, :, 1]) <= radius + 1e-12))
         if safe[0]:
             passed += 1
             assert inside, f"trial {trial}: sampled check passed but the path leaves the disk"
@@ -237,7 +280,7 @@ def _query_case(rng, n=30, m=11, k=7, offset=(0.0, 0.0)):
 
 
 @pytest.mark.parametrize("offset", [(0.0, 0.0), (1.0e4, -2.0e4)])
-def test_boundary_queries_match_naive_to_float32_accuracy(offset):
+def test_boundary_queries_match_float64_to_float32_accuracy(offset):
     """The kernel works in float32 relative to a local origin (the vehicle), so its distances and
     progress agree with the float64 brute force to a few float32 ulps of the local coordinates
     (~5e-7 m at 4 m), even 20 km from the map origin."""
@@ -251,9 +294,10 @@ def test_boundary_queries_match_naive_to_float32_accuracy(offset):
         c,
         e_mean,
     )
-    cn, en = naive.boundary_queries(px, py, seg0, frac0, 0.2, q)
-    np.testing.assert_allclose(c, cn, rtol=0, atol=2e-6)
-    np.testing.assert_allclose(e_mean, en / 30, rtol=0, atol=2e-6)
+    for k in range(7):  # float64: the nearest point of every polyline, then its arc advance
+        d2, j, t = reference.nearest_many(px, py, q[k, 0], q[k, 1])
+        np.testing.assert_allclose(c[k], np.sqrt(d2), rtol=0, atol=2e-6)
+        assert e_mean[k] == pytest.approx(np.mean((j + t - seg0 - frac0) * 0.2), abs=2e-6)
 
 
 def test_boundary_queries_weight_the_mean_progress_by_multiplicity():
@@ -276,23 +320,25 @@ def test_boundary_queries_weight_the_mean_progress_by_multiplicity():
 
 def test_boundary_queries_equal_the_reference_bit_for_bit():
     """Same float32 operations in the same order: identical distances, also on curled polylines
-    where two far-apart parts of one hypothesis are nearly equally near."""
+    where two far-apart parts of one hypothesis are nearly equally near, and the same mean
+    progress, added in the same order (blocks, lanes, weights)."""
     from companion.core import reference
 
     rng = np.random.default_rng(5)
-    n, m, k = 300, 21, 40
+    n, m, k = 700, 21, 40
     heading = np.cumsum(rng.uniform(-1.0, 1.0, size=(n, m)), axis=1)  # up to 1 rad per 0.2 m step
     px = np.cumsum(0.2 * np.cos(heading), axis=1) + 3.0
     py = np.cumsum(0.2 * np.sin(heading), axis=1) - 1.0
     seg0 = rng.integers(0, m - 1, size=n).astype(np.int64)
     frac0 = rng.uniform(size=n)
+    weight = rng.integers(1, 4, size=n).astype(np.int64)
     q = rng.normal(scale=1.5, size=(k, 2)) + [3.0, -1.0]
     out = []
     for kern in (kernels, reference):
         c = np.empty((k, n), dtype=np.float32)
         e_mean = np.empty(k)
         kern.boundary_queries(
-            kernels.Distinct(px, py, seg0, frac0, np.ones(n, dtype=np.int64)),
+            kernels.Distinct(px, py, seg0, frac0, weight),
             0.2,
             kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), 3.1, -0.9),
             c,
@@ -300,8 +346,7 @@ def test_boundary_queries_equal_the_reference_bit_for_bit():
         )
         out.append((c, e_mean))
     np.testing.assert_array_equal(out[0][0], out[1][0])
-    # the same per-particle progress, added in another order
-    np.testing.assert_allclose(out[0][1], out[1][1], rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(out[0][1], out[1][1])
 
 
 def test_query_statistics_matches_numpy_with_multiplicities():
@@ -317,6 +362,14 @@ def test_query_statistics_matches_numpy_with_multiplicities():
         np.testing.assert_allclose(dist, np.minimum(full_c, 1.4).mean(axis=1))
         kernels.query_statistics(c, w, kernels.DistanceStatistic(kernels.DIST_ABS_MEAN, -1, 1.4), dist)
         np.testing.assert_allclose(dist, np.abs(full_c - 1.4).mean(axis=1))
+    # the twin, bit for bit, in every mode
+    c32 = c.astype(np.float32)
+    w = rng.integers(1, 6, size=40).astype(np.int64)
+    for mode, kq in ((kernels.DIST_QUANTILE, 37), (kernels.DIST_MIN_MEAN, -1), (kernels.DIST_ABS_MEAN, -1)):
+        got, want = np.empty(5), np.empty(5)
+        kernels.query_statistics(c32, w, kernels.DistanceStatistic(mode, kq, 1.4), got)
+        reference.query_statistics(c32, w, kernels.DistanceStatistic(mode, kq, 1.4), want)
+        np.testing.assert_array_equal(got, want)
     # degenerate: one particle
     dist = np.empty(1)
     one = kernels.DistanceStatistic(kernels.DIST_QUANTILE, 0, 1.4)
@@ -447,3 +500,64 @@ def test_estimator_moments_and_resampling_kernels_equal_the_reference():
         # every overwritten slot copies a slot that keeps its particle
         kept = src == np.arange(n)
         assert moved == np.count_nonzero(~kept) and kept[src].all()
+
+
+def _filter_case(n=300, m=21, seed=9):
+    """A filter's arrays (hypotheses, states) and its parameters, as the estimator lays them out."""
+    hyp = kernels.Hypotheses(*np.zeros((4, n, m)))
+    states = kernels.ParticleStates(
+        *np.zeros((4, n)), np.zeros(n, np.int64), np.zeros(n), np.zeros(n, np.uint8), np.zeros(n, np.uint8)
+    )
+    return hyp, states, kernels.FilterParams(0.4, 5.0, 5.0, 0.2, 1)
+
+
+def _copy(bundle):
+    return type(bundle)(*(a.copy() for a in bundle))
+
+
+def test_filter_kernels_equal_their_twins_bit_for_bit():
+    """init_hypotheses, update_hypotheses (with polylines shifted and extended both ways) and
+    resample_hypotheses (with fresh boundary ahead): the hypotheses, the particles' states and
+    the draws used, bit for bit against companion.core.reference."""
+    rng = np.random.default_rng(10)
+    hyp, states, fp = _filter_case()
+    n = hyp.px.shape[0]
+    twin_hyp, twin_states = _copy(hyp), _copy(states)
+    tried, twin_tried = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    at = kernels.Reading(1.0, -2.0, 0.7, 1.1, -1)
+    kernels.init_hypotheses(hyp, at, fp, np.uint64(123), 50, tried)
+    reference.init_hypotheses(twin_hyp, at, fp, np.uint64(123), 50, twin_tried)
+    np.testing.assert_array_equal(tried, twin_tried)
+    assert tried.max() > 1  # some draws were redrawn
+    for step, (dx, dy) in enumerate(((0.3, 0.1), (-0.5, -0.2), (0.05, 0.0))):  # forward, back, hardly moved
+        at = kernels.Reading(1.0 + dx, -2.0 + dy, 0.7 + 0.1 * step, 1.0 + 0.1 * step, -1)
+        kernels.update_hypotheses(hyp, at, fp, np.uint64(7 + step), states)
+        reference.update_hypotheses(twin_hyp, at, fp, np.uint64(7 + step), twin_states)
+        for a, b in zip((*hyp, *states), (*twin_hyp, *twin_states)):
+            np.testing.assert_array_equal(a, b)
+        assert states.shifted.any() and not states.shifted.all() and states.valid.any() and not states.valid.all()
+    src = np.arange(n)
+    survivors = np.flatnonzero(states.valid)
+    rejected = np.flatnonzero(states.valid == 0)
+    src[rejected] = survivors[rng.integers(0, survivors.size, size=rejected.size)]
+    for fresh in (False, True):
+        kernels.resample_hypotheses(hyp, states, src, fresh, fp, np.uint64(99))
+        reference.resample_hypotheses(twin_hyp, twin_states, src, fresh, fp, np.uint64(99))
+        for a, b in zip((*hyp, *states), (*twin_hyp, *twin_states)):
+            np.testing.assert_array_equal(a, b)
+    assert np.array_equal(states.d[rejected], states.d[src[rejected]])  # the copies carry their state
+
+
+def test_convergence_kernel_equals_its_twin():
+    rng = np.random.default_rng(11)
+    xy = np.cumsum(rng.normal(0.0, 0.1, (80, 31, 2)), axis=1)
+    for geom in (
+        kernels.Convergence(0.0, 0.0, 0.6, 0.8, 0.1, 0.5, 0.5, 1.5),
+        kernels.Convergence(0.1, -0.1, -1.0, 0.0, 0.05, 0.0, 0.0, 10.0),
+    ):
+        got, want = [np.empty(80, np.bool_) for _ in range(2)], [np.empty(80, np.bool_) for _ in range(2)]
+        kernels.check_convergence(xy, geom, *got)
+        reference.check_convergence(xy, geom, *want)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        assert got[0].any() and not got[0].all()  # the draw tests both outcomes

@@ -1,10 +1,14 @@
-"""Plain-numpy twin of every compiled kernel, same signatures (the same bundles).
+"""The slow, obviously correct twin of every compiled kernel: the same signatures (the same
+bundles), the same results bit for bit.
 
-``BoundaryFollower(params, seed, backend="numpy")`` runs the same estimator and planner drivers
-on these functions instead of :mod:`companion.core.kernels`. They are written for clarity, vectorised
+There is one twin per kernel, and it serves twice. tests/test_kernels.py compares every kernel
+against it on random and degenerate inputs, bit for bit; and ``BoundaryFollower(params, seed,
+backend="numpy")`` runs the same estimator and planner drivers on these functions instead of
+:mod:`companion.core.kernels`, which ``companion bench`` times side by side (tests/test_reference.py
+checks that both backends choose the same setpoints). They are written for clarity, vectorised
 with numpy where that is natural and per-particle Python where the algorithm is sequential
-(extending a polyline). ``companion bench`` times both on the same inputs and a test checks that
-they choose the same setpoints.
+(extending a polyline); where the kernel's result depends on the order of its additions (the
+sums over particles), the twin adds in the same order.
 """
 
 from __future__ import annotations
@@ -80,6 +84,12 @@ def _arc_chord(kappa, heading, ds):
     half = 0.5 * kappa * ds
     length = ds * (1.0 - half * half / 6.0) if abs(half) < 1e-6 else 2.0 * math.sin(half) / kappa
     return length * math.cos(heading + half), length * math.sin(heading + half)
+
+
+def nearest_on_polyline(xs, ys, qx, qy):
+    """kernels.nearest_on_polyline: (squared distance, segment, fraction) of one polyline."""
+    d2, j, t = nearest_many(xs[None, :], ys[None, :], qx, qy)
+    return float(d2[0]), int(j[0]), float(t[0])
 
 
 def nearest_many(px: np.ndarray, py: np.ndarray, qx, qy):
@@ -331,9 +341,29 @@ def check_convergence(xy, geom, out_conv, out_maxd):
     out_conv[:] = inside[:, -1] & ~np.any(entered & ~inside, axis=1)
 
 
+def _in_kernel_order(e, weight):
+    """The weighted mean over particles of e (K, N) as the kernel adds it: per block of
+    ``_BLOCK`` particles eight interleaved partial sums (``kernels._lane_sum``), then the lanes
+    and the block's tail in order, then the blocks in order, divided by the particle count."""
+    k_count, n = e.shape
+    acc = np.zeros(k_count)
+    for i0 in range(0, n, _k._BLOCK):
+        x = e[:, i0 : i0 + _k._BLOCK]
+        body = x.shape[1] - x.shape[1] % _k._LANES
+        # cumsum adds in order along its axis: each lane's partial sum, term by term
+        part = np.cumsum(x[:, :body].reshape(k_count, -1, _k._LANES), axis=1)[:, -1] if body else None
+        block = np.zeros(k_count)
+        for lane in range(_k._LANES if body else 0):
+            block = block + part[:, lane]
+        for q in range(body, x.shape[1]):
+            block = block + x[:, q]
+        acc = acc + block
+    return acc / int(weight.sum())
+
+
 def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
-    """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time (the
-    mean progress is added in another order: equal to rounding, not bit for bit)."""
+    """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time, and
+    its order of additions for the mean progress: the same results bit for bit."""
     px, py, seg0, frac0, weight = hyp
     qx, qy, ox, oy = q
     f4 = np.float32
@@ -344,6 +374,7 @@ def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
         inv = np.where(ee > 0, f4(1.0) / ee, f4(0.0))
     r0 = seg0 + frac0
     rows = np.arange(px.shape[0])
+    e = np.empty((qx.shape[0], px.shape[0]))
     for k in range(qx.shape[0]):
         wx, wy = f4(qx[k] - ox) - ax, f4(qy[k] - oy) - ay
         t = np.minimum(np.maximum((wx * ex + wy * ey) * inv, f4(0.0)), f4(1.0))
@@ -351,8 +382,8 @@ def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
         d2 = dx * dx + dy * dy
         j = np.argmin(d2, axis=1)  # first minimum, like the kernel's strict "<" (NaN-free input)
         out_c[k] = np.sqrt(d2[rows, j])
-        e = (j.astype(f4) + t[rows, j] - r0) * d_step
-        out_e_mean[k] = (e * weight).sum() / weight.sum()
+        e[k] = weight * ((j.astype(f4) + t[rows, j] - r0) * d_step)
+    out_e_mean[:] = _in_kernel_order(e, weight)
 
 
 def query_statistics(c, weight, stat, out_dist):
@@ -362,7 +393,6 @@ def query_statistics(c, weight, stat, out_dist):
     if mode == DIST_QUANTILE:
         full = np.repeat(c, weight, axis=1)
         out_dist[:] = np.partition(full, kq, axis=1)[:, kq]
-    elif mode == DIST_MIN_MEAN:
-        out_dist[:] = (np.minimum(c, d_des) * weight).sum(axis=1) / n
-    else:
-        out_dist[:] = (np.abs(c - d_des) * weight).sum(axis=1) / n
+    else:  # the sums in index order, as the kernel adds them
+        term = np.minimum(c, d_des) if mode == DIST_MIN_MEAN else np.abs(c - d_des)
+        out_dist[:] = np.cumsum(weight * term, axis=1)[:, -1] / n
