@@ -62,8 +62,8 @@ with a lag of about half the 0.7 s window where d(t) bends. Readings older than
 ``window * period * 1.5`` are dropped, so a gap restarts the fit instead of bridging it.
 
 Invalid readings (out of range, NaN, side not +-1): command a stop (zero speed, reached at
-accel_max, and zero yaw rate), as DESIGN section 7 asks for a stale or invalid rangefinder; the
-rate estimate keeps its valid history and resumes with the next valid reading.
+accel_max, and zero yaw rate), as companion/DESIGN.md §9 asks for a stale or invalid
+rangefinder; the rate estimate keeps its valid history and resumes with the next valid reading.
 
 ``pid-wall``: a PID on the distance error e = d - d_target with the measured side's sign, at
 constant speed: u = -side * (kp e + ki integral(e) + kd d_dot), side +1 right (turning toward an
@@ -77,7 +77,7 @@ integration). The derivative is the slope of ``DistanceRate`` (derivative on the
 measurement, not on the error, so no kick when the target changes).
 
 Speeds: the defaults (``DEFAULT_SPEED``) are the fastest constant speeds with zero collisions over
-the campaign's obstacle set, found with ``companion campaign --tune-speed`` (README "Baselines and campaigns").
+the campaign's obstacle set, found with ``companion campaign --tune-speed``.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ from companion.core.config import ConfigError, Params
 from companion.core.types import Measurement, Pose, Setpoint, StepResult
 
 # Fastest constant speeds (m/s) with zero collisions over the whole tuning set, found by
-# `companion campaign --tune-speed` (README "Baselines and campaigns"): random_obstacle(i), i < 100,
+# `companion campaign --tune-speed`: random_obstacle(i), i < 100,
 # and every library scenario with 10 noise seeds, noise 0.1 m. The random set alone allows v_max
 # (0.8) for both; the binding scenarios are complex (sliding-mode 0.45; pid-wall 0.34) and
 # rounded-l (sliding-mode 0.60; pid-wall 0.275).

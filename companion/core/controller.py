@@ -8,13 +8,17 @@ inputs; randomness comes from one ``numpy.random.Generator`` seeded once.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
+from companion.core import kernels, reference
 from companion.core.config import Params
 from companion.core.estimator import BoundaryEstimator
 from companion.core.planner import HypothesisArrays, Planner
 from companion.core.types import Measurement, Pose, StepResult
+
+_BACKENDS = {"numba": kernels, "numpy": reference}  # the compiled kernels and their numpy twins
 
 
 class BoundaryFollower:
@@ -29,14 +33,10 @@ class BoundaryFollower:
     def __init__(
         self, params: Params, seed: int = 0, *, timing: bool = True, hypotheses_sample: int = 0, backend: str = "numba"
     ):
-        """backend: "numba" (compiled kernels) or "numpy" (the plain reference, for checks and bench)."""
-        if backend == "numba":
-            from companion.core import kernels as kern
-        elif backend == "numpy":
-            from companion.core import reference as kern
-        else:
+        """backend: "numba" (compiled kernels) or "numpy" (their twins, for checks and bench)."""
+        if backend not in _BACKENDS:
             raise ValueError(f"backend must be 'numba' or 'numpy', got {backend!r}")
-        self.kern = kern
+        self.kern = _BACKENDS[backend]
         self.backend = backend
         self.params = params
         self.seed = int(seed)
@@ -78,7 +78,7 @@ class BoundaryFollower:
         status = (
             "depleted" if est.depleted else ("fallback" if plan.fallback else ("recovery" if plan.recovery else "ok"))
         )
-        extra = {"step": self.steps}
+        extra: dict[str, Any] = {"step": self.steps}
         if self.hypotheses_sample:
             extra["hypotheses"] = e.hypotheses_sample(self.hypotheses_sample)
         return StepResult(

@@ -11,7 +11,7 @@ speed limits 0 <= v <= v_max split the period where the speed saturates. This is
 floating point, so the planner's rollouts and the simulated vehicle follow the same path and the
 safety guarantee of Prop. 4.1 carries over without a sub-stepping margin.
 
-Frame: map frame, x east, y north, theta counter-clockwise from east (DESIGN section 2).
+Frame: map frame, x east, y north, theta counter-clockwise from east (companion/DESIGN.md §2).
 """
 
 from __future__ import annotations
