@@ -17,7 +17,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.core.config import ARC_YAW_RATES, FIG5_KAPPA_SD, Params, with_overrides
+from companion.core.config import FIG5_KAPPA_SD, Params, with_overrides
 from companion.core.controller import BoundaryFollower
 from companion.core.kinematics import advance_py
 from companion.core.types import Measurement, Pose
@@ -35,7 +35,6 @@ UNFILTERED = {
     "planner.yaw_smoothing_room_m": 0.0,
     "estimator.kappa_sd": FIG5_KAPPA_SD,
 }
-ARCS = {**UNFILTERED, "planner.arc_yaw_rates": ARC_YAW_RATES}
 
 
 def _fly(
@@ -85,7 +84,7 @@ def _fly(
     return min_d, max_v, burst_v, ctrl.fallbacks
 
 
-NO_MEMORY = {**ARCS, "planner.memory_m": 0.0}
+NO_MEMORY = {**UNFILTERED, "planner.memory_m": 0.0}
 
 
 def test_unfiltered_overrides_are_the_preset():
@@ -94,8 +93,8 @@ def test_unfiltered_overrides_are_the_preset():
 
 @pytest.mark.parametrize(
     "overrides",
-    [ARCS, NO_MEMORY, UNFILTERED, FAST],
-    ids=["past-disks+arcs", "current-disk-only+arcs", "unfiltered", "defaults"],
+    [UNFILTERED, NO_MEMORY, FAST],
+    ids=["unfiltered", "current-disk-only", "defaults"],
 )
 @pytest.mark.parametrize("heading_deg", [0.0, -60.0, -90.0, 180.0 + 45.0])
 def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, overrides):
@@ -105,7 +104,7 @@ def test_wall_at_the_edge_of_the_safe_disk_with_dropped_readings(heading_deg, ov
     assert fallbacks > 0  # the dropped readings were answered by the previous backup
 
 
-@pytest.mark.parametrize("overrides", [ARCS, FAST], ids=["arcs", "defaults"])
+@pytest.mark.parametrize("overrides", [UNFILTERED, FAST], ids=["unfiltered", "defaults"])
 @pytest.mark.parametrize("heading_deg", [0.0, -45.0])
 def test_fallback_taken_at_full_speed(heading_deg, overrides):
     """Eight readings dropped in a row the first time the speed exceeds 0.6 m/s (faster than the
@@ -149,7 +148,7 @@ def test_backup_fits_the_safe_disk_at_its_bound():
 
 
 @pytest.mark.parametrize(
-    "overrides", [ARCS, NO_MEMORY, FAST], ids=["past-disks+arcs", "current-disk-only+arcs", "defaults"]
+    "overrides", [UNFILTERED, NO_MEMORY, FAST], ids=["unfiltered", "current-disk-only", "defaults"]
 )
 @pytest.mark.parametrize("heading_deg", [-90.0, -60.0])
 def test_fallback_at_full_speed_straight_at_the_wall(heading_deg, overrides):
@@ -192,7 +191,7 @@ def test_past_disks_with_odometry_drift_at_its_bound(heading_deg):
     makes the past disks look nearer the wall than they are; readings at the range-error bound,
     every 7th dropped. The margin each past disk loses (memory_drift per metre since its reading)
     must cover the drift: the true distance stays >= d0."""
-    params = with_overrides(Params(), ARCS)
+    params = with_overrides(Params(), UNFILTERED)
     min_d, _, _, _ = _fly(params, heading_deg, drop_every=7, steps=200, odometry_drift=params.planner.memory_drift)
     assert min_d >= params.vehicle.d0, f"true distance {min_d:.3f} m below d0"
 
@@ -220,7 +219,7 @@ def test_past_disks_let_a_vehicle_move_where_the_current_reading_proves_nothing(
     certified moves, and the chosen backup keeps the true distance above d0."""
     alone = _approach_then_stop(with_overrides(Params(), NO_MEMORY))
     assert alone.plan.safe_radius < 0 and not alone.plan.candidate_feasible.any() and alone.plan.fallback
-    res = _approach_then_stop(with_overrides(Params(), ARCS))
+    res = _approach_then_stop(with_overrides(Params(), UNFILTERED))
     plan = res.plan
     assert plan.safe_radius < 0 and plan.candidate_feasible.any() and not plan.fallback
     assert plan.chosen_path[:, 1].min() >= Params().vehicle.d0
@@ -234,17 +233,18 @@ def test_union_of_disks_kernel_against_its_twin():
     seg = np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1))
     dx, dy, dr = rng.normal(0, 0.3, 6), rng.normal(0, 0.3, 6), rng.uniform(0.1, 0.8, 6)
     a, b = np.empty(40, np.bool_), np.empty(40, np.bool_)
-    kernels.check_safe_union(xy, seg, dx, dy, dr, a)
-    reference.check_safe_union(xy, seg, dx, dy, dr, b)
+    kernels.check_safe_union(xy, seg, kernels.Disks(dx, dy, dr), a)
+    reference.check_safe_union(xy, seg, kernels.Disks(dx, dy, dr), b)
     np.testing.assert_array_equal(a, b)
     assert a.any() and not a.all()  # the draw tests both outcomes
     # a path inside no single disk but across two overlapping ones is inside their union
     path = np.array([[[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]]])
     seg1 = np.array([[0.5, 0.5]])
     one = np.empty(1, np.bool_)
-    kernels.check_safe_union(path, seg1, np.array([0.0]), np.array([0.0]), np.array([0.6]), one)
+    kernels.check_safe_union(path, seg1, kernels.Disks(np.array([0.0]), np.array([0.0]), np.array([0.6])), one)
     assert not one[0]
-    kernels.check_safe_union(path, seg1, np.array([0.0, 1.0]), np.array([0.0, 0.0]), np.array([0.6, 0.6]), one)
+    two = kernels.Disks(np.array([0.0, 1.0]), np.array([0.0, 0.0]), np.array([0.6, 0.6]))
+    kernels.check_safe_union(path, seg1, two, one)
     assert one[0]
 
 
@@ -260,8 +260,8 @@ def test_inward_kernel_against_its_twin():
     dx, dy, dr = rng.normal(0, 0.3, 5), rng.normal(0, 0.3, 5), rng.uniform(0.2, 0.9, 5)
     start = rng.random(60) < 0.2
     a, b = start.copy(), start.copy()
-    kernels.check_safe_inward(xy, seg, dx, dy, dr, a)
-    reference.check_safe_inward(xy, seg, dx, dy, dr, b)
+    kernels.check_safe_inward(xy, seg, kernels.Disks(dx, dy, dr), a)
+    reference.check_safe_inward(xy, seg, kernels.Disks(dx, dy, dr), b)
     np.testing.assert_array_equal(a, b)
     assert np.all(a[start]) and (a & ~start).any() and not a.all()  # the draw tests every outcome
     # at 0.55 m from the centre of a 0.6 m disk: moving 0.1 m inward passes, outward or past the edge does not
@@ -269,9 +269,8 @@ def test_inward_kernel_against_its_twin():
     for end, want in (((0.45, 0.0), True), ((0.59, 0.0), False), ((0.55, 0.0), True), ((0.5, 0.3), False)):
         path = np.array([[[0.55, 0.0], end]])
         one[0] = False
-        kernels.check_safe_inward(
-            path, np.hypot(*(path[0, 1] - path[0, 0]))[None, None], np.zeros(1), np.zeros(1), np.array([0.6]), one
-        )
+        disk = kernels.Disks(np.zeros(1), np.zeros(1), np.array([0.6]))
+        kernels.check_safe_inward(path, np.hypot(*(path[0, 1] - path[0, 0]))[None, None], disk, one)
         assert one[0] == want, (end, want)
 
 
@@ -442,7 +441,7 @@ def test_the_yaw_filter_runs_along_whole_profiles_and_the_unfiltered_turns_come_
     assert np.abs(np.diff(cand.yaw[:L], axis=1)).max() <= k * 2 * veh.yaw_rate_max + 1e-12
     # at rest the filter is open (tau scales with v): no second set
     rest = planner.candidates(0.0, 0.0, math.pi / 2, 0.0)
-    assert rest.unfiltered is None
+    assert not rest.unfiltered.any()
     # planner.yaw_smoothing_room_m: with a safe radius below it, tau shrinks in proportion
     near = planner.candidates(v, 0.0, math.pi / 2, 0.0, safe_radius=0.4 * pl.yaw_smoothing_room_m)
     k_near = min(k / 0.4, 1.0)
