@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "companion.commands.campaign",
         "many seeded episodes in parallel, on local cores or a Dask cluster; parameter sweeps",
     ),
+    "identify": ("companion.commands.identify", "fit the vehicle's response (delays, lags, limits) from a log"),
     "watch": ("companion.telemetry.watch", "live table of every vehicle on the Zenoh network"),
     "router": ("companion.telemetry.router", "a Zenoh router for telemetry across machines"),
 }
