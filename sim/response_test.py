@@ -153,6 +153,7 @@ PARAMS: dict[str, tuple[str, ...]] = {
         "ATC_SLEW_YAW",
         "ATC_INPUT_TC",
         "ATC_RATE_FF_ENAB",
+        "ATC_ANG_YAW_P",
         "ATC_RAT_YAW_P",
         "ATC_RAT_YAW_I",
         "ATC_RAT_YAW_D",

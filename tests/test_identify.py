@@ -217,6 +217,7 @@ def test_identify_fits_a_recording_and_writes_toml_json_and_plot(tmp_path, capsy
     assert section["speed_delay_s"] == pytest.approx(0.2, abs=0.05)
     data = json.loads((out / "fit.json").read_text())
     assert data["vehicle_section"]["speed_delay_s"] == section["speed_delay_s"]
+    assert data["lateral_speed"] == pytest.approx(0.0, abs=1e-9)  # the poses never leave the origin
     assert (out / "fit.png").stat().st_size > 10_000
 
 
@@ -301,10 +302,41 @@ def test_the_response_test_flies_the_builtin_sitl_and_identify_reads_its_recordi
     assert [s["name"] for s in meta] == [s.name for s in seq]
     log = read_log(path)
     assert log["odometry"].startswith("ATTITUDE")
-    fit = I.identify(log["t_cmd"], log["v_cmd"], log["w_cmd"], log["t_odo"], log["v_odo"], log["w_odo"])
+    fit = I.identify(
+        log["t_cmd"], log["v_cmd"], log["w_cmd"], log["t_odo"], log["v_odo"], log["w_odo"], v_lat_odo=log["lat_odo"]
+    )
+    assert fit.lateral_speed < 0.01  # the built-in unicycle never slips
     # the built-in vehicle: the unicycle with VehicleParams' 0.4 m/s^2 and a turn on the spot
     assert fit.limits["accel_max"].value == pytest.approx(0.4, rel=0.1)
     assert fit.turned_at_standstill is True
     assert fit.standstill_yaw_rate == pytest.approx(0.5, rel=0.05)
     assert main(["identify", str(path)]) == 0
     assert "ATC_ACCEL_MAX=0.4" in capsys.readouterr().out
+
+
+def test_identify_fly_runs_the_whole_sequence_then_fits_it(tmp_path, capsys):
+    from test_sitl_support import make_world
+
+    from sim.sitl import SitlVehicle
+
+    with SitlVehicle(world=make_world(seed=2), listen="udpin:127.0.0.1:0", speedup=20.0) as sitl:
+        rc = main(
+            [
+                "identify",
+                "--fly",
+                f"udpout:127.0.0.1:{sitl.port}",
+                "--log-dir",
+                str(tmp_path),
+                "--toml",
+                str(tmp_path / "v.toml"),
+                "--max-wall",
+                "120",
+            ]
+        )
+    out = capsys.readouterr().out
+    assert rc == 0, out[-3000:]
+    assert len(list(tmp_path.glob("response-v1-*.mcap"))) == 1
+    assert "completed" in out and "yes: it turned on the spot" in out
+    section = tomllib.loads((tmp_path / "v.toml").read_text())["vehicle"]
+    assert section["turn_radius_min"] == 0.0
+    assert section["accel_max"] == pytest.approx(0.4, rel=0.1)  # VehicleParams.accel_max of the built-in

@@ -58,9 +58,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 # --- reading a recording --------------------------------------------------------------------------
 
 
-def _frames_odometry(frames_in: list[tuple[int, bytes]]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(t, forward speed, yaw rate) at the LOCAL_POSITION_NED times of the autopilot, from raw
-    frames; None when there are fewer than 10 ATTITUDE or LOCAL_POSITION_NED frames."""
+Odometry = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # t, forward speed, yaw rate, lateral speed
+
+
+def _frames_odometry(frames_in: list[tuple[int, bytes]]) -> Odometry | None:
+    """(t, forward speed, yaw rate, speed across the heading) at the LOCAL_POSITION_NED times of
+    the autopilot, from raw frames; None when there are fewer than 10 ATTITUDE or
+    LOCAL_POSITION_NED frames."""
     from pymavlink.dialects.v20 import common as mavlink2
 
     parser = mavlink2.MAVLink(None)
@@ -94,19 +98,23 @@ def _frames_odometry(frames_in: list[tuple[int, bytes]]) -> tuple[np.ndarray, np
     th = np.interp(p[:, 0], a[:, 0], heading)
     vx_map, vy_map = p[:, 2], p[:, 1]  # map x east = NED y, map y north = NED x
     v = vx_map * np.cos(th) + vy_map * np.sin(th)
+    lat = -vx_map * np.sin(th) + vy_map * np.cos(th)
     w = np.interp(p[:, 0], a[:, 0], -a[:, 2])  # map yaw rate = -NED yawspeed
-    return p[:, 0], v, w
+    return p[:, 0], v, w, lat
 
 
-def _pose_odometry(poses: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(t, v, yaw rate) from ``pose`` messages: v as recorded, the yaw rate from the heading."""
-    rows = sorted({(float(m["t"]), float(m["theta"]), float(m["v"])) for m in poses if m.get("t") is not None})
+def _pose_odometry(poses: list[dict]) -> Odometry | None:
+    """(t, v, yaw rate, speed across the heading) from ``pose`` messages: v as recorded, the yaw
+    rate from the heading, the lateral speed from the positions."""
+    keys = ("t", "theta", "v", "x", "y")
+    rows = sorted({tuple(float(m[k]) for k in keys) for m in poses if all(m.get(k) is not None for k in keys)})
     rows = [r for r in rows if all(math.isfinite(x) for x in r)]
     if len(rows) < 10:
         return None
     arr = np.array(rows)
     t, th, v = arr[:, 0], np.unwrap(arr[:, 1]), arr[:, 2]
-    return t, v, np.gradient(th, t)
+    dx, dy = np.gradient(arr[:, 3], t), np.gradient(arr[:, 4], t)
+    return t, v, np.gradient(th, t), -dx * np.sin(th) + dy * np.cos(th)
 
 
 def read_log(path: str | Path, vehicle: str | None = None) -> dict[str, Any]:
@@ -171,6 +179,7 @@ def read_log(path: str | Path, vehicle: str | None = None) -> dict[str, Any]:
         "t_odo": odo[0],
         "v_odo": odo[1],
         "w_odo": odo[2],
+        "lat_odo": odo[3],
         "odometry": source,
         "metadata": meta,
         "undecodable": bad,
@@ -315,6 +324,13 @@ def report(fit: Any, log: dict[str, Any]) -> str:
         rows.append(("reverse", _fmt(fit.reverse_ratio, "", 2), "steady v / v_cmd under a negative command"))
     rows.append(("yaw rate read at rest", _fmt(fit.rest_yaw_rate, "rad/s", 4), "p95 of |w| at rest, not turning"))
     rows.append(
+        (
+            "speed across the heading",
+            _fmt(fit.lateral_speed, "m/s"),
+            f"p95 of |v_lat| (the unicycle's 0); at rest {_fmt(fit.rest_lateral_speed, 'm/s')}",
+        )
+    )
+    rows.append(
         ("accelerations seen", f"{_fmt(fit.accel_seen, '', 2)} / {_fmt(fit.decel_seen, '', 2)}", "m/s^2, up / down")
     )
     width = max(len(r[0]) for r in rows)
@@ -362,6 +378,8 @@ def fit_json(fit: Any, log: dict[str, Any]) -> dict[str, Any]:
             "speed_gain": fit.speed_gain,
             "reverse_ratio": fit.reverse_ratio,
             "rest_yaw_rate": fit.rest_yaw_rate,
+            "lateral_speed": fit.lateral_speed,
+            "rest_lateral_speed": fit.rest_lateral_speed,
             "accel_seen": fit.accel_seen,
             "decel_seen": fit.decel_seen,
             "duration_s": fit.duration_s,
@@ -379,7 +397,7 @@ def plot(fit: Any, log: dict[str, Any], out: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from companion.core.identify import yaw_gain, yaw_limit
+    from companion.core.identify import model_yaw_bound, yaw_gain
 
     s = fit.series
     t = s["t"] - s["t"][0]
@@ -414,13 +432,10 @@ def plot(fit: Any, log: dict[str, Any], out: str | Path) -> None:
         ax_t.scatter(vs, cs, marker="_", s=200, color="0.5", label="commanded |w|")
         ax_t.scatter(vs, ws, color="tab:blue", s=20, label="steady |w| reached")
         grid_v = np.linspace(0, max(1.0, vs.max() * 1.2), 200)
-        lim = fit.limits
-        bound = yaw_limit(
-            grid_v, lim["yaw_rate_max"].value, lim["lateral_accel_max"].value, lim["turn_radius_min"].value
-        )
-        gain = yaw_gain(fit.turn_levels, grid_v, fit.moving_min, fit.turned_at_standstill)
+        bound = model_yaw_bound(fit.limits, grid_v)
+        gain = yaw_gain(fit.turn_levels, grid_v)
         top = 1.2 * max(cs.max(), ws.max())
-        ax_t.plot(grid_v, np.minimum(bound, top), color="tab:orange", lw=0.8, ls=":", label="model bound")
+        ax_t.plot(grid_v, np.minimum(bound, top), color="tab:orange", lw=0.8, ls=":", label="model bound (binding)")
         for c in sorted(set(np.round(cs, 3))):
             ax_t.plot(grid_v, np.minimum(gain * c, bound), color="tab:orange", lw=1.2)
         ax_t.plot([], [], color="tab:orange", lw=1.2, label="model steady |w| per command")
@@ -501,7 +516,15 @@ def run(args: argparse.Namespace) -> int:
         t_cmd, v_cmd, w_cmd = t_cmd[keep], v_cmd[keep], w_cmd[keep]
     try:
         fit = identify(
-            t_cmd, v_cmd, w_cmd, log["t_odo"], log["v_odo"], log["w_odo"], dt=args.dt, max_delay_s=args.max_delay
+            t_cmd,
+            v_cmd,
+            w_cmd,
+            log["t_odo"],
+            log["v_odo"],
+            log["w_odo"],
+            dt=args.dt,
+            max_delay_s=args.max_delay,
+            v_lat_odo=log["lat_odo"],
         )
     except IdentifyError as exc:
         raise UsageError(f"{path}: {exc}") from None

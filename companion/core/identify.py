@@ -8,36 +8,41 @@ excites every term below.
 The model, one per axis (speed ``v`` and yaw rate ``w``, map frame, CCW positive); ``u`` is the
 command, held from one setpoint to the next (zero-order hold)::
 
-    r(t)  = limit(u(t - delay))          a pure delay, then the axis' limits
+    r(t)  = limit(gain * u(t - delay))   a pure delay, a gain, then the axis' limits
     y'(t) = (r(t) - y(t)) / tau          a first-order lag (tau = 0: y = r)
 
-- speed: ``limit`` is a rate limiter (``|r|`` grows by at most ``accel_max`` and shrinks by at
-  most ``decel_max``, m/s^2, as ArduRover's ATC_ACCEL_MAX / ATC_DECEL_MAX limit its desired
+- speed: gain 1; ``limit`` is a rate limiter (``|r|`` grows by at most ``accel_max`` and shrinks
+  by at most ``decel_max``, m/s^2, as ArduRover's ATC_ACCEL_MAX / ATC_DECEL_MAX limit its desired
   speed) and ``|r| <= v_max``;
-- yaw rate: ``|r| <= min(yaw_rate_max, lateral_accel_max / |v|, |v| / turn_radius_min)``, ``v``
-  the model's own speed; ``turn_radius_min = 0`` means the vehicle turns on the spot (no radius
-  bound).
+- yaw rate: ``gain(|v|)``, the steady share of the command the vehicle reaches at its speed
+  (:func:`yaw_gain`; 1 for a vehicle that follows, below 1 for ArduRover's Ackermann steering
+  under 1 m/s), and ``|r| <= min(yaw_rate_max, lateral_accel_max / |v|, |v| / turn_radius_min)``
+  (:func:`yaw_limit`), ``v`` the model's own speed; ``turn_radius_min = 0`` means the vehicle
+  turns on the spot (no radius bound).
 
-How each figure is found (all on a uniform grid of ``dt`` seconds, commands zero-order held,
-odometry linearly interpolated):
+How each figure is found (all on a uniform grid of ``dt`` seconds, commands zero-order held and
+averaged over each grid interval, odometry linearly interpolated):
 
 - *steady windows*: every stretch where both commands stay constant for at least
   ``min_hold_s``; its last ``tail`` fraction is taken as settled. From them come the speed and
   turn limits: ``v_max`` (largest steady speed), ``yaw_rate_max`` (largest steady |w|),
   ``lateral_accel_max`` (largest steady |v w|), ``turn_radius_min`` (smallest steady |v| / |w|
-  while moving, or 0 when the vehicle turned at standstill). A limit *binds* when some window fell
-  short of its command (|y| < 0.9 |u|) by as much as that limit explains; a limit that never
-  binds is the largest value the log showed, a lower bound (``binding`` says which).
+  while moving, or 0 when the vehicle turned at standstill), and, per commanded speed, the yaw
+  gain and any saturation (:func:`turn_levels`: a larger command getting a smaller share of
+  itself is a ceiling, the same share is a gain). A limit *binds* when a saturation sits on it;
+  a limit that never binds is the most the log showed (``binding`` False), reported but not
+  applied in the model (clipping there would invent a saturation).
 - *delay, tau* (both axes) and *accel_max, decel_max* (speed): least squares of the model's
-  simulated response against the measurement (coordinate descent over grids, coarse then fine,
-  every candidate simulated at once). An acceleration limit the fitted model never reaches is
-  reported as the largest acceleration seen in the log instead (``binding`` False).
+  simulated response against the measurement (a full coarse grid, then finer ones around the
+  best, every candidate simulated by a compiled kernel). An acceleration limit the fitted model
+  never reaches is reported as the largest acceleration seen in the log instead (``binding``
+  False).
 - *rest_speed*: the 95th percentile of |v| while the speed command has been 0 for at least
   ``rest_hold_s`` and the model has come to rest (|v_model| < 5 mm/s).
 
-Goodness: the RMS of the model's prediction from the commands alone (speed fed to the yaw limits
-is the model's own) against the measurement, per axis, beside the RMS of the ideal unicycle
-(``y = u``) on the same samples.
+Goodness: the RMS of the model's prediction from the commands alone (the speed that sets the yaw
+gain and limits is the model's own) against the measurement, per axis, beside the RMS of the
+ideal unicycle (``y = u``) on the same samples.
 """
 
 from __future__ import annotations
@@ -153,6 +158,8 @@ class VehicleFit:
     speed_gain: float  # median steady v / v_cmd going straight (1: follows; NaN: no such window)
     reverse_ratio: float  # steady v / v_cmd under negative speed commands (NaN: none commanded)
     rest_yaw_rate: float  # rad/s, p95 |w| at rest, not turning (NaN: no such samples)
+    lateral_speed: float  # m/s, p95 |velocity across the heading| on every fitted sample (NaN: not given)
+    rest_lateral_speed: float  # m/s, the same at rest (drift: a copter in wind)
     rest_samples: int
     accel_seen: float  # m/s^2, largest acceleration (p99 of the smoothed derivative) in the log
     decel_seen: float
@@ -353,6 +360,17 @@ def yaw_limit(v: np.ndarray, yaw_rate_max: float, lateral_accel_max: float, turn
         if math.isfinite(turn_radius_min) and turn_radius_min > 0:
             lim = np.minimum(lim, v / turn_radius_min)
     return lim
+
+
+def model_yaw_bound(limits: dict[str, Limit], v: np.ndarray) -> np.ndarray:
+    """:func:`yaw_limit` with the limits the log showed binding only: a limit never reached is the
+    most the log showed, not a ceiling, and clipping at it would invent a saturation."""
+
+    def b(key: str) -> float:
+        lim = limits.get(key)
+        return lim.value if lim is not None and lim.binding else math.nan
+
+    return yaw_limit(v, b("yaw_rate_max"), b("lateral_accel_max"), b("turn_radius_min"))
 
 
 def simulate_yaw(
@@ -709,17 +727,12 @@ def turn_levels(windows: list[SteadyWindow]) -> list[TurnLevel]:
     return out
 
 
-def yaw_gain(
-    levels: list[TurnLevel], v: np.ndarray, moving_min: float, turned_at_standstill: bool | None
-) -> np.ndarray:
+def yaw_gain(levels: list[TurnLevel], v: np.ndarray) -> np.ndarray:
     """The model's yaw-rate gain at speed ``v`` ((N,)): the measured levels' gains interpolated in
-    |v| (constant beyond the first and last); 1 without levels. A standstill level counts only
-    when the vehicle turned there (a car's standstill is its turn-radius bound's business)."""
-    pts = sorted(
-        (lv.v_mean, lv.gain)
-        for lv in levels
-        if math.isfinite(lv.gain) and (lv.v_mean >= moving_min or (lv.v_cmd == 0 and turned_at_standstill))
-    )
+    |v| (constant beyond the first and last); 1 without levels. The standstill level counts too: a
+    car's gain there is 0, and between it and the slowest moving level its yaw rate grows with its
+    speed, as a car's does."""
+    pts = sorted((lv.v_mean, lv.gain) for lv in levels if math.isfinite(lv.gain))
     if not pts:
         return np.ones(np.shape(v))
     return np.interp(np.abs(v), [p[0] for p in pts], [p[1] for p in pts])
@@ -789,6 +802,7 @@ def identify(
     max_delay_s: float = 1.0,
     min_hold_s: float = 1.5,
     rest_hold_s: float = 3.0,
+    v_lat_odo: np.ndarray | None = None,
 ) -> VehicleFit:
     """Fit the model of the module docstring. Commands: setpoint times (s), speed (m/s), yaw rate
     (rad/s, CCW), (K,) each; odometry: times (s, the same clock), forward speed (m/s, signed),
@@ -851,13 +865,20 @@ def identify(
     levels = turn_levels(windows)
     turn, turned, standstill_w = _turn_limits(windows, levels, grid, moving_min)
     limits.update(turn)
-    bound = yaw_limit(
-        model_v, turn["yaw_rate_max"].value, turn["lateral_accel_max"].value, turn["turn_radius_min"].value
-    )
-    gain = yaw_gain(levels, model_v, moving_min, turned)
+    bound = model_yaw_bound(limits, model_v)
+    gain = yaw_gain(levels, model_v)
     mask_w = grid.valid
     (yd, yt), _ = _fit_yaw(grid, mask_w, bound, gain, max_delay_s)
     model_w = simulate_yaw(grid.u_w, dt, yd, yt, bound, float(grid.y_w[0]), gain)[0]
+
+    lat = lat_rest = math.nan
+    if v_lat_odo is not None:
+        tl, (vl,), _ = _clean(t_odo, v_lat_odo)
+        if len(tl) >= 2:
+            y_lat = np.abs(np.interp(grid.t, tl, vl))
+            lat = float(np.percentile(y_lat[grid.valid], 95))
+            if rest_mask.sum() >= 5:
+                lat_rest = float(np.percentile(y_lat[rest_mask], 95))
 
     return VehicleFit(
         speed=_axis(s_delay, s_tau, model_v, grid.y_v, grid.u_v, mask_v),
@@ -868,6 +889,8 @@ def identify(
         speed_gain=speed_gain,
         reverse_ratio=reverse_ratio,
         rest_yaw_rate=rest_w,
+        lateral_speed=lat,
+        rest_lateral_speed=lat_rest,
         rest_samples=int(rest_mask.sum()),
         accel_seen=acc_seen,
         decel_seen=dec_seen,
