@@ -310,7 +310,7 @@ def report(fit: Any, log: dict[str, Any]) -> str:
         still = f"no: at most {fit.standstill_yaw_rate:.3f} rad/s (a car: it cannot turn on the spot)"
     rows.append(("turns at standstill", "", still))
     for lv in fit.turn_levels:
-        pairs = ", ".join(f"{c:+.2f} -> {g:.2f}" for c, g in zip(lv.commands, lv.reached))
+        pairs = ", ".join(f"{c:+.2f} -> {g:.2f}".replace("-0.00", "0.00") for c, g in zip(lv.commands, lv.reached))
         sat = f", saturates at {lv.saturation:.2f} rad/s" if math.isfinite(lv.saturation) else ""
         rows.append(
             (

@@ -710,7 +710,12 @@ def turn_levels(windows: list[SteadyWindow]) -> list[TurnLevel]:
         sat = math.nan
         ratio = [g / c for g, c in zip(got, cmds)]
         # a ceiling, not a gain: a larger command (by > 10 %) got a smaller share of itself (by > 10 %)
-        if any(cmds[j] > 1.1 * cmds[i] and ratio[j] < 0.9 * ratio[i] for i in range(len(ws)) for j in range(len(ws))):
+        # (the smaller one followed at least a little: shares of about 0 are a gain of 0, a car at rest)
+        if any(
+            cmds[j] > 1.1 * cmds[i] and ratio[i] >= 0.1 and ratio[j] < 0.9 * ratio[i]
+            for i in range(len(ws))
+            for j in range(len(ws))
+        ):
             sat = top
         below = [g / c for g, c in zip(got, cmds) if not (math.isfinite(sat) and g >= 0.9 * sat)]
         gain = float(np.median(below)) if below else 1.0
@@ -838,17 +843,23 @@ def identify(
     acc_seen, dec_seen = _observed_accels(grid)
 
     active = _limiter_active_s(grid.u_v, dt, s_delay, s_acc, s_dec, v_clip)
+    # what each limit is worth: the RMS without it (same delay and lag)
+    rms_fit, rms_no_acc, rms_no_dec = speed_rms(
+        grid, mask_v, [s_delay] * 3, [s_tau] * 3, [s_acc, math.inf, s_acc], [s_dec, s_dec, math.inf], v_clip
+    )
 
-    def accel_limit(fitted: float, seen: float, name: str, active_s: float) -> Limit:
-        # binding: the fitted model's limiter holds the response back for >= 0.2 s in all
-        if math.isfinite(fitted) and active_s >= 0.2:
-            return Limit(fitted, True, f"fitted rate limit (active {active_s:.1f} s)")
-        return Limit(seen, False, f"largest {name} seen (the fitted model reaches no limit)")
+    def accel_limit(fitted: float, seen: float, name: str, active_s: float, rms_without: float) -> Limit:
+        # binding: the fitted limiter holds the response back for >= 0.5 s in all and leaving it
+        # out costs >= 5 % of RMS (a planner that limits its own commands makes small ones)
+        gain = 1.0 - rms_fit / rms_without if rms_without > 0 else 0.0
+        if math.isfinite(fitted) and active_s >= 0.5 and gain >= 0.05:
+            return Limit(fitted, True, f"fitted rate limit (active {active_s:.1f} s, {100 * gain:.0f} % of RMS)")
+        return Limit(seen, False, f"largest {name} seen (no rate limit found in the response)")
 
     limits: dict[str, Limit] = {
         "v_max": v_lim,
-        "accel_max": accel_limit(s_acc, acc_seen, "acceleration", active[0]),
-        "decel_max": accel_limit(s_dec, dec_seen, "deceleration", active[1]),
+        "accel_max": accel_limit(s_acc, acc_seen, "acceleration", active[0], float(rms_no_acc)),
+        "decel_max": accel_limit(s_dec, dec_seen, "deceleration", active[1], float(rms_no_dec)),
     }
 
     # rest: speed commanded 0 for rest_hold_s and the model at rest
