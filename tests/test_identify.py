@@ -89,6 +89,9 @@ def test_a_skid_steer_that_turns_on_the_spot_with_a_rate_limit():
     assert fit.speed.delay_s == pytest.approx(0.1, abs=0.04) and fit.speed.tau_s == pytest.approx(0.2, rel=0.15)
     assert fit.yaw.delay_s == pytest.approx(0.06, abs=0.04)
     assert fit.yaw.rms < 0.012
+    # a first-order rate lag leaves the heading delay + tau behind the integrated command
+    assert fit.heading_lag_s == pytest.approx(0.16, abs=0.03)
+    assert fit.heading_lag_model_s == pytest.approx(fit.heading_lag_s, abs=0.02)
 
 
 def test_a_yaw_rate_that_falls_short_is_a_gain_not_a_limit():

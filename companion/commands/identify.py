@@ -319,6 +319,14 @@ def report(fit: Any, log: dict[str, Any]) -> str:
                 f"yaw rate commanded -> reached along it (rad/s): {pairs}{sat}",
             )
         )
+    rows.append(
+        (
+            "heading lag in a turn",
+            _fmt(fit.heading_lag_s, "s", 2),
+            f"heading behind the integrated command after a 0 -> w step, in s of it "
+            f"(the fitted model: {_fmt(fit.heading_lag_model_s, 's', 2)})",
+        )
+    )
     rows.append(("speed gain", _fmt(fit.speed_gain, "", 2), "median steady v / v_cmd going straight (1 = follows)"))
     if math.isfinite(fit.reverse_ratio):
         rows.append(("reverse", _fmt(fit.reverse_ratio, "", 2), "steady v / v_cmd under a negative command"))
@@ -378,6 +386,8 @@ def fit_json(fit: Any, log: dict[str, Any]) -> dict[str, Any]:
             "speed_gain": fit.speed_gain,
             "reverse_ratio": fit.reverse_ratio,
             "rest_yaw_rate": fit.rest_yaw_rate,
+            "heading_lag_s": fit.heading_lag_s,
+            "heading_lag_model_s": fit.heading_lag_model_s,
             "lateral_speed": fit.lateral_speed,
             "rest_lateral_speed": fit.rest_lateral_speed,
             "accel_seen": fit.accel_seen,

@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
+from numpy.typing import ArrayLike
 
 #: the keys of the ``[vehicle]`` section ``companion identify`` writes (the vehicle model's names)
 VEHICLE_KEYS = (
@@ -158,6 +159,8 @@ class VehicleFit:
     speed_gain: float  # median steady v / v_cmd going straight (1: follows; NaN: no such window)
     reverse_ratio: float  # steady v / v_cmd under negative speed commands (NaN: none commanded)
     rest_yaw_rate: float  # rad/s, p95 |w| at rest, not turning (NaN: no such samples)
+    heading_lag_s: float  # s of command the heading is behind its integral at the end of a turn from 0 (NaN: none)
+    heading_lag_model_s: float  # the same for the fitted model (a first-order rate lag keeps delay + tau)
     lateral_speed: float  # m/s, p95 |velocity across the heading| on every fitted sample (NaN: not given)
     rest_lateral_speed: float  # m/s, the same at rest (drift: a copter in wind)
     rest_samples: int
@@ -532,10 +535,10 @@ def _yaw_rms_kernel(u, y, m, bound, gain, steps, alpha, y0):  # pragma: no cover
 def speed_rms(
     grid: Grid,
     mask: np.ndarray,
-    delay_s: np.ndarray,
-    tau_s: np.ndarray,
-    accel_max: np.ndarray,
-    decel_max: np.ndarray,
+    delay_s: ArrayLike,
+    tau_s: ArrayLike,
+    accel_max: ArrayLike,
+    decel_max: ArrayLike,
     v_max: float = math.inf,
 ) -> np.ndarray:
     """RMS (m/s) of the speed model against ``grid.y_v`` over ``mask`` for K parameter sets
@@ -560,8 +563,8 @@ def speed_rms(
 def yaw_rms(
     grid: Grid,
     mask: np.ndarray,
-    delay_s: np.ndarray,
-    tau_s: np.ndarray,
+    delay_s: ArrayLike,
+    tau_s: ArrayLike,
     bound: np.ndarray | None,
     gain: np.ndarray | None = None,
 ) -> np.ndarray:
@@ -882,6 +885,7 @@ def identify(
     (yd, yt), _ = _fit_yaw(grid, mask_w, bound, gain, max_delay_s)
     model_w = simulate_yaw(grid.u_w, dt, yd, yt, bound, float(grid.y_w[0]), gain)[0]
 
+    lag_meas, lag_model = _heading_lags(grid, model_w, min_hold_s)
     lat = lat_rest = math.nan
     if v_lat_odo is not None:
         tl, (vl,), _ = _clean(t_odo, v_lat_odo)
@@ -900,6 +904,8 @@ def identify(
         speed_gain=speed_gain,
         reverse_ratio=reverse_ratio,
         rest_yaw_rate=rest_w,
+        heading_lag_s=lag_meas,
+        heading_lag_model_s=lag_model,
         lateral_speed=lat,
         rest_lateral_speed=lat_rest,
         rest_samples=int(rest_mask.sum()),
@@ -923,6 +929,30 @@ def identify(
         duration_s=float(grid.t[-1] - grid.t[0]),
         dropped=grid.dropped,
     )
+
+
+def _heading_lags(grid: Grid, model_w: np.ndarray, min_hold_s: float) -> tuple[float, float]:
+    """How far the heading is behind the integral of the yaw-rate command at the end of each turn
+    that starts from no turn (0 -> w, held >= ``min_hold_s``, and followed: the heading change
+    reaches 80 % of the commanded one), in seconds of the command; the median over those turns,
+    measured and the model's. An attitude loop that tracks a heading target (ArduCopter) catches
+    up with an overshoot of the rate that a first-order rate model leaves out."""
+    u, dt = grid.u_w, grid.dt
+    change = np.flatnonzero(np.diff(u) != 0) + 1
+    ends = np.append(change[1:], grid.n)
+    meas, model = [], []
+    for i, e in zip(change, ends):
+        w = u[i]
+        if u[i - 1] != 0 or abs(w) < TURN_CMD_MIN or (e - i) * dt < min_hold_s or not grid.valid[i:e].all():
+            continue
+        turned = float(np.sum(grid.y_w[i:e]) * dt)
+        if turned / (w * (e - i) * dt) < 0.8:
+            continue  # a vehicle that falls short of the rate: its heading lag only grows
+        meas.append(-float(np.sum(grid.y_w[i:e] - u[i:e])) * dt / w)
+        model.append(-float(np.sum(model_w[i:e] - u[i:e])) * dt / w)
+    if not meas:
+        return math.nan, math.nan
+    return float(np.median(meas)), float(np.median(model))
 
 
 def _limiter_active_s(
