@@ -285,7 +285,7 @@ class ResponseTest:
         if self.console is not None:
             self.console(f"[response-test {self.phase}] {text}")
         if self.recorder is not None:
-            from companion.telemetry.hub import LOG_INFO, log_message
+            from companion.telemetry.messages import LOG_INFO, log_message
 
             self.recorder.write("log", self._t_ns(), log_message(self._t_ns(), LOG_INFO, text, "response-test"))
 

@@ -469,7 +469,8 @@ def plot(fit: Any, log: dict[str, Any], out: str | Path) -> None:
 def fly(args: argparse.Namespace) -> Path:
     """Fly the response test on ``args.fly`` and return the recording's path."""
     from companion.cli import UsageError
-    from companion.mavlink.link import LinkConfig, Transport
+    from companion.mavlink.link import LinkConfig
+    from companion.mavlink.transport import Transport
     from companion.telemetry.recorder import Recorder, log_path
     from sim.response_test import ResponseTestConfig, default_sequence, run_response_test
 
