@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "companion.commands.campaign",
         "many seeded episodes in parallel, on local cores or a Dask cluster; parameter sweeps",
     ),
+    "identify": ("companion.commands.identify", "fit the vehicle's response (delays, lags, limits) from a log"),
     "service-unit": (
         "companion.commands.service_unit",
         "a systemd unit that starts the service on boot from its configuration file",

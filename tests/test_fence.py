@@ -1,15 +1,16 @@
-"""The geofence kernels (companion.core.fence) against their slow twins in tests/naive.py, bit for
-bit, and the continuous-path bound against finely integrated paths."""
+"""The geofence kernels (companion.core.fence) against their twins in companion.core.reference, bit
+for bit, and against oracles that share nothing with them: the continuous-path bound against
+finely integrated paths, the clearance against dense sampling and the winding number."""
 
 from __future__ import annotations
 
 import math
 
-import naive
 import numpy as np
 import pytest
+from test_kernels import integrate_paths, nearest_dense
 
-from companion.core import fence, kernels
+from companion.core import fence, kernels, reference
 from companion.core.fence import FenceError, FenceZones
 
 SQUARE = [(-10.0, -10.0), (10.0, -10.0), (10.0, 10.0), (-10.0, 10.0)]
@@ -30,15 +31,18 @@ def _zones(rng: np.random.Generator):
     return polygons, circles
 
 
-def test_clearance_equals_the_naive_twin_bit_for_bit():
+def test_clearance_equals_its_twin_bit_for_bit():
     rng = np.random.default_rng(11)
     for _ in range(20):
         polygons, circles = _zones(rng)
         fz = FenceZones.from_shapes(polygons, circles)
         pts = rng.uniform(-15, 15, size=(300, 2))
         got = fz.clearances(pts)
-        want = np.array([naive.fence_clearance(polygons, circles, float(x), float(y)) for x, y in pts])
+        want = np.array([reference.fence_clearance(x, y, fz) for x, y in pts])
         np.testing.assert_array_equal(got, want)
+        twin = np.empty(len(pts))
+        reference.fence_clearances(pts[:, 0], pts[:, 1], fz, twin)
+        np.testing.assert_array_equal(got, twin)
         assert (got > 0).any() and (got < 0).any()  # points on both sides
 
 
@@ -63,7 +67,7 @@ def test_clearance_of_shapes_with_known_answers():
     assert fence.EMPTY.empty and fence.EMPTY.clearance(1e9, -1e9) == math.inf
 
 
-def test_path_test_equals_the_naive_twin_bit_for_bit():
+def test_path_test_equals_its_twin_bit_for_bit():
     rng = np.random.default_rng(5)
     c, s = 64, 30
     outcomes = set()
@@ -72,17 +76,24 @@ def test_path_test_equals_the_naive_twin_bit_for_bit():
         fz = FenceZones.from_shapes(polygons, circles)
         acc = np.repeat(rng.uniform(-0.4, 0.4, size=(c, 3)), 10, axis=1)
         yaw = np.repeat(rng.uniform(-0.8, 0.8, size=(c, 3)), 10, axis=1)
-        xy, ln = np.empty((c, s + 1, 2)), np.empty((c, s))
-        vv, th = np.empty((c, s + 1)), np.empty((c, s + 1))
+        paths = kernels.empty_paths(c, s)
         x0, y0 = rng.uniform(-6, 6, size=2)
-        kernels.rollout(float(x0), float(y0), float(rng.uniform(-3, 3)), 0.8, acc, yaw, 0.1, 0.8, xy, ln, vv, th)
+        kernels.rollout(kernels.Start(float(x0), float(y0), float(rng.uniform(-3, 3)), 0.8), acc, yaw, 0.1, 0.8, paths)
+        xy, ln = paths.xy, paths.seg_len
         for margin in (0.0, 0.5, 2.0):
             got = fz.paths_inside(xy, ln, margin)
-            want = np.array([naive.path_inside_fence(polygons, circles, xy[i], ln[i], margin) for i in range(c)])
+            want = np.empty(c, dtype=np.bool_)
+            reference.check_inside_fence(xy, ln, fz, margin, want)
             np.testing.assert_array_equal(got, want)
+            via = np.empty(c, dtype=np.bool_)
+            kernels.check_inside_fence(xy, ln, fz, margin, via)  # the planner's name for it
+            np.testing.assert_array_equal(got, via)
             outcomes.update(got.tolist())
     assert outcomes == {True, False}
     assert fence.EMPTY.paths_inside(xy, ln, 1.0).all()
+    empty = np.empty(c, dtype=np.bool_)
+    reference.check_inside_fence(xy, ln, fence.EMPTY, 1.0, empty)
+    assert empty.all()
 
 
 def test_a_path_that_passes_stays_inside_by_the_margin_everywhere():
@@ -96,16 +107,15 @@ def test_a_path_that_passes_stays_inside_by_the_margin_everywhere():
         acc = np.repeat(rng.uniform(-0.4, 0.4, size=(1, 3)), 10, axis=1)
         yaw = np.repeat(rng.uniform(-0.8, 0.8, size=(1, 3)), 10, axis=1)
         x0, y0, th0, v0 = rng.uniform(-5, 5), rng.uniform(-5, -1), rng.uniform(-3, 3), rng.uniform(0, 0.8)
-        xy, ln = np.empty((1, s + 1, 2)), np.empty((1, s))
-        vv, th = np.empty((1, s + 1)), np.empty((1, s + 1))
-        kernels.rollout(x0, y0, th0, v0, acc, yaw, h, 0.8, xy, ln, vv, th)
-        if not fz.paths_inside(xy, ln, margin)[0]:
+        paths = kernels.empty_paths(1, s)
+        kernels.rollout(kernels.Start(x0, y0, th0, v0), acc, yaw, h, 0.8, paths)
+        if not fz.paths_inside(paths.xy, paths.seg_len, margin)[0]:
             failed += 1
             continue
         passed += 1
-        fine = np.repeat(acc, 8, axis=1), np.repeat(yaw, 8, axis=1)  # not the kernel's integration
-        pts = naive.rollout(x0, y0, th0, v0, fine[0], fine[1], h / 8, 0.8, steps=40)[0]
-        worst = min(naive.fence_clearance([(True, U)], [(False, 3.5, -2.0, 0.8)], float(x), float(y)) for x, y in pts)
+        # 8 points per sub-step by fine integration (not the kernel's closed form)
+        fine = integrate_paths(x0, y0, th0, v0, np.repeat(acc, 8, axis=1), np.repeat(yaw, 8, axis=1), h / 8, 0.8, 40)
+        worst = float(fz.clearances(fine[0]).min())
         assert worst >= margin - 1e-9, (worst, x0, y0, th0, v0)
     assert passed > 10 and failed > 10, (passed, failed)
 
@@ -116,7 +126,7 @@ def test_clearance_against_an_independent_geometry():
     fz = FenceZones.from_shapes([(True, U)])
     poly = np.array(U + [U[0]])
     for x, y in rng.uniform(-8, 8, size=(200, 2)):
-        d = naive.nearest_dense(poly[:, 0], poly[:, 1], x, y, per_segment=4000)
+        d = nearest_dense(poly[:, 0], poly[:, 1], x, y, per_segment=4000)
         ang = np.arctan2(poly[:, 1] - y, poly[:, 0] - x)
         winding = np.sum((np.diff(ang) + math.pi) % (2 * math.pi) - math.pi) / (2 * math.pi)
         inside = abs(winding) > 0.5

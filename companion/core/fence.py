@@ -26,8 +26,9 @@ every sub-step, and then every point of the continuous path is inside the fence 
 (For the safe disk, clearance is r - |p - s| and the same bound reads (|a - s| + |b - s| + L) / 2
 <= r.)
 
-Calling convention (as in ``companion.core.kernels``): the kernels take plain C-contiguous arrays
-and write into preallocated outputs. A fence as arrays (:class:`FenceZones`):
+Calling convention (as in ``companion.core.kernels``): the kernels take C-contiguous arrays and a
+named bundle, the fence (:class:`FenceZones`, a ``NamedTuple`` that numba types), and write into
+preallocated outputs:
 
     vertices         : (V, 2) float64  every polygon's vertices one after another, m, map frame
     starts           : (P + 1,) int64  polygon p is vertices[starts[p]:starts[p + 1]]
@@ -35,15 +36,17 @@ and write into preallocated outputs. A fence as arrays (:class:`FenceZones`):
     circles          : (K, 3) float64  centre x, centre y, radius (m)
     circle_inclusion : (K,) bool       True for an inclusion circle
 
-``tests/naive.py`` holds the slow, obvious twins; the tests compare them bit for bit (plain IEEE
-arithmetic in the same order, square roots only, no fastmath).
+``companion.core.reference`` holds the slow, obvious twins (same names and signatures); the tests
+compare them bit for bit (plain IEEE arithmetic in the same order, square roots only, no fastmath).
+``companion.core.kernels`` re-exports :func:`check_inside_fence`, so the planner finds it on either
+backend.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
@@ -67,9 +70,11 @@ def _segment_distance(ax: float, ay: float, bx: float, by: float, px: float, py:
 
 
 @njit(cache=True, nogil=True)
-def clearance(px, py, vertices, starts, poly_inclusion, circles, circle_inclusion) -> float:
-    """Signed clearance (m) of the point (px, py) to the fence: > 0 inside, < 0 outside, +inf
-    without zones (module docstring)."""
+def fence_clearance(px, py, zones) -> float:
+    """Signed clearance (m) of the point (px, py) to the fence ``zones`` (FenceZones): > 0 inside,
+    < 0 outside, +inf without zones (module docstring)."""
+    vertices, starts, poly_inclusion = zones.vertices, zones.starts, zones.poly_inclusion
+    circles, circle_inclusion = zones.circles, zones.circle_inclusion
     out = math.inf
     for p in range(starts.shape[0] - 1):
         i0, i1 = starts[p], starts[p + 1]
@@ -100,39 +105,37 @@ def clearance(px, py, vertices, starts, poly_inclusion, circles, circle_inclusio
 
 
 @njit(cache=True, nogil=True)
-def clearances(xs, ys, vertices, starts, poly_inclusion, circles, circle_inclusion, out) -> None:
-    """``out[i] = clearance(xs[i], ys[i])`` for (n,) arrays."""
+def fence_clearances(xs, ys, zones, out) -> None:
+    """``out[i] = fence_clearance(xs[i], ys[i], zones)`` for (n,) arrays."""
     for i in range(xs.shape[0]):
-        out[i] = clearance(xs[i], ys[i], vertices, starts, poly_inclusion, circles, circle_inclusion)
+        out[i] = fence_clearance(xs[i], ys[i], zones)
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def check_inside_fence(xy, seg_len, vertices, starts, poly_inclusion, circles, circle_inclusion, margin, out_ok):
+def check_inside_fence(xy, seg_len, zones, margin, out_ok):
     """For every path of ``xy`` (C, S + 1, 2) with sub-step lengths ``seg_len`` (C, S): True in
     ``out_ok`` (C,) when (clearance(a) + clearance(b) - L) / 2 >= ``margin`` on every sub-step a-b of
-    length L, so that the whole continuous path is inside the fence by ``margin`` (module docstring).
-    Without zones every path passes."""
+    length L, so that the whole continuous path is inside the fence ``zones`` by ``margin`` (module
+    docstring). Without zones every path passes."""
     c, s1, _ = xy.shape
+    ok_out = out_ok  # bound before prange (writes through a bundle are dropped there)
     for ci in prange(c):
         ok = True
-        ca = clearance(xy[ci, 0, 0], xy[ci, 0, 1], vertices, starts, poly_inclusion, circles, circle_inclusion)
+        ca = fence_clearance(xy[ci, 0, 0], xy[ci, 0, 1], zones)
         for k in range(s1 - 1):
-            cb = clearance(
-                xy[ci, k + 1, 0], xy[ci, k + 1, 1], vertices, starts, poly_inclusion, circles, circle_inclusion
-            )
+            cb = fence_clearance(xy[ci, k + 1, 0], xy[ci, k + 1, 1], zones)
             if 0.5 * (ca + cb - seg_len[ci, k]) < margin:
                 ok = False
                 break
             ca = cb
-        out_ok[ci] = ok
+        ok_out[ci] = ok
 
 
 class FenceError(ValueError):
     """A zone that cannot be a fence (fewer than 3 vertices, a radius <= 0, a value not finite)."""
 
 
-@dataclass(frozen=True, eq=False)
-class FenceZones:
+class FenceZones(NamedTuple):
     """A fence in the map frame, as the kernels take it (module docstring for the arrays).
 
     Build it with :meth:`from_shapes`; an empty fence (no zone) lets every path through."""
@@ -197,26 +200,22 @@ class FenceZones:
         """(n, 2) vertices of polygon ``p``."""
         return self.vertices[self.starts[p] : self.starts[p + 1]]
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The kernels' zone arguments, in order."""
-        return self.vertices, self.starts, self.poly_inclusion, self.circles, self.circle_inclusion
-
     def clearance(self, x: float, y: float) -> float:
         """Signed clearance (m) of the point (x, y): > 0 inside the fence."""
-        return float(clearance(float(x), float(y), *self.arrays()))
+        return float(fence_clearance(float(x), float(y), self))
 
     def clearances(self, xy: np.ndarray) -> np.ndarray:
         """Signed clearances (n,) of the points ``xy`` (n, 2)."""
         a = np.ascontiguousarray(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
         out = np.empty(a.shape[0])
-        clearances(np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1]), *self.arrays(), out)
+        fence_clearances(np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1]), self, out)
         return out
 
     def paths_inside(self, xy: np.ndarray, seg_len: np.ndarray, margin: float) -> np.ndarray:
         """(C,) bool: the continuous paths ``xy`` (C, S + 1, 2), sub-step lengths ``seg_len``
         (C, S), stay inside by ``margin`` m (:func:`check_inside_fence`)."""
         out = np.empty(xy.shape[0], dtype=np.bool_)
-        check_inside_fence(xy, seg_len, *self.arrays(), float(margin), out)
+        check_inside_fence(xy, seg_len, self, float(margin), out)
         return out
 
     def outlines(self, circle_points: int = 64) -> list[tuple[bool, np.ndarray]]:
@@ -235,7 +234,7 @@ class FenceZones:
         """The same zones (bit for bit)."""
         if other is None:
             return False
-        return all(np.array_equal(a, b) for a, b in zip(self.arrays(), other.arrays()))
+        return all(np.array_equal(a, b) for a, b in zip(self, other))
 
 
 EMPTY = FenceZones.from_shapes()

@@ -1,10 +1,14 @@
-"""Plain-numpy reference implementation of the compiled kernels, same signatures.
+"""The slow, obviously correct twin of every compiled kernel: the same signatures (the same
+bundles), the same results bit for bit.
 
-``BoundaryFollower(params, seed, backend="numpy")`` runs the same estimator and planner drivers
-on these functions instead of :mod:`companion.core.kernels`. They are written for clarity, vectorised
+There is one twin per kernel, and it serves twice. tests/test_kernels.py compares every kernel
+against it on random and degenerate inputs, bit for bit; and ``BoundaryFollower(params, seed,
+backend="numpy")`` runs the same estimator and planner drivers on these functions instead of
+:mod:`companion.core.kernels`, which ``companion bench`` times side by side (tests/test_reference.py
+checks that both backends choose the same setpoints). They are written for clarity, vectorised
 with numpy where that is natural and per-particle Python where the algorithm is sequential
-(extending a polyline). ``companion bench`` times both on the same inputs and a test checks that
-they choose the same setpoints.
+(extending a polyline); where the kernel's result depends on the order of its additions (the
+sums over particles), the twin adds in the same order.
 """
 
 from __future__ import annotations
@@ -82,6 +86,12 @@ def _arc_chord(kappa, heading, ds):
     return length * math.cos(heading + half), length * math.sin(heading + half)
 
 
+def nearest_on_polyline(xs, ys, qx, qy):
+    """kernels.nearest_on_polyline: (squared distance, segment, fraction) of one polyline."""
+    d2, j, t = nearest_many(xs[None, :], ys[None, :], qx, qy)
+    return float(d2[0]), int(j[0]), float(t[0])
+
+
 def nearest_many(px: np.ndarray, py: np.ndarray, qx, qy):
     """Nearest point of every polyline (rows) to one point: squared distance, segment, fraction."""
     ax, ay = px[:, :-1], py[:, :-1]
@@ -97,7 +107,10 @@ def nearest_many(px: np.ndarray, py: np.ndarray, qx, qy):
     return d2[rows, j], j, t[rows, j]
 
 
-def _walk_forward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_step):
+def _walk_forward(hyp, i, start, key, ctr, fp):
+    px, py, ph, pk = hyp
+    kappa_step = fp.kappa_sd * math.sqrt(fp.d_step)
+    kappa_max, d_step = fp.kappa_max, fp.d_step
     m = px.shape[1]
     for k in range(start, m - 1):
         dx, dy = _arc_chord(pk[i, k], ph[i, k], d_step)
@@ -110,7 +123,10 @@ def _walk_forward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_s
     return ctr
 
 
-def _walk_backward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_step):
+def _walk_backward(hyp, i, start, key, ctr, fp):
+    px, py, ph, pk = hyp
+    kappa_step = fp.kappa_sd * math.sqrt(fp.d_step)
+    kappa_max, d_step = fp.kappa_max, fp.d_step
     for k in range(start, 0, -1):
         kap = pk[i, k] + kappa_step * rand_normal(key, i, ctr)
         ctr += 1
@@ -123,105 +139,79 @@ def _walk_backward(px, py, ph, pk, i, start, key, ctr, kappa_step, kappa_max, d_
     return ctr
 
 
-def init_hypotheses(
-    px, py, ph, pk, sx, sy, theta, d_meas, side, delta, gamma_trans, kappa_max, kappa_sd, d_step, key, max_tries, tried
-):
+def init_hypotheses(hyp, at, fp, key, max_tries, tried):
     """Same draws as kernels.init_hypotheses, one particle at a time."""
+    px, py, ph, pk = hyp
     n, m = px.shape
     h = m // 2
-    kappa_step = kappa_sd * math.sqrt(d_step)
     for i in range(n):
         ctr = 0
         for attempt in range(max_tries):
-            d_lo = max(d_meas - delta, 1e-3)
-            d = d_lo + (d_meas + delta - d_lo) * rand_uniform(key, i, ctr)
+            d_lo = max(at.d_meas - fp.delta, 1e-3)
+            d = d_lo + (at.d_meas + fp.delta - d_lo) * rand_uniform(key, i, ctr)
             a = math.pi * rand_uniform(key, i, ctr + 1)
-            alpha = -a if side > 0 else a
-            ux, uy = math.cos(theta + alpha), math.sin(theta + alpha)
-            lo = max(-kappa_max, -1.0 / d)
-            kc = lo + (kappa_max - lo) * rand_uniform(key, i, ctr + 2)
+            alpha = -a if at.side > 0 else a
+            ux, uy = math.cos(at.theta + alpha), math.sin(at.theta + alpha)
+            lo = max(-fp.kappa_max, -1.0 / d)
+            kc = lo + (fp.kappa_max - lo) * rand_uniform(key, i, ctr + 2)
             ctr += 3
-            px[i, h], py[i, h] = sx + d * ux, sy + d * uy
-            ph[i, h] = math.atan2(-gamma_trans * ux, gamma_trans * uy)
-            pk[i, h] = gamma_trans * kc
-            ctr = _walk_forward(px, py, ph, pk, i, h, key, ctr, kappa_step, kappa_max, d_step)
-            ctr = _walk_backward(px, py, ph, pk, i, h, key, ctr, kappa_step, kappa_max, d_step)
-            d2, _, _ = nearest_many(px[i : i + 1], py[i : i + 1], sx, sy)
+            px[i, h], py[i, h] = at.sx + d * ux, at.sy + d * uy
+            ph[i, h] = math.atan2(-fp.gamma_trans * ux, fp.gamma_trans * uy)
+            pk[i, h] = fp.gamma_trans * kc
+            ctr = _walk_forward(hyp, i, h, key, ctr, fp)
+            ctr = _walk_backward(hyp, i, h, key, ctr, fp)
+            d2, _, _ = nearest_many(px[i : i + 1], py[i : i + 1], at.sx, at.sy)
             tried[i] = attempt + 1
             if d2[0] >= (d * (1.0 - 1e-9)) ** 2:
                 break
 
 
-def update_hypotheses(
-    px,
-    py,
-    ph,
-    pk,
-    sx,
-    sy,
-    theta,
-    d_meas,
-    side,
-    delta,
-    kappa_max,
-    kappa_sd,
-    d_step,
-    key,
-    out_d,
-    out_kappa,
-    out_qx,
-    out_qy,
-    out_seg,
-    out_frac,
-    out_valid,
-    out_shifted,
-):
+def update_hypotheses(hyp, at, fp, key, out):
+    px, py, ph, pk = hyp
     n, m = px.shape
     h = m // 2
-    kappa_step = kappa_sd * math.sqrt(d_step)
-    d2, j, t = nearest_many(px, py, sx, sy)
+    d2, j, t = nearest_many(px, py, at.sx, at.sy)
     j = j.copy()
-    out_shifted[:] = (j > h) | (j < h - 1)
+    out.shifted[:] = (j > h) | (j < h - 1)
     for i in np.flatnonzero(j > h):  # moved forward: drop behind, extend ahead
         k = int(j[i] - h)
-        for arr in (px, py, ph, pk):
+        for arr in hyp:
             arr[i, : m - k] = arr[i, k:].copy()
-        _walk_forward(px, py, ph, pk, int(i), m - k - 1, key, 0, kappa_step, kappa_max, d_step)
+        _walk_forward(hyp, int(i), m - k - 1, key, 0, fp)
         j[i] -= k
     for i in np.flatnonzero(j < h - 1):  # moved backward
         k = int(h - 1 - j[i])
-        for arr in (px, py, ph, pk):
+        for arr in hyp:
             arr[i, k:] = arr[i, : m - k].copy()
-        _walk_backward(px, py, ph, pk, int(i), k, key, 0, kappa_step, kappa_max, d_step)
+        _walk_backward(hyp, int(i), k, key, 0, fp)
         j[i] += k
     rows = np.arange(n)
     qx = px[rows, j] + t * (px[rows, j + 1] - px[rows, j])
     qy = py[rows, j] + t * (py[rows, j + 1] - py[rows, j])
-    rx, ry = qx - sx, qy - sy
+    rx, ry = qx - at.sx, qy - at.sy
     d = np.sqrt(d2)
-    cross = math.cos(theta) * ry - math.sin(theta) * rx
+    cross = math.cos(at.theta) * ry - math.sin(at.theta) * rx
     est_side = np.where(cross > 0.0, -1, 1)
-    out_d[:] = d
-    out_kappa[:] = pk[rows, j]
-    out_qx[:], out_qy[:] = qx, qy
-    out_seg[:], out_frac[:] = j, t
-    out_valid[:] = (np.abs(d - d_meas) <= delta) & (est_side == side)
+    out.d[:] = d
+    out.kappa[:] = pk[rows, j]
+    out.qx[:], out.qy[:] = qx, qy
+    out.seg[:], out.frac[:] = j, t
+    out.valid[:] = (np.abs(d - at.d_meas) <= fp.delta) & (est_side == at.side)
 
 
-def resample_hypotheses(px, py, ph, pk, seg, frac, src, fresh_ahead, kappa_max, kappa_sd, d_step, key):
-    m = px.shape[1]
-    kappa_step = kappa_sd * math.sqrt(d_step)
+def resample_hypotheses(hyp, states, src, fresh_ahead, fp, key):
+    m = hyp.px.shape[1]
+    kappa_step = fp.kappa_sd * math.sqrt(fp.d_step)
     moved = np.flatnonzero(src != np.arange(src.size))
-    for arr in (px, py, ph, pk):
+    for arr in (*hyp, states.d, states.kappa, states.qx, states.qy, states.seg, states.frac):
         arr[moved] = arr[src[moved]]
-    seg[moved], frac[moved] = seg[src[moved]], frac[src[moved]]
     if fresh_ahead:
         for i in moved:
-            start = int(seg[i]) + 1
+            start = int(states.seg[i]) + 1
             if start < m - 1:
-                kap = pk[i, start] + kappa_step * rand_normal(key, int(i), 0)
-                pk[i, start] = min(max(kap, -kappa_max), kappa_max)
-                _walk_forward(px, py, ph, pk, int(i), start, key, 1, kappa_step, kappa_max, d_step)
+                kap = hyp.pk[i, start] + kappa_step * rand_normal(key, int(i), 0)
+                hyp.pk[i, start] = min(max(kap, -fp.kappa_max), fp.kappa_max)
+                _walk_forward(hyp, int(i), start, key, 1, fp)
 
 
 def systematic_counts(cdf, u, out_counts):
@@ -270,7 +260,8 @@ def _pseudo_angle(x, y):
     return np.where(x >= 0.0, q, np.where(y >= 0.0, (1.0 - q) + 1.0, -(1.0 + q) - 1.0))
 
 
-def particle_summary(d, kappa, qx, qy, sx, sy, theta, out):
+def particle_summary(states, sx, sy, theta, out):
+    d, kappa, qx, qy = states.d, states.kappa, states.qx, states.qy
     n = d.shape[0]
     bc, bs = _bearing_vectors(qx, qy, sx, sy, theta)
     c, s = _in_order_sum(bc) / n, _in_order_sum(bs) / n
@@ -297,25 +288,25 @@ def _substep_length(pv, nv, a, h, v_max):
     return 0.5 * (pv + nv) * h if (pv + nv) > 0.0 else 0.0
 
 
-def rollout(x, y, theta, v, acc, yaw, h, v_max, out_xy, out_len, out_v, out_th):
+def rollout(start, acc, yaw, h, v_max, out):
     """Exact rollout with the scalar closed form of companion.core.kinematics, candidate by candidate."""
     c, s = acc.shape
     for ci in range(c):
-        px_, py_, pt, pv = x, y, theta, v
-        out_xy[ci, 0] = px_, py_
-        out_v[ci, 0], out_th[ci, 0] = pv, pt
+        px_, py_, pt, pv = start
+        out.xy[ci, 0] = px_, py_
+        out.v[ci, 0], out.theta[ci, 0] = pv, pt
         for k in range(s):
             a = acc[ci, k]
             nx, ny, nt, nv = advance(px_, py_, pt, pv, a, yaw[ci, k], h, v_max)
-            out_len[ci, k] = _substep_length(pv, nv, a, h, v_max)
+            out.seg_len[ci, k] = _substep_length(pv, nv, a, h, v_max)
             px_, py_, pt, pv = nx, ny, nt, nv
-            out_xy[ci, k + 1] = px_, py_
-            out_v[ci, k + 1], out_th[ci, k + 1] = pv, pt
+            out.xy[ci, k + 1] = px_, py_
+            out.v[ci, k + 1], out.theta[ci, k + 1] = pv, pt
 
 
-def rollout_rows(x, y, theta, v, acc, yaw, row, h, v_max, out_xy, out_len, out_v, out_th):
+def rollout_rows(start, acc, yaw, row, h, v_max, out):
     """Rollout of candidate ci with the yaw rates yaw[row[ci]]."""
-    rollout(x, y, theta, v, acc, yaw[row], h, v_max, out_xy, out_len, out_v, out_th)
+    rollout(start, acc, yaw[row], h, v_max, out)
 
 
 def filter_profiles(raw, last, k, out):
@@ -326,78 +317,55 @@ def filter_profiles(raw, last, k, out):
         out[:, j] = w
 
 
-def rollout_track(
-    x, y, theta, v, acc, target, ff, gain, yaw_max, last, jerk, h, v_max, out_xy, out_len, out_v, out_th, out_yaw
-):
-    """Heading-tracking rollout, candidate by candidate, with the scalar closed form."""
-    c, s = acc.shape
-    for ci in range(c):
-        px_, py_, pt, pv = x, y, theta, v
-        out_xy[ci, 0] = px_, py_
-        out_v[ci, 0], out_th[ci, 0] = pv, pt
-        w_prev = last
-        for k in range(s):
-            a = acc[ci, k]
-            w = min(max(ff + gain * wrap(target[ci] + ff * (k * h) - pt), -yaw_max), yaw_max)
-            if jerk > 0.0:
-                vk = max(pv, min(max(pv + a * h, 0.0), v_max))
-                if vk > 0.0:
-                    step = jerk * h / vk
-                    w = min(max(w, w_prev - step), w_prev + step)
-            out_yaw[ci, k] = w
-            w_prev = w
-            nx, ny, nt, nv = advance(px_, py_, pt, pv, a, w, h, v_max)
-            out_len[ci, k] = _substep_length(pv, nv, a, h, v_max)
-            px_, py_, pt, pv = nx, ny, nt, nv
-            out_xy[ci, k + 1] = px_, py_
-            out_v[ci, k + 1], out_th[ci, k + 1] = pv, pt
-
-
-def check_safe_union(xy, seg_len, dx, dy, dr, out_safe):
-    """Every sub-step inside at least one disk (the sub-step bound of check_constraints)."""
-    ra = np.hypot(xy[:, :-1, 0, None] - dx, xy[:, :-1, 1, None] - dy)  # (C, S, M)
-    rb = np.hypot(xy[:, 1:, 0, None] - dx, xy[:, 1:, 1, None] - dy)
-    inside = 0.5 * (ra + rb + seg_len[:, :, None]) <= dr
+def check_safe_union(xy, seg_len, disks, out_safe):
+    """Every sub-step inside at least one disk (the bound (|a - c| + |b - c| + L) / 2 <= r)."""
+    ra = np.hypot(xy[:, :-1, 0, None] - disks.x, xy[:, :-1, 1, None] - disks.y)  # (C, S, D)
+    rb = np.hypot(xy[:, 1:, 0, None] - disks.x, xy[:, 1:, 1, None] - disks.y)
+    inside = 0.5 * (ra + rb + seg_len[:, :, None]) <= disks.r
     out_safe[:] = np.all(np.any(inside, axis=2), axis=1)
 
 
-def check_safe_inward(xy, seg_len, dx, dy, dr, out_safe):
+def check_safe_inward(xy, seg_len, disks, out_safe):
     """Also safe: inside one disk at every sub-step and ending no farther from its centre."""
-    ra = np.hypot(xy[:, :-1, 0, None] - dx, xy[:, :-1, 1, None] - dy)  # (C, S, M)
-    rb = np.hypot(xy[:, 1:, 0, None] - dx, xy[:, 1:, 1, None] - dy)
-    within = np.all(0.5 * (ra + rb + seg_len[:, :, None]) <= dr, axis=1)  # (C, M)
+    ra = np.hypot(xy[:, :-1, 0, None] - disks.x, xy[:, :-1, 1, None] - disks.y)  # (C, S, D)
+    rb = np.hypot(xy[:, 1:, 0, None] - disks.x, xy[:, 1:, 1, None] - disks.y)
+    within = np.all(0.5 * (ra + rb + seg_len[:, :, None]) <= disks.r, axis=1)  # (C, D)
     inward = rb[:, -1] <= ra[:, 0]
     out_safe[:] = out_safe | np.any(within & inward, axis=1)
 
 
-def slew_yaw(yaw, acc, v, h, v_max, last, jerk, out):
-    """Each sub-step's yaw rate clipped to within jerk * h / v_k of the one before (v_k: the
-    larger speed at the sub-step's ends)."""
-    c, s = yaw.shape
-    pv = np.full(c, float(v))
-    w = np.full(c, float(last))
-    for k in range(s):
-        nv = np.clip(pv + acc[:, k] * h, 0.0, v_max)
-        vk = np.maximum(pv, nv)
-        with np.errstate(divide="ignore"):
-            step = np.where(vk > 0.0, jerk * h / np.where(vk > 0.0, vk, 1.0), np.inf)
-        w = np.clip(yaw[:, k], w - step, w + step)
-        out[:, k] = w
-        pv = nv
-
-
-def check_constraints(xy, seg_len, sx, sy, safe_radius, tx, ty, d_dec, cx, cy, d_max, out_safe, out_conv, out_maxd):
-    r = np.hypot(xy[:, :, 0] - sx, xy[:, :, 1] - sy)
-    out_safe[:] = np.all(0.5 * (r[:, :-1] + r[:, 1:] + seg_len) <= safe_radius, axis=1)
-    out_maxd[:] = out_safe & np.all(np.hypot(xy[:, :, 0] - cx, xy[:, :, 1] - cy) <= d_max, axis=1)
-    inside = (xy[:, :, 0] - sx) * tx + (xy[:, :, 1] - sy) * ty >= d_dec
+def check_convergence(xy, geom, out_conv, out_maxd):
+    out_maxd[:] = np.all(np.hypot(xy[:, :, 0] - geom.cx, xy[:, :, 1] - geom.cy) <= geom.d_max, axis=1)
+    inside = (xy[:, :, 0] - geom.sx) * geom.tx + (xy[:, :, 1] - geom.sy) * geom.ty >= geom.d_dec
     entered = np.cumsum(inside, axis=1) > 0
     out_conv[:] = inside[:, -1] & ~np.any(entered & ~inside, axis=1)
 
 
-def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c, out_e_mean):
-    """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time (the
-    mean progress is added in another order: equal to rounding, not bit for bit)."""
+def _in_kernel_order(e, weight):
+    """The weighted mean over particles of e (K, N) as the kernel adds it: per block of
+    ``_BLOCK`` particles eight interleaved partial sums (``kernels._lane_sum``), then the lanes
+    and the block's tail in order, then the blocks in order, divided by the particle count."""
+    k_count, n = e.shape
+    acc = np.zeros(k_count)
+    for i0 in range(0, n, _k._BLOCK):
+        x = e[:, i0 : i0 + _k._BLOCK]
+        body = x.shape[1] - x.shape[1] % _k._LANES
+        # cumsum adds in order along its axis: each lane's partial sum, term by term
+        part = np.cumsum(x[:, :body].reshape(k_count, -1, _k._LANES), axis=1)[:, -1] if body else None
+        block = np.zeros(k_count)
+        for lane in range(_k._LANES if body else 0):
+            block = block + part[:, lane]
+        for q in range(body, x.shape[1]):
+            block = block + x[:, q]
+        acc = acc + block
+    return acc / int(weight.sum())
+
+
+def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
+    """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time, and
+    its order of additions for the mean progress: the same results bit for bit."""
+    px, py, seg0, frac0, weight = hyp
+    qx, qy, ox, oy = q
     f4 = np.float32
     ax, ay = (px[:, :-1] - ox).astype(f4), (py[:, :-1] - oy).astype(f4)
     ex, ey = (px[:, 1:] - ox).astype(f4) - ax, (py[:, 1:] - oy).astype(f4) - ay
@@ -406,6 +374,7 @@ def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c,
         inv = np.where(ee > 0, f4(1.0) / ee, f4(0.0))
     r0 = seg0 + frac0
     rows = np.arange(px.shape[0])
+    e = np.empty((qx.shape[0], px.shape[0]))
     for k in range(qx.shape[0]):
         wx, wy = f4(qx[k] - ox) - ax, f4(qy[k] - oy) - ay
         t = np.minimum(np.maximum((wx * ex + wy * ey) * inv, f4(0.0)), f4(1.0))
@@ -413,17 +382,76 @@ def boundary_queries(px, py, seg0, frac0, weight, d_step, qx, qy, ox, oy, out_c,
         d2 = dx * dx + dy * dy
         j = np.argmin(d2, axis=1)  # first minimum, like the kernel's strict "<" (NaN-free input)
         out_c[k] = np.sqrt(d2[rows, j])
-        e = (j.astype(f4) + t[rows, j] - r0) * d_step
-        out_e_mean[k] = (e * weight).sum() / weight.sum()
+        e[k] = weight * ((j.astype(f4) + t[rows, j] - r0) * d_step)
+    out_e_mean[:] = _in_kernel_order(e, weight)
 
 
-def query_statistics(c, weight, mode, kq, d_des, out_dist):
+def query_statistics(c, weight, stat, out_dist):
+    mode, kq, d_des = stat
     c = c.astype(np.float64)  # as the kernel: float32 distances, float64 statistics
     n = int(weight.sum())
     if mode == DIST_QUANTILE:
         full = np.repeat(c, weight, axis=1)
         out_dist[:] = np.partition(full, kq, axis=1)[:, kq]
-    elif mode == DIST_MIN_MEAN:
-        out_dist[:] = (np.minimum(c, d_des) * weight).sum(axis=1) / n
-    else:
-        out_dist[:] = (np.abs(c - d_des) * weight).sum(axis=1) / n
+    else:  # the sums in index order, as the kernel adds them
+        term = np.minimum(c, d_des) if mode == DIST_MIN_MEAN else np.abs(c - d_des)
+        out_dist[:] = np.cumsum(weight * term, axis=1)[:, -1] / n
+
+
+# --- the geofence (companion.core.fence) -----------------------------------------------------
+
+
+def _segment_distance(ax, ay, bx, by, px, py):
+    """Distance from p to the segment a-b: project, clip the projection to the segment."""
+    ex, ey = bx - ax, by - ay
+    ee = ex * ex + ey * ey
+    t = 0.0
+    if ee > 0.0:
+        t = min(max(((px - ax) * ex + (py - ay) * ey) / ee, 0.0), 1.0)
+    dx, dy = px - (ax + t * ex), py - (ay + t * ey)
+    return math.sqrt(dx * dx + dy * dy)
+
+
+def _inside_polygon(poly, px, py):
+    """Even-odd rule: count the edges a horizontal ray from p to +x crosses."""
+    inside = False
+    for i in range(len(poly)):
+        ax, ay = float(poly[i - 1][0]), float(poly[i - 1][1])
+        bx, by = float(poly[i][0]), float(poly[i][1])
+        if (ay > py) != (by > py) and px < ax + (py - ay) * (bx - ax) / (by - ay):
+            inside = not inside
+    return inside
+
+
+def fence_clearance(px, py, zones):
+    """The smallest zone term: inside an inclusion zone or outside an exclusion zone, + the
+    distance to its edge, otherwise -; +inf without zones."""
+    px, py = float(px), float(py)
+    terms = []
+    for p in range(len(zones.starts) - 1):
+        poly = zones.vertices[zones.starts[p] : zones.starts[p + 1]]
+        d = min(
+            _segment_distance(
+                float(poly[i - 1][0]), float(poly[i - 1][1]), float(poly[i][0]), float(poly[i][1]), px, py
+            )
+            for i in range(len(poly))
+        )
+        terms.append(d if _inside_polygon(poly, px, py) == bool(zones.poly_inclusion[p]) else -d)
+    for k in range(len(zones.circles)):
+        cx, cy, r = (float(v) for v in zones.circles[k])
+        dx, dy = px - cx, py - cy
+        d = math.sqrt(dx * dx + dy * dy)
+        terms.append(r - d if zones.circle_inclusion[k] else d - r)
+    return min(terms, default=math.inf)
+
+
+def fence_clearances(xs, ys, zones, out):
+    for i in range(len(xs)):
+        out[i] = fence_clearance(xs[i], ys[i], zones)
+
+
+def check_inside_fence(xy, seg_len, zones, margin, out_ok):
+    """Every sub-step a-b (length L) of each path has (clearance(a) + clearance(b) - L) / 2 >= margin."""
+    for ci in range(xy.shape[0]):
+        c = [fence_clearance(p[0], p[1], zones) for p in xy[ci]]
+        out_ok[ci] = all(0.5 * (c[k] + c[k + 1] - seg_len[ci, k]) >= margin for k in range(len(c) - 1))
