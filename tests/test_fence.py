@@ -157,3 +157,53 @@ def test_outlines_and_identity():
     assert fz.same_as(FenceZones.from_shapes([(True, SQUARE)], [(False, 1.0, 1.0, 2.0)]))
     assert not fz.same_as(FenceZones.from_shapes([(True, SQUARE)], [(False, 1.0, 1.0, 2.5)]))
     assert not fz.same_as(None)
+
+
+def _closed_loop(backend: str, steps: int, particles: int):
+    from dataclasses import replace
+
+    from companion.core.config import Params
+    from companion.core.controller import BoundaryFollower
+    from companion.core.types import Measurement, Pose
+    from sim.scenarios import get_scenario
+    from sim.sensor import SensorParams
+    from sim.world import World
+
+    spec = get_scenario("simple")
+    params = replace(Params(), direction=spec.direction)
+    params = replace(params, estimator=replace(params.estimator, n_particles=particles))
+    world = World(spec, params.vehicle, SensorParams(noise_bound=0.1), seed=1)
+    ctrl = BoundaryFollower(params, 1, backend=backend)
+    # an inclusion rectangle whose north edge (y = 2 m) cuts the boundary's path (which reaches y ~ 4)
+    fz = FenceZones.from_shapes([(True, [(-10.0, -10.0), (10.0, -10.0), (10.0, 2.0), (-10.0, 2.0)])])
+    ctrl.set_fence(fz, 0.5)
+    out = []
+    for _ in range(steps):
+        st = world.state
+        r = world.read_sensor()
+        res = ctrl.step(Measurement(st.t, r.d_meas, r.side, r.valid), Pose(st.t, st.x, st.y, st.theta, st.v))
+        out.append((st.x, st.y, st.v, res.setpoint.v, res.setpoint.yaw_rate, bool(res.plan and res.plan.fence_limited)))
+        world.step(res.setpoint.v, res.setpoint.yaw_rate, 0.1)
+    return fz, out, world.truth(), ctrl
+
+
+def test_the_planner_never_commits_past_the_fence_and_stops_at_it():
+    """The certify stage holds every backup inside the fence by the margin: the vehicle (the exact
+    unicycle of the world) follows the boundary up to the fence, stops there, inside by the margin,
+    and the plans say that the fence alone stopped it; the fence survives a reset."""
+    fz, out, truth, ctrl = _closed_loop("numba", 400, 300)
+    worst = min(fz.clearance(x, y) for x, y, *_ in out)
+    # within u_sp h^2 / 8 = 0.5 mm: the plan brakes at u_sp and stops inside its last sub-step, the
+    # vehicle (the setpoint contract) reaches the commanded 0 at the period's end, twice as far
+    assert worst >= 0.5 - 0.4 * 0.1**2 / 8, worst
+    assert any(lim for *_, lim in out) and out[-1][2] < 1e-3  # stopped, by the fence
+    assert truth.min_clearance >= 0.3 and truth.collisions == 0
+    assert ctrl.planner.fence_stops > 0
+    ctrl.reset()
+    assert ctrl.planner.fence is fz and ctrl.planner.fence_margin == 0.5
+
+
+def test_both_backends_choose_the_same_setpoints_at_the_fence():
+    _, a, _, _ = _closed_loop("numba", 60, 40)
+    _, b, _, _ = _closed_loop("numpy", 60, 40)
+    assert [r[3:] for r in a] == [r[3:] for r in b]
