@@ -29,7 +29,7 @@ def test_a_fence_across_the_path_stops_the_vehicle_inside_it_and_moved_clear_the
         v_cut = rig.service.fence_version
         assert gs.set_mode(mc.MODE_AUTO) == 0 and gs.arm() == 0
         rig.wait(lambda: rig.state == "commanding", 120, "the hand-over")
-        rig.wait(lambda: rig.state == "holding", 240, "the stop at the fence")
+        rig.wait(lambda: rig.state == "holding" and rig.companion_said("fence stop"), 240, "the stop at the fence")
         st = rig.service._state()
         assert st["failsafe"] == "fence_stop" and st["fence"]["stopped"] and st["fence"]["state"] == "loaded"
         heard = rig.companion_said("fence stop")
