@@ -56,6 +56,14 @@ def test_a_fence_across_the_path_stops_the_vehicle_inside_it_and_moved_clear_the
         assert rig.companion_said("resuming the follow")
     log = next(tmp_path.glob("*.mcap"))
     statuses = [m.decode() for m in logreader.iter_messages(log, ["status"])]
+    import jsonschema
+
+    from protocols import topics as T
+
+    for topic, msgs in (("status", statuses[:: max(1, len(statuses) // 50)]), ("fence", None)):
+        schema = T.schema_for(topic)
+        for msg in msgs if msgs is not None else [m.decode() for m in logreader.iter_messages(log, [topic])]:
+            jsonschema.validate(msg, schema)
     assert any(s.get("fence", {}).get("stopped") and s["failsafe"] == "fence_stop" for s in statuses)
     fences = [m.decode() for m in logreader.iter_messages(log, ["fence"])]
     versions = [f["version"] for f in fences]

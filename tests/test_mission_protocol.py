@@ -314,3 +314,24 @@ def test_pause_continue_as_ardupilot_answers_it():
     g.cmd(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert g.cmd(m2.MAV_CMD_DO_SET_MODE, 1, 3)[0].result == m2.MAV_RESULT_FAILED
     assert "Auto: Missing Takeoff Cmd" in g.texts()
+
+
+def test_sim_loads_plan_files_and_refuses_a_bad_one(tmp_path, capsys):
+    from companion import cli
+
+    bad = tmp_path / "fence.txt"
+    bad.write_text("QGC WPL 110\n0\t0\t0\t5001\t4\t0\t0\t0\t-35.36\t149.16\t0\t1\n")  # 1 vertex of 4
+    assert cli.main(["sim", "--fence", str(bad), "--duration", "0.1"]) == 2
+    assert "cut short" in capsys.readouterr().err
+    good = tmp_path / "mission.txt"
+    good.write_text(pm.write_plan([it.with_seq(i) for i, it in enumerate(_mission())]))
+    fence = tmp_path / "ok.txt"
+    fence.write_text(pm.write_plan(pm.fence_items(pm.zones_from_map([(True, SQUARE)], [], *ORIGIN))))
+    import argparse
+
+    from companion.commands.sim import _plans
+
+    plans = _plans(argparse.Namespace(mission=str(good), fence=str(fence)))
+    assert [k for k, _ in plans] == [pm.MISSION_TYPE_MISSION, pm.MISSION_TYPE_FENCE]
+    assert [it.command for it in plans[0][1]] == [16, 16, 92, 16, 20]
+    assert pm.fence_zones(plans[1][1]).polygons[0][1] == pm.zones_from_map([(True, SQUARE)], [], *ORIGIN).polygons[0][1]
