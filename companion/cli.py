@@ -28,6 +28,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "companion.commands.campaign",
         "many seeded episodes in parallel, on local cores or a Dask cluster; parameter sweeps",
     ),
+    "report": (
+        "companion.commands.report",
+        "run the measurement suite and write logs/results/RESULTS.md (--quick: a reduced suite)",
+    ),
     "watch": ("companion.telemetry.watch", "live table of every vehicle on the Zenoh network"),
     "router": ("companion.telemetry.router", "a Zenoh router for telemetry across machines"),
 }

@@ -1,0 +1,1621 @@
+"""``companion report``: run the measurement suite and write it up as ``logs/results/RESULTS.md``.
+
+The report is the only author of measured figures: every number in RESULTS.md, and the headline
+table between the ``results:headline`` markers in README.md, comes from a run of the project's own
+commands (``companion bench``, ``simulate``, ``campaign``, ``demo``; ArduPilot's SITL through
+``sim.ardupilot``). Each command runs as a subprocess (``python -m companion ...``) from the
+repository's root, so its numbers are exactly what the command line gives; its JSON output is kept
+under ``<out>/data/`` with the command, the UTC time, the host and the git commit.
+
+Sections (``--only`` runs some of them; the others keep their last data, so one can be refreshed):
+
+- ``bench``: ``companion bench`` over the particle counts.
+- ``baselines``: the 13 obstacles (7 library scenarios, the 6 files in ``tests/obstacles/``) for
+  ``pf`` (the defaults), ``sliding-mode``, ``pid-wall`` and ``--paper-literal``; and the same
+  controllers on random obstacles (``companion campaign``).
+- ``ablations``: every entry of ``companion.core.config.departures()`` on its own against the
+  defaults, and the ``--unfiltered`` preset.
+- ``campaigns``: ``companion campaign --episodes 1000`` and ``--faults --episodes 50``.
+- ``demo``: ``companion demo --seed N --json --no-zenoh`` and the plot of seed 0.
+- ``ardupilot``: laps against ArduPilot's SITL when ``ARDUPILOT_ROVER`` / ``ARDUPILOT_COPTER``
+  are set (``sim/ardupilot.py``); otherwise the section says why it was skipped.
+
+Layout of ``--out`` (default ``logs/results/``): ``RESULTS.md``, the figures (``*.png``),
+``data/<section>.json`` (one per section: provenance and every run's command and JSON),
+``data/*.jsonl`` (campaign records) and ``data/configs/*.toml`` (the ablations' parameter files).
+The document is rendered from the data files alone, so it always matches them.
+
+``simulate`` runs go ``--jobs`` at a time (default: the core count) with ``NUMBA_NUM_THREADS=1``
+each (the setpoints do not depend on the thread count); ``bench``, ``demo`` and the campaigns run
+alone, as their commands show.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+SECTIONS = ("bench", "baselines", "ablations", "campaigns", "demo", "ardupilot")
+LIBRARY = ("simple", "complex", "circle", "ellipse", "rounded-l", "wall", "small-circle")
+FILES = tuple(
+    f"tests/obstacles/{n}.json" for n in ("cross", "u-shape", "star", "thin-wall", "gentle-spline", "tiny-circle-ccw")
+)
+CONTROLLERS: dict[str, list[str]] = {  # name in the tables -> the options that select it
+    "pf": [],
+    "sliding-mode": ["--controller", "sliding-mode"],
+    "pid-wall": ["--controller", "pid-wall"],
+    "paper-literal": ["--paper-literal"],
+}
+HEADLINE_START = "<!-- results:headline:start -->"
+HEADLINE_END = "<!-- results:headline:end -->"
+DEFAULT_OUT = Path("logs") / "results"
+DEMO_FIGURE = "demo-complex.png"
+
+
+@dataclass(frozen=True)
+class Scale:
+    """How much of the suite runs. ``None`` leaves a command's own default in place."""
+
+    name: str  # "full", "quick" (labelled in the document), or a test's own
+    bench_particles: tuple[int, ...]
+    bench_steps: int | None
+    bench_reference_steps: int | None
+    obstacles: tuple[str, ...]  # library names or obstacle files (relative to the repository)
+    particles: int | None  # --particles of the pf runs
+    max_time: float | None  # --max-time of simulate, campaign and demo
+    random_episodes: int  # episodes per controller on random obstacles
+    ablation_obstacles: tuple[str, ...]
+    campaign_episodes: int
+    fault_episodes: int
+    demo_seeds: tuple[int, ...]
+    ardupilot: tuple[str, ...]  # vehicles flown against ArduPilot's SITL ("rover", "copter")
+
+
+FULL = Scale(
+    name="full",
+    bench_particles=(1000, 5000, 20000, 50000, 100000),
+    bench_steps=None,
+    bench_reference_steps=None,
+    obstacles=LIBRARY + FILES,
+    particles=None,
+    max_time=None,
+    random_episodes=100,
+    ablation_obstacles=LIBRARY + FILES,
+    campaign_episodes=1000,
+    fault_episodes=50,
+    demo_seeds=(0, 1, 2, 3, 4),
+    ardupilot=("rover", "copter"),
+)
+QUICK = Scale(
+    name="quick",
+    bench_particles=(1000, 5000),
+    bench_steps=100,
+    bench_reference_steps=5,
+    obstacles=("small-circle", "rounded-l", "tests/obstacles/tiny-circle-ccw.json"),
+    particles=1000,
+    max_time=None,
+    random_episodes=4,
+    ablation_obstacles=("small-circle", "rounded-l"),
+    campaign_episodes=10,
+    fault_episodes=4,
+    demo_seeds=(0, 1),
+    ardupilot=("rover",),
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# provenance: time, host, commit
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def repo_root() -> Path:
+    """The repository the commands run in: the working directory when it holds the obstacle files,
+    else the checkout this package was imported from."""
+    cwd = Path.cwd()
+    if (cwd / "tests" / "obstacles").is_dir():
+        return cwd
+    here = Path(__file__).resolve().parents[2]
+    return here if (here / "tests" / "obstacles").is_dir() else cwd
+
+
+def host_info() -> dict[str, Any]:
+    """CPU model, cores, the numba target and threads, Python, and the load when asked."""
+    cpu: dict[str, str] = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, val = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "cpu family", "model", "flags") and key not in cpu:
+                cpu[key] = val.strip()
+    except OSError:
+        pass
+    flags = set(cpu.get("flags", "").split())
+    info: dict[str, Any] = {
+        "cpu_model": cpu.get("model name") or platform.processor() or platform.machine(),
+        "cpu_family": cpu.get("cpu family"),
+        "cpu_model_number": cpu.get("model"),
+        "vector_isa": next((isa for isa in ("avx512f", "avx2", "avx", "sse4_2") if isa in flags), None),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "loadavg": _loadavg(),
+    }
+    try:
+        import llvmlite.binding as llvm
+        import numba
+
+        info["numba"] = numba.__version__
+        info["numba_target"] = llvm.get_host_cpu_name()
+        info["numba_threads"] = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
+    except Exception as exc:  # numba is a dependency; a broken install is still reported, not fatal
+        info["numba"] = f"unavailable: {exc}"
+    return info
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def git_info(root: Path) -> dict[str, Any]:
+    """The commit and whether the code that produces results (companion/, sim/, protocols/,
+    pyproject.toml, tests/obstacles/) differs from it."""
+
+    def git(*a: str) -> str:
+        return subprocess.run(["git", "-C", str(root), *a], capture_output=True, text=True, check=True).stdout
+
+    try:
+        commit = git("rev-parse", "HEAD").strip()
+        status = git(
+            "status", "--porcelain", "--", "companion", "sim", "protocols", "pyproject.toml", "tests/obstacles"
+        )
+    except (OSError, subprocess.CalledProcessError) as exc:
+        return {"commit": None, "dirty": None, "note": f"not a git checkout ({exc.__class__.__name__})"}
+    dirty = [ln[3:] for ln in status.splitlines() if ln.strip()]
+    return {"commit": commit, "dirty": bool(dirty), "dirty_files": dirty[:20]}
+
+
+def code_sha256() -> str:
+    from companion.commands.episode import code_fingerprint
+
+    return code_fingerprint()
+
+
+# ---------------------------------------------------------------------------------------------
+# running the commands
+
+
+@dataclass
+class Cmd:
+    """One command line: ``companion <argv>`` with ``env`` added; ``shown`` replaces argv items
+    for the document (a temporary directory becomes ``"$(mktemp -d)"``)."""
+
+    argv: list[str]
+    env: dict[str, str] = field(default_factory=dict)
+    shown_as: dict[str, str] = field(default_factory=dict)
+    timeout_s: float | None = None
+
+    @property
+    def key(self) -> str:
+        return json.dumps([self.argv, self.env])
+
+    def shown(self) -> str:
+        words = [self.shown_as.get(a, shlex.quote(a)) for a in self.argv]
+        env = " ".join(f"{k}={shlex.quote(v)}" for k, v in sorted(self.env.items()))
+        return (env + " " if env else "") + "companion " + " ".join(words)
+
+
+def run_cmd(cmd: Cmd, root: Path) -> dict[str, Any]:
+    """Run ``cmd`` from ``root`` and return its record: the command, times, exit code, and the
+    JSON object its last JSON line printed (``result``; None with ``error`` when there is none)."""
+    started = utc_now()
+    t0 = time.perf_counter()
+    env = dict(os.environ, **cmd.env)
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "companion", *cmd.argv],
+            cwd=root,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=cmd.timeout_s,
+        )
+        rc, out, err = proc.returncode, proc.stdout, proc.stderr
+    except subprocess.TimeoutExpired as exc:
+        rc, out, err = None, _text(exc.stdout), _text(exc.stderr) + f"\ntimed out after {cmd.timeout_s:g} s"
+    wall = time.perf_counter() - t0
+    result = None
+    for line in reversed(out.splitlines()):
+        if line.startswith("{"):
+            try:
+                result = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            break
+    rec: dict[str, Any] = {
+        "command": cmd.shown(),
+        "argv": cmd.argv,
+        "env": cmd.env,
+        "started_utc": started,
+        "finished_utc": utc_now(),
+        "wall_s": round(wall, 3),
+        "returncode": rc,
+        "result": result,
+    }
+    if rc != 0 or result is None:
+        tail = [ln for ln in err.strip().splitlines() if ln.strip()][-3:]
+        rec["error"] = f"exit code {rc}: " + (" | ".join(tail) if tail else "no output")
+    return rec
+
+
+def _text(b: bytes | str | None) -> str:
+    if b is None:
+        return ""
+    return b.decode(errors="replace") if isinstance(b, bytes) else b
+
+
+class Context:
+    """What every section needs: where to write, how much to run, and the runs so far."""
+
+    def __init__(self, out: Path, scale: Scale, jobs: int, log: Callable[[str], None]) -> None:
+        self.out = out
+        self.data = out / "data"
+        self.scale = scale
+        self.jobs = max(1, jobs)
+        self.root = repo_root()
+        self.log = log
+        self._cache: dict[str, dict] = {}
+
+    def rel(self, path: Path) -> str:
+        """``path`` as a command argument: relative to the repository when inside it."""
+        p = Path(path).resolve()
+        try:
+            return str(p.relative_to(self.root.resolve()))
+        except ValueError:
+            return str(p)
+
+    def run(self, cmds: Sequence[Cmd], parallel: bool = False, label: str = "") -> list[dict]:
+        """Run ``cmds`` (``parallel``: ``jobs`` at a time) and return their records in order; a
+        command already run by this report is not run again."""
+        todo = [c for c in dict.fromkeys(c.key for c in cmds) if c not in self._cache]
+        by_key = {c.key: c for c in cmds}
+        done = [0]
+
+        def one(key: str) -> None:
+            rec = run_cmd(by_key[key], self.root)
+            self._cache[key] = rec
+            done[0] += 1
+            status = "ok" if "error" not in rec else rec["error"]
+            self.log(f"{label} {done[0]}/{len(todo)} ({rec['wall_s']:.0f} s): {rec['command']}: {status}")
+
+        if parallel and self.jobs > 1:
+            with ThreadPoolExecutor(self.jobs) as pool:
+                list(pool.map(one, todo))
+        else:
+            for key in todo:
+                one(key)
+        return [self._cache[c.key] for c in cmds]
+
+
+def obstacle_args(obstacle: str) -> list[str]:
+    return ["--obstacle", obstacle] if obstacle.endswith(".json") else ["--scenario", obstacle]
+
+
+def short_name(obstacle: str) -> str:
+    return Path(obstacle).stem if obstacle.endswith(".json") else obstacle
+
+
+def simulate_cmd(ctx: Context, obstacle: str, extra: Sequence[str], pf: bool = True) -> Cmd:
+    argv = ["simulate", *obstacle_args(obstacle), *extra]
+    if pf and ctx.scale.particles is not None:
+        argv += ["--particles", str(ctx.scale.particles)]
+    if ctx.scale.max_time is not None:
+        argv += ["--max-time", f"{ctx.scale.max_time:g}"]
+    return Cmd([*argv, "--json", "--no-log"], env={"NUMBA_NUM_THREADS": "1"}, timeout_s=3600)
+
+
+def simulate_template(ctx: Context, options: str) -> str:
+    """The shape of this scale's simulate commands, for a table's provenance line."""
+    shown = simulate_cmd(ctx, "NAME", ["OPTIONS"]).shown()
+    return shown.replace("--scenario NAME", "(--scenario NAME | --obstacle FILE)").replace("OPTIONS", options)
+
+
+def campaign_cmd(
+    ctx: Context, episodes: int, extra: Sequence[str], out_name: str, pf: bool = True, remove: bool = True
+) -> Cmd:
+    path = ctx.data / out_name
+    if remove:  # a campaign appends: the file holds this run's records only
+        path.unlink(missing_ok=True)
+        shutil.rmtree(path.with_name(path.name + ".obstacles"), ignore_errors=True)
+    argv = ["campaign", "--episodes", str(episodes), "--seed", "0", *extra]
+    if pf and ctx.scale.particles is not None:
+        argv += ["--particles", str(ctx.scale.particles)]
+    if ctx.scale.max_time is not None:
+        argv += ["--max-time", f"{ctx.scale.max_time:g}"]
+    return Cmd([*argv, "--json", "--out", ctx.rel(path)])
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    out = []
+    if path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the sections: each runs its commands and returns its data (written as data/<section>.json)
+
+
+def section_bench(ctx: Context) -> dict[str, Any]:
+    s = ctx.scale
+    argv = ["bench", "--particles", *map(str, s.bench_particles)]
+    if s.bench_steps is not None:
+        argv += ["--steps", str(s.bench_steps)]
+    if s.bench_reference_steps is not None:
+        argv += ["--reference-steps", str(s.bench_reference_steps)]
+    (run,) = ctx.run([Cmd([*argv, "--json"], timeout_s=7200)], label="bench")
+    data = {"runs": [run]}
+    _figure(ctx, "bench.png", _plot_bench, data)
+    return data
+
+
+def section_baselines(ctx: Context) -> dict[str, Any]:
+    cmds, where = [], []
+    for obstacle in ctx.scale.obstacles:
+        for name, opts in CONTROLLERS.items():
+            cmds.append(simulate_cmd(ctx, obstacle, opts, pf=name in ("pf", "paper-literal")))
+            where.append({"obstacle": obstacle, "controller": name})
+    runs = ctx.run(cmds, parallel=True, label="baselines")
+    templates = {
+        "simulate": simulate_template(ctx, "[--controller sliding-mode | --controller pid-wall | --paper-literal]"),
+        "campaign": campaign_cmd(ctx, ctx.scale.random_episodes, ["OPTIONS"], "random-NAME.jsonl", remove=False)
+        .shown()
+        .replace("OPTIONS", "[--controller sliding-mode | --controller pid-wall | --paper-literal]"),
+    }
+    random = []
+    for name, opts in CONTROLLERS.items():
+        pf = name in ("pf", "paper-literal")
+        cmd = campaign_cmd(ctx, ctx.scale.random_episodes, opts, f"random-{name}.jsonl", pf=pf)
+        (run,) = ctx.run([cmd], label=f"baselines (random, {name})")
+        random.append({"controller": name, "records": f"random-{name}.jsonl", **run})
+    data = {"runs": [{**w, **r} for w, r in zip(where, runs)], "random": random, "templates": templates}
+    _figure(ctx, "baselines.png", _plot_baselines, data)
+    return data
+
+
+def departures_registry() -> tuple[list[Any] | None, str]:
+    """``companion.core.config.departures()``, or None and the reason it is not there."""
+    from companion.core import config
+
+    fn = getattr(config, "departures", None)
+    if fn is None:
+        return None, "companion.core.config has no departures() registry in this checkout"
+    return list(fn()), ""
+
+
+def ablation_value(dep: Any) -> tuple[bool, Any, str]:
+    """(usable, value, note): the paper's value for kind "default", the switched-on value for kind
+    "ablation" (the registry's ``ablation`` / ``on`` attribute, or True for a switch off by default)."""
+    if dep.kind == "default":
+        return True, dep.paper, "the paper's value"
+    for attr in ("ablation", "on", "ablation_value", "value"):
+        if hasattr(dep, attr):
+            return True, getattr(dep, attr), "switched on"
+    if isinstance(dep.default, bool):
+        return True, not dep.default, "switched on"
+    return False, None, f"the registry gives no switched-on value for {dep.field} (default {dep.default!r})"
+
+
+def _toml_value(field_name: str, value: Any) -> str:
+    if value is None:
+        if field_name.endswith("distance_quantile"):
+            return '"mean"'  # the parameters file's word for None (the mean over particles)
+        raise ValueError("None has no TOML form")
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(field_name, v) for v in value) + "]"
+    raise ValueError(f"{type(value).__name__} has no TOML form")
+
+
+def write_ablation_config(ctx: Context, dep: Any, value: Any) -> tuple[Path | None, str]:
+    """A parameters file that sets ``dep.field`` to ``value`` on the defaults, checked by loading
+    it back; (None, why) when the value cannot be written or is refused alone."""
+    from companion.core import config
+
+    section, _, name = dep.field.partition(".")
+    path = ctx.data / "configs" / f"{dep.field}.toml"
+    try:
+        text = f"# companion report, ablations: {dep.field} at {value!r}, the rest the defaults\n"
+        text += f"[{section}]\n{name} = {_toml_value(dep.field, value)}\n"
+    except ValueError as exc:
+        return None, f"{dep.field} = {value!r}: {exc}"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text, encoding="utf-8")
+    try:
+        p = config.load(path)
+    except config.ConfigError as exc:
+        return None, f"not valid alone: {exc}"
+    got = getattr(getattr(p, section), name)
+    if _norm(got) != _norm(value):
+        return None, f"{path.name} loads {dep.field} as {got!r}, not {value!r}"
+    return path, ""
+
+
+def _norm(v: Any) -> Any:
+    return list(v) if isinstance(v, (tuple, list)) else v
+
+
+def section_ablations(ctx: Context) -> dict[str, Any]:
+    obstacles = ctx.scale.ablation_obstacles
+    deps, reason = departures_registry()
+    rows: list[dict[str, Any]] = [
+        {"name": "defaults", "kind": "reference", "options": []},
+        {"name": "--unfiltered", "kind": "preset", "options": ["--unfiltered"]},
+        {"name": "--paper-literal", "kind": "preset", "options": ["--paper-literal"]},
+    ]
+    if ctx.data.joinpath("configs").is_dir():
+        shutil.rmtree(ctx.data / "configs")
+    for dep in deps or []:
+        ok, value, note = ablation_value(dep)
+        row: dict[str, Any] = {
+            "name": dep.field,
+            "kind": dep.kind,
+            "paper": _jsonable(dep.paper),
+            "default": _jsonable(dep.default),
+            "value": _jsonable(value),
+            "why": dep.why,
+            "note": note,
+        }
+        if ok:
+            try:
+                row["value_text"] = _toml_value(dep.field, value)
+            except ValueError:
+                row["value_text"] = repr(value)
+            path, why_not = write_ablation_config(ctx, dep, value)
+            if path is None:
+                row["skipped"] = why_not
+            else:
+                row["options"] = ["--config", ctx.rel(path)]
+        else:
+            row["skipped"] = note
+        rows.append(row)
+    cmds, where = [], []
+    for i, row in enumerate(rows):
+        if "options" not in row:
+            continue
+        for obstacle in obstacles:
+            cmds.append(simulate_cmd(ctx, obstacle, row["options"]))
+            where.append((i, obstacle))
+    runs = ctx.run(cmds, parallel=True, label="ablations")
+    template = simulate_template(ctx, "[--config data/configs/SWITCH.toml | --unfiltered | --paper-literal]")
+    for row in rows:
+        row["runs"] = {}
+    for (i, obstacle), run in zip(where, runs):
+        rows[i]["runs"][obstacle] = run
+    data: dict[str, Any] = {"obstacles": list(obstacles), "rows": rows, "template": template}
+    if deps is None:
+        data["registry_missing"] = reason
+    # the unfiltered planner's own plot (its turn rate chatters among eq. (8)'s few values)
+    plot_on = "complex" if "complex" in obstacles else obstacles[0]
+    plot = ctx.out / f"unfiltered-{short_name(plot_on)}.png"
+    cmd = simulate_cmd(ctx, plot_on, ["--unfiltered", "--plot", ctx.rel(plot)])
+    (run,) = ctx.run([cmd], label="ablations (plot)")
+    data["unfiltered_plot"] = {"file": plot.name, "obstacle": plot_on, **run}
+    _figure(ctx, "ablations.png", _plot_ablations, data)
+    return data
+
+
+def section_campaigns(ctx: Context) -> dict[str, Any]:
+    s = ctx.scale
+    plain = campaign_cmd(ctx, s.campaign_episodes, [], "campaign.jsonl")
+    faults = campaign_cmd(ctx, s.fault_episodes, ["--faults"], "campaign-faults.jsonl")
+    runs = ctx.run([plain], label="campaigns") + ctx.run([faults], label="campaigns (faults)")
+    data = {
+        "runs": [
+            {"name": "random", "records": "campaign.jsonl", **runs[0]},
+            {"name": "faults", "records": "campaign-faults.jsonl", **runs[1]},
+        ]
+    }
+    _figure(ctx, "campaign.png", _plot_campaign, data)
+    return data
+
+
+def section_demo(ctx: Context) -> dict[str, Any]:
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="companion-report-") as tmp:
+        for seed in ctx.scale.demo_seeds:
+            argv = ["demo", "--seed", str(seed), "--json", "--no-zenoh", "--log-dir", tmp]
+            if ctx.scale.particles is not None:
+                argv += ["--particles", str(ctx.scale.particles)]
+            if ctx.scale.max_time is not None:
+                argv += ["--max-time", f"{ctx.scale.max_time:g}"]
+            if seed == ctx.scale.demo_seeds[0]:
+                argv += ["--plot", ctx.rel(ctx.out / DEMO_FIGURE)]
+            cmd = Cmd(argv, shown_as={tmp: '"$(mktemp -d)"'}, timeout_s=1800)
+            runs += ctx.run([cmd], label=f"demo (seed {seed})")
+    data = {"runs": runs, "figure": DEMO_FIGURE if runs and "error" not in runs[0] else None}
+    return data
+
+
+def section_ardupilot(ctx: Context) -> dict[str, Any]:
+    from sim import ardupilot
+
+    laps: list[dict[str, Any]] = []
+    for vehicle in ctx.scale.ardupilot:
+        setup = ardupilot.setup_from_env(vehicle)
+        if isinstance(setup, str):
+            laps.append({"vehicle": vehicle, "skipped": setup})
+            continue
+        service_args, budget = ardupilot.CIRCLE_LAPS[vehicle]
+        started = utc_now()
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory(prefix=f"companion-ardupilot-{vehicle}-") as tmp:
+            try:
+                lap = ardupilot.run_lap(setup, Path(tmp), service_args, budget)
+            except OSError as exc:
+                laps.append({"vehicle": vehicle, "skipped": f"could not start: {exc}"})
+                continue
+            commands = [c.replace(tmp, '"$WORKDIR"') for c in lap.commands]
+        rec: dict[str, Any] = {
+            "vehicle": vehicle,
+            "model": setup.model,
+            "binary": str(setup.binary),
+            "speedup": setup.speedup,
+            "obstacle": f"{ardupilot.CIRCLE_RADIUS_M:g} m circle, {ardupilot.CIRCLE_CLEARANCE_M:g} m to the left",
+            "commands": commands,
+            "command": " && ".join(commands),
+            "started_utc": started,
+            "finished_utc": utc_now(),
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "service_returncode": lap.service_returncode,
+            "result": lap.truth,
+        }
+        if lap.truth is None or lap.service_returncode != 0:
+            rec["error"] = f"service exit code {lap.service_returncode}; attach: {lap.attach_stderr.strip()[-300:]}"
+        ctx.log(f"ardupilot {vehicle}: {'ok' if 'error' not in rec else rec['error']}")
+        laps.append(rec)
+    if not ctx.scale.ardupilot:
+        laps.append({"vehicle": "-", "skipped": f"the {ctx.scale.name} scale flies no ArduPilot laps"})
+    return {"laps": laps}
+
+
+RUNNERS: dict[str, Callable[[Context], dict[str, Any]]] = {
+    "bench": section_bench,
+    "baselines": section_baselines,
+    "ablations": section_ablations,
+    "campaigns": section_campaigns,
+    "demo": section_demo,
+    "ardupilot": section_ardupilot,
+}
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+# ---------------------------------------------------------------------------------------------
+# figures (drawn when a section runs, from the data it stores)
+
+
+def _figure(ctx: Context, name: str, draw: Callable[[Context, dict, Path], bool], data: dict) -> None:
+    path = ctx.out / name
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        drawn = draw(ctx, data, path)
+    except Exception as exc:  # a figure must not lose the section's numbers
+        ctx.log(f"figure {name} failed: {exc}")
+        drawn = False
+    if drawn:
+        data["figure"] = name
+    elif path.exists():
+        path.unlink()
+
+
+def _plot_bench(ctx: Context, data: dict, path: Path) -> bool:
+    import matplotlib.pyplot as plt
+
+    res = (data["runs"][0].get("result") or {}).get("results") or []
+    if not res:
+        return False
+    n = [r["particles"] for r in res]
+    fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
+    ax.loglog(n, [r["update_ms_p50"] for r in res], "o-", label="update p50")
+    ax.loglog(n, [r["update_ms_p99"] for r in res], "s--", label="update p99")
+    ref = [(r["particles"], r["reference_ms_p50"]) for r in res if r.get("reference_ms_p50")]
+    if ref:
+        ax.loglog(*zip(*ref), "^:", label="numpy reference p50")
+    ax.axhline(100.0, color="0.5", lw=1, ls="-.", label="control period (100 ms)")
+    ax.set_xlabel("particles")
+    ax.set_ylabel("ms per control update")
+    ax.set_title("companion bench: one control update (estimator + planner)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _plot_baselines(ctx: Context, data: dict, path: Path) -> bool:
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    obstacles = list(dict.fromkeys(r["obstacle"] for r in data["runs"]))
+    names = list(CONTROLLERS)
+    lap = {(r["obstacle"], r["controller"]): _get(r, "lap_time_s") for r in data["runs"]}
+    fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(obstacles) + 3), 4.5), constrained_layout=True)
+    x = np.arange(len(obstacles))
+    w = 0.8 / len(names)
+    for k, name in enumerate(names):
+        vals = [lap.get((o, name)) for o in obstacles]
+        ax.bar(x + (k - 1.5) * w, [v if v is not None else 0 for v in vals], w, label=name)
+    ax.set_xticks(x, [short_name(o) for o in obstacles], rotation=30, ha="right")
+    ax.set_ylabel("lap time (s); no bar: no full lap")
+    ax.set_title("companion simulate: one lap, seed 0")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _plot_ablations(ctx: Context, data: dict, path: Path) -> bool:
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = [r for r in data["rows"] if r.get("runs") and r["kind"] != "reference"]
+    obstacles = data["obstacles"]
+    ref = next(r for r in data["rows"] if r["kind"] == "reference")
+    if not rows:
+        return False
+    m = np.full((len(rows), len(obstacles)), np.nan)
+    for i, r in enumerate(rows):
+        for j, o in enumerate(obstacles):
+            a, b = _get(r["runs"].get(o), "lap_time_s"), _get(ref["runs"].get(o), "lap_time_s")
+            if a is not None and b:
+                m[i, j] = a / b
+    fig, ax = plt.subplots(figsize=(max(7, 0.6 * len(obstacles) + 4), 0.32 * len(rows) + 2), constrained_layout=True)
+    im = ax.imshow(np.log2(m), cmap="RdBu_r", vmin=-1, vmax=1, aspect="auto")
+    for i in range(len(rows)):
+        for j in range(len(obstacles)):
+            ax.text(j, i, "x" if np.isnan(m[i, j]) else f"{m[i, j]:.2f}", ha="center", va="center", fontsize=6)
+    ax.set_xticks(range(len(obstacles)), [short_name(o) for o in obstacles], rotation=30, ha="right")
+    ax.set_yticks(range(len(rows)), [r["name"] for r in rows], fontsize=7)
+    fig.colorbar(im, ax=ax, label="log2(lap / defaults' lap); x: no full lap", shrink=0.8)
+    ax.set_title("one switch at a time against the defaults: lap-time ratio")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _plot_campaign(ctx: Context, data: dict, path: Path) -> bool:
+    import matplotlib.pyplot as plt
+
+    recs = read_jsonl(ctx.data / data["runs"][0]["records"])
+    if not recs:
+        return False
+    laps = [r["lap_time_s"] for r in recs if r.get("completed") and r.get("lap_time_s") is not None]
+    clear = [r["min_clearance_m"] for r in recs if r.get("min_clearance_m") is not None]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+    a1.hist(laps, bins="auto", color="tab:blue")
+    a1.set_xlabel("lap time (s)")
+    a1.set_ylabel("episodes")
+    a2.hist(clear, bins="auto", color="tab:green")
+    a2.axvline(0.3, color="tab:red", lw=1.5, label="d0 = 0.3 m")
+    a2.set_xlabel("min clearance over the lap (m)")
+    a2.legend(fontsize=8)
+    fig.suptitle(f"companion campaign: {len(recs)} random obstacles")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+# ---------------------------------------------------------------------------------------------
+# rendering: RESULTS.md from the data files alone
+
+
+def _get(run: dict | None, key: str) -> Any:
+    if not run:
+        return None
+    v = (run.get("result") or {}).get(key)
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def fmt(v: Any, spec: str = ".2f", unit: str = "") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return format(v, spec) + unit
+    return str(v)
+
+
+def md_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
+    lines += ["| " + " | ".join(str(c).replace("|", "\\|") for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _span(runs: Iterable[dict]) -> str:
+    runs = [r for r in runs if r and r.get("started_utc")]
+    if not runs:
+        return "–"
+    a = min(r["started_utc"] for r in runs).replace("T", " ").rstrip("Z")
+    b = max(r.get("finished_utc") or r["started_utc"] for r in runs).replace("T", " ").rstrip("Z")
+    if a[:10] == b[:10]:
+        return f"{a[:16]}–{b[11:16]} UTC"
+    return f"{a[:16]} – {b[:16]} UTC"
+
+
+def host_line(h: dict) -> str:
+    cpu = h.get("cpu_model") or "unknown CPU"
+    if h.get("cpu_family"):
+        cpu += f" (family {h['cpu_family']}, model {h.get('cpu_model_number')})"
+    parts = [cpu, f"{h.get('cores')} cores"]
+    if h.get("vector_isa"):
+        parts.append(h["vector_isa"])
+    if h.get("numba_target"):
+        parts.append(f"numba {h.get('numba')} for {h['numba_target']}, {h.get('numba_threads')} threads by default")
+    elif h.get("numba"):
+        parts.append(f"numba {h['numba']}")
+    if h.get("loadavg"):
+        end = h.get("loadavg_end")
+        parts.append(f"load average {h['loadavg'][0]:g}" + (f" to {end[0]:g}" if end else "") + " (1 min)")
+    return ", ".join(parts)
+
+
+def commit_line(g: dict) -> str:
+    if not g.get("commit"):
+        return g.get("note", "unknown")
+    state = "clean"
+    if g.get("dirty"):
+        files = g.get("dirty_files") or []
+        state = "dirty: " + ", ".join(files[:5]) + (" ..." if len(files) > 5 else "")
+    return f"`{g['commit'][:10]}` ({state})"
+
+
+def provenance(command: str, runs: Iterable[dict], data: dict) -> str:
+    """The line under every table and figure: its command, time, host and commit."""
+    prov = data["provenance"]
+    return (
+        f"Command: {command} · Date: {_span(runs)} · Host: {host_line(prov['host'])} · "
+        f"Commit: {commit_line(prov['git'])}"
+    )
+
+
+def _commands_detail(runs: Sequence[dict]) -> str:
+    cmds = list(dict.fromkeys(r["command"] for r in runs if r.get("command")))
+    if len(cmds) <= 1:
+        return ""
+    body = "\n".join(cmds)
+    return f"<details><summary>the {len(cmds)} commands</summary>\n\n```\n{body}\n```\n\n</details>"
+
+
+def _quick_note(data: dict) -> str:
+    name = data["provenance"]["scale"]["name"]
+    if name == "full":
+        return ""
+    how = "`companion report --quick`" if name == "quick" else f"the reduced scale `{name}`"
+    return (
+        f"**{name.capitalize()} run** ({how}: fewer particles, obstacles and episodes). "
+        "These are not the full suite's figures.\n\n"
+    )
+
+
+def _failed(run: dict | None) -> str | None:
+    if not run:
+        return "not run"
+    return run.get("error")
+
+
+def render_bench(data: dict) -> str:
+    (run,) = data["runs"]
+    parts = [_quick_note(data)]
+    res = (run.get("result") or {}).get("results")
+    if not res:
+        parts.append(f"The bench failed: {run.get('error')}\n\n" + provenance(f"`{run['command']}`", [run], data))
+        return "".join(parts)
+    rows = []
+    for r in res:
+        rows.append(
+            [
+                f"{r['particles']:,}",
+                fmt(r.get("update_ms_p50"), ".2f", " ms"),
+                fmt(r.get("update_ms_p99"), ".2f", " ms"),
+                fmt(r.get("fixed_work_ms_p99"), ".2f", " ms"),
+                f"{fmt(r.get('estimator_ms_p50'))} / {fmt(r.get('planner_ms_p50'))} ms",
+                fmt(r.get("reference_ms_p50"), ".1f", " ms"),
+                fmt(r.get("speedup_vs_reference"), ".0f", "x"),
+                fmt(r.get("setpoints_match_reference")),
+                fmt(r.get("queries_per_update"), ",.0f"),
+                fmt((r.get("queries_per_s") or math.nan) / 1e6, ".0f", " M"),
+            ]
+        )
+    parts.append(
+        "One control update is the estimator and the planner on one reading, replayed from a closed-loop "
+        "run of `complex`; the numpy reference is the same update in plain numpy on the same inputs, and "
+        '"fixed work" is a compute loop as long as the median update, timed the same way (the machine\'s '
+        "own tail).\n\n"
+    )
+    parts.append(
+        md_table(
+            [
+                "particles",
+                "update p50",
+                "update p99",
+                "fixed work p99",
+                "estimator / planner p50",
+                "numpy reference p50",
+                "ratio",
+                "setpoints equal",
+                "queries / update",
+                "queries / s",
+            ],
+            rows,
+        )
+    )
+    parts.append("\n\n" + provenance(f"`{run['command']}`", [run], data) + "\n")
+    if data.get("figure"):
+        parts.append(f"\n![update time against the particle count]({data['figure']})\n\n")
+        parts.append(provenance(f"`{run['command']}` (drawn from `data/bench.json`)", [run], data) + "\n")
+    return "".join(parts)
+
+
+def geomean(vals: Iterable[float]) -> float | None:
+    v = [x for x in vals if x is not None and x > 0 and math.isfinite(x)]
+    return math.exp(sum(map(math.log, v)) / len(v)) if v else None
+
+
+def baseline_ratios(data: dict) -> tuple[dict[str, float], float | None]:
+    """pf / sliding-mode lap ratio per obstacle (both a full lap) and their geometric mean."""
+    lap = {(r["obstacle"], r["controller"]): _get(r, "lap_time_s") for r in data["runs"]}
+    ratios = {}
+    for o in dict.fromkeys(r["obstacle"] for r in data["runs"]):
+        a, b = lap.get((o, "pf")), lap.get((o, "sliding-mode"))
+        if a is not None and b:
+            ratios[o] = a / b
+    return ratios, geomean(ratios.values())
+
+
+def random_ratio(data: dict, out: Path) -> tuple[float | None, int]:
+    by = {r["controller"]: r for r in data.get("random", [])}
+    if "pf" not in by or "sliding-mode" not in by:
+        return None, 0
+    pf = {r["seed"]: r for r in read_jsonl(out / "data" / by["pf"]["records"])}
+    sm = {r["seed"]: r for r in read_jsonl(out / "data" / by["sliding-mode"]["records"])}
+    ratios = [
+        pf[s]["lap_time_s"] / sm[s]["lap_time_s"]
+        for s in pf
+        if s in sm and pf[s].get("completed") and sm[s].get("completed") and sm[s].get("lap_time_s")
+    ]
+    return geomean(ratios), len(ratios)
+
+
+def render_baselines(data: dict, out: Path) -> str:
+    runs = data["runs"]
+    obstacles = list(dict.fromkeys(r["obstacle"] for r in runs))
+    at = {(r["obstacle"], r["controller"]): r for r in runs}
+    ratios, gm = baseline_ratios(data)
+    parts = [_quick_note(data)]
+    parts.append(
+        "`pf` is this project with its defaults; `sliding-mode` (Matveev, Teimoori & Savkin, 2011) and "
+        "`pid-wall` run at their tuned constant speeds (`companion.core.baselines.DEFAULT_SPEED`); "
+        "`paper-literal` is the paper's algorithm with every departure off. Seed 0, sensor noise "
+        "uniform ±0.1 m, one lap each; a lap time of – means no full lap within the time limit.\n\n"
+    )
+    parts.append("### Lap time on the obstacles\n\n")
+    rows = []
+    for o in obstacles:
+        cells = [f"`{o}`"]
+        for c in CONTROLLERS:
+            r = at.get((o, c))
+            err = _failed(r)
+            cells.append(f"failed ({err})" if err and _get(r, "laps") is None else fmt(_get(r, "lap_time_s"), ".1f"))
+        cells.append(fmt(ratios.get(o), ".2f"))
+        rows.append(cells)
+    rows.append(["geometric mean", "", "", "", "", f"**{fmt(gm, '.2f')}** (over {len(ratios)})"])
+    parts.append(md_table(["obstacle", *[f"{c} lap (s)" for c in CONTROLLERS], "pf / sliding-mode"], rows))
+    cmd_text = f"`{data['templates']['simulate']}` for each obstacle and controller (the commands below)"
+    parts.append("\n\n" + provenance(cmd_text, runs, data) + "\n\n" + _commands_detail(runs) + "\n\n")
+    parts.append("### Each run\n\n")
+    rows = []
+    for o in obstacles:
+        for c in CONTROLLERS:
+            r = at.get((o, c))
+            rows.append(
+                [
+                    f"`{short_name(o)}`",
+                    c,
+                    fmt(_get(r, "laps"), ".2f"),
+                    fmt(_get(r, "lap_time_s"), ".1f", " s"),
+                    fmt(_get(r, "min_clearance_m"), ".2f", " m"),
+                    fmt(_get(r, "collisions"), "d"),
+                    " / ".join(fmt(_get(r, f"speed_{k}_mps"), ".3f") for k in ("straight", "convex", "concave")),
+                    fmt(_get(r, "yaw_rate_tv_dps2"), ".1f"),
+                    fmt(_get(r, "max_stall_s"), ".1f", " s"),
+                    fmt(_get(r, "fallbacks"), "d"),
+                ]
+            )
+    parts.append(
+        md_table(
+            [
+                "obstacle",
+                "controller",
+                "laps",
+                "lap time",
+                "min clearance",
+                "collisions",
+                "mean speed straight / convex / concave (m/s)",
+                "yaw-rate TV (deg/s²)",
+                "longest stall",
+                "fallbacks",
+            ],
+            rows,
+        )
+    )
+    parts.append("\n\n" + provenance(cmd_text, runs, data) + "\n\n")
+    parts.append(
+        "Collisions count control periods in which the true distance fell below d0 = 0.3 m. The stretch "
+        "speeds are the mean speed where the nearest boundary point is straight, convex, or within 2 m of "
+        "arc of a concave part; the yaw-rate TV is the mean absolute change of the yaw-rate command per "
+        "second; the longest stall is the longest window without 5 cm of progress along the boundary.\n\n"
+    )
+    if data.get("figure"):
+        parts.append(f"![lap time per obstacle and controller]({data['figure']})\n\n")
+        parts.append(provenance(cmd_text + " (drawn from `data/baselines.json`)", runs, data) + "\n\n")
+    parts.append("### Random obstacles\n\n")
+    rnd = data.get("random", [])
+    rows = []
+    for r in rnd:
+        s = r.get("result") or {}
+        recs = read_jsonl(out / "data" / r["records"])
+        stall = max((x.get("max_stall_s") or 0.0 for x in recs), default=None)
+        rows.append(
+            [
+                r["controller"],
+                fmt(s.get("episodes"), "d"),
+                f"{fmt(s.get('completed'), 'd')} / {fmt(s.get('episodes'), 'd')}",
+                fmt(s.get("collisions"), "d"),
+                fmt(s.get("min_clearance_m"), ".2f", " m"),
+                fmt(s.get("lap_time_s_p50"), ".1f", " s"),
+                fmt(s.get("mean_speed_mps"), ".3f", " m/s"),
+                fmt(stall, ".1f", " s"),
+                fmt(s.get("wall_time_s"), ".0f", " s"),
+            ]
+        )
+    g, n = random_ratio(data, out)
+    parts.append(
+        "Episode i of `--seed 0` flies `sim.scenarios.random_obstacle(i)` (a rounded obstacle with "
+        "concave radius ≥ 1 m and no notch narrower than 2 m).\n\n"
+    )
+    parts.append(
+        md_table(
+            [
+                "controller",
+                "episodes",
+                "full laps",
+                "episodes with collisions",
+                "smallest clearance",
+                "lap p50",
+                "mean speed",
+                "longest stall",
+                "wall time",
+            ],
+            rows,
+        )
+    )
+    cmd_text = f"`{data['templates']['campaign']}` for each controller (the commands below)"
+    parts.append("\n\n" + provenance(cmd_text, rnd, data) + "\n\n" + _commands_detail(rnd) + "\n\n")
+    parts.append(
+        f"pf / sliding-mode over the episodes both completed: geometric mean **{fmt(g, '.2f')}** of {n} "
+        "per-seed lap ratios (from the records in `data/random-pf.jsonl` and `data/random-sliding-mode.jsonl`).\n"
+    )
+    return "".join(parts)
+
+
+ABLATION_METRICS = (
+    ("lap_time_s", "Lap time (s)", ".1f"),
+    ("min_clearance_m", "Min clearance (m)", ".2f"),
+    ("max_stall_s", "Longest stall (s)", ".1f"),
+    ("yaw_rate_tv_dps2", "Yaw-rate TV (deg/s²)", ".1f"),
+)
+
+
+def render_ablations(data: dict) -> str:
+    parts = [_quick_note(data)]
+    obstacles = data["obstacles"]
+    rows = data["rows"]
+    ref = next(r for r in rows if r["kind"] == "reference")
+    if data.get("registry_missing"):
+        parts.append(f"The departures were not measured: {data['registry_missing']}.\n\n")
+    parts.append(
+        "Each row is the defaults with one switch changed: a departure that is on by default (kind "
+        "`default`) set to the paper's value, an ablation (kind `ablation`, off by default) switched on. "
+        "The parameters files are in `data/configs/`; `companion/DESIGN.md` §4 says what each switch does "
+        "and why. Seed 0, noise ±0.1 m, one lap per obstacle.\n\n"
+    )
+    all_runs = [run for r in rows for run in r.get("runs", {}).values()]
+    srows = []
+    ref_tv = [_get(ref["runs"].get(o), "yaw_rate_tv_dps2") for o in obstacles]
+    for r in rows:
+        if r.get("skipped"):
+            srows.append([f"`{r['name']}`", r["kind"], _value_text(r), f"not run: {r['skipped']}", "", "", "", "", ""])
+            continue
+        runs = [r["runs"].get(o) for o in obstacles]
+        laps_ok = sum(1 for x in runs if (_get(x, "laps") or 0) >= 1.0 - 1e-9)
+        ratio = geomean(
+            (_get(a, "lap_time_s") or math.nan) / (_get(ref["runs"].get(o), "lap_time_s") or math.nan)
+            for a, o in zip(runs, obstacles)
+        )
+        worst = max(
+            (
+                _get(a, "lap_time_s") / _get(ref["runs"].get(o), "lap_time_s")
+                for a, o in zip(runs, obstacles)
+                if _get(a, "lap_time_s") and _get(ref["runs"].get(o), "lap_time_s")
+            ),
+            default=None,
+        )
+        clear = [c for c in (_get(x, "min_clearance_m") for x in runs) if c is not None]
+        stall = [c for c in (_get(x, "max_stall_s") for x in runs) if c is not None]
+        tv = sorted(c for c in (_get(x, "yaw_rate_tv_dps2") for x in runs) if c is not None)
+        srows.append(
+            [
+                f"`{r['name']}`",
+                r["kind"],
+                _value_text(r),
+                f"{laps_ok} / {len(obstacles)}",
+                fmt(ratio, ".2f") + (f" ({fmt(worst, '.2f')})" if worst is not None else ""),
+                fmt(min(clear) if clear else None, ".2f", " m"),
+                fmt(sum(_get(x, "collisions") or 0 for x in runs), "d"),
+                fmt(max(stall) if stall else None, ".1f", " s"),
+                fmt(tv[len(tv) // 2] if tv else None, ".1f"),
+            ]
+        )
+    tvs = sorted(v for v in ref_tv if v is not None)
+    parts.append(
+        md_table(
+            [
+                "switch",
+                "kind",
+                "set to",
+                "full laps",
+                "lap / defaults' lap, geometric mean (worst)",
+                "smallest clearance",
+                "collision periods",
+                "longest stall",
+                "yaw-rate TV median (deg/s²)",
+            ],
+            srows,
+        )
+    )
+    cmd_text = f"`{data['template']}` for each row and obstacle (the commands below)"
+    parts.append("\n\n" + provenance(cmd_text, all_runs, data) + "\n\n" + _commands_detail(all_runs) + "\n\n")
+    if tvs:
+        parts.append(f"The defaults' yaw-rate TV median over these obstacles: {tvs[len(tvs) // 2]:.1f} deg/s².\n\n")
+    for key, title, spec in ABLATION_METRICS:
+        parts.append(f"### {title}\n\n")
+        mrows = []
+        for r in rows:
+            if r.get("skipped"):
+                continue
+            mrows.append([f"`{r['name']}`", *[fmt(_get(r["runs"].get(o), key), spec) for o in obstacles]])
+        parts.append(md_table(["switch", *[f"`{short_name(o)}`" for o in obstacles]], mrows))
+        parts.append("\n\n" + provenance(cmd_text, all_runs, data) + "\n\n")
+    if data.get("figure"):
+        parts.append(f"![lap-time ratio of each switch to the defaults]({data['figure']})\n\n")
+        parts.append(provenance(cmd_text + " (drawn from `data/ablations.json`)", all_runs, data) + "\n\n")
+    up = data.get("unfiltered_plot")
+    if up and "error" not in up:
+        parts.append(
+            f"The `--unfiltered` preset on `{up['obstacle']}`: eq. (8)'s turns chosen jointly with the "
+            f"first-step change, the turn rate switching among a few values from period to period "
+            f"(lap {fmt(_get(up, 'lap_time_s'), '.1f', ' s')}, yaw-rate TV "
+            f"{fmt(_get(up, 'yaw_rate_tv_dps2'), '.1f')} deg/s²).\n\n"
+        )
+        parts.append(f"![the unfiltered planner's path and turn rate]({up['file']})\n\n")
+        parts.append(provenance(f"`{up['command']}`", [up], data) + "\n")
+    return "".join(parts)
+
+
+def _value_text(r: dict) -> str:
+    if r["kind"] in ("reference", "preset"):
+        return "–"
+    value = r.get("value_text", json.dumps(r.get("value")))
+    return f"`{value}` (default `{json.dumps(r.get('default'))}`)"
+
+
+def render_campaigns(data: dict, out: Path) -> str:
+    parts = [_quick_note(data)]
+    parts.append(
+        "Seeded episodes on random obstacles (episode i of `--seed 0`: `random_obstacle(i)`), the defaults, "
+        "5000 particles unless the command says otherwise, noise ±0.1 m. Completion: one lap within "
+        "120 s + perimeter / 0.1 m/s. With `--faults` every episode has bursts of dropped or invalid "
+        "readings, readings beyond the noise bound and odometry jumps of 0.1-0.5 m.\n\n"
+    )
+    rows = []
+    for r in data["runs"]:
+        s = r.get("result") or {}
+        recs = read_jsonl(out / "data" / r["records"])
+        stall = max((x.get("max_stall_s") or 0.0 for x in recs), default=None)
+        f = s.get("faults") or {}
+        rows.append(
+            [
+                r["name"],
+                f"{fmt(s.get('completed'), 'd')} / {fmt(s.get('episodes'), 'd')}",
+                fmt(s.get("collisions"), "d"),
+                " / ".join(
+                    fmt(s.get(k), ".3f")
+                    for k in ("min_clearance_m", "min_clearance_m_p1", "min_clearance_m_p5", "min_clearance_m_p50")
+                ),
+                fmt(s.get("lap_time_s_p50"), ".1f", " s"),
+                fmt(s.get("mean_speed_mps"), ".3f", " m/s"),
+                fmt(stall, ".1f", " s"),
+                f"{fmt(s.get('depletions'), 'd')} / {fmt(s.get('fallbacks'), 'd')}",
+                (
+                    f"{fmt(f.get('fault_windows'), '.0f')} windows, {fmt(f.get('recoveries'), '.0f')} recovered, "
+                    f"{fmt(f.get('unrecovered'), '.0f')} unrecovered"
+                )
+                if f
+                else "–",
+                fmt(s.get("wall_time_s"), ".0f", " s"),
+                r.get("error") or "",
+            ]
+        )
+    parts.append(
+        md_table(
+            [
+                "campaign",
+                "full laps",
+                "episodes with collisions",
+                "min clearance: smallest / p1 / p5 / p50 (m)",
+                "lap p50",
+                "mean speed",
+                "longest stall",
+                "depletions / fallbacks",
+                "faults",
+                "wall time",
+                "error",
+            ],
+            rows,
+        )
+    )
+    runs = data["runs"]
+    parts.append("\n\n" + provenance(" and ".join(f"`{r['command']}`" for r in runs), runs, data) + "\n\n")
+    if data.get("figure"):
+        parts.append(f"![lap time and min clearance over the random episodes]({data['figure']})\n\n")
+        parts.append(provenance(f"`{runs[0]['command']}` (drawn from its records)", runs[:1], data) + "\n")
+    return "".join(parts)
+
+
+def render_demo(data: dict) -> str:
+    parts = [_quick_note(data)]
+    parts.append(
+        "`companion demo`: the built-in SITL and the service over MAVLink on UDP loopback, lockstep, "
+        "telemetry recorded (Zenoh off), one lap of `complex`. Lap time counts from the first control "
+        "step; latency is DISTANCE_SENSOR out of the SITL to its setpoint back.\n\n"
+    )
+    rows = []
+    for r in data["runs"]:
+        s = r.get("result") or {}
+        rows.append(
+            [
+                fmt(s.get("seed"), "d"),
+                fmt(s.get("laps"), ".2f"),
+                fmt(s.get("lap_time_s"), ".1f", " s"),
+                fmt(s.get("min_clearance_m"), ".2f", " m"),
+                fmt(s.get("collisions"), "d"),
+                fmt(s.get("max_stall_s"), ".1f", " s"),
+                fmt(s.get("updates"), "d"),
+                fmt(s.get("sim_speedup"), ".1f", "x"),
+                f"{fmt(s.get('latency_ms_p50'))} / {fmt(s.get('latency_ms_p99'))} ms",
+                f"{fmt(s.get('update_ms_p50'))} / {fmt(s.get('update_ms_p99'))} ms",
+                fmt(s.get("lockstep_timeouts"), "d"),
+                fmt(s.get("startup_s"), ".2f", " s"),
+                r.get("error") or "",
+            ]
+        )
+    parts.append(
+        md_table(
+            [
+                "seed",
+                "laps",
+                "lap time",
+                "min clearance",
+                "collisions",
+                "longest stall",
+                "updates",
+                "lockstep speed",
+                "latency p50 / p99",
+                "update p50 / p99",
+                "lockstep timeouts",
+                "start-up",
+                "error",
+            ],
+            rows,
+        )
+    )
+    runs = data["runs"]
+    cmd_text = '`companion demo --seed N --json --no-zenoh --log-dir "$(mktemp -d)"`'
+    if data["provenance"]["scale"].get("particles"):
+        cmd_text = cmd_text[:-1] + f" --particles {data['provenance']['scale']['particles']}`"
+    parts.append("\n\n" + provenance(cmd_text + " for each seed", runs, data) + "\n\n" + _commands_detail(runs))
+    if data.get("figure"):
+        parts.append(
+            "\n\n![companion demo: the path around complex coloured by speed, speed and turn rate]"
+            f"({data['figure']})\n\n"
+        )
+        parts.append(provenance(f"`{runs[0]['command']}`", runs[:1], data) + "\n")
+    return "".join(parts)
+
+
+def render_ardupilot(data: dict) -> str:
+    parts = [_quick_note(data)]
+    laps = data["laps"]
+    flown = [r for r in laps if "skipped" not in r]
+    for r in laps:
+        if "skipped" in r:
+            parts.append(f"- {r['vehicle']}: skipped: {r['skipped']}.\n")
+    if laps and not flown:
+        parts.append(
+            "\nSet `ARDUPILOT_ROVER` / `ARDUPILOT_COPTER` to ArduPilot's SITL binaries (`build/sitl/bin/ardurover`, "
+            "`arducopter`) and run `companion report --only ardupilot`.\n"
+        )
+        return "".join(parts)
+    parts.append(
+        "\nThe service (`companion run --engage`) on the autopilot's SERIAL0 and the virtual rangefinder "
+        "(`companion sim --attach`) on SERIAL1; the figures are the rangefinder's truth at the readings.\n\n"
+    )
+    rows = []
+    for r in flown:
+        t = r.get("result") or {}
+        rows.append(
+            [
+                r["vehicle"],
+                f"`{r['model']}`",
+                r["obstacle"],
+                fmt(t.get("laps"), ".2f"),
+                fmt(t.get("lap_time_s"), ".1f", " s"),
+                fmt(t.get("min_clearance"), ".2f", " m"),
+                fmt(t.get("collisions"), "d"),
+                fmt(t.get("readings"), "d"),
+                f"{r.get('speedup'):g}",
+                r.get("error") or "",
+            ]
+        )
+    parts.append(
+        md_table(
+            [
+                "vehicle",
+                "model",
+                "obstacle",
+                "laps",
+                "lap time",
+                "min clearance",
+                "readings below d0",
+                "readings",
+                "speed-up",
+                "error",
+            ],
+            rows,
+        )
+    )
+    cmds = "; ".join(f"`{c}`" for r in flown for c in r["commands"])
+    parts.append("\n\n" + provenance(cmds, flown, data) + "\n")
+    return "".join(parts)
+
+
+TITLES = {
+    "bench": "Bench",
+    "baselines": "Baselines",
+    "ablations": "Ablations",
+    "campaigns": "Campaigns",
+    "demo": "Demo",
+    "ardupilot": "ArduPilot SITL",
+}
+
+
+def render_section(name: str, data: dict | None, out: Path) -> str:
+    head = f"## {TITLES[name]}\n\n"
+    if data is None:
+        return head + f"Not measured yet: `companion report --only {name}`.\n"
+    body = {
+        "bench": lambda: render_bench(data),
+        "baselines": lambda: render_baselines(data, out),
+        "ablations": lambda: render_ablations(data),
+        "campaigns": lambda: render_campaigns(data, out),
+        "demo": lambda: render_demo(data),
+        "ardupilot": lambda: render_ardupilot(data),
+    }[name]()
+    return head + body.strip() + "\n"
+
+
+def load_sections(out: Path) -> dict[str, dict | None]:
+    found: dict[str, dict | None] = {}
+    for name in SECTIONS:
+        path = out / "data" / f"{name}.json"
+        try:
+            found[name] = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            found[name] = None
+    return found
+
+
+def render_document(out: Path) -> str:
+    sections = load_sections(out)
+    lines = [
+        "# Results",
+        "",
+        "Written by `companion report` (`companion/commands/report.py`) from the runs it made; do not edit "
+        "by hand. Every table and figure names the command that produced it, when it ran, the host and the "
+        "commit; the raw output of every run is in `data/`. Regenerate all of it with `companion report`, "
+        "or one section with `companion report --only SECTION` (sections: " + ", ".join(SECTIONS) + ").",
+        "",
+    ]
+    for name in SECTIONS:
+        d = sections[name]
+        if d is None:
+            lines.append(f"- [{TITLES[name]}](#{_anchor(TITLES[name])}): not measured yet.")
+        else:
+            p = d["provenance"]
+            lines.append(
+                f"- [{TITLES[name]}](#{_anchor(TITLES[name])}): {p['scale']['name']} scale, "
+                f"{p['started_utc'].replace('T', ' ').rstrip('Z')} UTC, {p['duration_s']:.0f} s, "
+                f"commit {commit_line(p['git'])}."
+            )
+    quick = [n for n, d in sections.items() if d is not None and d["provenance"]["scale"]["name"] != "full"]
+    if quick:
+        lines += ["", f"**Reduced runs** in: {', '.join(quick)} (each labelled below)."]
+    lines.append("")
+    for name in SECTIONS:
+        lines += [render_section(name, sections[name], out), ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _anchor(title: str) -> str:
+    return re.sub(r"[^a-z0-9 -]", "", title.lower()).replace(" ", "-")
+
+
+# ---------------------------------------------------------------------------------------------
+# the README's headline
+
+
+def render_headline(out: Path, link: str = "logs/results/RESULTS.md") -> str:
+    """The README's table between the headline markers, from the data in ``out``."""
+    s = load_sections(out)
+    rows: list[list[str]] = []
+    runs: list[dict] = []
+    used: list[dict] = []
+    b = s.get("baselines")
+    if b:
+        ratios, gm = baseline_ratios(b)
+        pf = [r for r in b["runs"] if r["controller"] == "pf"]
+        clear = [c for c in (_get(r, "min_clearance_m") for r in pf) if c is not None]
+        laps = sum(1 for r in pf if (_get(r, "laps") or 0) >= 1.0 - 1e-9)
+        worst = max(ratios.items(), key=lambda kv: kv[1]) if ratios else None
+        rows.append(
+            [
+                f"lap time against the sliding-mode law, {len(pf)} obstacles (pf / sliding-mode, geometric mean)",
+                f"{fmt(gm, '.2f')}" + (f" (worst {worst[1]:.2f}, `{short_name(worst[0])}`)" if worst else ""),
+            ]
+        )
+        rows.append(
+            [
+                f"safety on the same {len(pf)} obstacles",
+                f"{laps} full laps, {sum(_get(r, 'collisions') or 0 for r in pf)} collision periods, "
+                f"smallest clearance {fmt(min(clear) if clear else None, '.2f', ' m')} (d0 = 0.3 m)",
+            ]
+        )
+        runs += pf
+        used.append(b)
+    c = s.get("campaigns")
+    if c:
+        for r in c["runs"]:
+            x = r.get("result") or {}
+            label = "random obstacles" if r["name"] == "random" else "random obstacles with injected faults"
+            rows.append(
+                [
+                    f"{label}, `companion campaign{' --faults' if r['name'] == 'faults' else ''} "
+                    f"--episodes {fmt(x.get('episodes'), 'd')}`",
+                    f"{fmt(x.get('completed'), 'd')} / {fmt(x.get('episodes'), 'd')} full laps, "
+                    f"{fmt(x.get('collisions'), 'd')} with collisions, smallest clearance "
+                    f"{fmt(x.get('min_clearance_m'), '.2f', ' m')}, "
+                    f"lap p50 {fmt(x.get('lap_time_s_p50'), '.1f', ' s')}",
+                ]
+            )
+            runs.append(r)
+        used.append(c)
+    be = s.get("bench")
+    if be:
+        res = ((be["runs"][0].get("result") or {}).get("results")) or []
+        r5 = next((r for r in res if r["particles"] == 5000), None)
+        if r5:
+            rows.append(
+                [
+                    "control update at 5000 particles (`companion bench`)",
+                    f"p50 {fmt(r5.get('update_ms_p50'), '.2f', ' ms')}, "
+                    f"p99 {fmt(r5.get('update_ms_p99'), '.2f', ' ms')}, "
+                    f"{fmt(r5.get('speedup_vs_reference'), '.0f', 'x')} the numpy reference",
+                ]
+            )
+            runs += be["runs"]
+            used.append(be)
+    d = s.get("demo")
+    if d and d["runs"]:
+        x = d["runs"][0].get("result") or {}
+        rows.append(
+            [
+                f"`companion demo --seed {fmt(x.get('seed'), 'd')}` (`complex` over MAVLink, lockstep)",
+                f"lap {fmt(x.get('lap_time_s'), '.1f', ' s')}, "
+                f"min clearance {fmt(x.get('min_clearance_m'), '.2f', ' m')}, "
+                f"{fmt(x.get('sim_speedup'), '.0f', 'x')} real time",
+            ]
+        )
+        runs.append(d["runs"][0])
+        used.append(d)
+    if not rows:
+        return f"Not measured yet: run `companion report` (it writes [{link}]({link}) and this table).\n"
+    scales = sorted({u["provenance"]["scale"]["name"] for u in used})
+    commits = sorted({commit_line(u["provenance"]["git"]) for u in used})
+    table = md_table(["measure", "result"], rows)
+    note = "" if scales == ["full"] else f" **Scale: {', '.join(scales)} (reduced runs).**"
+    return (
+        table
+        + "\n\n"
+        + f"Command: `companion report` (sections {', '.join(u['section'] for u in used)}; every run's own command "
+        + f"is in [{link}]({link})) · Date: {_span(runs)} · Host: {host_line(used[0]['provenance']['host'])} · "
+        + f"Commit: {', '.join(commits)}.{note}\n"
+    )
+
+
+def write_headline(readme: Path, text: str) -> bool:
+    """Replace the text between the markers in ``readme``; False when the markers are missing."""
+    doc = readme.read_text(encoding="utf-8")
+    a, b = doc.find(HEADLINE_START), doc.find(HEADLINE_END)
+    if a < 0 or b < a:
+        return False
+    new = doc[: a + len(HEADLINE_START)] + "\n" + text.rstrip() + "\n" + doc[b:]
+    if new != doc:
+        readme.write_text(new, encoding="utf-8")
+    return True
+
+
+# ---------------------------------------------------------------------------------------------
+# the driver
+
+
+def build(
+    out: Path,
+    scale: Scale,
+    only: Sequence[str] = SECTIONS,
+    jobs: int | None = None,
+    log: Callable[[str], None] | None = None,
+    readme: Path | None = None,
+) -> Path:
+    """Run the sections in ``only`` at ``scale`` into ``out``, render ``out/RESULTS.md`` from every
+    section's data there, and (``readme``) rewrite the README's headline. Returns the document's path."""
+    out = Path(out)
+    (out / "data").mkdir(parents=True, exist_ok=True)
+    say = log or (lambda line: print(f"companion report: {line}", file=sys.stderr, flush=True))
+    ctx = Context(out, scale, jobs or os.cpu_count() or 1, say)
+    git = git_info(ctx.root)
+    code = code_sha256()
+    for name in SECTIONS:
+        if name not in only:
+            continue
+        say(f"section {name} ({scale.name})")
+        started, t0 = utc_now(), time.perf_counter()
+        host = host_info()
+        data = RUNNERS[name](ctx)
+        host["loadavg_end"] = _loadavg()
+        data = {
+            "section": name,
+            "provenance": {
+                "scale": asdict(scale),
+                "started_utc": started,
+                "finished_utc": utc_now(),
+                "duration_s": round(time.perf_counter() - t0, 1),
+                "host": host,
+                "git": git,
+                "code_sha256": code,
+                "report_command": "companion report " + " ".join(_report_args(scale, only)),
+            },
+            **data,
+        }
+        (out / "data" / f"{name}.json").write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+        (out / "RESULTS.md").write_text(render_document(out), encoding="utf-8")
+        say(f"section {name} done in {data['provenance']['duration_s']:.0f} s")
+    doc = out / "RESULTS.md"
+    doc.write_text(render_document(out), encoding="utf-8")
+    if readme is not None:
+        if not write_headline(readme, render_headline(out)):
+            say(f"{readme}: no {HEADLINE_START} ... {HEADLINE_END} markers; headline not written")
+    return doc
+
+
+def _report_args(scale: Scale, only: Sequence[str]) -> list[str]:
+    args = [f"--{scale.name}"] if scale.name == "quick" else []
+    if tuple(only) != SECTIONS:
+        args += ["--only", ",".join(only)]
+    return args
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="a reduced suite (a few minutes), labelled as such")
+    p.add_argument("--out", metavar="DIR", help=f"where RESULTS.md, figures and data go (default {DEFAULT_OUT}/)")
+    p.add_argument(
+        "--only",
+        metavar="SECTION,...",
+        help=f"run only these sections ({', '.join(SECTIONS)}); the others keep their last data",
+    )
+    p.add_argument("--jobs", type=int, help="simulate runs at a time (default: the core count)")
+    p.add_argument(
+        "--render-only",
+        action="store_true",
+        help="run nothing: write RESULTS.md (and the README's headline) again from the data already in --out",
+    )
+    p.add_argument(
+        "--no-readme",
+        action="store_true",
+        help="do not rewrite README.md's headline table (written only when --out is the default)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.cli import UsageError
+
+    only: tuple[str, ...] = SECTIONS
+    if args.only:
+        only = tuple(s.strip() for s in args.only.split(",") if s.strip())
+        bad = [s for s in only if s not in SECTIONS]
+        if bad or not only:
+            raise UsageError(f"--only: unknown section {', '.join(bad) or '(none)'} (known: {', '.join(SECTIONS)})")
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError("--jobs must be >= 1")
+    root = repo_root()
+    out = Path(args.out) if args.out else root / DEFAULT_OUT
+    readme = root / "README.md"
+    default_out = out.resolve() == (root / DEFAULT_OUT).resolve()
+    t0 = time.perf_counter()
+    doc = build(
+        out,
+        QUICK if args.quick else FULL,
+        only=() if args.render_only else only,
+        jobs=args.jobs,
+        readme=readme if (default_out and not args.no_readme and readme.is_file()) else None,
+    )
+    print(f"companion report: {doc} in {time.perf_counter() - t0:.0f} s")
+    return 0
