@@ -392,7 +392,8 @@ def section_baselines(ctx: Context) -> dict[str, Any]:
             where.append({"obstacle": obstacle, "controller": name})
     runs = ctx.run(cmds, parallel=True, label="baselines")
     templates = {
-        "simulate": simulate_template(ctx, "[--controller sliding-mode | --controller pid-wall | --paper-literal]"),
+        "simulate": simulate_template(ctx, "[--controller sliding-mode | --controller pid-wall | --paper-literal]")
+        + (" (--particles for pf and paper-literal only)" if ctx.scale.particles is not None else ""),
         "campaign": campaign_cmd(ctx, ctx.scale.random_episodes, ["OPTIONS"], "random-NAME.jsonl", remove=False)
         .shown()
         .replace("OPTIONS", "[--controller sliding-mode | --controller pid-wall | --paper-literal]"),
