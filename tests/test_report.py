@@ -54,6 +54,8 @@ _STAND_IN = [
     _Departure("planner.short_commit", False, True, "default", "a stand-in entry"),
     _Departure("planner.extra_first_dv", (), (0.2, 0.0, -0.2), "default", "refused alone: steer_at_hold needs 0"),
     _Departure("planner.distance_quantile", None, 0.1, "default", "None is the mean in a parameters file"),
+    _Departure("planner.steer_at_hold", False, True, "default", "what extra_first_dv's paper value needs"),
+    _Departure("planner.rest_speed", 0.0, 0.0, "ablation", "an ablation without its own switched-on value"),
 ]
 
 
@@ -146,15 +148,20 @@ def test_every_departure_has_a_row_measured_or_skipped_with_its_reason(tiny):
     for dep in registry:
         row = rows[dep.field]
         assert row.get("skipped") or set(row["runs"]) == set(TINY.ablation_obstacles), row
-        if "options" in row:  # its parameters file sets that field, and only that one, off the defaults
-            loaded = config.load(ROOT / row["options"][1]) if not Path(row["options"][1]).is_absolute() else None
-            loaded = loaded or config.load(row["options"][1])
-            section, _, name = dep.field.partition(".")
-            want = row["value"]
-            got = getattr(getattr(loaded, section), name)
-            assert (list(got) if isinstance(got, tuple) else got) == want
-    if not hasattr(config, "departures"):
-        assert "steer_at_hold" in rows["planner.extra_first_dv"]["skipped"]
+        if "options" in row:  # its parameters file sets that field (and what it needs) off the defaults
+            path = Path(row["options"][1])
+            loaded = config.load(path if path.is_absolute() else ROOT / path)
+            for field, want in {dep.field: row["value"], **row["also"]}.items():
+                section, _, name = field.partition(".")
+                got = getattr(getattr(loaded, section), name)
+                assert (list(got) if isinstance(got, tuple) else got) == want, field
+        if dep.kind == "ablation":
+            assert row["value"] != row["default"], row
+    fields = {d.field for d in registry}
+    if {"planner.extra_first_dv", "planner.steer_at_hold"} <= fields:
+        # eq. (7)'s two first-step changes alone break steer_at_hold's rule: measured with it off too
+        assert rows["planner.extra_first_dv"]["also"] == {"planner.steer_at_hold": False}
+        assert "steer_at_hold" in rows["planner.extra_first_dv"]["note"]
 
 
 def test_only_refreshes_one_section_and_keeps_the_others(tiny, tmp_path):

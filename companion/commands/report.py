@@ -408,14 +408,22 @@ def departures_registry() -> tuple[list[Any] | None, str]:
     return list(fn()), ""
 
 
+# The value an ablation (a switch off by default) is measured at, when the registry does not give
+# one: the value its parameter's comment in companion/core/config.py names. The registry's own
+# (an ``ablation`` attribute of the Departure) wins.
+ABLATION_ON: dict[str, Any] = {"planner.rest_speed": 0.05}
+
+
 def ablation_value(dep: Any) -> tuple[bool, Any, str]:
     """(usable, value, note): the paper's value for kind "default", the switched-on value for kind
-    "ablation" (the registry's ``ablation`` / ``on`` attribute, or True for a switch off by default)."""
+    "ablation" (the registry's ``ablation`` attribute, :data:`ABLATION_ON`, or True for a switch
+    off by default)."""
     if dep.kind == "default":
         return True, dep.paper, "the paper's value"
-    for attr in ("ablation", "on", "ablation_value", "value"):
-        if hasattr(dep, attr):
-            return True, getattr(dep, attr), "switched on"
+    if getattr(dep, "ablation", None) is not None:
+        return True, dep.ablation, "switched on"
+    if dep.field in ABLATION_ON:
+        return True, ABLATION_ON[dep.field], "switched on (the value companion/core/config.py names)"
     if isinstance(dep.default, bool):
         return True, not dep.default, "switched on"
     return False, None, f"the registry gives no switched-on value for {dep.field} (default {dep.default!r})"
@@ -437,28 +445,52 @@ def _toml_value(field_name: str, value: Any) -> str:
     raise ValueError(f"{type(value).__name__} has no TOML form")
 
 
-def write_ablation_config(ctx: Context, dep: Any, value: Any) -> tuple[Path | None, str]:
-    """A parameters file that sets ``dep.field`` to ``value`` on the defaults, checked by loading
-    it back; (None, why) when the value cannot be written or is refused alone."""
+def _toml(values: dict[str, Any]) -> str:
+    sections: dict[str, list[str]] = {}
+    for dotted, v in values.items():
+        section, _, name = dotted.partition(".")
+        sections.setdefault(section, []).append(f"{name} = {_toml_value(dotted, v)}")
+    return "".join(f"[{sec}]\n" + "\n".join(lines) + "\n" for sec, lines in sections.items())
+
+
+def write_ablation_config(
+    ctx: Context, dep: Any, value: Any, registry: Sequence[Any] = ()
+) -> tuple[Path | None, dict[str, Any], str]:
+    """A parameters file that sets ``dep.field`` to ``value`` on the defaults, checked by loading it
+    back. When that alone breaks a rule of another departure (``steer_at_hold`` needs a first-step
+    change of 0), that departure goes to its paper value too and the note says so. Returns (path or
+    None, every value set, note)."""
     from companion.core import config
 
-    section, _, name = dep.field.partition(".")
+    papers = {d.field: d.paper for d in registry}
+    values = {dep.field: value}
+    notes = []
     path = ctx.data / "configs" / f"{dep.field}.toml"
-    try:
-        text = f"# companion report, ablations: {dep.field} at {value!r}, the rest the defaults\n"
-        text += f"[{section}]\n{name} = {_toml_value(dep.field, value)}\n"
-    except ValueError as exc:
-        return None, f"{dep.field} = {value!r}: {exc}"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text, encoding="utf-8")
-    try:
-        p = config.load(path)
-    except config.ConfigError as exc:
-        return None, f"not valid alone: {exc}"
-    got = getattr(getattr(p, section), name)
-    if _norm(got) != _norm(value):
-        return None, f"{path.name} loads {dep.field} as {got!r}, not {value!r}"
-    return path, ""
+    for _ in range(len(papers) + 1):
+        try:
+            body = _toml(values)
+        except ValueError as exc:
+            return None, values, f"{dep.field} = {value!r}: {exc}"
+        changed = ", ".join(f"{k} = {v!r}" for k, v in values.items())
+        head = f"# companion report, ablations: {changed}; the rest the defaults\n"
+        path.write_text(head + body, encoding="utf-8")
+        try:
+            p = config.load(path)
+        except config.ConfigError as exc:
+            if exc.field in papers and exc.field not in values:
+                values[exc.field] = papers[exc.field]
+                notes.append(f"with {exc.field} at its paper value too ({exc.field}: {exc.rule})")
+                continue
+            path.unlink()
+            return None, values, f"not valid alone: {exc}"
+        for dotted, want in values.items():
+            section, _, name = dotted.partition(".")
+            got = getattr(getattr(p, section), name)
+            if _norm(got) != _norm(want):
+                return None, values, f"{path.name} loads {dotted} as {got!r}, not {want!r}"
+        return path, values, "; ".join(notes)
+    return None, values, "no valid combination"
 
 
 def _norm(v: Any) -> Any:
@@ -491,11 +523,14 @@ def section_ablations(ctx: Context) -> dict[str, Any]:
                 row["value_text"] = _toml_value(dep.field, value)
             except ValueError:
                 row["value_text"] = repr(value)
-            path, why_not = write_ablation_config(ctx, dep, value)
+            path, values, why = write_ablation_config(ctx, dep, value, deps or [])
             if path is None:
-                row["skipped"] = why_not
+                row["skipped"] = why
             else:
                 row["options"] = ["--config", ctx.rel(path)]
+                row["also"] = {k: _jsonable(v) for k, v in values.items() if k != dep.field}
+                if why:
+                    row["note"] = why
         else:
             row["skipped"] = note
         rows.append(row)

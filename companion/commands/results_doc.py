@@ -451,7 +451,11 @@ def _value_text(r: dict) -> str:
     if r["kind"] in ("reference", "preset"):
         return "–"
     value = r.get("value_text", json.dumps(r.get("value")))
-    return f"`{value}` (default `{json.dumps(r.get('default'))}`)"
+    text = f"`{value}` (default `{json.dumps(r.get('default'))}`)"
+    also = r.get("also") or {}
+    if also:
+        text += "; with " + ", ".join(f"`{k}` = `{json.dumps(v)}`" for k, v in also.items())
+    return text
 
 
 def render_campaigns(data: dict, out: Path) -> str:
