@@ -132,6 +132,20 @@ def _quick_note(data: dict) -> str:
     )
 
 
+def _load_note(data: dict) -> str:
+    """A warning when the machine was busier than its cores: the timings are then the machine's."""
+    h = data["provenance"]["host"]
+    cores = h.get("cores") or 1
+    loads = [x[0] for x in (h.get("loadavg"), h.get("loadavg_end")) if x]
+    if not loads or max(loads) <= cores:
+        return ""
+    return (
+        f"**The machine was busy** (load average up to {max(loads):g} on {cores} cores while this ran): the "
+        "times below are those of a shared machine, not of the code alone; the other figures do not "
+        "depend on it.\n\n"
+    )
+
+
 def _failed(run: dict | None) -> str | None:
     if not run:
         return "not run"
@@ -140,7 +154,7 @@ def _failed(run: dict | None) -> str | None:
 
 def render_bench(data: dict) -> str:
     (run,) = data["runs"]
-    parts = [_quick_note(data)]
+    parts = [_quick_note(data), _load_note(data)]
     res = (run.get("result") or {}).get("results")
     if not res:
         parts.append(f"The bench failed: {run.get('error')}\n\n" + provenance(f"`{run['command']}`", [run], data))
@@ -176,7 +190,7 @@ def render_bench(data: dict) -> str:
                 "fixed work p99",
                 "estimator / planner p50",
                 "numpy reference p50",
-                "ratio",
+                "speed-up over numpy",
                 "setpoints equal",
                 "queries / update",
                 "queries / s",
@@ -226,7 +240,7 @@ def render_baselines(data: dict, out: Path) -> str:
     obstacles = list(dict.fromkeys(r["obstacle"] for r in runs))
     at = {(r["obstacle"], r["controller"]): r for r in runs}
     ratios, gm = baseline_ratios(data)
-    parts = [_quick_note(data)]
+    parts = [_quick_note(data), _load_note(data)]
     parts.append(
         "`pf` is this project with its defaults; `sliding-mode` (Matveev, Teimoori & Savkin, 2011) and "
         "`pid-wall` run at their tuned constant speeds (`companion.core.baselines.DEFAULT_SPEED`); "
@@ -245,7 +259,8 @@ def render_baselines(data: dict, out: Path) -> str:
         rows.append(cells)
     rows.append(["geometric mean", "", "", "", "", f"**{fmt(gm, '.2f')}** (over {len(ratios)})"])
     parts.append(md_table(["obstacle", *[f"{c} lap (s)" for c in CONTROLLERS], "pf / sliding-mode"], rows))
-    cmd_text = f"`{data['templates']['simulate']}` for each obstacle and controller (the commands below)"
+    template = data.get("templates", {}).get("simulate", "companion simulate ...")
+    cmd_text = f"`{template}` for each obstacle and controller (the commands below)"
     parts.append("\n\n" + provenance(cmd_text, runs, data) + "\n\n" + _commands_detail(runs) + "\n\n")
     parts.append("### Each run\n\n")
     rows = []
@@ -334,7 +349,8 @@ def render_baselines(data: dict, out: Path) -> str:
             rows,
         )
     )
-    cmd_text = f"`{data['templates']['campaign']}` for each controller (the commands below)"
+    template = data.get("templates", {}).get("campaign", "companion campaign ...")
+    cmd_text = f"`{template}` for each controller (the commands below)"
     parts.append("\n\n" + provenance(cmd_text, rnd, data) + "\n\n" + _commands_detail(rnd) + "\n\n")
     parts.append(
         f"pf / sliding-mode over the episodes both completed: geometric mean **{fmt(g, '.2f')}** of {n} "
@@ -418,7 +434,7 @@ def render_ablations(data: dict) -> str:
             srows,
         )
     )
-    cmd_text = f"`{data['template']}` for each row and obstacle (the commands below)"
+    cmd_text = f"`{data.get('template', 'companion simulate ...')}` for each row and obstacle (the commands below)"
     parts.append("\n\n" + provenance(cmd_text, all_runs, data) + "\n\n" + _commands_detail(all_runs) + "\n\n")
     if tvs:
         parts.append(f"The defaults' yaw-rate TV median over these obstacles: {tvs[len(tvs) // 2]:.1f} deg/s².\n\n")
@@ -459,7 +475,7 @@ def _value_text(r: dict) -> str:
 
 
 def render_campaigns(data: dict, out: Path) -> str:
-    parts = [_quick_note(data)]
+    parts = [_quick_note(data), _load_note(data)]
     parts.append(
         "Seeded episodes on random obstacles (episode i of `--seed 0`: `random_obstacle(i)`), the defaults, "
         "5000 particles unless the command says otherwise, noise ±0.1 m. Completion: one lap within "
@@ -522,7 +538,7 @@ def render_campaigns(data: dict, out: Path) -> str:
 
 
 def render_demo(data: dict) -> str:
-    parts = [_quick_note(data)]
+    parts = [_quick_note(data), _load_note(data)]
     parts.append(
         "`companion demo`: the built-in SITL and the service over MAVLink on UDP loopback, lockstep, "
         "telemetry recorded (Zenoh off), one lap of `complex`. Lap time counts from the first control "
@@ -583,7 +599,7 @@ def render_demo(data: dict) -> str:
 
 
 def render_ardupilot(data: dict) -> str:
-    parts = [_quick_note(data)]
+    parts = [_quick_note(data), _load_note(data)]
     laps = data["laps"]
     flown = [r for r in laps if "skipped" not in r]
     for r in laps:
