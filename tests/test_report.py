@@ -204,3 +204,15 @@ def test_the_readme_headline_is_the_one_the_committed_results_give():
 def test_report_refuses_an_unknown_section(capsys):
     assert cli.main(["report", "--only", "bench,nope"]) == 2
     assert "unknown section nope" in capsys.readouterr().err
+
+
+def test_render_only_draws_the_figures_again_from_the_data(tiny, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(tiny, out)
+    before = {p.name: p.read_bytes() for p in (out / "data").glob("*.json")}
+    (out / "bench.png").unlink()
+    (out / "RESULTS.md").unlink()
+    report.build(out, TINY, only=(), redraw=True, log=lambda line: None)
+    assert (out / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert {p.name: p.read_bytes() for p in (out / "data").glob("*.json")} == before
+    check_provenance((out / "RESULTS.md").read_text())

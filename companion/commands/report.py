@@ -57,6 +57,7 @@ from companion.commands.results_doc import (  # noqa: F401  (HEADLINE_*, TITLES,
     SECTIONS,
     TITLES,
     _get,
+    load_sections,
     read_jsonl,
     render_document,
     render_headline,
@@ -738,7 +739,9 @@ def _plot_ablations(ctx: Context, data: dict, path: Path) -> bool:
     im = ax.imshow(np.log2(m), cmap="RdBu_r", vmin=-1, vmax=1, aspect="auto")
     for i in range(len(rows)):
         for j in range(len(obstacles)):
-            ax.text(j, i, "x" if np.isnan(m[i, j]) else f"{m[i, j]:.2f}", ha="center", va="center", fontsize=6)
+            dark = not np.isnan(m[i, j]) and abs(np.log2(m[i, j])) > 0.6
+            label = "x" if np.isnan(m[i, j]) else f"{m[i, j]:.2f}"
+            ax.text(j, i, label, ha="center", va="center", fontsize=6, color="white" if dark else "black")
     ax.set_xticks(range(len(obstacles)), [short_name(o) for o in obstacles], rotation=30, ha="right")
     ax.set_yticks(range(len(rows)), [r["name"] for r in rows], fontsize=7)
     fig.colorbar(im, ax=ax, label="log2(lap / defaults' lap); x: no full lap", shrink=0.8)
@@ -770,6 +773,21 @@ def _plot_campaign(ctx: Context, data: dict, path: Path) -> bool:
     return True
 
 
+FIGURES: dict[str, tuple[str, Callable[[Context, dict, Path], bool]]] = {
+    "bench": ("bench.png", _plot_bench),
+    "baselines": ("baselines.png", _plot_baselines),
+    "ablations": ("ablations.png", _plot_ablations),
+    "campaigns": ("campaign.png", _plot_campaign),
+}
+
+
+def redraw_figures(ctx: Context) -> None:
+    """Draw every section's figure again from its stored data (``--render-only``)."""
+    for name, data in load_sections(ctx.out).items():
+        if data is not None and data.get("figure") and name in FIGURES:
+            _figure(ctx, *FIGURES[name], dict(data))
+
+
 # ---------------------------------------------------------------------------------------------
 # the driver
 
@@ -781,9 +799,11 @@ def build(
     jobs: int | None = None,
     log: Callable[[str], None] | None = None,
     readme: Path | None = None,
+    redraw: bool = False,
 ) -> Path:
     """Run the sections in ``only`` at ``scale`` into ``out``, render ``out/RESULTS.md`` from every
-    section's data there, and (``readme``) rewrite the README's headline. Returns the document's path."""
+    section's data there (``redraw``: the figures too), and (``readme``) rewrite the README's
+    headline. Returns the document's path."""
     out = Path(out)
     (out / "data").mkdir(parents=True, exist_ok=True)
     say = log or (lambda line: print(f"companion report: {line}", file=sys.stderr, flush=True))
@@ -815,6 +835,8 @@ def build(
         (out / "data" / f"{name}.json").write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
         (out / "RESULTS.md").write_text(render_document(out), encoding="utf-8")
         say(f"section {name} done in {data['provenance']['duration_s']:.0f} s")
+    if redraw:
+        redraw_figures(ctx)
     doc = out / "RESULTS.md"
     doc.write_text(render_document(out), encoding="utf-8")
     if readme is not None:
@@ -842,7 +864,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--render-only",
         action="store_true",
-        help="run nothing: write RESULTS.md (and the README's headline) again from the data already in --out",
+        help="run nothing: write RESULTS.md, its figures (and the README's headline) again from the data in --out",
     )
     p.add_argument(
         "--no-readme",
@@ -872,6 +894,7 @@ def run(args: argparse.Namespace) -> int:
         QUICK if args.quick else FULL,
         only=() if args.render_only else only,
         jobs=args.jobs,
+        redraw=args.render_only,
         readme=readme if (default_out and not args.no_readme and readme.is_file()) else None,
     )
     print(f"companion report: {doc} in {time.perf_counter() - t0:.0f} s")
