@@ -808,6 +808,12 @@ def render_headline(out: Path, link: str = "logs/results/RESULTS.md") -> str:
     commits = sorted({commit_line(u["provenance"]["git"]) for u in used})
     table = md_table(["measure", "result"], rows)
     note = "" if scales == ["full"] else f" **Scale: {', '.join(scales)} (reduced runs).**"
+    busy = [u["section"] for u in used if _load_note(u)]
+    if busy:
+        note += (
+            f" The machine was busy during {', '.join(busy)} (load average above its cores): "
+            "their times are not the code's alone."
+        )
     return (
         table
         + "\n\n"
