@@ -114,3 +114,13 @@ def test_readme_is_a_users_document():
         assert phrase not in outside
     assert "companion/DESIGN.md" in text and "§5" in text
     assert "logs/results/RESULTS.md" in text
+
+
+@pytest.mark.parametrize("doc", [README, DESIGN], ids=lambda p: p.name)
+def test_named_files_exist(doc: Path):
+    """Every repository path a document names in backticks (``companion/...``, ``sim/...``,
+    ``tests/...``, ``protocols/...``, ``logs/...``) exists in the clone: a file that was split or
+    removed cannot stay cited."""
+    named = set(re.findall(r"`((?:companion|sim|tests|protocols|logs)/[A-Za-z0-9_./-]+)`", doc.read_text()))
+    missing = sorted(p for p in named if "<" not in p and "*" not in p and not (ROOT / p.rstrip("/")).exists())
+    assert not missing, f"{doc.name} names files the repository does not hold: {missing}"
