@@ -3,7 +3,7 @@ waypoint -> NAV_GUIDED_ENABLE -> waypoint -> RTL with the service following the 
 for one lap at the hand-over, a fence polygon across the boundary's path, and pause / continue from
 the ground station.
 
-Processes (as tests/test_ardupilot_sitl.py runs them, all on free loopback UDP ports): the autopilot
+Processes (as ``sim.ardupilot`` runs the standard lap, all on free loopback UDP ports): the autopilot
 (``ardurover`` / ``arducopter``), the service (``companion run``) on its SERIAL0, the virtual
 rangefinder (``companion sim --attach --track``) on SERIAL1 and a scripted ground station
 (``sim.ground_station``, pymavlink's mission protocol) on SERIAL2, which uploads the mission and the
@@ -12,11 +12,12 @@ which ArduPilot routes to it). The vehicle starts at home (the local NED origin)
 1 m circle 6 m east of home) and the mission are placed in that local frame. Everything is judged
 from the rangefinder's truth (its track of every reading) and the service's summary and messages.
 
-Environment: ``ARDUPILOT_ROVER`` / ``ARDUPILOT_COPTER`` (the binaries; skipped with the reason
-when unset), ``ARDUPILOT_ROVER_DEFAULTS`` / ``ARDUPILOT_COPTER_DEFAULTS``, ``ARDUPILOT_SPEEDUP``
-(default 5). The last defaults file adds AVOID_ENABLE 0 and FENCE_ENABLE 0 (the companion keeps to
-the fence, ArduPilot's own fence and avoidance stay out of it), a slow mission (Rover WP_SPEED 1,
-WP_RADIUS 1; Copter WPNAV_SPEED 100) and, for the Copter, RTL_ALT 500 (cm).
+Environment (``sim.ardupilot.setup_from_env``): ``ARDUPILOT_ROVER`` / ``ARDUPILOT_COPTER`` (the
+binaries; skipped with the reason when unset), ``ARDUPILOT_ROVER_DEFAULTS`` /
+``ARDUPILOT_COPTER_DEFAULTS``, ``ARDUPILOT_SPEEDUP`` (default 5). The last defaults file adds
+AVOID_ENABLE 0 and FENCE_ENABLE 0 (the companion keeps to the fence, ArduPilot's own fence and
+avoidance stay out of it), a slow mission (Rover WP_SPEED 1, WP_RADIUS 1; Copter WPNAV_SPEED 100)
+and, for the Copter, RTL_ALT 500 (cm).
 """
 
 from __future__ import annotations
@@ -31,10 +32,10 @@ from pathlib import Path
 
 import pytest
 from mission_support import D0, FENCE_CUT, OBSTACLE, fence_zones, min_clearance_to, mission_items
-from test_ardupilot_sitl import _binary, _defaults, _free_instance, _free_udp_port, _stop
 
 from protocols import mavlink_contract as mc
 from protocols import mission as pm
+from sim import ardupilot
 from sim.ground_station import GroundStation
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -47,17 +48,27 @@ MARGIN = 1.0
 LAG_S = 0.5  # ArduPilot's speed response lag allowed in the pause's braking distance
 
 
+def _setup(vehicle: str) -> ardupilot.Setup:
+    setup = ardupilot.setup_from_env(vehicle)
+    if isinstance(setup, str):
+        pytest.skip(setup)
+    return setup
+
+
 class ArduPilotRig:
     """The autopilot, the service, the rangefinder and the ground station, started and stopped."""
 
-    def __init__(self, tmp_path: Path, binary: Path, model: str, defaults: list[str], extra: str, service_args):
+    def __init__(self, tmp_path: Path, setup: ardupilot.Setup, extra: str, service_args):
         self.tmp = tmp_path
-        self.speedup = float(os.environ.get("ARDUPILOT_SPEEDUP", "5"))
+        self.speedup = setup.speedup
+        instance = ardupilot.free_instance()
+        if instance is None:
+            pytest.skip("no free ArduPilot instance ports on loopback")
         parm = tmp_path / "companion.parm"
         parm.write_text("AVOID_ENABLE 0\nFENCE_ENABLE 0\n" + extra)
         ports = set()
         while len(ports) < 3:
-            ports.add(_free_udp_port())
+            ports.add(ardupilot.free_udp_port())
         self.p_service, self.p_attach, self.p_gcs = sorted(ports)
         obstacle = tmp_path / "obstacle.json"
         obstacle.write_text(json.dumps({k: v for k, v in OBSTACLE.items() if k != "start"}))
@@ -109,16 +120,16 @@ class ArduPilotRig:
         self.gs = GroundStation(f"udpin:127.0.0.1:{self.p_gcs}")
         self.ardupilot = subprocess.Popen(
             [
-                str(binary),
+                str(setup.binary),
                 "--model",
-                model,
+                setup.model,
                 "-I",
-                str(_free_instance()),
+                str(instance),
                 "-w",
                 "--speedup",
                 f"{self.speedup:g}",
                 "--defaults",
-                ",".join([*defaults, str(parm)]),
+                ",".join([*setup.defaults, str(parm)]),
                 "--home",
                 HOME,
                 "--serial0",
@@ -174,13 +185,13 @@ class ArduPilotRig:
     def close(self) -> dict:
         """Stop everything; the service's JSON summary."""
         summary: dict = {}
-        _stop(self.service)
+        ardupilot.stop(self.service)
         out = self.service.stdout.read() if self.service.stdout else ""
         lines = [ln for ln in out.splitlines() if ln.startswith("{")]
         if lines:
             summary = json.loads(lines[-1])
         for p in reversed(self.procs):
-            _stop(p)
+            ardupilot.stop(p)
         self.gs.close()
         for f in self.logs.values():
             f.close()
@@ -235,11 +246,10 @@ def _judge_lap(rig: ArduPilotRig, summary: dict) -> list[dict]:
 @pytest.mark.parametrize("model", ["rover", "copter"])
 def test_ardupilot_mission_hands_over_for_one_lap_then_goes_on_to_rtl(tmp_path, model):
     copter = model == "copter"
-    binary = _binary("ARDUPILOT_COPTER" if copter else "ARDUPILOT_ROVER")
-    defaults = _defaults(binary, "ARDUPILOT_COPTER_DEFAULTS" if copter else "ARDUPILOT_ROVER_DEFAULTS", f"{model}.parm")
+    setup = _setup(model)
     extra = "WPNAV_SPEED 100\nRTL_ALT 500\n" if copter else "WP_SPEED 1\nWP_RADIUS 1\n"
     args = ["--particles", "1000", "--laps", "1", "--on-complete", "continue", "--handover-only"]
-    rig = ArduPilotRig(tmp_path, binary, "quad" if copter else "rover", defaults, extra, args)
+    rig = ArduPilotRig(tmp_path, setup, extra, args)
     summary: dict = {}
     try:
         _fly_mission(rig, copter)
@@ -266,12 +276,11 @@ def test_ardupilot_mission_hands_over_for_one_lap_then_goes_on_to_rtl(tmp_path, 
 @pytest.mark.parametrize("model", ["rover", "copter"])
 def test_ardupilot_a_fence_across_the_path_stops_the_vehicle_inside_it(tmp_path, model):
     copter = model == "copter"
-    binary = _binary("ARDUPILOT_COPTER" if copter else "ARDUPILOT_ROVER")
-    defaults = _defaults(binary, "ARDUPILOT_COPTER_DEFAULTS" if copter else "ARDUPILOT_ROVER_DEFAULTS", f"{model}.parm")
+    setup = _setup(model)
     extra = "WPNAV_SPEED 100\nRTL_ALT 500\n" if copter else "WP_SPEED 1\nWP_RADIUS 1\n"
     args = ["--particles", "1000", "--laps", "1", "--on-complete", "hold", "--handover-only"]
     args += ["--fence-margin", str(MARGIN), "--fence-check", "2"]
-    rig = ArduPilotRig(tmp_path, binary, "quad" if copter else "rover", defaults, extra, args)
+    rig = ArduPilotRig(tmp_path, setup, extra, args)
     try:
         origin = _fly_mission(rig, copter, fence=FENCE_CUT)
         rig.wait(lambda: rig.said("fence: inclusion polygon of 4"), 60, "the service to read the fence")
@@ -315,11 +324,10 @@ def _speeds(track: list[dict]) -> list[tuple[float, float, float, float]]:
 @pytest.mark.parametrize("model", ["rover", "copter"])
 def test_ardupilot_pause_and_continue_from_the_ground_station(tmp_path, model):
     copter = model == "copter"
-    binary = _binary("ARDUPILOT_COPTER" if copter else "ARDUPILOT_ROVER")
-    defaults = _defaults(binary, "ARDUPILOT_COPTER_DEFAULTS" if copter else "ARDUPILOT_ROVER_DEFAULTS", f"{model}.parm")
+    setup = _setup(model)
     extra = "WPNAV_SPEED 100\nRTL_ALT 500\n" if copter else "WP_SPEED 1\nWP_RADIUS 1\n"
     args = ["--particles", "1000", "--laps", "1", "--on-complete", "hold", "--handover-only"]
-    rig = ArduPilotRig(tmp_path, binary, "quad" if copter else "rover", defaults, extra, args)
+    rig = ArduPilotRig(tmp_path, setup, extra, args)
 
     def speed() -> float:
         p = rig.gs.position
