@@ -19,7 +19,7 @@ record ``run`` holds ``kind = "response-test"``, the sequence, the profile and t
 
 Sans-IO core, thin loop (h11's shape): :class:`ResponseTest` takes bytes in (:meth:`receive`)
 with the caller's monotonic time and gives frames out (:meth:`tick`); :func:`run_response_test`
-is the loop over a ``companion.mavlink.link.Transport``.
+is the loop over a ``companion.mavlink.transport.Transport``.
 """
 
 from __future__ import annotations
@@ -588,7 +588,7 @@ def run_response_test(
     clock: Callable[[], float] = time.monotonic,
     max_wall_s: float | None = None,
 ) -> ResponseTest:
-    """Fly the response test over ``transport`` (``companion.mavlink.link.Transport`` or anything
+    """Fly the response test over ``transport`` (``companion.mavlink.transport.Transport`` or anything
     with ``read(timeout) -> [bytes]``, ``write(bytes)`` and ``datagram``) until it is over or
     ``max_wall_s`` has passed; returns the driver (``outcome``, ``params``, counts). The recorder
     that ``open_recorder`` returns is left open: the caller closes it."""

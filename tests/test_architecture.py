@@ -178,3 +178,17 @@ def test_no_dangling_string_statements():
                 if isinstance(st.value, ast.JoinedStr) or (isinstance(st.value.value, str) and i > 0):
                     found.append(f"{f.relative_to(ROOT)}:{st.lineno}")
     assert not found, f"string statements that do nothing: {found}"
+
+
+def test_core_functions_are_short():
+    """The core reads as a list of named stages: no function (kernel, method or nested helper) in
+    companion/core is longer than 80 lines, its decorators and docstring included."""
+    long = []
+    for f in sorted((ROOT / "companion" / "core").glob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                start = min([node.lineno, *(d.lineno for d in node.decorator_list)])
+                n = (node.end_lineno or node.lineno) - start + 1
+                if n > 80:
+                    long.append(f"{f.name}:{node.name} ({n} lines)")
+    assert not long, f"functions over 80 lines in companion/core: {long}"

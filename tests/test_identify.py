@@ -258,7 +258,7 @@ def test_the_response_test_flies_the_builtin_sitl_and_identify_reads_its_recordi
     from test_sitl_support import make_world
 
     from companion.commands.identify import read_log
-    from companion.mavlink.link import Transport
+    from companion.mavlink.transport import Transport
     from companion.telemetry import logreader
     from companion.telemetry.recorder import Recorder
     from sim.response_test import ResponseTestConfig, Segment, run_response_test

@@ -798,6 +798,21 @@ def _turn_limits(
     return lim, turned, standstill_w
 
 
+@dataclass
+class _SpeedFit:
+    """The speed axis of :func:`identify`: its limits, its fitted delay and lag, the model's speed."""
+
+    limits: dict[str, Limit]
+    delay: float
+    tau: float
+    model_v: np.ndarray
+    mask_v: np.ndarray
+    gain: float
+    reverse_ratio: float
+    accel_seen: float
+    decel_seen: float
+
+
 def identify(
     t_cmd: np.ndarray,
     v_cmd: np.ndarray,
@@ -814,7 +829,9 @@ def identify(
 ) -> VehicleFit:
     """Fit the model of the module docstring. Commands: setpoint times (s), speed (m/s), yaw rate
     (rad/s, CCW), (K,) each; odometry: times (s, the same clock), forward speed (m/s, signed),
-    yaw rate (rad/s, CCW), (M,) each. Raises :class:`IdentifyError` when nothing can be fitted."""
+    yaw rate (rad/s, CCW), (M,) each. Raises :class:`IdentifyError` when nothing can be fitted.
+    Stages: the speed axis (limits, then delay, lag and accelerations), the speed at rest, the
+    yaw axis (gains and limits per speed, then delay and lag), the speed across the heading."""
     grid = make_grid(t_cmd, v_cmd, w_cmd, t_odo, v_odo, w_odo, dt=dt)
     if not grid.valid.any():
         raise IdentifyError("no sample has both a fresh setpoint and odometry around it")
@@ -822,8 +839,58 @@ def identify(
         raise IdentifyError("the commands never change: there is no response to identify")
     windows = steady_windows(grid, min_hold_s)
     dt = grid.dt
+    sp = _fit_speed_axis(grid, windows, max_delay_s)
+    limits = sp.limits
+    rest, rest_w, rest_mask = _fit_rest(grid, sp.model_v, rest_hold_s)
+    limits["rest_speed"] = Limit(
+        rest, True, f"p95 of |v| at rest ({int(rest_mask.sum())} samples)" if math.isfinite(rest) else "no rest"
+    )
 
-    # speed: limits from the straight windows, then delay / lag / accelerations
+    # yaw: gains and limits from the turning windows, then delay / lag with the model's own speed
+    moving_min = max(MOVING_MIN, 2.0 * rest if math.isfinite(rest) else 0.0)
+    levels = turn_levels(windows)
+    turn, turned, standstill_w = _turn_limits(windows, levels, grid, moving_min)
+    limits.update(turn)
+    bound = model_yaw_bound(limits, sp.model_v)
+    gain = yaw_gain(levels, sp.model_v)
+    mask_w = grid.valid
+    (yd, yt), _ = _fit_yaw(grid, mask_w, bound, gain, max_delay_s)
+    model_w = simulate_yaw(grid.u_w, dt, yd, yt, bound, float(grid.y_w[0]), gain)[0]
+    lag_meas, lag_model = _heading_lags(grid, model_w, min_hold_s)
+    lat, lat_rest = _lateral_speeds(grid, t_odo, v_lat_odo, rest_mask)
+
+    series = {"t": grid.t, "u_v": grid.u_v, "u_w": grid.u_w, "y_v": grid.y_v, "y_w": grid.y_w}
+    series.update({"model_v": sp.model_v, "model_w": model_w, "mask_v": sp.mask_v, "mask_w": mask_w})
+    return VehicleFit(
+        speed=_axis(sp.delay, sp.tau, sp.model_v, grid.y_v, grid.u_v, sp.mask_v),
+        yaw=_axis(yd, yt, model_w, grid.y_w, grid.u_w, mask_w),
+        limits=limits,
+        turned_at_standstill=turned,
+        standstill_yaw_rate=standstill_w,
+        speed_gain=sp.gain,
+        reverse_ratio=sp.reverse_ratio,
+        rest_yaw_rate=rest_w,
+        heading_lag_s=lag_meas,
+        heading_lag_model_s=lag_model,
+        lateral_speed=lat,
+        rest_lateral_speed=lat_rest,
+        rest_samples=int(rest_mask.sum()),
+        accel_seen=sp.accel_seen,
+        decel_seen=sp.decel_seen,
+        windows=windows,
+        turn_levels=levels,
+        moving_min=moving_min,
+        series=series,
+        dt=dt,
+        duration_s=float(grid.t[-1] - grid.t[0]),
+        dropped=grid.dropped,
+    )
+
+
+def _fit_speed_axis(grid: Grid, windows: list, max_delay_s: float) -> _SpeedFit:
+    """The speed axis: v_max from the straight windows, then delay, lag and the acceleration and
+    deceleration limits, each kept as a limit only where the response shows it binding."""
+    dt = grid.dt
     straight = [w for w in windows if not w.turning and w.v_cmd != 0]
     reverse = [w for w in straight if w.v_cmd < 0]
     forward = [w for w in straight if w.v_cmd > 0]
@@ -864,28 +931,24 @@ def identify(
         "accel_max": accel_limit(s_acc, acc_seen, "acceleration", active[0], float(rms_no_acc)),
         "decel_max": accel_limit(s_dec, dec_seen, "deceleration", active[1], float(rms_no_dec)),
     }
+    return _SpeedFit(limits, s_delay, s_tau, model_v, mask_v, speed_gain, reverse_ratio, acc_seen, dec_seen)
 
-    # rest: speed commanded 0 for rest_hold_s and the model at rest
+
+def _fit_rest(grid: Grid, model_v: np.ndarray, rest_hold_s: float) -> tuple[float, float, np.ndarray]:
+    """The speed and yaw rate the odometry reads at rest (p95 of |v|, |w| while the speed was
+    commanded 0 for ``rest_hold_s`` and the model is at rest), and the rest samples' mask."""
+    dt = grid.dt
     rest_mask = grid.valid & (_held_zero_for(grid.u_v, dt) >= rest_hold_s) & (np.abs(model_v) < REST_SETTLED)
     rest = float(np.percentile(np.abs(grid.y_v[rest_mask]), 95)) if rest_mask.sum() >= 5 else math.nan
     still = rest_mask & (_held_zero_for(grid.u_w, dt) >= rest_hold_s)
     rest_w = float(np.percentile(np.abs(grid.y_w[still]), 95)) if still.sum() >= 5 else math.nan
-    limits["rest_speed"] = Limit(
-        rest, True, f"p95 of |v| at rest ({int(rest_mask.sum())} samples)" if math.isfinite(rest) else "no rest"
-    )
+    return rest, rest_w, rest_mask
 
-    # yaw: gains and limits from the turning windows, then delay / lag with the model's own speed
-    moving_min = max(MOVING_MIN, 2.0 * rest if math.isfinite(rest) else 0.0)
-    levels = turn_levels(windows)
-    turn, turned, standstill_w = _turn_limits(windows, levels, grid, moving_min)
-    limits.update(turn)
-    bound = model_yaw_bound(limits, model_v)
-    gain = yaw_gain(levels, model_v)
-    mask_w = grid.valid
-    (yd, yt), _ = _fit_yaw(grid, mask_w, bound, gain, max_delay_s)
-    model_w = simulate_yaw(grid.u_w, dt, yd, yt, bound, float(grid.y_w[0]), gain)[0]
 
-    lag_meas, lag_model = _heading_lags(grid, model_w, min_hold_s)
+def _lateral_speeds(
+    grid: Grid, t_odo: np.ndarray, v_lat_odo: np.ndarray | None, rest_mask: np.ndarray
+) -> tuple[float, float]:
+    """p95 of the speed across the heading, over the log and at rest (NaN without it)."""
     lat = lat_rest = math.nan
     if v_lat_odo is not None:
         tl, (vl,), _ = _clean(t_odo, v_lat_odo)
@@ -894,41 +957,7 @@ def identify(
             lat = float(np.percentile(y_lat[grid.valid], 95))
             if rest_mask.sum() >= 5:
                 lat_rest = float(np.percentile(y_lat[rest_mask], 95))
-
-    return VehicleFit(
-        speed=_axis(s_delay, s_tau, model_v, grid.y_v, grid.u_v, mask_v),
-        yaw=_axis(yd, yt, model_w, grid.y_w, grid.u_w, mask_w),
-        limits=limits,
-        turned_at_standstill=turned,
-        standstill_yaw_rate=standstill_w,
-        speed_gain=speed_gain,
-        reverse_ratio=reverse_ratio,
-        rest_yaw_rate=rest_w,
-        heading_lag_s=lag_meas,
-        heading_lag_model_s=lag_model,
-        lateral_speed=lat,
-        rest_lateral_speed=lat_rest,
-        rest_samples=int(rest_mask.sum()),
-        accel_seen=acc_seen,
-        decel_seen=dec_seen,
-        windows=windows,
-        turn_levels=levels,
-        moving_min=moving_min,
-        series={
-            "t": grid.t,
-            "u_v": grid.u_v,
-            "u_w": grid.u_w,
-            "y_v": grid.y_v,
-            "y_w": grid.y_w,
-            "model_v": model_v,
-            "model_w": model_w,
-            "mask_v": mask_v,
-            "mask_w": mask_w,
-        },
-        dt=dt,
-        duration_s=float(grid.t[-1] - grid.t[0]),
-        dropped=grid.dropped,
-    )
+    return lat, lat_rest
 
 
 def _heading_lags(grid: Grid, model_w: np.ndarray, min_hold_s: float) -> tuple[float, float]:
