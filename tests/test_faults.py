@@ -91,7 +91,11 @@ def test_delayed_and_reordered_frames():
 def test_packet_loss_percent():
     plan = FaultPlan(loss_pct=10.0, seed=5)
     with _rig(plan) as rig:
-        rig.wait_sim(20.0)
+        # the 20 s count from the engagement: before it, the lockstep vehicle stands still and its
+        # clock runs at its idle pace while the handshake and the first fence downloads (two that
+        # agree) retry their lost frames, which under load can take most of 20 s of vehicle time
+        rig.wait(lambda: rig.state == "commanding", 60, "commanding")
+        rig.wait_sim(rig.sitl.time_s + 20.0)
         _safe(rig)
         fc = rig.sitl.fault_counters
         assert fc.frames_lost_out > 20 and fc.frames_lost_in > 5
