@@ -293,6 +293,8 @@ def test_boundary_queries_match_float64_to_float32_accuracy(offset):
         kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), offset[0], offset[1]),
         c,
         e_mean,
+        np.empty(2),
+        kernels.query_scratch(30, 11, 7, 1),
     )
     for k in range(7):  # float64: the nearest point of every polyline, then its arc advance
         d2, j, t = reference.nearest_many(px, py, q[k, 0], q[k, 1])
@@ -308,14 +310,22 @@ def test_boundary_queries_weight_the_mean_progress_by_multiplicity():
     c = np.empty((5, 700), dtype=np.float32)
     e_mean = np.empty(5)
     queries = kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), 1.0, 0.0)
-    kernels.boundary_queries(kernels.Distinct(px, py, seg0, frac0, w), 0.2, queries, c, e_mean)
+    bounds = np.empty(2)
+    kernels.boundary_queries(
+        kernels.Distinct(px, py, seg0, frac0, w), 0.2, queries, c, e_mean, bounds, kernels.query_scratch(700, 11, 5, 2)
+    )
     rep = np.repeat(np.arange(700), w)
     c_full = np.empty((5, rep.size), dtype=np.float32)
     e_full = np.empty(5)
+    bounds_full = np.empty(2)
     full = kernels.Distinct(px[rep], py[rep], seg0[rep], frac0[rep], np.ones(rep.size, dtype=np.int64))
-    kernels.boundary_queries(full, 0.2, queries, c_full, e_full)
+    kernels.boundary_queries(full, 0.2, queries, c_full, e_full, bounds_full, kernels.query_scratch(rep.size, 11, 5, 1))
     np.testing.assert_array_equal(c_full, c[:, rep])
     np.testing.assert_allclose(e_mean, e_full, rtol=1e-12, atol=1e-12)
+    # the bounds: the polylines' reach from the origin and the particles' mean arc position
+    assert bounds[0] == bounds_full[0] == np.abs(np.concatenate([px - 1.0, py]).astype(np.float32)).max()
+    assert bounds[1] == pytest.approx(bounds_full[1], rel=1e-12)
+    assert bounds[1] == pytest.approx(np.average(seg0 + frac0, weights=w), rel=1e-12)
 
 
 def test_boundary_queries_equal_the_reference_bit_for_bit():
@@ -334,19 +344,23 @@ def test_boundary_queries_equal_the_reference_bit_for_bit():
     weight = rng.integers(1, 4, size=n).astype(np.int64)
     q = rng.normal(scale=1.5, size=(k, 2)) + [3.0, -1.0]
     out = []
-    for kern in (kernels, reference):
+    for kern, chunks in ((kernels, 1), (kernels, 3), (reference, 1)):  # and whatever the chunks (threads)
         c = np.empty((k, n), dtype=np.float32)
         e_mean = np.empty(k)
+        bounds = np.empty(2)
         kern.boundary_queries(
             kernels.Distinct(px, py, seg0, frac0, weight),
             0.2,
             kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), 3.1, -0.9),
             c,
             e_mean,
+            bounds,
+            kernels.query_scratch(n, m, k + 3, chunks),  # the scratch may be taller than needed
         )
-        out.append((c, e_mean))
-    np.testing.assert_array_equal(out[0][0], out[1][0])
-    np.testing.assert_array_equal(out[0][1], out[1][1])
+        out.append((c, e_mean, bounds))
+    for other in out[1:]:
+        for a, b in zip(out[0], other):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_query_statistics_matches_numpy_with_multiplicities():

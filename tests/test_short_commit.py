@@ -485,8 +485,11 @@ def test_the_turn_is_chosen_at_the_held_speed(monkeypatch):
             allowed = np.where(np.isfinite(cost) & (lam == best), cost, np.inf)
             assert diag.chosen == int(np.argmin(allowed))
             # only the held speed's candidates and the chosen turn's are scored, each to the cost
-            # it has when every feasible candidate is scored
-            np.testing.assert_array_equal(diag.candidate_cost, allowed)
+            # it has when every feasible candidate is scored; of the chosen turn's, those left
+            # unscored (companion.core.scoring's bounds) cost more than the chosen one
+            scored = np.isfinite(diag.candidate_cost)
+            np.testing.assert_array_equal(diag.candidate_cost[scored], allowed[scored])
+            assert (allowed[~scored & np.isfinite(allowed)] > allowed[diag.chosen]).all()
             seen["checked"] += 1
             seen["differs"] += int(diag.chosen != d_ref.chosen)
         return sp, diag

@@ -177,6 +177,44 @@ class DistanceStatistic(NamedTuple):
     d_des: float
 
 
+class QueryScratch(NamedTuple):
+    """Working memory of :func:`boundary_queries`, one slice per chunk of blocks (T chunks, run
+    in parallel), each flat and viewed per block: the block's transposed points vx, vy (M, B) and
+    segments seg (3, M-1, B) float32, the nearest so far best, best_r (2, K, B) float32 (K the
+    most query points per call), the block's r0, weights and progress terms r0, wf, e (T, B) float64, and the progress
+    partial sums e_part (blocks, K) and r_part (blocks,) float64. Allocated once by :func:`query_scratch`."""
+
+    vx: np.ndarray
+    vy: np.ndarray
+    seg: np.ndarray
+    best: np.ndarray
+    best_r: np.ndarray
+    r0: np.ndarray
+    wf: np.ndarray
+    e: np.ndarray
+    e_part: np.ndarray
+    r_part: np.ndarray
+
+
+def query_scratch(n: int, m: int, k: int, chunks: int) -> QueryScratch:
+    """Scratch for ``n`` hypotheses of ``m`` points, up to ``k`` query points per call, split in
+    ``chunks`` parallel chunks (numba's thread pool size: one per thread)."""
+    t, b = max(chunks, 1), _BLOCK
+    blocks = max((n + _BLOCK - 1) // _BLOCK, 1)
+    return QueryScratch(
+        np.empty((t, m * b), np.float32),
+        np.empty((t, m * b), np.float32),
+        np.empty((t, 3 * max(m - 1, 1) * b), np.float32),
+        np.empty((t, 2 * k * b), np.float32),
+        np.empty((t, 2 * k * b), np.float32),
+        np.empty((t, b)),
+        np.empty((t, b)),
+        np.empty((t, b)),
+        np.empty((blocks, k)),
+        np.empty(blocks),
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # random numbers
 
@@ -998,8 +1036,25 @@ def _block_nearest(vx, vy, seg, lqx, lqy, best, best_r) -> int:
     return s_count & 1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _block_reach(vx, vy, lane) -> float:
+    """The largest |coordinate| of a transposed block (vx, vy (M, w) float32), as float64: a
+    running maximum per particle (``lane`` (w,) scratch; the loop vectorises), then over them."""
+    w = vx.shape[1]
+    for b in range(w):
+        lane[b] = 0.0
+    for j in range(vx.shape[0]):
+        rx, ry = vx[j], vy[j]
+        for b in range(w):
+            lane[b] = max(lane[b], abs(rx[b]), abs(ry[b]))
+    r = 0.0
+    for b in range(w):
+        r = max(r, lane[b])
+    return r
+
+
 @njit(cache=True, parallel=True, nogil=True)
-def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
+def boundary_queries(hyp, d_step, q, out_c, out_e_mean, out_bounds, scratch):
     """Distance c_i(p) of eq. (4) for every query point and particle, and the progress e_i(p)
     averaged over the particles.
 
@@ -1012,6 +1067,12 @@ def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
              along each polyline relative to its current nearest point (seg + frac), m. Summed
              per block of particles, eight partial sums each, then over the blocks in order: the
              same result whatever the thread count.
+    out_bounds : (2,) what bounds the costs of positions not queried (companion.core.scoring):
+             the largest |coordinate| of the polylines' float32 points relative to the origin
+             (m), and the weighted mean of the particles' current arc positions seg + frac
+             (summed per block in order, then over the blocks in order).
+    scratch : QueryScratch (:func:`query_scratch`) for at least K query points and U
+             hypotheses: nothing is allocated per block.
 
     Exact brute force over every segment with the arithmetic of ``nearest_on_polyline`` (first
     minimum wins), in float32 on coordinates relative to the origin: within the 10 m planning
@@ -1019,43 +1080,58 @@ def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
     the same float32 operations, so both give identical results. Particles are taken in blocks,
     their segments laid out with the particles along the last axis, so the innermost loop runs
     over the particles of one segment for one query point: branch-free, contiguous, eight
-    float32 lanes per vector instruction. Blocks are split over the threads.
+    float32 lanes per vector instruction. The blocks are dealt round-robin to the scratch's
+    chunks (one per thread), each chunk working in its own slice of the scratch.
     """
     px, py, seg0, frac0, weight = hyp.px, hyp.py, hyp.seg, hyp.frac, hyp.weight
+    s_vx, s_vy, s_seg, s_best, s_best_r = scratch.vx, scratch.vy, scratch.seg, scratch.best, scratch.best_r
+    s_r0, s_wf, s_e, e_part, r_part = scratch.r0, scratch.wf, scratch.e, scratch.e_part, scratch.r_part
     ox, oy = q.ox, q.oy
     n, m = px.shape
     k_count = q.qx.shape[0]
     blocks = (n + _BLOCK - 1) // _BLOCK
+    chunks = s_vx.shape[0]
     lqx = np.empty(k_count, np.float32)
     lqy = np.empty(k_count, np.float32)
     for k in range(k_count):
         lqx[k] = q.qx[k] - ox
         lqy[k] = q.qy[k] - oy
-    e_part = np.empty((blocks, k_count))
-    for blk in prange(blocks):
-        i0 = blk * _BLOCK
-        w = min(n, i0 + _BLOCK) - i0
-        # the block's points relative to the origin, transposed (particles along the last axis),
-        # then per segment its edge vector and 1 / |edge|^2
-        vx = np.empty((m, w), np.float32)
-        vy = np.empty((m, w), np.float32)
-        seg = np.empty((3, m - 1, w), np.float32)
-        best = np.full((2, k_count, w), np.inf, np.float32)
-        best_r = np.zeros((2, k_count, w), np.float32)
-        _transpose_block(px, py, i0, ox, oy, vx, vy)
-        _block_edges(vx, vy, seg)
-        last = _block_nearest(vx, vy, seg, lqx, lqy, best, best_r)
-        r0 = np.empty(w)
-        wf = np.empty(w)
-        for b in range(w):
-            r0[b] = seg0[i0 + b] + frac0[i0 + b]
-            wf[b] = weight[i0 + b]
-        e = np.empty(w)
-        for k in range(k_count):
+    reach_part = np.zeros(chunks)
+    for t in prange(chunks):
+        reach = 0.0
+        for blk in range(t, blocks, chunks):
+            i0 = blk * _BLOCK
+            w = min(n, i0 + _BLOCK) - i0
+            # the block's points relative to the origin, transposed (particles along the last
+            # axis), then per segment its edge vector and 1 / |edge|^2
+            vx = s_vx[t, : m * w].reshape((m, w))
+            vy = s_vy[t, : m * w].reshape((m, w))
+            seg = s_seg[t, : 3 * (m - 1) * w].reshape((3, m - 1, w))
+            best = s_best[t, : 2 * k_count * w].reshape((2, k_count, w))
+            best_r = s_best_r[t, : 2 * k_count * w].reshape((2, k_count, w))
+            for k in range(k_count):
+                for b in range(w):
+                    best[0, k, b] = np.inf
+                    best_r[0, k, b] = 0.0
+            _transpose_block(px, py, i0, ox, oy, vx, vy)
+            _block_edges(vx, vy, seg)
+            last = _block_nearest(vx, vy, seg, lqx, lqy, best, best_r)
+            r0 = s_r0[t, :w]
+            wf = s_wf[t, :w]
+            e = s_e[t, :w]
+            reach = max(reach, _block_reach(vx, vy, e))
+            rsum = 0.0
             for b in range(w):
-                out_c[k, i0 + b] = np.sqrt(best[last, k, b])
-                e[b] = wf[b] * ((best_r[last, k, b] - r0[b]) * d_step)
-            e_part[blk, k] = _lane_sum(e)
+                r0[b] = seg0[i0 + b] + frac0[i0 + b]
+                wf[b] = weight[i0 + b]
+                rsum += wf[b] * r0[b]
+            r_part[blk] = rsum
+            for k in range(k_count):
+                for b in range(w):
+                    out_c[k, i0 + b] = np.sqrt(best[last, k, b])
+                    e[b] = wf[b] * ((best_r[last, k, b] - r0[b]) * d_step)
+                e_part[blk, k] = _lane_sum(e)
+        reach_part[t] = reach
     total = 0
     for i in range(n):
         total += weight[i]
@@ -1064,6 +1140,14 @@ def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
         for blk in range(blocks):
             acc += e_part[blk, k]
         out_e_mean[k] = acc / total
+    reach = 0.0
+    rsum = 0.0
+    for t in range(chunks):
+        reach = max(reach, reach_part[t])
+    for blk in range(blocks):
+        rsum += r_part[blk]
+    out_bounds[0] = reach
+    out_bounds[1] = rsum / total
 
 
 @njit(cache=True, nogil=True)

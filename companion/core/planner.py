@@ -30,7 +30,6 @@ the fallback shift is one sub-step. Costs are evaluated at the planning-step end
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,6 +37,7 @@ import numpy as np
 
 from companion.core import kernels
 from companion.core.config import Params
+from companion.core.scoring import CostEvaluator, PointTerms
 from companion.core.types import Estimate, PlanDiagnostics, Setpoint
 
 _REST_SPEED = 1e-3  # m/s: below this the vehicle is "at rest" and rotate-in-place candidates are added
@@ -142,7 +142,7 @@ class Planner:
         self._yaw_moving = np.repeat(turn, self.n_sub, axis=1)  # (L, S), the same every period
         self._last_yaw = 0.0  # the yaw rate commanded last period (the yaw filter starts from it)
         self._last_speed = 0.0  # the speed commanded last period (planner.rest_speed)
-        self._last_lam = math.nan  # the turn planner.steer_at_hold chose last (a guess for this period's)
+        self._last_lam = math.nan  # the turn chosen last: scored first this period (it prunes the most)
         # certified disks of past readings (planner.memory_m)
         # (centre x, y, radius, odometer and unexplained displacement at the reading)
         self._memory: list[tuple[float, float, float, float, float]] = []
@@ -162,6 +162,14 @@ class Planner:
         # work counters for the benchmark: point-to-boundary queries and the time spent on them
         self.queries = 0
         self.query_seconds = 0.0
+        # eq. (4)'s buffers, sized by the particle count (companion.core.scoring)
+        est = params.estimator
+        self._terms = PointTerms(est.n_particles, 2 * int(round(est.d_hor / est.d_step)) + 1)
+        self.exhaustive = False  # True: score every candidate that can be chosen (no pruning; for checks)
+        # s: the measured delay from a reading's arrival to its setpoint leaving, set by the live
+        # service (its running p99); the certifying disks shrink by latency_margin. 0 in simulate,
+        # lockstep and replay of those: the plans are then exactly those without it.
+        self.latency_s = 0.0
 
     def reset(self) -> None:
         self._prev_v = self._prev_yaw = self._prev_xy = None
@@ -209,8 +217,48 @@ class Planner:
             escape = self._escape(x, y, *disks)
         else:
             disks = kernels.Disks(np.array([x]), np.array([y]), np.array([safe_radius]))
+        if self.latency_s > 0.0:
+            # the setpoint is late: the disks certify the backups shrunk by what the delay can
+            # displace them (latency_margin); the candidates, the escape and the disks kept for
+            # the next periods are the reading's own
+            disks = disks._replace(r=disks.r - self.latency_margin(v, v < _REST_SPEED))
         geometry = kernels.Convergence(x, y, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max)
         return Situation(kernels.Start(x, y, theta, v), safe_radius, line, geometry, disks, escape)
+
+    def latency_margin(self, v: float, at_rest: bool = False) -> float:
+        """How far (m) a reading-to-setpoint delay of ``latency_s`` can move a backup away from
+        where it was certified: each disk's radius shrinks by it, so a late setpoint shrinks the
+        safe disk instead of being a silent risk (companion/DESIGN.md §5).
+
+        The plan starts from the pose of the reading, but its setpoint reaches the vehicle L =
+        latency_s later; meanwhile the vehicle flies the previous setpoint, and every later
+        setpoint is late by the same L (the path is the same, in time shifted by L). At the
+        switch the vehicle is within v_bar L of the planned start (v_bar = min(v + a L, v_max),
+        a = accel_max), its speed within a L and its heading within w L (w = yaw_rate_max).
+        Flown with the same controls from there, the backup's position at any time differs
+        from the planned one by at most the start offset, plus the integral of the speed
+        difference (at most a L over the backup's duration T), plus the heading offset times
+        the path length l (|v' e(th') - v e(th)| <= |v' - v| + v |th' - th|). So the margin is
+
+            L (v_bar + a T + w l),
+
+        with T and l bounded over every backup: with planner.short_commit moving, one control
+        period h then braking at u_sp (T <= h + v_max / u_sp, l <= v_max h + v_max^2 / (2 u_sp));
+        at rest (a turn in place may precede it) or without short_commit (the whole candidate),
+        T <= the horizon S h, and without short_commit l <= v_max S h. A backup inside a disk
+        shrunk by the margin is, so displaced, inside the disk: with a delay the certified set
+        can only shrink (tests/test_latency.py). 0 when latency_s is 0, so the plans are those
+        of a planner without it bit for bit (simulate, lockstep, replay)."""
+        lat = self.latency_s
+        if lat <= 0.0:
+            return 0.0
+        pl, veh = self.params.planner, self.params.vehicle
+        h, v_max, a, u = self.h, veh.v_max, veh.accel_max, pl.u_sp
+        horizon = self.S * h
+        duration = h + v_max / u if (pl.short_commit and not at_rest) else horizon
+        length = v_max * h + v_max * v_max / (2.0 * u) if pl.short_commit else v_max * horizon
+        v_bar = min(max(v, 0.0) + a * lat, v_max)
+        return lat * (v_bar + a * duration + veh.yaw_rate_max * length)
 
     # -----------------------------------------------------------------------------------------
     # candidates
@@ -446,18 +494,31 @@ class Planner:
     # score, select
 
     def score(self, s: Situation, cand: CandidateSet, cert: Certificate, hyp: HypothesisArrays) -> np.ndarray:
-        """Eq. (4) of the candidates in the pool, +inf elsewhere (C,). With planner.steer_at_hold
-        (moving, some candidate that holds its speed feasible) only those that can be chosen."""
+        """Eq. (4) of the candidates in the pool that can be chosen, +inf elsewhere (C,). With
+        planner.steer_at_hold (moving, some candidate that holds its speed feasible) only those
+        of the turn it chooses can be. Candidates are scored lazily (companion.core.scoring):
+        one whose lower bound exceeds a cost already found is never scored (+inf); the choice
+        and every scored cost are those of scoring them all (``self.exhaustive``)."""
         cost = np.full(cand.acc.shape[0], np.inf)
         pool = cert.pool
         if not pool.any():
             return cost
+        ev = self.evaluator(cert.scored.xy, cand.first_dv, hyp)
         hold = pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)
         if self.params.planner.steer_at_hold and not s.at_rest and hold.any():
-            self._steer_at_hold(cost, pool, hold, cand, cert.scored, hyp)
+            self._steer_at_hold(cost, pool, hold, cand, ev)
         else:
-            cost[pool] = self.costs(cert.scored.xy[pool], cand.first_dv[pool], hyp)
+            # the last period's turn first: usually the cheapest, so its cost prunes the most
+            ev.cheapest(cost, pool, pool & (cand.lam == self._last_lam), self.exhaustive)
+            if np.isfinite(cost).any():
+                self._last_lam = cand.lam[np.argmin(cost)]  # only the next period's first guess
         return cost
+
+    def evaluator(self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays) -> CostEvaluator:
+        """Eq. (4) of the paths xy (C, S+1, 2) on demand: the positions it sums over are the
+        ends of the planning steps."""
+        pts = xy[:, self.n_sub :: self.n_sub][:, : self.params.planner.j_max]  # (C, j_max, 2)
+        return CostEvaluator(self, pts, first_dv, hyp, (float(xy[0, 0, 0]), float(xy[0, 0, 1])), self._terms)
 
     def _steer_at_hold(
         self,
@@ -465,24 +526,19 @@ class Planner:
         pool: np.ndarray,
         hold: np.ndarray,
         cand: CandidateSet,
-        paths: Paths,
-        hyp: HypothesisArrays,
+        ev: CostEvaluator,
     ) -> None:
         """planner.steer_at_hold: the turn is the one eq. (4) prefers among the feasible
         candidates that hold the speed (``hold``), the first-step change then the best feasible
         one with that turn, so which changes of speed the noisy reading's disk allows no longer
         swings the turn. Only those candidates are scored (each candidate's cost is its own,
         whatever else is scored with it); the feasible ones with other turns keep an infinite
-        cost. The other changes of the last period's turn are scored with the held ones (usually
-        the turn is kept, and one call of the cost kernel costs less than two)."""
-        guess = pool & ~hold & (cand.lam == self._last_lam)
-        first = hold | guess
-        cost[first] = self.costs(paths.xy[first], cand.first_dv[first], hyp)
+        cost. The last period's turn is scored first (usually the turn is kept, and its cost
+        then prunes the most)."""
+        ev.cheapest(cost, hold, hold & (cand.lam == self._last_lam), self.exhaustive)
         lam = cand.lam[hold][np.argmin(cost[hold])]
-        cost[first & (cand.lam != lam)] = np.inf
-        rest = pool & ~first & (cand.lam == lam)
-        if rest.any():
-            cost[rest] = self.costs(paths.xy[rest], cand.first_dv[rest], hyp)
+        cost[cand.lam != lam] = np.inf
+        ev.cheapest(cost, pool & (cand.lam == lam), np.zeros_like(pool), self.exhaustive)
         self._last_lam = lam
 
     @staticmethod
@@ -524,6 +580,7 @@ class Planner:
             chosen_path=chosen_path,
             fallback=chosen < 0,
             recovery=cert.recovery,
+            latency_s=self.latency_s,
         )
         return setpoint, diag
 
@@ -617,50 +674,11 @@ class Planner:
     # eq. (4)
 
     def costs(self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays) -> np.ndarray:
-        """Eq. (4) for candidate paths xy (C, S+1, 2) with first-step speed changes (C,)."""
-        pl = self.params.planner
-        pts = xy[:, self.n_sub :: self.n_sub][:, : pl.j_max]  # (C, j_max, 2): the ends of the planning steps
-        # distinct positions (a trajectory at rest repeats its last one); as complex numbers the
-        # sort is the same lexicographic (x, y) order as np.unique(axis=0), several times faster
-        flat = np.ascontiguousarray(pts).reshape(-1, 2).view(np.complex128).reshape(-1)
-        uniq_c, inverse = np.unique(flat, return_inverse=True)
-        uniq = uniq_c.view(np.float64).reshape(-1, 2)
-        inverse = inverse.reshape(-1)
-        n = hyp.px.shape[0]
-        k = uniq.shape[0]
-        rep, weight = hyp.representatives, hyp.counts
-        if rep.size == n:
-            px, py, seg, frac = hyp.px, hyp.py, hyp.seg, hyp.frac
-        else:
-            px, py, seg, frac = hyp.px[rep], hyp.py[rep], hyp.seg[rep], hyp.frac[rep]
-        c = np.empty((k, rep.size), dtype=np.float32)
-        progress = np.empty(k)
-        ox, oy = xy[0, 0]  # every candidate starts at the vehicle: the queries' local origin
-        queries = kernels.Queries(
-            np.ascontiguousarray(uniq[:, 0]), np.ascontiguousarray(uniq[:, 1]), float(ox), float(oy)
-        )
-        t0 = time.perf_counter()
-        self.kern.boundary_queries(
-            kernels.Distinct(px, py, seg, frac, weight), self.params.estimator.d_step, queries, c, progress
-        )
-        self.query_seconds += time.perf_counter() - t0
-        self.queries += k * rep.size
-        if pl.distance_quantile is not None:
-            mode, kq = kernels.DIST_QUANTILE, min(int(pl.distance_quantile * (n - 1)), n - 1)
-        else:
-            mode, kq = (kernels.DIST_MIN_MEAN if pl.distance_cost == "paper" else kernels.DIST_ABS_MEAN), -1
-        dist = np.empty(k)
-        self.kern.query_statistics(c, weight, kernels.DistanceStatistic(mode, kq, pl.d_des), dist)
-        if mode == kernels.DIST_QUANTILE:
-            dist_term = (
-                -pl.gamma1 * np.minimum(dist, pl.d_des)
-                if pl.distance_cost == "paper"
-                else pl.gamma1 * np.abs(dist - pl.d_des)
-            )
-        else:
-            dist_term = (-pl.gamma1 if mode == kernels.DIST_MIN_MEAN else pl.gamma1) * dist
-        per_point = (-progress + dist_term)[inverse].reshape(pts.shape[0], pts.shape[1])
-        return per_point.sum(axis=1) - pl.gamma2 * first_dv / pl.dt_plan
+        """Eq. (4) for candidate paths xy (C, S+1, 2) with first-step speed changes (C,), every one."""
+        cost = np.full(xy.shape[0], np.inf)
+        every = np.ones(xy.shape[0], dtype=np.bool_)
+        self.evaluator(xy, first_dv, hyp).cheapest(cost, every, every, exhaustive=True)
+        return cost
 
 
 @dataclass

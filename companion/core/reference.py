@@ -361,9 +361,10 @@ def _in_kernel_order(e, weight):
     return acc / int(weight.sum())
 
 
-def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
+def boundary_queries(hyp, d_step, q, out_c, out_e_mean, out_bounds, scratch=None):
     """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time, and
-    its order of additions for the mean progress: the same results bit for bit."""
+    its order of additions for the mean progress and the mean arc position: the same results
+    bit for bit (``scratch`` is the kernel's working memory, not needed here)."""
     px, py, seg0, frac0, weight = hyp
     qx, qy, ox, oy = q
     f4 = np.float32
@@ -384,6 +385,11 @@ def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
         out_c[k] = np.sqrt(d2[rows, j])
         e[k] = weight * ((j.astype(f4) + t[rows, j] - r0) * d_step)
     out_e_mean[:] = _in_kernel_order(e, weight)
+    f4_pts = np.concatenate([(px - ox).astype(f4).ravel(), (py - oy).astype(f4).ravel()])
+    out_bounds[0] = float(np.abs(f4_pts).max()) if f4_pts.size else 0.0
+    # per block of particles in index order, then the blocks in order
+    parts = [_in_order_sum((weight * r0)[i0 : i0 + _k._BLOCK]) for i0 in range(0, px.shape[0], _k._BLOCK)]
+    out_bounds[1] = _in_order_sum(parts) / int(weight.sum())
 
 
 def query_statistics(c, weight, stat, out_dist):

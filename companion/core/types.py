@@ -72,13 +72,14 @@ class PlanDiagnostics:
     line_angle: float  # rad, map-frame angle of the convergence dividing line (theta + mean alpha)
     candidate_first_dv: np.ndarray  # (C,) m/s, speed change over the first planning step
     candidate_lambda: np.ndarray  # (C,) Lambda of eq. (8) (NaN for rotate-in-place/recovery)
-    candidate_cost: np.ndarray  # (C,) eq. (4) cost, +inf where infeasible
+    candidate_cost: np.ndarray  # (C,) eq. (4) cost, +inf where infeasible or not scored (cannot be chosen)
     candidate_feasible: np.ndarray  # (C,) bool
     candidate_paths: np.ndarray  # (C, S, 2) m, planned positions at the path samples
     chosen: int  # index into candidates, -1 when the fallback was used
     chosen_path: np.ndarray  # (S', 2) m, the trajectory being executed
     fallback: bool  # no candidate feasible: previous trajectory shifted by one period
     recovery: bool  # the recovery move was used
+    latency_s: float = 0.0  # s, the reading-to-setpoint delay the safe disks accounted for (Planner.latency_margin)
 
 
 @dataclass
