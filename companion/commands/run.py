@@ -76,6 +76,13 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by ``run`` and ``demo`` (identity, timeouts, logging)."""
     add_profile_arguments(p)
     p.add_argument("--land-on-exit", action="store_true", help="copters: land when the service stops")
+    p.add_argument(
+        "--no-latency-margin",
+        dest="latency_margin",
+        action="store_false",
+        help="do not shrink the planner's safe disks by the measured reading-to-setpoint delay (default: "
+        "by what its running p99 lets the vehicle move; never in lockstep)",
+    )
     p.add_argument("--sysid", type=int, default=None, help="our MAVLink system id (default: the target system's)")
     p.add_argument("--compid", type=int, default=mc.COMPANION_COMPONENT_ID, help="our component id (default 191)")
     p.add_argument(
@@ -240,6 +247,7 @@ def service_config(args, *, target_system: int, vehicle: str, engage: bool) -> S
         vehicle=vehicle,
         altitude_m=getattr(args, "altitude", 3.0),
         land_on_exit=bool(getattr(args, "land_on_exit", False)),
+        latency_margin=bool(getattr(args, "latency_margin", True)),
     )
 
 

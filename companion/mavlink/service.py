@@ -106,7 +106,14 @@ class ServiceConfig:
     # no automatic cyclic GC while the loop runs: the due collection runs in its idle time, after a
     # setpoint is written (companion.mavlink.realtime.HotPathGC)
     manage_gc: bool = True
+    # the planner's safe disks shrink by what the measured reading-to-setpoint delay (the running
+    # p99 of service_latency_ms, once LATENCY_MIN_SAMPLES are in) lets the vehicle move
+    # (Planner.latency_margin); never in lockstep, whose setpoints must not depend on timing
+    latency_margin: bool = True
 
+
+LATENCY_MIN_SAMPLES = 20  # setpoints before the measured delay enters the planner's margin
+LATENCY_EVERY = 10  # setpoints between updates of it
 
 # lockstep: the longest wait for the pose of a reading's time_boot_ms (a lockstep SITL sends both in one
 # flush, so this is a guard: pairing a reading with an older pose would make the run depend on timing)
@@ -659,6 +666,8 @@ class CompanionService:
         st.updates += 1
         st.setpoints += 1
         st.service_latency_ms.add((done - r.received_s) * 1e3)
+        if self.config.latency_margin and not self.config.lockstep and st.updates % LATENCY_EVERY == 0:
+            self._account_latency()
         upd = result.timings_ms.get("update") if result.timings_ms else None
         if upd is not None:
             st.update_ms.add(float(upd))
@@ -671,6 +680,17 @@ class CompanionService:
             self.log.on_step(meas, pose, result, truth, state)
         if self.on_step_cb is not None:
             self.on_step_cb(meas, pose, result, state, truth)
+
+    def _account_latency(self) -> None:
+        """Give the planner the running p99 of reading arrival -> setpoint written (s), which its
+        safe disks then account for (Planner.latency_margin); the plan messages record it, so
+        ``replay --verify`` plans with the same."""
+        planner = getattr(self.controller, "planner", None)
+        hist = self.stats.service_latency_ms
+        if planner is not None and len(hist) >= LATENCY_MIN_SAMPLES:
+            p99 = hist.percentile(99.0)
+            if math.isfinite(p99):
+                planner.latency_s = max(p99, 0.0) * 1e-3
 
     def _send_zero(self, tbm: int | None, now: float) -> None:
         if tbm is None or not self.link.vehicle_seen:

@@ -229,6 +229,8 @@ def messages_from_step(
                     "recovery": bool(plan.recovery),
                     "chosen_path": chosen_full,
                     "candidates": cand,
+                    # only when the live service set a delay: replay --verify plans with it
+                    **({"latency_s": float(plan.latency_s)} if plan.latency_s > 0.0 else {}),
                 },
             )
         )

@@ -174,6 +174,10 @@ def verify(
                     ctrl.reset()
                     resets += 1
                 meas, pose = _measurement(s_msg), _pose(p_msg)
+                planner = getattr(ctrl, "planner", None)
+                if planner is not None:
+                    # a live run's planner shrank its disks by the measured delay: plan with the same
+                    planner.latency_s = float(got["plan"].decode().get("latency_s", 0.0)) if got["plan"] else 0.0
                 res = ctrl.step(meas, pose)
                 mine = {
                     "v": res.setpoint.v,
