@@ -270,6 +270,17 @@ def test_convergence_constraint_semantics():
     assert not maxd.any()
 
 
+def _boundary_queries(kern, distinct, d_step, queries, c, e_mean, chunks=1, rows=None):
+    """prepare_queries then boundary_queries of backend ``kern`` (buffers for ``rows`` >= K query
+    points in ``chunks`` chunks); returns the bounds prepare_queries reports."""
+    n, m = distinct.px.shape
+    prep, scratch = kernels.query_buffers(n, m, rows or queries.qx.shape[0], chunks)
+    bounds = np.empty(2)
+    kern.prepare_queries(distinct, queries.ox, queries.oy, prep, bounds)
+    kern.boundary_queries(prep._replace(n=n), d_step, queries, c, e_mean, scratch)
+    return bounds
+
+
 def _query_case(rng, n=30, m=11, k=7, offset=(0.0, 0.0)):
     px = np.cumsum(rng.uniform(0.1, 0.3, size=(n, m)), axis=1) + offset[0]
     py = rng.normal(scale=0.2, size=(n, m)) + rng.normal(size=(n, 1)) + offset[1]
@@ -287,14 +298,13 @@ def test_boundary_queries_match_float64_to_float32_accuracy(offset):
     px, py, seg0, frac0, q = _query_case(np.random.default_rng(3), offset=offset)
     c = np.empty((7, 30), dtype=np.float32)
     e_mean = np.empty(7)
-    kernels.boundary_queries(
+    _boundary_queries(
+        kernels,
         kernels.Distinct(px, py, seg0, frac0, np.ones(30, dtype=np.int64)),
         0.2,
         kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), offset[0], offset[1]),
         c,
         e_mean,
-        np.empty(2),
-        kernels.query_scratch(30, 11, 7, 1),
     )
     for k in range(7):  # float64: the nearest point of every polyline, then its arc advance
         d2, j, t = reference.nearest_many(px, py, q[k, 0], q[k, 1])
@@ -310,16 +320,12 @@ def test_boundary_queries_weight_the_mean_progress_by_multiplicity():
     c = np.empty((5, 700), dtype=np.float32)
     e_mean = np.empty(5)
     queries = kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), 1.0, 0.0)
-    bounds = np.empty(2)
-    kernels.boundary_queries(
-        kernels.Distinct(px, py, seg0, frac0, w), 0.2, queries, c, e_mean, bounds, kernels.query_scratch(700, 11, 5, 2)
-    )
+    bounds = _boundary_queries(kernels, kernels.Distinct(px, py, seg0, frac0, w), 0.2, queries, c, e_mean, chunks=2)
     rep = np.repeat(np.arange(700), w)
     c_full = np.empty((5, rep.size), dtype=np.float32)
     e_full = np.empty(5)
-    bounds_full = np.empty(2)
     full = kernels.Distinct(px[rep], py[rep], seg0[rep], frac0[rep], np.ones(rep.size, dtype=np.int64))
-    kernels.boundary_queries(full, 0.2, queries, c_full, e_full, bounds_full, kernels.query_scratch(rep.size, 11, 5, 1))
+    bounds_full = _boundary_queries(kernels, full, 0.2, queries, c_full, e_full)
     np.testing.assert_array_equal(c_full, c[:, rep])
     np.testing.assert_allclose(e_mean, e_full, rtol=1e-12, atol=1e-12)
     # the bounds: the polylines' reach from the origin and the particles' mean arc position
@@ -347,15 +353,15 @@ def test_boundary_queries_equal_the_reference_bit_for_bit():
     for kern, chunks in ((kernels, 1), (kernels, 3), (reference, 1)):  # and whatever the chunks (threads)
         c = np.empty((k, n), dtype=np.float32)
         e_mean = np.empty(k)
-        bounds = np.empty(2)
-        kern.boundary_queries(
+        bounds = _boundary_queries(
+            kern,
             kernels.Distinct(px, py, seg0, frac0, weight),
             0.2,
             kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), 3.1, -0.9),
             c,
             e_mean,
-            bounds,
-            kernels.query_scratch(n, m, k + 3, chunks),  # the scratch may be taller than needed
+            chunks=chunks,
+            rows=k + 3,  # the scratch may be taller than needed
         )
         out.append((c, e_mean, bounds))
     for other in out[1:]:

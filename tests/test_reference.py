@@ -73,7 +73,8 @@ def test_warm_up_compiles_every_kernel_it_needs():
         "from companion.core.controller import warm_up\n"
         "warm_up(Params())\n"
         "names = ['init_hypotheses', 'update_hypotheses', 'resample_hypotheses', 'rollout', 'rollout_rows',"
-        " 'filter_profiles', 'check_safe_union', 'check_safe_inward', 'check_convergence', 'boundary_queries',"
+        " 'filter_profiles', 'check_safe_union', 'check_safe_inward', 'check_convergence', 'prepare_queries',"
+        " 'boundary_queries',"
         " 'query_statistics', 'likelihood_cdf', 'systematic_sources', 'particle_summary']\n"
         "print(json.dumps({n: len(getattr(kernels, n).signatures) for n in names}))\n"
     )

@@ -140,7 +140,7 @@ def test_the_buffers_are_allocated_once():
     def watched(self, *args):
         out = plan(self, *args)
         t = self._terms
-        seen.append((t.c.ctypes.data, t.scratch.vx.ctypes.data, t.scratch.best.ctypes.data))
+        seen.append((t.c.ctypes.data, t.prepared.vx.ctypes.data, t.scratch.best.ctypes.data))
         assert t.c.shape == (scoring.QUERY_ROWS, 200) and t.scratch.best.shape[-1] == 2 * scoring.QUERY_ROWS * 256
         return out
 
@@ -152,6 +152,7 @@ def test_the_buffers_are_allocated_once():
     assert len(seen) > 20 and len(set(seen)) == 1
 
 
-def test_query_scratch_is_sized_for_blocks_and_chunks():
-    s = kernels.query_scratch(1000, 21, 64, 2)
-    assert s.vx.shape == (2, 21 * 256) and s.e_part.shape == (4, 64) and s.r_part.shape == (4,)
+def test_query_buffers_are_sized_for_blocks_and_chunks():
+    prep, s = kernels.query_buffers(1000, 21, 64, 2)
+    assert prep.vx.shape == (4, 21, 256) and prep.r0.shape == (4, 256)
+    assert s.seg.shape == (2, 3, 20, 256) and s.best.shape == (2, 2 * 64 * 256) and s.e_part.shape == (4, 64)

@@ -177,42 +177,59 @@ class DistanceStatistic(NamedTuple):
     d_des: float
 
 
-class QueryScratch(NamedTuple):
-    """Working memory of :func:`boundary_queries`, one slice per chunk of blocks (T chunks, run
-    in parallel), each flat and viewed per block: the block's transposed points vx, vy (M, B) and
-    segments seg (3, M-1, B) float32, the nearest so far best, best_r (2, K, B) float32 (K the
-    most query points per call), the block's r0, weights and progress terms r0, wf, e (T, B) float64, and the progress
-    partial sums e_part (blocks, K) and r_part (blocks,) float64. Allocated once by :func:`query_scratch`."""
+class PreparedHypotheses(NamedTuple):
+    """The distinct hypotheses laid out once per period for the boundary queries
+    (:func:`prepare_queries`), in blocks of B particles (the last one padded with zero-length
+    segments at the origin): the points relative to the query origin, transposed (particles
+    along the last axis), vx, vy (blocks, M, B) float32; each particle's current arc position
+    seg + frac, r0, and multiplicity, wf, (blocks, B) float64; and how many
+    particles are laid out, n. The arrays have the planner's capacity; ``n`` says what is used.
+    (The segments are derived from the points again by every query call, into its scratch:
+    storing them too would more than double what each call reads, at 100,000 particles from
+    main memory.)"""
 
     vx: np.ndarray
     vy: np.ndarray
+    r0: np.ndarray
+    wf: np.ndarray
+    n: int
+
+
+class QueryScratch(NamedTuple):
+    """Working memory of :func:`boundary_queries`, one slice per chunk of blocks (T chunks, run in
+    parallel): the block's segments, edge vectors and 1 / |edge|^2 (0 for a zero-length one),
+    seg (T, 3, M-1, B) float32, the nearest so far, best and best_r (T, 2 K B) float32 (viewed
+    (2, K, B); K the most query points per call), the block's progress terms e (T, B) float64;
+    and per block the progress partial sums e_part (blocks, K) float64. Allocated once
+    (:func:`query_buffers`)."""
+
     seg: np.ndarray
     best: np.ndarray
     best_r: np.ndarray
-    r0: np.ndarray
-    wf: np.ndarray
     e: np.ndarray
     e_part: np.ndarray
-    r_part: np.ndarray
 
 
-def query_scratch(n: int, m: int, k: int, chunks: int) -> QueryScratch:
-    """Scratch for ``n`` hypotheses of ``m`` points, up to ``k`` query points per call, split in
-    ``chunks`` parallel chunks (numba's thread pool size: one per thread)."""
+def query_buffers(n: int, m: int, k: int, chunks: int) -> tuple[PreparedHypotheses, QueryScratch]:
+    """The layout and the scratch for up to ``n`` hypotheses of ``m`` points and ``k`` query
+    points per call, in ``chunks`` parallel chunks (numba's thread pool size: one per thread)."""
     t, b = max(chunks, 1), _BLOCK
     blocks = max((n + _BLOCK - 1) // _BLOCK, 1)
-    return QueryScratch(
-        np.empty((t, m * b), np.float32),
-        np.empty((t, m * b), np.float32),
-        np.empty((t, 3 * max(m - 1, 1) * b), np.float32),
+    prep = PreparedHypotheses(
+        np.zeros((blocks, m, b), np.float32),
+        np.zeros((blocks, m, b), np.float32),
+        np.zeros((blocks, b)),
+        np.zeros((blocks, b)),
+        0,
+    )
+    scratch = QueryScratch(
+        np.empty((t, 3, max(m - 1, 1), b), np.float32),
         np.empty((t, 2 * k * b), np.float32),
         np.empty((t, 2 * k * b), np.float32),
-        np.empty((t, b)),
-        np.empty((t, b)),
         np.empty((t, b)),
         np.empty((blocks, k)),
-        np.empty(blocks),
     )
+    return prep, scratch
 
 
 # ---------------------------------------------------------------------------------------------
@@ -384,12 +401,19 @@ def nearest_on_polyline(xs: np.ndarray, ys: np.ndarray, qx: float, qy: float) ->
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _transpose_block(px, py, i0, ox, oy, out_x, out_y):
-    """Points of particles i0 .. i0 + w - 1 relative to (ox, oy), transposed into ``out_x``,
-    ``out_y`` (M, w) of the caller's dtype: the particles along the last axis, the vector lanes."""
-    m, w = out_x.shape
-    for j in range(m):  # written row by row (read down the columns): twice as fast as row-major reads
-        for b in range(w):
+def _transpose_block(px, py, i0, w, ox, oy, out_x, out_y):
+    """Points of particles i0 .. i0 + w - 1 relative to (ox, oy), transposed into the first w
+    columns of ``out_x``, ``out_y`` (M, >= w) of the caller's dtype: the particles along the
+    last axis, the vector lanes."""
+    m = out_x.shape[0]
+    body = w - w % 8
+    for b0 in range(0, body, 8):  # eight particles at a time: their rows stay in L1 while each is read
+        for j in range(m):
+            for u in range(8):
+                out_x[j, b0 + u] = px[i0 + b0 + u, j] - ox
+                out_y[j, b0 + u] = py[i0 + b0 + u, j] - oy
+    for b in range(body, w):
+        for j in range(m):
             out_x[j, b] = px[i0 + b, j] - ox
             out_y[j, b] = py[i0 + b, j] - oy
 
@@ -489,7 +513,7 @@ def _nearest_block(px, py, i0, w, qx, qy):
     m = px.shape[1]
     vx = np.empty((m, w))
     vy = np.empty((m, w))
-    _transpose_block(px, py, i0, 0.0, 0.0, vx, vy)
+    _transpose_block(px, py, i0, w, 0.0, 0.0, vx, vy)
     # segment 0 as the first nearest (a NaN query keeps it, as nearest_on_polyline does), then
     # the nearest so far in two buffers that the segments read and write in turn, selected in
     # registers and stored unconditionally (no masked stores: see boundary_queries)
@@ -1036,42 +1060,80 @@ def _block_nearest(vx, vy, seg, lqx, lqy, best, best_r) -> int:
     return s_count & 1
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _block_reach(vx, vy, lane) -> float:
-    """The largest |coordinate| of a transposed block (vx, vy (M, w) float32), as float64: a
-    running maximum per particle (``lane`` (w,) scratch; the loop vectorises), then over them."""
-    w = vx.shape[1]
-    for b in range(w):
-        lane[b] = 0.0
-    for j in range(vx.shape[0]):
-        rx, ry = vx[j], vy[j]
+@njit(cache=True, parallel=True, nogil=True)
+def prepare_queries(hyp, ox, oy, prep, out_bounds):
+    """Lay the distinct hypotheses ``hyp`` (Distinct, U of them) out for :func:`boundary_queries`
+    relative to the origin (ox, oy), into ``prep`` (PreparedHypotheses of capacity >= U; its
+    ``n`` is the caller's to set): the same float32 points and segments every query of the
+    period reads, computed once.
+
+    out_bounds : (2,) what bounds the costs of positions not queried (companion.core.scoring):
+             the largest |coordinate| of the float32 points relative to the origin (m), and the
+             weighted mean of the particles' current arc positions seg + frac (summed per block
+             in order, then over the blocks in order).
+    """
+    px, py, seg0, frac0, weight = hyp.px, hyp.py, hyp.seg, hyp.frac, hyp.weight
+    p_vx, p_vy, p_r0, p_wf = prep.vx, prep.vy, prep.r0, prep.wf
+    n, m = px.shape
+    blocks = (n + _BLOCK - 1) // _BLOCK
+    reach_part = np.zeros(blocks)
+    r_part = np.zeros(blocks)
+    for blk in prange(blocks):
+        i0 = blk * _BLOCK
+        w = min(n, i0 + _BLOCK) - i0
+        vx, vy, r0, wf = p_vx[blk], p_vy[blk], p_r0[blk], p_wf[blk]
+        _transpose_block(px, py, i0, w, ox, oy, vx, vy)
+        for j in range(m):  # padding: zero-length segments at the origin, weight 0
+            for b in range(w, _BLOCK):
+                vx[j, b] = 0.0
+                vy[j, b] = 0.0
+        reach = 0.0
+        rsum = 0.0
+        for b in range(_BLOCK):
+            r0[b] = seg0[i0 + b] + frac0[i0 + b] if b < w else 0.0
+            wf[b] = weight[i0 + b] if b < w else 0.0
         for b in range(w):
-            lane[b] = max(lane[b], abs(rx[b]), abs(ry[b]))
-    r = 0.0
-    for b in range(w):
-        r = max(r, lane[b])
-    return r
+            rsum += wf[b] * r0[b]
+        lane = np.zeros(_BLOCK, np.float32)  # the running maximum per particle
+        for j in range(m):
+            rx, ry = vx[j], vy[j]
+            for b in range(_BLOCK):  # selects only: the loop vectorises
+                ax_, ay_ = abs(rx[b]), abs(ry[b])
+                a = ax_ if ax_ > ay_ else ay_
+                lane[b] = lane[b] if lane[b] > a else a
+        for b in range(_BLOCK):
+            reach = max(reach, float(lane[b]))
+        reach_part[blk] = reach
+        r_part[blk] = rsum
+    total = 0
+    for i in range(n):
+        total += weight[i]
+    reach = 0.0
+    rsum = 0.0
+    for blk in range(blocks):
+        reach = max(reach, reach_part[blk])
+        rsum += r_part[blk]
+    out_bounds[0] = reach
+    out_bounds[1] = rsum / total
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def boundary_queries(hyp, d_step, q, out_c, out_e_mean, out_bounds, scratch):
+def boundary_queries(prep, d_step, q, out_c, out_e_mean, scratch):
     """Distance c_i(p) of eq. (4) for every query point and particle, and the progress e_i(p)
     averaged over the particles.
 
-    hyp    : Distinct, the distinct hypotheses with their multiplicities (weights sum to the
-             particle count).
+    prep   : PreparedHypotheses (:func:`prepare_queries`), the distinct hypotheses with their
+             multiplicities (weights sum to the particle count), laid out relative to the
+             queries' origin.
     q      : Queries, the points (K,) (distinct planned positions, map frame, m) and the local
-             origin (the vehicle position): the arithmetic is float32 relative to it.
+             origin (the vehicle position, the one ``prep`` was laid out for): the arithmetic is
+             float32 relative to it.
     out_c  : (K, U) float32 distance from each query point to each hypothesis' polyline, m.
     out_e_mean : (K,) weighted mean over the particles of the arc advance of the nearest point
              along each polyline relative to its current nearest point (seg + frac), m. Summed
              per block of particles, eight partial sums each, then over the blocks in order: the
              same result whatever the thread count.
-    out_bounds : (2,) what bounds the costs of positions not queried (companion.core.scoring):
-             the largest |coordinate| of the polylines' float32 points relative to the origin
-             (m), and the weighted mean of the particles' current arc positions seg + frac
-             (summed per block in order, then over the blocks in order).
-    scratch : QueryScratch (:func:`query_scratch`) for at least K query points and U
+    scratch : QueryScratch (:func:`query_buffers`) for at least K query points and U
              hypotheses: nothing is allocated per block.
 
     Exact brute force over every segment with the arithmetic of ``nearest_on_polyline`` (first
@@ -1081,73 +1143,47 @@ def boundary_queries(hyp, d_step, q, out_c, out_e_mean, out_bounds, scratch):
     their segments laid out with the particles along the last axis, so the innermost loop runs
     over the particles of one segment for one query point: branch-free, contiguous, eight
     float32 lanes per vector instruction. The blocks are dealt round-robin to the scratch's
-    chunks (one per thread), each chunk working in its own slice of the scratch.
+    chunks (one per thread), each working in its own slice of the scratch.
     """
-    px, py, seg0, frac0, weight = hyp.px, hyp.py, hyp.seg, hyp.frac, hyp.weight
-    s_vx, s_vy, s_seg, s_best, s_best_r = scratch.vx, scratch.vy, scratch.seg, scratch.best, scratch.best_r
-    s_r0, s_wf, s_e, e_part, r_part = scratch.r0, scratch.wf, scratch.e, scratch.e_part, scratch.r_part
-    ox, oy = q.ox, q.oy
-    n, m = px.shape
+    p_vx, p_vy, p_r0, p_wf, n = prep.vx, prep.vy, prep.r0, prep.wf, prep.n
+    s_seg, s_best, s_best_r, s_e, e_part = scratch.seg, scratch.best, scratch.best_r, scratch.e, scratch.e_part
     k_count = q.qx.shape[0]
     blocks = (n + _BLOCK - 1) // _BLOCK
-    chunks = s_vx.shape[0]
+    chunks = s_best.shape[0]
     lqx = np.empty(k_count, np.float32)
     lqy = np.empty(k_count, np.float32)
     for k in range(k_count):
-        lqx[k] = q.qx[k] - ox
-        lqy[k] = q.qy[k] - oy
-    reach_part = np.zeros(chunks)
+        lqx[k] = q.qx[k] - q.ox
+        lqy[k] = q.qy[k] - q.oy
     for t in prange(chunks):
-        reach = 0.0
         for blk in range(t, blocks, chunks):
             i0 = blk * _BLOCK
             w = min(n, i0 + _BLOCK) - i0
-            # the block's points relative to the origin, transposed (particles along the last
-            # axis), then per segment its edge vector and 1 / |edge|^2
-            vx = s_vx[t, : m * w].reshape((m, w))
-            vy = s_vy[t, : m * w].reshape((m, w))
-            seg = s_seg[t, : 3 * (m - 1) * w].reshape((3, m - 1, w))
-            best = s_best[t, : 2 * k_count * w].reshape((2, k_count, w))
-            best_r = s_best_r[t, : 2 * k_count * w].reshape((2, k_count, w))
+            best = s_best[t, : 2 * k_count * _BLOCK].reshape((2, k_count, _BLOCK))
+            best_r = s_best_r[t, : 2 * k_count * _BLOCK].reshape((2, k_count, _BLOCK))
             for k in range(k_count):
-                for b in range(w):
+                for b in range(_BLOCK):
                     best[0, k, b] = np.inf
                     best_r[0, k, b] = 0.0
-            _transpose_block(px, py, i0, ox, oy, vx, vy)
+            vx, vy, seg = p_vx[blk], p_vy[blk], s_seg[t]
             _block_edges(vx, vy, seg)
             last = _block_nearest(vx, vy, seg, lqx, lqy, best, best_r)
-            r0 = s_r0[t, :w]
-            wf = s_wf[t, :w]
+            r0, wf = p_r0[blk], p_wf[blk]
             e = s_e[t, :w]
-            reach = max(reach, _block_reach(vx, vy, e))
-            rsum = 0.0
-            for b in range(w):
-                r0[b] = seg0[i0 + b] + frac0[i0 + b]
-                wf[b] = weight[i0 + b]
-                rsum += wf[b] * r0[b]
-            r_part[blk] = rsum
             for k in range(k_count):
                 for b in range(w):
                     out_c[k, i0 + b] = np.sqrt(best[last, k, b])
                     e[b] = wf[b] * ((best_r[last, k, b] - r0[b]) * d_step)
                 e_part[blk, k] = _lane_sum(e)
-        reach_part[t] = reach
-    total = 0
-    for i in range(n):
-        total += weight[i]
+    total = 0.0
+    for blk in range(blocks):
+        for b in range(min(n, (blk + 1) * _BLOCK) - blk * _BLOCK):
+            total += p_wf[blk, b]
     for k in range(k_count):
         acc = 0.0
         for blk in range(blocks):
             acc += e_part[blk, k]
         out_e_mean[k] = acc / total
-    reach = 0.0
-    rsum = 0.0
-    for t in range(chunks):
-        reach = max(reach, reach_part[t])
-    for blk in range(blocks):
-        rsum += r_part[blk]
-    out_bounds[0] = reach
-    out_bounds[1] = rsum / total
 
 
 @njit(cache=True, nogil=True)

@@ -143,6 +143,7 @@ class Planner:
         self._last_yaw = 0.0  # the yaw rate commanded last period (the yaw filter starts from it)
         self._last_speed = 0.0  # the speed commanded last period (planner.rest_speed)
         self._last_lam = math.nan  # the turn chosen last: scored first this period (it prunes the most)
+        self._last_dv = math.nan  # the first-step change chosen last: its candidate is scored first too
         # certified disks of past readings (planner.memory_m)
         # (centre x, y, radius, odometer and unexplained displacement at the reading)
         self._memory: list[tuple[float, float, float, float, float]] = []
@@ -177,6 +178,7 @@ class Planner:
         self._last_yaw = 0.0
         self._last_speed = 0.0
         self._last_lam = math.nan
+        self._last_dv = math.nan
         self._memory.clear()
         self._recent = None
         self._last_pose = None
@@ -508,11 +510,21 @@ class Planner:
         if self.params.planner.steer_at_hold and not s.at_rest and hold.any():
             self._steer_at_hold(cost, pool, hold, cand, ev)
         else:
-            # the last period's turn first: usually the cheapest, so its cost prunes the most
-            ev.cheapest(cost, pool, pool & (cand.lam == self._last_lam), self.exhaustive)
-            if np.isfinite(cost).any():
-                self._last_lam = cand.lam[np.argmin(cost)]  # only the next period's first guess
+            # the last period's choice first: usually (about) the cheapest, so its cost prunes the most
+            ev.cheapest(cost, pool, pool & self._last_choice(cand), self.exhaustive)
+            if np.isfinite(cost).any():  # only the next period's first guess
+                best = int(np.argmin(cost))
+                self._last_lam, self._last_dv = cand.lam[best], cand.first_dv[best]
         return cost
+
+    def _last_choice(self, cand: CandidateSet) -> np.ndarray:
+        """(C,) the candidate with the last period's turn and the first-step change nearest the
+        last period's (the changes follow the speed), a guess at this period's choice."""
+        out = np.zeros(cand.lam.shape[0], dtype=np.bool_)
+        same = np.flatnonzero(cand.lam == self._last_lam)
+        if same.size and math.isfinite(self._last_dv):
+            out[same[np.argmin(np.abs(cand.first_dv[same] - self._last_dv))]] = True
+        return out
 
     def evaluator(self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays) -> CostEvaluator:
         """Eq. (4) of the paths xy (C, S+1, 2) on demand: the positions it sums over are the
@@ -533,13 +545,17 @@ class Planner:
         one with that turn, so which changes of speed the noisy reading's disk allows no longer
         swings the turn. Only those candidates are scored (each candidate's cost is its own,
         whatever else is scored with it); the feasible ones with other turns keep an infinite
-        cost. The last period's turn is scored first (usually the turn is kept, and its cost
-        then prunes the most)."""
-        ev.cheapest(cost, hold, hold & (cand.lam == self._last_lam), self.exhaustive)
+        cost. The last period's turn is scored first, with the last period's choice (usually
+        the turn is kept, and their costs then prune the most)."""
+        # with it the last period's whole choice, usually the next stage's cheapest (one kernel call)
+        ev.cheapest(
+            cost, hold, pool & ((hold & (cand.lam == self._last_lam)) | self._last_choice(cand)), self.exhaustive
+        )
         lam = cand.lam[hold][np.argmin(cost[hold])]
         cost[cand.lam != lam] = np.inf
         ev.cheapest(cost, pool & (cand.lam == lam), np.zeros_like(pool), self.exhaustive)
-        self._last_lam = lam
+        best = int(np.argmin(cost))
+        self._last_lam, self._last_dv = lam, cand.first_dv[best]
 
     @staticmethod
     def select(cost: np.ndarray) -> int:

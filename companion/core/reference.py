@@ -361,21 +361,51 @@ def _in_kernel_order(e, weight):
     return acc / int(weight.sum())
 
 
-def boundary_queries(hyp, d_step, q, out_c, out_e_mean, out_bounds, scratch=None):
-    """The kernel's float32 arithmetic, relative to (ox, oy), one query point at a time, and
-    its order of additions for the mean progress and the mean arc position: the same results
-    bit for bit (``scratch`` is the kernel's working memory, not needed here)."""
+def prepare_queries(hyp, ox, oy, prep, out_bounds):
+    """The kernel's layout: float32 points relative to the origin, transposed per block of
+    particles (the last block padded with zero-length segments at the origin), r0 and the
+    weights; the bounds with the kernel's order of additions."""
     px, py, seg0, frac0, weight = hyp
+    f4, bl = np.float32, _k._BLOCK
+    n, m = px.shape
+    blocks = -(-n // bl)
+    pad = blocks * bl - n
+    for arr, src in ((prep.vx, px - ox), (prep.vy, py - oy)):
+        full = np.concatenate([src.astype(f4), np.zeros((pad, m), f4)])  # (blocks * B, M)
+        arr[:blocks] = full.reshape(blocks, bl, m).transpose(0, 2, 1)
+    vx, vy = prep.vx[:blocks], prep.vy[:blocks]
+    r0 = np.concatenate([seg0 + frac0, np.zeros(pad)])
+    wf = np.concatenate([weight.astype(np.float64), np.zeros(pad)])
+    prep.r0[:blocks], prep.wf[:blocks] = r0.reshape(blocks, bl), wf.reshape(blocks, bl)
+    out_bounds[0] = float(np.abs(np.concatenate([vx.ravel(), vy.ravel()])).max())
+    # per block of particles in index order, then the blocks in order
+    parts = [_in_order_sum((weight * (seg0 + frac0))[i0 : i0 + bl]) for i0 in range(0, n, bl)]
+    out_bounds[1] = _in_order_sum(parts) / int(weight.sum())
+
+
+def _unlaid(arr, n):
+    """(blocks, X, B) -> (n, X): the particles back along the first axis."""
+    return arr.transpose(0, 2, 1).reshape(-1, arr.shape[1])[:n]
+
+
+def boundary_queries(prep, d_step, q, out_c, out_e_mean, scratch=None):
+    """The kernel's float32 arithmetic on the prepared layout, one query point at a time, and
+    its order of additions for the mean progress: the same results bit for bit (``scratch`` is
+    the kernel's working memory, not needed here)."""
+    n, bl = prep.n, _k._BLOCK
+    blocks = -(-n // bl)
     qx, qy, ox, oy = q
     f4 = np.float32
-    ax, ay = (px[:, :-1] - ox).astype(f4), (py[:, :-1] - oy).astype(f4)
-    ex, ey = (px[:, 1:] - ox).astype(f4) - ax, (py[:, 1:] - oy).astype(f4) - ay
+    vx, vy = _unlaid(prep.vx[:blocks], n), _unlaid(prep.vy[:blocks], n)
+    ax, ay = vx[:, :-1], vy[:, :-1]
+    ex, ey = vx[:, 1:] - ax, vy[:, 1:] - ay  # float32, as the kernel's edges
     ee = ex * ex + ey * ey
     with np.errstate(divide="ignore"):
         inv = np.where(ee > 0, f4(1.0) / ee, f4(0.0))
-    r0 = seg0 + frac0
-    rows = np.arange(px.shape[0])
-    e = np.empty((qx.shape[0], px.shape[0]))
+    r0 = prep.r0[:blocks].reshape(-1)[:n]
+    weight = prep.wf[:blocks].reshape(-1)[:n]
+    rows = np.arange(n)
+    e = np.empty((qx.shape[0], n))
     for k in range(qx.shape[0]):
         wx, wy = f4(qx[k] - ox) - ax, f4(qy[k] - oy) - ay
         t = np.minimum(np.maximum((wx * ex + wy * ey) * inv, f4(0.0)), f4(1.0))
@@ -385,11 +415,6 @@ def boundary_queries(hyp, d_step, q, out_c, out_e_mean, out_bounds, scratch=None
         out_c[k] = np.sqrt(d2[rows, j])
         e[k] = weight * ((j.astype(f4) + t[rows, j] - r0) * d_step)
     out_e_mean[:] = _in_kernel_order(e, weight)
-    f4_pts = np.concatenate([(px - ox).astype(f4).ravel(), (py - oy).astype(f4).ravel()])
-    out_bounds[0] = float(np.abs(f4_pts).max()) if f4_pts.size else 0.0
-    # per block of particles in index order, then the blocks in order
-    parts = [_in_order_sum((weight * r0)[i0 : i0 + _k._BLOCK]) for i0 in range(0, px.shape[0], _k._BLOCK)]
-    out_bounds[1] = _in_order_sum(parts) / int(weight.sum())
 
 
 def query_statistics(c, weight, stat, out_dist):

@@ -59,8 +59,9 @@ _SUM_MARGIN = 1e-6
 class PointTerms:
     """The boundary queries' outputs and working memory for up to QUERY_ROWS positions and
     ``n`` hypotheses of ``m`` points: the (QUERY_ROWS, n) distance matrix, the per-position
-    terms and the kernel's scratch, allocated once per planner and reused every period
-    (reallocated only for a larger particle count)."""
+    terms, the hypotheses' layout (laid out once per period, read by every query of it) and
+    the kernel's scratch, allocated once per planner and reused every period (reallocated only
+    for a larger particle count)."""
 
     def __init__(self, n: int, m: int):
         self.n, self.m = -1, m
@@ -74,7 +75,7 @@ class PointTerms:
         self.progress = np.empty(QUERY_ROWS)
         self.dist = np.empty(QUERY_ROWS)
         self.bounds = np.empty(2)
-        self.scratch = kernels.query_scratch(n, self.m, QUERY_ROWS, _chunks())
+        self.prepared, self.scratch = kernels.query_buffers(n, self.m, QUERY_ROWS, _chunks())
 
 
 def _chunks() -> int:
@@ -140,7 +141,9 @@ class CostEvaluator:
         # -gamma1 min(c, d_des) (c >= 0)
         self.d_floor = -pl.gamma1 * pl.d_des if pl.distance_cost == "paper" else 0.0
         self.reach = float(np.abs(self.uniq - complex(*origin)).max()) if k else 0.0
-        self.eps = math.inf  # set by the first kernel call (it measures the polylines' reach)
+        self.gap: np.ndarray | None = None  # (K, K) distances between the positions, when first needed
+        self.prepared: kernels.PreparedHypotheses | None = None  # laid out at the first query
+        self.eps = math.inf  # set then (the layout measures the polylines' reach)
         self.p_max = math.inf
 
     # -----------------------------------------------------------------------------------------
@@ -211,8 +214,13 @@ class CostEvaluator:
             np.ascontiguousarray(pts.real), np.ascontiguousarray(pts.imag), self.origin[0], self.origin[1]
         )
         t0 = time.perf_counter()
+        if self.prepared is None:  # the period's first query: lay the hypotheses out for all of them
+            planner.kern.prepare_queries(self.distinct, self.origin[0], self.origin[1], terms.prepared, terms.bounds)
+            self.prepared = terms.prepared._replace(n=u)
+            self.eps = _EPS_PER_M * (max(float(terms.bounds[0]), self.reach) + 1.0)
+            self.p_max = self._progress_ceiling(float(terms.bounds[1]))
         planner.kern.boundary_queries(
-            self.distinct, planner.params.estimator.d_step, queries, c, progress, terms.bounds, terms.scratch
+            self.prepared, planner.params.estimator.d_step, queries, c, progress, terms.scratch
         )
         planner.query_seconds += time.perf_counter() - t0
         planner.queries += k * u
@@ -228,9 +236,6 @@ class CostEvaluator:
         self.value[part] = -progress + dist_term
         self.dterm[part] = dist_term
         self.known[part] = True
-        if not math.isfinite(self.eps):
-            self.eps = _EPS_PER_M * (max(float(terms.bounds[0]), self.reach) + 1.0)
-            self.p_max = self._progress_ceiling(float(terms.bounds[1]))
 
     def _bound_from(self, part: np.ndarray) -> None:
         """Tighten the bound on D at every position with the scored positions ``part``.
@@ -245,8 +250,9 @@ class CostEvaluator:
         _EPS_PER_M). Hence |D(p) - D(p')| <= gamma1 (|p - p'| + eps)."""
         if part.size == 0:
             return
-        gap = np.abs(self.uniq[:, None] - self.uniq[None, part]) + self.eps  # (K, k)
-        from_part = (self.dterm[None, part] - self.gamma1 * gap).max(axis=1)
+        if self.gap is None:
+            self.gap = self.gamma1 * (np.abs(self.uniq[:, None] - self.uniq[None, :]) + self.eps)  # (K, K)
+        from_part = (self.dterm[part] - self.gap[:, part]).max(axis=1)
         np.maximum(self.lower, from_part, out=self.lower)
 
     def _progress_ceiling(self, mean_r0: float) -> float:
