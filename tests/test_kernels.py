@@ -498,11 +498,11 @@ def test_estimator_moments_and_resampling_kernels_equal_the_reference():
             states = kernels.ParticleStates(
                 d, kappa, qx, qy, *np.zeros((2, n), dtype=np.int64), *np.zeros((2, n), np.uint8)
             )
-            kern.particle_summary(states, sx, sy, theta, m)
+            kern.particle_summary(states, sx, sy, theta, m, np.full((2, n + 3), np.nan))  # scratch may be longer
             cdf = np.empty(n)
             total = kern.likelihood_cdf(valid, d, 1.4, 0.2, cdf)
             src = np.empty(n, dtype=np.int64)
-            moved = kern.systematic_sources(cdf, 0.37, src)
+            moved = kern.systematic_sources(cdf, 0.37, src, np.empty(n, dtype=np.int64))
             got.append((m, total, cdf, src, moved))
         (m, total, cdf, src, moved), (m2, total2, cdf2, src2, moved2) = got
         np.testing.assert_array_equal(m, m2)
@@ -551,7 +551,8 @@ def test_filter_kernels_equal_their_twins_bit_for_bit():
     assert tried.max() > 1  # some draws were redrawn
     for step, (dx, dy) in enumerate(((0.3, 0.1), (-0.5, -0.2), (0.05, 0.0))):  # forward, back, hardly moved
         at = kernels.Reading(1.0 + dx, -2.0 + dy, 0.7 + 0.1 * step, 1.0 + 0.1 * step, -1)
-        kernels.update_hypotheses(hyp, at, fp, np.uint64(7 + step), states)
+        scratch = kernels.nearest_scratch(hyp.px.shape[1], 1 + step)  # and whatever the chunks (threads)
+        kernels.update_hypotheses(hyp, at, fp, np.uint64(7 + step), states, scratch)
         reference.update_hypotheses(twin_hyp, at, fp, np.uint64(7 + step), twin_states)
         for a, b in zip((*hyp, *states), (*twin_hyp, *twin_states)):
             np.testing.assert_array_equal(a, b)

@@ -471,6 +471,7 @@ def test_the_turn_is_chosen_at_the_held_speed(monkeypatch):
             if name != "kern":
                 setattr(ref, name, copy.deepcopy(value))
         ref.params = joint
+        ref.exhaustive = True  # the reference scores every feasible candidate (no bound prunes)
         _, d_ref = plan(ref, *args)
         sp, diag = plan(self, *args)
         cost, feas, dv, lam = (
@@ -488,7 +489,7 @@ def test_the_turn_is_chosen_at_the_held_speed(monkeypatch):
             # it has when every feasible candidate is scored; of the chosen turn's, those left
             # unscored (companion.core.scoring's bounds) cost more than the chosen one
             scored = np.isfinite(diag.candidate_cost)
-            np.testing.assert_array_equal(diag.candidate_cost[scored], allowed[scored])
+            np.testing.assert_array_equal(diag.candidate_cost[scored], cost[scored])
             assert (allowed[~scored & np.isfinite(allowed)] > allowed[diag.chosen]).all()
             seen["checked"] += 1
             seen["differs"] += int(diag.chosen != d_ref.chosen)

@@ -22,6 +22,13 @@ from companion.core.config import EstimatorParams
 from companion.core.types import Estimate
 
 
+def _chunks() -> int:
+    """The kernels' parallel chunks: one per thread of numba's pool (its size)."""
+    import numba
+
+    return int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
+
+
 @dataclass
 class ParticleView:
     """Per-particle results of the last update (read-only views for the planner).
@@ -80,6 +87,15 @@ class BoundaryEstimator:
         self.ident = np.arange(n, dtype=np.int64)
         self._next_ident = n
         self._tried = np.zeros(n, dtype=np.int64)
+        # working memory of the update, allocated once (nothing per particle is allocated per update)
+        self._scratch = kernels.nearest_scratch(m, _chunks())
+        self._src = np.empty(n, dtype=np.int64)
+        self._cdf = np.empty(n)
+        self._counts = np.empty(n, dtype=np.int64)
+        self._bearings = np.empty((2, n))
+        self._moments = np.empty(10)
+        self._all = np.arange(n, dtype=np.int64)  # every particle: its own representative
+        self._ones = np.ones(n, dtype=np.int64)
         self.initialized = False
         self.depletions = 0
         self.updates = 0
@@ -139,7 +155,8 @@ class BoundaryEstimator:
         its slot, so the map still sends every overwritten slot to a kept particle.
         """
         sigma = self.params.likelihood_sigma
-        src = np.arange(self.n, dtype=np.int64)
+        src = self._src
+        src[:] = self._all
         if sigma <= 0.0:
             if not 0 < n_valid < self.n:
                 return None
@@ -147,16 +164,16 @@ class BoundaryEstimator:
             rejected = np.flatnonzero(self.valid == 0)
             src[rejected] = survivors[self.rng.integers(0, n_valid, size=rejected.size)]
             return src
-        cdf = np.empty(self.n)
+        cdf = self._cdf
         total = self.kern.likelihood_cdf(self.valid, self.d, float(d_meas), float(sigma), cdf)
         if not total > 0.0:
             return None
-        moved = self.kern.systematic_sources(cdf, self.rng.random(), src)
+        moved = self.kern.systematic_sources(cdf, self.rng.random(), src, self._counts)
         return src if moved else None
 
     def _measure(self, x: float, y: float, theta: float, d_meas: float, side: int) -> int:
         at = kernels.Reading(float(x), float(y), float(theta), float(d_meas), int(side))
-        self.kern.update_hypotheses(self.hypotheses, at, self.filter_params, self._key(), self.states)
+        self.kern.update_hypotheses(self.hypotheses, at, self.filter_params, self._key(), self.states, self._scratch)
         if not self.params.fresh_ahead:
             self._fresh_idents(self.shifted != 0)
         return int(np.count_nonzero(self.valid))
@@ -170,7 +187,7 @@ class BoundaryEstimator:
     def distinct(self) -> tuple[np.ndarray, np.ndarray]:
         """Indices of one representative per distinct hypothesis, and how many particles share it."""
         if self.params.fresh_ahead:  # every copy got fresh boundary: all hypotheses are distinct
-            return np.arange(self.n), np.ones(self.n, dtype=np.int64)
+            return self._all, self._ones  # (shared, read only)
         _, first, counts = np.unique(self.ident, return_index=True, return_counts=True)
         return first, counts.astype(np.int64)
 
@@ -178,8 +195,8 @@ class BoundaryEstimator:
 
     def summary(self, valid_particles: int, depleted: bool) -> Estimate:
         """Moments at the pose of the last update (``self.pose``)."""
-        m = np.empty(10)
-        self.kern.particle_summary(self.states, *self.pose, m)
+        m = self._moments
+        self.kern.particle_summary(self.states, *self.pose, m, self._bearings)
         mean, r = float(m[0]), min(float(m[1]), 1.0)
         return Estimate(
             alpha_mean=mean,

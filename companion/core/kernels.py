@@ -99,6 +99,29 @@ class ParticleStates(NamedTuple):
     shifted: np.ndarray
 
 
+class NearestScratch(NamedTuple):
+    """Working memory of :func:`update_hypotheses`, one slice per parallel chunk (T of them): a
+    block's transposed points vx, vy (T, M, B) float64 and the nearest so far d2, j (int64), t
+    (T, 2, B). Allocated once (:func:`nearest_scratch`)."""
+
+    vx: np.ndarray
+    vy: np.ndarray
+    d2: np.ndarray
+    j: np.ndarray
+    t: np.ndarray
+
+
+def nearest_scratch(m: int, chunks: int) -> NearestScratch:
+    t, b = max(chunks, 1), _BLOCK
+    return NearestScratch(
+        np.empty((t, m, b)),
+        np.empty((t, m, b)),
+        np.empty((t, 2, b)),
+        np.empty((t, 2, b), dtype=np.int64),
+        np.empty((t, 2, b)),
+    )
+
+
 class Start(NamedTuple):
     """Where the rollouts start: position x, y (m), heading theta (rad), speed v (m/s)."""
 
@@ -505,21 +528,17 @@ def init_hypotheses(hyp, at, fp, key, max_tries, tried):
 
 
 @njit(cache=True, nogil=True)
-def _nearest_block(px, py, i0, w, qx, qy):
+def _nearest_block(px, py, i0, w, qx, qy, vx, vy, d2s, js, ts):
     """:func:`nearest_on_polyline` of particles i0 .. i0+w-1 to one point, the particles along the
     vector lanes: the block's points are transposed once, then each segment is one branch-free
-    pass over the block. The same arithmetic and tie rule (first minimum) per particle. Returns
-    the squared distances, segments and fractions (w,)."""
+    pass over the block. The same arithmetic and tie rule (first minimum) per particle. Works in
+    the caller's scratch: vx, vy (M, >= w) float64, d2s, js (int64), ts (2, >= w). Returns the
+    squared distances, segments and fractions (the first w of each)."""
     m = px.shape[1]
-    vx = np.empty((m, w))
-    vy = np.empty((m, w))
     _transpose_block(px, py, i0, w, 0.0, 0.0, vx, vy)
     # segment 0 as the first nearest (a NaN query keeps it, as nearest_on_polyline does), then
     # the nearest so far in two buffers that the segments read and write in turn, selected in
     # registers and stored unconditionally (no masked stores: see boundary_queries)
-    d2s = np.empty((2, w))
-    js = np.empty((2, w), dtype=np.int64)
-    ts = np.empty((2, w))
     for b in range(w):
         d2, t = _segment_d2(vx[0, b], vy[0, b], vx[1, b], vy[1, b], qx, qy)
         d2s[1, b] = d2 if d2 < np.inf else np.inf
@@ -575,7 +594,7 @@ def _recentre(hyp, i, j, key, fp) -> int:
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def update_hypotheses(hyp, at, fp, key, out):
+def update_hypotheses(hyp, at, fp, key, out, scratch):
     """Measurement update of every hypothesis (Hypotheses) at the new vehicle position and reading
     ``at`` (Reading), section III-A; ``out`` (ParticleStates) receives each particle's state.
 
@@ -584,42 +603,54 @@ def update_hypotheses(hyp, at, fp, key, out):
     curvature on the side it moved toward (it always covers +-d_hor); then derive
     x_s = [alpha, d, kappa] and check it against (d_meas, side) within fp.delta. The bearing
     alpha is the angle of the nearest point seen from the vehicle; only its side is needed here,
-    so no angle is computed (``particle_summary`` and the estimator derive it).
+    so no angle is computed (``particle_summary`` and the estimator derive it). ``scratch``
+    (NearestScratch, :func:`nearest_scratch`): the blocks' working memory, one per chunk.
     """
-    px, py, pk = hyp.px, hyp.py, hyp.pk
-    sx, sy, d_meas, side, delta = at.sx, at.sy, at.d_meas, at.side, fp.delta
-    out_d, out_kappa, out_qx, out_qy = out.d, out.kappa, out.qx, out.qy
-    out_seg, out_frac, out_valid, out_shifted = out.seg, out.frac, out.valid, out.shifted
+    px, py, sx, sy = hyp.px, hyp.py, at.sx, at.sy
+    s_vx, s_vy, s_d2, s_j, s_t = scratch.vx, scratch.vy, scratch.d2, scratch.j, scratch.t
     n, m = px.shape
     h = m // 2
     hx = math.cos(at.theta)
     hy = math.sin(at.theta)
     blocks = (n + _BLOCK - 1) // _BLOCK
-    for blk in prange(blocks):
-        i0 = blk * _BLOCK
-        w = min(n, i0 + _BLOCK) - i0
-        b_d2, b_j, b_t = _nearest_block(px, py, i0, w, sx, sy)
-        for b in range(w):
-            i = i0 + b
-            d2, j, t = b_d2[b], b_j[b], b_t[b]
-            shifted = j > h or j < h - 1
-            out_shifted[i] = 1 if shifted else 0
-            if shifted:  # about one particle in ten per update: kept out of line
-                j = _recentre(hyp, i, j, key, fp)
-            qx = px[i, j] + t * (px[i, j + 1] - px[i, j])
-            qy = py[i, j] + t * (py[i, j + 1] - py[i, j])
-            rx = qx - sx
-            ry = qy - sy
-            d = math.sqrt(d2)
-            cross = hx * ry - hy * rx
-            est_side = -1 if cross > 0.0 else 1
-            out_d[i] = d
-            out_kappa[i] = pk[i, j]
-            out_qx[i] = qx
-            out_qy[i] = qy
-            out_seg[i] = j
-            out_frac[i] = t
-            out_valid[i] = 1 if (abs(d - d_meas) <= delta and est_side == side) else 0
+    chunks = s_vx.shape[0]
+    for c in prange(chunks):  # the blocks dealt round-robin, each chunk in its own scratch
+        for blk in range(c, blocks, chunks):
+            i0 = blk * _BLOCK
+            w = min(n, i0 + _BLOCK) - i0
+            b_d2, b_j, b_t = _nearest_block(px, py, i0, w, sx, sy, s_vx[c], s_vy[c], s_d2[c], s_j[c], s_t[c])
+            _update_block(hyp, i0, w, b_d2, b_j, b_t, key, fp, at, hx, hy, h, out)
+
+
+@njit(cache=True, nogil=True)
+def _update_block(hyp, i0, w, b_d2, b_j, b_t, key, fp, at, hx, hy, h, out):
+    """The per-particle part of :func:`update_hypotheses` for the block i0 .. i0+w-1 (not inlined:
+    it writes through the bundles)."""
+    px, py, pk = hyp.px, hyp.py, hyp.pk
+    sx, sy, d_meas, side, delta = at.sx, at.sy, at.d_meas, at.side, fp.delta
+    out_d, out_kappa, out_qx, out_qy = out.d, out.kappa, out.qx, out.qy
+    out_seg, out_frac, out_valid, out_shifted = out.seg, out.frac, out.valid, out.shifted
+    for b in range(w):
+        i = i0 + b
+        d2, j, t = b_d2[b], b_j[b], b_t[b]
+        shifted = j > h or j < h - 1
+        out_shifted[i] = 1 if shifted else 0
+        if shifted:  # about one particle in ten per update: kept out of line
+            j = _recentre(hyp, i, j, key, fp)
+        qx = px[i, j] + t * (px[i, j + 1] - px[i, j])
+        qy = py[i, j] + t * (py[i, j + 1] - py[i, j])
+        rx = qx - sx
+        ry = qy - sy
+        d = math.sqrt(d2)
+        cross = hx * ry - hy * rx
+        est_side = -1 if cross > 0.0 else 1
+        out_d[i] = d
+        out_kappa[i] = pk[i, j]
+        out_qx[i] = qx
+        out_qy[i] = qy
+        out_seg[i] = j
+        out_frac[i] = t
+        out_valid[i] = 1 if (abs(d - d_meas) <= delta and est_side == side) else 0
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -640,7 +671,10 @@ def resample_hypotheses(hyp, states, src, fresh_ahead, fp, key):
         s = src[i]
         if s == i:
             continue
-        for q in range(m):
+        # with fresh_ahead the walk from point seg + 1 (when there is one) rewrites every point
+        # after it (position, heading, curvature): only the points up to it are copied
+        upto = seg[s] + 2 if (fresh_ahead and seg[s] + 1 < m - 1) else m
+        for q in range(upto):
             px[i, q] = px[s, q]
             py[i, q] = py[s, q]
             ph[i, q] = ph[s, q]
@@ -693,13 +727,12 @@ def likelihood_cdf(valid, d, d_meas, sigma, out_cdf) -> float:
 
 
 @njit(cache=True, nogil=True)
-def systematic_sources(cdf, u, out_src) -> int:
+def systematic_sources(cdf, u, out_src, counts) -> int:
     """Source slot of every particle after systematic resampling at offset ``u`` in [0, 1): a
     slot drawn at least once keeps its particle (maps to itself); the slots drawn zero times
     take, in index order, the extra copies of the slots drawn more than once, in index order.
-    Returns the number of slots overwritten."""
+    Returns the number of slots overwritten. ``counts`` (N,) int64 is scratch (the draws per slot)."""
     n = cdf.shape[0]
-    counts = np.empty(n, dtype=np.int64)
     systematic_counts(cdf, u, counts)
     donor = 0
     spare = counts[0] - 1 if n else 0  # extra copies the current donor still has to give
@@ -717,7 +750,7 @@ def systematic_sources(cdf, u, out_src) -> int:
 
 
 @njit(cache=True, nogil=True)
-def particle_summary(states, sx, sy, theta, out):
+def particle_summary(states, sx, sy, theta, out, scratch):
     """Moments of the particle states (ParticleStates) for the estimate, sums in index order,
     seen from the vehicle at (sx, sy) heading theta. ``out`` (10,):
     circular mean bearing, mean resultant length, smallest and largest bearing deviation from
@@ -727,14 +760,14 @@ def particle_summary(states, sx, sy, theta, out):
     (sx, sy), relative to the heading theta, taken as a unit vector (a nearest point at the
     vehicle itself counts as bearing -theta, as atan2(0, 0) - theta). The extreme deviations are
     found by comparing a pseudo-angle (monotone in the angle, no trigonometric call), then one
-    atan2 each.
+    atan2 each. ``scratch`` (2, >= N) float64 holds the bearings' unit vectors.
     """
     d, kappa, qx, qy = states.d, states.kappa, states.qx, states.qy
     n = d.shape[0]
     hx = math.cos(theta)
     hy = math.sin(theta)
-    vc = np.empty(n)
-    vs = np.empty(n)
+    vc = scratch[0, :n]
+    vs = scratch[1, :n]
     c = 0.0
     s = 0.0
     for i in range(n):

@@ -38,7 +38,7 @@ import numpy as np
 from companion.core import kernels
 from companion.core.config import Params
 from companion.core.scoring import CostEvaluator, PointTerms
-from companion.core.types import Estimate, PlanDiagnostics, Setpoint
+from companion.core.types import Estimate, HypothesisArrays, PlanDiagnostics, Setpoint
 
 _REST_SPEED = 1e-3  # m/s: below this the vehicle is "at rest" and rotate-in-place candidates are added
 _REST_OFFSETS = np.radians([-60.0, -30.0, 0.0, 30.0, 60.0])
@@ -695,16 +695,3 @@ class Planner:
         every = np.ones(xy.shape[0], dtype=np.bool_)
         self.evaluator(xy, first_dv, hyp).cheapest(cost, every, every, exhaustive=True)
         return cost
-
-
-@dataclass
-class HypothesisArrays:
-    """What the cost needs of the estimator: polylines (N, M), nearest segment/fraction (N,),
-    and the distinct hypotheses: representative indices (U,) and their multiplicities (U,)."""
-
-    px: np.ndarray
-    py: np.ndarray
-    seg: np.ndarray
-    frac: np.ndarray
-    representatives: np.ndarray
-    counts: np.ndarray

@@ -166,7 +166,8 @@ def init_hypotheses(hyp, at, fp, key, max_tries, tried):
                 break
 
 
-def update_hypotheses(hyp, at, fp, key, out):
+def update_hypotheses(hyp, at, fp, key, out, scratch=None):
+    """kernels.update_hypotheses (``scratch`` is the kernel's working memory, not needed here)."""
     px, py, ph, pk = hyp
     n, m = px.shape
     h = m // 2
@@ -235,7 +236,7 @@ def likelihood_cdf(valid, d, d_meas, sigma, out_cdf) -> float:
     return total
 
 
-def systematic_sources(cdf, u, out_src) -> int:
+def systematic_sources(cdf, u, out_src, counts=None) -> int:
     n = cdf.shape[0]
     counts = np.empty(n, dtype=np.int64)
     systematic_counts(cdf, u, counts)
@@ -260,7 +261,7 @@ def _pseudo_angle(x, y):
     return np.where(x >= 0.0, q, np.where(y >= 0.0, (1.0 - q) + 1.0, -(1.0 + q) - 1.0))
 
 
-def particle_summary(states, sx, sy, theta, out):
+def particle_summary(states, sx, sy, theta, out, scratch=None):
     d, kappa, qx, qy = states.d, states.kappa, states.qx, states.qy
     n = d.shape[0]
     bc, bs = _bearing_vectors(qx, qy, sx, sy, theta)

@@ -41,7 +41,7 @@ import numpy as np
 from companion.core import kernels
 
 if TYPE_CHECKING:
-    from companion.core.planner import HypothesisArrays
+    from companion.core.types import HypothesisArrays
 
 # positions per kernel call, at most: the (K, U) distance matrix is preallocated at this height
 QUERY_ROWS = 64

@@ -92,3 +92,16 @@ class StepResult:
     status: str  # "ok", "fallback", "depleted", "invalid_measurement", "stale", ...
     timings_ms: dict[str, float] = field(default_factory=dict)  # estimator/planner wall times
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class HypothesisArrays:
+    """What the cost needs of the estimator: polylines (N, M), nearest segment/fraction (N,),
+    and the distinct hypotheses: representative indices (U,) and their multiplicities (U,)."""
+
+    px: np.ndarray
+    py: np.ndarray
+    seg: np.ndarray
+    frac: np.ndarray
+    representatives: np.ndarray
+    counts: np.ndarray
