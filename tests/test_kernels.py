@@ -270,6 +270,17 @@ def test_convergence_constraint_semantics():
     assert not maxd.any()
 
 
+def _boundary_queries(kern, distinct, d_step, queries, c, e_mean, chunks=1, rows=None):
+    """prepare_queries then boundary_queries of backend ``kern`` (buffers for ``rows`` >= K query
+    points in ``chunks`` chunks); returns the bounds prepare_queries reports."""
+    n, m = distinct.px.shape
+    prep, scratch = kernels.query_buffers(n, m, rows or queries.qx.shape[0], chunks)
+    bounds = np.empty(2)
+    kern.prepare_queries(distinct, queries.ox, queries.oy, prep, bounds)
+    kern.boundary_queries(prep._replace(n=n), d_step, queries, c, e_mean, scratch)
+    return bounds
+
+
 def _query_case(rng, n=30, m=11, k=7, offset=(0.0, 0.0)):
     px = np.cumsum(rng.uniform(0.1, 0.3, size=(n, m)), axis=1) + offset[0]
     py = rng.normal(scale=0.2, size=(n, m)) + rng.normal(size=(n, 1)) + offset[1]
@@ -287,7 +298,8 @@ def test_boundary_queries_match_float64_to_float32_accuracy(offset):
     px, py, seg0, frac0, q = _query_case(np.random.default_rng(3), offset=offset)
     c = np.empty((7, 30), dtype=np.float32)
     e_mean = np.empty(7)
-    kernels.boundary_queries(
+    _boundary_queries(
+        kernels,
         kernels.Distinct(px, py, seg0, frac0, np.ones(30, dtype=np.int64)),
         0.2,
         kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), offset[0], offset[1]),
@@ -308,14 +320,18 @@ def test_boundary_queries_weight_the_mean_progress_by_multiplicity():
     c = np.empty((5, 700), dtype=np.float32)
     e_mean = np.empty(5)
     queries = kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), 1.0, 0.0)
-    kernels.boundary_queries(kernels.Distinct(px, py, seg0, frac0, w), 0.2, queries, c, e_mean)
+    bounds = _boundary_queries(kernels, kernels.Distinct(px, py, seg0, frac0, w), 0.2, queries, c, e_mean, chunks=2)
     rep = np.repeat(np.arange(700), w)
     c_full = np.empty((5, rep.size), dtype=np.float32)
     e_full = np.empty(5)
     full = kernels.Distinct(px[rep], py[rep], seg0[rep], frac0[rep], np.ones(rep.size, dtype=np.int64))
-    kernels.boundary_queries(full, 0.2, queries, c_full, e_full)
+    bounds_full = _boundary_queries(kernels, full, 0.2, queries, c_full, e_full)
     np.testing.assert_array_equal(c_full, c[:, rep])
     np.testing.assert_allclose(e_mean, e_full, rtol=1e-12, atol=1e-12)
+    # the bounds: the polylines' reach from the origin and the particles' mean arc position
+    assert bounds[0] == bounds_full[0] == np.abs(np.concatenate([px - 1.0, py]).astype(np.float32)).max()
+    assert bounds[1] == pytest.approx(bounds_full[1], rel=1e-12)
+    assert bounds[1] == pytest.approx(np.average(seg0 + frac0, weights=w), rel=1e-12)
 
 
 def test_boundary_queries_equal_the_reference_bit_for_bit():
@@ -334,19 +350,23 @@ def test_boundary_queries_equal_the_reference_bit_for_bit():
     weight = rng.integers(1, 4, size=n).astype(np.int64)
     q = rng.normal(scale=1.5, size=(k, 2)) + [3.0, -1.0]
     out = []
-    for kern in (kernels, reference):
+    for kern, chunks in ((kernels, 1), (kernels, 3), (reference, 1)):  # and whatever the chunks (threads)
         c = np.empty((k, n), dtype=np.float32)
         e_mean = np.empty(k)
-        kern.boundary_queries(
+        bounds = _boundary_queries(
+            kern,
             kernels.Distinct(px, py, seg0, frac0, weight),
             0.2,
             kernels.Queries(q[:, 0].copy(), q[:, 1].copy(), 3.1, -0.9),
             c,
             e_mean,
+            chunks=chunks,
+            rows=k + 3,  # the scratch may be taller than needed
         )
-        out.append((c, e_mean))
-    np.testing.assert_array_equal(out[0][0], out[1][0])
-    np.testing.assert_array_equal(out[0][1], out[1][1])
+        out.append((c, e_mean, bounds))
+    for other in out[1:]:
+        for a, b in zip(out[0], other):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_query_statistics_matches_numpy_with_multiplicities():
@@ -478,11 +498,11 @@ def test_estimator_moments_and_resampling_kernels_equal_the_reference():
             states = kernels.ParticleStates(
                 d, kappa, qx, qy, *np.zeros((2, n), dtype=np.int64), *np.zeros((2, n), np.uint8)
             )
-            kern.particle_summary(states, sx, sy, theta, m)
+            kern.particle_summary(states, sx, sy, theta, m, np.full((2, n + 3), np.nan))  # scratch may be longer
             cdf = np.empty(n)
             total = kern.likelihood_cdf(valid, d, 1.4, 0.2, cdf)
             src = np.empty(n, dtype=np.int64)
-            moved = kern.systematic_sources(cdf, 0.37, src)
+            moved = kern.systematic_sources(cdf, 0.37, src, np.empty(n, dtype=np.int64))
             got.append((m, total, cdf, src, moved))
         (m, total, cdf, src, moved), (m2, total2, cdf2, src2, moved2) = got
         np.testing.assert_array_equal(m, m2)
@@ -531,7 +551,8 @@ def test_filter_kernels_equal_their_twins_bit_for_bit():
     assert tried.max() > 1  # some draws were redrawn
     for step, (dx, dy) in enumerate(((0.3, 0.1), (-0.5, -0.2), (0.05, 0.0))):  # forward, back, hardly moved
         at = kernels.Reading(1.0 + dx, -2.0 + dy, 0.7 + 0.1 * step, 1.0 + 0.1 * step, -1)
-        kernels.update_hypotheses(hyp, at, fp, np.uint64(7 + step), states)
+        scratch = kernels.nearest_scratch(hyp.px.shape[1], 1 + step)  # and whatever the chunks (threads)
+        kernels.update_hypotheses(hyp, at, fp, np.uint64(7 + step), states, scratch)
         reference.update_hypotheses(twin_hyp, at, fp, np.uint64(7 + step), twin_states)
         for a, b in zip((*hyp, *states), (*twin_hyp, *twin_states)):
             np.testing.assert_array_equal(a, b)
