@@ -51,6 +51,7 @@ class StepRecord:
     update_ms: float
     alpha_err: float  # rad, |mean estimated bearing - true bearing|, NaN without estimate
     in_spread: float  # 1 if the true bearing lies in the particles' range, 0 if not, NaN without estimate
+    straight_side: int = -1  # index of the straight side holding the nearest point (straight_sides), -1 elsewhere
 
 
 @dataclass
@@ -118,6 +119,7 @@ def run_episode(
     if max_time is None:
         max_time = 120.0 + laps * perimeter / 0.1
     concave_at = concave_neighbourhood(world.obstacle)
+    side_at = straight_sides(world.obstacle)
     records: list[StepRecord] = []
     wall0 = time.perf_counter()
     target = laps * perimeter
@@ -158,6 +160,7 @@ def run_episode(
                 update_ms=res.timings_ms.get("update", math.nan),
                 alpha_err=err,
                 in_spread=spread,
+                straight_side=side_at(truth.arc),
             )
         )
         world.step(res.setpoint.v, res.setpoint.yaw_rate, dt)
@@ -186,6 +189,106 @@ def concave_neighbourhood(obstacle, reach: float = CONCAVE_REACH_M, ds: float = 
         window = concave
     step = obstacle.perimeter / n
     return lambda arc: bool(window[int(arc / step) % n])
+
+
+STRAIGHT_KAPPA = 0.05  # rad/m: |curvature| at or below this is a straight stretch (speeds, standoff)
+STRAIGHT_SIDE_MIN_M = 1.0  # m of arc: shorter straight runs are not a side (crossings)
+
+
+def straight_sides(obstacle, ds: float = 0.05, min_len: float = STRAIGHT_SIDE_MIN_M):
+    """Function arc -> index of the straight side (a maximal run of boundary with |curvature| <=
+    STRAIGHT_KAPPA, at least ``min_len`` of arc) that holds it, in order of arc from 0, or -1. A run
+    through arc 0 is one side."""
+    n = max(int(obstacle.perimeter / ds), 8)
+    step = obstacle.perimeter / n
+    straight = np.array([abs(obstacle.curvature_at(k * step)) <= STRAIGHT_KAPPA for k in range(n)])
+    index = np.full(n, -1, dtype=np.int64)
+    if straight.all():
+        index[:] = 0
+    elif straight.any():
+        first = int(np.argmin(straight))  # a curved sample: scanned from there, no run wraps unseen
+        order = (first + np.arange(n + 1)) % n  # ends on the curved sample again: the last run closes
+        side, run = 0, []
+        for k in order:
+            if straight[k]:
+                run.append(k)
+                continue
+            if len(run) * step >= min_len:
+                index[run] = side
+                side += 1
+            run = []
+    return lambda arc: int(index[int(arc / step) % n])
+
+
+APPROACH_BAND_M = 0.1  # m: the approach ends when the true distance first comes this close to d_des ...
+APPROACH_MAX_S = 15.0  # s: ... or after this long, whichever is first
+CROSSING_BAND_M = 0.02  # m: a crossing of d_des goes from beyond this on one side to beyond it on the other
+
+
+def approach_end(t: np.ndarray, err: np.ndarray) -> int:
+    """Index of the first record after the approach: the first whose true distance is within
+    APPROACH_BAND_M of d_des (``err`` = distance - d_des), or the first APPROACH_MAX_S after the
+    start, whichever comes first."""
+    if t.size == 0:
+        return 0
+    near = np.flatnonzero(np.abs(err) <= APPROACH_BAND_M)
+    late = int(np.searchsorted(t, t[0] + APPROACH_MAX_S - 1e-9, side="left"))
+    return min(int(near[0]) if near.size else t.size, late)
+
+
+def crossings(err: np.ndarray, band: float = CROSSING_BAND_M) -> int:
+    """How often ``err`` (distance - d_des) passes from beyond +band to beyond -band or back."""
+    count, sign = 0, 0
+    for e in err:
+        s = 1 if e > band else (-1 if e < -band else 0)
+        if s and sign and s != sign:
+            count += 1
+        if s:
+            sign = s
+    return count
+
+
+def standoff_statistics(t, distance, d_des: float, straight, convex, concave, side) -> dict[str, Any]:
+    """The standoff after the approach (:func:`approach_end`): RMS and 95th percentile of |true
+    distance - d_des| over the lap and per stretch (straight, convex, concave as the speeds
+    classify them), the mean signed error, the farthest inside d_des at concave corners, and the
+    crossings of d_des per straight side (:func:`straight_sides`; each visit of a side counted
+    on its own)."""
+    err = np.asarray(distance, dtype=float) - d_des
+    k = approach_end(np.asarray(t, dtype=float), err)
+    e, straight, convex, concave, side = err[k:], straight[k:], convex[k:], concave[k:], np.asarray(side)[k:]
+
+    def rms(mask=None):
+        x = e if mask is None else e[mask]
+        return float(np.sqrt(np.mean(x * x))) if x.size else math.nan
+
+    def p95(mask=None):
+        x = e if mask is None else e[mask]
+        return float(np.percentile(np.abs(x), 95)) if x.size else math.nan
+
+    visits: list[int] = []
+    start = 0
+    for i in range(1, side.size + 1):
+        if i == side.size or side[i] != side[start]:
+            if side[start] >= 0:
+                visits.append(crossings(e[start:i]))
+            start = i
+    return {
+        "standoff_approach_s": float(t[k] - t[0]) if k < len(t) else math.nan,
+        "standoff_rms_m": rms(),
+        "standoff_p95_m": p95(),
+        "standoff_mean_m": float(e.mean()) if e.size else math.nan,
+        "standoff_straight_rms_m": rms(straight),
+        "standoff_straight_p95_m": p95(straight),
+        "standoff_convex_rms_m": rms(convex),
+        "standoff_convex_p95_m": p95(convex),
+        "standoff_concave_rms_m": rms(concave),
+        "standoff_concave_p95_m": p95(concave),
+        "standoff_concave_inside_m": float(max(-e[concave].min(), 0.0)) if concave.any() else math.nan,
+        "crossings_per_side_max": max(visits) if visits else None,
+        "crossings_per_side_mean": float(np.mean(visits)) if visits else None,
+        "crossings_sides": len(visits),
+    }
 
 
 def _pct(values: np.ndarray, q: float) -> float:
@@ -233,8 +336,11 @@ def summarize(records, truth, perimeter, wall, ctrl, params: Params, laps_target
     w_cmd = np.array([r.yaw_rate_cmd for r in records], dtype=float)
     dt = params.planner.control_period
     tv = float(np.degrees(np.abs(np.diff(w_cmd)).mean() / dt)) if w_cmd.size > 1 else 0.0
-    straight = ~concave & (np.abs(kappa) <= 0.05)
-    convex = ~concave & (kappa > 0.05)
+    straight = ~concave & (np.abs(kappa) <= STRAIGHT_KAPPA)
+    convex = ~concave & (kappa > STRAIGHT_KAPPA)
+    distance = np.array([r.true_distance for r in records], dtype=float)
+    sides = np.array([r.straight_side for r in records], dtype=np.int64)
+    d_target = float(getattr(ctrl, "d_target", params.planner.d_des))  # a baseline's own target, pf's d_des
 
     s = {
         "laps": float(truth.laps),
@@ -269,4 +375,5 @@ def summarize(records, truth, perimeter, wall, ctrl, params: Params, laps_target
         "particles": params.estimator.n_particles,
         "log_path": None,
     }
+    s.update(standoff_statistics(t, distance, d_target, straight, convex, concave, sides))
     return s

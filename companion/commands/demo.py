@@ -148,7 +148,13 @@ def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | N
 
 def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRun:
     """SITL instance ``i`` (not started) + tapped transport + service, ready to run."""
-    from companion.commands.closed_loop import StepRecord, bearing_check, concave_neighbourhood, make_controller
+    from companion.commands.closed_loop import (
+        StepRecord,
+        bearing_check,
+        concave_neighbourhood,
+        make_controller,
+        straight_sides,
+    )
     from companion.commands.run import open_session_log, service_config
     from companion.mavlink.service import LOCKSTEP_PAIR_WAIT_S, CompanionService, ServiceConfig
     from companion.mavlink.transport import Transport
@@ -199,6 +205,7 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
     vr = VehicleRun(name, spec, params, sitl, tap, None, controller, log, transport, args.laps * perimeter, max_time)
     vr.sitl_url = sitl.url
     concave_at = concave_neighbourhood(spec.obstacle)
+    side_at = straight_sides(spec.obstacle)
     obstacle = spec.obstacle
 
     def on_step(meas, pose, res, state, truth):
@@ -227,6 +234,7 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
                 update_ms=res.timings_ms.get("update", math.nan),
                 alpha_err=err,
                 in_spread=spread,
+                straight_side=side_at(truth.arc),
             )
         )
         vr.altitudes.append(float(getattr(truth, "altitude", 0.0)))
