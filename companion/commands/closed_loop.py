@@ -192,13 +192,14 @@ def concave_neighbourhood(obstacle, reach: float = CONCAVE_REACH_M, ds: float = 
 
 
 STRAIGHT_KAPPA = 0.05  # rad/m: |curvature| at or below this is a straight stretch (speeds, standoff)
-STRAIGHT_SIDE_MIN_M = 1.0  # m of arc: shorter straight runs are not a side (crossings)
+STRAIGHT_SIDE_MIN_M = 0.5  # m of arc: shorter straight runs (a spline's inflection) are not a side (crossings)
 
 
-def straight_sides(obstacle, ds: float = 0.05, min_len: float = STRAIGHT_SIDE_MIN_M):
-    """Function arc -> index of the straight side (a maximal run of boundary with |curvature| <=
-    STRAIGHT_KAPPA, at least ``min_len`` of arc) that holds it, in order of arc from 0, or -1. A run
-    through arc 0 is one side."""
+def straight_sides(obstacle, ds: float = 0.05, min_len: float = STRAIGHT_SIDE_MIN_M) -> Callable[[float], int]:
+    """Function arc -> index of the straight side that holds it, or -1. A side is a maximal run of
+    boundary with |curvature| <= STRAIGHT_KAPPA and at least ``min_len`` of arc; sides are numbered
+    in order of arc from the first curved point after arc 0, so a run through arc 0 is one side (the
+    last). A boundary straight everywhere (not a closed curve) is side 0."""
     n = max(int(obstacle.perimeter / ds), 8)
     step = obstacle.perimeter / n
     straight = np.array([abs(obstacle.curvature_at(k * step)) <= STRAIGHT_KAPPA for k in range(n)])
@@ -221,14 +222,14 @@ def straight_sides(obstacle, ds: float = 0.05, min_len: float = STRAIGHT_SIDE_MI
 
 
 APPROACH_BAND_M = 0.1  # m: the approach ends when the true distance first comes this close to d_des ...
-APPROACH_MAX_S = 15.0  # s: ... or after this long, whichever is first
+APPROACH_MAX_S = 15.0  # s: ... or this long after the first control step, whichever is first
 CROSSING_BAND_M = 0.02  # m: a crossing of d_des goes from beyond this on one side to beyond it on the other
 
 
 def approach_end(t: np.ndarray, err: np.ndarray) -> int:
     """Index of the first record after the approach: the first whose true distance is within
-    APPROACH_BAND_M of d_des (``err`` = distance - d_des), or the first APPROACH_MAX_S after the
-    start, whichever comes first."""
+    APPROACH_BAND_M of d_des (``err`` = distance - d_des), or the first at least APPROACH_MAX_S
+    after the first record, whichever comes first; ``len(t)`` when neither comes."""
     if t.size == 0:
         return 0
     near = np.flatnonzero(np.abs(err) <= APPROACH_BAND_M)
@@ -237,7 +238,8 @@ def approach_end(t: np.ndarray, err: np.ndarray) -> int:
 
 
 def crossings(err: np.ndarray, band: float = CROSSING_BAND_M) -> int:
-    """How often ``err`` (distance - d_des) passes from beyond +band to beyond -band or back."""
+    """How often ``err`` (distance - d_des) passes from beyond +band to beyond -band or back
+    (values within the band keep the side last seen beyond it: noise about d_des is not counted)."""
     count, sign = 0, 0
     for e in err:
         s = 1 if e > band else (-1 if e < -band else 0)
@@ -248,33 +250,53 @@ def crossings(err: np.ndarray, band: float = CROSSING_BAND_M) -> int:
     return count
 
 
-def standoff_statistics(t, distance, d_des: float, straight, convex, concave, side) -> dict[str, Any]:
-    """The standoff after the approach (:func:`approach_end`): RMS and 95th percentile of |true
-    distance - d_des| over the lap and per stretch (straight, convex, concave as the speeds
-    classify them), the mean signed error, the farthest inside d_des at concave corners, and the
-    crossings of d_des per straight side (:func:`straight_sides`; each visit of a side counted
-    on its own)."""
-    err = np.asarray(distance, dtype=float) - d_des
-    k = approach_end(np.asarray(t, dtype=float), err)
-    e, straight, convex, concave, side = err[k:], straight[k:], convex[k:], concave[k:], np.asarray(side)[k:]
-
-    def rms(mask=None):
-        x = e if mask is None else e[mask]
-        return float(np.sqrt(np.mean(x * x))) if x.size else math.nan
-
-    def p95(mask=None):
-        x = e if mask is None else e[mask]
-        return float(np.percentile(np.abs(x), 95)) if x.size else math.nan
-
+def side_visit_crossings(err: np.ndarray, side: np.ndarray) -> list[int]:
+    """:func:`crossings` of each visit of a straight side: a maximal run of consecutive records with
+    the same side index >= 0 (records off every side, index -1, end a visit; a side passed on two
+    laps, or at the start and the end of one, is two visits)."""
     visits: list[int] = []
     start = 0
     for i in range(1, side.size + 1):
         if i == side.size or side[i] != side[start]:
             if side[start] >= 0:
-                visits.append(crossings(e[start:i]))
+                visits.append(crossings(err[start:i]))
             start = i
+    return visits
+
+
+def standoff_statistics(
+    t: np.ndarray,
+    distance: np.ndarray,
+    d_des: float,
+    straight: np.ndarray,
+    convex: np.ndarray,
+    concave: np.ndarray,
+    side: np.ndarray,
+) -> dict[str, Any]:
+    """The standoff after the approach (:func:`approach_end`): RMS of true distance - ``d_des`` and
+    the 95th percentile of its absolute value over the lap and per stretch (the boolean masks
+    ``straight``, ``convex``, ``concave``, as the stretch speeds classify the records), the mean
+    signed error, the farthest inside d_des at concave corners, and the crossings of d_des per visit
+    of a straight side (``side``: :func:`straight_sides` index per record; :func:`side_visit_crossings`).
+    A figure without records (no approach end, a stretch never met, no straight side) is NaN."""
+    t = np.asarray(t, dtype=float)
+    err = np.asarray(distance, dtype=float) - d_des
+    k = approach_end(t, err)
+    e = err[k:]
+    straight, convex, concave = (np.asarray(m, dtype=bool)[k:] for m in (straight, convex, concave))
+
+    def rms(mask: np.ndarray | None = None) -> float:
+        x = e if mask is None else e[mask]
+        return float(np.sqrt(np.mean(x * x))) if x.size else math.nan
+
+    def p95(mask: np.ndarray | None = None) -> float:
+        x = e if mask is None else e[mask]
+        return float(np.percentile(np.abs(x), 95)) if x.size else math.nan
+
+    visits = side_visit_crossings(e, np.asarray(side, dtype=np.int64)[k:])
     return {
-        "standoff_approach_s": float(t[k] - t[0]) if k < len(t) else math.nan,
+        "standoff_target_m": float(d_des),
+        "standoff_approach_s": float(t[k] - t[0]) if k < t.size else math.nan,
         "standoff_rms_m": rms(),
         "standoff_p95_m": p95(),
         "standoff_mean_m": float(e.mean()) if e.size else math.nan,
@@ -285,9 +307,9 @@ def standoff_statistics(t, distance, d_des: float, straight, convex, concave, si
         "standoff_concave_rms_m": rms(concave),
         "standoff_concave_p95_m": p95(concave),
         "standoff_concave_inside_m": float(max(-e[concave].min(), 0.0)) if concave.any() else math.nan,
-        "crossings_per_side_max": max(visits) if visits else None,
-        "crossings_per_side_mean": float(np.mean(visits)) if visits else None,
-        "crossings_sides": len(visits),
+        "crossings_per_side_max": max(visits) if visits else math.nan,
+        "crossings_per_side_mean": float(np.mean(visits)) if visits else math.nan,
+        "crossings_side_visits": len(visits),
     }
 
 

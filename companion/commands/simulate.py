@@ -224,6 +224,13 @@ def format_summary(s: dict) -> str:
         f"straight {s.get('speed_bound_straight_mps', math.nan):.3f}, "
         f"convex {s.get('speed_bound_convex_mps', math.nan):.3f} m/s;  "
         f"yaw-rate TV {s.get('yaw_rate_tv_dps2', math.nan):.1f} deg/s^2",
+        f"  standoff about {s.get('standoff_target_m', math.nan):.2f} m after the approach "
+        f"({s.get('standoff_approach_s', math.nan):.1f} s): RMS {s.get('standoff_rms_m', math.nan):.3f} m, "
+        f"p95 {s.get('standoff_p95_m', math.nan):.3f} m (RMS straight "
+        f"{s.get('standoff_straight_rms_m', math.nan):.3f}, convex {s.get('standoff_convex_rms_m', math.nan):.3f}, "
+        f"concave {s.get('standoff_concave_rms_m', math.nan):.3f}); crossings per straight side "
+        f"max {s.get('crossings_per_side_max', math.nan):g}, mean {s.get('crossings_per_side_mean', math.nan):.2f} "
+        f"over {s.get('crossings_side_visits', 0)} visits",
         f"  update {s['update_ms_p50']:.2f} ms p50, {s['update_ms_p99']:.2f} ms p99 over {s['updates']} updates",
         f"  bearing error {s['alpha_error_deg_p50']:.1f} deg p50, {s['alpha_error_deg_p95']:.1f} p95; "
         f"truth in spread {s['truth_in_spread']:.3f}",
