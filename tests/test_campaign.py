@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
+import numpy as np
 import pytest
 
 from companion.cli import main
@@ -52,8 +53,13 @@ def test_pf_campaign_lines_resume_and_summary(tmp_path, capsys):
         "min_clearance_m_p5",
         "min_clearance_m_p50",
         "mean_speed_mps",
+        "standoff_rms_m_p50",
+        "standoff_p95_m_p50",
     ):
         assert key in summary
+    # the median standoff over the episodes' own (each episode's record carries its figures)
+    rms = [r["standoff_rms_m"] for r in recs if r["standoff_rms_m"] is not None]
+    assert rms and summary["standoff_rms_m_p50"] == pytest.approx(float(np.median(rms)))
     assert summary["episodes"] == 4 and summary["ran"] == 4
     assert summary["min_clearance_m"] == min(r["min_clearance_m"] for r in recs)
     assert summary["collisions"] == sum(1 for r in recs if r["collisions"] > 0)
@@ -69,6 +75,10 @@ def test_pf_campaign_lines_resume_and_summary(tmp_path, capsys):
         "depletions",
         "fallbacks",
         "wall_time_s",
+        "standoff_rms_m",
+        "standoff_p95_m",
+        "standoff_straight_rms_m",
+        "crossings_per_side_max",
     ):
         assert key in recs[0]
     # 15 s is too short for a lap: every seed failed and each has a replayable obstacle file
@@ -255,3 +265,18 @@ def test_summary_of_records_directly():
     assert [f["seed"] for f in s["failed_seeds"]] == [2]
     assert "--obstacle x.json --seed 2 --controller pf" in s["failed_seeds"][0]["replay"]
     assert "--particles 300" in s["failed_seeds"][0]["replay"]
+
+
+def test_summary_gives_the_median_standoff_over_the_episodes_that_have_it():
+    base = {"controller": "pf", "completed": True, "collisions": 0, "min_clearance_m": 0.9, "lap_time_s": 50.0}
+    base |= {"mean_speed_mps": 0.4, "path_length_m": 20.0, "depletions": 0, "fallbacks": 0, "wall_time_s": 1.0}
+    recs = [
+        {**base, "seed": 1, "standoff_rms_m": 0.1, "standoff_p95_m": 0.3},
+        {**base, "seed": 2, "standoff_rms_m": 0.4, "standoff_p95_m": 0.5},
+        {**base, "seed": 3, "standoff_rms_m": 0.2, "standoff_p95_m": None},  # no figure (null in the JSON)
+        {**base, "seed": 4},  # a record from before the standoff figures
+    ]
+    s = campaign.summarize(recs)
+    assert s["standoff_rms_m_p50"] == pytest.approx(0.2) and s["standoff_p95_m_p50"] == pytest.approx(0.4)
+    assert "standoff p50 over the episodes: RMS 0.200 m, p95 0.400 m" in campaign.format_summary(s)
+    assert campaign.summarize(recs[3:])["standoff_rms_m_p50"] is None

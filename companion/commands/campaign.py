@@ -209,7 +209,7 @@ def _lock(fh, path: Path) -> None:
         raise FileBusy(f"{path}: another campaign is writing to this file") from None
 
 
-def _pct(values: list[float], q: float) -> float | None:
+def _pct(values: Iterable[float | None], q: float) -> float | None:
     vals = sorted(v for v in values if v is not None and math.isfinite(v))
     if not vals:
         return None
@@ -272,6 +272,9 @@ def summarize(records: list[dict], base: dict | None = None, wall_time_s: float 
         "lap_time_s_mean": (sum(r["lap_time_s"] for r in completed) / len(completed)) if completed else None,
         "mean_speed_mps": (sum(r["mean_speed_mps"] for r in records) / n) if n else None,
         "path_length_m_p50": _pct([r["path_length_m"] for r in records], 50),
+        # the standoff after the approach, medians over the episodes that have it (older records do not)
+        "standoff_rms_m_p50": _pct([r.get("standoff_rms_m") for r in records], 50),
+        "standoff_p95_m_p50": _pct([r.get("standoff_p95_m") for r in records], 50),
         "depletions": sum(r["depletions"] for r in records),
         "episodes_with_depletions": sum(1 for r in records if r["depletions"]),
         "fallbacks": sum(r["fallbacks"] for r in records),
@@ -318,6 +321,8 @@ def format_summary(s: dict) -> str:
         f"p5 {f(s['min_clearance_m_p5'], '.3f')}, p50 {f(s['min_clearance_m_p50'], '.3f')})",
         f"  lap time p50 {f(s['lap_time_s_p50'], '.1f')} s  mean speed {f(s['mean_speed_mps'], '.3f')} m/s  "
         f"path p50 {f(s['path_length_m_p50'], '.1f')} m",
+        f"  standoff p50 over the episodes: RMS {f(s.get('standoff_rms_m_p50'), '.3f')} m, "
+        f"p95 {f(s.get('standoff_p95_m_p50'), '.3f')} m",
         f"  depletions {s['depletions']} (in {s['episodes_with_depletions']} episodes)  fallbacks {s['fallbacks']}",
     ]
     for fs in s["failed_seeds"][:50]:

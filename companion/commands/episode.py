@@ -92,6 +92,17 @@ def _run_with_kwargs(spec, params, job: dict):
         closed_loop.make_controller = original
 
 
+STANDOFF_KEYS = (
+    "standoff_rms_m",
+    "standoff_p95_m",
+    "standoff_straight_rms_m",
+    "standoff_convex_rms_m",
+    "standoff_concave_rms_m",
+    "crossings_per_side_max",
+    "crossings_per_side_mean",
+)
+
+
 def run_one(job: dict) -> dict:
     """Run one episode described by ``job`` (a plain dict, picklable) and return its JSON record."""
     wall0 = time.perf_counter()
@@ -130,6 +141,8 @@ def run_one(job: dict) -> dict:
         "sim_time_s": s["sim_time_s"],
         "stalled": bool(not completed and s["max_stall_s"] >= (job.get("stall_s") or math.inf) - 0.15),
         "max_stall_s": s["max_stall_s"],
+        # the standoff after the approach (closed_loop.standoff_statistics)
+        **{k: s.get(k, math.nan) for k in STANDOFF_KEYS},
         "update_ms_p50": s["update_ms_p50"],
         "update_ms_p99": s["update_ms_p99"],
         "particles": s["particles"] if job["controller"] == "pf" else None,
