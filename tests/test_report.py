@@ -216,3 +216,43 @@ def test_render_only_draws_the_figures_again_from_the_data(tiny, tmp_path):
     assert (out / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert {p.name: p.read_bytes() for p in (out / "data").glob("*.json")} == before
     check_provenance((out / "RESULTS.md").read_text())
+
+
+def _lap_table(doc: str) -> list[list[str]]:
+    lines = doc[doc.index("### Lap time on the obstacles") :].splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    rows = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip("|").split("|")])
+    return rows
+
+
+def test_the_baselines_table_gives_each_controllers_standoff_and_a_dash_without_it():
+    """The standoff RMS columns come from the stored simulate summaries; data from before the
+    standoff figures (the committed results, say) render as –, never a crash."""
+    from companion.commands import results_doc
+
+    out = ROOT / "logs" / "results"
+    data = json.loads((out / "data" / "baselines.json").read_text())
+    for r in data["runs"]:
+        (r.get("result") or {}).pop("standoff_rms_m", None)
+    rows = _lap_table(results_doc.render_baselines(data, out))
+    header, body = rows[0], rows[2:-1]
+    cols = [header.index(f"{c} standoff RMS (m)") for c in results_doc.CONTROLLERS]
+    assert body and all(row[i] == "–" for row in body for i in cols)
+    first = data["runs"][0]
+    first["result"]["standoff_rms_m"] = 0.1234
+    rows = _lap_table(results_doc.render_baselines(data, out))
+    row = next(r for r in rows if r[0] == f"`{first['obstacle']}`")
+    assert row[header.index(f"{first['controller']} standoff RMS (m)")] == "0.123"
+    assert len(rows[-1]) == len(header)  # the geometric-mean row spans the new columns too
+
+
+def test_the_tiny_report_measured_the_standoff(tiny):
+    d = json.loads((tiny / "data" / "baselines.json").read_text())
+    for r in d["runs"]:
+        assert "standoff_rms_m" in r["result"] and "crossings_per_side_max" in r["result"], r["controller"]
+    for r in d["random"]:
+        assert "standoff_rms_m_p50" in r["result"], r["controller"]

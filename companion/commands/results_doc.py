@@ -256,9 +256,12 @@ def render_baselines(data: dict, out: Path) -> str:
             err = _failed(r)
             cells.append(f"failed ({err})" if err and _get(r, "laps") is None else fmt(_get(r, "lap_time_s"), ".1f"))
         cells.append(fmt(ratios.get(o), ".2f"))
+        cells += [fmt(_get(at.get((o, c)), "standoff_rms_m"), ".3f") for c in CONTROLLERS]
         rows.append(cells)
-    rows.append(["geometric mean", "", "", "", "", f"**{fmt(gm, '.2f')}** (over {len(ratios)})"])
-    parts.append(md_table(["obstacle", *[f"{c} lap (s)" for c in CONTROLLERS], "pf / sliding-mode"], rows))
+    gap = [""] * len(CONTROLLERS)
+    rows.append(["geometric mean", *gap, f"**{fmt(gm, '.2f')}** (over {len(ratios)})", *gap])
+    header = ["obstacle", *[f"{c} lap (s)" for c in CONTROLLERS], "pf / sliding-mode"]
+    parts.append(md_table([*header, *[f"{c} standoff RMS (m)" for c in CONTROLLERS]], rows))
     template = data.get("templates", {}).get("simulate", "companion simulate ...")
     cmd_text = f"`{template}` for each obstacle and controller (the commands below)"
     parts.append("\n\n" + provenance(cmd_text, runs, data) + "\n\n" + _commands_detail(runs) + "\n\n")
@@ -277,6 +280,9 @@ def render_baselines(data: dict, out: Path) -> str:
                     fmt(_get(r, "collisions"), "d"),
                     " / ".join(fmt(_get(r, f"speed_{k}_mps"), ".3f") for k in ("straight", "convex", "concave")),
                     fmt(_get(r, "yaw_rate_tv_dps2"), ".1f"),
+                    " / ".join(fmt(_get(r, f"standoff_{k}_m"), ".3f") for k in ("rms", "p95")),
+                    " / ".join(fmt(_get(r, f"standoff_{k}_rms_m"), ".3f") for k in ("straight", "convex", "concave")),
+                    fmt(_get(r, "crossings_per_side_max"), "d"),
                     fmt(_get(r, "max_stall_s"), ".1f", " s"),
                     fmt(_get(r, "fallbacks"), "d"),
                 ]
@@ -292,6 +298,9 @@ def render_baselines(data: dict, out: Path) -> str:
                 "collisions",
                 "mean speed straight / convex / concave (m/s)",
                 "yaw-rate TV (deg/s²)",
+                "standoff RMS / p95 (m)",
+                "standoff RMS straight / convex / concave (m)",
+                "most crossings on a side",
                 "longest stall",
                 "fallbacks",
             ],
@@ -303,7 +312,12 @@ def render_baselines(data: dict, out: Path) -> str:
         "Collisions count control periods in which the true distance fell below d0 = 0.3 m. The stretch "
         "speeds are the mean speed where the nearest boundary point is straight, convex, or within 2 m of "
         "arc of a concave part; the yaw-rate TV is the mean absolute change of the yaw-rate command per "
-        "second; the longest stall is the longest window without 5 cm of progress along the boundary.\n\n"
+        "second; the longest stall is the longest window without 5 cm of progress along the boundary. "
+        "The standoff is the true distance minus the distance the controller holds (its own `d_target` for "
+        "the baselines, `planner.d_des` = 1.4 m otherwise) after the approach (which ends when that error "
+        "first comes within 0.1 m, or 15 s after the first step): its RMS over the lap and on the same "
+        "three stretches, the 95th percentile of its absolute value, and the most crossings of the target "
+        "(through a ±2 cm band) in one visit of a straight side.\n\n"
     )
     if data.get("figure"):
         parts.append(f"![lap time per obstacle and controller]({data['figure']})\n\n")
@@ -324,6 +338,7 @@ def render_baselines(data: dict, out: Path) -> str:
                 fmt(s.get("min_clearance_m"), ".2f", " m"),
                 fmt(s.get("lap_time_s_p50"), ".1f", " s"),
                 fmt(s.get("mean_speed_mps"), ".3f", " m/s"),
+                fmt(s.get("standoff_rms_m_p50"), ".3f", " m"),
                 fmt(stall, ".1f", " s"),
                 fmt(s.get("wall_time_s"), ".0f", " s"),
             ]
@@ -343,6 +358,7 @@ def render_baselines(data: dict, out: Path) -> str:
                 "smallest clearance",
                 "lap p50",
                 "mean speed",
+                "standoff RMS p50",
                 "longest stall",
                 "wall time",
             ],
