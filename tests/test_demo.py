@@ -57,6 +57,10 @@ def test_demo_json_completes_a_lap_of_simple_safely(tmp_path):
     assert s["updates"] > 100 and s["latency_samples"] > 100
     assert Path(s["log_path"]).exists() and Path(s["log_path"]).suffix == ".mcap"
     assert s["plot_path"].endswith(".png")
+    # the standoff through MAVLink, from d_des: simple is convex all round (no straight side to cross on)
+    assert s["standoff_target_m"] == 1.4 and 0 < s["standoff_rms_m"] and 0 < s["standoff_p95_m"]
+    assert s["standoff_convex_rms_m"] > 0 and s["standoff_concave_rms_m"] is None
+    assert s["crossings_side_visits"] == 0 and s["crossings_per_side_max"] is None
 
 
 def test_demo_two_vehicles_on_zenoh(tmp_path, capsys):
