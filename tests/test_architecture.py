@@ -192,3 +192,21 @@ def test_core_functions_are_short():
                 if n > 80:
                     long.append(f"{f.name}:{node.name} ({n} lines)")
     assert not long, f"functions over 80 lines in companion/core: {long}"
+
+
+def _is_kernel(node: ast.FunctionDef) -> bool:
+    for d in node.decorator_list:
+        f = d.func if isinstance(d, ast.Call) else d
+        if isinstance(f, ast.Name) and f.id == "njit":
+            return True
+    return False
+
+
+def test_kernels_take_few_arguments():
+    """The numba kernels take named bundles (NamedTuples, small tuples), not long argument lists:
+    none of companion/core/kernels.py takes more than seven parameters."""
+    src = (ROOT / "companion" / "core" / "kernels.py").read_text(encoding="utf-8")
+    kernels = [n for n in ast.walk(ast.parse(src)) if isinstance(n, ast.FunctionDef) and _is_kernel(n)]
+    assert len(kernels) > 20  # the checker sees the kernels
+    wide = {n.name: len(n.args.args) for n in kernels if len(n.args.args) > 7}
+    assert not wide, f"kernels with more than seven parameters: {wide}"

@@ -425,10 +425,12 @@ def nearest_on_polyline(xs: np.ndarray, ys: np.ndarray, qx: float, qy: float) ->
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _transpose_block(px, py, i0, w, ox, oy, out_x, out_y):
-    """Points of particles i0 .. i0 + w - 1 relative to (ox, oy), transposed into the first w
-    columns of ``out_x``, ``out_y`` (M, >= w) of the caller's dtype: the particles along the
-    last axis, the vector lanes."""
+def _transpose_block(px, py, block, origin, out_x, out_y):
+    """Points of the particles of ``block`` (i0, w: i0 .. i0 + w - 1) relative to ``origin``
+    (ox, oy), transposed into the first w columns of ``out_x``, ``out_y`` (M, >= w) of the
+    caller's dtype: the particles along the last axis, the vector lanes."""
+    i0, w = block
+    ox, oy = origin
     m = out_x.shape[0]
     body = w - w % 8
     for b0 in range(0, body, 8):  # eight particles at a time: their rows stay in L1 while each is read
@@ -529,14 +531,17 @@ def init_hypotheses(hyp, at, fp, key, max_tries, tried):
 
 
 @njit(cache=True, nogil=True)
-def _nearest_block(px, py, i0, w, qx, qy, vx, vy, d2s, js, ts):
-    """:func:`nearest_on_polyline` of particles i0 .. i0+w-1 to one point, the particles along the
-    vector lanes: the block's points are transposed once, then each segment is one branch-free
-    pass over the block. The same arithmetic and tie rule (first minimum) per particle. Works in
-    the caller's scratch: vx, vy (M, >= w) float64, d2s, js (int64), ts (2, >= w). Returns the
-    squared distances, segments and fractions (the first w of each)."""
+def _nearest_block(hyp, at, block, scratch, c):
+    """:func:`nearest_on_polyline` of the particles of ``block`` (i0, w: i0 .. i0+w-1) to the
+    reading's position, the particles along the vector lanes: the block's points are transposed
+    once, then each segment is one branch-free pass over the block. The same arithmetic and tie
+    rule (first minimum) per particle. Works in chunk ``c``'s slice of ``scratch``
+    (NearestScratch). Returns the squared distances, segments and fractions (the first w of each)."""
+    px, py, qx, qy = hyp.px, hyp.py, at.sx, at.sy
+    i0, w = block
+    vx, vy, d2s, js, ts = scratch.vx[c], scratch.vy[c], scratch.d2[c], scratch.j[c], scratch.t[c]
     m = px.shape[1]
-    _transpose_block(px, py, i0, w, 0.0, 0.0, vx, vy)
+    _transpose_block(px, py, block, (0.0, 0.0), vx, vy)
     # segment 0 as the first nearest (a NaN query keeps it, as nearest_on_polyline does), then
     # the nearest so far in two buffers that the segments read and write in turn, selected in
     # registers and stored unconditionally (no masked stores: see boundary_queries)
@@ -607,27 +612,28 @@ def update_hypotheses(hyp, at, fp, key, out, scratch):
     so no angle is computed (``particle_summary`` and the estimator derive it). ``scratch``
     (NearestScratch, :func:`nearest_scratch`): the blocks' working memory, one per chunk.
     """
-    px, py, sx, sy = hyp.px, hyp.py, at.sx, at.sy
-    s_vx, s_vy, s_d2, s_j, s_t = scratch.vx, scratch.vy, scratch.d2, scratch.j, scratch.t
-    n, m = px.shape
-    h = m // 2
-    hx = math.cos(at.theta)
-    hy = math.sin(at.theta)
+    n = hyp.px.shape[0]
     blocks = (n + _BLOCK - 1) // _BLOCK
-    chunks = s_vx.shape[0]
+    chunks = scratch.vx.shape[0]
     for c in prange(chunks):  # the blocks dealt round-robin, each chunk in its own scratch
         for blk in range(c, blocks, chunks):
             i0 = blk * _BLOCK
-            w = min(n, i0 + _BLOCK) - i0
-            b_d2, b_j, b_t = _nearest_block(px, py, i0, w, sx, sy, s_vx[c], s_vy[c], s_d2[c], s_j[c], s_t[c])
-            _update_block(hyp, i0, w, b_d2, b_j, b_t, key, fp, at, hx, hy, h, out)
+            block = (i0, min(n, i0 + _BLOCK) - i0)
+            near = _nearest_block(hyp, at, block, scratch, c)
+            _update_block(hyp, at, fp, key, block, near, out)
 
 
 @njit(cache=True, nogil=True)
-def _update_block(hyp, i0, w, b_d2, b_j, b_t, key, fp, at, hx, hy, h, out):
-    """The per-particle part of :func:`update_hypotheses` for the block i0 .. i0+w-1 (not inlined:
-    it writes through the bundles)."""
+def _update_block(hyp, at, fp, key, block, near, out):
+    """The per-particle part of :func:`update_hypotheses` for ``block`` (i0, w), from the block's
+    nearest points ``near`` (squared distances, segments, fractions; :func:`_nearest_block`)
+    (not inlined: it writes through the bundles)."""
     px, py, pk = hyp.px, hyp.py, hyp.pk
+    i0, w = block
+    b_d2, b_j, b_t = near
+    h = px.shape[1] // 2
+    hx = math.cos(at.theta)
+    hy = math.sin(at.theta)
     sx, sy, d_meas, side, delta = at.sx, at.sy, at.d_meas, at.side, fp.delta
     out_d, out_kappa, out_qx, out_qy = out.d, out.kappa, out.qx, out.qy
     out_seg, out_frac, out_valid, out_shifted = out.seg, out.frac, out.valid, out.shifted
@@ -1116,7 +1122,7 @@ def prepare_queries(hyp, ox, oy, prep, out_bounds):
         i0 = blk * _BLOCK
         w = min(n, i0 + _BLOCK) - i0
         vx, vy, r0, wf = p_vx[blk], p_vy[blk], p_r0[blk], p_wf[blk]
-        _transpose_block(px, py, i0, w, ox, oy, vx, vy)
+        _transpose_block(px, py, (i0, w), (ox, oy), vx, vy)
         for j in range(m):  # padding: zero-length segments at the origin, weight 0
             for b in range(w, _BLOCK):
                 vx[j, b] = 0.0
