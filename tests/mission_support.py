@@ -34,9 +34,13 @@ OBSTACLE = {
 }
 WP1 = (6.0, -2.3)  # 1.3 m below the circle: the hand-over point (obstacle on the left, travel ccw)
 WP3 = (12.0, -5.0)  # after the lap; the RTL leg home passes the circle 0.9 m out
-# a fence whose east edge cuts the boundary's path (the path reaches x = 8.3 m); one moved clear
-FENCE_CUT = [(-3.0, -7.0), (8.0, -7.0), (8.0, 4.0), (-3.0, 4.0)]
-FENCE_CLEAR = [(-3.0, -7.0), (14.0, -7.0), (14.0, 4.0), (-3.0, 4.0)]
+# a fence whose east edge cuts the boundary's path: with the tests' margins (0.5 m, 1 m) it leaves
+# less than d0 between the circle (x <= 7 m) and the margin, so no lap can squeeze through (at x = 8 m
+# and a 0.5 m margin a lap 0.46 m from the circle did); one moved clear of the path by more than
+# the margin on every side: ArduPilot's Ackermann Rover flies the circle up to 2.2 m out
+# (y = 3.2 m), which a north edge at y = 4 m held back by the 1 m margin
+FENCE_CUT = [(-3.0, -7.0), (7.6, -7.0), (7.6, 4.0), (-3.0, 4.0)]
+FENCE_CLEAR = [(-3.0, -7.0), (14.0, -7.0), (14.0, 6.0), (-3.0, 6.0)]
 D0 = 0.3
 
 
