@@ -52,6 +52,7 @@ class Heard:
     compid: int
     severity: int
     text: str
+    vehicle_s: float = math.nan  # the vehicle's clock then: its last LOCAL_POSITION_NED's time_boot_ms
 
 
 class GroundStation:
@@ -118,7 +119,8 @@ class GroundStation:
                 src = (m.get_srcSystem(), m.get_srcComponent())
                 if t == "STATUSTEXT":
                     text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
-                    self.statustexts.append(Heard(time.monotonic(), *src, int(m.severity), text.rstrip("\x00")))
+                    at = self.position.time_boot_ms / 1000.0 if self.position is not None else math.nan
+                    self.statustexts.append(Heard(time.monotonic(), *src, int(m.severity), text.rstrip("\x00"), at))
                 elif t == "COMMAND_ACK":
                     self.acks.append((time.monotonic(), *src, int(m.command), int(m.result)))
                 elif t == "HEARTBEAT" and src[0] == self.target_system:

@@ -171,6 +171,11 @@ class ArduPilotRig:
         svc = (self.tmp / "service.log").read_text()[-2500:]
         return f"\nstatustext:\n{txt}\nservice:\n{svc}"
 
+    def at(self, t: float) -> dict:
+        """The track's reading at vehicle time ``t`` (the first at or after it)."""
+        track = self.track()
+        return next((p for p in track if p["t"] >= t), track[-1])
+
     def track(self) -> list[dict]:
         if not self.track_path.exists():
             return []
@@ -288,8 +293,9 @@ def test_ardupilot_a_fence_across_the_path_stops_the_vehicle_inside_it(tmp_path,
         rig.wait(lambda: rig.said("fence stop"), 240, "the stop at the fence")
         rig.wait(lambda: rig.said("holding at the fence"), 30, "holding")
         t_stop = time.monotonic()
-        stop = rig.track()[-1]
+        t_held = rig.gs.said("holding at the fence", compid=191)[0].vehicle_s  # the vehicle's clock
         rig.wait(lambda: time.monotonic() > t_stop + 10.0 / rig.speedup * 4, 20, "a while held")
+        stop = rig.at(t_held)
         held = rig.track()[-1]
         # the fence moved clear: the service reads it again and the lap completes
         from mission_support import FENCE_CLEAR
