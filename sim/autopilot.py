@@ -47,6 +47,10 @@ def default_params(sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict
         "CRUISE_SPEED": float(vehicle.v_max),
         "ATC_ACCEL_MAX": float(vehicle.accel_max),
         "ATC_STR_RAT_MAX": math.degrees(vehicle.yaw_rate_max),
+        "ATC_DECEL_MAX": float(vehicle.accel_max),
+        "TURN_RADIUS": 0.0,  # m: the built-in unicycle turns on the spot (ArduRover's default is 0.9)
+        "SERVO1_FUNCTION": 26.0,  # GroundSteering
+        "SERVO3_FUNCTION": 70.0,  # Throttle
         "GUID_TIMEOUT": float(timeout_s),
         "AVOID_ENABLE": 0.0,
         "FENCE_ENABLE": 0.0,
@@ -62,6 +66,8 @@ def copter_params(sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict[
         "SYSID_THISMAV": float(sysid),
         "FRAME_CLASS": 1.0,  # quad
         "WPNAV_SPEED": float(vehicle.v_max) * 100.0,  # cm/s
+        "WPNAV_ACCEL": float(vehicle.accel_max) * 100.0,  # cm/s/s
+        "ATC_RATE_Y_MAX": math.degrees(vehicle.yaw_rate_max),  # deg/s
         "PILOT_SPEED_UP": 100.0,  # cm/s: climb_max
         "LAND_SPEED": 50.0,  # cm/s
         "DISARM_DELAY": float(mc.DISARM_DELAY_S),
@@ -70,6 +76,18 @@ def copter_params(sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict[
         "FENCE_ENABLE": 0.0,
         "RNGFND1_TYPE": 10.0,
         "WPNAV_RADIUS": 200.0,  # cm (ArduCopter's default)
+    }
+
+
+def px4_motion_params(vehicle: VehicleParams, multicopter: bool) -> dict[str, float]:
+    """PX4's names for the motion limits: the multicopter's MPC_* or the rover's RO_* (v1.17+)."""
+    if multicopter:
+        return {"MPC_ACC_HOR": float(vehicle.accel_max), "MPC_YAWRAUTO_MAX": math.degrees(vehicle.yaw_rate_max)}
+    return {
+        "RO_SPEED_LIM": float(vehicle.v_max),
+        "RO_YAW_RATE_LIM": math.degrees(vehicle.yaw_rate_max),
+        "RO_ACCEL_LIM": float(vehicle.accel_max),
+        "RO_DECEL_LIM": float(vehicle.accel_max),
     }
 
 
@@ -148,7 +166,7 @@ class Personality:
     def parameters(self, sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict[str, float]:
         """The parameter set it boots with (PARAM_SET changes it at run time)."""
         if self.profile.px4:
-            return px4_params(sysid, vehicle)
+            return {**px4_params(sysid, vehicle), **px4_motion_params(vehicle, self.profile.multicopter)}
         if self.profile.multicopter:
             return copter_params(sysid, vehicle, timeout_s)
         return default_params(sysid, vehicle, timeout_s)

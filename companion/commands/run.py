@@ -248,6 +248,56 @@ def add_operation_arguments(p: argparse.ArgumentParser) -> None:
         action="store_false",
         help="do not send STATUSTEXT to the ground station",
     )
+    from companion.mavlink.params import FACTS
+
+    p.add_argument(
+        "--no-read-params",
+        dest="read_params",
+        action="store_false",
+        help="do not read the vehicle's limits from its parameters (by default they are read, reported and "
+        "checked against the planner's)",
+    )
+    p.add_argument(
+        "--vehicle-limit",
+        action="append",
+        default=[],
+        metavar="FACT=VALUE",
+        help="give one of the vehicle's limits instead of reading it (SI units; wins over the autopilot's): "
+        + ", ".join(f for f, _ in FACTS),
+    )
+    p.add_argument(
+        "--no-runaway-check",
+        dest="runaway_check",
+        action="store_false",
+        help="do not hand back a vehicle that moves or turns much faster than commanded",
+    )
+
+
+def vehicle_limits(items: list[str]) -> dict[str, float | bool]:
+    """``--vehicle-limit FACT=VALUE`` items as a dict (a clear error for a bad one)."""
+    from companion.mavlink.params import FACTS
+    from protocols.errors import FieldError
+
+    known = {f for f, _ in FACTS}
+    out: dict[str, float | bool] = {}
+    for item in items or []:
+        key, sep, val = str(item).partition("=")
+        key = key.strip()
+        if not sep or key not in known:
+            raise FieldError("vehicle-limit", f"expected FACT=VALUE with FACT one of {sorted(known)}, got {item!r}")
+        if key == "skid_steer":
+            if val.strip().lower() not in ("true", "false", "1", "0"):
+                raise FieldError("vehicle-limit", f"skid_steer must be true or false, got {val!r}")
+            out[key] = val.strip().lower() in ("true", "1")
+            continue
+        try:
+            num = float(val)
+        except ValueError:
+            num = math.nan
+        if not (math.isfinite(num) and num >= 0):
+            raise FieldError("vehicle-limit", f"{key} must be a number >= 0, got {val!r}")
+        out[key] = num
+    return out
 
 
 def add_scheduling_arguments(p: argparse.ArgumentParser) -> None:
@@ -296,6 +346,7 @@ def _check(args) -> None:
         v = getattr(args, name, None)
         if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise FieldError(opt, f"must be a number > 0, got {v}")
+    vehicle_limits(getattr(args, "vehicle_limit", []))
     fm = getattr(args, "fence_margin", 1.0)
     if not (isinstance(fm, (int, float)) and math.isfinite(fm) and 0 <= fm <= 100):
         raise FieldError("fence-margin", f"must be a number of metres in [0, 100], got {fm}")
@@ -346,6 +397,9 @@ def service_config(args, *, target_system: int, vehicle: str, engage: bool) -> S
         fence_check_s=float(getattr(args, "fence_check", 5.0)),
         statustext=bool(getattr(args, "statustext", True)),
         latency_margin=bool(getattr(args, "latency_margin", True)),
+        read_params=bool(getattr(args, "read_params", True)),
+        vehicle_limits=vehicle_limits(getattr(args, "vehicle_limit", [])),
+        runaway_check=bool(getattr(args, "runaway_check", True)),
     )
 
 

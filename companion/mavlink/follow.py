@@ -14,12 +14,18 @@ neither set: the follow never completes by itself.
 
 Fence stop (:class:`FenceStop`): the planner reports ``fence_limited`` when the fence alone left no
 feasible candidate (companion.core.planner); when that has held with the vehicle at rest (below
-``rest_mps``) for ``stop_s`` seconds of the vehicle's clock, the follow has stopped at the fence.
+``rest_mps``) at every step for ``stop_s`` seconds of the vehicle's clock, the follow has stopped at
+the fence. A step above ``rest_mps`` starts the count again: a vehicle that stood for a moment and then
+rolled on, as ArduRover does when its speed controller overshoots into reverse and back, has not
+stopped.
+
+Runaway (:class:`Runaway`): the vehicle moves much faster than it was commanded for a second.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 TWO_PI = 2.0 * math.pi
@@ -105,7 +111,7 @@ class Follow:
             self.laps_reported = whole
             rep.lap_done = whole
         if not self.done:
-            if self.laps_target is not None and self.counter.laps >= self.laps_target:
+            if self.laps_target is not None and self.counter.laps + 1e-9 >= self.laps_target:
                 self.done = f"{self.laps_target:g} lap{'s' if self.laps_target != 1 else ''}"
             elif self.duration_s is not None and self.following_s >= self.duration_s:
                 self.done = f"{self.duration_s:g} s"
@@ -138,10 +144,81 @@ class FenceStop:
     def step(self, t: float, speed: float, fence_limited: bool) -> bool:
         """One control step: True once the vehicle has stood at the fence for ``stop_s``."""
         self.limited = bool(fence_limited)
-        if not fence_limited or speed > self.rest_mps:
-            if not fence_limited:
-                self._since = None
+        if not fence_limited or not speed <= self.rest_mps:
+            self._since = None  # moving again (or free of the fence): standing starts over
             return False
         if self._since is None:
             self._since = t
         return t - self._since >= self.stop_s
+
+
+class Runaway:
+    """Detects a vehicle that does not do what it is commanded, measured over the last ``hold_s``
+    seconds of the vehicle's clock (so one odometry glitch is spread over the window): a ground
+    speed above the fastest setpoint of the last ``window_s`` by more than ``margin_mps`` (or above
+    ``v_limit``, the planner's v_max, by as much), or a turn rate above the fastest commanded one by
+    more than ``margin_rps``. What it catches: motor outputs mapped wrong, a speed controller tuned
+    for another vehicle, a vehicle pushed along (ArduPilot's skid Rover without its SERVOn_FUNCTION
+    mapping spins in place at several rad/s, or drives at 2.09 m/s against 0.52 commanded). The
+    command window covers the autopilot's lag: braking from a higher command is not a runaway while
+    that command is in the window; for the same reason nothing is judged in the first ``window_s``
+    of an engagement (the vehicle arrives at the speed another controller gave it: a mission's
+    waypoint speed at a hand-over)."""
+
+    def __init__(
+        self,
+        v_limit: float,
+        hold_s: float = 1.0,
+        window_s: float = 2.0,
+        margin_mps: float = 0.5,
+        margin_rps: float = 1.0,
+    ):
+        self.v_limit = float(v_limit)
+        self.hold_s = float(hold_s)
+        self.window_s = max(float(window_s), float(hold_s))
+        self.margin_mps = float(margin_mps)
+        self.margin_rps = float(margin_rps)
+        # (t, x, y, unwrapped heading, |v| commanded, |yaw rate| commanded) over window_s
+        self._hist: deque[tuple[float, float, float, float, float, float]] = deque(maxlen=512)
+        self.speed = 0.0  # at the last step, over hold_s: measured ground speed, turn rate
+        self.turn_rate = 0.0
+        self.commanded = 0.0  # the fastest commanded in the window: speed, turn rate
+        self.commanded_turn = 0.0
+        self.what = ""  # "speed" | "turn" once a runaway
+        self._t0: float | None = None  # the engagement's first step
+
+    def reset(self) -> None:
+        self._hist.clear()
+        self.what = ""
+        self._t0 = None
+
+    def step(self, t: float, x: float, y: float, theta: float, v_cmd: float, w_cmd: float) -> bool:
+        """One commanding step: the pose at ``t`` and the setpoint (v, yaw rate) sent for it."""
+        if not all(math.isfinite(a) for a in (t, x, y, theta, v_cmd, w_cmd)):
+            return False
+        h = self._hist
+        if h and t <= h[-1][0]:
+            return False
+        heading = theta if not h else h[-1][3] + _wrap(theta - h[-1][3])
+        h.append((t, x, y, heading, abs(v_cmd), abs(w_cmd)))
+        while h[0][0] < t - self.window_s:
+            h.popleft()
+        if self._t0 is None:
+            self._t0 = t
+        if t - self._t0 < self.window_s:
+            return False  # the commands of the window are not all ours yet
+        old = next((p for p in reversed(h) if p[0] <= t - self.hold_s), None)
+        if old is None:
+            return False  # less than hold_s of history
+        dt = t - old[0]
+        self.speed = math.hypot(x - old[1], y - old[2]) / dt
+        self.turn_rate = abs(heading - old[3]) / dt
+        self.commanded = max(p[4] for p in h)
+        self.commanded_turn = max(p[5] for p in h)
+        if self.speed > min(self.commanded, self.v_limit) + self.margin_mps:
+            self.what = "speed"
+        elif self.turn_rate > self.commanded_turn + self.margin_rps:
+            self.what = "turn"
+        else:
+            return False
+        return True

@@ -153,6 +153,13 @@ class StatusText:
 
 
 @dataclass(frozen=True)
+class ParamMessage:
+    """A PARAM_VALUE from the vehicle, for :class:`companion.mavlink.params.ParamRead`."""
+
+    msg: Any
+
+
+@dataclass(frozen=True)
 class MissionMessage:
     """A mission-protocol frame for us (MISSION_COUNT, MISSION_ITEM_INT, MISSION_REQUEST_INT,
     MISSION_ACK ...), MISSION_CURRENT, MISSION_ITEM_REACHED or GPS_GLOBAL_ORIGIN from the vehicle:
@@ -439,6 +446,8 @@ class CompanionLink(OutgoingFrames):
             events.append(ack)
         elif mtype in MISSION_FRAMES:
             events.append(MissionMessage(msg))
+        elif mtype == "PARAM_VALUE":
+            events.append(ParamMessage(msg))
         elif mtype == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
             events.append(StatusText(int(msg.severity), text.rstrip("\x00")))

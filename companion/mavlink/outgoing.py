@@ -153,6 +153,11 @@ class OutgoingFrames:
 
     # --- the mission protocol (companion.mavlink.mission) ---------------------------------------
 
+    def param_request_read(self, name: str) -> bytes:
+        """PARAM_REQUEST_READ by name (param_index -1)."""
+        self._mav.param_request_read_send(self._target_system, self._target_component, name.encode("ascii"), -1)
+        return self._take()
+
     def mission_request_list(self, mission_type: int) -> bytes:
         self._mav.mission_request_list_send(self._target_system, self._target_component, mission_type)
         return self._take()

@@ -61,7 +61,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from companion.core.types import Measurement, Pose
 from companion.mavlink import profiles
 from companion.mavlink.engagement import ENGAGED_STATES, Engagement, Event, State
-from companion.mavlink.follow import ON_COMPLETE, FenceStop, Follow
+from companion.mavlink.follow import ON_COMPLETE, FenceStop, Follow, Runaway
 from companion.mavlink.link import (
     MSG_ATTITUDE,
     MSG_DISTANCE_SENSOR,
@@ -74,11 +74,13 @@ from companion.mavlink.link import (
     DistanceReading,
     LinkConfig,
     MissionMessage,
+    ParamMessage,
     StatusText,
     VehicleHeartbeat,
     VehicleRebooted,
 )
 from companion.mavlink.mission import FenceChanged, MissionLoaded, MissionNote, MissionWatch
+from companion.mavlink.params import VehicleParamWatch, mismatches
 from companion.mavlink.realtime import HotPathGC
 from companion.telemetry.stats import LogHistogram, rss_mb
 from protocols import mavlink_contract as mc
@@ -132,6 +134,14 @@ class ServiceConfig:
     # p99 of service_latency_ms, once LATENCY_MIN_SAMPLES are in) lets the vehicle move
     # (Planner.latency_margin); never in lockstep, whose setpoints must not depend on timing
     latency_margin: bool = True
+    # the vehicle's limits from its parameters (companion.mavlink.params): read, reported, and
+    # checked against the planner's; ``vehicle_limits`` (the [vehicle] section's facts) wins over them
+    read_params: bool = True
+    # a vehicle much faster than commanded for a second is handed back to its hold mode
+    # (companion.mavlink.follow.Runaway); the margin in m/s
+    runaway_check: bool = True
+    runaway_margin_mps: float = 0.5
+    vehicle_limits: dict[str, float | bool] = field(default_factory=dict)
 
 
 LATENCY_MIN_SAMPLES = 20  # setpoints before the measured delay enters the planner's margin
@@ -159,6 +169,7 @@ class ServiceStats:
     rss_mb_end: float | None = None  # ... when the service stopped
     pauses: int = 0
     fence_stops: int = 0
+    runaways: int = 0
     laps_done: int = 0  # whole laps counted (companion.mavlink.follow.LapCounter), every engagement
     handbacks: int = 0
     statustexts: int = 0
@@ -276,6 +287,9 @@ class CompanionService:
         self.mission = MissionWatch(self.link, fence_check_s=config.fence_check_s)
         self.follow = Follow(config.laps, config.follow_duration_s)
         self.fence_stop = FenceStop(config.fence_stop_s)
+        self.vehicle_params = VehicleParamWatch(self.link, config.vehicle_limits)
+        v_lim = getattr(self._planner_vehicle(), "v_max", math.inf)
+        self.runaway = Runaway(float(v_lim), margin_mps=config.runaway_margin_mps)
         self.fence_zones: Any = None  # companion.core.fence.FenceZones in the map frame, or None
         self.fence_version = 0
         self.fence_state = "reading" if config.fence else "off"
@@ -426,6 +440,8 @@ class CompanionService:
                 self._request_streams(now)
                 if self.config.mission or self.config.fence:
                     self._write(self.mission.start(now))
+                if self.config.read_params and prof is not None:
+                    self._write(self.vehicle_params.start("px4" if prof.px4 else "ardupilot", prof.multicopter, now))
             if not ev.armed:
                 self._takeoff_acked = False
             self._transition(Event.VEHICLE_READY if self._vehicle_ready(ev) else Event.VEHICLE_NOT_READY, now)
@@ -438,6 +454,8 @@ class CompanionService:
             self._on_ack(ev, now)
         elif isinstance(ev, MissionMessage):
             self._on_mission_message(ev.msg, now)
+        elif isinstance(ev, ParamMessage):
+            self._write(self.vehicle_params.on_message(ev.msg, now))
         elif isinstance(ev, CommandRequest):
             self._on_command(ev, now)
         elif isinstance(ev, StatusText):
@@ -782,10 +800,14 @@ class CompanionService:
             self._hold_alt = self.config.altitude_m
         self.follow.start()
         self.fence_stop.reset()
+        self.runaway.reset()
 
     def _after_step(self, meas: Measurement, pose: Any, result: Any, now: float) -> None:
         """A control step's bookkeeping: laps, completion, the stop at the fence."""
         if self.engagement.state is not State.COMMANDING:
+            return
+        if self.config.runaway_check and self.runaway.step(meas.t, pose.x, pose.y, pose.theta, *self._last_setpoint):
+            self._runaway(now)
             return
         rep = self.follow.step(meas.t, pose.theta)
         if rep.lap_done:
@@ -802,6 +824,26 @@ class CompanionService:
         elif rep.complete:
             self._announce(mavlink2.MAV_SEVERITY_NOTICE, f"follow complete: {rep.complete}", now)
             self._finish("complete", now)
+
+    def _runaway(self, now: float) -> None:
+        """The vehicle does not do what it is commanded: stop commanding, hand it back to its hold
+        mode (HOLD, LOITER, AUTO.LOITER), and say so at CRITICAL."""
+        rw = self.runaway
+        self.stats.runaways += 1
+        if rw.what == "turn":
+            got, cmd, unit, short = rw.turn_rate, rw.commanded_turn, "rad/s", "turns"
+        else:
+            got, cmd, unit, short = rw.speed, rw.commanded, "m/s", "drives"
+        self._say(
+            f"runaway: {'turning' if rw.what == 'turn' else 'moving'} at {got:.2f} {unit} over {rw.hold_s:g} s "
+            f"against at most {cmd:.2f} {unit} commanded (motor outputs, the autopilot's tuning?): "
+            "handing back to the hold mode"
+        )
+        self._announce(mavlink2.MAV_SEVERITY_CRITICAL, f"runaway: {short} {got:.1f}, cmd {cmd:.1f} {unit}", now)
+        self._handback = "HOLD (runaway)"
+        self.stats.handbacks += 1
+        self._handback_tries = 0
+        self._transition(Event.HAND_BACK, now)
 
     def _finish(self, why: str, now: float) -> None:
         """The follow is over (``why``: "complete" or "fence"): --on-complete decides what next."""
@@ -1192,6 +1234,10 @@ class CompanionService:
         if self.mission.started:
             self._write(self.mission.tick(now))
             self._mission_notes(now)
+        if self.vehicle_params.read is not None and not self.vehicle_params.done:
+            self._write(self.vehicle_params.tick(now, self._assumed_limits()))
+            if self.vehicle_params.done:
+                self._on_vehicle_facts(now)
         if self.engagement.state is State.HANDING_BACK and now >= self._handback_next:
             self._send_handback(now, retry=True)
         self._tick_stream(now)
@@ -1204,6 +1250,35 @@ class CompanionService:
             if self.console is not None:
                 self._say(self.status_line())
             self._emit_status(now)
+
+    def _planner_vehicle(self) -> Any:
+        params = getattr(self.controller, "params", None)
+        return getattr(params, "vehicle", None)
+
+    def _assumed_limits(self) -> dict[str, float | bool]:
+        """What the planner assumes where the autopilot does not say (its [vehicle] limits)."""
+        v = self._planner_vehicle()
+        if v is None:
+            return {}
+        return {
+            "speed_max_mps": float(v.v_max),
+            "yaw_rate_max_rps": float(v.yaw_rate_max),
+            "accel_max_mps2": float(v.accel_max),
+        }
+
+    def _on_vehicle_facts(self, now: float) -> None:
+        """The parameter read is over: say what was found and assumed, and where the planner asks
+        more than the autopilot allows (a warning to the ground station each)."""
+        facts = self.vehicle_params.facts
+        assert facts is not None
+        self._say(f"vehicle parameters: {facts.describe()}")
+        v = self._planner_vehicle()
+        if v is None:
+            return
+        u_sp = getattr(getattr(getattr(self.controller, "params", None), "planner", None), "u_sp", v.accel_max)
+        for short, long in mismatches(facts, float(v.v_max), float(v.yaw_rate_max), float(u_sp)):
+            self._say(long)
+            self._announce(mavlink2.MAV_SEVERITY_WARNING, short, now)
 
     # --- reporting --------------------------------------------------------------------------------
 
@@ -1315,12 +1390,14 @@ class CompanionService:
             "log_dropped": self.log_dropped(),
             "pauses": st.pauses,
             "fence_stops": st.fence_stops,
+            "runaways": st.runaways,
             "laps_done": st.laps_done,
             "handbacks": st.handbacks,
             "statustexts": st.statustexts,
             "commands_answered": st.commands_answered,
             "mission": self.mission_state(),
             "fence": self.fence_status(),
+            "vehicle_params": self.vehicle_params.facts.as_dict() if self.vehicle_params.facts is not None else None,
         }
 
 
