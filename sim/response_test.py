@@ -44,6 +44,7 @@ from companion.mavlink.link import (
     StatusText,
     VehicleHeartbeat,
 )
+from companion.mavlink.params import ParamRead
 from protocols import frames
 from protocols import mavlink_contract as mc
 
@@ -192,16 +193,6 @@ class ResponseTestConfig:
     vehicle: str = "v1"  # the recording's vehicle name
 
 
-class _FrameSink:
-    """File-like target of pymavlink's ``*_send``: collects the packed frames."""
-
-    def __init__(self) -> None:
-        self.frames: list[bytes] = []
-
-    def write(self, buf: bytes) -> None:
-        self.frames.append(bytes(buf))
-
-
 class ResponseTest:
     """The response test's protocol state. Feed :meth:`receive` with every datagram and call
     :meth:`tick` often; :attr:`done` tells when it is over, :attr:`outcome` how."""
@@ -228,15 +219,11 @@ class ResponseTest:
         self.link = CompanionLink(config.link)
         self._parser = mavlink2.MAVLink(None, srcSystem=config.link.sysid, srcComponent=config.link.compid)
         self._parser.robust_parsing = True
-        self._sink = _FrameSink()  # PARAM_REQUEST_READ frames (the link has no call for them)
-        self._mav = mavlink2.MAVLink(self._sink, srcSystem=config.link.sysid, srcComponent=config.link.compid)
         self.phase = "connect"
         self.outcome = ""
         self.params: dict[str, float] = {}
         self.params_missing: list[str] = []
-        self._params_todo: list[str] = []
-        self._param_round = 0
-        self._next_param = 0.0
+        self._param_read: ParamRead | None = None
         self._phase_started = 0.0
         self._next_hb = 0.0
         self._next_engage = 0.0
@@ -341,12 +328,9 @@ class ResponseTest:
                 )
             elif mtype == "LOCAL_POSITION_NED":
                 self._on_lpn(m)
-            elif mtype == "PARAM_VALUE":
-                name = m.param_id if isinstance(m.param_id, str) else bytes(m.param_id).decode("ascii", "replace")
-                name = name.rstrip("\x00")
-                if name in self._params_todo:  # only the parameters asked for (ArduPilot also
-                    self._params_todo.remove(name)  # announces the ones it changes itself)
-                    self.params[name] = float(m.param_value)
+            elif mtype == "PARAM_VALUE" and self._param_read is not None:
+                self._param_read.on_message(m, 0.0)  # only the ones asked for (ArduPilot also
+                self.params = dict(self._param_read.values)  # announces the ones it changes itself)
 
     def _on_lpn(self, m: Any) -> None:
         tbm = int(m.time_boot_ms)
@@ -414,9 +398,10 @@ class ResponseTest:
         if self.phase == "connect":
             if hb is not None and prof is not None:
                 self._request_streams(out)
-                self._params_todo = list(param_names(prof.key, self.config.extra_params))
+                names = list(param_names(prof.key, self.config.extra_params))
+                self._param_read = ParamRead(self.link, names, bytewise=prof.px4, timeout_s=self.config.param_timeout_s)
                 self._enter("params", now)
-                self._next_param = now
+                self._out(self._param_read.start(now), out)
             elif elapsed > self.config.connect_timeout_s:
                 self._finish("no vehicle heartbeat", now)
         elif self.phase == "params":
@@ -445,29 +430,20 @@ class ResponseTest:
         self._out(self.link.set_message_interval(msgid, interval_us), out)
 
     def _tick_params(self, now: float, out: list[bytes]) -> None:
-        if now < self._next_param:
+        pr = self._param_read
+        assert pr is not None
+        self._out(pr.tick(now), out)
+        if not pr.done:
             return
-        if not self._params_todo or self._param_round >= 3:
-            self.params_missing = list(self._params_todo)
-            found = ", ".join(f"{k}={v:g}" for k, v in self.params.items())
-            self._say(
-                f"parameters: {found or 'none'}"
-                + (f"; no answer for {self.params_missing}" if self.params_missing else "")
-            )
-            self._request_streams(out)  # again: the first request may have been lost
-            if self._open_recorder is not None:
-                self.recorder = self._open_recorder(self.metadata())
-            self._enter("engage", now)
-            return
-        self._param_round += 1
-        for name in self._params_todo:
-            self._mav.param_request_read_send(
-                self.config.link.target_system, self.config.link.target_component, name.encode("ascii"), -1
-            )
-        for frame in self._sink.frames:
-            self._out(frame, out)
-        self._sink.frames.clear()
-        self._next_param = now + self.config.param_timeout_s
+        self.params_missing = list(pr.absent)
+        found = ", ".join(f"{k}={v:g}" for k, v in self.params.items())
+        self._say(
+            f"parameters: {found or 'none'}" + (f"; no answer for {self.params_missing}" if self.params_missing else "")
+        )
+        self._request_streams(out)  # again: the first request may have been lost
+        if self._open_recorder is not None:
+            self.recorder = self._open_recorder(self.metadata())
+        self._enter("engage", now)
 
     def _ready(self) -> bool:
         hb, prof = self.link.heartbeat, self.link.profile

@@ -289,7 +289,8 @@ def test_the_response_test_flies_the_builtin_sitl_and_identify_reads_its_recordi
             holder["rec"].close(end={"closed_by": "service"})
     assert rt.outcome == "completed", rt.statustext
     assert rt.params["ATC_ACCEL_MAX"] == pytest.approx(0.4)  # the built-in answers PARAM_REQUEST_READ
-    assert "TURN_RADIUS" in rt.params_missing  # ... for the parameters it has only
+    assert rt.params["TURN_RADIUS"] == 0.0  # a unicycle turns on the spot
+    assert "ATC_STR_RAT_FF" in rt.params_missing  # ... for the parameters it has only
     rec = logreader.read_messages(path)
     assert rec.complete
     by_topic: dict[str, list] = {}
