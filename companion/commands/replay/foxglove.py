@@ -9,9 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from companion.commands.replay.recording import play, progress_bar
-from companion.telemetry import logreader
-from protocols.errors import FieldError
+from companion.commands.replay.recording import play, progress_bar, read_window
 
 # after the first viewer subscribed: its remaining subscriptions arrive within this quiet time
 SUBSCRIBE_SETTLE_S = 0.5
@@ -50,25 +48,8 @@ def serve_foxglove(
         raise UsageError("--rate must be > 0")
     if end_s is not None and end_s < start_s:
         raise UsageError(f"--end {end_s} is before --start {start_s}")
-    log_start = None
-    msgs = []
-    lo: int = 0
-    hi: int | None = None
-    full = logreader.Recovered(str(path))
-    for m in logreader.iter_messages(path, None, full):
-        if log_start is None:
-            log_start = m.log_time
-            lo = log_start + int(round(start_s * 1e9))
-            hi = None if end_s is None else log_start + int(round(end_s * 1e9))
-        if vehicle is not None and m.vehicle != vehicle:
-            continue
-        if topics is not None and m.topic not in topics:
-            continue
-        if m.log_time < lo or (hi is not None and m.log_time > hi):
-            continue
-        msgs.append(m)
-    if log_start is None:
-        raise FieldError(str(path), "no messages to replay" + (f" ({full.error})" if full.error else ""))
+    window = read_window(path, start_s, end_s, topics, vehicle)
+    msgs, full = window.msgs, window.recovered
     server = FoxgloveServer(host, port)
     server.open()
     if on_open is not None:

@@ -1,6 +1,6 @@
 """What the replay modes read of a recording and how they play it: its decoded "run" metadata,
-whether its file is finished, how many messages it holds, a progress bar over them, and the paced
-playing of a window of its messages at their recorded spacing."""
+whether its file is finished, how many messages it holds, a window of its messages read once, a
+progress bar over them, and the paced playing of that window at its recorded spacing."""
 
 from __future__ import annotations
 
@@ -8,10 +8,12 @@ import json
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from companion.telemetry import logreader
+from protocols.errors import FieldError
 
 
 def run_metadata(meta: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
@@ -53,6 +55,58 @@ def file_state(path: str | Path) -> tuple[bool, str | None]:
 def count_messages(path: str | Path, topics: Iterable[str], vehicle: str | None = None) -> int:
     """How many messages of ``topics`` (of ``vehicle``, or of every vehicle) the recording holds."""
     return sum(1 for m in logreader.iter_messages(path, list(topics)) if vehicle is None or m.vehicle == vehicle)
+
+
+@dataclass
+class Window:
+    """What :func:`read_window` read of a recording."""
+
+    msgs: list[logreader.LogMessage]  # the selected messages, in file order
+    vehicle: str | None  # the vehicle selected (None: every vehicle)
+    config: bytes | None  # that vehicle's first "config" message, whatever the window and topics
+    recovered: logreader.Recovered  # whether the file was finished, and why reading stopped early
+
+
+def read_window(
+    path: str | Path,
+    start_s: float,
+    end_s: float | None,
+    topics: Iterable[str] | None,
+    vehicle: str | None,
+    *,
+    first_vehicle: bool = False,
+) -> Window:
+    """Read at once (a paced replay must not stall on decompression) the messages of ``topics``
+    (None: all) of ``vehicle`` whose log time lies in ``[start_s, end_s]`` seconds after the log's
+    first message (``end_s`` None: to the end). ``vehicle`` None selects every vehicle; with
+    ``first_vehicle`` an empty or None ``vehicle`` is instead the vehicle of the log's first message.
+    Raises FieldError when the recording holds no message at all."""
+    wanted = set(topics) if topics is not None else None
+    log_start = None
+    msgs = []
+    config = None
+    lo: int = 0
+    hi: int | None = None
+    full = logreader.Recovered(str(path))
+    for m in logreader.iter_messages(path, None, full):
+        if log_start is None:
+            log_start = m.log_time
+            lo = log_start + int(round(start_s * 1e9))
+            hi = None if end_s is None else log_start + int(round(end_s * 1e9))
+            if first_vehicle and not vehicle:
+                vehicle = m.vehicle
+        if vehicle is not None and m.vehicle != vehicle:
+            continue
+        if m.topic == "config" and config is None:
+            config = m.data
+        if wanted is not None and m.topic not in wanted:
+            continue
+        if m.log_time < lo or (hi is not None and m.log_time > hi):
+            continue
+        msgs.append(m)
+    if log_start is None:
+        raise FieldError(str(path), "no messages to replay" + (f" ({full.error})" if full.error else ""))
+    return Window(msgs, vehicle, config, full)
 
 
 def progress_bar(total: int | None, enabled: bool, desc: str, unit: str):

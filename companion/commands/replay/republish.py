@@ -9,8 +9,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from companion.commands.replay.recording import play, progress_bar, run_metadata
-from companion.telemetry import logreader
+from companion.commands.replay.recording import play, progress_bar, read_window, recorded_meta
 from protocols import topics as T
 from protocols.errors import FieldError
 
@@ -78,37 +77,11 @@ def republish(
         raise UsageError("--rate must be > 0")
     if end_s is not None and end_s < start_s:
         raise UsageError(f"--end {end_s} is before --start {start_s}")
-    rec = logreader.Recovered(str(path))
-    for _ in logreader.iter_messages(path, (), rec):
-        break
-    meta = run_metadata(rec.metadata)
     if vehicle is None:
-        vehicle = str(meta.get("vehicle") or "")
-    # Read the window once: replays are paced by wall time and must not stall on decompression.
-    log_start = None
-    msgs = []
-    config_bytes = None
-    lo: int = 0
-    hi: int | None = None
-    full = logreader.Recovered(str(path))
-    for m in logreader.iter_messages(path, None, full):
-        if log_start is None:
-            log_start = m.log_time
-            lo = log_start + int(round(start_s * 1e9))
-            hi = None if end_s is None else log_start + int(round(end_s * 1e9))
-            if not vehicle:
-                vehicle = m.vehicle
-        if m.vehicle != vehicle:
-            continue
-        if m.topic == "config" and config_bytes is None:
-            config_bytes = m.data
-        if topics is not None and m.topic not in topics:
-            continue
-        if m.log_time < lo or (hi is not None and m.log_time > hi):
-            continue
-        msgs.append(m)
-    if log_start is None:
-        raise FieldError(str(path), "no messages to replay" + (f" ({rec.error})" if rec.error else ""))
+        vehicle = str(recorded_meta(path).get("vehicle") or "")
+    window = read_window(path, start_s, end_s, topics, vehicle, first_vehicle=True)
+    msgs, full, config_bytes = window.msgs, window.recovered, window.config
+    vehicle = window.vehicle or ""
     T.check_vehicle(vehicle)
     own = session is None
     endpoint = None
