@@ -127,77 +127,62 @@ def _run(args) -> int:
                     f"plot {out['plot']['plot_path']} ({out['plot']['steps']} steps, path from "
                     f"{out['plot']['path_from']})"
                 )
-        elif mode == "zenoh":
+        elif mode in ("zenoh", "foxglove"):
             loops = args.loops if args.loops is not None else (0 if args.loop else 1)
             if loops < 0:
                 raise UsageError("--loops must be >= 0")
-
-            def announce(endpoint: str | None) -> None:
-                if endpoint and not args.json:
-                    print(f"replay: Zenoh peer listening on {endpoint}", file=sys.stderr, flush=True)
-
             try:
-                out["zenoh"] = republish(
-                    path,
-                    rate=args.rate,
-                    loops=loops,
-                    start_s=args.start,
-                    end_s=args.end,
-                    topics=topics,
-                    vehicle=args.vehicle,
-                    zenoh_config=args.zenoh_config,
-                    connect=args.connect,
-                    listen=args.listen,
-                    wait_s=args.wait,
-                    progress=tty,
-                    on_open=announce,
-                )
+                out[mode], summary = _stream(mode, path, args, loops, topics, tty)
             except KeyboardInterrupt:
                 return 130
             if not args.json:
-                z = out["zenoh"]
-                print(
-                    f"zenoh: published {z['published']} messages on {len(z['topics'])} topics in {z['wall_s']:.1f} s "
-                    f"({z['loops']} pass{'es' if z['loops'] != 1 else ''}, rate {z['rate']}x)"
-                )
-        elif mode == "foxglove":
-            from companion.telemetry.foxglove import parse_address
-
-            loops = args.loops if args.loops is not None else (0 if args.loop else 1)
-            if loops < 0:
-                raise UsageError("--loops must be >= 0")
-            host, port = parse_address(args.foxglove)
-
-            def announce_url(url: str) -> None:  # also with --json: where to connect
-                print(f"replay: Foxglove: serving on {url}", file=sys.stderr, flush=True)
-
-            try:
-                out["foxglove"] = serve_foxglove(
-                    path,
-                    host=host,
-                    port=port,
-                    rate=args.rate,
-                    loops=loops,
-                    start_s=args.start,
-                    end_s=args.end,
-                    topics=topics,
-                    vehicle=args.vehicle,
-                    wait_s=args.wait,
-                    progress=tty,
-                    on_open=announce_url,
-                )
-            except KeyboardInterrupt:
-                return 130
-            if not args.json:
-                z = out["foxglove"]
-                print(
-                    f"foxglove: sent {z['published']} messages on {len(z['channels'])} channels in {z['wall_s']:.1f} s "
-                    f"({z['loops']} pass{'es' if z['loops'] != 1 else ''}, rate {z['rate']}x)"
-                )
+                print(summary)
     if args.json:
         obj = out[modes[0]] if len(modes) == 1 else out
         print(json.dumps(obj, default=_json_default, allow_nan=False))
     return code
+
+
+def _stream(mode: str, path: Path, args, loops: int, topics: list[str] | None, tty: bool) -> tuple[dict[str, Any], str]:
+    """Play the window on Zenoh (``mode`` "zenoh") or Foxglove ("foxglove"): (its result, its
+    summary line)."""
+    common: dict[str, Any] = {
+        "rate": args.rate,
+        "loops": loops,
+        "start_s": args.start,
+        "end_s": args.end,
+        "topics": topics,
+        "vehicle": args.vehicle,
+        "wait_s": args.wait,
+        "progress": tty,
+    }
+    if mode == "zenoh":
+
+        def announce(endpoint: str | None) -> None:
+            if endpoint and not args.json:
+                print(f"replay: Zenoh peer listening on {endpoint}", file=sys.stderr, flush=True)
+
+        res = republish(
+            path,
+            zenoh_config=args.zenoh_config,
+            connect=args.connect,
+            listen=args.listen,
+            on_open=announce,
+            **common,
+        )
+        sent = f"published {res['published']} messages on {len(res['topics'])} topics"
+    else:
+        from companion.telemetry.foxglove import parse_address
+
+        host, port = parse_address(args.foxglove)
+
+        def announce_url(url: str) -> None:  # also with --json: where to connect
+            print(f"replay: Foxglove: serving on {url}", file=sys.stderr, flush=True)
+
+        res = serve_foxglove(path, host=host, port=port, on_open=announce_url, **common)
+        sent = f"sent {res['published']} messages on {len(res['channels'])} channels"
+    passes = f"{res['loops']} pass{'es' if res['loops'] != 1 else ''}"
+    return res, f"{mode}: {sent} in {res['wall_s']:.1f} s ({passes}, rate {res['rate']}x)"
 
 
 def _json_default(o: Any) -> Any:
