@@ -5,7 +5,9 @@ One lap is three processes on free loopback UDP ports: the autopilot (built with
 virtual rangefinder: the world and sensor of ``sim/`` sending DISTANCE_SENSOR into the autopilot)
 on its SERIAL1. The attach process's JSON summary is the truth: laps, lap time, min clearance and
 readings below d0, all at the readings. ``tests/test_ardupilot_sitl.py`` and ``companion report``
-(section ``ardupilot``) both fly their laps through :func:`run_lap`.
+(section ``ardupilot``) both fly their laps through :func:`run_lap`; the mission tests start their
+processes with the same pieces (:func:`companion_command`, :func:`child_env`, :func:`parm_file`,
+:func:`autopilot_command`).
 
 Environment (read by :func:`setup_from_env`; a missing binary is a reason, never an error):
 
@@ -34,6 +36,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parent.parent  # where companion/, sim/ and protocols/ are
 HOME = "-35.363261,149.165230,584,353"
 HOME_HEADING_DEG = 353.0  # compass, clockwise from north
 CIRCLE_RADIUS_M = 1.0  # the obstacle circle of the standard lap
@@ -121,6 +124,45 @@ def free_instance() -> int | None:
     return None
 
 
+def companion_command(*args: str) -> list[str]:
+    """``companion ARGS`` run by this interpreter (``python -m companion``)."""
+    return [sys.executable, "-m", "companion", *args]
+
+
+def child_env() -> dict[str, str]:
+    """The environment of a ``companion`` child process: unbuffered output, this checkout importable."""
+    return dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+
+def parm_file(directory: Path, extra: str = "") -> Path:
+    """The last defaults file, ``companion.parm`` in ``directory``: ArduPilot's own avoidance and
+    fence off (AVOID_ENABLE 0, FENCE_ENABLE 0), then the ``extra`` parameter lines."""
+    path = Path(directory) / "companion.parm"
+    path.write_text("AVOID_ENABLE 0\nFENCE_ENABLE 0\n" + extra)
+    return path
+
+
+def autopilot_command(setup: Setup, instance: int, parm: Path, serial_ports: list[int], home: str = HOME) -> list[str]:
+    """The SITL command line of ``setup`` as instance ``instance``, its defaults followed by ``parm``,
+    starting at ``home``; its ``--serialN`` sends to loopback UDP port ``serial_ports[N]``."""
+    serials = [a for n, port in enumerate(serial_ports) for a in (f"--serial{n}", f"udpclient:127.0.0.1:{port}")]
+    return [
+        str(setup.binary),
+        "--model",
+        setup.model,
+        "-I",
+        str(instance),
+        "-w",
+        "--speedup",
+        f"{setup.speedup:g}",
+        "--defaults",
+        ",".join([*setup.defaults, str(parm)]),
+        "--home",
+        home,
+        *serials,
+    ]
+
+
 def circle_obstacle(directory: Path) -> Path:
     """An obstacle file: a 1 m circle 1.2 m to the left of the start (travel ccw: the obstacle on the left)."""
     theta = math.radians(90.0 - HOME_HEADING_DEG)  # map heading, CCW from east
@@ -171,8 +213,7 @@ def run_lap(
     ``obstacle`` defaults to :func:`circle_obstacle`; ``attach_args`` are added to the rangefinder."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    extra = workdir / "companion.parm"
-    extra.write_text("AVOID_ENABLE 0\nFENCE_ENABLE 0\n")
+    extra = parm_file(workdir)
     p_service, p_attach = free_udp_port(), free_udp_port()
     while p_attach == p_service:
         p_attach = free_udp_port()
@@ -180,12 +221,8 @@ def run_lap(
     if instance is None:
         raise OSError("no free ArduPilot instance ports on loopback")
     obstacle = circle_obstacle(workdir) if obstacle is None else Path(obstacle)
-    root = Path(__file__).resolve().parent.parent  # where companion/, sim/ and protocols/ are
-    env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    service_cmd = [
-        sys.executable,
-        "-m",
-        "companion",
+    env = child_env()
+    service_cmd = companion_command(
         "run",
         "--connect",
         f"udpin:127.0.0.1:{p_service}",
@@ -194,11 +231,8 @@ def run_lap(
         "--log-dir",
         str(workdir),
         *service_args,
-    ]
-    attach_cmd = [
-        sys.executable,
-        "-m",
-        "companion",
+    )
+    attach_cmd = companion_command(
         "sim",
         "--attach",
         f"udpin:127.0.0.1:{p_attach}",
@@ -210,25 +244,8 @@ def run_lap(
         f"{budget_s:g}",
         "--json",
         *(attach_args or []),
-    ]
-    ardupilot_cmd = [
-        str(setup.binary),
-        "--model",
-        setup.model,
-        "-I",
-        str(instance),
-        "-w",
-        "--speedup",
-        f"{setup.speedup:g}",
-        "--defaults",
-        ",".join([*setup.defaults, str(extra)]),
-        "--home",
-        HOME,
-        "--serial0",
-        f"udpclient:127.0.0.1:{p_service}",
-        "--serial1",
-        f"udpclient:127.0.0.1:{p_attach}",
-    ]
+    )
+    ardupilot_cmd = autopilot_command(setup, instance, extra, [p_service, p_attach])
     logs = {k: open(workdir / f"{k}.log", "w") for k in ("ardupilot", "service")}
     procs: list[subprocess.Popen] = []
     out = err = ""

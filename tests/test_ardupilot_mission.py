@@ -24,13 +24,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from ardupilot_support import setup_or_skip
 from mission_support import D0, FENCE_CUT, OBSTACLE, fence_zones, min_clearance_to, mission_items
 
 from protocols import mavlink_contract as mc
@@ -38,7 +37,6 @@ from protocols import mission as pm
 from sim import ardupilot
 from sim.ground_station import GroundStation
 
-ROOT = Path(__file__).resolve().parent.parent
 HOME = "-35.363261,149.165230,584,90"  # facing east, toward the obstacle
 ALT = 3.0
 # the fence margin: ArduPilot Rover ran 0.52 m past its planned stop at the fence (its speed lags the
@@ -46,26 +44,22 @@ ALT = 3.0
 # the default 1 m covers it
 MARGIN = 1.0
 LAG_S = 0.5  # ArduPilot's speed response lag allowed in the pause's braking distance
-
-
-def _setup(vehicle: str) -> ardupilot.Setup:
-    setup = ardupilot.setup_from_env(vehicle)
-    if isinstance(setup, str):
-        pytest.skip(setup)
-    return setup
+# the service's arguments in every test here; each adds its --on-complete and the rest
+SERVICE_ARGS = ["--particles", "1000", "--laps", "1", "--handover-only"]
 
 
 class ArduPilotRig:
     """The autopilot, the service, the rangefinder and the ground station, started and stopped."""
 
-    def __init__(self, tmp_path: Path, setup: ardupilot.Setup, extra: str, service_args):
-        self.tmp = tmp_path
-        self.speedup = setup.speedup
+    def __init__(self, tmp_path: Path, model: str, service_args: list[str]):
+        setup = setup_or_skip(model)
         instance = ardupilot.free_instance()
         if instance is None:
             pytest.skip("no free ArduPilot instance ports on loopback")
-        parm = tmp_path / "companion.parm"
-        parm.write_text("AVOID_ENABLE 0\nFENCE_ENABLE 0\n" + extra)
+        self.tmp = tmp_path
+        self.speedup = setup.speedup
+        extra = "WPNAV_SPEED 100\nRTL_ALT 500\n" if model == "copter" else "WP_SPEED 1\nWP_RADIUS 1\n"
+        parm = ardupilot.parm_file(tmp_path, extra)
         ports = set()
         while len(ports) < 3:
             ports.add(ardupilot.free_udp_port())
@@ -73,77 +67,52 @@ class ArduPilotRig:
         obstacle = tmp_path / "obstacle.json"
         obstacle.write_text(json.dumps({k: v for k, v in OBSTACLE.items() if k != "start"}))
         self.track_path = tmp_path / "track.jsonl"
-        env = dict(
-            os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")
-        )
         self.logs = {k: open(tmp_path / f"{k}.log", "w") for k in ("ardupilot", "service", "attach")}
         self.procs: list[subprocess.Popen] = []
-        py = [sys.executable, "-m", "companion"]
-        self.service = subprocess.Popen(
-            [
-                *py,
-                "run",
-                "--connect",
-                f"udpin:127.0.0.1:{self.p_service}",
-                "--no-zenoh",
-                "--log-dir",
-                str(tmp_path),
-                "--json",
-                *service_args,
-            ],
-            stdout=subprocess.PIPE,
-            stderr=self.logs["service"],
-            text=True,
-            env=env,
-            cwd=tmp_path,
+        self.service = self._companion(
+            "service",
+            "run",
+            "--connect",
+            f"udpin:127.0.0.1:{self.p_service}",
+            "--no-zenoh",
+            "--log-dir",
+            str(tmp_path),
+            "--json",
+            *SERVICE_ARGS,
+            *service_args,
         )
-        self.procs.append(self.service)
-        self.attach = subprocess.Popen(
-            [
-                *py,
-                "sim",
-                "--attach",
-                f"udpin:127.0.0.1:{self.p_attach}",
-                "--obstacle",
-                str(obstacle),
-                "--track",
-                str(self.track_path),
-                "--json",
-            ],
-            stdout=subprocess.PIPE,
-            stderr=self.logs["attach"],
-            text=True,
-            env=env,
-            cwd=tmp_path,
+        self.attach = self._companion(
+            "attach",
+            "sim",
+            "--attach",
+            f"udpin:127.0.0.1:{self.p_attach}",
+            "--obstacle",
+            str(obstacle),
+            "--track",
+            str(self.track_path),
+            "--json",
         )
-        self.procs.append(self.attach)
         self.gs = GroundStation(f"udpin:127.0.0.1:{self.p_gcs}")
         self.ardupilot = subprocess.Popen(
-            [
-                str(setup.binary),
-                "--model",
-                setup.model,
-                "-I",
-                str(instance),
-                "-w",
-                "--speedup",
-                f"{self.speedup:g}",
-                "--defaults",
-                ",".join([*setup.defaults, str(parm)]),
-                "--home",
-                HOME,
-                "--serial0",
-                f"udpclient:127.0.0.1:{self.p_service}",
-                "--serial1",
-                f"udpclient:127.0.0.1:{self.p_attach}",
-                "--serial2",
-                f"udpclient:127.0.0.1:{self.p_gcs}",
-            ],
+            ardupilot.autopilot_command(setup, instance, parm, [self.p_service, self.p_attach, self.p_gcs], HOME),
             stdout=self.logs["ardupilot"],
             stderr=subprocess.STDOUT,
             cwd=tmp_path,
         )
         self.procs.append(self.ardupilot)
+
+    def _companion(self, log: str, *args: str) -> subprocess.Popen:
+        """Start ``companion ARGS`` in the work directory: JSON on a pipe, its stderr in ``log``.log."""
+        proc = subprocess.Popen(
+            ardupilot.companion_command(*args),
+            stdout=subprocess.PIPE,
+            stderr=self.logs[log],
+            text=True,
+            env=ardupilot.child_env(),
+            cwd=self.tmp,
+        )
+        self.procs.append(proc)
+        return proc
 
     def wall(self, vehicle_s: float) -> float:
         """Wall seconds to allow for ``vehicle_s`` of the autopilot's time (a slow machine: x4)."""
@@ -246,10 +215,7 @@ def _judge_lap(rig: ArduPilotRig, summary: dict) -> list[dict]:
 @pytest.mark.parametrize("model", ["rover", "copter"])
 def test_ardupilot_mission_hands_over_for_one_lap_then_goes_on_to_rtl(tmp_path, model):
     copter = model == "copter"
-    setup = _setup(model)
-    extra = "WPNAV_SPEED 100\nRTL_ALT 500\n" if copter else "WP_SPEED 1\nWP_RADIUS 1\n"
-    args = ["--particles", "1000", "--laps", "1", "--on-complete", "continue", "--handover-only"]
-    rig = ArduPilotRig(tmp_path, setup, extra, args)
+    rig = ArduPilotRig(tmp_path, model, ["--on-complete", "continue"])
     summary: dict = {}
     try:
         _fly_mission(rig, copter)
@@ -276,11 +242,7 @@ def test_ardupilot_mission_hands_over_for_one_lap_then_goes_on_to_rtl(tmp_path, 
 @pytest.mark.parametrize("model", ["rover", "copter"])
 def test_ardupilot_a_fence_across_the_path_stops_the_vehicle_inside_it(tmp_path, model):
     copter = model == "copter"
-    setup = _setup(model)
-    extra = "WPNAV_SPEED 100\nRTL_ALT 500\n" if copter else "WP_SPEED 1\nWP_RADIUS 1\n"
-    args = ["--particles", "1000", "--laps", "1", "--on-complete", "hold", "--handover-only"]
-    args += ["--fence-margin", str(MARGIN), "--fence-check", "2"]
-    rig = ArduPilotRig(tmp_path, setup, extra, args)
+    rig = ArduPilotRig(tmp_path, model, ["--on-complete", "hold", "--fence-margin", str(MARGIN), "--fence-check", "2"])
     try:
         origin = _fly_mission(rig, copter, fence=FENCE_CUT)
         rig.wait(lambda: rig.said("fence: inclusion polygon of 4"), 60, "the service to read the fence")
@@ -324,10 +286,7 @@ def _speeds(track: list[dict]) -> list[tuple[float, float, float, float]]:
 @pytest.mark.parametrize("model", ["rover", "copter"])
 def test_ardupilot_pause_and_continue_from_the_ground_station(tmp_path, model):
     copter = model == "copter"
-    setup = _setup(model)
-    extra = "WPNAV_SPEED 100\nRTL_ALT 500\n" if copter else "WP_SPEED 1\nWP_RADIUS 1\n"
-    args = ["--particles", "1000", "--laps", "1", "--on-complete", "hold", "--handover-only"]
-    rig = ArduPilotRig(tmp_path, setup, extra, args)
+    rig = ArduPilotRig(tmp_path, model, ["--on-complete", "hold"])
 
     def speed() -> float:
         p = rig.gs.position

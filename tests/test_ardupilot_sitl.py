@@ -16,19 +16,11 @@ from __future__ import annotations
 import json
 
 import pytest
+from ardupilot_support import setup_or_skip
 
 from sim import ardupilot
 
 D0 = 0.3
-
-
-def _setup(vehicle: str) -> ardupilot.Setup:
-    setup = ardupilot.setup_from_env(vehicle)
-    if isinstance(setup, str):
-        pytest.skip(setup)
-    if ardupilot.free_instance() is None:
-        pytest.skip("no free ArduPilot instance ports on loopback")
-    return setup
 
 
 def _check(lap: ardupilot.LapResult) -> None:
@@ -45,20 +37,13 @@ def _check(lap: ardupilot.LapResult) -> None:
     assert truth["laps"] >= 1.0 and truth["lap_time_s"] is not None, msg
 
 
-def test_ardupilot_rover_laps_a_circle(tmp_path):
-    setup = _setup("rover")
-    service_args, budget = ardupilot.CIRCLE_LAPS["rover"]
+@pytest.mark.parametrize("vehicle", ["rover", "copter"])
+def test_ardupilot_laps_a_circle(tmp_path, vehicle):
+    setup = setup_or_skip(vehicle)
+    service_args, budget = ardupilot.CIRCLE_LAPS[vehicle]
     lap = ardupilot.run_lap(setup, tmp_path, service_args, budget)
     _check(lap)
-    assert "ardupilot-rover" in lap.service_log
-
-
-def test_ardupilot_copter_laps_a_circle(tmp_path):
-    setup = _setup("copter")
-    service_args, budget = ardupilot.CIRCLE_LAPS["copter"]
-    lap = ardupilot.run_lap(setup, tmp_path, service_args, budget)
-    _check(lap)
-    assert "ardupilot-copter" in lap.service_log
+    assert f"ardupilot-{vehicle}" in lap.service_log
 
 
 def test_setup_from_env_gives_a_reason_when_a_binary_is_missing(tmp_path):
