@@ -29,34 +29,18 @@ command line checks them (type, choices, range); an unknown key or a wrong type 
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
-from companion.core.config import ConfigError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from companion.core.config import ConfigError, read_toml
 
 SECTION = "service"
 # options that make no sense in a file the service reads itself
 NOT_IN_FILE = frozenset({"help", "config"})
 
 
-def read_file(path: str | Path) -> dict[str, Any]:
-    """The whole TOML file as a dict (ConfigError naming the file when unreadable or not TOML)."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(str(path), f"cannot read file: {exc.strerror or exc}") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), f"not valid TOML: {exc}") from None
+# the whole TOML file as a dict (ConfigError naming the file when unreadable or not TOML)
+read_file = read_toml
 
 
 def split(data: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:

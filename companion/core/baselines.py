@@ -163,6 +163,14 @@ def _ramp(v_now: float, v_target: float, accel_max: float, dt: float) -> float:
     return min(max(v_target, v_now - step), v_now + step)
 
 
+def _invalid_step(pose: Pose, accel_max: float, dt: float, step: int, t0: float) -> StepResult:
+    """The step on a reading that cannot be used: brake toward rest, no turn."""
+    sp = Setpoint(_ramp(pose.v, 0.0, accel_max, dt), 0.0)
+    return StepResult(
+        sp, None, None, "invalid_measurement", {"update": (time.perf_counter() - t0) * 1e3}, {"step": step}
+    )
+
+
 @dataclass(frozen=True)
 class SlidingModeGains:
     """Gains of the sliding-mode law (Matveev, Teimoori & Savkin 2011)."""
@@ -226,15 +234,7 @@ class SlidingModeFollower:
         vp = self.params.vehicle
         if not _usable(meas):
             self.stops += 1
-            sp = Setpoint(_ramp(pose.v, 0.0, vp.accel_max, self.dt), 0.0)
-            return StepResult(
-                sp,
-                None,
-                None,
-                "invalid_measurement",
-                {"update": (time.perf_counter() - t0) * 1e3},
-                {"step": self.steps},
-            )
+            return _invalid_step(pose, vp.accel_max, self.dt, self.steps, t0)
         self.rate.add(meas.t, meas.d)
         s = self.rate.rate + chi(self.rate.value - self.d_target, self.gains.gamma, self.delta)
         u = self.params.gamma_trans * vp.yaw_rate_max * _sgn(s)
@@ -271,15 +271,7 @@ class PidWallFollower:
         g, vp = self.gains, self.params.vehicle
         if not _usable(meas):
             self.stops += 1
-            sp = Setpoint(_ramp(pose.v, 0.0, vp.accel_max, self.dt), 0.0)
-            return StepResult(
-                sp,
-                None,
-                None,
-                "invalid_measurement",
-                {"update": (time.perf_counter() - t0) * 1e3},
-                {"step": self.steps},
-            )
+            return _invalid_step(pose, vp.accel_max, self.dt, self.steps, t0)
         self.rate.add(meas.t, meas.d)
         e = self.rate.value - self.d_target  # m, > 0 too far: turn toward the obstacle
         i_term = g.ki * self.integral

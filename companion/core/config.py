@@ -646,18 +646,22 @@ def from_dict(data: Mapping[str, Any], base: Params | None = None) -> Params:
     return replace(base, **kwargs)
 
 
-def load(path: str | Path, base: Params | None = None) -> Params:
-    """Load a TOML parameters file on top of ``base`` (defaults: Fig. 5)."""
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A whole TOML file as a dict (ConfigError naming the file when unreadable or not TOML)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(str(path), f"cannot read file: {exc.strerror or exc}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), f"not valid TOML: {exc}") from None
-    return from_dict(data, base)
+
+
+def load(path: str | Path, base: Params | None = None) -> Params:
+    """Load a TOML parameters file on top of ``base`` (defaults: Fig. 5)."""
+    return from_dict(read_toml(path), base)
 
 
 def with_overrides(p: Params, overrides: Mapping[str, Any]) -> Params:

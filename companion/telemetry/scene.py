@@ -93,6 +93,18 @@ def _line_rows(rows: list[list[float]], color: dict, thickness: float, loop: boo
     }
 
 
+def _sphere(x: float, y: float, size: float, color: dict[str, float]) -> dict:
+    """A sphere of diameter ``size`` m at (x, y) on the ground plane."""
+    return {
+        "pose": {
+            "position": {"x": round(float(x), _ROUND), "y": round(float(y), _ROUND), "z": 0.0},
+            "orientation": quat_yaw(0.0),
+        },
+        "size": {"x": size, "y": size, "z": size},
+        "color": color,
+    }
+
+
 def _entity(stamp: dict, entity_id: str, **primitives: list) -> dict:
     e = {
         "timestamp": stamp,
@@ -288,32 +300,10 @@ def scene_message(
         and finite(estimate.nearest_mean_x) is not None
         and finite(estimate.nearest_mean_y) is not None
     ):
-        sph = {
-            "pose": {
-                "position": {
-                    "x": round(float(estimate.nearest_mean_x), _ROUND),
-                    "y": round(float(estimate.nearest_mean_y), _ROUND),
-                    "z": 0.0,
-                },
-                "orientation": quat_yaw(0.0),
-            },
-            "size": {"x": 0.08, "y": 0.08, "z": 0.08},
-            "color": _rgba(0.1, 0.3, 1.0, 1.0),
-        }
+        sph = _sphere(estimate.nearest_mean_x, estimate.nearest_mean_y, 0.08, _rgba(0.1, 0.3, 1.0, 1.0))
         add(_entity(stamp, "nearest_mean", spheres=[sph]))
     if truth is not None:
-        sph = {
-            "pose": {
-                "position": {
-                    "x": round(float(truth.nearest_x), _ROUND),
-                    "y": round(float(truth.nearest_y), _ROUND),
-                    "z": 0.0,
-                },
-                "orientation": quat_yaw(0.0),
-            },
-            "size": {"x": 0.06, "y": 0.06, "z": 0.06},
-            "color": _rgba(0.0, 0.0, 0.0, 1.0),
-        }
+        sph = _sphere(truth.nearest_x, truth.nearest_y, 0.06, _rgba(0.0, 0.0, 0.0, 1.0))
         add(_entity(stamp, "truth_nearest", spheres=[sph]))
     ids = ("safe_disk", "convergence_halfdisk", "hypotheses", "plan", "nearest_mean", "truth_nearest")
     deletions = [{"timestamp": stamp, "type": 0, "id": i} for i in ids if i not in present]

@@ -57,6 +57,10 @@ class LogHistogram:
         self._log_low = math.log(self.low)
         self._inv_log_step = 1.0 / math.log1p(self.rel_width)
         self.n_bins = math.ceil(math.log(self.high / self.low) * self._inv_log_step)
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget every duration (the bins stay)."""
         # counts[0]: below low; counts[1 + k]: [low (1 + w)^k, low (1 + w)^(k + 1)); counts[-1]: >= high
         self.counts = array("q", bytes(8 * (self.n_bins + 2)))
         self.count = 0
@@ -85,15 +89,6 @@ class LogHistogram:
     def extend(self, xs: Any) -> None:
         for x in xs:
             self.add(float(x))
-
-    def clear(self) -> None:
-        self.counts = array("q", bytes(8 * (self.n_bins + 2)))
-        self.count = 0
-        self.total = 0.0
-        self.min = math.inf
-        self.max = -math.inf
-        self.last = math.nan
-        self.rejected = 0
 
     def __len__(self) -> int:
         return self.count
