@@ -128,6 +128,27 @@ class MissionItem:
             int(getattr(msg, "mission_type", 0) or 0),
         )
 
+    @classmethod
+    def from_float_message(cls, msg, mission_type: int) -> MissionItem:
+        """From a decoded MISSION_ITEM (the float form: degrees in x, y of a global frame, stored as
+        1e-7 degrees), received in a ``mission_type`` transfer."""
+        glob = int(msg.frame) in GLOBAL_FRAMES
+        return cls(
+            int(msg.seq),
+            int(msg.command),
+            int(msg.frame),
+            float(msg.param1),
+            float(msg.param2),
+            float(msg.param3),
+            float(msg.param4),
+            int(round(float(msg.x) * 1e7)) if glob else int(msg.x),
+            int(round(float(msg.y) * 1e7)) if glob else int(msg.y),
+            float(msg.z),
+            int(msg.current),
+            int(msg.autocontinue),
+            mission_type,
+        )
+
     def encode(self, mav, target_system: int, target_component: int):
         """The MISSION_ITEM_INT message (pymavlink ``MAVLink`` ``mav``)."""
         return mav.mission_item_int_encode(

@@ -170,22 +170,7 @@ class MissionServer:
             seq = int(msg.seq)
             if seq == len(rx.items):
                 if t == "MISSION_ITEM":
-                    glob = int(msg.frame) in pm.GLOBAL_FRAMES
-                    item = pm.MissionItem(
-                        seq,
-                        int(msg.command),
-                        int(msg.frame),
-                        float(msg.param1),
-                        float(msg.param2),
-                        float(msg.param3),
-                        float(msg.param4),
-                        int(round(msg.x * 1e7)) if glob else int(msg.x),
-                        int(round(msg.y * 1e7)) if glob else int(msg.y),
-                        float(msg.z),
-                        int(msg.current),
-                        int(msg.autocontinue),
-                        kind,
-                    )
+                    item = pm.MissionItem.from_float_message(msg, kind)
                 else:
                     item = pm.MissionItem.from_message(msg)
                 rx.items.append(item)

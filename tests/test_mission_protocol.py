@@ -224,6 +224,27 @@ def test_positions_convert_as_ardupilot_converts_them():
         assert math.hypot(back[0] - px, back[1] - py) < 0.01  # the items' 1e-7 degree resolution
 
 
+def test_a_float_form_mission_item_is_read_in_1e7_degrees_in_a_global_frame_only():
+    mav = m2.MAVLink(None, 255, 190)
+    mav.robust_parsing = True
+    lat, lon = ll(123.4, -56.7)
+
+    def decoded(frame, x, y):
+        data = mav.mission_item_encode(1, 1, 3, frame, 16, 0, 1, 2.0, 0.0, 0.0, 0.0, x, y, 4.5, 0).pack(mav)
+        (msg,) = m2.MAVLink(None).parse_buffer(data)
+        return msg
+
+    glob = decoded(m2.MAV_FRAME_GLOBAL_RELATIVE_ALT, lat / 1e7, lon / 1e7)
+    item = pm.MissionItem.from_float_message(glob, pm.MISSION_TYPE_FENCE)
+    assert (item.seq, item.command, item.frame) == (3, 16, m2.MAV_FRAME_GLOBAL_RELATIVE_ALT)
+    assert (item.param1, item.z, item.autocontinue) == (2.0, 4.5, 1)
+    assert item.mission_type == pm.MISSION_TYPE_FENCE  # the transfer's, not the message's
+    assert (item.x, item.y) == (round(glob.x * 1e7), round(glob.y * 1e7))
+    assert abs(item.x - lat) < 100 and abs(item.y - lon) < 200  # float32 on the wire: a few 1e-6 degrees
+    local = pm.MissionItem.from_float_message(decoded(m2.MAV_FRAME_LOCAL_NED, 12.0, -3.0), pm.MISSION_TYPE_MISSION)
+    assert (local.x, local.y) == (12, -3)
+
+
 class Vehicle:
     """The SITL's link and state driven by hand: commands in, answers and STATUSTEXT out."""
 

@@ -133,21 +133,7 @@ class Download(_Transfer):
             return self._request()
         if t in ("MISSION_ITEM_INT", "MISSION_ITEM") and self.count is not None and int(msg.seq) == len(self.items):
             if t == "MISSION_ITEM":  # the float form: degrees in x, y
-                item = pm.MissionItem(
-                    int(msg.seq),
-                    int(msg.command),
-                    int(msg.frame),
-                    float(msg.param1),
-                    float(msg.param2),
-                    float(msg.param3),
-                    float(msg.param4),
-                    int(round(float(msg.x) * 1e7)) if int(msg.frame) in pm.GLOBAL_FRAMES else int(msg.x),
-                    int(round(float(msg.y) * 1e7)) if int(msg.frame) in pm.GLOBAL_FRAMES else int(msg.y),
-                    float(msg.z),
-                    int(msg.current),
-                    int(msg.autocontinue),
-                    self.mission_type,
-                )
+                item = pm.MissionItem.from_float_message(msg, self.mission_type)
             else:
                 item = pm.MissionItem.from_message(msg)
             self.items.append(item)
