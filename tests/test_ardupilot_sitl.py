@@ -68,7 +68,7 @@ def test_ardupilot_skid_rover_without_its_output_mapping_is_caught_as_a_runaway(
     """ArduPilot's skid Rover model with rover.parm alone (SERVO1/3 still steering and throttle, not
     ThrottleLeft/Right): it drives much faster than commanded. The service says so and hands it back
     to HOLD before it reaches the wall."""
-    setup = _setup("rover")
+    setup = setup_or_skip("rover")
     setup = replace(setup, model="rover-skid", defaults=tuple(d for d in setup.defaults if "skid" not in d))
     service_args, _ = ardupilot.CIRCLE_LAPS["rover"]
     lap = ardupilot.run_lap(setup, tmp_path, service_args, 120.0)
