@@ -156,7 +156,14 @@ class UdpTransport:
 
 
 def _make_world(
-    spec: Any, scenario: str, obstacle: str | None, vehicle: VehicleParams, sensor: Any, seed: int, start: Any
+    spec: Any,
+    scenario: str,
+    obstacle: str | None,
+    vehicle: VehicleParams,
+    sensor: Any,
+    seed: int,
+    start: Any,
+    wind: tuple[float, float, float] | None = None,
 ):
     from sim.sensor import SensorParams
     from sim.world import World
@@ -170,7 +177,14 @@ def _make_world(
             from sim.scenarios import get_scenario
 
             spec = get_scenario(scenario)
-    return World(spec, vehicle, sensor if sensor is not None else SensorParams(), seed, start=start)
+    disturbance = None
+    if wind is not None:
+        from sim.vehicle_models import Wind
+
+        disturbance = Wind(*wind, seed=seed)
+    return World(
+        spec, vehicle, sensor if sensor is not None else SensorParams(), seed, start=start, disturbance=disturbance
+    )
 
 
 class SitlVehicle:
@@ -183,6 +197,7 @@ class SitlVehicle:
     ``sensor`` (SensorParams); ``setpoint_timeout`` (s, simulated); ``duration`` (s simulated, stop
     after); ``intervals_ms`` ({msgid: ms} overriding the default stream intervals, <= 0 disables);
     ``route`` (forward frames between peers); ``world`` (a ready World, replaces spec/scenario);
+    ``wind`` ((speed m/s, direction deg, turbulence m/s) for a copter model, sim.vehicle_models.Wind);
     ``start`` (a StartPose for the World); ``lockstep_timeout_s`` / ``lockstep_idle_s`` /
     ``lockstep_guard_s`` (see the module docstring);
     ``faults`` (a ``sim.faults.FaultPlan`` or a spec string, see ``sim.faults``; or later
@@ -220,12 +235,15 @@ class SitlVehicle:
         autopilot: str = "ardupilot",
         vehicle_type: str = "rover",
         sensor_form: str = "distance",
+        wind: tuple[float, float, float] | None = None,
     ):
         if not (isinstance(speedup, (int, float)) and math.isfinite(speedup) and speedup > 0):
             from protocols.errors import FieldError
 
             raise FieldError("speedup", f"must be a finite number > 0, got {speedup!r}")
-        self.world = world if world is not None else _make_world(spec, scenario, obstacle, vehicle, sensor, seed, start)
+        self.world = (
+            world if world is not None else _make_world(spec, scenario, obstacle, vehicle, sensor, seed, start, wind)
+        )
         # the sensor's parameters: given, or the world's, or SensorParams' defaults (10 Hz, 0.05-20 m)
         sp = sensor if sensor is not None else getattr(self.world, "sensor_params", None)
         self.period_s = 1.0 / float(getattr(sp, "rate_hz", 10.0))
@@ -484,7 +502,14 @@ class SitlVehicle:
         s = self.world.state
         w = self.world
         return VehicleSnapshot(
-            s.x, s.y, s.theta, s.v, s.yaw_rate, getattr(w, "altitude", 0.0), getattr(w, "climb", 0.0)
+            s.x,
+            s.y,
+            s.theta,
+            s.v,
+            s.yaw_rate,
+            getattr(w, "altitude", 0.0),
+            getattr(w, "climb", 0.0),
+            velocity=getattr(w, "velocity", None),
         )
 
     def _flush(self, now: float) -> None:

@@ -28,6 +28,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.core.config import VehicleParams
+from companion.core.vehicle import yaw_command_max
 from protocols import frames
 from protocols import mavlink_contract as mc
 from sim.autopilot import HOME_ALT_M, Personality
@@ -355,8 +356,10 @@ class VehicleState:
     ) -> None:
         """A well-formed SET_POSITION_TARGET_LOCAL_NED for this vehicle (frame, mask and finite
         values already checked): counts for PX4's proof of life, and when engaged becomes the
-        command, ``vx`` clipped to [0, v_max] and the yaw rate (NED, clockwise) turned into the
-        map frame and clipped to +-yaw_rate_max; a copter's ``vz`` (NED, down) is its climb."""
+        command, ``vx`` clipped to [-reverse_speed_max, v_max] (0 for a vehicle that does not
+        reverse) and the yaw rate (NED, clockwise) turned into the
+        map frame and clipped to the model's command bound (companion.core.vehicle.yaw_command_max:
+        yaw_rate_max, or a car's steering lock); a copter's ``vz`` (NED, down) is its climb."""
         c = self.counters
         if self.profile.px4:  # PX4's proof of life: an unbroken stream, engaged or not
             gap_ms = 1000.0 / mc.PX4_OFFBOARD_MIN_RATE_HZ
@@ -372,8 +375,8 @@ class VehicleState:
                 # ArduCopter: a velocity target during the take-off ends it (velocity control)
                 self.phase = FLYING
                 self.takeoff_target_m = None
-        v = min(max(float(vx), 0.0), self.vehicle.v_max)
-        w_max = self.vehicle.yaw_rate_max
+        v = min(max(float(vx), -self.vehicle.reverse_speed_max), self.vehicle.v_max)  # negative: backing up
+        w_max = yaw_command_max(self.vehicle)  # the model's: a car's yaw gain is made up by a larger command
         w = min(max(frames.yawspeed_ned_to_map(float(yaw_rate_ned)), -w_max), w_max)
         if v != vx or w != frames.yawspeed_ned_to_map(yaw_rate_ned):
             c.setpoints_clipped += 1

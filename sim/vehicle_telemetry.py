@@ -68,6 +68,9 @@ class VehicleSnapshot:
     yaw_rate: float  # rad/s, counter-clockwise positive
     altitude: float = 0.0  # m above home (copters)
     climb: float = 0.0  # m/s, up positive (copters)
+    # m/s, map frame: the velocity when it is not v along the heading (a copter slipping in a
+    # turn, the wind's push, the odometry's reading at rest); None: v along the heading
+    velocity: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -166,7 +169,10 @@ def attitude(mav: Any, t: int, s: VehicleSnapshot) -> Any:
 
 
 def _ned_position_velocity(s: VehicleSnapshot) -> tuple[float, float, float, float]:
-    vx_map, vy_map = s.v * math.cos(s.theta), s.v * math.sin(s.theta)
+    if s.velocity is not None:
+        vx_map, vy_map = s.velocity
+    else:
+        vx_map, vy_map = s.v * math.cos(s.theta), s.v * math.sin(s.theta)
     vn, ve = frames.map_to_ned_xy(vx_map, vy_map)
     n, e = frames.map_to_ned_xy(s.x, s.y)
     return n, e, vn, ve

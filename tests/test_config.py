@@ -103,7 +103,7 @@ def test_past_disks_without_the_short_commitment_are_ignored_not_refused():
         ("planner.memory_drift", -0.1),
         ("planner.memory_drift", 0.5),
         ("planner.memory_margin_m", float("nan")),
-        ("planner.rest_speed", -0.01),
+        ("vehicle.rest_speed", -0.01),
         ("planner.yaw_smoothing_room_m", float("inf")),
     ],
 )
@@ -203,7 +203,7 @@ def test_the_departures_registry_matches_the_presets_field_by_field():
         assert d.default == default[name] and d.paper == paper[name], name
         assert d.kind == ("default" if d.default != d.paper else "ablation"), name
         assert d.why.endswith(".") and len(d.why) < 160, name
-    assert entries["planner.rest_speed"].kind == "ablation"
+    assert entries["vehicle.rest_speed"].kind == "ablation"
     # the --unfiltered preset changes only fields of the registry
     unfiltered = flat(Params.unfiltered())
     assert {k for k in default if default[k] != unfiltered[k]} <= set(entries)

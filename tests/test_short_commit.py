@@ -344,14 +344,14 @@ def test_stopped_at_the_edge_of_a_past_disk_it_turns_and_moves_back_inside(inwar
 
 @pytest.mark.parametrize("rest_speed", [0.05, 0.0], ids=["rest-speed", "exact-rest"])
 def test_a_speed_estimate_that_never_reads_zero_still_lets_it_plan_from_rest(rest_speed):
-    """planner.rest_speed: as ArduPilot reports it, the speed in the pose reads 0.02 m/s above
+    """vehicle.rest_speed: as ArduPilot reports it, the speed in the pose reads 0.02 m/s above
     the truth (0.02 m/s parked), from the first period after the stop on (the stop itself is
     placed, not braked to: the first period at rest reads 0 and is planned from rest, so the
     last setpoint asks for speed 0). Stopped at the edge of a past disk (as above), the vehicle
     still turns in place and moves back inside, the true distance >= d0; with the exact test
     alone (rest_speed 0) it never plans from rest again and sits in the fallback for good, as
     ArduPilot's skid-steering Rover did in `complex`'s notch."""
-    params = with_overrides(Params(), {**FAST, "planner.rest_speed": rest_speed})
+    params = with_overrides(Params(), {**FAST, "vehicle.rest_speed": rest_speed})
     veh = params.vehicle
     min_d, moved, fallbacks = _from_the_stop(params, speed_error=0.02)
     assert min_d >= veh.d0, f"true distance {min_d:.3f} m below d0"

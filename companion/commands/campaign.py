@@ -228,6 +228,10 @@ def replay_command(rec: dict, base: dict) -> str:
     else:
         parts.append(f"--scenario {rec.get('scenario')}")
     parts.append(f"--seed {rec['seed']} --controller {rec['controller']} --noise {rec['noise_m']}")
+    if rec.get("model"):
+        parts.append(f"--model {rec['model']}")
+    if rec.get("wind"):
+        parts.append("--wind " + ",".join(f"{x:g}" for x in rec["wind"]))
     if base.get("particles") is not None and rec["controller"] == "pf":
         parts.append(f"--particles {base['particles']}")
     if base.get("config"):
@@ -346,6 +350,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--random", action="store_true", help="seeded random obstacles, random_obstacle(seed + i) (the default)"
     )
+    p.add_argument(
+        "--models",
+        metavar="A,B,...",
+        default=None,
+        help="vehicle models mixed over the episodes: episode with seed n flies the (n mod k)-th of the k "
+        "(sim.vehicle_models; --wind applies to the copters among them); recorded per episode",
+    )
     p.add_argument("--episodes", type=int, default=100, help="number of episodes (default 100)")
     p.add_argument("--workers", type=int, help="local worker processes (default: all cores; not with --scheduler)")
     p.add_argument(
@@ -434,28 +445,76 @@ def _check_args(args) -> None:
             )
 
 
+def episode_models(args) -> list[str] | None:
+    """The --models list (validated), or None."""
+    if not getattr(args, "models", None):
+        return None
+    from companion.cli import UsageError
+    from companion.commands.simulate import wind_of
+    from sim.vehicle_models import COPTERS, get_model
+
+    names = [m.strip() for m in args.models.split(",") if m.strip()]
+    if not names:
+        raise UsageError("--models: give at least one model")
+    for name in names:
+        get_model(name)  # ConfigError naming the known ones
+    if getattr(args, "model", None):
+        raise UsageError("--models and --model exclude each other")
+    if getattr(args, "wind", None) is not None:
+        wind_of(argparse.Namespace(wind=args.wind, model=next(iter(COPTERS))))  # its syntax, checked once
+        if not any(n in COPTERS for n in names):
+            raise UsageError(f"--wind applies to a copter model, and --models has none ({', '.join(names)})")
+    return names
+
+
+def _episode_vehicle(args, params, seed: int) -> tuple[Any, str | None, tuple[float, float, float] | None]:
+    """(params, model name, wind) of the episode with ``seed``: --models mixes the models by seed."""
+    from companion.commands.simulate import wind_of
+
+    models = episode_models(args)
+    if models is None:
+        wind = wind_of(args)
+        return params, getattr(args, "model", None), wind
+    from sim.vehicle_models import COPTERS, parse_wind, with_model, with_wind
+
+    name = models[seed % len(models)]
+    p = with_model(params, name)
+    wind = None
+    if name in COPTERS and getattr(args, "wind", None) is not None:
+        wind = parse_wind(args.wind)
+        p = with_wind(p, wind)
+    return p, name, wind
+
+
 def _jobs(
     args, params, speed: float | None, seeds: Iterable[int], *, noise: float | None = None, sweep: dict | None = None
 ) -> list[dict]:
     kw = {"speed": speed} if speed is not None else {}
-    return [
-        {
-            "seed": s,
-            "controller": args.controller,
-            "params": params,
-            "noise": args.noise if noise is None else noise,
-            "laps": args.laps,
-            "sweep": sweep or None,
-            "max_time": args.max_time,
-            "stall_s": args.stall_s,
-            "controller_kwargs": kw,
-            "scenario": None if args.obstacle else args.scenario,
-            "obstacle_file": str(Path(args.obstacle).resolve()) if args.obstacle else None,
-            "obstacle_data": _obstacle_data(args.obstacle) if args.obstacle else None,
-            "faults": bool(args.faults),
-        }
-        for s in seeds
-    ]
+    jobs = []
+    for s in seeds:
+        p, model, wind = _episode_vehicle(args, params, s)
+        jobs.append(_job(args, p, s, kw, noise, sweep, model, wind))
+    return jobs
+
+
+def _job(args, params, s: int, kw: dict, noise, sweep, model: str | None, wind) -> dict:
+    return {
+        "seed": s,
+        "model": model,
+        "wind": wind,
+        "controller": args.controller,
+        "params": params,
+        "noise": args.noise if noise is None else noise,
+        "laps": args.laps,
+        "sweep": sweep or None,
+        "max_time": args.max_time,
+        "stall_s": args.stall_s,
+        "controller_kwargs": kw,
+        "scenario": None if args.obstacle else args.scenario,
+        "obstacle_file": str(Path(args.obstacle).resolve()) if args.obstacle else None,
+        "obstacle_data": _obstacle_data(args.obstacle) if args.obstacle else None,
+        "faults": bool(args.faults),
+    }
 
 
 @functools.cache

@@ -96,8 +96,11 @@ def run_episode(
     stop_on_stall_s: float | None = None,
     controller_kwargs: dict | None = None,
     world_wrapper: Callable[[Any], Any] | None = None,
+    wind: tuple[float, float, float] | None = None,
 ) -> EpisodeResult:
-    """Run one closed-loop episode on obstacle ``spec`` (sim.obstacles.ObstacleSpec).
+    """Run one closed-loop episode on obstacle ``spec`` (sim.obstacles.ObstacleSpec). The world's
+    vehicle is ``params.vehicle`` (the planner is told the true model); ``wind`` = (speed m/s,
+    direction deg, turbulence m/s) pushes a copter (sim.vehicle_models.Wind, seeded by ``seed``).
 
     world_wrapper : ``f(World) -> world-like`` (same ``read_sensor``/``state``/``step``/``truth``),
         e.g. ``companion.commands.faults`` injecting sensor and odometry faults; truth stays the world's."""
@@ -109,7 +112,12 @@ def run_episode(
         from dataclasses import replace
 
         params = replace(params, direction=direction)
-    world = World(spec, params.vehicle, SensorParams(noise_bound=noise), seed=seed)
+    disturbance = None
+    if wind is not None:
+        from sim.vehicle_models import Wind
+
+        disturbance = Wind(*wind, seed=seed)
+    world = World(spec, params.vehicle, SensorParams(noise_bound=noise), seed=seed, disturbance=disturbance)
     if world_wrapper is not None:
         world = world_wrapper(world)
     ctrl = make_controller(controller, params, seed, **(controller_kwargs or {}))
@@ -131,7 +139,7 @@ def run_episode(
         reading = world.read_sensor()
         st = world.state
         meas = Measurement(st.t, reading.d_meas, reading.side, reading.valid)
-        pose = Pose(st.t, st.x, st.y, st.theta, st.v)
+        pose = Pose(st.t, st.x, st.y, st.theta, st.odometry_speed)
         res = ctrl.step(meas, pose)
         if on_step is not None:
             on_step(meas, pose, res, truth)

@@ -115,7 +115,10 @@ class VehicleRun:
     log_close_s: float = 0.0  # the run's end -> every record written and the log closed
 
 
-def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | None = None):
+def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | None = None, vehicle=None):
+    """The built-in SITL of vehicle ``instance``, flying ``vehicle`` (the planner's VehicleParams:
+    one model for both) with the --wind of a copter model."""
+    from companion.commands.simulate import wind_of
     from sim.sensor import SensorParams
     from sim.sitl import BASE_PORT, PORT_STRIDE, SitlVehicle
 
@@ -139,7 +142,10 @@ def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | N
         autopilot=getattr(args, "autopilot", None) or "ardupilot",
         vehicle_type=getattr(args, "vehicle", None) or "rover",
         sensor_form=getattr(args, "sensor", "distance"),
+        wind=wind_of(args),
     )
+    if vehicle is not None:
+        kw["vehicle"] = vehicle
     try:
         return SitlVehicle(listen=f"udpin:127.0.0.1:{BASE_PORT + PORT_STRIDE * instance}", **kw)
     except OSError:  # the usual port is taken (another SITL): any free one will do
@@ -167,7 +173,9 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
         status_s=math.inf, pair_wait_s=pair_wait, lockstep=lockstep, lockstep_guard_s=LOCKSTEP_GUARD_S
     )
     cfg = replace(service_config(args, target_system=1 + i, vehicle=name, engage=True), **clock_kw)
-    sitl = _open_sitl(spec, args, i, lockstep=not args.realtime, signing_key=cfg.link.signing_key)
+    sitl = _open_sitl(
+        spec, args, i, lockstep=not args.realtime, signing_key=cfg.link.signing_key, vehicle=params.vehicle
+    )
     if sitl.sysid != cfg.link.target_system:
         cfg = replace(service_config(args, target_system=sitl.sysid, vehicle=name, engage=True), **clock_kw)
     # --vehicle / --autopilot choose the SITL's identity; the service finds it from the HEARTBEAT

@@ -72,6 +72,7 @@ def _run_with_kwargs(spec, params, job: dict):
         noise=job["noise"],
         max_time=job.get("max_time"),
         stop_on_stall_s=job.get("stall_s"),
+        wind=job.get("wind"),
         **run_kw,
     )
     if job["controller"] == "pf" or not kw:
@@ -113,6 +114,8 @@ def run_one(job: dict) -> dict:
     out = {
         "seed": job["seed"],
         "controller": job["controller"],
+        "model": job.get("model") or "unicycle",
+        "wind": list(job["wind"]) if job.get("wind") else None,
         "scenario": spec.name,
         "direction": spec.direction,
         "completed": bool(completed),

@@ -208,6 +208,8 @@ KEY_UNITS = {
     "speed_tau_s": "s",
     "turn_radius_min": "m",
     "lateral_accel_max": "m/s^2",
+    "yaw_gain_speed": "m/s",
+    "course_tau_s": "s",
     "rest_speed": "m/s",
 }
 
@@ -238,6 +240,21 @@ def _notes(fit: Any) -> dict[str, str]:
         out["turn_radius_min"] = "0: it turned on the spot"
     elif fit.turned_at_standstill is False:
         out["turn_radius_min"] += f"; it did not turn at standstill (|yaw rate| {fit.standstill_yaw_rate:.3f} rad/s)"
+    for k in fit.switched_off():
+        out[k] = f"0: off (never seen binding; the most the log showed: {fit.limits[k].value:.4g} {KEY_UNITS[k]})"
+    gains = ", ".join(f"{lv.gain:.2f} at {lv.v_mean:.2f} m/s" for lv in fit.turn_levels if lv.v_cmd != 0)
+    out["yaw_gain_speed"] = (
+        f"the yaw rate reached is v / it times the command below it (gains {gains})"
+        if fit.yaw_gain_speed > 0
+        else "0: the yaw rate follows the command at every speed"
+    )
+    out["course_tau_s"] = (
+        "the direction of motion trails the heading (steady turns: atan(v_lat outward / v) / w)"
+        if fit.course_tau_s > 0
+        else "0: it moves along its heading"
+        if math.isfinite(fit.lateral_speed)
+        else "0: not measured (no speed across the heading in the log)"
+    )
     return out
 
 

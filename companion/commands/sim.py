@@ -12,6 +12,8 @@ Connection strings are pymavlink's (see ``sim.sitl`` for which side listens)::
     companion sim --signing-key key.txt             # MAVLink 2 signing (companion.mavlink.signing)
     companion sim --vehicle copter                  # an ArduCopter look-alike (GUIDED 4, take-off, LAND)
     companion sim --autopilot px4 --vehicle copter  # a PX4 multicopter (OFFBOARD, proof of life)
+    companion sim --vehicle copter --model quad --wind 3,180,1   # ArduCopter's response, gusty wind
+    companion sim --model rover                     # an Ackermann ArduRover's response (sim.vehicle_models)
 
 Prints one line with where it listens and its sysid, then runs until Ctrl-C or ``--duration``
 simulated seconds. A bad obstacle file raises ObstacleError (a FieldError): the top-level CLI
@@ -116,6 +118,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="ardupilot",
         help="identity's autopilot: ardupilot (default) or px4 (sim.vehicle_protocol)",
     )
+    from companion.commands.simulate import add_model_arguments
+
+    add_model_arguments(p)
     p.add_argument(
         "--sensor",
         choices=("distance", "proximity", "obstacle-distance"),
@@ -151,7 +156,8 @@ def _check(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.core.config import VehicleParams
+    from companion.commands.simulate import wind_of
+    from sim import vehicle_models
     from sim.sensor import SensorParams
 
     _check(args)
@@ -227,7 +233,8 @@ def run(args: argparse.Namespace) -> int:
         connect=args.connect,
         speedup=args.speedup,
         lockstep=args.lockstep,
-        vehicle=VehicleParams(),
+        vehicle=vehicle_models.get_model(args.model or "unicycle"),
+        wind=wind_of(args),
         sensor=sensor,
         setpoint_timeout=args.setpoint_timeout,
         duration=args.duration,

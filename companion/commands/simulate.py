@@ -33,6 +33,41 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--speed", type=float, help="constant speed of a baseline controller in m/s (default: its tuned speed)"
     )
+    add_model_arguments(p)
+
+
+def add_model_arguments(p: argparse.ArgumentParser) -> None:
+    """--model and --wind: the simulated vehicle (sim.vehicle_models), which the planner is told."""
+    from sim.vehicle_models import names
+
+    p.add_argument(
+        "--model",
+        choices=names(),
+        default=None,
+        help="the vehicle: unicycle (the paper's, default), rover (Ackermann ArduRover), rover-skid, quad "
+        "(ArduCopter); its response is fitted on ArduPilot's SITL (sim.vehicle_models). --config's "
+        "[vehicle] section applies on top",
+    )
+    p.add_argument(
+        "--wind",
+        metavar="SPEED[,DIR_DEG[,TURB]]",
+        default=None,
+        help="wind for a copter model: mean speed m/s, the compass direction it comes from (default 180) and "
+        "the gusts' std m/s (default 0); the planner's tracking_error_m grows by the wind's bound",
+    )
+
+
+def wind_of(args) -> tuple[float, float, float] | None:
+    """The parsed --wind (ConfigError on a bad value or a vehicle that does not fly)."""
+    text = getattr(args, "wind", None)
+    if text is None:
+        return None
+    from sim.vehicle_models import COPTERS, parse_wind
+
+    wind = parse_wind(text)
+    if getattr(args, "model", None) not in COPTERS:
+        raise config_mod.ConfigError("--wind", f"applies to a copter model (--model {'|'.join(sorted(COPTERS))})")
+    return wind
 
 
 def load_params(args) -> config_mod.Params:
@@ -52,7 +87,16 @@ def load_params(args) -> config_mod.Params:
         base = config_mod.Params.unfiltered()
     else:
         base = config_mod.Params()
+    if getattr(args, "model", None):
+        from sim.vehicle_models import with_model
+
+        base = with_model(base, args.model)
     p = config_mod.load(args.config, base) if getattr(args, "config", None) else base
+    wind = None if getattr(args, "models", None) else wind_of(args)  # campaign --models: per episode
+    if wind is not None:
+        from sim.vehicle_models import with_wind
+
+        p = with_wind(p, wind)
     if getattr(args, "particles", None) is not None:
         p = config_mod.with_overrides(p, {"estimator.n_particles": args.particles})
     return p
@@ -138,6 +182,7 @@ def run(args) -> int:
             max_time=args.max_time,
             on_step=on_step if observers else None,
             controller_kwargs=controller_kwargs(args),
+            wind=wind_of(args),
         )
     finally:
         if bar is not None:

@@ -45,12 +45,42 @@ class ConfigError(FieldError):
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Unicycle limits of eq. (1) and the robot's size."""
+    """The vehicle: eq. (1)'s limits, the robot's size, and how it answers a command (the model
+    of ``companion.core.vehicle``, which the planner and the built-in SITL share). Every field
+    of the response defaults to the paper's ideal unicycle, which answers at once; these are the
+    names ``companion identify`` writes (companion.core.identify.VEHICLE_KEYS)."""
 
     v_max: float = 0.8  # m/s, v_max (Fig. 5)
     accel_max: float = 0.4  # m/s^2, u_v,max (Fig. 5 gives u_v,nom = 0.4)
     yaw_rate_max: float = 0.8  # rad/s, u_theta,max (Fig. 5)
     d0: float = 0.3  # m, minimum distance to keep from any obstacle point (Fig. 5)
+    # m/s^2, the deceleration limit; 0: accel_max (as ArduRover's ATC_DECEL_MAX 0)
+    decel_max: float = 0.0
+    yaw_delay_s: float = 0.0  # s, pure delay from the yaw-rate command to the response
+    yaw_tau_s: float = 0.0  # s, first-order time constant of the yaw rate after the delay
+    speed_delay_s: float = 0.0  # s, pure delay from the speed command to the response
+    speed_tau_s: float = 0.0  # s, first-order time constant of the speed after the delay
+    turn_radius_min: float = 0.0  # m, smallest turn radius; 0: turns on the spot
+    lateral_accel_max: float = 0.0  # m/s^2, bound on |v * yaw rate|; 0: unlimited
+    # m/s; 0: off. Below it the yaw rate reached is the command times v / yaw_gain_speed (an
+    # Ackermann ArduRover under MOT_SPD_SCA_BASE: it steers like a curvature command and does
+    # not turn at standstill); needs turn_radius_min (the steering lock)
+    yaw_gain_speed: float = 0.0
+    course_tau_s: float = 0.0  # s, the direction of motion follows the heading with this lag (copters); 0: none
+    # m/s, the fastest it backs up; 0: it does not reverse (eq. 1: v >= 0). ArduRover takes a
+    # negative speed in GUIDED and keeps the yaw rate's sign while backing up
+    reverse_speed_max: float = 0.0
+    # m/s: what the odometry reads at rest. A speed estimate below it after a stop command
+    # counts as at rest: the planner then plans from rest (the turns in place, the escape,
+    # recovery). A real autopilot's speed estimate is never exactly 0 (ArduPilot SITL, parked
+    # and commanded 0: p95 0.03-0.04 m/s), and with the exact test alone a vehicle that braked
+    # to rest near a wall never planned from rest again. 0: at rest only below 1 mm/s (the
+    # paper's vehicle reads exactly 0).
+    rest_speed: float = 0.0
+    # m: how far the vehicle may come from the model's prediction over one backup (what the
+    # model leaves out: wind, overshoots, the odometry's error). Every free disk is shrunk by
+    # it (companion.core.planner, "Safety with a vehicle model"). 0: the model is exact.
+    tracking_error_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -178,18 +208,12 @@ class PlannerParams:
     # place through the first moving period (a backup that only turned would certify a plan
     # that cannot go on). Paper: False.
     memory_inward: bool = True
-    # Speed (m/s) below which the vehicle counts as at rest when the last setpoint asked for
-    # speed 0: it is planned from rest (the turns in place, the escape, recovery, the backups
-    # through a turn in place). A real autopilot's speed estimate is never exactly 0 (ArduPilot
-    # SITL's Rover, parked and commanded 0: 0.01-0.03 m/s), and with the exact test alone a
-    # vehicle that braked to rest near a wall never planned from rest again: it sat in the
-    # fallback for good. What it moves meanwhile is the autopilot's settling from that speed
-    # under a zero command, about v^2 / (2 u_sp), a few mm; the backups' 0.05 m margin
-    # (memory_margin_m) holds it. 0: at rest only below 1 mm/s. Paper and default: 0. Against
-    # ArduPilot SITL, 0.05 let a skid-steering Rover and a Copter go on round `complex` where
-    # they stalled, and let a car-like (Ackermann) Rover, which cannot make the planner's turns,
-    # reach the notch at speed and come below d0: set it for vehicles that turn on the spot.
-    rest_speed: float = 0.0
+    # A car-like vehicle that reverses (vehicle.turn_radius_min or yaw_gain_speed > 0, and
+    # vehicle.reverse_speed_max > 0) cannot turn in place: at rest it gets reverse arcs as well
+    # as forward ones, and while backing up eq. (7)'s candidates mirrored (a faster reverse
+    # counts as a speed loss in eq. 4) with the recovery moves allowed, so a car stopped facing
+    # a wall backs away and turns in several moves. Inert for any other vehicle. Paper: False.
+    reverse_moves: bool = True
 
 
 FIG5_KAPPA_SD = 5.0  # rad/m^2, Fig. 5's estimator.kappa_sd (Params.paper_literal(), Params.unfiltered())
@@ -255,7 +279,7 @@ class Params:
                 memory_m=0.0,
                 memory_inward=False,
                 reverse_in_motion=False,
-                rest_speed=0.0,
+                reverse_moves=False,
             ),
         )
         return with_overrides(p, overrides) if overrides else p
@@ -406,7 +430,14 @@ _DEPARTURES = (
         "A backup inside one past disk that ends no farther from its centre is certified without the margin.",
     ),
     Departure(
-        "planner.rest_speed",
+        "planner.reverse_moves",
+        False,
+        True,
+        "default",
+        "A car-like vehicle that reverses backs away at rest and turns in several moves (it cannot turn in place).",
+    ),
+    Departure(
+        "vehicle.rest_speed",
         0.0,
         0.0,
         "ablation",
@@ -440,13 +471,32 @@ RETIRED: dict[str, Any] = {
 }
 
 
+# Fields that moved to another section: a recorded run's value is carried to the new place.
+MOVED: dict[str, str] = {
+    "planner.rest_speed": "vehicle.rest_speed",  # the odometry at rest is the vehicle's
+}
+
+
 def without_retired(data: Mapping[str, Any]) -> dict[str, Any]:
     """A copy of a recorded configuration (shaped like the TOML file) without the retired fields
-    that hold their inert value. A retired field with another value raises ConfigError: the run
-    used a behaviour that this version no longer has."""
+    that hold their inert value, and with the moved ones (:data:`MOVED`) in their new place. A
+    retired field with another value raises ConfigError: the run used a behaviour that this
+    version no longer has."""
     if not isinstance(data, Mapping):
         raise ConfigError("config", "must be a table")
     out: dict[str, Any] = dict(data)
+    for old, new in MOVED.items():
+        section, name = old.split(".", 1)
+        table = out.get(section)
+        if not isinstance(table, Mapping) or name not in table:
+            continue
+        new_section, new_name = new.split(".", 1)
+        target = out.get(new_section, {})
+        if not isinstance(target, Mapping):
+            raise ConfigError(new_section, "must be a table")
+        if new_name not in target:
+            out[new_section] = {**target, new_name: table[name]}
+        out[section] = {k: v for k, v in table.items() if k != name}
     for dotted, inert in RETIRED.items():
         section, name = dotted.split(".", 1)
         table = out.get(section)
@@ -482,8 +532,7 @@ def _positive(name: str, value: Any, *, integer: bool = False) -> None:
 
 def validate(p: Params) -> None:
     """Raise ConfigError for the first rule ``p`` breaks."""
-    for f in fields(p.vehicle):
-        _positive(f"vehicle.{f.name}", getattr(p.vehicle, f.name))
+    _validate_vehicle(p.vehicle)
     _validate_estimator(p.estimator)
     _validate_planner_numbers(p.planner, p.vehicle)
     _validate_planner_lists(p.planner, p.vehicle)
@@ -492,6 +541,40 @@ def validate(p: Params) -> None:
         raise ConfigError("direction", f"must be 'ccw' or 'cw', got {p.direction!r}")
     if p.planner.d_des <= p.vehicle.d0:
         raise ConfigError("planner.d_des", f"must be > vehicle.d0 ({p.vehicle.d0})")
+
+
+_VEHICLE_POSITIVE = ("v_max", "accel_max", "yaw_rate_max", "d0")
+_MAX_DELAY_S = 1.0  # s: longer delays are refused (the commands in flight are kept per fine step)
+_MAX_TAU_S = 5.0
+
+
+def _validate_vehicle(v: VehicleParams) -> None:
+    for f in fields(v):
+        name = f"vehicle.{f.name}"
+        value = getattr(v, f.name)
+        if f.name in _VEHICLE_POSITIVE:
+            _positive(name, value)
+            continue
+        _check_number(name, value)
+        if value < 0:
+            raise ConfigError(name, f"must be >= 0, got {value}")
+    for name in ("yaw_delay_s", "speed_delay_s"):
+        if getattr(v, name) > _MAX_DELAY_S:
+            raise ConfigError(f"vehicle.{name}", f"must be <= {_MAX_DELAY_S} s, got {getattr(v, name)}")
+    for name in ("yaw_tau_s", "speed_tau_s", "course_tau_s"):
+        if getattr(v, name) > _MAX_TAU_S:
+            raise ConfigError(f"vehicle.{name}", f"must be <= {_MAX_TAU_S} s, got {getattr(v, name)}")
+    if v.yaw_gain_speed > 0 and not v.turn_radius_min > 0:
+        raise ConfigError(
+            "vehicle.yaw_gain_speed",
+            "needs vehicle.turn_radius_min > 0 (a yaw rate that scales with the speed comes with a steering lock)",
+        )
+    if v.reverse_speed_max > v.v_max:
+        raise ConfigError(
+            "vehicle.reverse_speed_max", f"must be <= vehicle.v_max ({v.v_max}), got {v.reverse_speed_max}"
+        )
+    if v.rest_speed >= v.v_max:
+        raise ConfigError("vehicle.rest_speed", f"must be < vehicle.v_max ({v.v_max}), got {v.rest_speed}")
 
 
 def _validate_estimator(e: EstimatorParams) -> None:
@@ -522,7 +605,6 @@ _NON_NEGATIVE = (
     "memory_drift",
     "memory_margin_m",
     "yaw_smoothing_room_m",
-    "rest_speed",
 )
 
 
@@ -541,6 +623,8 @@ def _validate_planner_numbers(pl: PlannerParams, v: VehicleParams) -> None:
         raise ConfigError("planner.control_period", "planner.dt_plan must be a whole multiple of it")
     if pl.u_sp > v.accel_max + 1e-12:
         raise ConfigError("planner.u_sp", f"must be <= vehicle.accel_max ({v.accel_max})")
+    if v.decel_max > 0 and pl.u_sp > v.decel_max + 1e-12:
+        raise ConfigError("planner.u_sp", f"must be <= vehicle.decel_max ({v.decel_max})")
     # Assumption 3.1, eq. (5) and (6)
     j_min = math.pi / (v.yaw_rate_max * pl.dt_plan) + 2
     if not pl.j_max > j_min:
@@ -583,6 +667,7 @@ _SWITCHES = (
     "short_commit",
     "memory_inward",
     "reverse_in_motion",
+    "reverse_moves",
     "yaw_smoothing_profile",
     "yaw_smoothing_fallback",
     "steer_at_hold",
@@ -612,6 +697,8 @@ def _coerce(section: str, cls: type, values: Mapping[str, Any]) -> dict[str, Any
     known = {f.name: f for f in fields(cls)}
     out: dict[str, Any] = {}
     for key, val in values.items():
+        if key not in known and f"{section}.{key}" in MOVED:
+            raise ConfigError(f"{section}.{key}", f"moved to {MOVED[f'{section}.{key}']}")
         if key not in known:
             raise ConfigError(f"{section}.{key}", f"unknown field (known: {', '.join(sorted(known))})")
         if key in _TUPLE_FIELDS:

@@ -39,6 +39,18 @@ averaged over each grid interval, odometry linearly interpolated):
   False).
 - *rest_speed*: the 95th percentile of |v| while the speed command has been 0 for at least
   ``rest_hold_s`` and the model has come to rest (|v_model| < 5 mm/s).
+- *yaw_gain_speed* (companion.core.vehicle's gain min(|v| / yaw_gain_speed, 1)): when the moving
+  turn levels fall short of their commands (gain < 0.9 at the slowest), the median of
+  v / gain over the levels below 1 (ArduRover's Ackermann steering: 1 m/s); 0 otherwise.
+- *course_tau_s*: with the speed across the heading given (left positive), the median over the
+  steady turns while moving of atan(trail / |v|) / |w|, trail the speed across the heading toward
+  the outside of the turn (the direction of motion trailing the heading by a first-order lag:
+  ArduCopter, 0.54 s); 0 when under 0.05 s.
+
+The ``[vehicle]`` section (:meth:`VehicleFit.vehicle_section`) writes the model: a turn radius or
+lateral-acceleration limit that never bound is written as 0 (off; the most the log showed goes in
+the comment), except the smallest radius of a vehicle that did not turn at standstill (a car:
+its steering lock is at most that); tracking_error_m is the planner's margin, not fitted.
 
 Goodness: the RMS of the model's prediction from the commands alone (the speed that sets the yaw
 gain and limits is the model's own) against the measurement, per axis, beside the RMS of the
@@ -66,8 +78,12 @@ VEHICLE_KEYS = (
     "speed_tau_s",
     "turn_radius_min",
     "lateral_accel_max",
+    "yaw_gain_speed",
+    "course_tau_s",
     "rest_speed",
 )
+GAIN_SHORT = 0.9  # a turn level whose gain is below this falls short of its command (a car's yaw gain)
+COURSE_LAG_MIN_S = 0.05  # s: a smaller fitted course lag is written as 0 (none)
 
 FOLLOWED = 0.9  # a steady window followed its command when |y| >= FOLLOWED |u| (same sign)
 TURN_CMD_MIN = 0.05  # rad/s: smaller yaw-rate commands are "not turning"
@@ -170,6 +186,8 @@ class VehicleFit:
     turn_levels: list[TurnLevel]
     moving_min: float  # m/s: steady speeds above this count as moving
     series: dict[str, np.ndarray] = field(repr=False)
+    yaw_gain_speed: float = 0.0  # m/s, the speed below which the yaw gain is v / it (0: follows at every speed)
+    course_tau_s: float = 0.0  # s, the course's lag behind the heading (0: none, or not given)
     dt: float = 0.02
     duration_s: float = 0.0
     dropped: int = 0
@@ -192,8 +210,28 @@ class VehicleFit:
             "speed_tau_s": val(self.speed.tau_s),
             "turn_radius_min": val(lim["turn_radius_min"].value),
             "lateral_accel_max": val(lim["lateral_accel_max"].value),
+            "yaw_gain_speed": val(self.yaw_gain_speed),
+            "course_tau_s": val(self.course_tau_s),
             "rest_speed": val(lim["rest_speed"].value),
         }
+        for key in self.switched_off():
+            out[key] = 0.0
+        if out["yaw_gain_speed"] and not out["turn_radius_min"]:
+            out["yaw_gain_speed"] = 0.0  # (cannot happen: such a vehicle does not turn at standstill)
+        return out
+
+    def switched_off(self) -> list[str]:
+        """The turn limits the model leaves off (written 0): never seen binding, and not a car's
+        smallest radius (a vehicle that did not turn at standstill keeps it as its lock)."""
+        out = []
+        lim = self.limits
+        for key in ("turn_radius_min", "lateral_accel_max"):
+            x = lim[key].value
+            if not math.isfinite(x) or lim[key].binding or x == 0.0:
+                continue
+            if key == "turn_radius_min" and (self.turned_at_standstill is False or self.yaw_gain_speed > 0):
+                continue
+            out.append(key)
         return out
 
 
@@ -746,6 +784,42 @@ def yaw_gain(levels: list[TurnLevel], v: np.ndarray) -> np.ndarray:
     return np.interp(np.abs(v), [p[0] for p in pts], [p[1] for p in pts])
 
 
+def gain_speed(levels: list[TurnLevel], moving_min: float) -> float:
+    """companion.core.vehicle's yaw_gain_speed (m/s) from the turn levels: when the slowest moving
+    level falls short of its command (gain < GAIN_SHORT), the median of v / gain over the moving
+    levels whose gain is below 1 (a gain of min(v / v_g, 1)); 0 when the vehicle follows."""
+    moving = sorted(
+        (lv for lv in levels if lv.v_mean >= moving_min and math.isfinite(lv.gain)), key=lambda lv: lv.v_mean
+    )
+    if not moving or moving[0].gain >= GAIN_SHORT:
+        return 0.0
+    ratios = [lv.v_mean / lv.gain for lv in moving if 0.0 < lv.gain < 1.0]
+    return float(np.median(ratios)) if ratios else 0.0
+
+
+def course_lag(windows: list[SteadyWindow], t: np.ndarray, v_lat: np.ndarray, moving_min: float) -> float:
+    """companion.core.vehicle's course_tau_s (s): the median over the steady turns while moving of
+    atan(trail / |mean v|) / |mean w|, trail the mean speed across the heading toward the outside
+    of the turn (v_lat left positive: a first-order lag of the course behind the heading turning
+    at w trails it by w tau); 0 under COURSE_LAG_MIN_S or without such turns."""
+    lags = []
+    for w in windows:
+        if not w.turning or abs(w.v_mean) < moving_min or abs(w.w_mean) < 1e-3:
+            continue
+        inside = (t >= w.t0) & (t <= w.t1)
+        if inside.sum() < 3:
+            continue
+        # trailing the heading: turning left (w > 0) the motion is right of the heading (v_lat < 0,
+        # left positive); a constant offset of the speed across the heading (an estimator's bias)
+        # has one sign whichever way the vehicle turns, and comes out as a lag of either sign
+        trail = -float(np.mean(v_lat[inside])) * math.copysign(1.0, w.w_mean)
+        lags.append(math.atan2(trail, abs(w.v_mean)) / abs(w.w_mean))
+    if not lags:
+        return 0.0
+    lag = float(np.median(lags))
+    return lag if lag >= COURSE_LAG_MIN_S else 0.0
+
+
 def _turn_limits(
     windows: list[SteadyWindow], levels: list[TurnLevel], grid: Grid, moving_min: float
 ) -> tuple[dict[str, Limit], bool | None, float]:
@@ -887,13 +961,16 @@ def identify(
 
     lag_meas, lag_model = _heading_lags(grid, model_w, min_hold_s)
     lat = lat_rest = math.nan
+    course_tau = 0.0
     if v_lat_odo is not None:
         tl, (vl,), _ = _clean(t_odo, v_lat_odo)
         if len(tl) >= 2:
-            y_lat = np.abs(np.interp(grid.t, tl, vl))
+            signed = np.interp(grid.t, tl, vl)
+            y_lat = np.abs(signed)
             lat = float(np.percentile(y_lat[grid.valid], 95))
             if rest_mask.sum() >= 5:
                 lat_rest = float(np.percentile(y_lat[rest_mask], 95))
+            course_tau = course_lag(windows, grid.t, signed, moving_min)
 
     return VehicleFit(
         speed=_axis(s_delay, s_tau, model_v, grid.y_v, grid.u_v, mask_v),
@@ -914,6 +991,8 @@ def identify(
         windows=windows,
         turn_levels=levels,
         moving_min=moving_min,
+        yaw_gain_speed=gain_speed(levels, moving_min),
+        course_tau_s=course_tau,
         series={
             "t": grid.t,
             "u_v": grid.u_v,

@@ -37,6 +37,7 @@ import numpy as np
 from numba import njit, prange
 
 from companion.core.kinematics import advance_series, series
+from companion.core.vehicle import rollout_model  # noqa: F401  (the vehicle model's rollout: a planner kernel)
 
 _U64 = np.uint64
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)

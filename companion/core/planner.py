@@ -25,6 +25,49 @@ turns around without stopping; the backups are unchanged.
 Time grid: candidates are control sequences over S = j_max * n sub-steps of h = control_period
 seconds (n = dt_plan / control_period), so the first sub-step is exactly what is executed and
 the fallback shift is one sub-step. Costs are evaluated at the planning-step ends j = 1..j_max.
+
+The vehicle model (companion.core.vehicle). For the paper's unicycle (the default) the rollouts
+are eq. (1) in closed form, as above. For any other vehicle each candidate is the command
+sequence the planner would send: speed commands (the planned speed at the end of each period)
+and yaw-rate commands (the profile's rate bounded at the speed flown by the curvature and
+lateral-acceleration limits and divided by the yaw gain there, so a car's command makes up its
+gain up to its steering lock). These are flown through the model from the state the vehicle is
+in: the pose and speed measured, and the yaw rate, speed reference, course lag and the commands
+still in flight (the delays) from the model run forward with the planner's own setpoints. The
+realised paths are what the constraints, eq. (4) and the backups see; a backup (the first
+period's commands, then braking commands at u_sp with the first yaw command held) is flown
+through the model too, so its braking includes the delays and lags. A car-like vehicle
+(turn_radius_min > 0 or yaw_gain_speed > 0) gets no rotate-in-place moves at rest: its rest
+moves are forward arcs up to its steering lock. The nominal plans start from the last speed
+command (what the vehicle is settling to); the vehicle is at rest when that command and every
+one in flight are 0, the model's reference is 0 and the speed reads below vehicle.rest_speed.
+
+Safety with a vehicle model (Prop. 4.1). The paper's argument, as this planner uses it: every
+period the vehicle flies the first period of a certified backup, or (the fallback) the next
+period of the last one; a backup is certified when its path lies, at sub-step resolution
+(kernels.check_safe_union's chord bound over each period's path length), in the union of disks
+of radius d_meas - Delta_d_meas - d0 around the poses of readings (shrunk for odometry drift);
+any point in such a disk is at least d_true - |p - c| >= (d_meas - Delta_d_meas) - (d_meas -
+Delta_d_meas - d0) = d0 from the obstacle; and every backup ends at rest, so falling back keeps
+the vehicle inside the free space that certified it. With a model the certified path is the
+model's prediction of the backup's commands, from the state the planner believes. Let
+vehicle.tracking_error_m = e bound how far the vehicle, flown by a backup's commands (and then
+held at rest), gets from that prediction at any instant after the backup is certified. Every
+disk is shrunk by e before the check, so each predicted point p lies in some disk of radius r -
+e around c, the true position q within e of p lies in the disk of radius r, and q is >= d0 from
+the obstacle. Nothing else in the argument used the unicycle: the fallback still flies a
+certified backup's remaining commands (its prediction started from the state at its
+certification, commands in flight included, so the same bound e applies), every backup still
+ends at rest (its speed commands brake to 0 and the model's speed follows them to 0), and
+convergence, d_max and eq. (4) are liveness, judged on the same predictions. What e must cover:
+on the built-in SITL with the planner told the true model, the float32 pose of the MAVLink link
+and, for a copter in wind, the wind's bound (sim.vehicle_models.Wind, which clips the offset the
+gusts can cause); in the closed loop without wind the prediction is the vehicle, bit for bit
+(e = 0 suffices). Against a real autopilot, what the first-order model leaves out (overshoots,
+a copter's speed loss in turns), the speed read within rest_speed of the model's (taken as the
+model's), and a setpoint the vehicle never received; the guard of a vehicle that does not
+follow (issue 31) is what checks the bound in flight. tests/test_model_safety.py attacks the
+argument with the fitted lags and turn radius and with twice the fitted lags.
 """
 
 from __future__ import annotations
@@ -37,6 +80,7 @@ from typing import Any
 import numpy as np
 
 from companion.core import kernels
+from companion.core import vehicle as vmodel
 from companion.core.config import Params
 from companion.core.types import Estimate, PlanDiagnostics, Setpoint
 
@@ -64,6 +108,12 @@ class CandidateSet:
     unfiltered: np.ndarray  # True for eq. (8)'s unfiltered turns (planner.yaw_smoothing_fallback)
     profiles: np.ndarray
     row: np.ndarray
+    # with a vehicle model (not the unicycle): the commands each candidate sends, speed and yaw
+    # rate per control period (C, S), set by Planner.rollout
+    cmd_v: np.ndarray | None = None
+    cmd_w: np.ndarray | None = None
+    # (C,) True for the candidates that back up (planner.reverse_moves); None: none does
+    reverse: np.ndarray | None = None
 
 
 Paths = kernels.Paths  # rolled-out candidates: xy (C, S+1, 2), seg_len (C, S), v and theta (C, S+1)
@@ -83,10 +133,15 @@ class Situation:
     geometry: kernels.Convergence
     disks: kernels.Disks
     escape: tuple[float, float] | None  # (heading, room in m) toward the roomiest past disk, at rest
+    # with a vehicle model: the state the rollouts start from (commands in flight included) and
+    # whether the vehicle is at rest; ``start.v`` is then the speed the nominal plans start from
+    # (the last speed command: what the vehicle is settling to)
+    model: vmodel.ModelStart | None = None
+    resting: bool | None = None
 
     @property
     def at_rest(self) -> bool:
-        return self.start.v < _REST_SPEED
+        return self.start.v < _REST_SPEED if self.resting is None else self.resting
 
     @property
     def tangent_heading(self) -> float:
@@ -107,6 +162,7 @@ class Backups:
     yaw: np.ndarray
     paths: Paths
     flown: bool
+    cmd_v: np.ndarray | None = None  # with a vehicle model: the speed commands (C, S); yaw holds the yaw commands
 
 
 @dataclass
@@ -140,6 +196,16 @@ class Planner:
             * np.clip(np.abs(self._lams)[:, None] - steps[None, :], 0.0, 1.0)
         )
         self._yaw_moving = np.repeat(turn, self.n_sub, axis=1)  # (L, S), the same every period
+        # the vehicle model (companion.core.vehicle): the unicycle keeps eq. (1)'s exact rollouts
+        veh = params.vehicle
+        self.ideal = vmodel.is_ideal(veh)
+        self.model = vmodel.model_of(veh)
+        self.car = vmodel.car_like(veh)
+        # a car that backs up (planner.reverse_moves)
+        self.reverses = self.car and veh.reverse_speed_max > 0.0 and params.planner.reverse_moves
+        self.m = 1 if self.ideal else vmodel.fine_steps(self.h)  # fine steps per control period
+        self._predicted: vmodel.ModelState | None = None  # the model's state after the last command
+        self._last_cmd_w = 0.0  # the yaw-rate command sent last (the filter starts from the rate wanted)
         self._last_yaw = 0.0  # the yaw rate commanded last period (the yaw filter starts from it)
         self._last_speed = 0.0  # the speed commanded last period (planner.rest_speed)
         self._last_lam = math.nan  # the turn planner.steer_at_hold chose last (a guess for this period's)
@@ -169,6 +235,8 @@ class Planner:
         self._last_yaw = 0.0
         self._last_speed = 0.0
         self._last_lam = math.nan
+        self._predicted = None
+        self._last_cmd_w = 0.0
         self._memory.clear()
         self._recent = None
         self._last_pose = None
@@ -182,7 +250,9 @@ class Planner:
     ) -> tuple[Setpoint, PlanDiagnostics]:
         """Choose the next setpoint. ``hyp`` gives the polylines and the nearest-point views."""
         s = self.situation(x, y, theta, v, d_meas, est)
-        cand = self.candidates(s.start.v, s.tangent_heading, s.away_heading, theta, s.safe_radius, s.escape)
+        cand = self.candidates(
+            s.start.v, s.tangent_heading, s.away_heading, theta, s.safe_radius, s.escape, at_rest=s.resting
+        )
         paths = self.rollout(s, cand.acc, cand)
         cert = self.certify(s, cand, paths)
         cost = self.score(s, cand, cert, hyp)
@@ -194,23 +264,79 @@ class Planner:
         (theta + mean alpha) and the disks a backup may use (recorded for the next periods)."""
         params = self.params
         pl, veh = params.planner, params.vehicle
+        v_measured = v
         v = min(max(v, 0.0), veh.v_max)
         safe_radius = d_meas - params.estimator.delta_d_meas - veh.d0
         line = theta + est.alpha_mean
         g = params.gamma_trans
         tx, ty = g * math.sin(line), -g * math.cos(line)  # travel direction along the boundary
-        if v < pl.rest_speed and self._last_speed == 0.0:
-            # asked to stop and about stopped: at rest (planner.rest_speed), also for the past
+        model_start, resting, unexplained = None, None, None
+        if not self.ideal:
+            model_start, resting, unexplained = self._model_start(x, y, theta, v_measured)
+            v = 0.0 if resting else min(max(self._last_speed, -veh.reverse_speed_max), veh.v_max)
+        elif v < veh.rest_speed and self._last_speed == 0.0:
+            # asked to stop and about stopped: at rest (vehicle.rest_speed), also for the past
             # disks, which then count any movement of the pose as unexplained
             v = 0.0
         escape = None
         if pl.short_commit and pl.memory_m > 0.0:
-            disks = kernels.Disks(*self._memory_disks(x, y, theta, v, safe_radius))
+            disks = kernels.Disks(*self._memory_disks(x, y, theta, v, safe_radius, unexplained))
             escape = self._escape(x, y, *disks)
         else:
             disks = kernels.Disks(np.array([x]), np.array([y]), np.array([safe_radius]))
         geometry = kernels.Convergence(x, y, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max)
-        return Situation(kernels.Start(x, y, theta, v), safe_radius, line, geometry, disks, escape)
+        return Situation(
+            kernels.Start(x, y, theta, v), safe_radius, line, geometry, disks, escape, model_start, resting
+        )
+
+    def _model_start(self, x: float, y: float, theta: float, v: float) -> tuple[vmodel.ModelStart, bool, float | None]:
+        """With a vehicle model: the state the rollouts start from, whether the vehicle is at rest,
+        and how far the pose is from where the model put it (m; None before the first command).
+
+        The pose (x, y, theta) is measured; the speed too, unless it reads within rest_speed of
+        the model's (the odometry's noise: then the model's); the yaw rate, the speed
+        reference, the course's lag behind the heading and the commands in flight are the
+        model's, run forward with the planner's own commands (:meth:`_advance_model`). At rest:
+        the last speed command and every one still in flight 0, the reference at 0 and the speed
+        below rest_speed (or 1 mm/s); the speed is then 0."""
+        veh = self.params.vehicle
+        pred = self._predicted
+        if pred is None:
+            st = vmodel.ModelState.at(self.model, x, y, theta, max(v, 0.0))
+            unexplained = None
+        else:
+            st = pred.copy()
+            p = st.s
+            unexplained = math.hypot(x - p[vmodel.X], y - p[vmodel.Y])
+            # the course keeps its lag behind the heading (as the vehicle carries it)
+            course = vmodel.relative_course(theta, float(p[vmodel.COURSE]), float(p[vmodel.THETA]))
+            odo = float(p[vmodel.V])
+            if veh.course_tau_s > 0.0:
+                odo = vmodel.odometry_speed(odo, theta, course)
+            if not abs(v - odo) <= veh.rest_speed:
+                slip = math.cos(theta - course)
+                p[vmodel.V] = v / slip if veh.course_tau_s > 0.0 and slip > 0.5 else v
+            p[vmodel.X], p[vmodel.Y], p[vmodel.THETA], p[vmodel.COURSE] = x, y, theta, course
+        p = st.s
+        p[vmodel.V] = min(max(p[vmodel.V], -veh.reverse_speed_max), veh.v_max)
+        resting = (
+            self._last_speed == 0.0
+            and not st.qv.any()
+            and p[vmodel.R] == 0.0
+            and abs(p[vmodel.V]) < max(veh.rest_speed, _REST_SPEED)
+        )
+        if resting:
+            p[vmodel.V] = 0.0
+        return vmodel.ModelStart(p, st.qv, st.qw), resting, unexplained
+
+    def _advance_model(self, start: vmodel.ModelState, setpoint: Setpoint) -> None:
+        """The model's state one control period after ``start`` under ``setpoint``: where the
+        vehicle will be when the next reading comes (the same step as the SITL's)."""
+        v_cmd, w_cmd = vmodel.clip_command(self.params.vehicle, setpoint.v, setpoint.yaw_rate)
+        new = start.copy()
+        out = np.empty((self.m, 10))
+        vmodel.respond_fine(self.model, new.s, new.qv, new.qw, v_cmd, w_cmd, np.zeros((self.m, 2)), out)
+        self._predicted = new
 
     # -----------------------------------------------------------------------------------------
     # candidates
@@ -219,12 +345,14 @@ class Planner:
         """Yaw-rate sequences of eq. (8)'s turns (L, S) and their Lambda (L,), the same every period."""
         return self._yaw_moving, self._lams
 
-    def first_step_changes(self, v: float) -> np.ndarray:
-        """Speed changes over the first planning step: eq. (7) plus the configured extras."""
+    def first_step_changes(self, v: float, v_top: float | None = None) -> np.ndarray:
+        """Speed changes over the first planning step: eq. (7) plus the configured extras, up to
+        ``v_top`` (v_max; backing up, reverse_speed_max)."""
         pl, veh = self.params.planner, self.params.vehicle
-        up = min(pl.u_sp * pl.dt_plan, veh.v_max - v)
+        top = veh.v_max if v_top is None else v_top
+        up = min(pl.u_sp * pl.dt_plan, top - v)
         down = -min(pl.u_sp * pl.dt_plan, v)
-        dvs = [up, down] + [min(max(dv, -v), veh.v_max - v) for dv in pl.extra_first_dv]
+        dvs = [up, down] + [min(max(dv, -v), top - v) for dv in pl.extra_first_dv]
         out: list[float] = []
         for dv in dvs:
             if all(abs(dv - o) > 1e-9 for o in out):
@@ -239,14 +367,19 @@ class Planner:
         theta: float,
         safe_radius: float = math.inf,
         escape: tuple[float, float] | None = None,
+        at_rest: bool | None = None,
     ) -> CandidateSet:
         """Every candidate of this period: every (first-step change, turn) pair (eq. 7, 8), and
         at rest the rotate-then-perturb moves; ``escape`` = (heading, room in m) adds, at rest,
-        those toward the past disk with the most room (planner.memory_m)."""
+        those toward the past disk with the most room (planner.memory_m). ``at_rest``: None
+        for v below 1 mm/s. A car-like vehicle (companion.core.vehicle.car_like) cannot turn in
+        place: its rest moves are forward arcs (:meth:`_rest_arcs`)."""
         pl = self.params.planner
         n, S = self.n_sub, self.S
-        dvs = self.first_step_changes(v)
-        yaw, lams, unfiltered = self._turn_profiles(v, safe_radius)
+        backing = v < 0.0  # backing up (planner.reverse_moves): eq. (7) mirrored, on |v|
+        speed = -v if backing else v
+        dvs = self.first_step_changes(speed, self.params.vehicle.reverse_speed_max if backing else None)
+        yaw, lams, unfiltered = self._turn_profiles(speed, safe_radius)
         # first-step change major: acc (D, S) x yaw (L, S)
         acc = np.full((dvs.size, S), -pl.u_sp)
         acc[:, :n] = (dvs / pl.dt_plan)[:, None]
@@ -254,15 +387,25 @@ class Planner:
         moving = CandidateSet(
             np.repeat(acc, L, axis=0),
             _tile(yaw, dvs.size),
-            np.repeat(dvs, L),
+            np.repeat(-dvs if backing else dvs, L),  # a faster reverse is a loss of speed in eq. (4)
             _tile(lams, dvs.size),
             _tile(unfiltered, dvs.size),
             yaw,
             _tile(np.arange(L), dvs.size),
+            reverse=np.full(dvs.size * L, True) if backing else None,
         )
-        if v >= _REST_SPEED:
+        if not (v < _REST_SPEED if at_rest is None else at_rest):
             return moving
-        rest_acc, rest_yaw = self._rest_moves(tangent_heading, away_heading, theta, safe_radius, escape)
+        reverse = None
+        if self.car:
+            rest_acc, rest_yaw = self._rest_arcs(safe_radius - self.params.vehicle.tracking_error_m)
+            if self.reverses:
+                forward = len(rest_acc)
+                rest_acc, rest_yaw = rest_acc + rest_acc, rest_yaw + rest_yaw
+                reverse = np.zeros(dvs.size * L + len(rest_acc), dtype=np.bool_)
+                reverse[dvs.size * L + forward :] = True
+        else:
+            rest_acc, rest_yaw = self._rest_moves(tangent_heading, away_heading, theta, safe_radius, escape)
         k = len(rest_acc)
         return CandidateSet(
             np.concatenate([moving.acc, rest_acc]),
@@ -272,6 +415,7 @@ class Planner:
             np.concatenate([moving.unfiltered, np.zeros(k, dtype=np.bool_)]),
             np.concatenate([yaw, rest_yaw]),
             np.concatenate([moving.row, L + np.arange(k)]),
+            reverse=reverse,
         )
 
     def _turn_profiles(self, v: float, safe_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -333,15 +477,77 @@ class Planner:
                     yaw_list.append(yaw)
         return acc_list, yaw_list
 
+    def _rest_arcs(self, room: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """At rest, for a vehicle that cannot turn in place: forward arcs, the paper's
+        perturbation (u_sp for one planning step, then -u_sp), half of it and one sized to the
+        safe disk, each straight and along arcs of curvature +-1/2 and +-1 of the steering
+        lock's. Their yaw rates are curvature times the planned speed; the commands come from
+        the model's rollout (its yaw gain and bound at the speed flown). acc, yaw (S,) of each."""
+        pl = self.params.planner
+        n, S = self.n_sub, self.S
+        kappa_max = 1.0 / max(self.params.vehicle.turn_radius_min, 1e-9)
+        fit = min(max(0.8 * room / pl.dt_plan**2, 0.01 * pl.u_sp), pl.u_sp)
+        acc_list, yaw_list = [], []
+        for u in (pl.u_sp, 0.5 * pl.u_sp, fit) if pl.fit_perturbation else (pl.u_sp,):
+            acc = np.full(S, -u)
+            acc[:n] = u
+            speed = np.clip(np.concatenate([[0.0], np.cumsum(acc) * self.h]), 0.0, None)
+            mean_speed = 0.5 * (speed[:-1] + speed[1:])
+            for share in (-1.0, -0.5, 0.0, 0.5, 1.0):
+                acc_list.append(acc)
+                yaw_list.append(share * kappa_max * mean_speed)
+        return acc_list, yaw_list
+
     # -----------------------------------------------------------------------------------------
     # rollout
 
     def rollout(self, s: Situation, acc: np.ndarray, cand: CandidateSet) -> Paths:
         """The candidates flown with the controls ``acc`` and their yaw rates (eq. 1), each
-        profile's series computed once (eq. 8's turns are shared by every first-step change)."""
+        profile's series computed once (eq. 8's turns are shared by every first-step change).
+        With a vehicle model: the candidates are the commands the planner would send, speed
+        ``speed_commands(acc)`` and yaw rate the profile's rate bounded and compensated at the
+        speed flown (companion.core.vehicle.rollout_model), flown through the model from the
+        state the vehicle is in; the commands are stored in ``cand``."""
         out = kernels.empty_paths(acc.shape[0], self.S)
-        self.kern.rollout_rows(s.start, acc, cand.profiles, cand.row, self.h, self.params.vehicle.v_max, out)
+        if self.ideal:
+            self.kern.rollout_rows(s.start, acc, cand.profiles, cand.row, self.h, self.params.vehicle.v_max, out)
+            return out
+        cmd_v = self.speed_commands(s.start.v, acc, cand.reverse)
+        cmd_w = np.empty_like(cmd_v)
+        self._roll_model(s, cmd_v, cand.profiles, cand.row, True, out, cmd_w)
+        if acc is cand.acc:
+            cand.cmd_v, cand.cmd_w = cmd_v, cmd_w
         return out
+
+    def speed_commands(self, v0: float, acc: np.ndarray, reverse: np.ndarray | None = None) -> np.ndarray:
+        """The speed commands (C, S) of the controls acc (C, S): the planned speed at the end of
+        each control period, from v0, within [0, v_max]; the rows marked ``reverse`` (C,) are
+        speeds backing up, acc their magnitude's change, from |v0|, within [0, reverse_speed_max].
+        Below 1 mm/s a command is 0."""
+        veh = self.params.vehicle
+        if reverse is None:
+            mag = np.clip(v0 + np.cumsum(acc, axis=1) * self.h, 0.0, veh.v_max)
+        else:
+            top = np.where(reverse, veh.reverse_speed_max, veh.v_max)[:, None]
+            mag = np.clip(abs(v0) + np.cumsum(acc, axis=1) * self.h, 0.0, top)
+        # a speed under 1 mm/s is a stop: eq. (7)'s braking, re-planned every period, only halves
+        # its way to 0 (the planner counts as at rest only after a command of exactly 0)
+        mag[mag < _REST_SPEED] = 0.0
+        return mag if reverse is None else np.where(reverse[:, None], -mag, mag)
+
+    def _roll_model(
+        self,
+        s: Situation,
+        cmd_v: np.ndarray,
+        yaw: np.ndarray,
+        row: np.ndarray,
+        compensate: bool,
+        out: Paths,
+        cmd_w: np.ndarray,
+    ) -> None:
+        assert s.model is not None
+        speeds = np.empty((cmd_v.shape[0] if compensate else 0, self.S * self.m + 1))
+        self.kern.rollout_model(s.model, self.model, cmd_v, yaw, row, compensate, self.m, speeds, out, cmd_w)
 
     # -----------------------------------------------------------------------------------------
     # certify
@@ -372,8 +578,9 @@ class Planner:
         if (feasible & ~cand.unfiltered).any():
             feasible &= ~cand.unfiltered  # the unfiltered turns only when no filtered candidate is feasible
         pool, recovery = feasible, False
-        if not feasible.any() and pl.recovery and s.at_rest:
-            # at rest with no convergent move: allow a safe move that ignores convergence (recovery)
+        if not feasible.any() and pl.recovery and (s.at_rest or s.start.v < 0.0):
+            # at rest (or backing up, planner.reverse_moves) with no convergent move: allow a
+            # safe move that ignores convergence (recovery)
             pool = safe & maxd & (np.abs(scored.xy[:, -1] - [s.start.x, s.start.y]).sum(axis=1) > 1e-6)
             recovery = bool(pool.any())
         return Certificate(safe, feasible, pool, recovery, backups, scored)
@@ -387,6 +594,8 @@ class Planner:
         length of the start, so the backup flown (which keeps turning) is inside the safe disk
         too."""
         pl = self.params.planner
+        if not self.ideal:
+            return self._model_backups(s, cand, paths)
         if not pl.short_commit:
             return Backups(cand.acc, cand.yaw, paths, True)
         acc = np.full_like(cand.acc, -pl.u_sp)
@@ -402,6 +611,36 @@ class Planner:
             self._through_turn_in_place(cand, acc, yaw)
         return Backups(acc, yaw, self.rollout_controls(s, acc, yaw), True)
 
+    def _model_backups(self, s: Situation, cand: CandidateSet, paths: Paths) -> Backups:
+        """With a vehicle model, each backup is a command sequence flown through the model, so
+        its braking includes the delays and lags: the candidate's first period's commands (what
+        is sent), then speed commands braking at u_sp with the first yaw command held (for a
+        car, about the same curvature). At rest with planner.memory_inward it follows the
+        candidate through its turn in place and its first moving period. In the paper's form
+        (no short commitment) the candidate is its own backup."""
+        pl = self.params.planner
+        assert cand.cmd_v is not None and cand.cmd_w is not None
+        if not pl.short_commit:
+            return Backups(cand.acc, cand.cmd_w, paths, True, cand.cmd_v)
+        acc = np.full_like(cand.acc, -pl.u_sp)
+        acc[:, 0] = cand.acc[:, 0]
+        cmd_v = self.speed_commands(s.start.v, acc, cand.reverse)
+        cmd_w = np.repeat(cand.cmd_w[:, :1], self.S, axis=1)
+        if pl.memory_m > 0.0 and pl.memory_inward and s.at_rest:
+            moving = cand.acc > 0.0
+            first = np.where(moving.any(axis=1), np.argmax(moving, axis=1), 0)
+            for c in np.flatnonzero(first):
+                r = first[c]
+                cmd_v[c, : r + 1] = cand.cmd_v[c, : r + 1]
+                cmd_w[c, : r + 1] = cand.cmd_w[c, : r + 1]
+                cmd_w[c, r + 1 :] = cand.cmd_w[c, r]
+                brake = np.clip(abs(cand.cmd_v[c, r]) - pl.u_sp * self.h * np.arange(1, self.S - r), 0.0, None)
+                cmd_v[c, r + 1 :] = np.copysign(brake, cand.cmd_v[c, r])
+        out = kernels.empty_paths(acc.shape[0], self.S)
+        flown_w = np.empty_like(cmd_w)
+        self._roll_model(s, cmd_v, cmd_w, np.arange(acc.shape[0]), False, out, flown_w)
+        return Backups(acc, flown_w, out, True, cmd_v)
+
     def rollout_controls(self, s: Situation, acc: np.ndarray, yaw: np.ndarray) -> Paths:
         """Trajectories flown with their own controls acc, yaw (C, S), row by row (the backups)."""
         out = kernels.empty_paths(acc.shape[0], self.S)
@@ -416,10 +655,14 @@ class Planner:
         pl = self.params.planner
         memory = pl.short_commit and pl.memory_m > 0.0
         safe = np.empty(backups.xy.shape[0], dtype=np.bool_)
-        disks = s.disks._replace(r=s.disks.r - pl.memory_margin_m) if memory else s.disks
+        free = s.disks
+        if self.params.vehicle.tracking_error_m > 0.0:
+            # the vehicle stays within tracking_error_m of the model's path: every disk shrinks by it
+            free = free._replace(r=free.r - self.params.vehicle.tracking_error_m)
+        disks = free._replace(r=free.r - pl.memory_margin_m) if memory else free
         self.kern.check_safe_union(backups.xy, backups.seg_len, disks, safe)
         if memory and pl.memory_inward:
-            self.kern.check_safe_inward(backups.xy, backups.seg_len, s.disks, safe)
+            self.kern.check_safe_inward(backups.xy, backups.seg_len, free, safe)
         return safe
 
     def converges(self, s: Situation, paths: Paths) -> tuple[np.ndarray, np.ndarray]:
@@ -505,13 +748,24 @@ class Planner:
             self._prev_k = 1  # next period starts at sample 1 of this trajectory
             if cert.recovery:
                 self.recoveries += 1
-            setpoint = Setpoint(float(v_b[1]), float(cand.yaw[chosen, 0]))
+            if self.ideal:
+                setpoint = Setpoint(float(v_b[1]), float(cand.yaw[chosen, 0]))
+            else:
+                assert cand.cmd_w is not None
+                setpoint = Setpoint(float(v_b[1]), float(cand.cmd_w[chosen, 0]))
             chosen_path = xy_b
         else:
             self.fallbacks += 1
             setpoint, chosen_path = self._fallback_step()
         self._last_yaw = setpoint.yaw_rate
         self._last_speed = setpoint.v
+        if not self.ideal:
+            assert s.model is not None
+            if chosen >= 0:
+                # the yaw filter goes on from the rate the plan wanted, not the compensated command
+                self._last_yaw = float(cand.yaw[chosen, 0])
+            self._last_cmd_w = setpoint.yaw_rate
+            self._advance_model(vmodel.ModelState(s.model.s, s.model.qv, s.model.qw), setpoint)
         diag = PlanDiagnostics(
             safe_radius=s.safe_radius,
             line_angle=s.line,
@@ -532,7 +786,10 @@ class Planner:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The chosen candidate's backup as flown, speeds (S+1,), yaw rates (S,), path (S+1, 2):
         the one certified, or, when that was checked straight, the same controls with the first
-        period's yaw rate held."""
+        period's yaw rate held. With a vehicle model: the speed commands after the start's
+        speed (S+1,), the yaw commands (S,) and the path as the model flies them."""
+        if b.cmd_v is not None:
+            return np.concatenate([[s.start.v], b.cmd_v[chosen]]), b.yaw[chosen].copy(), b.paths.xy[chosen].copy()
         if b.flown:
             return b.paths.v[chosen].copy(), b.yaw[chosen].copy(), b.paths.xy[chosen].copy()
         yaw = np.full((1, self.S), cand.yaw[chosen, 0])
@@ -553,29 +810,37 @@ class Planner:
         sp, path = self._fallback_step()
         self._last_yaw = sp.yaw_rate
         self._last_speed = sp.v
+        if not self.ideal and self._predicted is not None:
+            self._last_cmd_w = sp.yaw_rate
+            self._advance_model(self._predicted, sp)
         return sp, path
 
     # -----------------------------------------------------------------------------------------
     # the past readings' disks (planner.memory_m)
 
     def _memory_disks(
-        self, x: float, y: float, theta: float, v: float, safe_radius: float
+        self, x: float, y: float, theta: float, v: float, safe_radius: float, unexplained: float | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The disks a backup may use: the current reading's first, then the newest past one, then
         one per _MEMORY_SPACING of path (its largest) over the last memory_m metres. Each past
         disk is shrunk by memory_drift per metre travelled since it and by every displacement
         the reported pose made that its reported speed and heading do not explain (an odometry
-        jump). Records the current one for the next periods."""
+        jump). With a vehicle model, ``unexplained`` is how far the pose is from where the model
+        put it (its own prediction replaces the speeds' and headings'). Records the current one
+        for the next periods."""
         pl = self.params.planner
         if self._last_pose is not None:
             px, py, pth, pv = self._last_pose
             dxy = (x - px, y - py)
             self._odometer += math.hypot(*dxy)
-            # the displacement the speeds and headings predict over the periods since (the
-            # exact motion differs from it by under 1e-4 m per period)
-            mid = pth + 0.5 * kernels.wrap(theta - pth)
-            run = 0.5 * (pv + v) * self.h * self._periods
-            self._unexplained += math.hypot(dxy[0] - run * math.cos(mid), dxy[1] - run * math.sin(mid))
+            if unexplained is not None:
+                self._unexplained += unexplained
+            else:
+                # the displacement the speeds and headings predict over the periods since (the
+                # exact motion differs from it by under 1e-4 m per period)
+                mid = pth + 0.5 * kernels.wrap(theta - pth)
+                run = 0.5 * (pv + v) * self.h * self._periods
+                self._unexplained += math.hypot(dxy[0] - run * math.cos(mid), dxy[1] - run * math.sin(mid))
         self._last_pose = (x, y, theta, v)
         self._periods = 1
         keep = max(int(round(pl.memory_m / _MEMORY_SPACING)), 1)

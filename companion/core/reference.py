@@ -18,6 +18,7 @@ import math
 import numpy as np
 
 from companion.core import kernels as _k
+from companion.core import vehicle
 from companion.core.kinematics import advance
 
 DIST_QUANTILE, DIST_MIN_MEAN, DIST_ABS_MEAN = _k.DIST_QUANTILE, _k.DIST_MIN_MEAN, _k.DIST_ABS_MEAN
@@ -307,6 +308,66 @@ def rollout(start, acc, yaw, h, v_max, out):
 def rollout_rows(start, acc, yaw, row, h, v_max, out):
     """Rollout of candidate ci with the yaw rates yaw[row[ci]]."""
     rollout(start, acc, yaw[row], h, v_max, out)
+
+
+def rollout_model(start, model, u_v, w_des, row, compensate, m, speeds, out, out_uw):
+    """The vehicle model's rollout, candidate by candidate and period by period through
+    ``vehicle.respond_fine`` (the step the SITL takes). With ``compensate``: the speed axis
+    alone first (it does not depend on the yaw), then each period's desired rate bounded and
+    divided by the yaw gain at the mean speed of the fine steps it acts on."""
+    c_n, s_n = u_v.shape
+    n_fine = s_n * m
+    for ci in range(c_n):
+        # from this fine step on every speed command acting is 0: at rest there, nothing moves
+        moving = [j + 1 for j in range(model.speed_delay) if start.qv[j] != 0.0]
+        moving += [(k + 1) * m + model.speed_delay for k in range(s_n) if u_v[ci, k] != 0.0]
+        quiet = max(moving, default=0)
+        if compensate:
+            speeds = [float(start.s[vehicle.V])]
+            v, r = start.s[vehicle.V], start.s[vehicle.R]
+            for n in range(n_fine):
+                if n >= quiet and v == 0.0 and r == 0.0:
+                    speeds.append(0.0)
+                    continue
+                uv = start.qv[n] if n < model.speed_delay else u_v[ci, (n - model.speed_delay) // m]
+                v, r = vehicle.speed_step(model, v, r, uv)
+                speeds.append(v)
+            for k in range(s_n):
+                a = k * m + model.yaw_delay
+                if a >= n_fine:
+                    vm = speeds[n_fine]
+                else:
+                    b = min(a + m, n_fine)
+                    acc = 0.0
+                    for i in range(a, b):
+                        acc += 0.5 * (speeds[i] + speeds[i + 1])
+                    vm = acc / (b - a)
+                g = vehicle.yaw_gain(model, vm)
+                bd = vehicle.yaw_bound(model, vm)
+                wd = min(max(w_des[row[ci], k], -bd), bd)
+                u = wd / g if g > 1e-9 else 0.0
+                out_uw[ci, k] = min(max(u, -model.yaw_cmd_max), model.yaw_cmd_max)
+        else:
+            out_uw[ci] = w_des[row[ci]]
+        st = start.s.copy()
+        qv, qw = start.qv.copy(), start.qw.copy()
+        out.xy[ci, 0] = st[0], st[1]
+        out.v[ci, 0], out.theta[ci, 0] = st[vehicle.V], st[vehicle.THETA]
+        fine = np.empty((m, 10))
+        zero = np.zeros((m, 2))
+        for k in range(s_n):
+            if k * m >= quiet and st[vehicle.V] == 0.0 and st[vehicle.R] == 0.0:  # at rest for good
+                out.xy[ci, k + 1] = out.xy[ci, k]
+                out.v[ci, k + 1], out.theta[ci, k + 1] = 0.0, out.theta[ci, k]
+                out.seg_len[ci, k] = 0.0
+                continue
+            vehicle.respond_fine(model, st, qv, qw, u_v[ci, k], out_uw[ci, k], zero, fine)
+            out.xy[ci, k + 1] = st[0], st[1]
+            out.v[ci, k + 1], out.theta[ci, k + 1] = st[vehicle.V], st[vehicle.THETA]
+            length = 0.0
+            for i in range(m):
+                length += fine[i, 7]
+            out.seg_len[ci, k] = length
 
 
 def filter_profiles(raw, last, k, out):

@@ -30,7 +30,7 @@ class Pose:
     x: float  # m, east
     y: float  # m, north
     theta: float  # rad, CCW from east
-    v: float  # m/s, forward speed >= 0
+    v: float  # m/s, forward speed (along the heading; negative backing up)
 
 
 @dataclass(frozen=True)

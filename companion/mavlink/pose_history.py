@@ -43,12 +43,12 @@ class PoseHistory:
 
     def pose_at(self, time_boot_ms: int) -> Pose | None:
         """Pose of the same time_boot_ms, or the latest not newer; None if none yet. Speed is the
-        horizontal velocity projected on the heading, >= 0."""
+        horizontal velocity projected on the heading (negative backing up)."""
         p = _latest_not_newer(self.lpn, time_boot_ms)
         a = _latest_not_newer(self.att, time_boot_ms)
         if p is None or a is None:
             return None
         tbm, x, y, vx, vy = p
         theta = a[1]
-        v = max(0.0, vx * math.cos(theta) + vy * math.sin(theta))
+        v = vx * math.cos(theta) + vy * math.sin(theta)  # along the heading: negative backing up
         return Pose(tbm / 1000.0, x, y, theta, v)
