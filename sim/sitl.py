@@ -1,7 +1,8 @@
 """The built-in SITL vehicle: the simulated world behind a MAVLink 2 endpoint over UDP.
 
 It behaves like an ArduPilot Rover SITL (identity, modes, commands: see ``sim.vehicle_protocol``,
-which holds all the MAVLink handling; this module is only the clock and the sockets around it).
+which holds all the MAVLink handling, and ``sim.vehicle_mission`` for missions, fences, AUTO and
+RTL; this module is only the clock and the sockets around it).
 
 Connection conventions (pymavlink connection-string form; "which side listens")
 ------------------------------------------------------------------------------
@@ -631,6 +632,8 @@ class SitlVehicle:
                     self._pump(remaining)
                 self._pump(0.0)
             with self._lock:
+                st = self.world.state
+                self.link.navigate(st.x, st.y, st.theta, st.v, tbm)  # AUTO and RTL (sim.vehicle_mission)
                 if self.link.profile.multicopter or self.link.profile.px4:
                     self.link.update(tbm, getattr(self.world, "altitude", 0.0), getattr(self.world, "climb", 0.0))
                 v_cmd, w_cmd = self.link.command(tbm)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -34,6 +35,12 @@ from sim.obstacles import ObstacleSpec, StartPose, default_start
 from sim.sensor import RangeSensor, SensorParams, SensorReading, side_of
 
 SUBSTEPS = model.IDEAL_SUBSTEPS  # truth checks per step of the unicycle
+
+
+class Disturbance(Protocol):
+    """What pushes the vehicle off the model's path (a copter's wind, ``sim.vehicle_models.Wind``)."""
+
+    def velocities(self, n: int, dt: float) -> np.ndarray: ...
 
 
 @dataclass
@@ -91,7 +98,7 @@ class World:
         sensor: SensorParams,
         seed: int,
         start: StartPose | None = None,
-        disturbance: object | None = None,
+        disturbance: Disturbance | None = None,
     ):
         """``disturbance``: an object whose ``velocities(n, dt)`` gives the (n, 2) m/s the vehicle
         is pushed by over the next n fine steps (``sim.vehicle_models.Wind``); lagged models only."""

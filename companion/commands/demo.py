@@ -79,6 +79,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--plot", metavar="FILE.png", help="plot file (default logs/<log name>.png)")
     p.add_argument(
+        "--fence",
+        metavar="FILE",
+        default=None,
+        help="load this geofence into the SITL (QGC WPL 110 fence items, as MAVProxy's fence save writes); "
+        "the service reads it and the planner holds to it",
+    )
+    p.add_argument(
         "--vehicles", type=int, default=1, help="number of vehicles, each with its SITL and service (default 1)"
     )
     p.add_argument(
@@ -154,7 +161,13 @@ def _open_sitl(spec, args, instance: int, lockstep: bool, signing_key: bytes | N
 
 def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRun:
     """SITL instance ``i`` (not started) + tapped transport + service, ready to run."""
-    from companion.commands.closed_loop import StepRecord, bearing_check, concave_neighbourhood, make_controller
+    from companion.commands.closed_loop import (
+        StepRecord,
+        bearing_check,
+        concave_neighbourhood,
+        make_controller,
+        straight_sides,
+    )
     from companion.commands.run import open_session_log, service_config
     from companion.mavlink.service import LOCKSTEP_PAIR_WAIT_S, CompanionService, ServiceConfig
     from companion.mavlink.transport import Transport
@@ -183,6 +196,11 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
     if cfg.link.sensor_form != "distance" and getattr(args, "sector_side_margin", None) is None:
         # the demo knows its sensor's noise bound: side hysteresis of 2 b + 1 cm (companion.mavlink.sectors)
         cfg = replace(cfg, link=replace(cfg.link, sector_side_margin_m=2.0 * args.noise + 0.01))
+    if getattr(args, "fence", None):
+        from companion.commands.sim import _plans
+
+        for kind, items in _plans(argparse.Namespace(mission=None, fence=args.fence)):
+            sitl.link.missions.set_plan(kind, items)
     tap = WireTap(sitl.transport, period_s=sitl.period_s)
     sitl.transport = tap
     controller = make_controller(args.controller, params, args.seed + i, **controller_kwargs(args))
@@ -207,6 +225,7 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
     vr = VehicleRun(name, spec, params, sitl, tap, None, controller, log, transport, args.laps * perimeter, max_time)
     vr.sitl_url = sitl.url
     concave_at = concave_neighbourhood(spec.obstacle)
+    side_at = straight_sides(spec.obstacle)
     obstacle = spec.obstacle
 
     def on_step(meas, pose, res, state, truth):
@@ -235,6 +254,7 @@ def build_vehicle(args, params, base_spec, i: int, *, console=None) -> VehicleRu
                 update_ms=res.timings_ms.get("update", math.nan),
                 alpha_err=err,
                 in_spread=spread,
+                straight_side=side_at(truth.arc),
             )
         )
         vr.altitudes.append(float(getattr(truth, "altitude", 0.0)))
@@ -353,6 +373,7 @@ def _plot(vr: VehicleRun, s: dict, path: str) -> str:
         [q.yaw_rate for q in r],
         title=f"demo {vr.spec.name} {vr.name} ({s['controller']}, seed {s['seed']}, {s['clock']})",
         d0=vr.params.vehicle.d0,
+        fence=vr.service.fence_zones.outlines() if vr.service.fence_zones is not None else None,
     )
     return path
 

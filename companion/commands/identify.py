@@ -210,6 +210,7 @@ KEY_UNITS = {
     "lateral_accel_max": "m/s^2",
     "yaw_gain_speed": "m/s",
     "course_tau_s": "s",
+    "reverse_speed_max": "m/s",
     "rest_speed": "m/s",
 }
 
@@ -254,6 +255,11 @@ def _notes(fit: Any) -> dict[str, str]:
         else "0: it moves along its heading"
         if math.isfinite(fit.lateral_speed)
         else "0: not measured (no speed across the heading in the log)"
+    )
+    out["reverse_speed_max"] = (
+        f"the fastest reverse command it followed (reverse v / v_cmd {fit.reverse_ratio:.2f})"
+        if fit.reverse_followed() > 0
+        else "0: it did not back up as commanded (or was not asked to)"
     )
     return out
 

@@ -36,6 +36,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
+from companion.core.fence import check_inside_fence  # noqa: F401  (the planner's fence check, either backend)
 from companion.core.kinematics import advance_series, series
 from companion.core.vehicle import rollout_model  # noqa: F401  (the vehicle model's rollout: a planner kernel)
 
@@ -98,6 +99,29 @@ class ParticleStates(NamedTuple):
     frac: np.ndarray
     valid: np.ndarray
     shifted: np.ndarray
+
+
+class NearestScratch(NamedTuple):
+    """Working memory of :func:`update_hypotheses`, one slice per parallel chunk (T of them): a
+    block's transposed points vx, vy (T, M, B) float64 and the nearest so far d2, j (int64), t
+    (T, 2, B). Allocated once (:func:`nearest_scratch`)."""
+
+    vx: np.ndarray
+    vy: np.ndarray
+    d2: np.ndarray
+    j: np.ndarray
+    t: np.ndarray
+
+
+def nearest_scratch(m: int, chunks: int) -> NearestScratch:
+    t, b = max(chunks, 1), _BLOCK
+    return NearestScratch(
+        np.empty((t, m, b)),
+        np.empty((t, m, b)),
+        np.empty((t, 2, b)),
+        np.empty((t, 2, b), dtype=np.int64),
+        np.empty((t, 2, b)),
+    )
 
 
 class Start(NamedTuple):
@@ -176,6 +200,61 @@ class DistanceStatistic(NamedTuple):
     mode: int
     kq: int
     d_des: float
+
+
+class PreparedHypotheses(NamedTuple):
+    """The distinct hypotheses laid out once per period for the boundary queries
+    (:func:`prepare_queries`), in blocks of B particles (the last one padded with zero-length
+    segments at the origin): the points relative to the query origin, transposed (particles
+    along the last axis), vx, vy (blocks, M, B) float32; each particle's current arc position
+    seg + frac, r0, and multiplicity, wf, (blocks, B) float64; and how many
+    particles are laid out, n. The arrays have the planner's capacity; ``n`` says what is used.
+    (The segments are derived from the points again by every query call, into its scratch:
+    storing them too would more than double what each call reads, at 100,000 particles from
+    main memory.)"""
+
+    vx: np.ndarray
+    vy: np.ndarray
+    r0: np.ndarray
+    wf: np.ndarray
+    n: int
+
+
+class QueryScratch(NamedTuple):
+    """Working memory of :func:`boundary_queries`, one slice per chunk of blocks (T chunks, run in
+    parallel): the block's segments, edge vectors and 1 / |edge|^2 (0 for a zero-length one),
+    seg (T, 3, M-1, B) float32, the nearest so far, best and best_r (T, 2 K B) float32 (viewed
+    (2, K, B); K the most query points per call), the block's progress terms e (T, B) float64;
+    and per block the progress partial sums e_part (blocks, K) float64. Allocated once
+    (:func:`query_buffers`)."""
+
+    seg: np.ndarray
+    best: np.ndarray
+    best_r: np.ndarray
+    e: np.ndarray
+    e_part: np.ndarray
+
+
+def query_buffers(n: int, m: int, k: int, chunks: int) -> tuple[PreparedHypotheses, QueryScratch]:
+    """The layout and the scratch for up to ``n`` hypotheses of ``m`` points and ``k`` query
+    points per call, in ``chunks`` parallel chunks (numba's thread pool size: one per thread)."""
+    t, b = max(chunks, 1), _BLOCK
+    blocks = max((n + _BLOCK - 1) // _BLOCK, 1)
+    prep = PreparedHypotheses(
+        np.zeros((blocks, m, b), np.float32),
+        np.zeros((blocks, m, b), np.float32),
+        np.zeros((blocks, b)),
+        np.zeros((blocks, b)),
+        0,
+    )
+    scratch = QueryScratch(
+        np.empty((t, 3, max(m - 1, 1), b), np.float32),
+        np.empty((t, 2 * k * b), np.float32),
+        np.empty((t, 2 * k * b), np.float32),
+        np.empty((t, b)),
+        np.empty((blocks, k)),
+    )
+    return prep, scratch
 
 
 # ---------------------------------------------------------------------------------------------
@@ -347,12 +426,21 @@ def nearest_on_polyline(xs: np.ndarray, ys: np.ndarray, qx: float, qy: float) ->
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _transpose_block(px, py, i0, ox, oy, out_x, out_y):
-    """Points of particles i0 .. i0 + w - 1 relative to (ox, oy), transposed into ``out_x``,
-    ``out_y`` (M, w) of the caller's dtype: the particles along the last axis, the vector lanes."""
-    m, w = out_x.shape
-    for j in range(m):  # written row by row (read down the columns): twice as fast as row-major reads
-        for b in range(w):
+def _transpose_block(px, py, block, origin, out_x, out_y):
+    """Points of the particles of ``block`` (i0, w: i0 .. i0 + w - 1) relative to ``origin``
+    (ox, oy), transposed into the first w columns of ``out_x``, ``out_y`` (M, >= w) of the
+    caller's dtype: the particles along the last axis, the vector lanes."""
+    i0, w = block
+    ox, oy = origin
+    m = out_x.shape[0]
+    body = w - w % 8
+    for b0 in range(0, body, 8):  # eight particles at a time: their rows stay in L1 while each is read
+        for j in range(m):
+            for u in range(8):
+                out_x[j, b0 + u] = px[i0 + b0 + u, j] - ox
+                out_y[j, b0 + u] = py[i0 + b0 + u, j] - oy
+    for b in range(body, w):
+        for j in range(m):
             out_x[j, b] = px[i0 + b, j] - ox
             out_y[j, b] = py[i0 + b, j] - oy
 
@@ -444,21 +532,20 @@ def init_hypotheses(hyp, at, fp, key, max_tries, tried):
 
 
 @njit(cache=True, nogil=True)
-def _nearest_block(px, py, i0, w, qx, qy):
-    """:func:`nearest_on_polyline` of particles i0 .. i0+w-1 to one point, the particles along the
-    vector lanes: the block's points are transposed once, then each segment is one branch-free
-    pass over the block. The same arithmetic and tie rule (first minimum) per particle. Returns
-    the squared distances, segments and fractions (w,)."""
+def _nearest_block(hyp, at, block, scratch, c):
+    """:func:`nearest_on_polyline` of the particles of ``block`` (i0, w: i0 .. i0+w-1) to the
+    reading's position, the particles along the vector lanes: the block's points are transposed
+    once, then each segment is one branch-free pass over the block. The same arithmetic and tie
+    rule (first minimum) per particle. Works in chunk ``c``'s slice of ``scratch``
+    (NearestScratch). Returns the squared distances, segments and fractions (the first w of each)."""
+    px, py, qx, qy = hyp.px, hyp.py, at.sx, at.sy
+    i0, w = block
+    vx, vy, d2s, js, ts = scratch.vx[c], scratch.vy[c], scratch.d2[c], scratch.j[c], scratch.t[c]
     m = px.shape[1]
-    vx = np.empty((m, w))
-    vy = np.empty((m, w))
-    _transpose_block(px, py, i0, 0.0, 0.0, vx, vy)
+    _transpose_block(px, py, block, (0.0, 0.0), vx, vy)
     # segment 0 as the first nearest (a NaN query keeps it, as nearest_on_polyline does), then
     # the nearest so far in two buffers that the segments read and write in turn, selected in
     # registers and stored unconditionally (no masked stores: see boundary_queries)
-    d2s = np.empty((2, w))
-    js = np.empty((2, w), dtype=np.int64)
-    ts = np.empty((2, w))
     for b in range(w):
         d2, t = _segment_d2(vx[0, b], vy[0, b], vx[1, b], vy[1, b], qx, qy)
         d2s[1, b] = d2 if d2 < np.inf else np.inf
@@ -514,7 +601,7 @@ def _recentre(hyp, i, j, key, fp) -> int:
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def update_hypotheses(hyp, at, fp, key, out):
+def update_hypotheses(hyp, at, fp, key, out, scratch):
     """Measurement update of every hypothesis (Hypotheses) at the new vehicle position and reading
     ``at`` (Reading), section III-A; ``out`` (ParticleStates) receives each particle's state.
 
@@ -523,42 +610,55 @@ def update_hypotheses(hyp, at, fp, key, out):
     curvature on the side it moved toward (it always covers +-d_hor); then derive
     x_s = [alpha, d, kappa] and check it against (d_meas, side) within fp.delta. The bearing
     alpha is the angle of the nearest point seen from the vehicle; only its side is needed here,
-    so no angle is computed (``particle_summary`` and the estimator derive it).
+    so no angle is computed (``particle_summary`` and the estimator derive it). ``scratch``
+    (NearestScratch, :func:`nearest_scratch`): the blocks' working memory, one per chunk.
     """
+    n = hyp.px.shape[0]
+    blocks = (n + _BLOCK - 1) // _BLOCK
+    chunks = scratch.vx.shape[0]
+    for c in prange(chunks):  # the blocks dealt round-robin, each chunk in its own scratch
+        for blk in range(c, blocks, chunks):
+            i0 = blk * _BLOCK
+            block = (i0, min(n, i0 + _BLOCK) - i0)
+            near = _nearest_block(hyp, at, block, scratch, c)
+            _update_block(hyp, at, fp, key, block, near, out)
+
+
+@njit(cache=True, nogil=True)
+def _update_block(hyp, at, fp, key, block, near, out):
+    """The per-particle part of :func:`update_hypotheses` for ``block`` (i0, w), from the block's
+    nearest points ``near`` (squared distances, segments, fractions; :func:`_nearest_block`)
+    (not inlined: it writes through the bundles)."""
     px, py, pk = hyp.px, hyp.py, hyp.pk
+    i0, w = block
+    b_d2, b_j, b_t = near
+    h = px.shape[1] // 2
+    hx = math.cos(at.theta)
+    hy = math.sin(at.theta)
     sx, sy, d_meas, side, delta = at.sx, at.sy, at.d_meas, at.side, fp.delta
     out_d, out_kappa, out_qx, out_qy = out.d, out.kappa, out.qx, out.qy
     out_seg, out_frac, out_valid, out_shifted = out.seg, out.frac, out.valid, out.shifted
-    n, m = px.shape
-    h = m // 2
-    hx = math.cos(at.theta)
-    hy = math.sin(at.theta)
-    blocks = (n + _BLOCK - 1) // _BLOCK
-    for blk in prange(blocks):
-        i0 = blk * _BLOCK
-        w = min(n, i0 + _BLOCK) - i0
-        b_d2, b_j, b_t = _nearest_block(px, py, i0, w, sx, sy)
-        for b in range(w):
-            i = i0 + b
-            d2, j, t = b_d2[b], b_j[b], b_t[b]
-            shifted = j > h or j < h - 1
-            out_shifted[i] = 1 if shifted else 0
-            if shifted:  # about one particle in ten per update: kept out of line
-                j = _recentre(hyp, i, j, key, fp)
-            qx = px[i, j] + t * (px[i, j + 1] - px[i, j])
-            qy = py[i, j] + t * (py[i, j + 1] - py[i, j])
-            rx = qx - sx
-            ry = qy - sy
-            d = math.sqrt(d2)
-            cross = hx * ry - hy * rx
-            est_side = -1 if cross > 0.0 else 1
-            out_d[i] = d
-            out_kappa[i] = pk[i, j]
-            out_qx[i] = qx
-            out_qy[i] = qy
-            out_seg[i] = j
-            out_frac[i] = t
-            out_valid[i] = 1 if (abs(d - d_meas) <= delta and est_side == side) else 0
+    for b in range(w):
+        i = i0 + b
+        d2, j, t = b_d2[b], b_j[b], b_t[b]
+        shifted = j > h or j < h - 1
+        out_shifted[i] = 1 if shifted else 0
+        if shifted:  # about one particle in ten per update: kept out of line
+            j = _recentre(hyp, i, j, key, fp)
+        qx = px[i, j] + t * (px[i, j + 1] - px[i, j])
+        qy = py[i, j] + t * (py[i, j + 1] - py[i, j])
+        rx = qx - sx
+        ry = qy - sy
+        d = math.sqrt(d2)
+        cross = hx * ry - hy * rx
+        est_side = -1 if cross > 0.0 else 1
+        out_d[i] = d
+        out_kappa[i] = pk[i, j]
+        out_qx[i] = qx
+        out_qy[i] = qy
+        out_seg[i] = j
+        out_frac[i] = t
+        out_valid[i] = 1 if (abs(d - d_meas) <= delta and est_side == side) else 0
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -579,7 +679,10 @@ def resample_hypotheses(hyp, states, src, fresh_ahead, fp, key):
         s = src[i]
         if s == i:
             continue
-        for q in range(m):
+        # with fresh_ahead the walk from point seg + 1 (when there is one) rewrites every point
+        # after it (position, heading, curvature): only the points up to it are copied
+        upto = seg[s] + 2 if (fresh_ahead and seg[s] + 1 < m - 1) else m
+        for q in range(upto):
             px[i, q] = px[s, q]
             py[i, q] = py[s, q]
             ph[i, q] = ph[s, q]
@@ -632,13 +735,12 @@ def likelihood_cdf(valid, d, d_meas, sigma, out_cdf) -> float:
 
 
 @njit(cache=True, nogil=True)
-def systematic_sources(cdf, u, out_src) -> int:
+def systematic_sources(cdf, u, out_src, counts) -> int:
     """Source slot of every particle after systematic resampling at offset ``u`` in [0, 1): a
     slot drawn at least once keeps its particle (maps to itself); the slots drawn zero times
     take, in index order, the extra copies of the slots drawn more than once, in index order.
-    Returns the number of slots overwritten."""
+    Returns the number of slots overwritten. ``counts`` (N,) int64 is scratch (the draws per slot)."""
     n = cdf.shape[0]
-    counts = np.empty(n, dtype=np.int64)
     systematic_counts(cdf, u, counts)
     donor = 0
     spare = counts[0] - 1 if n else 0  # extra copies the current donor still has to give
@@ -656,7 +758,7 @@ def systematic_sources(cdf, u, out_src) -> int:
 
 
 @njit(cache=True, nogil=True)
-def particle_summary(states, sx, sy, theta, out):
+def particle_summary(states, sx, sy, theta, out, scratch):
     """Moments of the particle states (ParticleStates) for the estimate, sums in index order,
     seen from the vehicle at (sx, sy) heading theta. ``out`` (10,):
     circular mean bearing, mean resultant length, smallest and largest bearing deviation from
@@ -666,14 +768,14 @@ def particle_summary(states, sx, sy, theta, out):
     (sx, sy), relative to the heading theta, taken as a unit vector (a nearest point at the
     vehicle itself counts as bearing -theta, as atan2(0, 0) - theta). The extreme deviations are
     found by comparing a pseudo-angle (monotone in the angle, no trigonometric call), then one
-    atan2 each.
+    atan2 each. ``scratch`` (2, >= N) float64 holds the bearings' unit vectors.
     """
     d, kappa, qx, qy = states.d, states.kappa, states.qx, states.qy
     n = d.shape[0]
     hx = math.cos(theta)
     hy = math.sin(theta)
-    vc = np.empty(n)
-    vs = np.empty(n)
+    vc = scratch[0, :n]
+    vs = scratch[1, :n]
     c = 0.0
     s = 0.0
     for i in range(n):
@@ -1000,19 +1102,80 @@ def _block_nearest(vx, vy, seg, lqx, lqy, best, best_r) -> int:
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
+def prepare_queries(hyp, ox, oy, prep, out_bounds):
+    """Lay the distinct hypotheses ``hyp`` (Distinct, U of them) out for :func:`boundary_queries`
+    relative to the origin (ox, oy), into ``prep`` (PreparedHypotheses of capacity >= U; its
+    ``n`` is the caller's to set): the same float32 points and segments every query of the
+    period reads, computed once.
+
+    out_bounds : (2,) what bounds the costs of positions not queried (companion.core.scoring):
+             the largest |coordinate| of the float32 points relative to the origin (m), and the
+             weighted mean of the particles' current arc positions seg + frac (summed per block
+             in order, then over the blocks in order).
+    """
+    px, py, seg0, frac0, weight = hyp.px, hyp.py, hyp.seg, hyp.frac, hyp.weight
+    p_vx, p_vy, p_r0, p_wf = prep.vx, prep.vy, prep.r0, prep.wf
+    n, m = px.shape
+    blocks = (n + _BLOCK - 1) // _BLOCK
+    reach_part = np.zeros(blocks)
+    r_part = np.zeros(blocks)
+    for blk in prange(blocks):
+        i0 = blk * _BLOCK
+        w = min(n, i0 + _BLOCK) - i0
+        vx, vy, r0, wf = p_vx[blk], p_vy[blk], p_r0[blk], p_wf[blk]
+        _transpose_block(px, py, (i0, w), (ox, oy), vx, vy)
+        for j in range(m):  # padding: zero-length segments at the origin, weight 0
+            for b in range(w, _BLOCK):
+                vx[j, b] = 0.0
+                vy[j, b] = 0.0
+        reach = 0.0
+        rsum = 0.0
+        for b in range(_BLOCK):
+            r0[b] = seg0[i0 + b] + frac0[i0 + b] if b < w else 0.0
+            wf[b] = weight[i0 + b] if b < w else 0.0
+        for b in range(w):
+            rsum += wf[b] * r0[b]
+        lane = np.zeros(_BLOCK, np.float32)  # the running maximum per particle
+        for j in range(m):
+            rx, ry = vx[j], vy[j]
+            for b in range(_BLOCK):  # selects only: the loop vectorises
+                ax_, ay_ = abs(rx[b]), abs(ry[b])
+                a = ax_ if ax_ > ay_ else ay_
+                lane[b] = lane[b] if lane[b] > a else a
+        for b in range(_BLOCK):
+            reach = max(reach, float(lane[b]))
+        reach_part[blk] = reach
+        r_part[blk] = rsum
+    total = 0
+    for i in range(n):
+        total += weight[i]
+    reach = 0.0
+    rsum = 0.0
+    for blk in range(blocks):
+        reach = max(reach, reach_part[blk])
+        rsum += r_part[blk]
+    out_bounds[0] = reach
+    out_bounds[1] = rsum / total
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def boundary_queries(prep, d_step, q, out_c, out_e_mean, scratch):
     """Distance c_i(p) of eq. (4) for every query point and particle, and the progress e_i(p)
     averaged over the particles.
 
-    hyp    : Distinct, the distinct hypotheses with their multiplicities (weights sum to the
-             particle count).
+    prep   : PreparedHypotheses (:func:`prepare_queries`), the distinct hypotheses with their
+             multiplicities (weights sum to the particle count), laid out relative to the
+             queries' origin.
     q      : Queries, the points (K,) (distinct planned positions, map frame, m) and the local
-             origin (the vehicle position): the arithmetic is float32 relative to it.
+             origin (the vehicle position, the one ``prep`` was laid out for): the arithmetic is
+             float32 relative to it.
     out_c  : (K, U) float32 distance from each query point to each hypothesis' polyline, m.
     out_e_mean : (K,) weighted mean over the particles of the arc advance of the nearest point
              along each polyline relative to its current nearest point (seg + frac), m. Summed
              per block of particles, eight partial sums each, then over the blocks in order: the
              same result whatever the thread count.
+    scratch : QueryScratch (:func:`query_buffers`) for at least K query points and U
+             hypotheses: nothing is allocated per block.
 
     Exact brute force over every segment with the arithmetic of ``nearest_on_polyline`` (first
     minimum wins), in float32 on coordinates relative to the origin: within the 10 m planning
@@ -1020,46 +1183,43 @@ def boundary_queries(hyp, d_step, q, out_c, out_e_mean):
     the same float32 operations, so both give identical results. Particles are taken in blocks,
     their segments laid out with the particles along the last axis, so the innermost loop runs
     over the particles of one segment for one query point: branch-free, contiguous, eight
-    float32 lanes per vector instruction. Blocks are split over the threads.
+    float32 lanes per vector instruction. The blocks are dealt round-robin to the scratch's
+    chunks (one per thread), each working in its own slice of the scratch.
     """
-    px, py, seg0, frac0, weight = hyp.px, hyp.py, hyp.seg, hyp.frac, hyp.weight
-    ox, oy = q.ox, q.oy
-    n, m = px.shape
+    p_vx, p_vy, p_r0, p_wf, n = prep.vx, prep.vy, prep.r0, prep.wf, prep.n
+    s_seg, s_best, s_best_r, s_e, e_part = scratch.seg, scratch.best, scratch.best_r, scratch.e, scratch.e_part
     k_count = q.qx.shape[0]
     blocks = (n + _BLOCK - 1) // _BLOCK
+    chunks = s_best.shape[0]
     lqx = np.empty(k_count, np.float32)
     lqy = np.empty(k_count, np.float32)
     for k in range(k_count):
-        lqx[k] = q.qx[k] - ox
-        lqy[k] = q.qy[k] - oy
-    e_part = np.empty((blocks, k_count))
-    for blk in prange(blocks):
-        i0 = blk * _BLOCK
-        w = min(n, i0 + _BLOCK) - i0
-        # the block's points relative to the origin, transposed (particles along the last axis),
-        # then per segment its edge vector and 1 / |edge|^2
-        vx = np.empty((m, w), np.float32)
-        vy = np.empty((m, w), np.float32)
-        seg = np.empty((3, m - 1, w), np.float32)
-        best = np.full((2, k_count, w), np.inf, np.float32)
-        best_r = np.zeros((2, k_count, w), np.float32)
-        _transpose_block(px, py, i0, ox, oy, vx, vy)
-        _block_edges(vx, vy, seg)
-        last = _block_nearest(vx, vy, seg, lqx, lqy, best, best_r)
-        r0 = np.empty(w)
-        wf = np.empty(w)
-        for b in range(w):
-            r0[b] = seg0[i0 + b] + frac0[i0 + b]
-            wf[b] = weight[i0 + b]
-        e = np.empty(w)
-        for k in range(k_count):
-            for b in range(w):
-                out_c[k, i0 + b] = np.sqrt(best[last, k, b])
-                e[b] = wf[b] * ((best_r[last, k, b] - r0[b]) * d_step)
-            e_part[blk, k] = _lane_sum(e)
-    total = 0
-    for i in range(n):
-        total += weight[i]
+        lqx[k] = q.qx[k] - q.ox
+        lqy[k] = q.qy[k] - q.oy
+    for t in prange(chunks):
+        for blk in range(t, blocks, chunks):
+            i0 = blk * _BLOCK
+            w = min(n, i0 + _BLOCK) - i0
+            best = s_best[t, : 2 * k_count * _BLOCK].reshape((2, k_count, _BLOCK))
+            best_r = s_best_r[t, : 2 * k_count * _BLOCK].reshape((2, k_count, _BLOCK))
+            for k in range(k_count):
+                for b in range(_BLOCK):
+                    best[0, k, b] = np.inf
+                    best_r[0, k, b] = 0.0
+            vx, vy, seg = p_vx[blk], p_vy[blk], s_seg[t]
+            _block_edges(vx, vy, seg)
+            last = _block_nearest(vx, vy, seg, lqx, lqy, best, best_r)
+            r0, wf = p_r0[blk], p_wf[blk]
+            e = s_e[t, :w]
+            for k in range(k_count):
+                for b in range(w):
+                    out_c[k, i0 + b] = np.sqrt(best[last, k, b])
+                    e[b] = wf[b] * ((best_r[last, k, b] - r0[b]) * d_step)
+                e_part[blk, k] = _lane_sum(e)
+    total = 0.0
+    for blk in range(blocks):
+        for b in range(min(n, (blk + 1) * _BLOCK) - blk * _BLOCK):
+            total += p_wf[blk, b]
     for k in range(k_count):
         acc = 0.0
         for blk in range(blocks):

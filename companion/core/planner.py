@@ -6,7 +6,9 @@ Each control period :meth:`Planner.plan` runs six stages, each named by the pape
    rest (Assumption 3.1);
 2. ``rollout``: each rolled out exactly (eq. 1);
 3. ``certify``: the three constraints, the safe disk (on each candidate's backup), the
-   convergence half-disk and the maximum distance d_max;
+   convergence half-disk and the maximum distance d_max; with a geofence (:meth:`Planner.set_fence`)
+   the backup must also stay inside it by a margin, on its whole continuous path
+   (companion.core.fence), as it must stay inside the safe disks;
 4. ``score``: eq. (4) over the particles' boundary hypotheses, for the feasible candidates;
 5. ``select``: the cheapest;
 6. ``commit``: its first control period is commanded and its backup stored. When none is
@@ -73,7 +75,6 @@ argument with the fitted lags and turn radius and with twice the fitted lags.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -82,7 +83,9 @@ import numpy as np
 from companion.core import kernels
 from companion.core import vehicle as vmodel
 from companion.core.config import Params
-from companion.core.types import Estimate, PlanDiagnostics, Setpoint
+from companion.core.fence import FenceZones
+from companion.core.scoring import CostEvaluator, PointTerms
+from companion.core.types import Estimate, HypothesisArrays, PlanDiagnostics, Setpoint
 
 _REST_SPEED = 1e-3  # m/s: below this the vehicle is "at rest" and rotate-in-place candidates are added
 _REST_OFFSETS = np.radians([-60.0, -30.0, 0.0, 30.0, 60.0])
@@ -177,6 +180,7 @@ class Certificate:
     recovery: bool
     backups: Backups
     scored: Paths
+    fence_limited: bool = False  # the fence alone left no candidate feasible (a stop at the fence)
 
 
 class Planner:
@@ -208,7 +212,8 @@ class Planner:
         self._last_cmd_w = 0.0  # the yaw-rate command sent last (the filter starts from the rate wanted)
         self._last_yaw = 0.0  # the yaw rate commanded last period (the yaw filter starts from it)
         self._last_speed = 0.0  # the speed commanded last period (planner.rest_speed)
-        self._last_lam = math.nan  # the turn planner.steer_at_hold chose last (a guess for this period's)
+        self._last_lam = math.nan  # the turn chosen last: scored first this period (it prunes the most)
+        self._last_dv = math.nan  # the first-step change chosen last: its candidate is scored first too
         # certified disks of past readings (planner.memory_m)
         # (centre x, y, radius, odometer and unexplained displacement at the reading)
         self._memory: list[tuple[float, float, float, float, float]] = []
@@ -228,6 +233,26 @@ class Planner:
         # work counters for the benchmark: point-to-boundary queries and the time spent on them
         self.queries = 0
         self.query_seconds = 0.0
+        # the geofence (set_fence): every backup stays inside it by fence_margin; kept over reset()
+        self.fence: FenceZones | None = None
+        self.fence_margin = 0.0
+        self.fence_stops = 0  # periods in which the fence alone left no candidate feasible
+        # eq. (4)'s buffers, sized by the particle count (companion.core.scoring)
+        est = params.estimator
+        self._terms = PointTerms(est.n_particles, 2 * int(round(est.d_hor / est.d_step)) + 1)
+        self.exhaustive = False  # True: score every candidate that can be chosen (no pruning; for checks)
+        # s: the measured delay from a reading's arrival to its setpoint leaving, set by the live
+        # service (its running p99); the certifying disks shrink by latency_margin. 0 in simulate,
+        # lockstep and replay of those: the plans are then exactly those without it.
+        self.latency_s = 0.0
+
+    def set_fence(self, zones: FenceZones | None, margin_m: float = 0.0) -> None:
+        """Hold every plan to the fence ``zones`` (map frame; None or empty: no fence): the backup
+        that certifies a candidate must stay inside it by ``margin_m`` m along its whole continuous
+        path (companion.core.fence), as it must stay inside the safe disks; the fallback then flies
+        a backup that is inside, so the vehicle stops at the fence rather than cross it."""
+        self.fence = None if zones is None or zones.empty else zones
+        self.fence_margin = float(margin_m)
 
     def reset(self) -> None:
         self._prev_v = self._prev_yaw = self._prev_xy = None
@@ -237,6 +262,7 @@ class Planner:
         self._last_lam = math.nan
         self._predicted = None
         self._last_cmd_w = 0.0
+        self._last_dv = math.nan
         self._memory.clear()
         self._recent = None
         self._last_pose = None
@@ -284,6 +310,11 @@ class Planner:
             escape = self._escape(x, y, *disks)
         else:
             disks = kernels.Disks(np.array([x]), np.array([y]), np.array([safe_radius]))
+        if self.latency_s > 0.0:
+            # the setpoint is late: the disks certify the backups shrunk by what the delay can
+            # displace them (latency_margin); the candidates, the escape and the disks kept for
+            # the next periods are the reading's own
+            disks = disks._replace(r=disks.r - self.latency_margin(v, v < _REST_SPEED))
         geometry = kernels.Convergence(x, y, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max)
         return Situation(
             kernels.Start(x, y, theta, v), safe_radius, line, geometry, disks, escape, model_start, resting
@@ -337,6 +368,41 @@ class Planner:
         out = np.empty((self.m, 10))
         vmodel.respond_fine(self.model, new.s, new.qv, new.qw, v_cmd, w_cmd, np.zeros((self.m, 2)), out)
         self._predicted = new
+
+    def latency_margin(self, v: float, at_rest: bool = False) -> float:
+        """How far (m) a reading-to-setpoint delay of ``latency_s`` can move a backup away from
+        where it was certified: each disk's radius shrinks by it, so a late setpoint shrinks the
+        safe disk instead of being a silent risk (companion/DESIGN.md §5).
+
+        The plan starts from the pose of the reading, but its setpoint reaches the vehicle L =
+        latency_s later; meanwhile the vehicle flies the previous setpoint, and every later
+        setpoint is late by the same L (the path is the same, in time shifted by L). At the
+        switch the vehicle is within v_bar L of the planned start (v_bar = min(v + a L, v_max),
+        a = accel_max), its speed within a L and its heading within w L (w = yaw_rate_max).
+        Flown with the same controls from there, the backup's position at any time differs
+        from the planned one by at most the start offset, plus the integral of the speed
+        difference (at most a L over the backup's duration T), plus the heading offset times
+        the path length l (|v' e(th') - v e(th)| <= |v' - v| + v |th' - th|). So the margin is
+
+            L (v_bar + a T + w l),
+
+        with T and l bounded over every backup: with planner.short_commit moving, one control
+        period h then braking at u_sp (T <= h + v_max / u_sp, l <= v_max h + v_max^2 / (2 u_sp));
+        at rest (a turn in place may precede it) or without short_commit (the whole candidate),
+        T <= the horizon S h, and without short_commit l <= v_max S h. A backup inside a disk
+        shrunk by the margin is, so displaced, inside the disk: with a delay the certified set
+        can only shrink (tests/test_latency.py). 0 when latency_s is 0, so the plans are those
+        of a planner without it bit for bit (simulate, lockstep, replay)."""
+        lat = self.latency_s
+        if lat <= 0.0:
+            return 0.0
+        pl, veh = self.params.planner, self.params.vehicle
+        h, v_max, a, u = self.h, veh.v_max, veh.accel_max, pl.u_sp
+        horizon = self.S * h
+        duration = h + v_max / u if (pl.short_commit and not at_rest) else horizon
+        length = v_max * h + v_max * v_max / (2.0 * u) if pl.short_commit else v_max * horizon
+        v_bar = min(max(v, 0.0) + a * lat, v_max)
+        return lat * (v_bar + a * duration + veh.yaw_rate_max * length)
 
     # -----------------------------------------------------------------------------------------
     # candidates
@@ -560,6 +626,9 @@ class Planner:
         pl = self.params.planner
         backups = self.backups(s, cand, paths)
         safe = self.safe(s, backups.paths)
+        disk_safe = safe
+        if self.fence is not None:
+            safe = safe & self.inside_fence(s, cand, backups)
         conv, maxd = self.converges(s, paths)
         scored = paths
         if pl.short_commit and pl.reverse_in_motion and not s.at_rest and safe.any() and not (conv & maxd).any():
@@ -575,6 +644,7 @@ class Planner:
                 scored, conv, maxd = held, conv_h, maxd_h
                 self.reversals += 1
         feasible = safe & conv & maxd
+        fence_limited = self.fence is not None and not feasible.any() and bool((disk_safe & conv & maxd).any())
         if (feasible & ~cand.unfiltered).any():
             feasible &= ~cand.unfiltered  # the unfiltered turns only when no filtered candidate is feasible
         pool, recovery = feasible, False
@@ -583,7 +653,9 @@ class Planner:
             # safe move that ignores convergence (recovery)
             pool = safe & maxd & (np.abs(scored.xy[:, -1] - [s.start.x, s.start.y]).sum(axis=1) > 1e-6)
             recovery = bool(pool.any())
-        return Certificate(safe, feasible, pool, recovery, backups, scored)
+        if fence_limited:
+            self.fence_stops += 1
+        return Certificate(safe, feasible, pool, recovery, backups, scored, fence_limited)
 
     def backups(self, s: Situation, cand: CandidateSet, paths: Paths) -> Backups:
         """Each candidate's backup. In the paper the candidate is its own backup. With
@@ -665,6 +737,19 @@ class Planner:
             self.kern.check_safe_inward(backups.xy, backups.seg_len, free, safe)
         return safe
 
+    def inside_fence(self, s: Situation, cand: CandidateSet, backups: Backups) -> np.ndarray:
+        """The geofence: each backup as flown inside it by fence_margin on its whole continuous path
+        (companion.core.fence.check_inside_fence). A backup checked straight against the disk (a
+        turn stays within its length of the start) is flown turning, its first period's yaw rate
+        held, and the fence is no disk: that one is rolled out as flown for this check."""
+        assert self.fence is not None
+        flown = backups.paths
+        if not backups.flown:
+            flown = self.rollout_controls(s, backups.acc, np.repeat(cand.yaw[:, :1], self.S, axis=1))
+        inside = np.empty(flown.xy.shape[0], dtype=np.bool_)
+        self.kern.check_inside_fence(flown.xy, flown.seg_len, self.fence, self.fence_margin, inside)
+        return inside
+
     def converges(self, s: Situation, paths: Paths) -> tuple[np.ndarray, np.ndarray]:
         """Convergence (the half-disk toward the travel direction, less the d_dec strip) and the
         maximum distance d_max from the estimated nearest point, of every path."""
@@ -689,18 +774,41 @@ class Planner:
     # score, select
 
     def score(self, s: Situation, cand: CandidateSet, cert: Certificate, hyp: HypothesisArrays) -> np.ndarray:
-        """Eq. (4) of the candidates in the pool, +inf elsewhere (C,). With planner.steer_at_hold
-        (moving, some candidate that holds its speed feasible) only those that can be chosen."""
+        """Eq. (4) of the candidates in the pool that can be chosen, +inf elsewhere (C,). With
+        planner.steer_at_hold (moving, some candidate that holds its speed feasible) only those
+        of the turn it chooses can be. Candidates are scored lazily (companion.core.scoring):
+        one whose lower bound exceeds a cost already found is never scored (+inf); the choice
+        and every scored cost are those of scoring them all (``self.exhaustive``)."""
         cost = np.full(cand.acc.shape[0], np.inf)
         pool = cert.pool
         if not pool.any():
             return cost
+        ev = self.evaluator(cert.scored.xy, cand.first_dv, hyp)
         hold = pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)
         if self.params.planner.steer_at_hold and not s.at_rest and hold.any():
-            self._steer_at_hold(cost, pool, hold, cand, cert.scored, hyp)
+            self._steer_at_hold(cost, pool, hold, cand, ev)
         else:
-            cost[pool] = self.costs(cert.scored.xy[pool], cand.first_dv[pool], hyp)
+            # the last period's choice first: usually (about) the cheapest, so its cost prunes the most
+            ev.cheapest(cost, pool, pool & self._last_choice(cand), self.exhaustive)
+            if np.isfinite(cost).any():  # only the next period's first guess
+                best = int(np.argmin(cost))
+                self._last_lam, self._last_dv = cand.lam[best], cand.first_dv[best]
         return cost
+
+    def _last_choice(self, cand: CandidateSet) -> np.ndarray:
+        """(C,) the candidate with the last period's turn and the first-step change nearest the
+        last period's (the changes follow the speed), a guess at this period's choice."""
+        out = np.zeros(cand.lam.shape[0], dtype=np.bool_)
+        same = np.flatnonzero(cand.lam == self._last_lam)
+        if same.size and math.isfinite(self._last_dv):
+            out[same[np.argmin(np.abs(cand.first_dv[same] - self._last_dv))]] = True
+        return out
+
+    def evaluator(self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays) -> CostEvaluator:
+        """Eq. (4) of the paths xy (C, S+1, 2) on demand: the positions it sums over are the
+        ends of the planning steps."""
+        pts = xy[:, self.n_sub :: self.n_sub][:, : self.params.planner.j_max]  # (C, j_max, 2)
+        return CostEvaluator(self, pts, first_dv, hyp, (float(xy[0, 0, 0]), float(xy[0, 0, 1])), self._terms)
 
     def _steer_at_hold(
         self,
@@ -708,25 +816,24 @@ class Planner:
         pool: np.ndarray,
         hold: np.ndarray,
         cand: CandidateSet,
-        paths: Paths,
-        hyp: HypothesisArrays,
+        ev: CostEvaluator,
     ) -> None:
         """planner.steer_at_hold: the turn is the one eq. (4) prefers among the feasible
         candidates that hold the speed (``hold``), the first-step change then the best feasible
         one with that turn, so which changes of speed the noisy reading's disk allows no longer
         swings the turn. Only those candidates are scored (each candidate's cost is its own,
         whatever else is scored with it); the feasible ones with other turns keep an infinite
-        cost. The other changes of the last period's turn are scored with the held ones (usually
-        the turn is kept, and one call of the cost kernel costs less than two)."""
-        guess = pool & ~hold & (cand.lam == self._last_lam)
-        first = hold | guess
-        cost[first] = self.costs(paths.xy[first], cand.first_dv[first], hyp)
+        cost. The last period's turn is scored first, with the last period's choice (usually
+        the turn is kept, and their costs then prune the most)."""
+        # with it the last period's whole choice, usually the next stage's cheapest (one kernel call)
+        ev.cheapest(
+            cost, hold, pool & ((hold & (cand.lam == self._last_lam)) | self._last_choice(cand)), self.exhaustive
+        )
         lam = cand.lam[hold][np.argmin(cost[hold])]
-        cost[first & (cand.lam != lam)] = np.inf
-        rest = pool & ~first & (cand.lam == lam)
-        if rest.any():
-            cost[rest] = self.costs(paths.xy[rest], cand.first_dv[rest], hyp)
-        self._last_lam = lam
+        cost[cand.lam != lam] = np.inf
+        ev.cheapest(cost, pool & (cand.lam == lam), np.zeros_like(pool), self.exhaustive)
+        best = int(np.argmin(cost))
+        self._last_lam, self._last_dv = lam, cand.first_dv[best]
 
     @staticmethod
     def select(cost: np.ndarray) -> int:
@@ -778,6 +885,8 @@ class Planner:
             chosen_path=chosen_path,
             fallback=chosen < 0,
             recovery=cert.recovery,
+            fence_limited=cert.fence_limited,
+            latency_s=self.latency_s,
         )
         return setpoint, diag
 
@@ -882,60 +991,8 @@ class Planner:
     # eq. (4)
 
     def costs(self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays) -> np.ndarray:
-        """Eq. (4) for candidate paths xy (C, S+1, 2) with first-step speed changes (C,)."""
-        pl = self.params.planner
-        pts = xy[:, self.n_sub :: self.n_sub][:, : pl.j_max]  # (C, j_max, 2): the ends of the planning steps
-        # distinct positions (a trajectory at rest repeats its last one); as complex numbers the
-        # sort is the same lexicographic (x, y) order as np.unique(axis=0), several times faster
-        flat = np.ascontiguousarray(pts).reshape(-1, 2).view(np.complex128).reshape(-1)
-        uniq_c, inverse = np.unique(flat, return_inverse=True)
-        uniq = uniq_c.view(np.float64).reshape(-1, 2)
-        inverse = inverse.reshape(-1)
-        n = hyp.px.shape[0]
-        k = uniq.shape[0]
-        rep, weight = hyp.representatives, hyp.counts
-        if rep.size == n:
-            px, py, seg, frac = hyp.px, hyp.py, hyp.seg, hyp.frac
-        else:
-            px, py, seg, frac = hyp.px[rep], hyp.py[rep], hyp.seg[rep], hyp.frac[rep]
-        c = np.empty((k, rep.size), dtype=np.float32)
-        progress = np.empty(k)
-        ox, oy = xy[0, 0]  # every candidate starts at the vehicle: the queries' local origin
-        queries = kernels.Queries(
-            np.ascontiguousarray(uniq[:, 0]), np.ascontiguousarray(uniq[:, 1]), float(ox), float(oy)
-        )
-        t0 = time.perf_counter()
-        self.kern.boundary_queries(
-            kernels.Distinct(px, py, seg, frac, weight), self.params.estimator.d_step, queries, c, progress
-        )
-        self.query_seconds += time.perf_counter() - t0
-        self.queries += k * rep.size
-        if pl.distance_quantile is not None:
-            mode, kq = kernels.DIST_QUANTILE, min(int(pl.distance_quantile * (n - 1)), n - 1)
-        else:
-            mode, kq = (kernels.DIST_MIN_MEAN if pl.distance_cost == "paper" else kernels.DIST_ABS_MEAN), -1
-        dist = np.empty(k)
-        self.kern.query_statistics(c, weight, kernels.DistanceStatistic(mode, kq, pl.d_des), dist)
-        if mode == kernels.DIST_QUANTILE:
-            dist_term = (
-                -pl.gamma1 * np.minimum(dist, pl.d_des)
-                if pl.distance_cost == "paper"
-                else pl.gamma1 * np.abs(dist - pl.d_des)
-            )
-        else:
-            dist_term = (-pl.gamma1 if mode == kernels.DIST_MIN_MEAN else pl.gamma1) * dist
-        per_point = (-progress + dist_term)[inverse].reshape(pts.shape[0], pts.shape[1])
-        return per_point.sum(axis=1) - pl.gamma2 * first_dv / pl.dt_plan
-
-
-@dataclass
-class HypothesisArrays:
-    """What the cost needs of the estimator: polylines (N, M), nearest segment/fraction (N,),
-    and the distinct hypotheses: representative indices (U,) and their multiplicities (U,)."""
-
-    px: np.ndarray
-    py: np.ndarray
-    seg: np.ndarray
-    frac: np.ndarray
-    representatives: np.ndarray
-    counts: np.ndarray
+        """Eq. (4) for candidate paths xy (C, S+1, 2) with first-step speed changes (C,), every one."""
+        cost = np.full(xy.shape[0], np.inf)
+        every = np.ones(xy.shape[0], dtype=np.bool_)
+        self.evaluator(xy, first_dv, hyp).cheapest(cost, every, every, exhaustive=True)
+        return cost

@@ -350,8 +350,7 @@ def respond(
         for k in range(1, IDEAL_SUBSTEPS + 1):
             x, y, th, v = advance(s[X], s[Y], s[THETA], s[V], a, w_cmd, dt * k / IDEAL_SUBSTEPS, vp.v_max)
             pts[k - 1] = x, y
-        new = np.array([x, y, th, v, w_cmd, v, th])
-        return ModelState(new, state.qv, state.qw), pts
+        return ModelState(np.array([x, y, th, v, w_cmd, v, th]), state.qv, state.qw), pts
     model = model_of(vp)
     n = fine_steps(dt)
     if state.qv.shape[0] != model.speed_delay or state.qw.shape[0] != model.yaw_delay:

@@ -114,6 +114,14 @@ class OutgoingFrames:
             return self.set_mode(mc.MODE_GUIDED, retry=retry)
         return self.command_long(C.MAV_CMD_DO_SET_MODE, *prof.set_mode_params(), retry=retry)
 
+    def set_profile_mode(self, custom_mode: int, retry: bool = False) -> bytes:
+        """DO_SET_MODE to ``custom_mode`` in the profile's form (PX4: main and sub mode in param2 and
+        param3; ArduPilot: the mode number in param2)."""
+        prof = self.profile
+        if prof is None:
+            return self.set_mode(custom_mode, retry=retry)
+        return self.command_long(C.MAV_CMD_DO_SET_MODE, *prof.set_mode_params(custom_mode), retry=retry)
+
     def takeoff(self, altitude_m: float, retry: bool = False) -> bytes:
         """MAV_CMD_NAV_TAKEOFF. ArduPilot: param7 = altitude above home in m. PX4: param7 is an
         AMSL altitude there, so it is sent as NaN after ``PARAM_SET MIS_TAKEOFF_ALT`` (what
@@ -141,4 +149,49 @@ class OutgoingFrames:
             float(value),
             C.MAV_PARAM_TYPE_REAL32,
         )
+        return self._take()
+
+    # --- the mission protocol (companion.mavlink.mission) ---------------------------------------
+
+    def mission_request_list(self, mission_type: int) -> bytes:
+        self._mav.mission_request_list_send(self._target_system, self._target_component, mission_type)
+        return self._take()
+
+    def mission_request_int(self, seq: int, mission_type: int) -> bytes:
+        self._mav.mission_request_int_send(self._target_system, self._target_component, int(seq), mission_type)
+        return self._take()
+
+    def mission_ack(self, mission_type: int, result: int) -> bytes:
+        self._mav.mission_ack_send(self._target_system, self._target_component, int(result), mission_type)
+        return self._take()
+
+    def mission_count(self, count: int, mission_type: int) -> bytes:
+        self._mav.mission_count_send(self._target_system, self._target_component, int(count), mission_type)
+        return self._take()
+
+    def mission_item(self, item: Any) -> bytes:
+        """MISSION_ITEM_INT of a ``protocols.mission.MissionItem``."""
+        self._mav.send(item.encode(self._mav, self._target_system, self._target_component))
+        return self._take()
+
+    def set_mission_current(self, seq: int) -> bytes:
+        """MAV_CMD_DO_SET_MISSION_CURRENT (param1 = seq, param2 0: no reset): the mission goes on
+        at ``seq`` (ArduPilot's AP_Mission::set_current_cmd; acknowledged, unlike the
+        MISSION_SET_CURRENT message)."""
+        return self.command_long(C.MAV_CMD_DO_SET_MISSION_CURRENT, float(seq), 0.0)
+
+    def request_message(self, msgid: int) -> bytes:
+        """MAV_CMD_REQUEST_MESSAGE: send ``msgid`` once (e.g. GPS_GLOBAL_ORIGIN)."""
+        return self.command_long(C.MAV_CMD_REQUEST_MESSAGE, float(msgid))
+
+    def command_ack(self, command: int, result: int, target_system: int, target_component: int) -> bytes:
+        """COMMAND_ACK for a command addressed to us, to its sender."""
+        self._mav.command_ack_send(int(command), int(result), 0, 0, int(target_system), int(target_component))
+        return self._take()
+
+    def statustext(self, severity: int, text: str) -> bytes:
+        """STATUSTEXT (MAV_SEVERITY_*) to every listener, cut to the field's 50 bytes (the autopilot
+        routes it to its ground stations and logs it as "SRC=<sys>/<comp>:")."""
+        raw = text.encode("utf-8", "replace")[:50]
+        self._mav.statustext_send(int(severity), raw)
         return self._take()
