@@ -204,9 +204,12 @@ def _is_kernel(node: ast.FunctionDef) -> bool:
 
 def test_kernels_take_few_arguments():
     """The numba kernels take named bundles (NamedTuples, small tuples), not long argument lists:
-    none of companion/core/kernels.py takes more than seven parameters."""
-    src = (ROOT / "companion" / "core" / "kernels.py").read_text(encoding="utf-8")
-    kernels = [n for n in ast.walk(ast.parse(src)) if isinstance(n, ast.FunctionDef) and _is_kernel(n)]
-    assert len(kernels) > 20  # the checker sees the kernels
+    none of companion/core/kernels.py or companion/core/vehicle.py (the vehicle model's step and
+    rollout, a planner kernel too) takes more than seven parameters."""
+    kernels = []
+    for name in ("kernels.py", "vehicle.py"):
+        src = (ROOT / "companion" / "core" / name).read_text(encoding="utf-8")
+        kernels += [n for n in ast.walk(ast.parse(src)) if isinstance(n, ast.FunctionDef) and _is_kernel(n)]
+    assert len(kernels) > 30  # the checker sees the kernels of both
     wide = {n.name: len(n.args.args) for n in kernels if len(n.args.args) > 7}
     assert not wide, f"kernels with more than seven parameters: {wide}"

@@ -70,18 +70,8 @@ def test_the_sitl_step_and_the_planners_rollout_are_the_same_arithmetic(name):
     for compensate in (False, True):
         for kern in (kernels, reference):
             out, uw = kernels.empty_paths(1, 40), np.empty((1, 40))
-            kern.rollout_model(
-                start,
-                model,
-                cv[None],
-                cw[None],
-                np.array([0]),
-                compensate,
-                m,
-                np.empty((1, 401)),
-                out,
-                uw,
-            )
+            plan = vm.ModelPlan(cv[None], cw[None], np.array([0]), compensate)
+            kern.rollout_model(start, model, plan, m, np.empty((1, 401)), out, uw)
             outs.append((out, uw))
     (a, ua), (b, ub), (c, uc), (d, ud) = outs
     np.testing.assert_array_equal(a.xy[0, 1:], np.array(xy))
@@ -123,7 +113,7 @@ def test_delays_are_whole_fine_steps_and_the_lags_are_first_order(name):
     st = vm.ModelState.at(model, 0.0, 0.0, 0.0, 0.0)
     out = np.empty((100, 10))
     s = st.s.copy()
-    vm.respond_fine(model, s, st.qv.copy(), st.qw.copy(), 0.05, 0.4, np.zeros((100, 2)), out)
+    vm.respond_fine(model, s, (st.qv.copy(), st.qw.copy()), (0.05, 0.4), np.zeros((100, 2)), out)
     first_v = int(np.argmax(out[:, vm.V] > 0))
     first_w = int(np.argmax(out[:, vm.W] > 0))
     # a car turns only once it moves
@@ -224,3 +214,134 @@ def test_the_planners_prediction_is_the_world_it_flies_in(name):
         assert vm._wrap(p.s[vm.THETA]) == pytest.approx(w.s[vm.THETA], abs=1e-12)
         moved = max(moved, world.state.v)
     assert moved > 0.3  # it flew
+
+
+# ---------------------------------------------------------------------------------------------
+# a slow, obvious twin of the model, written from companion.core.vehicle's docstring
+
+
+class _Twin:
+    """The lagged model step by step in plain Python: the commands in flight as lists, the
+    speed reference ramped, first-order lags, the yaw target bounded, the position integrated
+    along an exact arc of the course (x += L (sin c2 - sin c) / (c2 - c), ...)."""
+
+    def __init__(self, vp: VehicleParams, x: float, y: float, theta: float):
+        self.vp = vp
+        self.dt = vm.FINE_DT
+        self.qv = [0.0] * round(vp.speed_delay_s / self.dt)
+        self.qw = [0.0] * round(vp.yaw_delay_s / self.dt)
+        self.x, self.y, self.th, self.c = x, y, theta, theta
+        self.v = self.w = self.r = 0.0
+
+    def _lag(self, tau: float) -> float:
+        return 1.0 if tau == 0 else 1.0 - math.exp(-self.dt / tau)
+
+    def bound(self, v: float) -> float:
+        vp, b = self.vp, self.vp.yaw_rate_max
+        if vp.turn_radius_min > 0:
+            b = min(b, abs(v) / vp.turn_radius_min)
+        if vp.lateral_accel_max > 0 and v != 0:
+            b = min(b, vp.lateral_accel_max / abs(v))
+        return b
+
+    def step(self, uv: float, uw: float) -> None:
+        vp, dt = self.vp, self.dt
+        self.qv.append(uv)
+        self.qw.append(uw)
+        uv, uw = self.qv.pop(0), self.qw.pop(0)
+        target = min(max(uv, -vp.reverse_speed_max), vp.v_max)
+        growing = target * self.r >= 0 and abs(target) > abs(self.r)
+        rate = vp.accel_max if growing or vp.decel_max == 0 else vp.decel_max
+        r = self.r + min(max(target - self.r, -rate * dt), rate * dt)
+        v = self.v + (r - self.v) * self._lag(vp.speed_tau_s)
+        if r == 0 and abs(v) < vm.REST_SNAP:
+            v = 0.0
+        v_mean = 0.5 * (self.v + v)
+        gain = min(abs(v_mean) / vp.yaw_gain_speed, 1.0) if vp.yaw_gain_speed > 0 else 1.0
+        b = self.bound(v_mean)
+        q = min(max(gain * uw, -b), b)
+        w = min(max(self.w + (q - self.w) * self._lag(vp.yaw_tau_s), -b), b)
+        th = self.th + w * dt
+        c = th if vp.course_tau_s == 0 else self.c + (th - self.c) * self._lag(vp.course_tau_s)
+        length = v_mean * dt
+        if abs(c - self.c) > 1e-9:
+            k = length / (c - self.c)
+            self.x += k * (math.sin(c) - math.sin(self.c))
+            self.y -= k * (math.cos(c) - math.cos(self.c))
+        else:
+            self.x += length * math.cos(self.c)
+            self.y += length * math.sin(self.c)
+        self.v, self.r, self.w, self.th, self.c = v, r, w, th, c
+
+
+def _ragged(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Commands that exercise every limit: speed steps up and down (and backwards), yaw-rate
+    steps past every bound, stops held long enough to come to rest."""
+    rng = np.random.default_rng(seed)
+    v = np.repeat(rng.choice([0.0, 0.1, 0.3, 0.8, 1.5, -0.2, -0.5], (n + 9) // 10), 10)[:n]
+    w = np.repeat(rng.uniform(-2.0, 2.0, (n + 3) // 4), 4)[:n]
+    v[:15] = 0.0  # a turn command at standstill first
+    w[:15] = 0.8
+    return v, w
+
+
+@pytest.mark.parametrize("name", LAGGED)
+def test_the_model_matches_its_slow_obvious_twin(name):
+    vp = models.get_model(name)
+    st = vm.ModelState.at(vm.model_of(vp), 0.3, -1.2, 2.9)  # near pi: the heading wraps on the way
+    twin = _Twin(vp, 0.3, -1.2, 2.9)
+    for v_cmd, w_cmd in zip(*_ragged(3, 400)):
+        st, _ = vm.respond(vp, st, v_cmd, w_cmd, 0.1)
+        uv, uw = vm.clip_command(vp, v_cmd, w_cmd)
+        for _ in range(5):
+            twin.step(uv, uw)
+        got = st.s
+        assert got[vm.V] == pytest.approx(twin.v, abs=1e-12) and got[vm.R] == pytest.approx(twin.r, abs=1e-12)
+        assert got[vm.W] == pytest.approx(twin.w, abs=1e-12)
+        assert got[vm.THETA] == pytest.approx(twin.th, abs=1e-9) and got[vm.COURSE] == pytest.approx(twin.c, abs=1e-9)
+        assert (got[vm.X], got[vm.Y]) == (pytest.approx(twin.x, abs=1e-9), pytest.approx(twin.y, abs=1e-9))
+    assert abs(twin.x - 0.3) + abs(twin.y + 1.2) > 5.0  # it went somewhere
+
+
+@pytest.mark.parametrize("name", LAGGED)
+def test_every_presets_limits_hold_at_every_fine_step(name):
+    """Ragged commands (past every limit, backwards, turning at standstill): per 20 ms step the
+    speed within [-reverse_speed_max, v_max], the reference growing at most accel_max and
+    shrinking at most decel_max, the yaw rate within yaw_rate_max, |v| / turn_radius_min and
+    lateral_accel_max / |v| at the step's mean speed; a car never turns at standstill."""
+    vp = models.get_model(name)
+    model = vm.model_of(vp)
+    st = vm.ModelState.at(model, 0.0, 0.0, 0.0)
+    dec = vp.decel_max or vp.accel_max
+    worst = {"v": 0.0, "back": 0.0, "w": 0.0}
+    for v_cmd, w_cmd in zip(*_ragged(4, 600)):
+        uv, uw = vm.clip_command(vp, v_cmd, w_cmd)
+        out = np.empty((5, 10))
+        prev_v, prev_r = st.s[vm.V], st.s[vm.R]
+        vm.respond_fine(model, st.s, (st.qv, st.qw), (uv, uw), np.zeros((5, 2)), out)
+        for v, w, r in out[:, [vm.V, vm.W, vm.R]]:
+            assert -vp.reverse_speed_max - 1e-12 <= v <= vp.v_max + 1e-12
+            grow = abs(r) > abs(prev_r) and r * prev_r >= 0
+            limit = (vp.accel_max if grow else dec) * vm.FINE_DT
+            assert abs(r - prev_r) <= limit + 1e-12
+            v_mean = 0.5 * (v + prev_v)
+            bound = vp.yaw_rate_max
+            if vp.turn_radius_min > 0:
+                bound = min(bound, abs(v_mean) / vp.turn_radius_min)
+            if vp.lateral_accel_max > 0 and v_mean != 0:
+                bound = min(bound, vp.lateral_accel_max / abs(v_mean))
+            assert abs(w) <= bound + 1e-12
+            if vm.car_like(vp) and v == 0.0 and prev_v == 0.0:
+                assert w == 0.0
+            worst["v"], worst["back"], worst["w"] = max(worst["v"], v), min(worst["back"], v), max(worst["w"], abs(w))
+            prev_v, prev_r = v, r
+    assert worst["v"] == pytest.approx(vp.v_max, abs=1e-3)  # the commands reached the limits
+    assert worst["back"] == pytest.approx(-vp.reverse_speed_max, abs=1e-3)
+    assert worst["w"] > 0.5 * vp.yaw_rate_max
+
+
+def test_a_lateral_acceleration_limit_bounds_the_turn_at_speed():
+    vp = replace(models.ROVER_SKID, lateral_accel_max=0.3)
+    st = _steady(vp, 0.8, 0.8)
+    assert st.s[vm.W] == pytest.approx(0.3 / 0.8, rel=1e-9)
+    assert _steady(vp, 0.2, 0.8).s[vm.W] == pytest.approx(0.8, rel=1e-9)  # 0.3 / 0.2 > yaw_rate_max

@@ -37,11 +37,14 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_model_arguments(p: argparse.ArgumentParser) -> None:
-    """--model and --wind: the simulated vehicle (sim.vehicle_models), which the planner is told."""
+    """--model (or --vehicle-model) and --wind: the simulated vehicle (sim.vehicle_models), which
+    the planner is told."""
     from sim.vehicle_models import names
 
     p.add_argument(
         "--model",
+        "--vehicle-model",
+        dest="model",
         choices=names(),
         default=None,
         help="the vehicle: unicycle (the paper's, default), rover (Ackermann ArduRover), rover-skid, quad "

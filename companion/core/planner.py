@@ -366,7 +366,7 @@ class Planner:
         v_cmd, w_cmd = vmodel.clip_command(self.params.vehicle, setpoint.v, setpoint.yaw_rate)
         new = start.copy()
         out = np.empty((self.m, 10))
-        vmodel.respond_fine(self.model, new.s, new.qv, new.qw, v_cmd, w_cmd, np.zeros((self.m, 2)), out)
+        vmodel.respond_fine(self.model, new.s, (new.qv, new.qw), (v_cmd, w_cmd), np.zeros((self.m, 2)), out)
         self._predicted = new
 
     def latency_margin(self, v: float, at_rest: bool = False) -> float:
@@ -580,7 +580,7 @@ class Planner:
             return out
         cmd_v = self.speed_commands(s.start.v, acc, cand.reverse)
         cmd_w = np.empty_like(cmd_v)
-        self._roll_model(s, cmd_v, cand.profiles, cand.row, True, out, cmd_w)
+        self._roll_model(s, vmodel.ModelPlan(cmd_v, cand.profiles, cand.row, True), out, cmd_w)
         if acc is cand.acc:
             cand.cmd_v, cand.cmd_w = cmd_v, cmd_w
         return out
@@ -601,19 +601,12 @@ class Planner:
         mag[mag < _REST_SPEED] = 0.0
         return mag if reverse is None else np.where(reverse[:, None], -mag, mag)
 
-    def _roll_model(
-        self,
-        s: Situation,
-        cmd_v: np.ndarray,
-        yaw: np.ndarray,
-        row: np.ndarray,
-        compensate: bool,
-        out: Paths,
-        cmd_w: np.ndarray,
-    ) -> None:
+    def _roll_model(self, s: Situation, plan: vmodel.ModelPlan, out: Paths, cmd_w: np.ndarray) -> None:
+        """``plan`` flown through the model from the situation's model state (out, and the yaw
+        commands flown into cmd_w)."""
         assert s.model is not None
-        speeds = np.empty((cmd_v.shape[0] if compensate else 0, self.S * self.m + 1))
-        self.kern.rollout_model(s.model, self.model, cmd_v, yaw, row, compensate, self.m, speeds, out, cmd_w)
+        speeds = np.empty((plan.u_v.shape[0] if plan.compensate else 0, self.S * self.m + 1))
+        self.kern.rollout_model(s.model, self.model, plan, self.m, speeds, out, cmd_w)
 
     # -----------------------------------------------------------------------------------------
     # certify
@@ -710,7 +703,7 @@ class Planner:
                 cmd_v[c, r + 1 :] = np.copysign(brake, cand.cmd_v[c, r])
         out = kernels.empty_paths(acc.shape[0], self.S)
         flown_w = np.empty_like(cmd_w)
-        self._roll_model(s, cmd_v, cmd_w, np.arange(acc.shape[0]), False, out, flown_w)
+        self._roll_model(s, vmodel.ModelPlan(cmd_v, cmd_w, np.arange(acc.shape[0]), False), out, flown_w)
         return Backups(acc, flown_w, out, True, cmd_v)
 
     def rollout_controls(self, s: Situation, acc: np.ndarray, yaw: np.ndarray) -> Paths:

@@ -311,11 +311,12 @@ def rollout_rows(start, acc, yaw, row, h, v_max, out):
     rollout(start, acc, yaw[row], h, v_max, out)
 
 
-def rollout_model(start, model, u_v, w_des, row, compensate, m, speeds, out, out_uw):
+def rollout_model(start, model, plan, m, speeds, out, out_uw):
     """The vehicle model's rollout, candidate by candidate and period by period through
     ``vehicle.respond_fine`` (the step the SITL takes). With ``compensate``: the speed axis
     alone first (it does not depend on the yaw), then each period's desired rate bounded and
     divided by the yaw gain at the mean speed of the fine steps it acts on."""
+    u_v, w_des, row, compensate = plan
     c_n, s_n = u_v.shape
     n_fine = s_n * m
     for ci in range(c_n):
@@ -362,7 +363,7 @@ def rollout_model(start, model, u_v, w_des, row, compensate, m, speeds, out, out
                 out.v[ci, k + 1], out.theta[ci, k + 1] = 0.0, out.theta[ci, k]
                 out.seg_len[ci, k] = 0.0
                 continue
-            vehicle.respond_fine(model, st, qv, qw, u_v[ci, k], out_uw[ci, k], zero, fine)
+            vehicle.respond_fine(model, st, (qv, qw), (u_v[ci, k], out_uw[ci, k]), zero, fine)
             out.xy[ci, k + 1] = st[0], st[1]
             out.v[ci, k + 1], out.theta[ci, k + 1] = st[vehicle.V], st[vehicle.THETA]
             length = 0.0

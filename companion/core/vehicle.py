@@ -21,8 +21,10 @@ still in flight are part of the state, :class:`ModelState`):
   steering under MOT_SPD_SCA_BASE turns at about v / 1 m/s times the command, a curvature
   command) and the bound ``b(v) = min(yaw_rate_max, |v| / turn_radius_min,
   lateral_accel_max / |v|)`` (a bound that is 0 in the parameters is off); ``w`` follows ``q``
-  with ``yaw_tau_s``; the heading turns at ``w`` over the step. ``v`` in both is the step's mean
-  speed. A car (turn_radius_min > 0) therefore cannot turn at standstill;
+  with ``yaw_tau_s`` and is held within ``b(v)`` (the curvature and lateral-acceleration limits
+  hold at every instant, also while the speed falls); the heading turns at ``w`` over the step.
+  ``v`` in both is the step's mean speed. A car (turn_radius_min > 0) therefore cannot turn at
+  standstill;
 - course: the direction of motion ``c`` follows the heading with ``course_tau_s`` (kept within pi
   of it, :func:`relative_course`; a copter:
   ArduCopter turns the body-frame velocity target into north-east once, on receipt, and its
@@ -234,10 +236,14 @@ def speed_step(model, v, r, uv):
     return v2, r2
 
 
-@njit(cache=True, nogil=True, inline="always")
-def fine_step(model, x, y, th, v, w, r, c, uv, uw, ex, ey):
-    """One fine step under the delayed commands uv, uw with the disturbance velocity (ex, ey)
-    (m/s, map frame; 0 for the planner). Returns x, y, th, v, w, r, c and the path length."""
+@njit(cache=True, nogil=True)
+def fine_step(model, state, u, e):
+    """One fine step from ``state`` = (x, y, th, v, w, r, c) under the delayed commands u = (uv,
+    uw) with the disturbance velocity e = (ex, ey) (m/s, map frame; 0 for the planner). Returns
+    the state after it and the path length."""
+    x, y, th, v, w, r, c = state
+    uv, uw = u
+    ex, ey = e
     dt = model.dt
     v2, r2 = speed_step(model, v, r, uv)
     vm = 0.5 * (v + v2)
@@ -248,6 +254,12 @@ def fine_step(model, x, y, th, v, w, r, c, uv, uw, ex, ey):
     elif q < -b:
         q = -b
     w2 = w + (q - w) * model.yaw_alpha
+    # the bound holds at once (a car's curvature is its steering's whatever the speed does): a
+    # rate that lagged behind a bound shrinking with the speed is cut to it
+    if w2 > b:
+        w2 = b
+    elif w2 < -b:
+        w2 = -b
     th2 = th + w2 * dt
     if model.course_alpha >= 1.0:
         c2 = th2
@@ -268,15 +280,17 @@ def fine_step(model, x, y, th, v, w, r, c, uv, uw, ex, ey):
         x2 += ex * dt
         y2 += ey * dt
         seg += math.hypot(ex, ey) * dt
-    return x2, y2, th2, v2, w2, r2, c2, seg
+    return (x2, y2, th2, v2, w2, r2, c2), seg
 
 
 @njit(cache=True, nogil=True)
-def respond_fine(model, s, qv, qw, uv, uw, dist, out):
-    """Hold the commands uv, uw for n = out.shape[0] fine steps from state s (7,) with the queues
-    qv, qw (updated in place, oldest first) and the disturbance velocities dist (n, 2). Writes per
-    fine step x, y, th, v, w, r, c, path length and the mid-step position into out (n, 10) and
-    the final state into s."""
+def respond_fine(model, s, queues, u, dist, out):
+    """Hold the commands u = (uv, uw) for n = out.shape[0] fine steps from state s (7,) with the
+    commands in flight ``queues`` = (qv, qw) (updated in place, oldest first) and the
+    disturbance velocities dist (n, 2). Writes per fine step x, y, th, v, w, r, c, path length
+    and the mid-step position into out (n, 10) and the final state into s."""
+    qv, qw = queues
+    uv, uw = u
     x, y, th, v, w, r, c = s[0], s[1], s[2], s[3], s[4], s[5], s[6]
     nv, nw = qv.shape[0], qw.shape[0]
     for i in range(out.shape[0]):
@@ -295,7 +309,7 @@ def respond_fine(model, s, qv, qw, uv, uw, dist, out):
         else:
             dw = uw
         x0, y0 = x, y
-        x, y, th, v, w, r, c, seg = fine_step(model, x, y, th, v, w, r, c, dv, dw, dist[i, 0], dist[i, 1])
+        (x, y, th, v, w, r, c), seg = fine_step(model, (x, y, th, v, w, r, c), (dv, dw), (dist[i, 0], dist[i, 1]))
         out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4] = x, y, th, v, w
         out[i, 5], out[i, 6], out[i, 7] = r, c, seg
         out[i, 8], out[i, 9] = 0.5 * (x0 + x), 0.5 * (y0 + y)
@@ -358,7 +372,7 @@ def respond(
     out = np.empty((n, 10))
     dist = np.zeros((n, 2)) if disturbance is None else np.ascontiguousarray(disturbance, dtype=np.float64)
     new = state.copy()
-    respond_fine(model, new.s, new.qv, new.qw, v_cmd, w_cmd, dist, out)
+    respond_fine(model, new.s, (new.qv, new.qw), (v_cmd, w_cmd), dist, out)
     pts = np.empty((2 * n, 2))
     pts[0::2] = out[:, 8:10]
     pts[1::2] = out[:, 0:2]
@@ -367,6 +381,18 @@ def respond(
 
 # ---------------------------------------------------------------------------------------------
 # the planner's rollout
+
+
+class ModelPlan(NamedTuple):
+    """The commands a rollout flies (:func:`rollout_model`): speed commands u_v (C, S), one per
+    control period; yaw rates w_des (P, S), candidate ci taking row ``row[ci]`` (C,); with
+    ``compensate`` those are the desired rates, turned into commands by :func:`_compensate`,
+    otherwise they are the commands."""
+
+    u_v: np.ndarray
+    w_des: np.ndarray
+    row: np.ndarray
+    compensate: bool
 
 
 class ModelStart(NamedTuple):
@@ -451,13 +477,10 @@ def _compensate(model, w_des, row, ci, m, speeds, out_uw):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def rollout_model(start, model, u_v, w_des, row, compensate, m, speeds, out, out_uw):
-    """Roll every candidate's commands out through the model, from ``start`` (ModelStart).
+def rollout_model(start, model, plan, m, speeds, out, out_uw):
+    """Roll every candidate's commands ``plan`` (:class:`ModelPlan`; control periods of m fine
+    steps) out through the model, from ``start`` (ModelStart).
 
-    u_v        : (C, S) speed commands, one per control period of m fine steps.
-    w_des      : (P, S) yaw rates; candidate ci takes row[ci] (C,). With ``compensate`` they are
-                 the desired rates, turned into commands by :func:`_compensate`; otherwise they
-                 are the commands.
     speeds     : (C, S m + 1) float64 work space: the fine-step speeds, computed once per
                  distinct row of u_v (eq. 8's turns share their speed commands) with ``compensate``.
     out      : Paths at the control periods: positions (C, S+1, 2), the path length of each
@@ -469,6 +492,7 @@ def rollout_model(start, model, u_v, w_des, row, compensate, m, speeds, out, out
     the heading is no longer integrated (out.theta keeps the heading of that moment).
     """
     out_xy, out_len, out_v, out_th = out.xy, out.seg_len, out.v, out.theta
+    u_v, w_des, row, compensate = plan.u_v, plan.w_des, plan.row, plan.compensate
     c_n, s_n = u_v.shape
     same = np.empty(c_n, np.int64)  # the first candidate with the same speed commands
     distinct = np.empty(c_n, np.int64)
@@ -517,7 +541,7 @@ def rollout_model(start, model, u_v, w_des, row, compensate, m, speeds, out, out
             for _ in range(m):
                 dv = _delayed(start.qv, u_v, ci, n, m, model.speed_delay)
                 dw = _delayed(start.qw, out_uw, ci, n, m, model.yaw_delay)
-                x, y, th, v, w, r, c, seg = fine_step(model, x, y, th, v, w, r, c, dv, dw, 0.0, 0.0)
+                (x, y, th, v, w, r, c), seg = fine_step(model, (x, y, th, v, w, r, c), (dv, dw), (0.0, 0.0))
                 length += seg
                 n += 1
             out_xy[ci, k + 1, 0] = x
