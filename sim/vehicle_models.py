@@ -51,44 +51,52 @@ from companion.core.config import ConfigError, Params, VehicleParams
 
 UNICYCLE = VehicleParams()
 
+# Sources: `companion identify` (companion.core.identify) on the response test (sim.response_test)
+# flown against ArduPilot 2598e9d4b2's SITL at --speedup 1, one run per vehicle; "param" is a
+# value the SITL vehicle answered over PARAM_REQUEST_READ in that run.
 ROVER = replace(
     UNICYCLE,
-    accel_max=0.642,
-    decel_max=0.847,
-    yaw_delay_s=0.14,
-    yaw_tau_s=0.19,
-    speed_delay_s=0.16,
-    speed_tau_s=0.17,
-    turn_radius_min=0.9,
-    yaw_gain_speed=1.0,
-    reverse_speed_max=0.3,
-    rest_speed=0.03,
-    tracking_error_m=0.02,
+    accel_max=0.642,  # fit: the ATC_ACCEL_MAX 1 m/s^2 ramp and SIM_Rover's lag averaged (fit 91 %)
+    decel_max=0.847,  # fit, as accel_max
+    yaw_delay_s=0.14,  # fit (with the yaw gain below): delay 0.14 s
+    yaw_tau_s=0.19,  # fit: lag 0.19 s
+    speed_delay_s=0.16,  # fit: delay 0.16 s
+    speed_tau_s=0.17,  # fit: lag 0.17 s
+    turn_radius_min=0.9,  # param TURN_RADIUS 0.9 m (the smallest turn seen, 1.16 m, never needed full lock)
+    yaw_gain_speed=1.0,  # fit: steady yaw gain 0.33 / 0.60 / 0.76 at 0.3 / 0.6 / 0.8 m/s, ~v / 1 m/s
+    # (MOT_SPD_SCA_BASE 1 m/s); 0.003 rad/s at standstill: no turn there
+    reverse_speed_max=0.3,  # measured: 0.99 of a -0.3 m/s command (the fastest reverse asked)
+    rest_speed=0.03,  # measured: |v| at rest p95 0.0302 m/s, never exactly 0
+    tracking_error_m=0.02,  # the planner's bound (not fitted): the link's float32 pose and rounding
 )
 
 ROVER_SKID = replace(
     UNICYCLE,
-    accel_max=0.909,
-    decel_max=1.02,
-    yaw_delay_s=0.12,
-    yaw_tau_s=0.183,
-    speed_delay_s=0.08,
-    speed_tau_s=0.125,
-    rest_speed=0.038,
-    tracking_error_m=0.02,
+    accel_max=0.909,  # fit: the 1 m/s^2 ramp on SIM_Rover's skid plant (fit 95 %)
+    decel_max=1.02,  # fit
+    yaw_delay_s=0.12,  # fit: delay 0.12 s
+    yaw_tau_s=0.183,  # fit: lag 0.18 s; yaw gain 1.00 at every speed, turns on the spot
+    speed_delay_s=0.08,  # fit: delay 0.08 s
+    speed_tau_s=0.125,  # fit: lag 0.125 s
+    rest_speed=0.038,  # measured: |v| at rest p95 0.0384 m/s
+    tracking_error_m=0.02,  # the planner's bound, as the rover's
 )
 
 QUAD = replace(
     UNICYCLE,
+    # fit: no acceleration limit seen binding (0.42 m/s^2 the most, in the square-root shaper's
+    # linear part; WPNAV_ACCEL 2.5 m/s^2 is ArduCopter's); the fitted deceleration serves both
     accel_max=1.92,
-    decel_max=1.92,
-    yaw_delay_s=0.22,
-    yaw_tau_s=0.0945,
-    speed_delay_s=0.08,
-    speed_tau_s=0.384,
+    decel_max=1.92,  # fit: 1.92 m/s^2
+    yaw_delay_s=0.22,  # fit: delay 0.22 s
+    yaw_tau_s=0.0945,  # fit: lag 0.09 s
+    speed_delay_s=0.08,  # fit: delay 0.08 s
+    speed_tau_s=0.384,  # fit: lag 0.38 s (0.40 s with SIM_WIND_SPD 3, SIM_WIND_TURB 1)
+    # fit: the direction of motion trails the heading in steady turns (the speed across the
+    # heading reached 0.24 m/s p95 over the run, 0.32 m/s at 0.8 m/s and 0.8 rad/s)
     course_tau_s=0.54,
-    rest_speed=0.03,
-    tracking_error_m=0.02,
+    rest_speed=0.03,  # measured: |v| hovering p95 0.0291 m/s (0.035 in wind)
+    tracking_error_m=0.02,  # the planner's bound; --wind adds the wind's (with_wind)
 )
 
 MODELS: dict[str, VehicleParams] = {
