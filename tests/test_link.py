@@ -105,13 +105,15 @@ def test_pose_pairing_uses_latest_not_newer():
     assert not p.companion.pose_complete(250)
 
 
-def test_backward_speed_is_clipped_to_zero():
+def test_backward_speed_is_reported_negative():
+    """A vehicle backing up (a car-like rover, planner.reverse_moves) reports a negative speed
+    along its heading; the unicycle's planner clips it to 0 itself."""
     p = Pair()
     mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
     link = p.companion
     link.receive_datagram(mav.local_position_ned_encode(10, 0, 0, 0, -0.5, 0, 0).pack(mav), 0)  # north at -0.5
     link.receive_datagram(mav.attitude_encode(10, 0, 0, 0.0, 0, 0, 0).pack(mav), 0)  # facing north
-    assert link.pose_at(10).v == 0.0
+    assert link.pose_at(10).v == -0.5
 
 
 def _ds(mav, t, cm, orient=2, quality=0):
