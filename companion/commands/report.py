@@ -412,7 +412,7 @@ def departures_registry() -> tuple[list[Any] | None, str]:
 # The value an ablation (a switch off by default) is measured at, when the registry does not give
 # one: the value its parameter's comment in companion/core/config.py names. The registry's own
 # (an ``ablation`` attribute of the Departure) wins.
-ABLATION_ON: dict[str, Any] = {"planner.rest_speed": 0.05}
+ABLATION_ON: dict[str, Any] = {"vehicle.rest_speed": 0.05}
 
 
 def ablation_value(dep: Any) -> tuple[bool, Any, str]:
