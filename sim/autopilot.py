@@ -47,8 +47,9 @@ def default_params(sysid: int, vehicle: VehicleParams, timeout_s: float) -> dict
         "CRUISE_SPEED": float(vehicle.v_max),
         "ATC_ACCEL_MAX": float(vehicle.accel_max),
         "ATC_STR_RAT_MAX": math.degrees(vehicle.yaw_rate_max),
-        "ATC_DECEL_MAX": float(vehicle.accel_max),
-        "TURN_RADIUS": 0.0,  # m: the built-in unicycle turns on the spot (ArduRover's default is 0.9)
+        "ATC_DECEL_MAX": float(vehicle.decel_max or vehicle.accel_max),
+        "TURN_RADIUS": float(vehicle.turn_radius_min),  # m: its model's (0: the unicycle turns on the spot)
+        "ATC_TURN_MAX_G": float(vehicle.lateral_accel_max) / 9.80665,  # g (0: unlimited)
         "SERVO1_FUNCTION": 26.0,  # GroundSteering
         "SERVO3_FUNCTION": 70.0,  # Throttle
         "GUID_TIMEOUT": float(timeout_s),

@@ -11,6 +11,7 @@ import pytest
 from mission_support import MissionRig
 from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.core.config import VehicleParams
 from companion.mavlink.params import ParamRead, decode_value, derive, mismatches
 
 C = mavlink2
@@ -96,12 +97,17 @@ def test_an_unanswered_name_is_asked_again_then_given_up_and_named():
 
 def test_the_planner_asking_more_than_the_autopilot_allows_is_named():
     f = derive("ardupilot", False, {"TURN_RADIUS": 1.2, "ATC_TURN_MAX_G": 0.05, "ATC_DECEL_MAX": 0.2})
-    out = mismatches(f, v_max=0.8, yaw_rate_max=0.8, accel=0.4)
+    out = mismatches(f, VehicleParams(), accel=0.4)
     assert len(out) == 3
-    assert "no tighter than 1.2 m; the planner's 0.8 rad/s is tighter than that below 0.96 m/s" in out[0][1]
+    long = out[0][1]
+    assert "no tighter than 1.2 m, the planner's model on the spot (its 0.8 rad/s is tighter than 1.2 m" in long
     assert all(len(f"Companion: {short}") <= 50 for short, _ in out)  # one STATUSTEXT each
     ok = derive("ardupilot", False, {"TURN_RADIUS": 0.0, "ATC_TURN_MAX_G": 0.6, "ATC_DECEL_MAX": 1.0})
-    assert mismatches(ok, v_max=0.8, yaw_rate_max=0.8, accel=0.4) == []
+    assert mismatches(ok, VehicleParams(), accel=0.4) == []
+    # a planner whose model turns no tighter than the autopilot's radius is not warned
+    car = derive("ardupilot", False, {"TURN_RADIUS": 0.9})
+    assert mismatches(car, VehicleParams(turn_radius_min=0.9), accel=0.4) == []
+    assert len(mismatches(car, VehicleParams(turn_radius_min=0.5), accel=0.4)) == 1
 
 
 @pytest.mark.parametrize(

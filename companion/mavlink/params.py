@@ -267,12 +267,13 @@ class ParamRead:
         return self._ask(missing, now)
 
 
-def mismatches(facts: VehicleFacts, v_max: float, yaw_rate_max: float, accel: float) -> list[tuple[str, str]]:
-    """Where the planner's limits (``v_max`` m/s, ``yaw_rate_max`` rad/s, braking ``accel`` m/s/s)
-    ask more of the vehicle than the autopilot allows: (short, long) for each, the short one fits
-    a STATUSTEXT beside the "Companion: " prefix (39 characters)."""
+def mismatches(facts: VehicleFacts, vehicle: Any, accel: float) -> list[tuple[str, str]]:
+    """Where the planner's vehicle (``vehicle``: companion.core.config.VehicleParams, its limits
+    and model) and its braking ``accel`` (m/s/s) ask more than the autopilot allows: (short,
+    long) for each; the short one fits a STATUSTEXT beside the "Companion: " prefix."""
     out = []
     vals = facts.values
+    v_max, w_max = float(vehicle.v_max), float(vehicle.yaw_rate_max)
     vmax = vals.get("speed_max_mps")
     if isinstance(vmax, float) and v_max > vmax + 1e-9:
         out.append(
@@ -282,31 +283,35 @@ def mismatches(facts: VehicleFacts, v_max: float, yaw_rate_max: float, accel: fl
             )
         )
     wmax = vals.get("yaw_rate_max_rps")
-    if isinstance(wmax, float) and yaw_rate_max > wmax + 1e-9:
+    if isinstance(wmax, float) and w_max > wmax + 1e-9:
         out.append(
             (
-                f"yaw rate {yaw_rate_max:g} > autopilot's {wmax:.2g} rad/s",
-                f"the planner's yaw rate {yaw_rate_max:g} rad/s is above the autopilot's {wmax:.3g} rad/s",
+                f"yaw rate {w_max:g} > autopilot's {wmax:.2g} rad/s",
+                f"the planner's yaw rate {w_max:g} rad/s is above the autopilot's {wmax:.3g} rad/s",
             )
         )
     r = vals.get("turn_radius_m")
-    if isinstance(r, float) and r > 0.0 and yaw_rate_max > 0.0:
-        # the planner's unicycle turns at up to yaw_rate_max at any speed, in place included
+    r_model = float(getattr(vehicle, "turn_radius_min", 0.0))
+    if isinstance(r, float) and r > 0.0 and w_max > 0.0 and r_model < r - 1e-6:
+        # the planner's model turns at up to yaw_rate_max, limited only by its own turn_radius_min
         out.append(
             (
                 f"turn radius {r:.2g} m: plans turn tighter",
-                f"this vehicle turns no tighter than {r:.3g} m; the planner's {yaw_rate_max:g} rad/s is tighter "
-                f"than that below {yaw_rate_max * r:.2f} m/s and it plans turns in place: the vehicle turns "
-                "wider than planned",
+                f"this vehicle turns no tighter than {r:.3g} m, the planner's model "
+                + (f"{r_model:.3g} m" if r_model > 0 else "on the spot")
+                + f" (its {w_max:g} rad/s is tighter than {r:.3g} m below {w_max * r:.2f} m/s): the vehicle turns "
+                "wider than planned (give the model: [vehicle] turn_radius_min in --config)",
             )
         )
     lat = vals.get("lat_accel_max_mps2")
-    if isinstance(lat, float) and v_max * yaw_rate_max > lat + 1e-9:
+    lat_model = float(getattr(vehicle, "lateral_accel_max", 0.0)) or v_max * w_max
+    if isinstance(lat, float) and min(lat_model, v_max * w_max) > lat + 1e-9:
+        worst = min(lat_model, v_max * w_max)
         out.append(
             (
-                f"turns {v_max * yaw_rate_max:.2f} m/s/s > autopilot's {lat:.2g}",
-                f"{v_max:g} m/s at {yaw_rate_max:g} rad/s is {v_max * yaw_rate_max:.2f} m/s/s sideways, above the "
-                f"autopilot's {lat:.3g}: the vehicle turns wider than planned",
+                f"turns {worst:.2f} m/s/s > autopilot's {lat:.2g}",
+                f"the planner turns at up to {worst:.2f} m/s/s sideways, above the autopilot's {lat:.3g}: "
+                "the vehicle turns wider than planned",
             )
         )
     dec = vals.get("decel_max_mps2")

@@ -1276,7 +1276,7 @@ class CompanionService:
         if v is None:
             return
         u_sp = getattr(getattr(getattr(self.controller, "params", None), "planner", None), "u_sp", v.accel_max)
-        for short, long in mismatches(facts, float(v.v_max), float(v.yaw_rate_max), float(u_sp)):
+        for short, long in mismatches(facts, v, float(u_sp)):
             self._say(long)
             self._announce(mavlink2.MAV_SEVERITY_WARNING, short, now)
 
