@@ -77,8 +77,8 @@ Identities (``VehicleLinkConfig.autopilot`` / ``vehicle_type``, ``companion sim 
   Setpoints' vz (NED, down positive) is the climb command, clipped to +-``climb_max``.
 - px4 (rover or copter): HEARTBEAT autopilot MAV_AUTOPILOT_PX4, custom_mode = (main << 16) |
   (sub << 24); boots in AUTO.LOITER; DO_SET_MODE takes the main mode in param2 and the sub mode
-  in param3. OFFBOARD is refused (MAV_RESULT_TEMPORARILY_REJECTED and a STATUSTEXT) unless
-  setpoints have been streaming at more than 2 Hz for more than 1 s (PX4's "proof of life"); in
+  in param3. OFFBOARD is refused (MAV_RESULT_TEMPORARILY_REJECTED and a STATUSTEXT) unless a
+  setpoint came within COM_OF_LOSS_T (1 s), as PX4's commander checks (OffboardChecks); in
   OFFBOARD, no setpoint for COM_OF_LOSS_T (1 s) -> failsafe to AUTO.LOITER (hold). Copters:
   MAV_CMD_NAV_TAKEOFF when armed on the ground -> AUTO.TAKEOFF to param7 - home altitude (AMSL) or,
   with param7 NaN, MIS_TAKEOFF_ALT; at the altitude AUTO.LOITER. MAV_CMD_NAV_LAND -> AUTO.LAND.

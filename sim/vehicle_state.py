@@ -179,14 +179,15 @@ class VehicleState:
         return self.personality.hold_mode
 
     def proof_of_life(self, now_ms: int) -> bool:
-        """PX4: setpoints have been streaming above 2 Hz for more than 1 s up to ``now_ms``."""
-        if self._stream_start_ms is None or self._stream_last_ms is None:
+        """PX4's check before OFFBOARD (commander's OffboardChecks): a usable setpoint received
+        within COM_OF_LOSS_T of ``now_ms`` (the built-in vehicle always has the local position and
+        velocity a velocity setpoint needs). One setpoint is enough, as MAVSDK's usual sequence
+        sends (``set_velocity_body`` then ``offboard.start()``); the docs' "more than a second" of
+        streaming is what a careful client does (the service streams ``proof_of_life_s``)."""
+        if self._stream_last_ms is None:
             return False
-        gap_ms = 1000.0 / mc.PX4_OFFBOARD_MIN_RATE_HZ
-        return (
-            now_ms - self._stream_last_ms <= gap_ms
-            and self._stream_last_ms - self._stream_start_ms > mc.PX4_OFFBOARD_PROOF_S * 1000.0
-        )
+        loss_ms = self.params.get("COM_OF_LOSS_T", mc.PX4_COM_OF_LOSS_T_S) * 1000.0
+        return now_ms - self._stream_last_ms <= loss_ms
 
     def flyable(self, mode: int) -> bool:
         return self.personality.flyable(mode)

@@ -221,14 +221,14 @@ def test_px4_offboard_needs_proof_of_life_and_drops_out_on_loss(vehicle_type):
     # no setpoint stream: OFFBOARD refused (PX4's proof of life)
     assert c.cmd(m2.MAV_CMD_DO_SET_MODE, 1, 6, 0) == m2.MAV_RESULT_TEMPORARILY_REJECTED
     assert c.link.counters.offboard_refused == 1 and c.link.mode == mc.PX4_MODE_LOITER
-    # a stream for 0.8 s is not enough; > 1 s at 10 Hz is
-    for _ in range(8):
-        c.setpoint()
+    # PX4's OffboardChecks: a setpoint older than COM_OF_LOSS_T (1 s) is not enough, one within it is
+    c.setpoint()
+    for _ in range(11):
         c.period()
     assert c.cmd(m2.MAV_CMD_DO_SET_MODE, 1, 6, 0) == m2.MAV_RESULT_TEMPORARILY_REJECTED
-    for _ in range(5):
-        c.setpoint()
-        c.period()
+    assert c.link.counters.offboard_refused == 2
+    c.setpoint()
+    c.period()
     assert c.cmd(m2.MAV_CMD_DO_SET_MODE, 1, 6, 0) == m2.MAV_RESULT_ACCEPTED
     assert c.link.engaged and c.link.mode_name == "OFFBOARD"
     c.setpoint(0.5)
@@ -241,15 +241,9 @@ def test_px4_offboard_needs_proof_of_life_and_drops_out_on_loss(vehicle_type):
         c.period()
     assert c.link.mode == mc.PX4_MODE_LOITER and c.link.counters.offboard_lost == 1
     assert c.link.command(c.now) == (0.0, 0.0)
-    # a gap longer than 0.5 s (below 2 Hz) restarts the proof: 0.6 s, a 0.7 s pause, 0.6 s -> refused
-    for k in range(19):
-        if not 6 <= k < 13:
-            c.setpoint()
-        c.period()
+    # after the loss the same rule: the last setpoint is 1.2 s old -> refused; a fresh one -> accepted
     assert c.cmd(m2.MAV_CMD_DO_SET_MODE, 1, 6, 0) == m2.MAV_RESULT_TEMPORARILY_REJECTED
-    for _ in range(6):
-        c.setpoint()
-        c.period()
+    c.setpoint()
     assert c.cmd(m2.MAV_CMD_DO_SET_MODE, 1, 6, 0) == m2.MAV_RESULT_ACCEPTED
 
 

@@ -43,16 +43,6 @@ def wait(pred, t=10.0):
         time.sleep(0.05)
     return False
 out["mode_hold"] = wait(lambda: tel.flight_mode() == FlightMode.HOLD)  # AUTO.LOITER
-out["early_offboard"] = None
-try:  # no setpoint stream yet: PX4 refuses OFFBOARD
-    off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
-    off.start(); out["early_offboard"] = "ok"
-except Exception as e:
-    out["early_offboard"] = type(e).__name__
-try:
-    off.stop()
-except Exception:
-    pass
 try:
     act.set_takeoff_altitude(3.0); out["set_alt"] = "ok"
 except Exception as e:
@@ -69,8 +59,8 @@ out["mode_takeoff"] = wait(lambda: tel.flight_mode() == FlightMode.TAKEOFF, 5.0)
 out["climbed"] = wait(lambda: tel.position().relative_altitude_m > 2.9 and tel.flight_mode() == FlightMode.HOLD, 15.0)
 out["in_air"] = wait(lambda: tel.in_air(), 5.0)
 out["alt_takeoff"] = tel.position().relative_altitude_m
-off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))  # MAVSDK streams it at 20 Hz from now on
-time.sleep(1.5)  # PX4's proof of life: > 1 s of setpoints before the switch
+# MAVSDK's usual sequence: one setpoint, then start at once (PX4 needs one within COM_OF_LOSS_T)
+off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
 try:
     off.start(); out["offboard_start"] = "ok"
 except Exception as e:
@@ -118,13 +108,13 @@ def test_mavsdk_flies_the_px4_identity(tmp_path):
         c = sitl.counters
         start = sitl.world.start
     assert out["discovered"] and out["mode_hold"], out
-    assert out["early_offboard"] != "ok" and c["offboard_refused"] >= 1, out  # no stream, no OFFBOARD
+    assert c["offboard_refused"] == 0, out  # MAVSDK's sequence is accepted the first time
     assert out["set_alt"] == "ok" and out["arm"] == "ok" and out["takeoff"] == "ok", out
     assert out["mode_takeoff"] and out["climbed"] and out["in_air"], out
     assert out["alt_takeoff"] == pytest.approx(3.0, abs=0.05)  # MIS_TAKEOFF_ALT, set by MAVSDK
     assert out["offboard_start"] == "ok" and out["mode_offboard"], out
     assert math.hypot(*out["vel"]) == pytest.approx(0.6, abs=0.05)
-    assert out["alt_flying"] == pytest.approx(3.0, abs=0.05)
+    assert out["alt_flying"] == pytest.approx(3.0, abs=0.05)  # at a steady altitude
     assert tr.v == pytest.approx(0.6, abs=1e-5) and tr.altitude == pytest.approx(3.0, abs=0.05)
     assert math.remainder(tr.theta - start.theta, 2 * math.pi) > 0.3  # yawspeed -20 deg/s NED: left
     assert c["takeoffs"] == 1 and c["setpoints_accepted"] > 10 and c["setpoints_bad_mask"] == 0
