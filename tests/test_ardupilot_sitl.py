@@ -64,7 +64,7 @@ def test_setup_from_env_gives_a_reason_when_a_binary_is_missing(tmp_path):
     assert setup.model == "rover" and setup.defaults == (str(parm),) and setup.speedup == 2.0
 
 
-def test_ardupilot_skid_rover_without_its_output_mapping_is_caught_as_a_runaway(tmp_path):
+def test_ardupilot_skid_rover_without_its_output_mapping_is_caught_as_not_following(tmp_path):
     """ArduPilot's skid Rover model with rover.parm alone (SERVO1/3 still steering and throttle, not
     ThrottleLeft/Right): it drives much faster than commanded. The service says so and hands it back
     to HOLD before it reaches the wall."""
@@ -74,10 +74,11 @@ def test_ardupilot_skid_rover_without_its_output_mapping_is_caught_as_a_runaway(
     lap = ardupilot.run_lap(setup, tmp_path, service_args, 120.0)
     truth = lap.truth
     print("attach truth:", json.dumps(truth))
-    lines = [ln for ln in lap.service_log.splitlines() if "runaway" in ln or "vehicle parameters" in ln]
+    lines = [ln for ln in lap.service_log.splitlines() if "not following" in ln or "vehicle parameters" in ln]
     print("\n".join(lines))
     msg = f"truth {truth}\nservice: {lap.service_log[-3000:]}"
-    assert any("runaway:" in ln for ln in lines), msg
-    assert "handing back: HOLD (runaway)" in lap.service_log, msg
+    assert any("vehicle not following:" in ln for ln in lines), msg
+    assert "handing back: HOLD (vehicle not following)" in lap.service_log, msg
+    assert "control handed back (HOLD)" in lap.service_log, msg
     assert "skid_steer False (autopilot SERVOn_FUNCTION)" in lap.service_log, msg
     assert truth is not None and truth["collisions"] == 0 and truth["min_clearance"] >= D0, msg

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-from companion.mavlink.follow import FenceStop, Follow, LapCounter, Runaway
+from companion.mavlink.follow import FenceStop, Follow, LapCounter, NotFollowing
 
 
 def test_one_turn_of_the_heading_is_one_lap_and_a_turn_back_cancels_it():
@@ -65,7 +65,7 @@ def test_free_of_the_fence_or_an_unknown_speed_is_not_a_stop():
     assert not any(_stand(fs, [float("nan")] * 30))
 
 
-def _drive(rw: Runaway, speeds: list[float], cmds: list[float], turn: float = 0.0, w_cmd: float = 0.0):
+def _drive(rw: NotFollowing, speeds: list[float], cmds: list[float], turn: float = 0.0, w_cmd: float = 0.0):
     """Straight east at ``speeds`` (heading turning at ``turn`` rad/s), 10 Hz, commanded ``cmds``."""
     x, th, out = 0.0, 0.0, []
     for k, (v, c) in enumerate(zip(speeds, cmds)):
@@ -75,21 +75,21 @@ def _drive(rw: Runaway, speeds: list[float], cmds: list[float], turn: float = 0.
     return out
 
 
-def test_a_vehicle_four_times_faster_than_commanded_is_a_runaway_once_the_window_is_ours():
-    rw = Runaway(v_limit=0.8, hold_s=1.0, margin_mps=0.5)
+def test_a_vehicle_four_times_faster_than_commanded_is_not_following_once_the_window_is_ours():
+    rw = NotFollowing(v_limit=0.8, hold_s=1.0, margin_mps=0.5)
     out = _drive(rw, [2.09] * 25, [0.52] * 25)  # ArduPilot's skid Rover without its output mapping
     assert out.index(True) == 20 and rw.what == "speed"  # 2 s: the window of commands is the engagement's
     assert math.isclose(rw.speed, 2.09) and rw.commanded == 0.52
 
 
-def test_a_vehicle_spinning_in_place_against_a_gentle_turn_is_a_runaway():
-    rw = Runaway(v_limit=0.8, hold_s=1.0, margin_rps=1.0)
+def test_a_vehicle_spinning_in_place_against_a_gentle_turn_is_not_following():
+    rw = NotFollowing(v_limit=0.8, hold_s=1.0, margin_rps=1.0)
     out = _drive(rw, [0.0] * 30, [0.04] * 30, turn=6.0, w_cmd=0.8)  # spins through +-pi many times
     assert out.index(True) == 20 and rw.what == "turn" and math.isclose(rw.turn_rate, 6.0, rel_tol=1e-6)
 
 
-def test_lag_braking_a_pose_glitch_and_a_moment_of_overshoot_are_not_a_runaway():
-    rw = Runaway(v_limit=0.8, hold_s=1.0, margin_mps=0.5)
+def test_lag_braking_a_pose_glitch_and_a_moment_of_overshoot_are_not_flagged():
+    rw = NotFollowing(v_limit=0.8, hold_s=1.0, margin_mps=0.5)
     # commanded 0.8 then 0: the vehicle brakes over 1.5 s (the command is still in the 2 s window)
     meas = [max(0.8 - 0.05 * k, 0.0) for k in range(40)]
     assert not any(_drive(rw, meas, [0.8] + [0.0] * 39))
@@ -108,6 +108,6 @@ def test_lag_braking_a_pose_glitch_and_a_moment_of_overshoot_are_not_a_runaway()
     assert not any(rw.step(k * 0.1, float("nan"), 0.0, 0.0, 0.1, 0.0) for k in range(20))
 
 
-def test_faster_than_the_planner_s_v_max_is_a_runaway_even_when_commanded():
-    rw = Runaway(v_limit=0.8, hold_s=0.5, margin_mps=0.5)
+def test_faster_than_the_planner_s_v_max_is_not_following_even_when_commanded():
+    rw = NotFollowing(v_limit=0.8, hold_s=0.5, margin_mps=0.5)
     assert any(_drive(rw, [1.4] * 30, [1.2] * 30))  # 1.4 < 1.2 + 0.5, but > 0.8 + 0.5

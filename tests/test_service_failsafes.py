@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+import pytest
 from pymavlink.dialects.v20 import common as m2
 from test_service_support import Rig, command, gcs
 
@@ -144,3 +146,58 @@ def test_other_systems_on_the_link_do_not_change_what_the_service_does():
         finally:
             spoof.close()
             same_sys.close()
+
+
+class _Push:
+    """A disturbance (sim.world.Disturbance) that moves the vehicle east at ``speed`` m/s whatever it
+    is commanded: a stand-in for a vehicle that does not follow (motor outputs mapped wrong)."""
+
+    def __init__(self, speed: float):
+        self.speed = speed
+
+    def velocities(self, n: int, dt: float) -> np.ndarray:
+        return np.tile([self.speed, 0.0], (n, 1))
+
+
+def _pushed_rig(model: str, vehicle_type: str, speed: float) -> Rig:
+    from sim.scenarios import get_scenario
+    from sim.sensor import SensorParams
+    from sim.vehicle_models import get_model
+    from sim.world import World
+
+    vehicle = get_model(model)
+    # "simple": the wall is west of the start, the push east takes the vehicle away from it
+    world = World(get_scenario("simple"), vehicle, SensorParams(noise_bound=0.1), 1, disturbance=_Push(speed))
+    return Rig(scenario="simple", sitl_kw=dict(world=world, vehicle=vehicle, vehicle_type=vehicle_type))
+
+
+@pytest.mark.parametrize(
+    ("model", "vehicle_type", "hold"), [("rover-skid", "rover", "HOLD"), ("quad", "copter", "LOITER")]
+)
+def test_a_vehicle_pushed_faster_than_commanded_is_reported_not_following_and_handed_back(model, vehicle_type, hold):
+    """vehicle_not_following: reported (console, STATUSTEXT, status failsafe), handed back to the
+    hold mode; a rover still moving 3 s later is disarmed, a copter never."""
+    with _pushed_rig(model, vehicle_type, 1.2) as rig:
+        rig.wait(lambda: rig.service.stats.not_following == 1, 90, "vehicle_not_following")
+        assert rig.service._state()["failsafe"] == "vehicle_not_following"
+        rig.wait(lambda: rig.sitl.mode == hold, 30, f"the hand-back to {hold}")
+        if vehicle_type == "rover":
+            rig.wait(lambda: not rig.sitl.armed, 60, "the disarm of a rover still moving")
+        else:
+            rig.wait_sim(rig.sitl.time_s + 6.0)
+        lines = list(rig.lines)
+        truth = rig.sitl.truth()
+        armed = rig.sitl.armed
+    assert any("vehicle not following: moving at" in ln for ln in lines), lines[-10:]
+    if vehicle_type == "rover":
+        assert any("still moving" in ln and "disarming" in ln for ln in lines), lines[-10:]
+    else:
+        assert armed and not any("disarming" in ln for ln in lines)
+    assert truth.collisions == 0 and truth.min_clearance >= 0.3
+
+
+def test_a_vehicle_that_follows_is_never_flagged():
+    with Rig(scenario="simple") as rig:
+        rig.engaged_and_moving()
+        rig.wait_sim(40.0, timeout=120.0)
+    assert rig.service.stats.not_following == 0 and rig.sitl.armed

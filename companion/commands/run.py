@@ -266,8 +266,8 @@ def add_operation_arguments(p: argparse.ArgumentParser) -> None:
         + ", ".join(f for f, _ in FACTS),
     )
     p.add_argument(
-        "--no-runaway-check",
-        dest="runaway_check",
+        "--no-following-check",
+        dest="following_check",
         action="store_false",
         help="do not hand back a vehicle that moves or turns much faster than commanded",
     )
@@ -399,7 +399,7 @@ def service_config(args, *, target_system: int, vehicle: str, engage: bool) -> S
         latency_margin=bool(getattr(args, "latency_margin", True)),
         read_params=bool(getattr(args, "read_params", True)),
         vehicle_limits=vehicle_limits(getattr(args, "vehicle_limit", [])),
-        runaway_check=bool(getattr(args, "runaway_check", True)),
+        following_check=bool(getattr(args, "following_check", True)),
     )
 
 

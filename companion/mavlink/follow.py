@@ -19,7 +19,7 @@ the fence. A step above ``rest_mps`` starts the count again: a vehicle that stoo
 rolled on, as ArduRover does when its speed controller overshoots into reverse and back, has not
 stopped.
 
-Runaway (:class:`Runaway`): the vehicle moves much faster than it was commanded for a second.
+NotFollowing (:class:`NotFollowing`): the vehicle moves much faster than it was commanded for a second.
 """
 
 from __future__ import annotations
@@ -152,7 +152,7 @@ class FenceStop:
         return t - self._since >= self.stop_s
 
 
-class Runaway:
+class NotFollowing:
     """Detects a vehicle that does not do what it is commanded, measured over the last ``hold_s``
     seconds of the vehicle's clock (so one odometry glitch is spread over the window): a ground
     speed above the fastest setpoint of the last ``window_s`` by more than ``margin_mps`` (or above
@@ -160,7 +160,7 @@ class Runaway:
     more than ``margin_rps``. What it catches: motor outputs mapped wrong, a speed controller tuned
     for another vehicle, a vehicle pushed along (ArduPilot's skid Rover without its SERVOn_FUNCTION
     mapping spins in place at several rad/s, or drives at 2.09 m/s against 0.52 commanded). The
-    command window covers the autopilot's lag: braking from a higher command is not a runaway while
+    command window covers the autopilot's lag: braking from a higher command is not flagged while
     that command is in the window; for the same reason nothing is judged in the first ``window_s``
     of an engagement (the vehicle arrives at the speed another controller gave it: a mission's
     waypoint speed at a hand-over)."""
@@ -184,7 +184,7 @@ class Runaway:
         self.turn_rate = 0.0
         self.commanded = 0.0  # the fastest commanded in the window: speed, turn rate
         self.commanded_turn = 0.0
-        self.what = ""  # "speed" | "turn" once a runaway
+        self.what = ""  # "speed" | "turn" once flagged
         self._t0: float | None = None  # the engagement's first step
 
     def reset(self) -> None:

@@ -52,6 +52,7 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -61,7 +62,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from companion.core.types import Measurement, Pose
 from companion.mavlink import profiles
 from companion.mavlink.engagement import ENGAGED_STATES, Engagement, Event, State
-from companion.mavlink.follow import ON_COMPLETE, FenceStop, Follow, Runaway
+from companion.mavlink.follow import ON_COMPLETE, FenceStop, Follow, NotFollowing
 from companion.mavlink.link import (
     MSG_ATTITUDE,
     MSG_DISTANCE_SENSOR,
@@ -138,12 +139,14 @@ class ServiceConfig:
     # checked against the planner's; ``vehicle_limits`` (the [vehicle] section's facts) wins over them
     read_params: bool = True
     # a vehicle much faster than commanded for a second is handed back to its hold mode
-    # (companion.mavlink.follow.Runaway); the margin in m/s
-    runaway_check: bool = True
-    runaway_margin_mps: float = 0.5
+    # (companion.mavlink.follow.NotFollowing); the margin in m/s
+    following_check: bool = True
+    following_margin_mps: float = 0.5
     vehicle_limits: dict[str, float | bool] = field(default_factory=dict)
 
 
+NOT_FOLLOWING_DISARM_S = 3.0  # vehicle s after a vehicle_not_following hand-back before a rover is disarmed
+FORCE_DISARM = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even while moving (ArduPilot, PX4)
 LATENCY_MIN_SAMPLES = 20  # setpoints before the measured delay enters the planner's margin
 LATENCY_EVERY = 10  # setpoints between updates of it
 
@@ -169,7 +172,7 @@ class ServiceStats:
     rss_mb_end: float | None = None  # ... when the service stopped
     pauses: int = 0
     fence_stops: int = 0
-    runaways: int = 0
+    not_following: int = 0
     laps_done: int = 0  # whole laps counted (companion.mavlink.follow.LapCounter), every engagement
     handbacks: int = 0
     statustexts: int = 0
@@ -289,7 +292,11 @@ class CompanionService:
         self.fence_stop = FenceStop(config.fence_stop_s)
         self.vehicle_params = VehicleParamWatch(self.link, config.vehicle_limits)
         v_lim = getattr(self._planner_vehicle(), "v_max", math.inf)
-        self.runaway = Runaway(float(v_lim), margin_mps=config.runaway_margin_mps)
+        self.following_watch = NotFollowing(float(v_lim), margin_mps=config.following_margin_mps)
+        # vehicle_not_following: since when (vehicle s) it was handed back, its poses since, disarmed?
+        self._nf_since: float | None = None
+        self._nf_poses: deque[tuple[float, float, float]] = deque(maxlen=64)
+        self._nf_disarm_sent = False
         self.fence_zones: Any = None  # companion.core.fence.FenceZones in the map frame, or None
         self.fence_version = 0
         self.fence_state = "reading" if config.fence else "off"
@@ -800,14 +807,17 @@ class CompanionService:
             self._hold_alt = self.config.altitude_m
         self.follow.start()
         self.fence_stop.reset()
-        self.runaway.reset()
+        self.following_watch.reset()
+        self._nf_since = None
 
     def _after_step(self, meas: Measurement, pose: Any, result: Any, now: float) -> None:
         """A control step's bookkeeping: laps, completion, the stop at the fence."""
         if self.engagement.state is not State.COMMANDING:
             return
-        if self.config.runaway_check and self.runaway.step(meas.t, pose.x, pose.y, pose.theta, *self._last_setpoint):
-            self._runaway(now)
+        if self.config.following_check and self.following_watch.step(
+            meas.t, pose.x, pose.y, pose.theta, *self._last_setpoint
+        ):
+            self._not_following(now)
             return
         rep = self.follow.step(meas.t, pose.theta)
         if rep.lap_done:
@@ -825,25 +835,50 @@ class CompanionService:
             self._announce(mavlink2.MAV_SEVERITY_NOTICE, f"follow complete: {rep.complete}", now)
             self._finish("complete", now)
 
-    def _runaway(self, now: float) -> None:
-        """The vehicle does not do what it is commanded: stop commanding, hand it back to its hold
-        mode (HOLD, LOITER, AUTO.LOITER), and say so at CRITICAL."""
-        rw = self.runaway
-        self.stats.runaways += 1
+    def _not_following(self, now: float) -> None:
+        """vehicle_not_following: the vehicle does not do what it is commanded. Stop commanding and
+        hand it back to its hold mode (Rover HOLD, Copter LOITER, PX4 AUTO.LOITER), said at CRITICAL;
+        a rover still moving 3 s later is disarmed (never a copter: not in the air)."""
+        rw = self.following_watch
+        self.stats.not_following += 1
         if rw.what == "turn":
-            got, cmd, unit, short = rw.turn_rate, rw.commanded_turn, "rad/s", "turns"
+            got, cmd, unit = rw.turn_rate, rw.commanded_turn, "rad/s"
         else:
-            got, cmd, unit, short = rw.speed, rw.commanded, "m/s", "drives"
+            got, cmd, unit = rw.speed, rw.commanded, "m/s"
         self._say(
-            f"runaway: {'turning' if rw.what == 'turn' else 'moving'} at {got:.2f} {unit} over {rw.hold_s:g} s "
-            f"against at most {cmd:.2f} {unit} commanded (motor outputs, the autopilot's tuning?): "
-            "handing back to the hold mode"
+            f"vehicle not following: {'turning' if rw.what == 'turn' else 'moving'} at {got:.2f} {unit} over "
+            f"{rw.hold_s:g} s against at most {cmd:.2f} {unit} commanded (motor outputs, the autopilot's "
+            "tuning?): handing back to the hold mode"
         )
-        self._announce(mavlink2.MAV_SEVERITY_CRITICAL, f"runaway: {short} {got:.1f}, cmd {cmd:.1f} {unit}", now)
-        self._handback = "HOLD (runaway)"
+        self._announce(mavlink2.MAV_SEVERITY_CRITICAL, f"vehicle_not_following {got:.1f} vs {cmd:.1f} {unit}", now)
+        pose = self._last_pose
+        self._nf_since = pose.t if pose is not None else 0.0
+        self._nf_poses.clear()
+        self._nf_disarm_sent = False
+        self._handback = "HOLD (vehicle not following)"
         self.stats.handbacks += 1
         self._handback_tries = 0
         self._transition(Event.HAND_BACK, now)
+        self._send_handback(now)
+
+    def _watch_not_following(self, pose: Pose, now: float) -> None:
+        """After a vehicle_not_following hand-back: a rover still faster than the following margin over
+        the last second, 3 s after it, is disarmed (forced, as it is moving); said at CRITICAL."""
+        prof = self.link.profile
+        self._nf_poses.append((pose.t, pose.x, pose.y))
+        if self._nf_disarm_sent or prof is None or prof.multicopter or not self.link.armed:
+            return
+        assert self._nf_since is not None
+        if pose.t - self._nf_since < NOT_FOLLOWING_DISARM_S:
+            return
+        old = next((p for p in reversed(self._nf_poses) if p[0] <= pose.t - 1.0), None)
+        if old is None:
+            return
+        speed = math.hypot(pose.x - old[1], pose.y - old[2]) / max(pose.t - old[0], 1e-6)
+        if speed > self.config.following_margin_mps:
+            self._nf_disarm_sent = True
+            self._announce(mavlink2.MAV_SEVERITY_CRITICAL, f"still moving {speed:.1f} m/s in hold: disarming", now)
+            self._write(self.link.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_DISARM))
 
     def _finish(self, why: str, now: float) -> None:
         """The follow is over (``why``: "complete" or "fence"): --on-complete decides what next."""
@@ -1082,17 +1117,22 @@ class CompanionService:
             if self._last_pose is not None:
                 self.stats.odometer_m += math.hypot(pose.x - self._last_pose.x, pose.y - self._last_pose.y)
             self._last_pose = pose
+            if self._nf_since is not None:
+                self._watch_not_following(pose, now)
 
     def _state(self) -> dict[str, Any]:
         e = self.engagement
         fence_stop = e.state is State.HOLDING and self._hold_reason == "fence"
+        failsafe = "fence_stop" if fence_stop else e.failsafe
+        if self._nf_since is not None:
+            failsafe = "vehicle_not_following"
         return {
             "mode": self.link.mode_name,
             "armed": self.link.armed,
             "commanding": e.state in ENGAGED_STATES,
             "link": "lost" if e.state is State.LINK_LOST else ("ok" if self.link.vehicle_seen else "unknown"),
             "sensor": {"no_pose": "stale"}.get(self.sensor, self.sensor),
-            "failsafe": "fence_stop" if fence_stop else e.failsafe,
+            "failsafe": failsafe,
             "mission": self.mission_state(),
             "fence": self.fence_status(),
             "paused": e.state is State.PAUSED,
@@ -1390,7 +1430,7 @@ class CompanionService:
             "log_dropped": self.log_dropped(),
             "pauses": st.pauses,
             "fence_stops": st.fence_stops,
-            "runaways": st.runaways,
+            "not_following": st.not_following,
             "laps_done": st.laps_done,
             "handbacks": st.handbacks,
             "statustexts": st.statustexts,
