@@ -29,6 +29,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "many seeded episodes in parallel, on local cores or a Dask cluster; parameter sweeps",
     ),
     "identify": ("companion.commands.identify", "fit the vehicle's response (delays, lags, limits) from a log"),
+    "response": (
+        "companion.commands.response",
+        "the same command sequence flown by ArduPilot's SITL and the built-in model, fitted and drawn side by side",
+    ),
     "report": (
         "companion.commands.report",
         "run the measurement suite and write logs/results/RESULTS.md (--quick: a reduced suite)",

@@ -102,6 +102,34 @@ def setup_from_env(vehicle: str, environ: dict[str, str] | None = None) -> Setup
     return Setup(vehicle=vehicle, binary=binary, model=model, defaults=tuple(files), speedup=speedup)
 
 
+#: the response comparison's vehicles: the built-in SITL's model name -> (the vehicle of
+#: :data:`VEHICLES` whose binary and defaults it uses, parameter files added beside those defaults)
+RESPONSE_MODELS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "rover": ("rover", ()),
+    "rover-skid": ("rover", ("rover-skid.parm",)),  # SERVO1/3 as ThrottleLeft/Right
+    "quad": ("copter", ()),
+}
+
+
+def response_setup(model: str, environ: dict[str, str] | None = None) -> Setup | str:
+    """The :class:`Setup` that flies ArduPilot's SITL model of the built-in ``model`` (a key of
+    :data:`RESPONSE_MODELS`): its ``--model`` is the same name, ``rover-skid`` adds
+    ``rover-skid.parm`` from the directory of the rover's defaults. Or the reason it cannot run."""
+    if model not in RESPONSE_MODELS:
+        return f"no ArduPilot SITL model for {model!r} (known: {', '.join(RESPONSE_MODELS)})"
+    vehicle, added = RESPONSE_MODELS[model]
+    setup = setup_from_env(vehicle, environ)
+    if isinstance(setup, str):
+        return setup
+    files = list(setup.defaults)
+    for name in added:
+        f = Path(files[0]).parent / name
+        if not f.is_file():
+            return f"parameter file {f} not found (ArduPilot's default_params/{name}, beside {Path(files[0]).name})"
+        files.append(str(f))
+    return Setup(vehicle=vehicle, binary=setup.binary, model=model, defaults=tuple(files), speedup=setup.speedup)
+
+
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

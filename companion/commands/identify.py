@@ -489,41 +489,74 @@ def plot(fit: Any, log: dict[str, Any], out: str | Path) -> None:
 # --- flying ----------------------------------------------------------------------------------
 
 
-def fly(args: argparse.Namespace) -> Path:
-    """Fly the response test on ``args.fly`` and return the recording's path."""
+def fly_response_test(
+    url: str,
+    log_dir: str | Path,
+    name: str = "v1",
+    *,
+    sysid: int = 1,
+    altitude_m: float = 3.0,
+    reverse: float | None = None,
+    odometry_hz: float = 50.0,
+    extra_params: tuple[str, ...] = (),
+    max_wall_s: float | None = None,
+    recording_meta: dict[str, Any] | None = None,
+    console: Any = print,
+) -> tuple[Path, Any]:
+    """Fly the response test (sim/response_test.py, :func:`default_sequence`) on the vehicle at
+    ``url`` and record it in ``log_dir``; returns the recording's path and the driver
+    (``outcome``, ``setpoints``, ``params``). ``recording_meta`` is added to the recording's
+    metadata. Raises UsageError when nothing was flown."""
     from companion.cli import UsageError
     from companion.mavlink.link import LinkConfig
     from companion.mavlink.transport import Transport
     from companion.telemetry.recorder import Recorder, log_path
     from sim.response_test import ResponseTestConfig, default_sequence, run_response_test
 
-    seq = default_sequence(reverse=args.reverse)
     config = ResponseTestConfig(
-        link=LinkConfig(target_system=args.sysid),
-        sequence=seq,
-        odometry_hz=args.odometry_hz,
-        altitude_m=args.altitude,
-        extra_params=tuple(args.param),
-        vehicle=args.name,
+        link=LinkConfig(target_system=sysid),
+        sequence=default_sequence(reverse=reverse),
+        odometry_hz=odometry_hz,
+        altitude_m=altitude_m,
+        extra_params=tuple(extra_params),
+        vehicle=name,
     )
-    path = log_path(args.log_dir, args.name, prefix="response")
+    path = log_path(log_dir, name, prefix="response")
     holder: dict[str, Any] = {}
 
     def open_recorder(meta: dict[str, Any]) -> Any:
-        holder["rec"] = Recorder(path, args.name, {**meta, "argv": sys.argv, "connect": args.fly}).open()
+        holder["rec"] = Recorder(path, name, {**meta, "connect": url, **(recording_meta or {})}).open()
         return holder["rec"]
 
-    transport = Transport(args.fly)
+    transport = Transport(url)
     try:
-        rt = run_response_test(transport, config, open_recorder, max_wall_s=args.max_wall)
+        rt = run_response_test(transport, config, open_recorder, console=console, max_wall_s=max_wall_s)
     finally:
         transport.close()
         rec = holder.get("rec")
         if rec is not None:
             rec.close(end={"closed_by": "service"})
-    print(f"companion identify --fly: {rt.outcome}; {rt.setpoints} setpoints, {rt.poses} poses -> {path}")
+    if console is not None:
+        console(f"companion identify --fly: {rt.outcome}; {rt.setpoints} setpoints, {rt.poses} poses -> {path}")
     if "rec" not in holder or rt.setpoints == 0:
         raise UsageError(f"the response test did not fly ({rt.outcome})")
+    return path, rt
+
+
+def fly(args: argparse.Namespace) -> Path:
+    """Fly the response test on ``args.fly`` and return the recording's path."""
+    path, _ = fly_response_test(
+        args.fly,
+        args.log_dir,
+        args.name,
+        sysid=args.sysid,
+        altitude_m=args.altitude,
+        reverse=args.reverse,
+        odometry_hz=args.odometry_hz,
+        extra_params=tuple(args.param),
+        max_wall_s=args.max_wall,
+        recording_meta={"argv": sys.argv},
+    )
     return path
 
 

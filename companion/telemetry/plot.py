@@ -65,3 +65,71 @@ def plot_run(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _first_step(t: np.ndarray, u: np.ndarray) -> float | None:
+    """The time of the first change of ``u`` away from 0 (None if it never leaves 0)."""
+    moved = np.flatnonzero(np.abs(u) > 1e-6)
+    return float(t[moved[0]]) if len(moved) else None
+
+
+def plot_response_comparison(path: str | Path, sides: list[dict], title: str = "") -> Path:
+    """Write a PNG of one command sequence flown by several vehicles: speed and yaw rate against
+    time (the command of the first side, the measured response of each), and below them the first
+    speed step and the first yaw-rate step while moving, close up. ``sides``: dicts with ``label``
+    and the arrays ``t`` (s since the first setpoint), ``u_v``, ``y_v``, ``u_w``, ``y_w``, and
+    optionally ``note`` (shown in the legend)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not sides:
+        raise ValueError("no responses to draw")
+    arrays = [{k: np.asarray(s[k], dtype=float) for k in ("t", "u_v", "y_v", "u_w", "y_w")} for s in sides]
+    colors = ["tab:blue", "tab:orange", "tab:green", "tab:red"]
+    fig = plt.figure(figsize=(13, 9.5), constrained_layout=True)
+    gs = fig.add_gridspec(3, 2, height_ratios=[1, 1, 1.1])
+    ax_v = fig.add_subplot(gs[0, :])
+    ax_w = fig.add_subplot(gs[1, :], sharex=ax_v)
+    zoom_v = fig.add_subplot(gs[2, 0])
+    zoom_w = fig.add_subplot(gs[2, 1])
+    ref = arrays[0]
+    # the close-ups: the first speed step from rest, and the first yaw-rate step while moving
+    t_v = _first_step(ref["t"], ref["u_v"])
+    moving_turn = np.abs(ref["u_v"]) > 1e-6
+    t_w = _first_step(ref["t"], np.where(moving_turn, ref["u_w"], 0.0))
+    for axes, key_u, key_y in ((ax_v, "u_v", "y_v"), (ax_w, "u_w", "y_w")):
+        axes.plot(ref["t"], ref[key_u], color="0.35", lw=1.0, drawstyle="steps-post", label="command")
+        for k, (a, s) in enumerate(zip(arrays, sides)):
+            label = "measured, " + s["label"] + (f" ({s['note']})" if s.get("note") else "")
+            axes.plot(a["t"], a[key_y], color=colors[k % len(colors)], lw=0.9, alpha=0.85, label=label)
+        axes.grid(alpha=0.3)
+    ax_v.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=1, fontsize=8, frameon=False)
+    ax_v.set_ylabel("speed along the heading (m/s)")
+    ax_w.set_ylabel("yaw rate, CCW (rad/s)")
+    ax_w.set_xlabel("s since the first setpoint")
+    for axes, t0, key_u, key_y, what, unit in (
+        (zoom_v, t_v, "u_v", "y_v", "the first speed step", "m/s"),
+        (zoom_w, t_w, "u_w", "y_w", "the first yaw-rate step while moving", "rad/s"),
+    ):
+        if t0 is None:
+            axes.set_visible(False)
+            continue
+        lo, hi = t0 - 0.5, t0 + 3.0
+        sel = (ref["t"] >= lo) & (ref["t"] <= hi)
+        axes.plot(ref["t"][sel], ref[key_u][sel], color="0.35", lw=1.2, drawstyle="steps-post", label="command")
+        for k, (a, s) in enumerate(zip(arrays, sides)):
+            m = (a["t"] >= lo) & (a["t"] <= hi)
+            axes.plot(a["t"][m], a[key_y][m], ".-", color=colors[k % len(colors)], lw=1.0, ms=3, label=s["label"])
+        axes.set_title(f"close-up: {what} (t = {t0:.1f} s)", fontsize=10)
+        axes.set_xlabel("s since the first setpoint")
+        axes.set_ylabel(unit)
+        axes.grid(alpha=0.3)
+        axes.legend(loc="lower right", fontsize=8)
+    fig.suptitle(title or "response to the same command sequence", fontsize=11)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
