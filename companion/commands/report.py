@@ -19,6 +19,11 @@ Sections (``--only`` runs some of them; the others keep their last data, so one 
 - ``demo``: ``companion demo --seed N --json --no-zenoh`` and the plot of seed 0.
 - ``ardupilot``: laps against ArduPilot's SITL when ``ARDUPILOT_ROVER`` / ``ARDUPILOT_COPTER``
   are set (``sim/ardupilot.py``); otherwise the section says why it was skipped.
+- ``response``: ``companion response --model M`` for each model of the scale: the response test
+  flown by ArduPilot's SITL model M and by ``companion sim --model M``, both fitted, one figure per
+  model (``response-M.png``, drawn from ``data/response-M.json``). It flies only where
+  ``ARDUPILOT_ROVER`` / ``ARDUPILOT_COPTER`` are set; elsewhere a model keeps its stored comparison
+  (and says so) or says why it was skipped.
 
 Layout of ``--out`` (default ``logs/results/``): ``RESULTS.md``, the figures (``*.png``),
 ``data/<section>.json`` (one per section: provenance and every run's command and JSON),
@@ -90,6 +95,7 @@ class Scale:
     fault_episodes: int
     demo_seeds: tuple[int, ...]
     ardupilot: tuple[str, ...]  # vehicles flown against ArduPilot's SITL ("rover", "copter")
+    response: tuple[str, ...] = ()  # models compared with ArduPilot's SITL ("rover", "rover-skid", "quad")
 
 
 FULL = Scale(
@@ -106,6 +112,7 @@ FULL = Scale(
     fault_episodes=50,
     demo_seeds=(0, 1, 2, 3, 4),
     ardupilot=("rover", "copter"),
+    response=("rover", "rover-skid", "quad"),
 )
 QUICK = Scale(
     name="quick",
@@ -121,6 +128,7 @@ QUICK = Scale(
     fault_episodes=4,
     demo_seeds=(0, 1),
     ardupilot=("rover",),
+    response=("rover",),
 )
 
 
@@ -635,6 +643,63 @@ def section_ardupilot(ctx: Context) -> dict[str, Any]:
     return {"laps": laps}
 
 
+RESPONSE_SPEEDUP = 2.0  # both SITLs' speed-up in the response comparison
+
+
+def response_figure(model: str) -> str:
+    return f"response-{model}.png"
+
+
+def _draw_response(ctx: Context, rec: dict[str, Any]) -> None:
+    """The comparison's figure, from its data file; ``rec["figure"]`` names it when drawn."""
+    from companion.commands.response import plot
+
+    name = response_figure(rec["model"])
+    try:
+        drawn = plot(json.loads((ctx.data / rec["data"]).read_text(encoding="utf-8")), ctx.out / name)
+    except Exception as exc:  # a figure must not lose the section's numbers
+        ctx.log(f"figure {name} failed: {exc}")
+        drawn = False
+    if drawn:
+        rec["figure"] = name
+    else:
+        rec.pop("figure", None)
+        (ctx.out / name).unlink(missing_ok=True)
+
+
+def section_response(ctx: Context) -> dict[str, Any]:
+    from sim import ardupilot
+
+    try:
+        stored = json.loads((ctx.data / "response.json").read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        stored = {}
+    kept = {c["model"]: (c, stored["provenance"]) for c in stored.get("comparisons", []) if c.get("result")}
+    comparisons: list[dict[str, Any]] = []
+    for model in ctx.scale.response:
+        setup = ardupilot.response_setup(model)
+        if isinstance(setup, str):
+            if model in kept:
+                old, prov = kept[model]
+                old_prov = old.get("kept_provenance") or {k: prov[k] for k in ("host", "git", "scale")}
+                comparisons.append({**old, "kept": setup, "kept_provenance": old_prov})
+            else:
+                comparisons.append({"model": model, "skipped": setup})
+            continue
+        data_file = f"response-{model}.json"
+        with tempfile.TemporaryDirectory(prefix=f"companion-response-{model}-") as tmp:
+            argv = ["response", "--model", model, "--speedup", f"{RESPONSE_SPEEDUP:g}", "--log-dir", tmp]
+            argv += ["--data", ctx.rel(ctx.data / data_file)]
+            cmd = Cmd(argv, shown_as={tmp: '"$(mktemp -d)"'}, timeout_s=3600)
+            rec = {"model": model, "data": data_file, **ctx.run([cmd], label=f"response ({model})")[0]}
+        if rec.get("result"):
+            _draw_response(ctx, rec)
+        comparisons.append(rec)
+    if not ctx.scale.response:
+        comparisons.append({"model": "-", "skipped": f"the {ctx.scale.name} scale compares no responses"})
+    return {"speedup": RESPONSE_SPEEDUP, "comparisons": comparisons}
+
+
 RUNNERS: dict[str, Callable[[Context], dict[str, Any]]] = {
     "bench": section_bench,
     "baselines": section_baselines,
@@ -642,6 +707,7 @@ RUNNERS: dict[str, Callable[[Context], dict[str, Any]]] = {
     "campaigns": section_campaigns,
     "demo": section_demo,
     "ardupilot": section_ardupilot,
+    "response": section_response,
 }
 
 
@@ -786,6 +852,10 @@ def redraw_figures(ctx: Context) -> None:
     for name, data in load_sections(ctx.out).items():
         if data is not None and data.get("figure") and name in FIGURES:
             _figure(ctx, *FIGURES[name], dict(data))
+        if name == "response" and data is not None:
+            for rec in data.get("comparisons", []):
+                if rec.get("figure"):
+                    _draw_response(ctx, dict(rec))
 
 
 # ---------------------------------------------------------------------------------------------

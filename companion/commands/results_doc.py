@@ -15,7 +15,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-SECTIONS = ("bench", "baselines", "ablations", "campaigns", "demo", "ardupilot")
+SECTIONS = ("bench", "baselines", "ablations", "campaigns", "demo", "ardupilot", "response")
 CONTROLLERS: dict[str, list[str]] = {  # name in the tables -> the options that select it
     "pf": [],
     "sliding-mode": ["--controller", "sliding-mode"],
@@ -670,6 +670,92 @@ def render_ardupilot(data: dict) -> str:
     return "".join(parts)
 
 
+#: the response comparison's rows: (key of ``companion response``'s fit summary, label, format, unit)
+RESPONSE_ROWS: tuple[tuple[str, str, str, str], ...] = (
+    ("speed_delay_s", "speed delay", ".2f", " s"),
+    ("speed_tau_s", "speed time constant", ".3f", " s"),
+    ("accel_max", "acceleration limit", ".2f", " m/s²"),
+    ("decel_max", "deceleration limit", ".2f", " m/s²"),
+    ("yaw_delay_s", "yaw-rate delay", ".2f", " s"),
+    ("yaw_tau_s", "yaw-rate time constant", ".3f", " s"),
+    ("yaw_rate_max", "largest steady yaw rate", ".2f", " rad/s"),
+    ("turn_radius_min", "minimum turn radius (0: turns on the spot)", ".2f", " m"),
+    ("yaw_gain_speed", "yaw gain speed (gain v / it below it; 0: none)", ".2f", " m/s"),
+    ("course_tau_s", "course lag behind the heading", ".2f", " s"),
+    ("rest_speed", "speed read at rest (p95)", ".3f", " m/s"),
+    ("speed_rms", "speed fit RMS (the fitted model against its own log)", ".3f", " m/s"),
+    ("yaw_rms", "yaw-rate fit RMS (the fitted model against its own log)", ".3f", " rad/s"),
+)
+
+
+def _response_cell(fit: dict, key: str, spec: str, unit: str) -> str:
+    text = fmt(fit.get(key), spec, unit)
+    if fit.get(f"{key}_binding") is False and key != "rest_speed":
+        text += " (not seen binding)"
+    return text
+
+
+def render_response(data: dict) -> str:
+    parts = [_quick_note(data), _load_note(data)]
+    comps = data["comparisons"]
+    for c in comps:
+        if "skipped" in c:
+            parts.append(f"- {c['model']}: skipped: {c['skipped']}.\n")
+    flown = [c for c in comps if c.get("result")]
+    for c in comps:
+        if "error" in c and not c.get("result"):
+            parts.append(f"- {c['model']}: failed: {c['error']}.\n")
+    if not flown:
+        parts.append(
+            "\nSet `ARDUPILOT_ROVER` / `ARDUPILOT_COPTER` to ArduPilot's SITL binaries and run "
+            "`companion report --only response`.\n"
+        )
+        return "".join(parts)
+    parts.append(
+        "\nThe response test (`sim/response_test.py`: speed steps, then yaw-rate steps at 0.3, 0.6, 0.8 m/s and at "
+        "standstill) flown by ArduPilot's SITL and by the built-in SITL with the preset of the same name "
+        f"(`sim/vehicle_models.py`), both at `--speedup {data.get('speedup', 2):g}`, each fitted by "
+        "`companion identify`'s fit (`companion/core/identify.py`).\n"
+    )
+    for c in flown:
+        r = c["result"]
+        sides = [s for s in r["sides"] if s.get("fit")]
+        prov_data = {"provenance": c["kept_provenance"]} if c.get("kept_provenance") else data
+        cmd = f"`{c['command']}`"
+        parts.append(f"\n### {c['model']}\n\n")
+        if c.get("kept"):
+            parts.append(f"Kept from an earlier run (not flown this time: {c['kept']}).\n\n")
+        for s in r["sides"]:
+            if not s.get("fit"):
+                parts.append(f"- {s['label']}: {s.get('skipped') or s.get('error') or s.get('outcome')}.\n")
+        if c.get("figure"):
+            parts.append(
+                f"![{c['model']}: commanded and measured speed and yaw rate, ArduPilot's SITL and the built-in model]"
+                f"({c['figure']})\n\n"
+            )
+            parts.append(provenance(cmd, [c], prov_data) + "\n\n")
+        rows = [
+            [label, *[_response_cell(s["fit"], k, spec, unit) for s in sides]] for k, label, spec, unit in RESPONSE_ROWS
+        ]
+        rows.append(["turns on the spot", *["yes" if s["fit"].get("turned_at_standstill") else "no" for s in sides]])
+        rows.append(["outcome", *[s.get("outcome", "") for s in sides]])
+        b = r.get("between")
+        if b:
+            rows.append(
+                [
+                    f"measured response, one against the other ({fmt(b.get('common_s'), '.0f', ' s')})",
+                    f"speed RMS {fmt(b.get('speed_rms'), '.3f', ' m/s')}",
+                    f"yaw-rate RMS {fmt(b.get('yaw_rms'), '.3f', ' rad/s')}",
+                ][: 1 + len(sides)]
+            )
+        parts.append(md_table(["figure", *[f"{s['label']}" for s in sides]], rows))
+        inner = "\n".join(s["command"] for s in r["sides"] if s.get("command"))
+        parts.append("\n\n" + provenance(cmd, [c], prov_data) + "\n")
+        if inner:
+            parts.append(f"\n<details><summary>the two SITLs</summary>\n\n```\n{inner}\n```\n\n</details>\n")
+    return "".join(parts)
+
+
 TITLES = {
     "bench": "Bench",
     "baselines": "Baselines",
@@ -677,6 +763,7 @@ TITLES = {
     "campaigns": "Campaigns",
     "demo": "Demo",
     "ardupilot": "ArduPilot SITL",
+    "response": "Response against ArduPilot",
 }
 
 
@@ -691,6 +778,7 @@ def render_section(name: str, data: dict | None, out: Path) -> str:
         "campaigns": lambda: render_campaigns(data, out),
         "demo": lambda: render_demo(data),
         "ardupilot": lambda: render_ardupilot(data),
+        "response": lambda: render_response(data),
     }[name]()
     return head + body.strip() + "\n"
 
