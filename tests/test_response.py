@@ -156,7 +156,7 @@ def test_the_report_section_keeps_a_stored_comparison_and_renders_it(builtin_pai
     section = doc.split("## Response against ArduPilot")[1]
     assert "### rover" in section and "Kept from an earlier run" in section
     assert "![rover:" in section and "(response-rover.png)" in section
-    assert "| speed delay | 0.0" in section and "measured response, one against the other" in section
+    assert "| speed delay | 0.0" in section and "The measured responses, one against the other" in section
     assert "quad: skipped: ARDUPILOT_COPTER is not set" in section
     assert "Commit: `0123456789` (clean)" in section  # the stored run's commit, not this one's
     assert check_provenance(section) >= 2
@@ -177,9 +177,15 @@ def test_ardupilot_against_the_builtin_preset(model, tmp_path, capsys):
     assert rc == 0, text[-3000:]
     data = json.loads((tmp_path / "d.json").read_text())
     ap, builtin = (s["fit"] for s in data["sides"])
-    # the preset is ArduPilot's fitted response: the same figures, within what one run varies
+    # the preset is ArduPilot's fitted response (sim/vehicle_models.py): the same figures, within
+    # what one run varies (logs/results/RESULTS.md, section response)
     for key in ("speed_delay_s", "yaw_delay_s"):
-        assert builtin[key] == pytest.approx(ap[key], abs=0.08), key
+        assert builtin[key] == pytest.approx(ap[key], abs=0.06), key
+    for key in ("speed_tau_s", "yaw_tau_s", "course_tau_s"):
+        assert builtin[key] == pytest.approx(ap[key], rel=0.3, abs=0.02), key
     assert builtin["turned_at_standstill"] == ap["turned_at_standstill"]
     b = data["between"]
-    assert b["speed_command_rms"] < 0.05 and b["yaw_command_rms"] < 0.05
+    # the same sequence on both: only step edges a setpoint period apart differ (a wrong sequence: ~0.3)
+    assert b["speed_command_rms"] < 0.1 and b["yaw_command_rms"] < 0.1
+    # the measured responses, one against the other: about twice what one run of each model gave
+    assert b["speed_rms"] < 0.06 and b["yaw_rms"] < 0.1

@@ -741,12 +741,10 @@ def render_response(data: dict) -> str:
         rows.append(["outcome", *[s.get("outcome", "") for s in sides]])
         b = r.get("between")
         if b:
-            rows.append(
-                [
-                    f"measured response, one against the other ({fmt(b.get('common_s'), '.0f', ' s')})",
-                    f"speed RMS {fmt(b.get('speed_rms'), '.3f', ' m/s')}",
-                    f"yaw-rate RMS {fmt(b.get('yaw_rms'), '.3f', ' rad/s')}",
-                ][: 1 + len(sides)]
+            parts.append(
+                f"The measured responses, one against the other over {fmt(b.get('common_s'), '.0f', ' s')}: "
+                f"speed RMS {fmt(b.get('speed_rms'), '.3f', ' m/s')}, "
+                f"yaw-rate RMS {fmt(b.get('yaw_rms'), '.3f', ' rad/s')}.\n\n"
             )
         parts.append(md_table(["figure", *[f"{s['label']}" for s in sides]], rows))
         inner = "\n".join(s["command"] for s in r["sides"] if s.get("command"))
