@@ -91,10 +91,11 @@ def fly_ardupilot(setup: Any, workdir: Path, log_dir: Path, name: str, altitude:
     from companion.commands.identify import fly_response_test
     from sim import ardupilot
 
+    label = f"ArduPilot SITL --model {setup.model}"
     port = ardupilot.free_udp_port()
     instance = ardupilot.free_instance()
     if instance is None:
-        return {"skipped": "no free ArduPilot instance ports on loopback"}
+        return {"kind": "ardupilot", "label": label, "skipped": "no free ArduPilot instance ports on loopback"}
     cmd = ardupilot.autopilot_command(setup, instance, ardupilot.parm_file(workdir), [port])
     shown = ardupilot._shown(cmd).replace(str(workdir), '"$WORKDIR"')
     started = time.perf_counter()
@@ -108,7 +109,7 @@ def fly_ardupilot(setup: Any, workdir: Path, log_dir: Path, name: str, altitude:
             ardupilot.stop(proc)
     return {
         "kind": "ardupilot",
-        "label": f"ArduPilot SITL --model {setup.model}",
+        "label": label,
         "command": shown,
         "binary": str(setup.binary),
         "defaults": [Path(d).name for d in setup.defaults] + ["AVOID_ENABLE 0, FENCE_ENABLE 0"],
