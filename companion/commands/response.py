@@ -19,7 +19,8 @@ Each side flies the response test (sim/response_test.py, the sequence of ``compa
 Both run at the same ``--speedup`` (the response test's loop answers in wall time, so its latency
 in vehicle time grows with the speed-up alike on both). Prints the fitted figures side by side
 and, last, one JSON line: per side the command, the recording, the outcome and the fit; and the
-RMS between the two measured responses on the common time (``between``). ``--data`` writes that
+RMS between the two measured responses on the common time (``between``), the model's recording
+shifted in time onto the reference's commands (:func:`align`). ``--data`` writes that
 and the decimated series (what ``--plot`` and ``companion report``'s section ``response`` draw).
 """
 
@@ -211,6 +212,21 @@ def series(fit: Any, step: int = 1) -> dict[str, np.ndarray]:
     return {k: np.asarray(v, dtype=float)[::step] for k, v in out.items()}
 
 
+def align(a: dict[str, np.ndarray], b: dict[str, np.ndarray], max_shift_s: float = 1.0) -> float:
+    """The shift (s) to subtract from ``b``'s time so that its commands match ``a``'s best (least
+    squares over +-``max_shift_s`` on ``a``'s grid step): the two recordings start their clocks at
+    their first setpoints, which may lie a setpoint period or two apart from the sequence's start."""
+    dt = float(np.median(np.diff(a["t"])))
+    shifts = np.arange(-max_shift_s, max_shift_s + dt / 2, dt)
+    end = min(a["t"][-1], b["t"][-1]) - max_shift_s
+    t = a["t"][(a["t"] >= max_shift_s) & (a["t"] <= end)]
+    cost = [
+        sum(np.mean((np.interp(t + sh, b["t"], b[f"u_{k}"]) - np.interp(t, a["t"], a[f"u_{k}"])) ** 2) for k in "vw")
+        for sh in shifts
+    ]
+    return float(shifts[int(np.argmin(cost))])
+
+
 def between(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, Any]:
     """RMS of ``b``'s measured speed and yaw rate against ``a``'s on their common time (``b``
     interpolated onto ``a``'s samples), and of their commands (how well the two ran the same sequence)."""
@@ -321,7 +337,9 @@ def compare(args: argparse.Namespace) -> dict[str, Any]:
     if all(f is not None for f in full) and len(full) == 2:
         a, b = full
         assert a is not None and b is not None
-        data["between"] = between(a, b)
+        shift = align(a, b)
+        b["t"] = b["t"] - shift
+        data["between"] = {**between(a, b), "shift_s": round(shift, 3)}
     for side, f in zip(sides, full):
         if f is not None:
             side["series"] = {k: _rounded(f[k][::SERIES_STEP]) for k in SERIES_KEYS}
