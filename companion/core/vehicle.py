@@ -283,6 +283,20 @@ def fine_step(model, state, u, e):
     return (x2, y2, th2, v2, w2, r2, c2), seg
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _push(queue, u):
+    """The command in flight that acts now (the queue's oldest; ``u`` itself with no delay), the
+    queue shifted by one with ``u`` appended."""
+    n = queue.shape[0]
+    if n == 0:
+        return u
+    out = queue[0]
+    for j in range(n - 1):
+        queue[j] = queue[j + 1]
+    queue[n - 1] = u
+    return out
+
+
 @njit(cache=True, nogil=True)
 def respond_fine(model, s, queues, u, dist, out):
     """Hold the commands u = (uv, uw) for n = out.shape[0] fine steps from state s (7,) with the
@@ -292,22 +306,9 @@ def respond_fine(model, s, queues, u, dist, out):
     qv, qw = queues
     uv, uw = u
     x, y, th, v, w, r, c = s[0], s[1], s[2], s[3], s[4], s[5], s[6]
-    nv, nw = qv.shape[0], qw.shape[0]
     for i in range(out.shape[0]):
-        if nv > 0:
-            dv = qv[0]
-            for j in range(nv - 1):
-                qv[j] = qv[j + 1]
-            qv[nv - 1] = uv
-        else:
-            dv = uv
-        if nw > 0:
-            dw = qw[0]
-            for j in range(nw - 1):
-                qw[j] = qw[j + 1]
-            qw[nw - 1] = uw
-        else:
-            dw = uw
+        dv = _push(qv, uv)
+        dw = _push(qw, uw)
         x0, y0 = x, y
         (x, y, th, v, w, r, c), seg = fine_step(model, (x, y, th, v, w, r, c), (dv, dw), (dist[i, 0], dist[i, 1]))
         out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4] = x, y, th, v, w
