@@ -840,7 +840,6 @@ class CompanionService:
         hand it back to its hold mode (Rover HOLD, Copter LOITER, PX4 AUTO.LOITER), said at CRITICAL;
         a rover still moving 3 s later is disarmed (never a copter: not in the air)."""
         rw = self.following_watch
-        self.stats.not_following += 1
         if rw.what == "turn":
             got, cmd, unit = rw.turn_rate, rw.commanded_turn, "rad/s"
         else:
@@ -855,6 +854,7 @@ class CompanionService:
         self._nf_since = pose.t if pose is not None else 0.0
         self._nf_poses.clear()
         self._nf_disarm_sent = False
+        self.stats.not_following += 1  # after the failsafe state it counts (a reader of both sees them agree)
         self._handback = "HOLD (vehicle not following)"
         self.stats.handbacks += 1
         self._handback_tries = 0
