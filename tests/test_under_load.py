@@ -99,6 +99,41 @@ def test_a_stalled_update_is_not_a_lost_link_in_lockstep(lockstep):
             rig.wait(lambda: "link_lost" in states() or "sensor_stale" in states(), 30, "a wall-clock timeout")
 
 
+def test_a_reading_sent_armed_in_guided_is_answered_when_commanding_begins_later():
+    """The vehicle is armed in GUIDED (a lockstep SITL now waits on every reading) while the
+    service still reads the fence: the reading that arrives in between is answered as soon as
+    commanding begins, not left to the 30 s guard. The fence's answers are held back here until
+    such a reading has come (the order a busy machine's batching can give)."""
+    from companion.mavlink.link import DistanceReading, MissionMessage, VehicleHeartbeat
+
+    with Rig(lockstep_guard_s=30.0, lockstep=True) as rig:
+        svc, held, seen = rig.service, [], {"engaged": False, "reading": False}
+        on_event = svc._on_event
+
+        def reorder(ev, now):
+            if isinstance(ev, VehicleHeartbeat) and ev.armed and ev.guided:
+                seen["engaged"] = True
+            if isinstance(ev, DistanceReading) and seen["engaged"]:
+                seen["reading"] = True
+            if isinstance(ev, MissionMessage) and not seen["reading"]:
+                held.append(ev)
+                return
+            on_event(ev, now)
+
+        use_reading = svc._use_reading
+
+        def then_the_fence(r, now):
+            use_reading(r, now)
+            while held and seen["reading"]:
+                on_event(held.pop(0), now)
+
+        svc._on_event, svc._use_reading = reorder, then_the_fence
+        rig.engaged_and_moving(timeout=25.0)
+        c = rig.sitl.counters
+        assert seen["reading"], "no reading came between the armed heartbeat and the fence's answer"
+        assert c["lockstep_guard_fired"] == 0 and c["lockstep_wait_s_max"] < 5.0, c
+
+
 def test_lockstep_guard_fires_once_for_a_client_that_went_away(capfd):
     """A client that answered every reading and then stops: the SITL waits the guard once, says
     so, then steps on at ``lockstep_timeout_s`` per reading."""

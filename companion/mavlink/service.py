@@ -262,6 +262,13 @@ class CompanionService:
         self.sensor = "unknown"  # ok | stale | invalid | no_pose | unknown
         self._pending: DistanceReading | None = None
         self._pending_deadline = 0.0
+        # lockstep: the vehicle waits for an answer to every reading it sends armed in the control
+        # mode, even while the service is not yet commanding (the fence is still being read, say).
+        # Whether such a reading came before or after the last condition was met is only a matter
+        # of batching: it is stepped when commanding begins, if no newer reading came meanwhile.
+        self._hb_engaged = False  # the last heartbeat: armed in the control mode
+        self._pending_engaged = False  # ... when the pending reading arrived
+        self._unanswered: tuple[DistanceReading, Any] | None = None
         self._last_fresh_tbm: int | None = None
         self._last_fresh_wall = -math.inf
         self._last_zero_tbm: int | None = None
@@ -402,6 +409,7 @@ class CompanionService:
         if (
             self.config.lockstep
             and self._pending is not None
+            and not self._pending_engaged
             and tr.new in ENGAGED_STATES
             and tr.old not in ENGAGED_STATES
         ):
@@ -425,6 +433,16 @@ class CompanionService:
             self.follow.interrupt()
         if tr.new is State.COMMANDING and tr.old not in (State.SENSOR_STALE, State.PAUSED, State.HOLDING):
             self._start_follow()
+        unanswered, self._unanswered = self._unanswered, None
+        last = self.link.last_reading
+        if (
+            tr.new is State.COMMANDING
+            and unanswered is not None
+            and self._pending is None
+            and last is not None
+            and unanswered[0].time_boot_ms == last.time_boot_ms
+        ):
+            self._step(unanswered[0], unanswered[1], now)  # the reading the vehicle waits on
         if tr.new is not State.HOLDING:
             self._hold_reason = "" if tr.new is not State.PAUSED else self._hold_reason
         if tr.event is Event.TAKE_OVER:
@@ -451,11 +469,13 @@ class CompanionService:
                     self._write(self.vehicle_params.start("px4" if prof.px4 else "ardupilot", prof.multicopter, now))
             if not ev.armed:
                 self._takeoff_acked = False
+            self._hb_engaged = bool(ev.armed and ev.guided)
             self._transition(Event.VEHICLE_READY if self._vehicle_ready(ev) else Event.VEHICLE_NOT_READY, now)
         elif isinstance(ev, DistanceReading):
             if self._pending is not None:
                 self._use_reading(self._pending, now)
             self._pending = ev
+            self._pending_engaged = self._hb_engaged
             self._pending_deadline = now + self.config.pair_wait_s
         elif isinstance(ev, CommandAck):
             self._on_ack(ev, now)
@@ -1084,6 +1104,8 @@ class CompanionService:
             # asked to stop (Ctrl-C, the demo's lap count): no further step, whatever else this poll
             # still reads, so where a run ends does not depend on how its frames were batched
             return
+        engaged_when_sent = self._pending_engaged
+        self._unanswered = None
         pose = self.link.pose_at(r.time_boot_ms)
         if not r.valid:
             self.sensor = "invalid"
@@ -1113,6 +1135,13 @@ class CompanionService:
             self._send_zero(r.time_boot_ms, now)
         else:
             self._tick_stream(now)  # PX4's proof-of-life stream answers this reading
+            if (
+                self.config.lockstep
+                and engaged_when_sent
+                and self.sensor == "ok"
+                and self._last_stream_tbm != r.time_boot_ms
+            ):
+                self._unanswered = (r, pose)
         if pose is not None:
             if self._last_pose is not None:
                 self.stats.odometer_m += math.hypot(pose.x - self._last_pose.x, pose.y - self._last_pose.y)
