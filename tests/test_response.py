@@ -13,6 +13,7 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_report import TINY, check_provenance
 
@@ -62,8 +63,11 @@ def test_two_builtin_models_fly_the_same_sequence_and_their_fits_tell_them_apart
     assert r["yaw_delay_s"] == pytest.approx(0.14, abs=0.05) and r["yaw_tau_s"] == pytest.approx(0.19, rel=0.3)
     assert r["yaw_gain_speed"] == pytest.approx(1.0, rel=0.1) and r["turned_at_standstill"] is False
     assert r["rest_speed"] > u["rest_speed"]
-    # the same commands on both, so what differs is the response
+    # the same commands on both, so what differs is the response; where a paced run's driver was
+    # starved (a busy machine) its setpoints came late, and those stretches are left out and counted
     b = data["between"]
+    print(f"late setpoints: {b['late_s']} s of {b['common_s']:.0f} s left out")
+    assert b["late_s"] <= 0.1 * b["common_s"], b
     assert b["speed_command_rms"] < 0.01 and b["yaw_command_rms"] < 0.01
     assert b["yaw_rms"] > 0.1  # the rover reaches v / 1 m/s of the yaw rate, the unicycle all of it
     assert b["common_s"] >= 120
@@ -189,3 +193,25 @@ def test_ardupilot_against_the_builtin_preset(model, tmp_path, capsys):
     assert b["speed_command_rms"] < 0.1 and b["yaw_command_rms"] < 0.1
     # the measured responses, one against the other: about twice what one run of each model gave
     assert b["speed_rms"] < 0.06 and b["yaw_rms"] < 0.1
+
+
+def test_late_setpoints_are_left_out_of_the_comparison_and_counted():
+    """One side's driver starved for 2 s (its last command held, then nothing): those samples are
+    not compared, the rest is, and the time left out is said."""
+    from companion.commands.response import between
+
+    t = np.arange(0.0, 20.0, 0.04)
+    u = np.where(t < 10.0, 0.3, 0.6)
+    a = {"t": t, "u_v": u, "u_w": 0 * t, "y_v": u.copy(), "y_w": 0 * t, "late": 0 * t}
+    starved = (t >= 9.0) & (t < 11.0)
+    b = {k: v.copy() for k, v in a.items()}
+    b["u_v"][starved] = 0.3
+    b["y_v"][starved] = 0.3
+    b["late"] = starved.astype(float)
+    out = between(a, b)
+    assert out["late_s"] == pytest.approx(2.0, abs=0.05)
+    assert out["speed_command_rms"] == pytest.approx(0.0, abs=1e-12) and out["speed_rms"] == pytest.approx(
+        0.0, abs=1e-12
+    )
+    b.pop("late")
+    assert between(a, b)["speed_command_rms"] > 0.05  # unmarked, the same stretch is a difference

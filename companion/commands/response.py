@@ -201,14 +201,24 @@ def summary(fit: Any) -> dict[str, Any]:
     return out
 
 
-def series(fit: Any, step: int = 1) -> dict[str, np.ndarray]:
+# a grid sample whose latest setpoint is older than this many setpoint periods was not flown on
+# the sequence's schedule (the driver was starved, as a paced SITL on a busy machine can make it)
+LATE_PERIODS = 2.5
+
+
+def series(fit: Any, step: int = 1, t_cmd: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The fit's grid (commands held, odometry interpolated), ``t`` from the first setpoint; every
-    ``step``-th sample, samples without odometry as NaN."""
+    ``step``-th sample, samples without odometry as NaN. With the setpoint times ``t_cmd``: ``late``
+    (1.0 where the latest setpoint is older than LATE_PERIODS of their median period)."""
     s = fit.series
     valid = np.asarray(s["mask_v"], dtype=bool) & np.asarray(s["mask_w"], dtype=bool)
     out = {"t": s["t"] - s["t"][0], "u_v": s["u_v"], "u_w": s["u_w"]}
     out["y_v"] = np.where(valid, s["y_v"], np.nan)
     out["y_w"] = np.where(valid, s["y_w"], np.nan)
+    if t_cmd is not None and len(t_cmd) >= 2:
+        tc = np.sort(np.asarray(t_cmd, dtype=float))
+        k = np.clip(np.searchsorted(tc, s["t"], side="right") - 1, 0, len(tc) - 1)
+        out["late"] = (s["t"] - tc[k] > LATE_PERIODS * float(np.median(np.diff(tc)))).astype(float)
     return {k: np.asarray(v, dtype=float)[::step] for k, v in out.items()}
 
 
@@ -229,20 +239,30 @@ def align(a: dict[str, np.ndarray], b: dict[str, np.ndarray], max_shift_s: float
 
 def between(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, Any]:
     """RMS of ``b``'s measured speed and yaw rate against ``a``'s on their common time (``b``
-    interpolated onto ``a``'s samples), and of their commands (how well the two ran the same sequence)."""
+    interpolated onto ``a``'s samples), and of their commands (how well the two ran the same
+    sequence). Samples where either side's setpoints came late (``late``, see :func:`series`) are
+    left out of all four, and counted (``late_s``): there the two did not fly the same commands."""
     end = min(a["t"][-1], b["t"][-1])
     keep = a["t"] <= end
     t = a["t"][keep]
-    out: dict[str, Any] = {"common_s": _num(end)}
+    late = np.zeros(len(t), dtype=bool)
+    if "late" in a:
+        late |= a["late"][keep] > 0
+    if "late" in b:
+        late |= np.interp(t, b["t"], b["late"]) > 0
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    out: dict[str, Any] = {"common_s": _num(end), "late_s": round(float(late.sum()) * dt, 3)}
     for key in ("v", "w"):
         ya, yb = a[f"y_{key}"][keep], np.interp(t, b["t"], b[f"y_{key}"])
-        ok = np.isfinite(ya) & np.isfinite(yb)
+        ok = np.isfinite(ya) & np.isfinite(yb) & ~late
         out[f"{'speed' if key == 'v' else 'yaw'}_rms"] = (
             _num(np.sqrt(np.mean((ya[ok] - yb[ok]) ** 2))) if ok.any() else None
         )
-        ua, ub = a[f"u_{key}"][keep], np.interp(t, b["t"], b[f"u_{key}"])
-        out[f"{'speed' if key == 'v' else 'yaw'}_command_rms"] = _num(np.sqrt(np.mean((ua - ub) ** 2)))
-    out["samples"] = int(len(t))
+        ua, ub = a[f"u_{key}"][keep][~late], np.interp(t, b["t"], b[f"u_{key}"])[~late]
+        out[f"{'speed' if key == 'v' else 'yaw'}_command_rms"] = (
+            _num(np.sqrt(np.mean((ua - ub) ** 2))) if len(ua) else None
+        )
+    out["samples"] = int((~late).sum())
     return out
 
 
@@ -326,13 +346,13 @@ def compare(args: argparse.Namespace) -> dict[str, Any]:
             full.append(None)
             continue
         try:
-            fit, _ = fit_recording(side["log"])
+            fit, log = fit_recording(side["log"])
         except (ValueError, UsageError) as exc:  # IdentifyError is a ValueError
             side["error"] = f"fit: {exc}"
             full.append(None)
             continue
         side["fit"] = summary(fit)
-        full.append(series(fit))
+        full.append(series(fit, t_cmd=log["t_cmd"]))
     data: dict[str, Any] = {"model": args.model, "speedup": args.speedup, "sides": sides}
     if all(f is not None for f in full) and len(full) == 2:
         a, b = full
