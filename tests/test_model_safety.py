@@ -157,3 +157,25 @@ def test_simulate_keeps_d0_on_every_preset(name, obstacle):
     s = run_episode(spec, params, seed=3, max_time=35.0, wind=wind).summary
     assert s["collisions"] == 0 and s["min_clearance_m"] >= params.vehicle.d0, s["min_clearance_m"]
     assert s["progress_m"] > 3.0, s["progress_m"]
+
+
+def test_a_car_backs_up_to_turn_not_to_travel():
+    """The Ackermann rover preset on `complex` for 80 s: it reaches the notch too fast to take its
+    corner, stops, backs away and turns. With planner.reverse_recovers it backs less than 2 m in
+    all and drives on nose first (more than 30 m of boundary in the 80 s). Without it (observed
+    on the same run: 7.3 m backed, 21 m of boundary) backing along the boundary earned as much
+    progress as driving it, and it backed on. The true distance stays above d0."""
+    from companion.commands.closed_loop import run_episode
+    from sim.scenarios import get_scenario
+
+    params = with_overrides(models.with_model(Params(), "rover"), {"estimator.n_particles": 1000})
+    assert params.planner.reverse_recovers
+    backed = [0.0]
+
+    def on_step(meas, pose, res, truth):
+        backed[0] += max(-pose.v, 0.0) * params.planner.control_period
+
+    s = run_episode(get_scenario("complex"), params, seed=0, max_time=80.0, on_step=on_step).summary
+    assert s["collisions"] == 0 and s["min_clearance_m"] >= params.vehicle.d0, s["min_clearance_m"]
+    print(f"backed {backed[0]:.2f} m, progress {s['progress_m']:.1f} m in 80 s")
+    assert backed[0] < 2.0 and s["progress_m"] > 30.0, (backed[0], s["progress_m"])

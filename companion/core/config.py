@@ -214,6 +214,14 @@ class PlannerParams:
     # counts as a speed loss in eq. 4) with the recovery moves allowed, so a car stopped facing
     # a wall backs away and turns in several moves. Inert for any other vehicle. Paper: False.
     reverse_moves: bool = True
+    # With reverse_moves: backing up is a recovery move, how a car gets room to turn, not a way
+    # to travel. The candidates that back up earn none of eq. (4)'s progress, and need not
+    # converge (safety and d_max still hold), so braking out of a reverse is always a choice
+    # and the car drives on nose first as soon as a forward move is feasible. Without it the
+    # built-in rover backed 20 m around `complex` at 0.12 m/s (a 261 s lap): backing along the
+    # boundary earned as much progress as driving it, and only a reverse that went on
+    # converged. Inert where reverse_moves is. Paper: False.
+    reverse_recovers: bool = True
 
 
 FIG5_KAPPA_SD = 5.0  # rad/m^2, Fig. 5's estimator.kappa_sd (Params.paper_literal(), Params.unfiltered())
@@ -280,6 +288,7 @@ class Params:
                 memory_inward=False,
                 reverse_in_motion=False,
                 reverse_moves=False,
+                reverse_recovers=False,
             ),
         )
         return with_overrides(p, overrides) if overrides else p
@@ -435,6 +444,13 @@ _DEPARTURES = (
         True,
         "default",
         "A car-like vehicle that reverses backs away at rest and turns in several moves (it cannot turn in place).",
+    ),
+    Departure(
+        "planner.reverse_recovers",
+        False,
+        True,
+        "default",
+        "Backing up is a recovery move (no progress earned, no convergence needed): a car backs away, then drives on.",
     ),
     Departure(
         "vehicle.rest_speed",
@@ -668,6 +684,7 @@ _SWITCHES = (
     "memory_inward",
     "reverse_in_motion",
     "reverse_moves",
+    "reverse_recovers",
     "yaw_smoothing_profile",
     "yaw_smoothing_fallback",
     "steer_at_hold",
@@ -678,6 +695,7 @@ def _validate_planner_switches(pl: PlannerParams) -> None:
     for name in _SWITCHES:
         if not isinstance(getattr(pl, name), bool):
             raise ConfigError(f"planner.{name}", "must be true or false")
+
     if pl.steer_at_hold and all(abs(dv) > 1e-12 for dv in pl.extra_first_dv):
         raise ConfigError(
             "planner.steer_at_hold", "needs 0 in planner.extra_first_dv (the candidates that hold their speed)"

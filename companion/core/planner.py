@@ -449,6 +449,11 @@ class Planner:
         # first-step change major: acc (D, S) x yaw (L, S)
         acc = np.full((dvs.size, S), -pl.u_sp)
         acc[:, :n] = (dvs / pl.dt_plan)[:, None]
+        if backing and pl.reverse_recovers:
+            # the way out of a reverse brakes at u_sp (its speed clips at 0): spread over the
+            # planning step, each period's replan would take another h / dt_plan of what is
+            # left, and the car would creep backwards for tens of seconds before it is at rest
+            acc[np.abs(dvs + speed) < 1e-12, :n] = -pl.u_sp
         L = lams.size
         moving = CandidateSet(
             np.repeat(acc, L, axis=0),
@@ -636,6 +641,8 @@ class Planner:
             if (safe & conv_h & maxd_h).any():
                 scored, conv, maxd = held, conv_h, maxd_h
                 self.reversals += 1
+        if pl.reverse_recovers and cand.reverse is not None:
+            conv = conv | cand.reverse  # backing up is a recovery move: it need not converge
         feasible = safe & conv & maxd
         fence_limited = self.fence is not None and not feasible.any() and bool((disk_safe & conv & maxd).any())
         if (feasible & ~cand.unfiltered).any():
@@ -776,7 +783,9 @@ class Planner:
         pool = cert.pool
         if not pool.any():
             return cost
-        ev = self.evaluator(cert.scored.xy, cand.first_dv, hyp)
+        ev = self.evaluator(cert.scored.xy, cand.first_dv, hyp, self._progress_weight(cand))
+        if ev.pw is not None:
+            ev.reward = ev.reward - self._reverse_heading_cost(s, cand, cert.scored)
         hold = pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)
         if self.params.planner.steer_at_hold and not s.at_rest and hold.any():
             self._steer_at_hold(cost, pool, hold, cand, ev)
@@ -797,11 +806,31 @@ class Planner:
             out[same[np.argmin(np.abs(cand.first_dv[same] - self._last_dv))]] = True
         return out
 
-    def evaluator(self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays) -> CostEvaluator:
+    def evaluator(
+        self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays, progress_weight: np.ndarray | None = None
+    ) -> CostEvaluator:
         """Eq. (4) of the paths xy (C, S+1, 2) on demand: the positions it sums over are the
         ends of the planning steps."""
         pts = xy[:, self.n_sub :: self.n_sub][:, : self.params.planner.j_max]  # (C, j_max, 2)
-        return CostEvaluator(self, pts, first_dv, hyp, (float(xy[0, 0, 0]), float(xy[0, 0, 1])), self._terms)
+        origin = (float(xy[0, 0, 0]), float(xy[0, 0, 1]))
+        return CostEvaluator(self, pts, first_dv, hyp, origin, self._terms, progress_weight)
+
+    def _reverse_heading_cost(self, s: Situation, cand: CandidateSet, paths: Paths) -> np.ndarray:
+        """planner.reverse_recovers: what a move that backs up is for, turning the car toward
+        the boundary's tangent so that it can drive on: gamma1 * turn_radius_min per radian of
+        heading error at its end (the sideways metres a car needs to take out that error);
+        0 for the others (C,)."""
+        assert cand.reverse is not None
+        err = np.abs(np.angle(np.exp(1j * (paths.theta[:, -1] - s.tangent_heading))))
+        weight = self.params.planner.gamma1 * self.params.vehicle.turn_radius_min
+        return np.where(cand.reverse, weight * err, 0.0)
+
+    def _progress_weight(self, cand: CandidateSet) -> np.ndarray | None:
+        """planner.reverse_recovers: eq. (4)'s progress counts 0 for the candidates that back up,
+        1 for the others; None when every weight is 1."""
+        if cand.reverse is None or not self.params.planner.reverse_recovers or not cand.reverse.any():
+            return None
+        return np.where(cand.reverse, 0.0, 1.0)
 
     def _steer_at_hold(
         self,

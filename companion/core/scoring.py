@@ -92,6 +92,8 @@ class CostEvaluator:
     pts      : (C, J, 2) positions each candidate's cost sums over (J = j_max), m, map frame.
     first_dv : (C,) first-step speed changes (m/s).
     origin   : the vehicle (every candidate's start): the queries' local origin.
+    progress_weight : (C,) >= 0, the weight of each candidate's progress term (eq. 4 has 1;
+               planner.reverse_progress gives a car's backing candidates less), or None (all 1).
     """
 
     def __init__(
@@ -102,6 +104,7 @@ class CostEvaluator:
         hyp: HypothesisArrays,
         origin: tuple[float, float],
         terms: PointTerms,
+        progress_weight: np.ndarray | None = None,
     ):
         self.planner = planner
         pl = planner.params.planner
@@ -119,6 +122,8 @@ class CostEvaluator:
         self.scored = np.zeros(c, dtype=np.bool_)
         self.lower = np.full(k, -np.inf)  # bound on D(p) from the scored positions
         self.dterm = np.zeros(k)  # D(p) of the scored positions
+        self.prog = np.zeros(k)  # P(p) of the scored positions
+        self.pw = None if progress_weight is None else np.asarray(progress_weight, dtype=float)
         self.hyp = hyp
         self.origin = origin
         self.terms = terms
@@ -183,14 +188,26 @@ class CostEvaluator:
         need = np.unique(rows)
         self._evaluate(need[~self.known[need]])
         # the same gather-then-sum as scoring every candidate at once: each row's sum is its own
-        cost[mask] = self.value[rows].sum(axis=1) - self.reward[mask]
+        if self.pw is None:
+            cost[mask] = self.value[rows].sum(axis=1) - self.reward[mask]
+        else:  # D - w P per position (w = 1: the same float sum as -P + D)
+            cost[mask] = (self.dterm[rows] - self.pw[mask][:, None] * self.prog[rows]).sum(axis=1) - self.reward[mask]
         self.scored |= mask
 
     def bounds(self, idx: np.ndarray) -> np.ndarray:
         """A lower bound on the cost of each candidate in ``idx`` (not yet scored), at most the
         cost that scoring gives it."""
-        point = np.where(self.known, self.value, np.maximum(self.lower, self.d_floor) - self.p_max)
-        total = point[self.rows[idx]].sum(axis=1) - self.reward[idx]
+        if self.pw is None:
+            point = np.where(self.known, self.value, np.maximum(self.lower, self.d_floor) - self.p_max)
+            total = point[self.rows[idx]].sum(axis=1) - self.reward[idx]
+        else:  # -w P >= -w P_max for w >= 0
+            d_part = np.where(self.known, self.dterm, np.maximum(self.lower, self.d_floor))
+            p_part = np.where(self.known, self.prog, self.p_max)
+            rows = self.rows[idx]
+            w = self.pw[idx][:, None]
+            # (w = 0 adds nothing, also where no position is scored yet and P_max is still +inf)
+            p_term = np.multiply(w, p_part[rows], out=np.zeros(rows.shape), where=w > 0.0)
+            total = (d_part[rows] - p_term).sum(axis=1) - self.reward[idx]
         return total - _SUM_MARGIN * (1.0 + np.abs(total))
 
     # -----------------------------------------------------------------------------------------
@@ -235,6 +252,7 @@ class CostEvaluator:
             dist_term = (-pl.gamma1 if self.stat.mode == kernels.DIST_MIN_MEAN else pl.gamma1) * dist
         self.value[part] = -progress + dist_term
         self.dterm[part] = dist_term
+        self.prog[part] = progress
         self.known[part] = True
 
     def _bound_from(self, part: np.ndarray) -> None:
