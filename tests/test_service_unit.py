@@ -216,3 +216,32 @@ def test_the_service_runs_as_the_unit_starts_it_from_its_configuration_file(tmp_
     assert gs.said("following the boundary", compid=191)
     assert list((work / "logs").glob("*.mcap")), "the log under the working directory"
     assert "[unit1" in out  # the file's name = "unit1"
+
+
+def test_run_plans_with_the_vehicle_model_given_on_the_command_line_or_in_the_file(tmp_path):
+    """`companion run --vehicle-model rover` (or `model = "rover"` in [service]) gives the planner
+    the Ackermann preset, so it plans a car's moves against a real ArduRover; --config's
+    [vehicle] section applies on top; without either it is the paper's unicycle."""
+    import argparse
+
+    from companion.commands import run as run_cmd
+    from companion.commands import service_config
+    from companion.commands.simulate import load_params
+    from sim import vehicle_models
+
+    def params(argv, service=None, extra=""):
+        p = argparse.ArgumentParser()
+        run_cmd.add_arguments(p)
+        args = p.parse_args(argv)
+        if service is not None:
+            cfg = _config(tmp_path, "", extra)
+            args.config = str(cfg)
+            service_config.apply(args, service, run_cmd.add_arguments, argv)
+        return load_params(args)
+
+    rover = vehicle_models.get_model("rover")
+    assert params(["--vehicle-model", "rover"]).vehicle == rover
+    assert params([], {"model": "rover"}).vehicle == rover
+    on_top = params(["--model", "rover"], {}, "[vehicle]\nturn_radius_min = 1.5\n").vehicle
+    assert on_top.turn_radius_min == 1.5 and on_top.yaw_delay_s == rover.yaw_delay_s
+    assert params([]).vehicle.turn_radius_min == 0.0

@@ -145,6 +145,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--particles", type=int, help="number of particles (default: Fig. 5's 5000)")
     p.add_argument("--paper-literal", action="store_true", help="switch every departure from the paper off")
+    from companion.commands.simulate import add_model_arguments
+
+    add_model_arguments(p)  # the planner's vehicle model: a preset fitted on ArduPilot's SITL
     p.add_argument("--seed", type=int, default=0, help="seed of the filter (default 0)")
     p.add_argument(
         "--controller", default="pf", choices=["pf", "sliding-mode", "pid-wall"], help="controller (default pf)"
