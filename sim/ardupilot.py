@@ -316,6 +316,17 @@ def run_lap(
     )
 
 
+def placed_scenario(directory: Path, name: str) -> tuple[Path, list[str]]:
+    """A library scenario (``sim.scenarios``) as an obstacle file in ``directory``, and the
+    rangefinder's arguments that put its start pose at the vehicle's: :data:`HOME` is the local
+    NED origin, heading :data:`HOME_HEADING_DEG`."""
+    from sim.scenarios import get_scenario
+
+    path = Path(directory) / f"{name}.json"
+    path.write_text(json.dumps(get_scenario(name).to_dict()))
+    return path, ["--place-start", f"0,0,{HOME_HEADING_DEG:g}"]
+
+
 # the standard laps: (vehicle, service arguments, vehicle-time budget in s)
 CIRCLE_LAPS: dict[str, tuple[list[str], float]] = {
     "rover": (["--particles", "1000"], 240.0),

@@ -42,6 +42,7 @@ import math
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,6 +79,12 @@ class AttachTruth:
     first_ms: int = -1  # vehicle time of the first reading
     moving_ms: int = -1  # vehicle time of the first reading >= 0.05 m from the first pose
     lap_done_ms: int = -1  # vehicle time at which ``laps`` first reached the target (``laps`` argument)
+    # vehicle s, the longest time over which progress_m grew by less than STALL_EPS_M, from the
+    # first movement to the lap target (as companion simulate's max_stall_s)
+    max_stall_s: float = 0.0
+
+
+STALL_EPS_M = 0.05  # progress that ends a stall (companion.commands.closed_loop.longest_stall)
 
 
 @dataclass
@@ -237,6 +244,7 @@ class VirtualRangefinder:
             self._place = (x0, y0, float(st.x), float(st.y), rot)
         self._prev_arc: float | None = None
         self._first_xy: tuple[float, float] | None = None
+        self._stall: deque[tuple[float, float]] = deque()  # (t s, progress m) of the window
         self.counters = AttachCounters()
         self._truth = AttachTruth()
         self._parser = mavlink2.MAVLink(None, srcSystem=target_system or 0, srcComponent=component_id)
@@ -434,6 +442,12 @@ class VirtualRangefinder:
                 tr.first_ms = t_ms
             elif tr.moving_ms < 0 and math.hypot(x - self._first_xy[0], y - self._first_xy[1]) >= 0.05:
                 tr.moving_ms = t_ms
+            if tr.moving_ms >= 0 and tr.lap_done_ms < 0:
+                w = self._stall
+                w.append((t_ms / 1000.0, tr.progress_m))
+                while tr.progress_m - w[0][1] >= STALL_EPS_M:
+                    w.popleft()
+                tr.max_stall_s = max(tr.max_stall_s, t_ms / 1000.0 - w[0][0])
             if self.laps_target is not None and tr.lap_done_ms < 0 and tr.laps >= self.laps_target:
                 tr.lap_done_ms = t_ms
         if self._track is not None:

@@ -47,6 +47,31 @@ def test_ardupilot_laps_a_circle(tmp_path, vehicle):
     assert f"ardupilot-{vehicle}" in lap.service_log
 
 
+# `complex` (an L with a notch) on each vehicle, the planner told the vehicle's preset
+# (--vehicle-model); the lap budget is about twice the preset's lap in `companion simulate`
+COMPLEX_LAPS = {
+    "rover": ("rover", "rover", 420.0),
+    "rover-skid": ("rover-skid", "rover-skid", 300.0),
+    "copter": ("quad", "quad", 360.0),
+}
+
+
+@pytest.mark.parametrize("name", list(COMPLEX_LAPS))
+def test_ardupilot_laps_complex_with_its_vehicle_model(tmp_path, name):
+    model, preset, budget = COMPLEX_LAPS[name]
+    setup = ardupilot.response_setup(model)
+    if isinstance(setup, str):
+        pytest.skip(setup)
+    if ardupilot.free_instance() is None:
+        pytest.skip("no free ArduPilot instance ports on loopback")
+    obstacle, attach_args = ardupilot.placed_scenario(tmp_path, "complex")
+    service_args = ["--particles", "1000", "--vehicle-model", preset]
+    if setup.vehicle == "copter":
+        service_args += ["--altitude", "3", "--land-on-exit"]
+    lap = ardupilot.run_lap(setup, tmp_path, service_args, budget, obstacle=obstacle, attach_args=attach_args)
+    _check(lap)
+
+
 def test_setup_from_env_gives_a_reason_when_a_binary_is_missing(tmp_path):
     assert "ARDUPILOT_ROVER is not set" in ardupilot.setup_from_env("rover", {})
     missing = tmp_path / "ardurover"

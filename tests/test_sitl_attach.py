@@ -107,6 +107,29 @@ def test_virtual_rangefinder_counts_laps_and_clearance_from_the_poses(direction)
     assert s["collisions"] == 1 and s["min_clearance"] == pytest.approx(0.2, abs=1e-6)
 
 
+def test_virtual_rangefinder_reports_the_longest_stall_after_the_first_movement():
+    """Standing 8 s before moving (the arming wait: not a stall), then round the circle with a 5 s
+    halt half way: the longest stall is the halt, plus the time the last 0.05 m took before it."""
+    from protocols import frames
+
+    vr = VirtualRangefinder("udpin:127.0.0.1:0", _circle_spec("ccw"), laps=1.0, target_system=1)
+    vr._link = _NullLink()
+    vr._yaw = 0.0
+    t_ms, n = 0, 400
+    for _ in range(80):
+        vr._on_pose(t_ms, *frames.map_to_ned_xy(2.2, 0.0))
+        t_ms += 100
+    for k in range(1, n + 11):
+        a = 2.0 * math.pi * k / n
+        for _ in range(50 if k == n // 2 else 1):  # 5 s at the same pose half way
+            vr._on_pose(t_ms, *frames.map_to_ned_xy(2.2 * math.cos(a), 2.2 * math.sin(a)))
+            t_ms += 100
+    s = vr.summary()
+    step = 2.0 * math.pi / n  # m of the 1 m circle's arc per 0.1 s
+    assert s["laps"] >= 1.0
+    assert 4.9 <= s["max_stall_s"] <= 4.9 + 0.1 * math.ceil(0.05 / step) + 1e-6, s["max_stall_s"]
+
+
 def test_place_start_puts_the_scenario_start_at_the_vehicle_pose():
     """--place-start 0,0,353: the vehicle at its local origin heading 353 deg is at the scenario's
     start pose (1.2 m out, obstacle on the left for ccw); driving along that heading advances the lap."""
