@@ -49,10 +49,11 @@ def replay_json(capsys, *argv: str) -> tuple[int, dict]:
     return code, json.loads(out)
 
 
-def rewrite(src: Path, dst: Path, edit) -> None:
+def rewrite(src: Path, dst: Path, edit, meta_edit=None) -> None:
     """Copy ``src`` record by record into a new MCAP ``dst`` with the mcap Writer: same header,
     schemas, channels, metadata and messages (times, sequences), except that
-    ``edit(topic, sequence, data) -> data`` may change a message's bytes."""
+    ``edit(topic, sequence, data) -> data`` may change a message's bytes (None: leave it out) and
+    ``meta_edit(name, metadata) -> metadata`` a metadata record's."""
     from mcap.records import Channel, Header, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
     from mcap.writer import CompressionType, Writer
@@ -74,10 +75,12 @@ def rewrite(src: Path, dst: Path, edit) -> None:
                 )
                 topics[rec.id] = T.split_mcap_topic(rec.topic)[1]
             elif isinstance(rec, Metadata):
-                w.add_metadata(rec.name, dict(rec.metadata))
+                meta = dict(rec.metadata)
+                w.add_metadata(rec.name, meta if meta_edit is None else meta_edit(rec.name, meta))
             elif isinstance(rec, Message):
                 data = edit(topics[rec.channel_id], rec.sequence, bytes(rec.data))
-                w.add_message(channel_ids[rec.channel_id], rec.log_time, data, rec.publish_time, rec.sequence)
+                if data is not None:
+                    w.add_message(channel_ids[rec.channel_id], rec.log_time, data, rec.publish_time, rec.sequence)
         w.finish()
 
 
@@ -294,6 +297,27 @@ def test_plot_writes_a_png(sim_log, tmp_path, capsys):
     assert code == 0 and p["path_from"] == "truth" and p["steps"] == 40
     data = out.read_bytes()
     assert data.startswith(PNG_MAGIC) and len(data) > 10_000
+
+
+def test_plot_of_a_live_run_draws_the_path_and_the_estimated_boundary(sim_log, tmp_path, capsys):
+    """A live run's log (companion run) holds no obstacle and no truth: the plot draws the pose's
+    path and the filter's estimated nearest points, and says the obstacle was not recorded."""
+    live = tmp_path / "live.mcap"
+
+    def no_obstacle(name, meta):
+        return {k: v for k, v in meta.items() if k != "obstacle"}
+
+    rewrite(
+        sim_log,
+        live,
+        lambda topic, seq, data: None if topic == "truth" or topic.startswith("scene") else data,
+        no_obstacle,
+    )
+    out = tmp_path / "live.png"
+    code, p = replay_json(capsys, str(live), "--plot", str(out))
+    assert code == 0 and p["path_from"] == "pose" and p["obstacle"] is False, p
+    assert p["steps"] == 40 and p["estimated_points"] == 40, p
+    assert out.read_bytes().startswith(PNG_MAGIC)
 
 
 def test_bad_files_exit_2_with_one_line(tmp_path, capsys):

@@ -9,7 +9,7 @@ import numpy as np
 
 def plot_run(
     path: str | Path,
-    obstacle_xy: np.ndarray,
+    obstacle_xy: np.ndarray | None,
     t,
     x,
     y,
@@ -18,10 +18,13 @@ def plot_run(
     title: str = "",
     d0: float | None = None,
     fence: list[tuple[bool, np.ndarray]] | None = None,
+    estimated_xy: np.ndarray | None = None,
 ) -> Path:
     """Write a three-panel PNG: top-down map (path coloured by speed), speed and turn rate vs time.
-    ``fence``: the geofence's zones, [(inclusion, (n, 2) closed outline m)]
-    (``companion.core.fence.FenceZones.outlines``), drawn green (inclusion) and red (exclusion)."""
+    ``obstacle_xy`` None: the obstacle is not known (a live run's log). ``fence``: the geofence's
+    zones, [(inclusion, (n, 2) closed outline m)] (``companion.core.fence.FenceZones.outlines``),
+    drawn green (inclusion) and red (exclusion). ``estimated_xy`` (n, 2): the filter's estimated
+    nearest points, drawn as grey dots (the boundary as the vehicle saw it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -31,9 +34,13 @@ def plot_run(
     fig = plt.figure(figsize=(11, 6.5), constrained_layout=True)
     gs = fig.add_gridspec(2, 2, width_ratios=[1.15, 1])
     ax = fig.add_subplot(gs[:, 0])
-    ring = np.vstack([obstacle_xy, obstacle_xy[:1]])
-    ax.fill(ring[:, 0], ring[:, 1], color="0.75", zorder=1, label="obstacle")
-    ax.plot(ring[:, 0], ring[:, 1], color="0.3", lw=1, zorder=2)
+    if obstacle_xy is not None:
+        ring = np.vstack([obstacle_xy, obstacle_xy[:1]])
+        ax.fill(ring[:, 0], ring[:, 1], color="0.75", zorder=1, label="obstacle")
+        ax.plot(ring[:, 0], ring[:, 1], color="0.3", lw=1, zorder=2)
+    if estimated_xy is not None and len(estimated_xy):
+        est = np.asarray(estimated_xy, dtype=float)
+        ax.scatter(est[:, 0], est[:, 1], s=2, color="0.45", zorder=2, label="estimated nearest point")
     for k, (inclusion, pts) in enumerate(fence or []):
         loop = np.vstack([pts, pts[:1]])
         label = ("fence (inclusion)" if inclusion else "fence (exclusion)") if k < 2 else None

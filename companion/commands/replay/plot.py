@@ -50,8 +50,9 @@ def plot_log(path: str | Path, out_png: str | Path, *, vehicle: str | None = Non
     rows: dict[int, dict[str, float]] = {}
     truth: dict[int, tuple[float, float]] = {}
     yaw: dict[int, float] = {}
+    nearest: list[tuple[float, float]] = []
     fence = None
-    for m in logreader.iter_messages(path, ["pose", "truth", "setpoint", "fence"]):
+    for m in logreader.iter_messages(path, ["pose", "truth", "setpoint", "fence", "estimate"]):
         if vehicle is not None and m.vehicle != vehicle:
             continue
         d = m.decode()
@@ -65,13 +66,17 @@ def plot_log(path: str | Path, out_png: str | Path, *, vehicle: str | None = Non
             rows[t_ns] = {"t": float(d["t"]), "x": float(d["x"]), "y": float(d["y"]), "v": float(d["v"])}
         elif m.topic == "truth":
             truth[t_ns] = (float(d["x"]), float(d["y"]))
+        elif m.topic == "estimate":
+            nx, ny = d.get("nearest_mean_x"), d.get("nearest_mean_y")
+            if nx is not None and ny is not None and math.isfinite(nx) and math.isfinite(ny):
+                nearest.append((float(nx), float(ny)))
         else:
             yaw[t_ns] = float(d["yaw_rate"])
     if not rows:
         raise FieldError(str(path), "no pose messages to plot")
+    # a live run's log has no obstacle (the service never knows it): the path and the filter's
+    # estimated nearest points alone
     poly = obstacle_polyline(path, meta, vehicle)
-    if poly is None:
-        raise FieldError(str(path), "no obstacle in the metadata or on scene/obstacle to draw")
     keys = sorted(rows)
     use_truth = bool(truth)
     t = [rows[k]["t"] for k in keys]
@@ -83,10 +88,18 @@ def plot_log(path: str | Path, out_png: str | Path, *, vehicle: str | None = Non
     title = (
         f"{obstacle.get('name', Path(path).stem)} ({meta.get('controller', '?')}, seed {meta.get('seed', '?')}) replay"
     )
-    plot_run(out_png, np.asarray(poly), t, x, y, v, w, title=title, fence=fence)
+    if poly is None:  # a live run: its file name says which
+        who = f"{meta.get('vehicle', '?')} ({meta.get('controller', '?')}, seed {meta.get('seed', '?')})"
+        title = f"{who}, obstacle not recorded"
+    est = np.asarray(nearest) if nearest else None
+    plot_run(
+        out_png, None if poly is None else np.asarray(poly), t, x, y, v, w, title=title, fence=fence, estimated_xy=est
+    )
     return {
         "plot_path": str(out_png),
         "steps": len(keys),
         "path_from": "truth" if use_truth else "pose",
         "fence_zones": len(fence or []),
+        "obstacle": poly is not None,
+        "estimated_points": len(nearest),
     }
