@@ -17,7 +17,7 @@ import json
 from dataclasses import replace
 
 import pytest
-from ardupilot_support import setup_or_skip
+from ardupilot_support import model_setup_or_skip, setup_or_skip
 
 from sim import ardupilot
 
@@ -49,23 +49,15 @@ def test_ardupilot_laps_a_circle(tmp_path, vehicle):
 
 # `complex` (an L with a notch) on each vehicle, the planner told the vehicle's preset
 # (--vehicle-model); the lap budget is about twice the preset's lap in `companion simulate`
-COMPLEX_LAPS = {
-    "rover": ("rover", "rover", 420.0),
-    "rover-skid": ("rover-skid", "rover-skid", 300.0),
-    "copter": ("quad", "quad", 360.0),
-}
+COMPLEX_LAPS = {"rover": ("rover", 420.0), "rover-skid": ("rover-skid", 300.0), "copter": ("quad", 360.0)}
 
 
 @pytest.mark.parametrize("name", list(COMPLEX_LAPS))
 def test_ardupilot_laps_complex_with_its_vehicle_model(tmp_path, name):
-    model, preset, budget = COMPLEX_LAPS[name]
-    setup = ardupilot.response_setup(model)
-    if isinstance(setup, str):
-        pytest.skip(setup)
-    if ardupilot.free_instance() is None:
-        pytest.skip("no free ArduPilot instance ports on loopback")
+    model, budget = COMPLEX_LAPS[name]
+    setup = model_setup_or_skip(model)
     obstacle, attach_args = ardupilot.placed_scenario(tmp_path, "complex")
-    service_args = ["--particles", "1000", "--vehicle-model", preset]
+    service_args = ["--particles", "1000", "--vehicle-model", model]
     if setup.vehicle == "copter":
         service_args += ["--altitude", "3", "--land-on-exit"]
     lap = ardupilot.run_lap(setup, tmp_path, service_args, budget, obstacle=obstacle, attach_args=attach_args)

@@ -695,7 +695,6 @@ def _validate_planner_switches(pl: PlannerParams) -> None:
     for name in _SWITCHES:
         if not isinstance(getattr(pl, name), bool):
             raise ConfigError(f"planner.{name}", "must be true or false")
-
     if pl.steer_at_hold and all(abs(dv) > 1e-12 for dv in pl.extra_first_dv):
         raise ConfigError(
             "planner.steer_at_hold", "needs 0 in planner.extra_first_dv (the candidates that hold their speed)"

@@ -783,9 +783,9 @@ class Planner:
         pool = cert.pool
         if not pool.any():
             return cost
-        ev = self.evaluator(cert.scored.xy, cand.first_dv, hyp, self._progress_weight(cand))
-        if ev.pw is not None:
-            ev.reward = ev.reward - self._reverse_heading_cost(s, cand, cert.scored)
+        weight = self._progress_weight(cand)
+        extra = None if weight is None else self._reverse_heading_cost(s, cand, cert.scored)
+        ev = self.evaluator(cert.scored.xy, cand.first_dv, hyp, weight, extra)
         hold = pool & (np.abs(cand.first_dv) < 1e-9) & ~np.isnan(cand.lam)
         if self.params.planner.steer_at_hold and not s.at_rest and hold.any():
             self._steer_at_hold(cost, pool, hold, cand, ev)
@@ -807,13 +807,18 @@ class Planner:
         return out
 
     def evaluator(
-        self, xy: np.ndarray, first_dv: np.ndarray, hyp: HypothesisArrays, progress_weight: np.ndarray | None = None
+        self,
+        xy: np.ndarray,
+        first_dv: np.ndarray,
+        hyp: HypothesisArrays,
+        progress_weight: np.ndarray | None = None,
+        extra_cost: np.ndarray | None = None,
     ) -> CostEvaluator:
         """Eq. (4) of the paths xy (C, S+1, 2) on demand: the positions it sums over are the
         ends of the planning steps."""
         pts = xy[:, self.n_sub :: self.n_sub][:, : self.params.planner.j_max]  # (C, j_max, 2)
         origin = (float(xy[0, 0, 0]), float(xy[0, 0, 1]))
-        return CostEvaluator(self, pts, first_dv, hyp, origin, self._terms, progress_weight)
+        return CostEvaluator(self, pts, first_dv, hyp, origin, self._terms, progress_weight, extra_cost)
 
     def _reverse_heading_cost(self, s: Situation, cand: CandidateSet, paths: Paths) -> np.ndarray:
         """planner.reverse_recovers: what a move that backs up is for, turning the car toward

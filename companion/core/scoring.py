@@ -93,7 +93,8 @@ class CostEvaluator:
     first_dv : (C,) first-step speed changes (m/s).
     origin   : the vehicle (every candidate's start): the queries' local origin.
     progress_weight : (C,) >= 0, the weight of each candidate's progress term (eq. 4 has 1;
-               planner.reverse_progress gives a car's backing candidates less), or None (all 1).
+               planner.reverse_recovers gives a car's backing candidates 0), or None (all 1).
+    extra_cost : (C,) added to each candidate's cost (planner.reverse_recovers' heading term), or None.
     """
 
     def __init__(
@@ -105,6 +106,7 @@ class CostEvaluator:
         origin: tuple[float, float],
         terms: PointTerms,
         progress_weight: np.ndarray | None = None,
+        extra_cost: np.ndarray | None = None,
     ):
         self.planner = planner
         pl = planner.params.planner
@@ -116,6 +118,8 @@ class CostEvaluator:
         self.uniq, inverse = np.unique(flat, return_inverse=True)
         self.rows = inverse.reshape(c, j)  # (C, J) each candidate's positions among the distinct ones
         self.reward = pl.gamma2 * first_dv / pl.dt_plan  # eq. (4)'s speed term, subtracted
+        if extra_cost is not None:
+            self.reward = self.reward - extra_cost  # exact per candidate, so the bounds hold as they are
         k = self.uniq.shape[0]
         self.value = np.zeros(k)  # -P(p) + D(p) of the scored positions
         self.known = np.zeros(k, dtype=np.bool_)
