@@ -167,3 +167,64 @@ def test_the_plan_message_records_the_delay():
     assert msgs["plan"]["latency_s"] == 0.012
     T.validate("plan", msgs["plan"])
     assert math.isfinite(T.decode(T.encode("plan", msgs["plan"]))["latency_s"])
+
+
+@pytest.mark.parametrize("name", ["rover", "rover-skid", "quad"])
+def test_at_rest_under_a_stop_the_margin_holds_for_a_late_plan_and_is_smaller(name):
+    """Held at rest (the last command a stop, its yaw settled): a backup flown L late, the stop
+    and the last yaw command held meanwhile, stays within latency_margin(held=True) of the
+    backup as planned at every fine step (each vehicle model, turning in place before or not,
+    every yaw command at the bound), and that margin is under the one that counts the whole
+    horizon. A car does not turn at standstill, so its late backup is the planned one exactly."""
+    from companion.core import vehicle as vm
+    from sim.vehicle_models import with_model
+
+    params = with_model(with_overrides(Params(), FAST), name)
+    veh, pl = params.vehicle, params.planner
+    model = vm.model_of(veh)
+    h = pl.control_period
+    n_fine = vm.fine_steps(h)
+    w_cmd_max = vm.yaw_command_max(veh)
+
+    def fly(state, commands, lead=()):
+        """Positions (fine step by fine step) of ``commands`` [(v, w) per period], after ``lead``
+        fine steps [(v, w)] that are not recorded."""
+        st = state.copy()
+        out = []
+        for v, w in lead:
+            st, _ = vm.respond(veh, st, v, w, vm.FINE_DT)
+        out.append(st.s[:2].copy())
+        for v, w in commands:
+            for _ in range(n_fine):
+                st, _ = vm.respond(veh, st, v, w, vm.FINE_DT)
+                out.append(st.s[:2].copy())
+        return np.array(out)
+
+    worst = 0.0
+    for w_prev in (-w_cmd_max, 0.0, 0.6 * w_cmd_max):
+        state = vm.ModelState.at(model, 1.0, -2.0, 0.7, 0.0)
+        for _ in range(40):  # 4 s under the stop: settled
+            state, _ = vm.respond(veh, state, 0.0, w_prev, h)
+        planner = Planner(params)
+        planner._predicted, planner._last_speed, planner._last_cmd_w = state.copy(), 0.0, w_prev
+        start, resting, _ = planner._model_start(*state.s[:3], 0.0)
+        assert resting and planner._held_at_rest(start, resting)
+        for lat_steps in (1, 2, 5):
+            lat = lat_steps * vm.FINE_DT
+            planner.latency_s = lat
+            margin = planner.latency_margin(0.0, True, True, start)
+            assert 0.0 < margin < planner.latency_margin(0.0, True)
+            for c1 in (0.05, 0.4, veh.v_max):
+                for w1 in (-w_cmd_max, 0.0, 0.5, w_cmd_max):
+                    for turn_first in (0, 5):
+                        speeds = [max(c1 - pl.u_sp * h * j, 0.0) for j in range(planner.S - turn_first)]
+                        cmds = [(0.0, w1)] * turn_first + [(v, w1) for v in speeds]
+                        planned = fly(state, cmds)
+                        late = fly(state, cmds, lead=[(0.0, w_prev)] * lat_steps)
+                        gap = float(np.hypot(*(late - planned).T).max())
+                        worst = max(worst, gap / margin)
+                        assert gap <= margin, (w_prev, lat, c1, w1, turn_first, gap, margin)
+    if vm.car_like(veh):
+        assert worst == 0.0  # a car does not turn at standstill: the late plan is the plan, L later
+    else:
+        assert worst > 0.05  # the attack reaches the bound's scale: it is not vacuous

@@ -314,7 +314,11 @@ class Planner:
             # the setpoint is late: the disks certify the backups shrunk by what the delay can
             # displace them (latency_margin); the candidates, the escape and the disks kept for
             # the next periods are the reading's own
-            disks = disks._replace(r=disks.r - self.latency_margin(v, v < _REST_SPEED))
+            if self.ideal:
+                held = v == 0.0 and self._last_speed == 0.0
+            else:
+                held = self._held_at_rest(model_start, bool(resting))
+            disks = disks._replace(r=disks.r - self.latency_margin(v, v < _REST_SPEED, held, model_start))
         geometry = kernels.Convergence(x, y, tx, ty, pl.d_dec, est.nearest_mean_x, est.nearest_mean_y, pl.d_max)
         return Situation(
             kernels.Start(x, y, theta, v), safe_radius, line, geometry, disks, escape, model_start, resting
@@ -360,6 +364,20 @@ class Planner:
             p[vmodel.V] = 0.0
         return vmodel.ModelStart(p, st.qv, st.qw), resting, unexplained
 
+    def _held_at_rest(self, start: vmodel.ModelStart | None, resting: bool) -> bool:
+        """latency_margin's ``held`` with a vehicle model: at rest (the model's prediction, no
+        speed command in flight) and its yaw settled under the last yaw command (every one in
+        flight equal to it, the yaw rate within 1e-4 rad/s of what it gives at standstill), so
+        that holding it through a delay only turns the vehicle, at a steady rate."""
+        if not resting or start is None:
+            return False
+        w_cmd = vmodel.clip_command(self.params.vehicle, 0.0, self._last_cmd_w)[1]
+        if start.qw.size and not bool(np.all(start.qw == w_cmd)):
+            return False
+        bound = float(vmodel.yaw_bound(self.model, 0.0))
+        steady = min(max(float(vmodel.yaw_gain(self.model, 0.0)) * w_cmd, -bound), bound)
+        return abs(float(start.s[vmodel.W]) - steady) <= 1e-4
+
     def _advance_model(self, start: vmodel.ModelState, setpoint: Setpoint) -> None:
         """The model's state one control period after ``start`` under ``setpoint``: where the
         vehicle will be when the next reading comes (the same step as the SITL's)."""
@@ -369,7 +387,9 @@ class Planner:
         vmodel.respond_fine(self.model, new.s, (new.qv, new.qw), (v_cmd, w_cmd), np.zeros((self.m, 2)), out)
         self._predicted = new
 
-    def latency_margin(self, v: float, at_rest: bool = False) -> float:
+    def latency_margin(
+        self, v: float, at_rest: bool = False, held: bool = False, start: vmodel.ModelStart | None = None
+    ) -> float:
         """How far (m) a reading-to-setpoint delay of ``latency_s`` can move a backup away from
         where it was certified: each disk's radius shrinks by it, so a late setpoint shrinks the
         safe disk instead of being a silent risk (companion/DESIGN.md §5).
@@ -392,7 +412,20 @@ class Planner:
         T <= the horizon S h, and without short_commit l <= v_max S h. A backup inside a disk
         shrunk by the margin is, so displaced, inside the disk: with a delay the certified set
         can only shrink (tests/test_latency.py). 0 when latency_s is 0, so the plans are those
-        of a planner without it bit for bit (simulate, lockstep, replay)."""
+        of a planner without it bit for bit (simulate, lockstep, replay).
+
+        ``held``: at rest under a stop (the last speed command 0; with a vehicle model none in
+        flight, the reference at 0 and the yaw settled under the last yaw command,
+        :meth:`_held_at_rest`). Through the delay the vehicle keeps that stop, so the plan is
+        flown L later from where it starts, up to what the vehicle creeps at rest
+        (rest_speed L), with no speed difference and a heading turned by at most w L (the yaw
+        rate is steady, so the difference stays that); a direction of motion that lags the
+        heading (vehicle.course_tau_s, ``start`` the model's state) moves meanwhile by at most
+        L (|theta - course| + w L) / course_tau_s, and the course stays between the heading and
+        itself after. The margin is L rest_speed plus the larger turn times l. This is what
+        lets a vehicle that stopped near a wall move again: the bound above counts a T of the
+        whole horizon at rest (0.17 m for ArduCopter's 1.92 m/s^2 at a 12 ms delay), more than
+        the disk it has there (tests/test_latency.py attacks both with each vehicle model)."""
         lat = self.latency_s
         if lat <= 0.0:
             return 0.0
@@ -401,6 +434,12 @@ class Planner:
         horizon = self.S * h
         duration = h + v_max / u if (pl.short_commit and not at_rest) else horizon
         length = v_max * h + v_max * v_max / (2.0 * u) if pl.short_commit else v_max * horizon
+        if held:
+            turn = veh.yaw_rate_max * lat
+            if start is not None and veh.course_tau_s > 0.0:
+                lag = abs(float(kernels.wrap(start.s[vmodel.THETA] - start.s[vmodel.COURSE])))
+                turn = max(turn, lat * (lag + turn) / veh.course_tau_s)
+            return lat * (max(v, 0.0) + veh.rest_speed) + turn * length
         v_bar = min(max(v, 0.0) + a * lat, v_max)
         return lat * (v_bar + a * duration + veh.yaw_rate_max * length)
 
