@@ -235,13 +235,15 @@ def run_lap(
     *,
     obstacle: Path | None = None,
     attach_args: list[str] | None = None,
+    parms: str = "",
 ) -> LapResult:
     """Fly one lap (or ``budget_s`` s of vehicle time) with ArduPilot's SITL in ``workdir`` (it
     writes eeprom.bin and logs there). ``service_args`` are added to ``companion run``;
-    ``obstacle`` defaults to :func:`circle_obstacle`; ``attach_args`` are added to the rangefinder."""
+    ``obstacle`` defaults to :func:`circle_obstacle`; ``attach_args`` are added to the rangefinder;
+    ``parms``: parameter lines for the autopilot (``NAME VALUE``, one per line)."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    extra = parm_file(workdir)
+    extra = parm_file(workdir, parms)
     p_service, p_attach = free_udp_port(), free_udp_port()
     while p_attach == p_service:
         p_attach = free_udp_port()
@@ -332,3 +334,56 @@ CIRCLE_LAPS: dict[str, tuple[list[str], float]] = {
     "rover": (["--particles", "1000"], 240.0),
     "copter": (["--particles", "1000", "--altitude", "3", "--land-on-exit"], 300.0),
 }
+
+
+@dataclass(frozen=True)
+class ComplexLap:
+    """One lap of ``complex`` against ArduPilot's SITL model of the built-in preset ``model``
+    (:func:`response_setup`), the planner told the preset (``--vehicle-model``): the autopilot's
+    extra ``parms``, the service's extra arguments and the vehicle-time budget (s)."""
+
+    model: str
+    parms: str = ""
+    service_args: tuple[str, ...] = ()
+    budget_s: float = 360.0
+    wind: str | None = None  # the planner's --wind (and simulate's), if the autopilot has wind
+
+    def service_arguments(self) -> list[str]:
+        args = ["--particles", "1000", "--vehicle-model", self.model, *self.service_args]
+        return args + (["--wind", self.wind] if self.wind else [])
+
+
+_COPTER_ARGS = ("--altitude", "3", "--land-on-exit")
+# the budget is about twice (three times in wind) the preset's lap in `companion simulate`
+COMPLEX_LAPS: dict[str, ComplexLap] = {
+    "rover": ComplexLap("rover", budget_s=420.0),
+    "rover-skid": ComplexLap("rover-skid", budget_s=300.0),
+    "copter": ComplexLap("quad", service_args=_COPTER_ARGS),
+    "copter-wind": ComplexLap(
+        "quad",
+        parms="SIM_WIND_SPD 3\nSIM_WIND_DIR 180\nSIM_WIND_TURB 1\n",
+        service_args=_COPTER_ARGS,
+        budget_s=450.0,
+        wind="3,180,1",
+    ),
+}
+
+
+def run_complex_lap(name: str, workdir: Path) -> tuple[Setup | str, LapResult | None]:
+    """Fly :data:`COMPLEX_LAPS` ``name`` in ``workdir``: (setup, lap), or (the reason, None)
+    when the autopilot is not available."""
+    spec = COMPLEX_LAPS[name]
+    setup = response_setup(spec.model)
+    if isinstance(setup, str):
+        return setup, None
+    obstacle, attach_args = placed_scenario(workdir, "complex")
+    lap = run_lap(
+        setup,
+        workdir,
+        spec.service_arguments(),
+        spec.budget_s,
+        obstacle=obstacle,
+        attach_args=attach_args,
+        parms=spec.parms,
+    )
+    return setup, lap

@@ -48,19 +48,12 @@ def test_ardupilot_laps_a_circle(tmp_path, vehicle):
 
 
 # `complex` (an L with a notch) on each vehicle, the planner told the vehicle's preset
-# (--vehicle-model); the lap budget is about twice the preset's lap in `companion simulate`
-COMPLEX_LAPS = {"rover": ("rover", 420.0), "rover-skid": ("rover-skid", 300.0), "copter": ("quad", 360.0)}
-
-
-@pytest.mark.parametrize("name", list(COMPLEX_LAPS))
+# (--vehicle-model), the copter also in wind (sim.ardupilot.COMPLEX_LAPS)
+@pytest.mark.parametrize("name", list(ardupilot.COMPLEX_LAPS))
 def test_ardupilot_laps_complex_with_its_vehicle_model(tmp_path, name):
-    model, budget = COMPLEX_LAPS[name]
-    setup = model_setup_or_skip(model)
-    obstacle, attach_args = ardupilot.placed_scenario(tmp_path, "complex")
-    service_args = ["--particles", "1000", "--vehicle-model", model]
-    if setup.vehicle == "copter":
-        service_args += ["--altitude", "3", "--land-on-exit"]
-    lap = ardupilot.run_lap(setup, tmp_path, service_args, budget, obstacle=obstacle, attach_args=attach_args)
+    model_setup_or_skip(ardupilot.COMPLEX_LAPS[name].model)
+    _, lap = ardupilot.run_complex_lap(name, tmp_path)
+    assert lap is not None
     _check(lap)
 
 

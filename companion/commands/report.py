@@ -96,6 +96,7 @@ class Scale:
     demo_seeds: tuple[int, ...]
     ardupilot: tuple[str, ...]  # vehicles flown against ArduPilot's SITL ("rover", "copter")
     response: tuple[str, ...] = ()  # models compared with ArduPilot's SITL ("rover", "rover-skid", "quad")
+    ardupilot_complex: tuple[str, ...] = ()  # laps of complex against ArduPilot (sim.ardupilot.COMPLEX_LAPS)
 
 
 FULL = Scale(
@@ -113,6 +114,7 @@ FULL = Scale(
     demo_seeds=(0, 1, 2, 3, 4),
     ardupilot=("rover", "copter"),
     response=("rover", "rover-skid", "quad"),
+    ardupilot_complex=("rover", "rover-skid", "copter", "copter-wind"),
 )
 QUICK = Scale(
     name="quick",
@@ -638,9 +640,54 @@ def section_ardupilot(ctx: Context) -> dict[str, Any]:
             rec["error"] = f"service exit code {lap.service_returncode}; attach: {lap.attach_stderr.strip()[-300:]}"
         ctx.log(f"ardupilot {vehicle}: {'ok' if 'error' not in rec else rec['error']}")
         laps.append(rec)
+    for name in ctx.scale.ardupilot_complex:
+        laps.append(_complex_lap(ctx, name))
     if not ctx.scale.ardupilot:
         laps.append({"vehicle": "-", "skipped": f"the {ctx.scale.name} scale flies no ArduPilot laps"})
     return {"laps": laps}
+
+
+def _complex_lap(ctx: Context, name: str) -> dict[str, Any]:
+    """One lap of ``complex`` against ArduPilot (sim.ardupilot.COMPLEX_LAPS ``name``) and the
+    same preset's lap in ``companion simulate`` (the same particles, wind and seed 0)."""
+    from sim import ardupilot
+
+    spec = ardupilot.COMPLEX_LAPS[name]
+    available = ardupilot.response_setup(spec.model)
+    if isinstance(available, str):
+        return {"vehicle": name, "skipped": available}
+    if ardupilot.free_instance() is None:
+        return {"vehicle": name, "skipped": "no free ArduPilot instance ports on loopback"}
+    extra = ["--model", spec.model, "--seed", "0", "--particles", "1000"] + (["--wind", spec.wind] if spec.wind else [])
+    (ref,) = ctx.run([simulate_cmd(ctx, "complex", extra)], label=f"ardupilot (simulate {name})")
+    started = utc_now()
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix=f"companion-ardupilot-{name}-") as tmp:
+        try:
+            setup, lap = ardupilot.run_complex_lap(name, Path(tmp))
+        except OSError as exc:
+            return {"vehicle": name, "skipped": f"could not start: {exc}"}
+        assert lap is not None and not isinstance(setup, str)
+        commands = [c.replace(tmp, '"$WORKDIR"') for c in lap.commands]
+    rec: dict[str, Any] = {
+        "vehicle": name,
+        "model": spec.model,
+        "binary": str(setup.binary),
+        "speedup": setup.speedup,
+        "obstacle": "complex" + (f", wind {spec.wind}" if spec.wind else ""),
+        "commands": commands + [ref["command"]],
+        "command": " && ".join(commands),
+        "started_utc": started,
+        "finished_utc": utc_now(),
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "service_returncode": lap.service_returncode,
+        "result": lap.truth,
+        "simulate": {k: (ref.get("result") or {}).get(k) for k in ("lap_time_s", "laps", "max_stall_s")},
+    }
+    if lap.truth is None or lap.service_returncode != 0:
+        rec["error"] = f"service exit code {lap.service_returncode}; attach: {lap.attach_stderr.strip()[-300:]}"
+    ctx.log(f"ardupilot {name}: {'ok' if 'error' not in rec else rec['error']}")
+    return rec
 
 
 RESPONSE_SPEEDUP = 2.0  # both SITLs' speed-up in the response comparison

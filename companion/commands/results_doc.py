@@ -629,21 +629,30 @@ def render_ardupilot(data: dict) -> str:
         return "".join(parts)
     parts.append(
         "\nThe service (`companion run --engage`) on the autopilot's SERIAL0 and the virtual rangefinder "
-        "(`companion sim --attach`) on SERIAL1; the figures are the rangefinder's truth at the readings.\n\n"
+        "(`companion sim --attach`) on SERIAL1; the figures are the rangefinder's truth at the readings "
+        "(the longest stall: the longest time with under 0.05 m of progress, from the first movement to the "
+        "lap). The laps of `complex` fly the built-in preset of the same name as the planner's model "
+        "(`--vehicle-model`); beside them the same preset's lap in `companion simulate`, and the ratio.\n\n"
     )
     rows = []
     for r in flown:
         t = r.get("result") or {}
+        ref = r.get("simulate") or {}
+        lap, ref_lap = t.get("lap_time_s"), ref.get("lap_time_s")
+        ratio = f"{lap / ref_lap:.2f}" if isinstance(lap, (int, float)) and isinstance(ref_lap, (int, float)) else ""
         rows.append(
             [
                 r["vehicle"],
                 f"`{r['model']}`",
                 r["obstacle"],
                 fmt(t.get("laps"), ".2f"),
-                fmt(t.get("lap_time_s"), ".1f", " s"),
+                fmt(lap, ".1f", " s"),
+                fmt(t.get("max_stall_s"), ".1f", " s"),
                 fmt(t.get("min_clearance"), ".2f", " m"),
                 fmt(t.get("collisions"), "d"),
                 fmt(t.get("readings"), "d"),
+                fmt(ref_lap, ".1f", " s") if "simulate" in r else "",
+                ratio,
                 f"{r.get('speedup'):g}",
                 r.get("error") or "",
             ]
@@ -656,9 +665,12 @@ def render_ardupilot(data: dict) -> str:
                 "obstacle",
                 "laps",
                 "lap time",
+                "longest stall",
                 "min clearance",
                 "readings below d0",
                 "readings",
+                "lap in `simulate`",
+                "ratio",
                 "speed-up",
                 "error",
             ],
