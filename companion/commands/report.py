@@ -622,24 +622,8 @@ def section_ardupilot(ctx: Context) -> dict[str, Any]:
                 laps.append({"vehicle": vehicle, "skipped": f"could not start: {exc}"})
                 continue
             commands = [c.replace(tmp, '"$WORKDIR"') for c in lap.commands]
-        rec: dict[str, Any] = {
-            "vehicle": vehicle,
-            "model": setup.model,
-            "binary": str(setup.binary),
-            "speedup": setup.speedup,
-            "obstacle": f"{ardupilot.CIRCLE_RADIUS_M:g} m circle, {ardupilot.CIRCLE_CLEARANCE_M:g} m to the left",
-            "commands": commands,
-            "command": " && ".join(commands),
-            "started_utc": started,
-            "finished_utc": utc_now(),
-            "wall_s": round(time.perf_counter() - t0, 1),
-            "service_returncode": lap.service_returncode,
-            "result": lap.truth,
-        }
-        if lap.truth is None or lap.service_returncode != 0:
-            rec["error"] = f"service exit code {lap.service_returncode}; attach: {lap.attach_stderr.strip()[-300:]}"
-        ctx.log(f"ardupilot {vehicle}: {'ok' if 'error' not in rec else rec['error']}")
-        laps.append(rec)
+        obstacle = f"{ardupilot.CIRCLE_RADIUS_M:g} m circle, {ardupilot.CIRCLE_CLEARANCE_M:g} m to the left"
+        laps.append(_lap_record(ctx, vehicle, setup, lap, obstacle, commands, started, t0))
     for name in ctx.scale.ardupilot_complex:
         laps.append(_complex_lap(ctx, name))
     if not ctx.scale.ardupilot:
@@ -669,24 +653,35 @@ def _complex_lap(ctx: Context, name: str) -> dict[str, Any]:
             return {"vehicle": name, "skipped": f"could not start: {exc}"}
         assert lap is not None and not isinstance(setup, str)
         commands = [c.replace(tmp, '"$WORKDIR"') for c in lap.commands]
+    obstacle = "complex" + (f", wind {spec.wind}" if spec.wind else "")
+    rec = _lap_record(ctx, name, setup, lap, obstacle, commands, started, t0)
+    rec["commands"].append(ref["command"])
+    rec["simulate"] = {k: (ref.get("result") or {}).get(k) for k in ("lap_time_s", "laps", "max_stall_s")}
+    return rec
+
+
+def _lap_record(
+    ctx: Context, vehicle: str, setup: Any, lap: Any, obstacle: str, commands: list[str], started: str, t0: float
+) -> dict[str, Any]:
+    """The record of one ArduPilot lap (sim.ardupilot.LapResult), with an error when the service
+    failed or the rangefinder printed no truth; logged."""
     rec: dict[str, Any] = {
-        "vehicle": name,
-        "model": spec.model,
+        "vehicle": vehicle,
+        "model": setup.model,
         "binary": str(setup.binary),
         "speedup": setup.speedup,
-        "obstacle": "complex" + (f", wind {spec.wind}" if spec.wind else ""),
-        "commands": commands + [ref["command"]],
+        "obstacle": obstacle,
+        "commands": list(commands),
         "command": " && ".join(commands),
         "started_utc": started,
         "finished_utc": utc_now(),
         "wall_s": round(time.perf_counter() - t0, 1),
         "service_returncode": lap.service_returncode,
         "result": lap.truth,
-        "simulate": {k: (ref.get("result") or {}).get(k) for k in ("lap_time_s", "laps", "max_stall_s")},
     }
     if lap.truth is None or lap.service_returncode != 0:
         rec["error"] = f"service exit code {lap.service_returncode}; attach: {lap.attach_stderr.strip()[-300:]}"
-    ctx.log(f"ardupilot {name}: {'ok' if 'error' not in rec else rec['error']}")
+    ctx.log(f"ardupilot {vehicle}: {'ok' if 'error' not in rec else rec['error']}")
     return rec
 
 
