@@ -130,7 +130,7 @@ class Cluster:
                 p.terminate()
         for p in self.procs:
             try:
-                p.wait(timeout=15)
+                p.wait(timeout=3)  # a worker whose scheduler went first can wait on it for long
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()

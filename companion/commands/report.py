@@ -125,10 +125,10 @@ QUICK = Scale(
     particles=1000,
     max_time=None,
     random_episodes=4,
-    ablation_obstacles=("small-circle", "rounded-l"),
+    ablation_obstacles=("rounded-l",),
     campaign_episodes=10,
     fault_episodes=4,
-    demo_seeds=(0, 1),
+    demo_seeds=(0,),
     ardupilot=("rover",),
     response=("rover",),
 )
