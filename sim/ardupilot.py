@@ -71,6 +71,7 @@ class LapResult:
     attach_stdout: str
     attach_stderr: str
     commands: list[str] = field(default_factory=list)  # the three command lines, as run
+    flight: dict | None = None  # flight_stats of the service's log (None without one)
 
 
 def setup_from_env(vehicle: str, environ: dict[str, str] | None = None) -> Setup | str:
@@ -315,7 +316,43 @@ def run_lap(
         attach_stdout=out,
         attach_stderr=err,
         commands=[_shown(ardupilot_cmd), _shown(service_cmd), _shown(attach_cmd)],
+        flight=flight_stats(workdir),
     )
+
+
+MOVING_MPS = 0.05  # the flight's span: from the first to the last pose reported faster than this
+
+
+def flight_stats(workdir: Path) -> dict | None:
+    """From the service's newest log in ``workdir``, over the span in which the vehicle moved
+    (the first to the last pose faster than :data:`MOVING_MPS`), in the vehicle's time: the path
+    flown (m), its duration (s), the mean speed (path / duration, m/s) and the yaw-rate
+    commands' total variation (mean |change| per second between consecutive setpoints,
+    deg/s^2, as ``companion simulate``'s yaw_rate_tv_dps2). None without a log or a movement."""
+    from companion.telemetry.logreader import iter_messages
+
+    logs = sorted(Path(workdir).glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    if not logs:
+        return None
+    poses: list[dict] = []
+    setpoints: list[dict] = []
+    for m in iter_messages(logs[-1], ["pose", "setpoint"]):
+        (poses if m.topic == "pose" else setpoints).append(m.decode())
+    moving = [i for i, p in enumerate(poses) if abs(p["v"]) > MOVING_MPS]
+    if len(moving) < 2:
+        return None
+    span = poses[moving[0] : moving[-1] + 1]
+    path = sum(math.hypot(b["x"] - a["x"], b["y"] - a["y"]) for a, b in zip(span, span[1:]))
+    duration = span[-1]["t"] - span[0]["t"]
+    t0_ns, t1_ns = span[0]["t_ns"], span[-1]["t_ns"]
+    flown = [sp["yaw_rate"] for sp in setpoints if t0_ns <= sp["t_ns"] <= t1_ns]
+    tv = sum(abs(b - a) for a, b in zip(flown, flown[1:])) / duration if duration > 0 else math.nan
+    return {
+        "path_m": path,
+        "moving_s": duration,
+        "mean_speed_mps": path / duration if duration > 0 else math.nan,
+        "yaw_rate_tv_dps2": math.degrees(tv),
+    }
 
 
 def placed_scenario(directory: Path, name: str) -> tuple[Path, list[str]]:
@@ -331,8 +368,8 @@ def placed_scenario(directory: Path, name: str) -> tuple[Path, list[str]]:
 
 # the standard laps: (vehicle, service arguments, vehicle-time budget in s)
 CIRCLE_LAPS: dict[str, tuple[list[str], float]] = {
-    "rover": (["--particles", "1000"], 240.0),
-    "copter": (["--particles", "1000", "--altitude", "3", "--land-on-exit"], 300.0),
+    "rover": (["--particles", "1000", "--vehicle-model", "rover"], 240.0),
+    "copter": (["--particles", "1000", "--vehicle-model", "quad", "--altitude", "3", "--land-on-exit"], 300.0),
 }
 
 

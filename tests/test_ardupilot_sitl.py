@@ -45,6 +45,10 @@ def test_ardupilot_laps_a_circle(tmp_path, vehicle):
     lap = ardupilot.run_lap(setup, tmp_path, service_args, budget)
     _check(lap)
     assert f"ardupilot-{vehicle}" in lap.service_log
+    if vehicle == "copter":  # ArduCopter's circle flies fast and smooth with its model (--vehicle-model quad)
+        print("flight:", json.dumps(lap.flight))
+        assert lap.flight is not None
+        assert lap.flight["mean_speed_mps"] >= 0.5 and lap.flight["yaw_rate_tv_dps2"] <= 30.0, lap.flight
 
 
 # `complex` (an L with a notch) on each vehicle, the planner told the vehicle's preset

@@ -678,6 +678,7 @@ def _lap_record(
         "wall_s": round(time.perf_counter() - t0, 1),
         "service_returncode": lap.service_returncode,
         "result": lap.truth,
+        "flight": lap.flight,
     }
     if lap.truth is None or lap.service_returncode != 0:
         rec["error"] = f"service exit code {lap.service_returncode}; attach: {lap.attach_stderr.strip()[-300:]}"

@@ -631,12 +631,15 @@ def render_ardupilot(data: dict) -> str:
         "\nThe service (`companion run --engage`) on the autopilot's SERIAL0 and the virtual rangefinder "
         "(`companion sim --attach`) on SERIAL1; the figures are the rangefinder's truth at the readings "
         "(the longest stall: the longest time with under 0.05 m of progress, from the first movement to the "
-        "lap). The laps of `complex` fly the built-in preset of the same name as the planner's model "
-        "(`--vehicle-model`); beside them the same preset's lap in `companion simulate`, and the ratio.\n\n"
+        "lap; the mean speed and the yaw-rate commands' total variation from the service's log, while the "
+        "vehicle moved). Every lap flies the built-in preset of the same name as the planner's model "
+        "(`--vehicle-model`); beside the laps of `complex` the same preset's lap in `companion simulate`, "
+        "and the ratio.\n\n"
     )
     rows = []
     for r in flown:
         t = r.get("result") or {}
+        flight = r.get("flight") or {}
         ref = r.get("simulate") or {}
         lap, ref_lap = t.get("lap_time_s"), ref.get("lap_time_s")
         ratio = f"{lap / ref_lap:.2f}" if isinstance(lap, (int, float)) and isinstance(ref_lap, (int, float)) else ""
@@ -648,6 +651,8 @@ def render_ardupilot(data: dict) -> str:
                 fmt(t.get("laps"), ".2f"),
                 fmt(lap, ".1f", " s"),
                 fmt(t.get("max_stall_s"), ".1f", " s"),
+                fmt(flight.get("mean_speed_mps"), ".2f", " m/s"),
+                fmt(flight.get("yaw_rate_tv_dps2"), ".1f"),
                 fmt(t.get("min_clearance"), ".2f", " m"),
                 fmt(t.get("collisions"), "d"),
                 fmt(t.get("readings"), "d"),
@@ -666,6 +671,8 @@ def render_ardupilot(data: dict) -> str:
                 "laps",
                 "lap time",
                 "longest stall",
+                "mean speed",
+                "yaw-rate TV (deg/s²)",
                 "min clearance",
                 "readings below d0",
                 "readings",
