@@ -327,8 +327,8 @@ def flight_stats(workdir: Path) -> dict | None:
     """From the service's newest log in ``workdir``, over the span in which the vehicle moved
     (the first to the last pose faster than :data:`MOVING_MPS`), in the vehicle's time: the path
     flown (m), its duration (s), the mean speed (path / duration, m/s) and the yaw-rate
-    commands' total variation (mean |change| per second between consecutive setpoints,
-    deg/s^2, as ``companion simulate``'s yaw_rate_tv_dps2). None without a log or a movement."""
+    commands' total variation (the sum of |change| between consecutive setpoints per second of
+    it, deg/s^2, as ``companion simulate``'s yaw_rate_tv_dps2). None without a log or a movement."""
     from companion.telemetry.logreader import iter_messages
 
     logs = sorted(Path(workdir).glob("*.mcap"), key=lambda p: p.stat().st_mtime)

@@ -425,7 +425,7 @@ class Planner:
         itself after. The margin is L rest_speed plus the larger turn times l. This is what
         lets a vehicle that stopped near a wall move again: the bound above counts a T of the
         whole horizon at rest (0.17 m for ArduCopter's 1.92 m/s^2 at a 12 ms delay), more than
-        the disk it has there (tests/test_latency.py attacks both with each vehicle model)."""
+        the disk it has there (tests/test_latency.py attacks the held bound with each vehicle model)."""
         lat = self.latency_s
         if lat <= 0.0:
             return 0.0
