@@ -156,3 +156,60 @@ def test_query_buffers_are_sized_for_blocks_and_chunks():
     prep, s = kernels.query_buffers(1000, 21, 64, 2)
     assert prep.vx.shape == (4, 21, 256) and prep.r0.shape == (4, 256)
     assert s.seg.shape == (2, 3, 20, 256) and s.best.shape == (2, 2 * 64 * 256) and s.e_part.shape == (4, 64)
+
+
+@pytest.mark.parametrize(
+    "model, scenario, seed, overrides",
+    [
+        ("unicycle", "complex", 1, {}),
+        ("unicycle", "ellipse", 3, {"planner.distance_quantile": None}),
+        ("rover", "wall", 4, {}),  # a car: the backing candidates' progress weights
+        ("quad", "rounded-l", 2, {}),
+    ],
+)
+def test_the_compiled_loop_is_its_python_twin(model, scenario, seed, overrides):
+    """kernels.score_lazily against CostEvaluator's own loop, from the same planner state every
+    period of noisy closed-loop runs: the same setpoint, every candidate's cost (the scored ones
+    and which are left at +inf) and the same number of boundary queries."""
+    from companion.commands.closed_loop import run_episode
+    from sim.scenarios import get_scenario
+    from sim.vehicle_models import with_model
+
+    seen = {"periods": 0, "scored": 0}
+    plan = Planner.plan
+
+    def twinned(self, *args):
+        ref = copy.copy(self)
+        for name, value in vars(self).items():
+            if name not in ("kern", "_terms"):
+                setattr(ref, name, copy.deepcopy(value))
+        ref.compiled_scoring = False
+        before = self.queries
+        sp_ref, d_ref = plan(ref, *args)
+        sp, diag = plan(self, *args)
+        assert sp == sp_ref
+        np.testing.assert_array_equal(diag.candidate_cost, d_ref.candidate_cost)
+        assert self.queries - before == ref.queries - before
+        seen["periods"] += 1
+        seen["scored"] += int(np.isfinite(diag.candidate_cost).sum())
+        return sp, diag
+
+    params = with_overrides(Params(), {**FAST, **overrides})
+    if model != "unicycle":
+        params = with_model(params, model)
+    Planner.plan = twinned
+    try:
+        res = run_episode(get_scenario(scenario), params, seed=seed, max_time=12.0, noise=0.1)
+    finally:
+        Planner.plan = plan
+    assert res.summary["collisions"] == 0
+    assert seen["periods"] > 80 and seen["scored"] > seen["periods"], seen
+
+
+def test_numpy_sum_is_numpys():
+    """The compiled loop's cost sums round as numpy's row sums do, for every horizon it takes."""
+    rng = np.random.default_rng(3)
+    for j in (1, 2, 7, 8, 9, 15, 16, 17, 64, kernels.NUMPY_SUM_MAX):
+        a = rng.normal(size=(400, j)) * 10.0 ** rng.integers(-4, 5, size=(400, j))
+        got = np.array([kernels._numpy_sum(np.ascontiguousarray(row), j) for row in a])
+        np.testing.assert_array_equal(got, a.sum(axis=1))

@@ -1366,3 +1366,238 @@ def query_statistics(c, weight, stat, out_dist):
             for q in range(u):
                 acc += weight[q] * (min(c[k, q], d_des) if mode == DIST_MIN_MEAN else abs(c[k, q] - d_des))
             out_dist[k] = acc / n
+
+
+# ---------------------------------------------------------------------------------------------
+# eq. (4) scored lazily, the whole loop compiled (companion.core.scoring)
+
+
+class LazyCosts(NamedTuple):
+    """One period's lazy evaluation of eq. (4) (companion.core.scoring.CostEvaluator's state,
+    shared with it and updated in place): the distinct positions ux, uy (K,) m; each candidate's
+    positions rows (C, J) int64; the speed reward (C,) (subtracted); the progress weight pw (C,)
+    (empty: every weight 1); per position its value -P + D, known (bool), the lower bound on D,
+    D and P (K,); which candidates are scored (C,) bool."""
+
+    ux: np.ndarray
+    uy: np.ndarray
+    rows: np.ndarray
+    reward: np.ndarray
+    pw: np.ndarray
+    value: np.ndarray
+    known: np.ndarray
+    lower: np.ndarray
+    dterm: np.ndarray
+    prog: np.ndarray
+    scored: np.ndarray
+
+
+class LazyTerms(NamedTuple):
+    """The numbers eq. (4)'s terms and bounds use: gamma1, d_des, paper (1: the distance term
+    is -gamma1 min(s, d_des), 0: gamma1 |s - d_des|; the means use their own sign), d_floor
+    (the least distance term), eps (the queries' rounding, m), p_max (the progress ceiling),
+    d_step, the margin of a rounded cost sum, and the queries' origin (ox, oy), the vehicle."""
+
+    gamma1: float
+    d_des: float
+    paper: int
+    d_floor: float
+    eps: float
+    p_max: float
+    d_step: float
+    sum_margin: float
+    ox: float
+    oy: float
+
+
+@njit(cache=True, nogil=True)
+def _numpy_sum(a, n) -> float:
+    """``a[:n].sum()`` as numpy computes it for n <= 128 (NUMPY_SUM_MAX): from 0, in eight
+    partial sums once n >= 8 (numpy's pairwise_sum below its block size), so a cost summed here
+    is bit for bit the one numpy's ``values[rows].sum(axis=1)`` gives."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return 0.0 + res
+    r = np.empty(8)
+    for j in range(8):
+        r[j] = a[j]
+    i = 8
+    while i < n - (n % 8):
+        for j in range(8):
+            r[j] += a[i + j]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += a[i]
+        i += 1
+    return 0.0 + res
+
+
+NUMPY_SUM_MAX = 128  # the longest sum _numpy_sum repeats (numpy recurses beyond it)
+
+
+@njit(cache=True, nogil=True)
+def _lazy_score(st, tm, cost, mask, prep, weight, stat, out_c, out_e, out_dist, scratch, need, buf) -> int:
+    """Exact eq. (4) of the candidates in ``mask`` (C,) bool into ``cost``: the positions they
+    need that are not known yet are queried (in increasing index, QUERY_ROWS-sized calls: each
+    position's terms are its own whatever shares its call) and tighten the bound on every
+    position; then each candidate's cost is the sum of its positions' terms. Returns how many
+    positions were queried."""
+    c_count, j_count = st.rows.shape
+    k_count = st.ux.shape[0]
+    rows_cap = out_c.shape[0]
+    any_mask = False
+    for c in range(c_count):
+        if mask[c]:
+            any_mask = True
+            for j in range(j_count):
+                need[st.rows[c, j]] = True
+    if not any_mask:
+        return 0
+    part = np.empty(rows_cap, np.int64)
+    queried = 0
+    k = 0
+    while k < k_count:
+        width = 0
+        while k < k_count and width < rows_cap:
+            if need[k] and not st.known[k]:
+                part[width] = k
+                width += 1
+            need[k] = False
+            k += 1
+        if width:
+            _lazy_query(st, tm, part[:width], prep, weight, stat, out_c, out_e, out_dist, scratch)
+            queried += width
+    for c in range(c_count):
+        if not mask[c]:
+            continue
+        if st.pw.shape[0] == 0:
+            for j in range(j_count):
+                buf[j] = st.value[st.rows[c, j]]
+        else:
+            for j in range(j_count):
+                r = st.rows[c, j]
+                buf[j] = st.dterm[r] - st.pw[c] * st.prog[r]
+        cost[c] = _numpy_sum(buf, j_count) - st.reward[c]
+        st.scored[c] = True
+    return queried
+
+
+@njit(cache=True, nogil=True)
+def _lazy_query(st, tm, part, prep, weight, stat, out_c, out_e, out_dist, scratch) -> None:
+    """The boundary queries of the positions ``part`` (indices), their terms, and the bound
+    they give on every position: lower[i] = max(lower[i], max_p D(p) - gamma1 (|i - p| + eps))
+    (scoring.CostEvaluator._bound_from shows why it holds)."""
+    k = part.shape[0]
+    u = prep.n
+    qx = np.empty(k)
+    qy = np.empty(k)
+    for q in range(k):
+        qx[q] = st.ux[part[q]]
+        qy[q] = st.uy[part[q]]
+    queries = Queries(qx, qy, tm.ox, tm.oy)
+    c = out_c[:k, :u]
+    boundary_queries(prep, tm.d_step, queries, c, out_e[:k], scratch)
+    query_statistics(c, weight, stat, out_dist[:k])
+    g = tm.gamma1
+    for q in range(k):
+        dist = out_dist[q]
+        if stat.mode == DIST_QUANTILE:
+            if tm.paper:
+                term = -g * (tm.d_des if dist > tm.d_des else dist)
+            else:
+                term = g * abs(dist - tm.d_des)
+        else:
+            term = (-g if stat.mode == DIST_MIN_MEAN else g) * dist
+        i = part[q]
+        st.value[i] = -out_e[q] + term
+        st.dterm[i] = term
+        st.prog[i] = out_e[q]
+        st.known[i] = True
+    for i in range(st.ux.shape[0]):
+        best = -np.inf
+        for q in range(k):
+            p = part[q]
+            gap = g * (math.hypot(st.ux[i] - st.ux[p], st.uy[i] - st.uy[p]) + tm.eps)
+            v = st.dterm[p] - gap
+            if v > best:
+                best = v
+        if best > st.lower[i]:
+            st.lower[i] = best
+
+
+@njit(cache=True, nogil=True)
+def _lazy_bound(st, tm, c, buf) -> float:
+    """A lower bound on candidate c's cost (scoring.CostEvaluator.bounds: the scored positions'
+    exact terms, the others' bounds, summed as its cost is, less the rounding margin)."""
+    j_count = st.rows.shape[1]
+    if st.pw.shape[0] == 0:
+        for j in range(j_count):
+            r = st.rows[c, j]
+            if st.known[r]:
+                buf[j] = st.value[r]
+            else:
+                buf[j] = max(st.lower[r], tm.d_floor) - tm.p_max
+    else:
+        w = st.pw[c]
+        for j in range(j_count):
+            r = st.rows[c, j]
+            d_part = st.dterm[r] if st.known[r] else max(st.lower[r], tm.d_floor)
+            p_part = st.prog[r] if st.known[r] else tm.p_max
+            buf[j] = d_part - (w * p_part if w > 0.0 else 0.0)
+    total = _numpy_sum(buf, j_count) - st.reward[c]
+    return total - tm.sum_margin * (1.0 + abs(total))
+
+
+@njit(cache=True, nogil=True)
+def score_lazily(st, tm, cost, members, seeds, exhaustive, prep, weight, stat, out_c, out_e, out_dist, scratch) -> int:
+    """scoring.CostEvaluator.cheapest compiled: into ``cost`` (C,), the candidates in ``seeds``
+    and every member (``members``: both (C,) bool) that can be the cheapest member, scored one
+    per round, the lowest bound first (the first such candidate among equal bounds), until every
+    member not scored has a bound above the cheapest member's cost; ``exhaustive``: every member.
+    ``st`` (LazyCosts) is updated in place; ``tm``: LazyTerms; the rest is what
+    :func:`boundary_queries` and :func:`query_statistics` take (``out_c`` (QUERY_ROWS, >= U),
+    ``out_e`` and ``out_dist`` (QUERY_ROWS,)). Returns how many positions were queried.
+
+    Its twin is CostEvaluator's own loop in Python (the same steps, the same float operations:
+    tests/test_scoring.py compares them)."""
+    c_count, j_count = st.rows.shape
+    need = np.zeros(st.ux.shape[0], np.bool_)
+    buf = np.empty(j_count)
+    mask = np.zeros(c_count, np.bool_)
+    for c in range(c_count):
+        mask[c] = (seeds[c] or (exhaustive and members[c])) and not st.scored[c]
+    queried = _lazy_score(st, tm, cost, mask, prep, weight, stat, out_c, out_e, out_dist, scratch, need, buf)
+    if exhaustive:
+        return queried
+    while True:
+        any_rest = False
+        any_done = False
+        best = np.inf
+        for c in range(c_count):
+            if members[c]:
+                if st.scored[c]:
+                    any_done = True
+                    if best == best and not cost[c] >= best:  # numpy's min: a NaN wins
+                        best = cost[c]
+                else:
+                    any_rest = True
+        if not any_rest:
+            return queried
+        pick = -1
+        pick_bound = np.inf
+        for c in range(c_count):
+            if not members[c] or st.scored[c]:
+                continue
+            b = _lazy_bound(st, tm, c, buf)
+            if any_done and not b <= best:
+                continue
+            if pick < 0 or b < pick_bound or (pick_bound != pick_bound and b == b):
+                pick, pick_bound = c, b
+        if pick < 0:
+            return queried
+        mask[:] = False
+        mask[pick] = True
+        queried += _lazy_score(st, tm, cost, mask, prep, weight, stat, out_c, out_e, out_dist, scratch, need, buf)

@@ -241,6 +241,8 @@ class Planner:
         est = params.estimator
         self._terms = PointTerms(est.n_particles, 2 * int(round(est.d_hor / est.d_step)) + 1)
         self.exhaustive = False  # True: score every candidate that can be chosen (no pruning; for checks)
+        # False: the lazy scoring's loop in Python (CostEvaluator's own), the compiled one's twin
+        self.compiled_scoring = True
         # s: the measured delay from a reading's arrival to its setpoint leaving, set by the live
         # service (its running p99); the certifying disks shrink by latency_margin. 0 in simulate,
         # lockstep and replay of those: the plans are then exactly those without it.

@@ -8,6 +8,10 @@ the cheapest cost found: such a candidate cannot be the cheapest, so it is never
 cost stays +inf. The choice is the one full scoring makes, and so is the cost of every
 candidate scored (tests/test_scoring.py checks both on noisy closed-loop runs).
 
+With the compiled kernels the loop runs as one call, :func:`kernels.score_lazily`; the class's
+own loop in Python (``Planner.compiled_scoring = False``, and the numpy backend) is its twin,
+step for step (tests/test_scoring.py compares the two: every cost, every period).
+
 Calling convention: one evaluator per control period, built from the positions eq. (4) sums
 over, ``pts`` (C, j_max, 2) (the ends of the planning steps), the first-step speed changes
 (C,) and the hypotheses; :meth:`CostEvaluator.cheapest` fills a cost array (C,) in place.
@@ -54,6 +58,7 @@ ROUND = 1
 _EPS_PER_M = 2.0**-14
 # rounding of a 7-term float64 cost sum and of the progress ceiling (both far below 1e-9)
 _SUM_MARGIN = 1e-6
+_NO_WEIGHTS = np.empty(0)  # score_lazily's "every progress weight 1"
 
 
 class PointTerms:
@@ -117,6 +122,7 @@ class CostEvaluator:
         flat = np.ascontiguousarray(pts).reshape(-1, 2).view(np.complex128).reshape(-1)
         self.uniq, inverse = np.unique(flat, return_inverse=True)
         self.rows = inverse.reshape(c, j)  # (C, J) each candidate's positions among the distinct ones
+        self.ux, self.uy = np.ascontiguousarray(self.uniq.real), np.ascontiguousarray(self.uniq.imag)
         self.reward = pl.gamma2 * first_dv / pl.dt_plan  # eq. (4)'s speed term, subtracted
         if extra_cost is not None:
             self.reward = self.reward - extra_cost  # exact per candidate, so the bounds hold as they are
@@ -154,6 +160,9 @@ class CostEvaluator:
         self.prepared: kernels.PreparedHypotheses | None = None  # laid out at the first query
         self.eps = math.inf  # set then (the layout measures the polylines' reach)
         self.p_max = math.inf
+        # the loop compiled (kernels.score_lazily) with the compiled kernels; False: this class's own
+        # (also for a horizon longer than the sums the kernel repeats numpy's rounding of)
+        self.compiled = planner.kern is kernels and planner.compiled_scoring and j <= kernels.NUMPY_SUM_MAX
 
     # -----------------------------------------------------------------------------------------
 
@@ -161,7 +170,14 @@ class CostEvaluator:
         """Score, into ``cost`` (C,), the candidates in ``seeds`` and every candidate in
         ``members`` (both (C,) bool) that can be the cheapest member: ``argmin`` over the
         members' costs then equals full scoring's; the others keep their entry (+inf).
-        ``exhaustive``: score every member (the reference the tests compare with)."""
+        ``exhaustive``: score every member (the reference the tests compare with).
+
+        With the compiled kernels the whole loop runs in :func:`kernels.score_lazily`; this
+        method's own loop (``self.compiled = False``, and the numpy backend) is its twin."""
+        self._prepare()
+        if self.compiled:
+            self._cheapest_compiled(cost, members, seeds, exhaustive)
+            return
         if exhaustive:
             self.score(cost, (members | seeds) & ~self.scored)
             return
@@ -184,10 +200,58 @@ class CostEvaluator:
             mask[pick] = True
             self.score(cost, mask)
 
+    def _cheapest_compiled(self, cost: np.ndarray, members: np.ndarray, seeds: np.ndarray, exhaustive: bool) -> None:
+        planner, terms = self.planner, self.terms
+        pl = planner.params.planner
+        state = kernels.LazyCosts(
+            self.ux,
+            self.uy,
+            self.rows,
+            self.reward,
+            self.pw if self.pw is not None else _NO_WEIGHTS,
+            self.value,
+            self.known,
+            self.lower,
+            self.dterm,
+            self.prog,
+            self.scored,
+        )
+        numbers = kernels.LazyTerms(
+            float(self.gamma1),
+            float(pl.d_des),
+            int(pl.distance_cost == "paper"),
+            float(self.d_floor),
+            float(self.eps),
+            float(self.p_max),
+            float(planner.params.estimator.d_step),
+            _SUM_MARGIN,
+            float(self.origin[0]),
+            float(self.origin[1]),
+        )
+        t0 = time.perf_counter()
+        queried = kernels.score_lazily(
+            state,
+            numbers,
+            cost,
+            members,
+            seeds,
+            bool(exhaustive),
+            self.prepared,
+            self.distinct.weight,
+            self.stat,
+            terms.c,
+            terms.progress,
+            terms.dist,
+            terms.scratch,
+        )
+        planner.query_seconds += time.perf_counter() - t0
+        planner.queries += queried * self.distinct.px.shape[0]
+
     def score(self, cost: np.ndarray, mask: np.ndarray) -> None:
         """Exact eq. (4) of the candidates in ``mask`` into ``cost``."""
         if not mask.any():
             return
+        self._prepare()
         rows = self.rows[mask]
         need = np.unique(rows)
         self._evaluate(need[~self.known[need]])
@@ -223,6 +287,19 @@ class CostEvaluator:
             self._query(part)
             self._bound_from(part)
 
+    def _prepare(self) -> None:
+        """Lay the hypotheses out for every query of the period (once, before the first query
+        or bound: the layout gives the queries' rounding eps and the progress ceiling)."""
+        if self.prepared is not None:
+            return
+        planner, terms = self.planner, self.terms
+        t0 = time.perf_counter()
+        planner.kern.prepare_queries(self.distinct, self.origin[0], self.origin[1], terms.prepared, terms.bounds)
+        planner.query_seconds += time.perf_counter() - t0
+        self.prepared = terms.prepared._replace(n=self.distinct.px.shape[0])
+        self.eps = _EPS_PER_M * (max(float(terms.bounds[0]), self.reach) + 1.0)
+        self.p_max = self._progress_ceiling(float(terms.bounds[1]))
+
     def _query(self, part: np.ndarray) -> None:
         planner, terms = self.planner, self.terms
         pl = planner.params.planner
@@ -235,11 +312,6 @@ class CostEvaluator:
             np.ascontiguousarray(pts.real), np.ascontiguousarray(pts.imag), self.origin[0], self.origin[1]
         )
         t0 = time.perf_counter()
-        if self.prepared is None:  # the period's first query: lay the hypotheses out for all of them
-            planner.kern.prepare_queries(self.distinct, self.origin[0], self.origin[1], terms.prepared, terms.bounds)
-            self.prepared = terms.prepared._replace(n=u)
-            self.eps = _EPS_PER_M * (max(float(terms.bounds[0]), self.reach) + 1.0)
-            self.p_max = self._progress_ceiling(float(terms.bounds[1]))
         planner.kern.boundary_queries(
             self.prepared, planner.params.estimator.d_step, queries, c, progress, terms.scratch
         )
@@ -273,7 +345,10 @@ class CostEvaluator:
         if part.size == 0:
             return
         if self.gap is None:
-            self.gap = self.gamma1 * (np.abs(self.uniq[:, None] - self.uniq[None, :]) + self.eps)  # (K, K)
+            # (np.hypot: the same rounding as the compiled loop's math.hypot; numpy's complex abs differs)
+            self.gap = self.gamma1 * (
+                np.hypot(self.ux[:, None] - self.ux[None, :], self.uy[:, None] - self.uy[None, :]) + self.eps
+            )
         from_part = (self.dterm[part] - self.gap[:, part]).max(axis=1)
         np.maximum(self.lower, from_part, out=self.lower)
 
