@@ -1410,6 +1410,21 @@ class LazyTerms(NamedTuple):
     oy: float
 
 
+class LazyQueries(NamedTuple):
+    """What the lazy loop's boundary queries take: the period's layout ``prep``
+    (PreparedHypotheses), the distinct hypotheses' multiplicities ``weight`` (U,) int64, the
+    distance statistic ``stat`` (DistanceStatistic), the outputs out_c (QUERY_ROWS, >= U)
+    float32, out_e and out_dist (QUERY_ROWS,), and the queries' ``scratch`` (QueryScratch)."""
+
+    prep: PreparedHypotheses
+    weight: np.ndarray
+    stat: DistanceStatistic
+    out_c: np.ndarray
+    out_e: np.ndarray
+    out_dist: np.ndarray
+    scratch: QueryScratch
+
+
 @njit(cache=True, nogil=True)
 def _numpy_sum(a, n) -> float:
     """``a[:n].sum()`` as numpy computes it for n <= 128 (NUMPY_SUM_MAX): from 0, in eight
@@ -1439,7 +1454,7 @@ NUMPY_SUM_MAX = 128  # the longest sum _numpy_sum repeats (numpy recurses beyond
 
 
 @njit(cache=True, nogil=True)
-def _lazy_score(st, tm, cost, mask, prep, weight, stat, out_c, out_e, out_dist, scratch, need, buf) -> int:
+def _lazy_score(st, tm, cost, mask, qb, need, buf) -> int:
     """Exact eq. (4) of the candidates in ``mask`` (C,) bool into ``cost``: the positions they
     need that are not known yet are queried (in increasing index, QUERY_ROWS-sized calls: each
     position's terms are its own whatever shares its call) and tighten the bound on every
@@ -1447,7 +1462,7 @@ def _lazy_score(st, tm, cost, mask, prep, weight, stat, out_c, out_e, out_dist, 
     positions were queried."""
     c_count, j_count = st.rows.shape
     k_count = st.ux.shape[0]
-    rows_cap = out_c.shape[0]
+    rows_cap = qb.out_c.shape[0]
     any_mask = False
     for c in range(c_count):
         if mask[c]:
@@ -1468,7 +1483,7 @@ def _lazy_score(st, tm, cost, mask, prep, weight, stat, out_c, out_e, out_dist, 
             need[k] = False
             k += 1
         if width:
-            _lazy_query(st, tm, part[:width], prep, weight, stat, out_c, out_e, out_dist, scratch)
+            _lazy_query(st, tm, part[:width], qb)
             queried += width
     for c in range(c_count):
         if not mask[c]:
@@ -1486,10 +1501,11 @@ def _lazy_score(st, tm, cost, mask, prep, weight, stat, out_c, out_e, out_dist, 
 
 
 @njit(cache=True, nogil=True)
-def _lazy_query(st, tm, part, prep, weight, stat, out_c, out_e, out_dist, scratch) -> None:
+def _lazy_query(st, tm, part, qb) -> None:
     """The boundary queries of the positions ``part`` (indices), their terms, and the bound
     they give on every position: lower[i] = max(lower[i], max_p D(p) - gamma1 (|i - p| + eps))
     (scoring.CostEvaluator._bound_from shows why it holds)."""
+    prep, stat, out_e, out_dist = qb.prep, qb.stat, qb.out_e, qb.out_dist
     k = part.shape[0]
     u = prep.n
     qx = np.empty(k)
@@ -1498,9 +1514,9 @@ def _lazy_query(st, tm, part, prep, weight, stat, out_c, out_e, out_dist, scratc
         qx[q] = st.ux[part[q]]
         qy[q] = st.uy[part[q]]
     queries = Queries(qx, qy, tm.ox, tm.oy)
-    c = out_c[:k, :u]
-    boundary_queries(prep, tm.d_step, queries, c, out_e[:k], scratch)
-    query_statistics(c, weight, stat, out_dist[:k])
+    c = qb.out_c[:k, :u]
+    boundary_queries(prep, tm.d_step, queries, c, out_e[:k], qb.scratch)
+    query_statistics(c, qb.weight, stat, out_dist[:k])
     g = tm.gamma1
     for q in range(k):
         dist = out_dist[q]
@@ -1552,14 +1568,14 @@ def _lazy_bound(st, tm, c, buf) -> float:
 
 
 @njit(cache=True, nogil=True)
-def score_lazily(st, tm, cost, members, seeds, exhaustive, prep, weight, stat, out_c, out_e, out_dist, scratch) -> int:
+def score_lazily(st, tm, cost, members, seeds, exhaustive, qb) -> int:
     """scoring.CostEvaluator.cheapest compiled: into ``cost`` (C,), the candidates in ``seeds``
     and every member (``members``: both (C,) bool) that can be the cheapest member, scored one
     per round, the lowest bound first (the first such candidate among equal bounds), until every
     member not scored has a bound above the cheapest member's cost; ``exhaustive``: every member.
-    ``st`` (LazyCosts) is updated in place; ``tm``: LazyTerms; the rest is what
-    :func:`boundary_queries` and :func:`query_statistics` take (``out_c`` (QUERY_ROWS, >= U),
-    ``out_e`` and ``out_dist`` (QUERY_ROWS,)). Returns how many positions were queried.
+    ``st`` (LazyCosts) is updated in place; ``tm``: LazyTerms; ``qb``: LazyQueries, what
+    :func:`boundary_queries` and :func:`query_statistics` take. Returns how many positions were
+    queried.
 
     Its twin is CostEvaluator's own loop in Python (the same steps, the same float operations:
     tests/test_scoring.py compares them)."""
@@ -1569,7 +1585,7 @@ def score_lazily(st, tm, cost, members, seeds, exhaustive, prep, weight, stat, o
     mask = np.zeros(c_count, np.bool_)
     for c in range(c_count):
         mask[c] = (seeds[c] or (exhaustive and members[c])) and not st.scored[c]
-    queried = _lazy_score(st, tm, cost, mask, prep, weight, stat, out_c, out_e, out_dist, scratch, need, buf)
+    queried = _lazy_score(st, tm, cost, mask, qb, need, buf)
     if exhaustive:
         return queried
     while True:
@@ -1600,4 +1616,4 @@ def score_lazily(st, tm, cost, members, seeds, exhaustive, prep, weight, stat, o
             return queried
         mask[:] = False
         mask[pick] = True
-        queried += _lazy_score(st, tm, cost, mask, prep, weight, stat, out_c, out_e, out_dist, scratch, need, buf)
+        queried += _lazy_score(st, tm, cost, mask, qb, need, buf)

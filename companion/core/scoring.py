@@ -228,22 +228,12 @@ class CostEvaluator:
             float(self.origin[0]),
             float(self.origin[1]),
         )
+        assert self.prepared is not None  # (cheapest laid the hypotheses out)
         t0 = time.perf_counter()
-        queried = kernels.score_lazily(
-            state,
-            numbers,
-            cost,
-            members,
-            seeds,
-            bool(exhaustive),
-            self.prepared,
-            self.distinct.weight,
-            self.stat,
-            terms.c,
-            terms.progress,
-            terms.dist,
-            terms.scratch,
+        queries = kernels.LazyQueries(
+            self.prepared, self.distinct.weight, self.stat, terms.c, terms.progress, terms.dist, terms.scratch
         )
+        queried = kernels.score_lazily(state, numbers, cost, members, seeds, bool(exhaustive), queries)
         planner.query_seconds += time.perf_counter() - t0
         planner.queries += queried * self.distinct.px.shape[0]
 
