@@ -356,13 +356,16 @@ def flight_stats(workdir: Path) -> dict | None:
 
 
 def placed_scenario(directory: Path, name: str) -> tuple[Path, list[str]]:
-    """A library scenario (``sim.scenarios``) as an obstacle file in ``directory``, and the
-    rangefinder's arguments that put its start pose at the vehicle's: :data:`HOME` is the local
-    NED origin, heading :data:`HOME_HEADING_DEG`."""
+    """A library scenario (``sim.scenarios``) or an obstacle file (a path ending in ``.json``,
+    relative to the repository) as an obstacle file in ``directory``, and the rangefinder's
+    arguments that put its start pose at the vehicle's: :data:`HOME` is the local NED origin,
+    heading :data:`HOME_HEADING_DEG`."""
+    from sim.obstacles import load_obstacle
     from sim.scenarios import get_scenario
 
-    path = Path(directory) / f"{name}.json"
-    path.write_text(json.dumps(get_scenario(name).to_dict()))
+    spec = load_obstacle(ROOT / name) if name.endswith(".json") else get_scenario(name)
+    path = Path(directory) / f"{Path(name).stem}.json"
+    path.write_text(json.dumps(spec.to_dict()))
     return path, ["--place-start", f"0,0,{HOME_HEADING_DEG:g}"]
 
 
@@ -374,8 +377,9 @@ CIRCLE_LAPS: dict[str, tuple[list[str], float]] = {
 
 
 @dataclass(frozen=True)
-class ComplexLap:
-    """One lap of ``complex`` against ArduPilot's SITL model of the built-in preset ``model``
+class ObstacleLap:
+    """One lap of ``obstacle`` (a library scenario, or an obstacle file relative to the
+    repository) against ArduPilot's SITL model of the built-in preset ``model``
     (:func:`response_setup`), the planner told the preset (``--vehicle-model``): the autopilot's
     extra ``parms``, the service's extra arguments and the vehicle-time budget (s)."""
 
@@ -384,6 +388,7 @@ class ComplexLap:
     service_args: tuple[str, ...] = ()
     budget_s: float = 360.0
     wind: str | None = None  # the planner's --wind (and simulate's), if the autopilot has wind
+    obstacle: str = "complex"
 
     def service_arguments(self) -> list[str]:
         args = ["--particles", "1000", "--vehicle-model", self.model, *self.service_args]
@@ -391,29 +396,39 @@ class ComplexLap:
 
 
 _COPTER_ARGS = ("--altitude", "3", "--land-on-exit")
+# obstacles with concave corners written for these laps and tuned on by nothing (tests/obstacles/)
+HELD_OUT = ("t-block", "staircase", "sawtooth")
+
+
+def _held_out(name: str) -> str:
+    return f"tests/obstacles/{name}.json"
+
+
 # the budget is about twice (three times in wind) the preset's lap in `companion simulate`
-COMPLEX_LAPS: dict[str, ComplexLap] = {
-    "rover": ComplexLap("rover", budget_s=420.0),
-    "rover-skid": ComplexLap("rover-skid", budget_s=300.0),
-    "copter": ComplexLap("quad", service_args=_COPTER_ARGS),
-    "copter-wind": ComplexLap(
+OBSTACLE_LAPS: dict[str, ObstacleLap] = {
+    "rover": ObstacleLap("rover", budget_s=420.0),
+    "rover-skid": ObstacleLap("rover-skid", budget_s=300.0),
+    "copter": ObstacleLap("quad", service_args=_COPTER_ARGS),
+    "copter-wind": ObstacleLap(
         "quad",
         parms="SIM_WIND_SPD 3\nSIM_WIND_DIR 180\nSIM_WIND_TURB 1\n",
         service_args=_COPTER_ARGS,
         budget_s=450.0,
         wind="3,180,1",
     ),
+    **{f"rover-skid {o}": ObstacleLap("rover-skid", budget_s=300.0, obstacle=_held_out(o)) for o in HELD_OUT},
+    **{f"copter {o}": ObstacleLap("quad", service_args=_COPTER_ARGS, obstacle=_held_out(o)) for o in HELD_OUT},
 }
 
 
-def run_complex_lap(name: str, workdir: Path) -> tuple[Setup | str, LapResult | None]:
-    """Fly :data:`COMPLEX_LAPS` ``name`` in ``workdir``: (setup, lap), or (the reason, None)
+def run_obstacle_lap(name: str, workdir: Path) -> tuple[Setup | str, LapResult | None]:
+    """Fly :data:`OBSTACLE_LAPS` ``name`` in ``workdir``: (setup, lap), or (the reason, None)
     when the autopilot is not available."""
-    spec = COMPLEX_LAPS[name]
+    spec = OBSTACLE_LAPS[name]
     setup = response_setup(spec.model)
     if isinstance(setup, str):
         return setup, None
-    obstacle, attach_args = placed_scenario(workdir, "complex")
+    obstacle, attach_args = placed_scenario(workdir, spec.obstacle)
     lap = run_lap(
         setup,
         workdir,

@@ -52,11 +52,12 @@ def test_ardupilot_laps_a_circle(tmp_path, vehicle):
 
 
 # `complex` (an L with a notch) on each vehicle, the planner told the vehicle's preset
-# (--vehicle-model), the copter also in wind (sim.ardupilot.COMPLEX_LAPS)
-@pytest.mark.parametrize("name", list(ardupilot.COMPLEX_LAPS))
-def test_ardupilot_laps_complex_with_its_vehicle_model(tmp_path, name):
-    model_setup_or_skip(ardupilot.COMPLEX_LAPS[name].model)
-    _, lap = ardupilot.run_complex_lap(name, tmp_path)
+# (--vehicle-model), the copter also in wind; three held-out concave obstacles on the skid rover
+# and the copter (sim.ardupilot.OBSTACLE_LAPS)
+@pytest.mark.parametrize("name", list(ardupilot.OBSTACLE_LAPS))
+def test_ardupilot_laps_concave_obstacles_with_its_vehicle_model(tmp_path, name):
+    model_setup_or_skip(ardupilot.OBSTACLE_LAPS[name].model)
+    _, lap = ardupilot.run_obstacle_lap(name, tmp_path)
     assert lap is not None
     _check(lap)
 

@@ -74,8 +74,8 @@ def test_warm_up_compiles_every_kernel_it_needs():
         "warm_up(Params())\n"
         "names = ['init_hypotheses', 'update_hypotheses', 'resample_hypotheses', 'rollout', 'rollout_rows',"
         " 'filter_profiles', 'check_safe_union', 'check_safe_inward', 'check_convergence', 'prepare_queries',"
-        " 'boundary_queries',"
-        " 'query_statistics', 'likelihood_cdf', 'systematic_sources', 'particle_summary']\n"
+        " 'score_lazily',"  # (the boundary queries and their statistics run inside it)
+        " 'likelihood_cdf', 'systematic_sources', 'particle_summary']\n"
         "print(json.dumps({n: len(getattr(kernels, n).signatures) for n in names}))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)

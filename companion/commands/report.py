@@ -69,6 +69,7 @@ from companion.commands.results_doc import (  # noqa: F401  (HEADLINE_*, TITLES,
     short_name,
     write_headline,
 )
+from sim.ardupilot import HELD_OUT
 
 LIBRARY = ("simple", "complex", "circle", "ellipse", "rounded-l", "wall", "small-circle")
 FILES = tuple(
@@ -96,7 +97,7 @@ class Scale:
     demo_seeds: tuple[int, ...]
     ardupilot: tuple[str, ...]  # vehicles flown against ArduPilot's SITL ("rover", "copter")
     response: tuple[str, ...] = ()  # models compared with ArduPilot's SITL ("rover", "rover-skid", "quad")
-    ardupilot_complex: tuple[str, ...] = ()  # laps of complex against ArduPilot (sim.ardupilot.COMPLEX_LAPS)
+    ardupilot_obstacles: tuple[str, ...] = ()  # concave obstacles flown on ArduPilot (sim.ardupilot.OBSTACLE_LAPS)
 
 
 FULL = Scale(
@@ -114,7 +115,13 @@ FULL = Scale(
     demo_seeds=(0, 1, 2, 3, 4),
     ardupilot=("rover", "copter"),
     response=("rover", "rover-skid", "quad"),
-    ardupilot_complex=("rover", "rover-skid", "copter", "copter-wind"),
+    ardupilot_obstacles=(
+        "rover",
+        "rover-skid",
+        "copter",
+        "copter-wind",
+        *(f"{v} {o}" for o in HELD_OUT for v in ("rover-skid", "copter")),
+    ),
 )
 QUICK = Scale(
     name="quick",
@@ -624,36 +631,36 @@ def section_ardupilot(ctx: Context) -> dict[str, Any]:
             commands = [c.replace(tmp, '"$WORKDIR"') for c in lap.commands]
         obstacle = f"{ardupilot.CIRCLE_RADIUS_M:g} m circle, {ardupilot.CIRCLE_CLEARANCE_M:g} m to the left"
         laps.append(_lap_record(ctx, vehicle, setup, lap, obstacle, commands, started, t0))
-    for name in ctx.scale.ardupilot_complex:
-        laps.append(_complex_lap(ctx, name))
+    for name in ctx.scale.ardupilot_obstacles:
+        laps.append(_obstacle_lap(ctx, name))
     if not ctx.scale.ardupilot:
         laps.append({"vehicle": "-", "skipped": f"the {ctx.scale.name} scale flies no ArduPilot laps"})
     return {"laps": laps}
 
 
-def _complex_lap(ctx: Context, name: str) -> dict[str, Any]:
-    """One lap of ``complex`` against ArduPilot (sim.ardupilot.COMPLEX_LAPS ``name``) and the
-    same preset's lap in ``companion simulate`` (the same particles, wind and seed 0)."""
+def _obstacle_lap(ctx: Context, name: str) -> dict[str, Any]:
+    """One lap against ArduPilot (sim.ardupilot.OBSTACLE_LAPS ``name``) and the same preset's lap
+    of the same obstacle in ``companion simulate`` (the same particles, wind and seed 0)."""
     from sim import ardupilot
 
-    spec = ardupilot.COMPLEX_LAPS[name]
+    spec = ardupilot.OBSTACLE_LAPS[name]
     available = ardupilot.response_setup(spec.model)
     if isinstance(available, str):
         return {"vehicle": name, "skipped": available}
     if ardupilot.free_instance() is None:
         return {"vehicle": name, "skipped": "no free ArduPilot instance ports on loopback"}
     extra = ["--model", spec.model, "--seed", "0", "--particles", "1000"] + (["--wind", spec.wind] if spec.wind else [])
-    (ref,) = ctx.run([simulate_cmd(ctx, "complex", extra)], label=f"ardupilot (simulate {name})")
+    (ref,) = ctx.run([simulate_cmd(ctx, spec.obstacle, extra)], label=f"ardupilot (simulate {name})")
     started = utc_now()
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix=f"companion-ardupilot-{name}-") as tmp:
         try:
-            setup, lap = ardupilot.run_complex_lap(name, Path(tmp))
+            setup, lap = ardupilot.run_obstacle_lap(name, Path(tmp))
         except OSError as exc:
             return {"vehicle": name, "skipped": f"could not start: {exc}"}
         assert lap is not None and not isinstance(setup, str)
         commands = [c.replace(tmp, '"$WORKDIR"') for c in lap.commands]
-    obstacle = "complex" + (f", wind {spec.wind}" if spec.wind else "")
+    obstacle = spec.obstacle + (f", wind {spec.wind}" if spec.wind else "")
     rec = _lap_record(ctx, name, setup, lap, obstacle, commands, started, t0)
     rec["commands"].append(ref["command"])
     rec["simulate"] = {k: (ref.get("result") or {}).get(k) for k in ("lap_time_s", "laps", "max_stall_s")}

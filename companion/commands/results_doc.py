@@ -633,8 +633,9 @@ def render_ardupilot(data: dict) -> str:
         "(the longest stall: the longest time with under 0.05 m of progress, from the first movement to the "
         "lap; the mean speed and the yaw-rate commands' total variation from the service's log, while the "
         "vehicle moved). Every lap flies the built-in preset of the same name as the planner's model "
-        "(`--vehicle-model`); beside the laps of `complex` the same preset's lap in `companion simulate`, "
-        "and the ratio.\n\n"
+        "(`--vehicle-model`); beside the laps of `complex` and of the held-out obstacles (`t-block`, "
+        "`staircase`, `sawtooth` in `tests/obstacles/`: concave corners, written for these laps and "
+        "tuned on by nothing) the same preset's lap in `companion simulate`, and the ratio.\n\n"
     )
     rows = []
     for r in flown:
