@@ -157,7 +157,7 @@ class CostEvaluator:
         self.d_floor = -pl.gamma1 * pl.d_des if pl.distance_cost == "paper" else 0.0
         self.reach = float(np.abs(self.uniq - complex(*origin)).max()) if k else 0.0
         self.gap: np.ndarray | None = None  # (K, K) distances between the positions, when first needed
-        self.prepared: kernels.PreparedHypotheses | None = None  # laid out at the first query
+        self.prepared: kernels.PreparedHypotheses | None = None  # laid out before the first query or bound
         self.eps = math.inf  # set then (the layout measures the polylines' reach)
         self.p_max = math.inf
         # the loop compiled (kernels.score_lazily) with the compiled kernels; False: this class's own
