@@ -192,6 +192,20 @@ def test_the_headline_goes_between_the_markers(tiny, tmp_path):
     assert not report.write_headline(readme, "x")
 
 
+def test_the_headline_names_every_host_once(tiny, tmp_path):
+    """Sections measured on two machines: the headline names both, each once (without the load,
+    which each section's own provenance line gives)."""
+    out = tmp_path / "copy"
+    shutil.copytree(tiny, out)
+    path = out / "data" / "demo.json"
+    data = json.loads(path.read_text())
+    data["provenance"]["host"] = {**data["provenance"]["host"], "cpu_model": "Other CPU", "cpu_family": None}
+    path.write_text(json.dumps(data))
+    host = report.render_headline(out).split(" · Host: ")[1].split(" · Commit:")[0]
+    assert host.count("Other CPU") == 1 and "; " in host and "load average" not in host
+    assert report.render_headline(tiny).split(" · Host: ")[1].count("; ") == 0
+
+
 def test_the_readme_headline_is_the_one_the_committed_results_give():
     text = (ROOT / "README.md").read_text()
     assert text.count(report.HEADLINE_START) == 1 and text.count(report.HEADLINE_END) == 1

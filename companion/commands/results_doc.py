@@ -77,7 +77,9 @@ def _span(runs: Iterable[dict]) -> str:
     return f"{a[:16]} – {b[:16]} UTC"
 
 
-def host_line(h: dict) -> str:
+def host_line(h: dict, load: bool = True) -> str:
+    """The host of a run: CPU, cores, vector ISA, numba's target and threads, and (``load``) the
+    load average from its start to its end."""
     cpu = h.get("cpu_model") or "unknown CPU"
     if h.get("cpu_family"):
         cpu += f" (family {h['cpu_family']}, model {h.get('cpu_model_number')})"
@@ -88,7 +90,7 @@ def host_line(h: dict) -> str:
         parts.append(f"numba {h.get('numba')} for {h['numba_target']}, {h.get('numba_threads')} threads by default")
     elif h.get("numba"):
         parts.append(f"numba {h['numba']}")
-    if h.get("loadavg"):
+    if load and h.get("loadavg"):
         end = h.get("loadavg_end")
         parts.append(f"load average {h['loadavg'][0]:g}" + (f" to {end[0]:g}" if end else "") + " (1 min)")
     return ", ".join(parts)
@@ -928,6 +930,9 @@ def render_headline(out: Path, link: str = "logs/results/RESULTS.md") -> str:
         return f"Not measured yet: run `companion report` (it writes [{link}]({link}) and this table).\n"
     scales = sorted({u["provenance"]["scale"]["name"] for u in used})
     commits = sorted({commit_line(u["provenance"]["git"]) for u in used})
+    # every host the sections ran on, in the sections' order (a machine may change between runs;
+    # each section's load is in its own provenance line)
+    hosts = list(dict.fromkeys(host_line(u["provenance"]["host"], load=False) for u in used))
     table = md_table(["measure", "result"], rows)
     note = "" if scales == ["full"] else f" **Scale: {', '.join(scales)} (reduced runs).**"
     busy = [u["section"] for u in used if _load_note(u)]
@@ -940,7 +945,7 @@ def render_headline(out: Path, link: str = "logs/results/RESULTS.md") -> str:
         table
         + "\n\n"
         + f"Command: `companion report` (sections {', '.join(u['section'] for u in used)}; every run's own command "
-        + f"is in [{link}]({link})) · Date: {_span(runs)} · Host: {host_line(used[0]['provenance']['host'])} · "
+        + f"is in [{link}]({link})) · Date: {_span(runs)} · Host: {'; '.join(hosts)} · "
         + f"Commit: {', '.join(commits)}.{note}\n"
     )
 
