@@ -235,6 +235,59 @@ class QueryScratch(NamedTuple):
     e_part: np.ndarray
 
 
+class LazyCosts(NamedTuple):
+    """One period's lazy evaluation of eq. (4) (companion.core.scoring.CostEvaluator's state,
+    shared with it and updated in place): the distinct positions ux, uy (K,) m; each candidate's
+    positions rows (C, J) int64; the speed reward (C,) (subtracted); the progress weight pw (C,)
+    (empty: every weight 1); per position its value -P + D, known (bool), the lower bound on D,
+    D and P (K,); which candidates are scored (C,) bool."""
+
+    ux: np.ndarray
+    uy: np.ndarray
+    rows: np.ndarray
+    reward: np.ndarray
+    pw: np.ndarray
+    value: np.ndarray
+    known: np.ndarray
+    lower: np.ndarray
+    dterm: np.ndarray
+    prog: np.ndarray
+    scored: np.ndarray
+
+
+class LazyTerms(NamedTuple):
+    """The numbers eq. (4)'s terms and bounds use: gamma1, d_des, paper (1: the distance term
+    is -gamma1 min(s, d_des), 0: gamma1 |s - d_des|; the means use their own sign), d_floor
+    (the least distance term), eps (the queries' rounding, m), p_max (the progress ceiling),
+    d_step, the margin of a rounded cost sum, and the queries' origin (ox, oy), the vehicle."""
+
+    gamma1: float
+    d_des: float
+    paper: int
+    d_floor: float
+    eps: float
+    p_max: float
+    d_step: float
+    sum_margin: float
+    ox: float
+    oy: float
+
+
+class LazyQueries(NamedTuple):
+    """What the lazy loop's boundary queries take: the period's layout ``prep``
+    (PreparedHypotheses), the distinct hypotheses' multiplicities ``weight`` (U,) int64, the
+    distance statistic ``stat`` (DistanceStatistic), the outputs out_c (QUERY_ROWS, >= U)
+    float32, out_e and out_dist (QUERY_ROWS,), and the queries' ``scratch`` (QueryScratch)."""
+
+    prep: PreparedHypotheses
+    weight: np.ndarray
+    stat: DistanceStatistic
+    out_c: np.ndarray
+    out_e: np.ndarray
+    out_dist: np.ndarray
+    scratch: QueryScratch
+
+
 def query_buffers(n: int, m: int, k: int, chunks: int) -> tuple[PreparedHypotheses, QueryScratch]:
     """The layout and the scratch for up to ``n`` hypotheses of ``m`` points and ``k`` query
     points per call, in ``chunks`` parallel chunks (numba's thread pool size: one per thread)."""
@@ -1370,59 +1423,6 @@ def query_statistics(c, weight, stat, out_dist):
 
 # ---------------------------------------------------------------------------------------------
 # eq. (4) scored lazily, the whole loop compiled (companion.core.scoring)
-
-
-class LazyCosts(NamedTuple):
-    """One period's lazy evaluation of eq. (4) (companion.core.scoring.CostEvaluator's state,
-    shared with it and updated in place): the distinct positions ux, uy (K,) m; each candidate's
-    positions rows (C, J) int64; the speed reward (C,) (subtracted); the progress weight pw (C,)
-    (empty: every weight 1); per position its value -P + D, known (bool), the lower bound on D,
-    D and P (K,); which candidates are scored (C,) bool."""
-
-    ux: np.ndarray
-    uy: np.ndarray
-    rows: np.ndarray
-    reward: np.ndarray
-    pw: np.ndarray
-    value: np.ndarray
-    known: np.ndarray
-    lower: np.ndarray
-    dterm: np.ndarray
-    prog: np.ndarray
-    scored: np.ndarray
-
-
-class LazyTerms(NamedTuple):
-    """The numbers eq. (4)'s terms and bounds use: gamma1, d_des, paper (1: the distance term
-    is -gamma1 min(s, d_des), 0: gamma1 |s - d_des|; the means use their own sign), d_floor
-    (the least distance term), eps (the queries' rounding, m), p_max (the progress ceiling),
-    d_step, the margin of a rounded cost sum, and the queries' origin (ox, oy), the vehicle."""
-
-    gamma1: float
-    d_des: float
-    paper: int
-    d_floor: float
-    eps: float
-    p_max: float
-    d_step: float
-    sum_margin: float
-    ox: float
-    oy: float
-
-
-class LazyQueries(NamedTuple):
-    """What the lazy loop's boundary queries take: the period's layout ``prep``
-    (PreparedHypotheses), the distinct hypotheses' multiplicities ``weight`` (U,) int64, the
-    distance statistic ``stat`` (DistanceStatistic), the outputs out_c (QUERY_ROWS, >= U)
-    float32, out_e and out_dist (QUERY_ROWS,), and the queries' ``scratch`` (QueryScratch)."""
-
-    prep: PreparedHypotheses
-    weight: np.ndarray
-    stat: DistanceStatistic
-    out_c: np.ndarray
-    out_e: np.ndarray
-    out_dist: np.ndarray
-    scratch: QueryScratch
 
 
 @njit(cache=True, nogil=True)
