@@ -369,10 +369,18 @@ def placed_scenario(directory: Path, name: str) -> tuple[Path, list[str]]:
     return path, ["--place-start", f"0,0,{HOME_HEADING_DEG:g}"]
 
 
+LAP_PARTICLES = 1000  # the service's particles in every ArduPilot lap (and in its simulate reference)
+_COPTER_ARGS = ("--altitude", "3", "--land-on-exit")
+
+
+def _lap_service_args(model: str, *extra: str) -> list[str]:
+    return ["--particles", str(LAP_PARTICLES), "--vehicle-model", model, *extra]
+
+
 # the standard laps: (vehicle, service arguments, vehicle-time budget in s)
 CIRCLE_LAPS: dict[str, tuple[list[str], float]] = {
-    "rover": (["--particles", "1000", "--vehicle-model", "rover"], 240.0),
-    "copter": (["--particles", "1000", "--vehicle-model", "quad", "--altitude", "3", "--land-on-exit"], 300.0),
+    "rover": (_lap_service_args("rover"), 240.0),
+    "copter": (_lap_service_args("quad", *_COPTER_ARGS), 300.0),
 }
 
 
@@ -391,11 +399,9 @@ class ObstacleLap:
     obstacle: str = "complex"
 
     def service_arguments(self) -> list[str]:
-        args = ["--particles", "1000", "--vehicle-model", self.model, *self.service_args]
-        return args + (["--wind", self.wind] if self.wind else [])
+        return _lap_service_args(self.model, *self.service_args, *(["--wind", self.wind] if self.wind else []))
 
 
-_COPTER_ARGS = ("--altitude", "3", "--land-on-exit")
 # obstacles with concave corners written for these laps and tuned on by nothing (tests/obstacles/)
 HELD_OUT = ("t-block", "staircase", "sawtooth")
 

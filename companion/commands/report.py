@@ -649,7 +649,8 @@ def _obstacle_lap(ctx: Context, name: str) -> dict[str, Any]:
         return {"vehicle": name, "skipped": available}
     if ardupilot.free_instance() is None:
         return {"vehicle": name, "skipped": "no free ArduPilot instance ports on loopback"}
-    extra = ["--model", spec.model, "--seed", "0", "--particles", "1000"] + (["--wind", spec.wind] if spec.wind else [])
+    extra = ["--model", spec.model, "--seed", "0", "--particles", str(ardupilot.LAP_PARTICLES)]
+    extra += ["--wind", spec.wind] if spec.wind else []
     (ref,) = ctx.run([simulate_cmd(ctx, spec.obstacle, extra)], label=f"ardupilot (simulate {name})")
     started = utc_now()
     t0 = time.perf_counter()
